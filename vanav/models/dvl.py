@@ -1,0 +1,61 @@
+"""The DVL model (Waterlinked A50): lever arm, frame, noise, bottom-lock and range checks.
+
+Eqs. (4)-(5) live in :class:`vanav.models.aids.DvlAid`; this object holds the
+extrinsics and limits from ``[dvl]`` and decides which samples may aid at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vanav.models.aids import DvlAid
+from vanav.suite import DvlConfig
+
+__all__ = ["DvlModel", "DVL_REJECT_REASONS"]
+
+DVL_REJECT_REASONS = ("no_bottom_lock", "over_speed", "altitude")
+
+
+@dataclass(frozen=True)
+class DvlModel:
+    """DVL at ``lever_arm`` (its position in the body frame), rotated by ``R_dvl_to_body``."""
+
+    lever_arm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    R_dvl_to_body: np.ndarray = field(default_factory=lambda: np.eye(3))
+    sigma_m_s: float = 0.01
+    max_speed_m_s: float = 3.75
+    min_altitude_m: float = 0.05
+    max_altitude_m: float = 50.0
+
+    @classmethod
+    def from_config(cls, cfg: DvlConfig) -> "DvlModel":
+        return cls(
+            np.asarray(cfg.lever_arm_m, dtype=float),
+            cfg.R_dvl_to_body,
+            cfg.sigma_m_s,
+            cfg.max_speed_m_s,
+            cfg.min_altitude_m,
+            cfg.max_altitude_m,
+        )
+
+    def measure(self, v_b: np.ndarray, w_b: np.ndarray) -> np.ndarray:
+        """Noise-free DVL-frame velocity of the DVL point, ``R_d^T (v_b + w_b x l)``; ``(..., 3)``."""
+        v_point = np.asarray(v_b) + np.cross(np.asarray(w_b), self.lever_arm)
+        return v_point @ self.R_dvl_to_body
+
+    def aid(self, v_dvl: np.ndarray, var=None) -> DvlAid:
+        """The measurement object for one accepted sample."""
+        return DvlAid(v_dvl, self.sigma_m_s**2 if var is None else var, self.lever_arm, self.R_dvl_to_body)
+
+    def reject_reason(self, v_dvl: np.ndarray, valid: bool, altitude: float | None = None) -> str | None:
+        """Why a sample may not aid (``None`` if it may): Section 2.4.2 uses bottom-locked samples
+        only; the A50 measures up to 3.75 m/s and 0.05-50 m altitude."""
+        if not valid:
+            return "no_bottom_lock"
+        if not np.all(np.isfinite(v_dvl)) or float(np.linalg.norm(v_dvl)) > self.max_speed_m_s:
+            return "over_speed"
+        if altitude is not None and np.isfinite(altitude) and not (self.min_altitude_m <= altitude <= self.max_altitude_m):
+            return "altitude"
+        return None

@@ -1,0 +1,170 @@
+"""The camera tag-bundle model: the chain of eq. (1) and Algorithm 1's acceptance test.
+
+Transforms are written ``T_a^b`` = pose of frame a in frame b, mapping a-coordinates into
+b-coordinates (``x_b = R_a^b x_a + t_a^b``). Frames:
+
+* ``n``: NED, origin at the centre of the reference tag;
+* ``tag``: the bundle frame of the fiducial front end (x right, y down, z into the wall,
+  as seen from the water), origin at the reference tag's centre;
+* ``cam``: the optical frame (x right, y down, z along the optical axis);
+* ``b``: the body frame (FRD).
+
+Eq. (1): ``T_b^n = T_tag^n T_cam^tag T_b^cam`` with ``T_tag^n = [R_z(-psi_off) R_x(pi/2), 0]``.
+The front end measures ``T_cam^tag`` (``tag_pose.csv``); ``T_b^cam`` comes from the suite.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vanav.geometry import euler_to_rot, rot_to_euler, rot_x, rot_z, skew, yaw_jacobian
+from vanav.models.aids import HeadingAid, PositionAid
+from vanav.suite import CameraConfig, TagsConfig
+
+__all__ = ["TagBundleModel", "TagPose", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
+
+#: ``x_cam = P x_fwd``: a forward-looking (FRD-like) mount frame -> the optical frame.
+R_OPTICAL_FROM_FORWARD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+TAG_REJECT_REASONS = ("too_few_tags", "too_far")
+
+
+@dataclass(frozen=True)
+class TagPose:
+    """A body pose in NED derived from one bundle pose, with its covariance.
+
+    ``cov`` is 6x6 over ``[dp_n, dtheta]`` (NED position, body-frame attitude error),
+    propagated from the front end's covariance of ``T_cam^tag``.
+    """
+
+    p_n: np.ndarray
+    R_bn: np.ndarray
+    cov: np.ndarray
+
+    @property
+    def yaw(self) -> float:
+        return float(rot_to_euler(self.R_bn)[2])
+
+    def yaw_variance(self) -> float:
+        J = yaw_jacobian(self.R_bn)
+        return float(J @ self.cov[3:, 3:] @ J)
+
+
+@dataclass(frozen=True)
+class TagBundleModel:
+    """The dockside tag bundle as seen from the body-fixed camera."""
+
+    psi_off: float = math.radians(228.5)
+    t_b_cam: np.ndarray = field(default_factory=lambda: np.array([0.06, 0.3115, 0.033]))
+    R_b_cam: np.ndarray = field(default_factory=lambda: R_OPTICAL_FROM_FORWARD.copy())
+    d_thres: float = 20.0
+    min_tags: int = 2
+    layout: dict = field(default_factory=lambda: {0: (0.0, 0.0, 0.0), 1: (1.0, 0.0, 0.0), 2: (2.0, 0.0, 0.0)})
+    sigma_pos_m: float = 0.1
+    sigma_yaw_rad: float = math.radians(1.0)
+    size_m: float = 0.412
+
+    @classmethod
+    def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None) -> "TagBundleModel":
+        camera = camera or CameraConfig()
+        R_mount = euler_to_rot(*np.radians(camera.rotation_rpy_deg))
+        return cls(
+            psi_off=tags.psi_off_rad,
+            t_b_cam=np.asarray(camera.t_b_cam_m, dtype=float),
+            R_b_cam=R_OPTICAL_FROM_FORWARD @ R_mount.T,
+            d_thres=tags.d_thres_m,
+            min_tags=tags.min_tags,
+            layout=dict(tags.layout),
+            sigma_pos_m=tags.sigma_pos_m,
+            sigma_yaw_rad=tags.sigma_yaw_rad,
+            size_m=tags.size_m,
+        )
+
+    # --- eq. (1) -------------------------------------------------------------------------
+    @property
+    def R_tag_n(self) -> np.ndarray:
+        """Rotation of ``T_tag^n``: ``R_z(-psi_off) R_x(pi/2)``."""
+        return rot_z(-self.psi_off) @ rot_x(math.pi / 2.0)
+
+    @property
+    def facing_yaw(self) -> float:
+        """Heading [rad] of a vehicle whose forward camera looks straight at the tags (along tag z)."""
+        z_n = self.R_tag_n @ np.array([0.0, 0.0, 1.0])
+        return math.atan2(z_n[1], z_n[0])
+
+    def body_pose(self, R_cam_tag: np.ndarray, t_cam_tag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``T_b^n = T_tag^n T_cam^tag T_b^cam`` -> ``(p_n, R_b^n)``."""
+        R_tn = self.R_tag_n
+        R_bn = R_tn @ R_cam_tag @ self.R_b_cam
+        p_n = R_tn @ (R_cam_tag @ self.t_b_cam + np.asarray(t_cam_tag, dtype=float))
+        return p_n, R_bn
+
+    def camera_pose(self, p_n: np.ndarray, R_bn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse chain, ``T_cam^tag = (T_tag^n)^-1 T_b^n (T_b^cam)^-1`` -> ``(R_cam^tag, t_cam^tag)``."""
+        R_nt = self.R_tag_n.T
+        R_ct = R_nt @ R_bn @ self.R_b_cam.T
+        t_ct = R_nt @ np.asarray(p_n, dtype=float) - R_ct @ self.t_b_cam
+        return R_ct, t_ct
+
+    def body_pose_covariance(self, R_cam_tag: np.ndarray, cov_cam_tag: np.ndarray) -> np.ndarray:
+        """Propagate a 6x6 covariance of ``T_cam^tag`` to ``[dp_n, dtheta]`` of the body.
+
+        Front-end convention: ``[dt (tag frame), dphi]`` with ``R = R_hat Exp(dphi)`` (camera
+        frame). Then ``dp_n = R_tag^n dt - R_tag^n R_cam^tag S(t_b^cam) dphi`` and
+        ``dtheta = (R_b^cam)^T dphi``.
+        """
+        R_tn = self.R_tag_n
+        J = np.zeros((6, 6))
+        J[:3, :3] = R_tn
+        J[:3, 3:] = -R_tn @ R_cam_tag @ skew(self.t_b_cam)
+        J[3:, 3:] = self.R_b_cam.T
+        return J @ cov_cam_tag @ J.T
+
+    # --- Algorithm 1 ----------------------------------------------------------------------
+    def known_ids(self, ids) -> list[int]:
+        """The detected IDs that are in the lookup table (the others are ignored)."""
+        return [int(i) for i in ids if int(i) in self.layout]
+
+    @staticmethod
+    def horizontal_distance(t_cam_tag: np.ndarray) -> float:
+        """``sqrt(x^2 + z^2)`` of the camera-tag translation (x right, z out of the wall)."""
+        t = np.asarray(t_cam_tag, dtype=float)
+        return float(math.hypot(t[0], t[2]))
+
+    def reject_reason(self, t_cam_tag: np.ndarray, n_tags: int) -> str | None:
+        """Algorithm 1: ``None`` if the bundle pose is accepted, else why not."""
+        if n_tags < self.min_tags:
+            return "too_few_tags"
+        if not self.horizontal_distance(t_cam_tag) < self.d_thres:
+            return "too_far"
+        return None
+
+    # --- aids -----------------------------------------------------------------------------
+    def tag_pose(self, R_cam_tag: np.ndarray, t_cam_tag: np.ndarray, cov_cam_tag: np.ndarray | None = None) -> TagPose:
+        """Body pose and its covariance; without a front-end covariance the suite's sigmas are used."""
+        p_n, R_bn = self.body_pose(R_cam_tag, t_cam_tag)
+        if cov_cam_tag is None:
+            cov = np.diag([self.sigma_pos_m**2] * 3 + [self.sigma_yaw_rad**2] * 3)
+        else:
+            cov = self.body_pose_covariance(R_cam_tag, np.asarray(cov_cam_tag, dtype=float))
+        return TagPose(p_n, R_bn, cov)
+
+    def aids(self, R_cam_tag, t_cam_tag, cov_cam_tag=None, use_front_end_cov: bool = False, gradient: str = "exact"):
+        """Position and heading aids of the paper (Section 2.4.1, eq. (28)).
+
+        With ``use_front_end_cov`` the position block and the yaw variance come from the
+        propagated front-end covariance (distance-dependent); otherwise from
+        ``sigma_pos_m`` / ``sigma_yaw_deg`` of the suite, as the paper does.
+        """
+        pose = self.tag_pose(R_cam_tag, t_cam_tag, cov_cam_tag if use_front_end_cov else None)
+        if use_front_end_cov and cov_cam_tag is not None:
+            pos_var, yaw_var = pose.cov[:3, :3], pose.yaw_variance()
+        else:
+            pos_var, yaw_var = self.sigma_pos_m**2, self.sigma_yaw_rad**2
+        return [
+            PositionAid(pose.p_n, pos_var, name="tag_position"),
+            HeadingAid(pose.yaw, yaw_var, gradient=gradient, name="tag_heading"),
+        ]

@@ -1,0 +1,484 @@
+"""The sensor suite: ``suite.toml`` <-> typed configuration.
+
+Configuration is data. Each TOML section maps onto one frozen dataclass; the key
+names carry their unit (``_deg``, ``_m``, ``_s``, ``_m_s``). Loading checks types,
+lengths and physical ranges and fails with one line naming the key. Unknown keys
+are kept (``extra``) so that a suite written back is the suite that was read.
+
+Also here: :func:`imu_noise_from_datasheet`, the one documented conversion from
+IMU datasheet figures to the Kalibr/GTSAM noise densities.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vanav.errors import InputError
+
+__all__ = [
+    "SiteConfig",
+    "ImuConfig",
+    "DvlConfig",
+    "CameraConfig",
+    "TagsConfig",
+    "PositionConfig",
+    "InitialStateConfig",
+    "DatasetInfo",
+    "Suite",
+    "load_suite",
+    "save_suite",
+    "imu_noise_from_datasheet",
+    "default_suite",
+]
+
+Vec3 = tuple[float, float, float]
+
+
+def _finite_nonneg(v: float) -> str | None:
+    return None if v >= 0.0 else "must be >= 0"
+
+
+def _positive(v: float) -> str | None:
+    return None if v > 0.0 else "must be > 0"
+
+
+def _meta(check=None, length: int | None = None) -> dict:
+    return {"check": check, "length": length}
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    """``[site]``: where the mission is; the NED origin of ``gnss.csv``."""
+
+    latitude_deg: float = 63.4396
+    origin_lat_deg: float | None = field(default=None, metadata=_meta(lambda v: None if -90 <= v <= 90 else "must be in [-90, 90] degrees"))
+    origin_lon_deg: float | None = field(default=None, metadata=_meta(lambda v: None if -180 <= v <= 360 else "must be in [-180, 360] degrees"))
+    origin_alt_m: float | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not -90.0 <= self.latitude_deg <= 90.0:
+            raise InputError(f"[site] latitude_deg: {self.latitude_deg} is not a latitude in degrees (-90..90)")
+
+    @property
+    def latitude_rad(self) -> float:
+        return math.radians(self.latitude_deg)
+
+    def origin_rad(self) -> tuple[float, float, float]:
+        """``(mu0, l0, h0)`` of the NED origin; the error names the missing key."""
+        for k in ("origin_lat_deg", "origin_lon_deg", "origin_alt_m"):
+            if getattr(self, k) is None:
+                raise InputError(f"[site] {k}: needed to convert gnss.csv to NED, but not set")
+        return math.radians(self.origin_lat_deg), math.radians(self.origin_lon_deg), float(self.origin_alt_m)
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """``[imu]``: IMU noise (Kalibr/GTSAM densities), bias time constants, frame, range."""
+
+    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    accel_noise_density: float = field(default=1.333e-4, metadata=_meta(_finite_nonneg))  # m/s^2/sqrt(Hz)
+    gyro_noise_density: float = field(default=2.618e-5, metadata=_meta(_finite_nonneg))  # rad/s/sqrt(Hz)
+    accel_random_walk: float = field(default=1.58e-6, metadata=_meta(_finite_nonneg))  # m/s^3/sqrt(Hz)
+    gyro_random_walk: float = field(default=3.9e-7, metadata=_meta(_finite_nonneg))  # rad/s^2/sqrt(Hz)
+    t_acc_s: float = field(default=1000.0, metadata=_meta(_positive))
+    t_gyro_s: float = field(default=1000.0, metadata=_meta(_positive))
+    rate_hz: float = field(default=250.0, metadata=_meta(_positive))
+    accel_range_m_s2: float = field(default=8.0 * 9.80665, metadata=_meta(_positive))  # ADIS16490: +-8 g
+    gyro_range_deg_s: float = field(default=100.0, metadata=_meta(_positive))  # ADIS16490: +-100 deg/s
+    gap_factor: float = field(default=5.0, metadata=_meta(_positive))  # gap = dt > gap_factor / rate_hz
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def R_imu_to_body(self) -> np.ndarray:
+        from vanav.geometry import euler_to_rot
+
+        return euler_to_rot(*np.radians(self.rotation_rpy_deg))
+
+
+@dataclass(frozen=True)
+class DvlConfig:
+    """``[dvl]``: lever arm (the DVL's position in the body frame), frame, noise, limits."""
+
+    lever_arm_m: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))  # DVL frame -> body
+    sigma_m_s: float = field(default=0.01, metadata=_meta(_positive))
+    max_speed_m_s: float = field(default=3.75, metadata=_meta(_positive))  # Waterlinked A50
+    min_altitude_m: float = field(default=0.05, metadata=_meta(_finite_nonneg))
+    max_altitude_m: float = field(default=50.0, metadata=_meta(_positive))
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def R_dvl_to_body(self) -> np.ndarray:
+        from vanav.geometry import euler_to_rot
+
+        return euler_to_rot(*np.radians(self.rotation_rpy_deg))
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """``[camera]``: the extrinsic ``T_b^cam`` of eq. (1) and the pinhole intrinsics.
+
+    ``t_b_cam_m`` is the translation of ``T_b^cam`` (the body origin expressed in
+    the camera frame). The camera frame is the optical one (x right, y down, z
+    along the optical axis); with ``rotation_rpy_deg`` zero the optical axis is
+    the body x axis (forward-looking camera), otherwise ``rotation_rpy_deg``
+    rotates the camera's forward-looking mount frame into the body frame.
+    """
+
+    t_b_cam_m: Vec3 = field(default=(0.06, 0.3115, 0.033), metadata=_meta(length=3))
+    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    image_size: tuple[int, int] = field(default=(2208, 1242), metadata=_meta(length=2))
+    fx: float = field(default=773.0, metadata=_meta(_positive))
+    fy: float = field(default=773.0, metadata=_meta(_positive))
+    cx: float = 1104.0
+    cy: float = 621.0
+    distortion: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0), metadata=_meta(length=5))
+    rate_hz: float = field(default=15.0, metadata=_meta(_positive))
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def hfov_rad(self) -> float:
+        return 2.0 * math.atan2(0.5 * self.image_size[0], self.fx)
+
+    @property
+    def vfov_rad(self) -> float:
+        return 2.0 * math.atan2(0.5 * self.image_size[1], self.fy)
+
+
+def _default_layout() -> dict[int, Vec3]:
+    # Three coplanar tags about 1 m apart; the leftmost (id 0) is the reference, at the origin.
+    return {0: (0.0, 0.0, 0.0), 1: (1.0, 0.0, 0.0), 2: (2.0, 0.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class TagsConfig:
+    """``[tags]``: the dockside bundle, Algorithm 1's thresholds and the tag-aid noise.
+
+    ``layout`` maps tag id -> tag-centre position in the bundle (tag) frame [m]
+    (x right, y down, z into the wall, as seen from the water); it is also the
+    ID lookup table of Algorithm 1. In TOML: ``[tags.layout]`` with ``"0" = [0, 0, 0]``.
+    """
+
+    psi_off_deg: float = 228.5
+    d_thres_m: float = field(default=20.0, metadata=_meta(_positive))
+    min_tags: int = field(default=2, metadata=_meta(lambda v: None if v >= 1 else "must be >= 1"))
+    sigma_pos_m: float = field(default=0.1, metadata=_meta(_positive))
+    sigma_yaw_deg: float = field(default=1.0, metadata=_meta(_positive))
+    family: str = "tag36h11"
+    size_m: float = field(default=0.412, metadata=_meta(_positive))
+    layout: dict = field(default_factory=_default_layout)
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def psi_off_rad(self) -> float:
+        return math.radians(self.psi_off_deg)
+
+    @property
+    def sigma_yaw_rad(self) -> float:
+        return math.radians(self.sigma_yaw_deg)
+
+
+@dataclass(frozen=True)
+class PositionConfig:
+    """``[position]``: noise of ``gnss.csv`` / ``position.csv`` fixes without ``sigma_m``."""
+
+    sigma_m: float = field(default=1.0, metadata=_meta(_positive))
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class InitialStateConfig:
+    """``[initial_state]``: the INS state at ``t_s`` and its 1-sigma (P0)."""
+
+    t_s: float | None = None
+    p_n_m: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    v_n_m_s: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    b_acc: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    b_gyro: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    sigma_p_m: float = field(default=0.1, metadata=_meta(_positive))
+    sigma_v_m_s: float = field(default=0.1, metadata=_meta(_positive))
+    sigma_rpy_deg: Vec3 = field(default=(1.0, 1.0, 3.0), metadata=_meta(length=3))
+    sigma_b_acc: float = field(default=0.01, metadata=_meta(_positive))
+    sigma_b_gyro: float = field(default=0.001, metadata=_meta(_positive))
+    extra: dict = field(default_factory=dict)
+
+    def sigmas(self) -> np.ndarray:
+        """The 15 one-sigma values in the error-state order ``[dp, dv, db_acc, dtheta, db_gyro]``."""
+        return np.concatenate(
+            [
+                np.full(3, self.sigma_p_m),
+                np.full(3, self.sigma_v_m_s),
+                np.full(3, self.sigma_b_acc),
+                np.radians(self.sigma_rpy_deg),
+                np.full(3, self.sigma_b_gyro),
+            ]
+        )
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """``[dataset]`` (vanav extension): where the data came from and its clock.
+
+    ``t0_ns`` is the original clock (int64 ns) of ``t = 0`` in the CSV files.
+    """
+
+    name: str = ""
+    t0_ns: int = 0
+    seed: int | None = None
+    scenario: str = ""
+    description: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+_SECTIONS: dict[str, type] = {
+    "dataset": DatasetInfo,
+    "site": SiteConfig,
+    "imu": ImuConfig,
+    "dvl": DvlConfig,
+    "camera": CameraConfig,
+    "tags": TagsConfig,
+    "position": PositionConfig,
+    "initial_state": InitialStateConfig,
+}
+
+_UNIT_SUFFIXES = ("_deg", "_rad", "_m", "_cm", "_mm", "_s", "_ms", "_ns", "_m_s", "_hz", "_m_s2", "_deg_s", "_rad_s", "_g", "_ug", "_mg")
+
+
+@dataclass(frozen=True)
+class Suite:
+    """The whole sensor suite. Optional sections are ``None`` when absent."""
+
+    site: SiteConfig = field(default_factory=SiteConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    dvl: DvlConfig | None = None
+    camera: CameraConfig | None = None
+    tags: TagsConfig | None = None
+    position: PositionConfig | None = None
+    initial_state: InitialStateConfig | None = None
+    dataset: DatasetInfo = field(default_factory=DatasetInfo)
+    extra: dict = field(default_factory=dict)  # unknown sections, kept for the round trip
+
+    def replace(self, **changes) -> "Suite":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The TOML-ready dictionary (``None`` values left out)."""
+        out: dict[str, Any] = {}
+        for name in _SECTIONS:
+            sec = getattr(self, name)
+            if sec is None:
+                continue
+            out[name] = _section_to_dict(sec)
+        out.update(self.extra)
+        return out
+
+
+def _section_to_dict(sec) -> dict:
+    d: dict[str, Any] = {}
+    for f in dataclasses.fields(sec):
+        if f.name == "extra":
+            continue
+        v = getattr(sec, f.name)
+        if v is None:
+            continue
+        if f.name == "layout":
+            v = {str(k): [float(x) for x in xyz] for k, xyz in sorted(v.items())}
+        elif isinstance(v, tuple):
+            v = list(v)
+        d[f.name] = v
+    d.update(sec.extra)
+    return d
+
+
+def _type_error(where: str, expected: str, value) -> InputError:
+    return InputError(f"{where}: expected {expected}, got {value!r}")
+
+
+def _convert(where: str, hint, value, meta: dict):
+    """Check and convert one TOML value against a dataclass field's type hint."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)) and type(None) in args:
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(where, inner, value, meta)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _type_error(where, "a number", value)
+        value = float(value)
+        if not math.isfinite(value):
+            raise InputError(f"{where}: must be finite, got {value!r}")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _type_error(where, "an integer", value)
+    elif hint is str:
+        if not isinstance(value, str):
+            raise _type_error(where, "a string", value)
+    elif origin is tuple:
+        n = meta.get("length") or len(args)
+        if not isinstance(value, list) or len(value) != n:
+            raise _type_error(where, f"a list of {n} numbers", value)
+        elem = args[0]
+        value = tuple(_convert(f"{where}[{i}]", elem, x, {}) for i, x in enumerate(value))
+        return value
+    elif hint is dict:
+        if not isinstance(value, dict):
+            raise _type_error(where, "a table", value)
+    check = meta.get("check")
+    if check is not None:
+        msg = check(value)
+        if msg:
+            raise InputError(f"{where}: {value!r} {msg}")
+    return value
+
+
+def _stem(key: str) -> str:
+    for suf in sorted(_UNIT_SUFFIXES, key=len, reverse=True):
+        if key.endswith(suf):
+            return key[: -len(suf)]
+    return key
+
+
+def _parse_layout(where: str, value) -> dict[int, Vec3]:
+    if not isinstance(value, dict) or not value:
+        raise _type_error(where, 'a table of tag id -> [x, y, z] in metres, e.g. "0" = [0, 0, 0]', value)
+    out: dict[int, Vec3] = {}
+    for k, xyz in value.items():
+        try:
+            tag_id = int(k)
+        except ValueError:
+            raise InputError(f"{where}: tag id {k!r} is not an integer") from None
+        if tag_id < 0:
+            raise InputError(f"{where}: tag id {tag_id} is negative")
+        out[tag_id] = _convert(f'{where}."{k}"', Vec3, xyz, {"length": 3})
+    return out
+
+
+def _build_section(cls, name: str, table: dict, source: str):
+    if not isinstance(table, dict):
+        raise _type_error(f"{source}: [{name}]", "a table", table)
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls) if f.name != "extra"}
+    kwargs: dict[str, Any] = {}
+    extra: dict[str, Any] = {}
+    for key, value in table.items():
+        where = f"{source}: [{name}] {key}"
+        if key in known:
+            f = known[key]
+            if key == "layout":
+                kwargs[key] = _parse_layout(where, value)
+            else:
+                kwargs[key] = _convert(where, hints[key], value, dict(f.metadata))
+            continue
+        # A known quantity under another unit is a unit error, not an extension.
+        stem = _stem(key)
+        twins = [k for k in known if _stem(k) == stem and k != key and stem != k]
+        if twins and stem != key:
+            raise InputError(f"{where}: wrong unit; vanav reads this quantity as {twins[0]}")
+        extra[key] = value
+    try:
+        return cls(**kwargs, extra=extra)
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
+
+
+def suite_from_dict(data: dict, source: str = "suite") -> Suite:
+    """Build a :class:`Suite` from a parsed TOML dictionary, checking every key."""
+    kwargs: dict[str, Any] = {}
+    extra: dict[str, Any] = {}
+    for name, table in data.items():
+        if name in _SECTIONS:
+            kwargs[name] = _build_section(_SECTIONS[name], name, table, source)
+        else:
+            extra[name] = table
+    return Suite(**kwargs, extra=extra)
+
+
+def load_suite(path: str | os.PathLike) -> Suite:
+    """Read ``suite.toml``; raises :class:`InputError` with a one-line message."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such suite file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    return suite_from_dict(data, source=str(path))
+
+
+def save_suite(suite: Suite, path: str | os.PathLike) -> None:
+    """Write ``suite.toml`` atomically (a temporary file renamed into place)."""
+    import tomli_w
+
+    from vanav.io.atomic import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        tomli_w.dump(suite.to_dict(), fh)
+
+
+def default_suite() -> Suite:
+    """The paper's sensor suite (Otter USV, ADIS16490, A50 at the bow, ZED 2i, 3 tags)."""
+    return Suite(
+        site=SiteConfig(
+            latitude_deg=63.4396,
+            origin_lat_deg=math.degrees(1.10723532),
+            origin_lon_deg=math.degrees(0.18151398),
+            origin_alt_m=42.166,
+        ),
+        imu=ImuConfig(**imu_noise_from_datasheet(0.09, 0.008, 1.8, 3.6, correlation_time_s=1000.0), t_acc_s=1000.0, t_gyro_s=1000.0),
+        dvl=DvlConfig(lever_arm_m=(0.8, 0.0, 0.35), sigma_m_s=0.01),
+        camera=CameraConfig(),
+        tags=TagsConfig(),
+        position=PositionConfig(sigma_m=1.5),
+    )
+
+
+def imu_noise_from_datasheet(
+    arw_deg_sqrt_h: float,
+    vrw_m_s_sqrt_h: float,
+    gyro_bias_instability_deg_h: float,
+    accel_bias_instability_ug: float,
+    correlation_time_s: float = 1000.0,
+) -> dict[str, float]:
+    """Datasheet figures -> Kalibr/GTSAM noise densities (the only place this is done).
+
+    * white noise: ``gyro_noise_density = ARW [deg/sqrt(h)] * pi/180 / 60`` [rad/s/sqrt(Hz)],
+      ``accel_noise_density = VRW [m/s/sqrt(h)] / 60`` [m/s^2/sqrt(Hz)] (1 sqrt(h) = 60 sqrt(s));
+    * bias: the in-run bias instability ``sigma_b`` is taken as the stationary 1-sigma of a
+      first-order Gauss-Markov bias with time constant ``T`` (eqs. (15), (17)), whose driving
+      noise density is ``sigma_b sqrt(2 / T)``; that is the ``*_random_walk`` density
+      (for ``T -> inf`` the process tends to a random walk of that density).
+
+    For the ADIS16490 (0.09 deg/sqrt(h), 0.008 m/s/sqrt(h), 1.8 deg/h, 3.6 ug, T = 1000 s):
+    2.618e-5 rad/s/sqrt(Hz), 1.333e-4 m/s^2/sqrt(Hz), 3.90e-7 rad/s^2/sqrt(Hz), 1.58e-6 m/s^3/sqrt(Hz).
+    """
+    g0 = 9.80665
+    for name, v in (("arw_deg_sqrt_h", arw_deg_sqrt_h), ("vrw_m_s_sqrt_h", vrw_m_s_sqrt_h),
+                    ("gyro_bias_instability_deg_h", gyro_bias_instability_deg_h),
+                    ("accel_bias_instability_ug", accel_bias_instability_ug)):
+        if not (math.isfinite(v) and v >= 0):
+            raise InputError(f"imu_noise_from_datasheet: {name} = {v!r} must be finite and >= 0")
+    if not correlation_time_s > 0:
+        raise InputError(f"imu_noise_from_datasheet: correlation_time_s = {correlation_time_s!r} must be > 0")
+    k = math.sqrt(2.0 / correlation_time_s)
+    return {
+        "gyro_noise_density": math.radians(arw_deg_sqrt_h) / 60.0,
+        "accel_noise_density": vrw_m_s_sqrt_h / 60.0,
+        "gyro_random_walk": math.radians(gyro_bias_instability_deg_h) / 3600.0 * k,
+        "accel_random_walk": accel_bias_instability_ug * 1e-6 * g0 * k,
+    }
