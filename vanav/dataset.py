@@ -1,0 +1,213 @@
+"""The :class:`Dataset`: every stream of one mission plus its sensor suite.
+
+Both backends read a Dataset; :func:`load` makes one from a dataset directory
+(the format of interfaces.md) and :meth:`Dataset.save` writes it back exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vanav.errors import DataWarning, InputError
+from vanav.io import is_bag
+from vanav.io.atomic import default_mode
+from vanav.io.table import STREAMS, Fault, Table, read_stream, write_stream
+from vanav.suite import Suite, default_suite, load_suite, save_suite
+
+__all__ = ["Dataset", "load", "STREAM_NAMES"]
+
+STREAM_NAMES = tuple(STREAMS)
+
+
+@dataclass(frozen=True)
+class Gap:
+    """An IMU gap: no sample between ``t_start`` and ``t_start + duration``."""
+
+    t_start: float
+    duration: float
+
+
+@dataclass
+class Dataset:
+    """Time-ordered arrays per stream plus the suite. Optional streams are ``None`` when absent.
+
+    Times are float seconds since ``suite.dataset.t0_ns`` (the original clock, int64 ns).
+    ``faults`` lists the rows dropped while loading; ``imu_gaps`` the IMU gaps found.
+    """
+
+    suite: Suite
+    imu: Table
+    dvl: Table | None = None
+    tag_pose: Table | None = None
+    gnss: Table | None = None
+    position: Table | None = None
+    truth: Table | None = None
+    rtk: Table | None = None
+    faults: list[Fault] = field(default_factory=list)
+    imu_gaps: list[Gap] = field(default_factory=list)
+    source: str = ""
+
+    # -- access ----------------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.suite.dataset.name or (Path(self.source).name if self.source else "dataset")
+
+    @property
+    def t0_ns(self) -> int:
+        return self.suite.dataset.t0_ns
+
+    @property
+    def t_start(self) -> float:
+        return float(self.imu.t[0])
+
+    @property
+    def t_end(self) -> float:
+        return float(self.imu.t[-1])
+
+    @property
+    def duration(self) -> float:
+        return self.t_end - self.t_start
+
+    def streams(self) -> dict[str, Table]:
+        """The streams that are present, by name."""
+        return {n: getattr(self, n) for n in STREAM_NAMES if getattr(self, n) is not None}
+
+    def between(self, t_start: float = -math.inf, t_end: float = math.inf) -> "Dataset":
+        """A copy restricted to ``t_start <= t < t_end`` (streams left empty become ``None``)."""
+        changes = {}
+        for n, tab in self.streams().items():
+            sub = tab.between(t_start, t_end)
+            if n == "imu" and len(sub) == 0:
+                raise InputError(f"{self.name}: no IMU samples between {t_start} s and {t_end} s")
+            changes[n] = sub if len(sub) else None
+        return dataclasses.replace(self, **changes)
+
+    def without(self, *names: str) -> "Dataset":
+        """A copy without the named optional streams (e.g. ``without("tag_pose")``)."""
+        for n in names:
+            if n not in STREAM_NAMES or n == "imu":
+                raise ValueError(f"not an optional stream: {n!r}")
+        return dataclasses.replace(self, **{n: None for n in names})
+
+    def equals(self, other: "Dataset") -> bool:
+        """Exact equality of every stream and of the suite."""
+        a, b = self.streams(), other.streams()
+        return a.keys() == b.keys() and all(a[k].equals(b[k]) for k in a) and self.suite.to_dict() == other.suite.to_dict()
+
+    def summary(self) -> str:
+        """A few lines that say what the dataset holds."""
+        out = [f"dataset {self.name}: {self.duration:.1f} s of IMU at {self.imu_rate_hz():.0f} Hz ({len(self.imu)} samples)"]
+        for n, tab in self.streams().items():
+            if n == "imu":
+                continue
+            extra = ""
+            if n == "dvl":
+                extra = f", {int(np.sum(tab['valid'] == 0))} without bottom lock"
+            if n == "tag_pose":
+                extra = f", {int(np.sum(tab['n_tags'] < self.suite.tags.min_tags if self.suite.tags else 0))} with too few tags"
+            rate = (len(tab) - 1) / (tab.t[-1] - tab.t[0]) if len(tab) > 1 and tab.t[-1] > tab.t[0] else float("nan")
+            out.append(f"  {n:9s} {len(tab):6d} rows, {tab.t[0]:7.2f}..{tab.t[-1]:7.2f} s, ~{rate:.1f} Hz{extra}")
+        for f in self.faults:
+            out.append(f"  dropped: {f.message()}")
+        if self.imu_gaps:
+            g = max(self.imu_gaps, key=lambda g: g.duration)
+            out.append(f"  imu gaps: {len(self.imu_gaps)} (largest {g.duration:.3f} s at t = {g.t_start:.3f} s)")
+        return "\n".join(out)
+
+    def imu_rate_hz(self) -> float:
+        dt = np.diff(self.imu.t)
+        return float(1.0 / np.median(dt)) if dt.size else float("nan")
+
+    # -- files -----------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the dataset directory. A new directory appears complete or not at all."""
+        path = Path(path)
+        if path.exists() and not path.is_dir():
+            raise InputError(f"{path}: exists and is not a directory")
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+            try:
+                self._write_files(tmp)
+                os.chmod(tmp, default_mode(directory=True))  # mkdtemp makes 0700 folders
+                os.replace(tmp, path)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+        else:
+            self._write_files(path)
+            for n in STREAM_NAMES:  # streams this dataset lacks must not linger from an old one
+                if getattr(self, n) is None and (path / STREAMS[n].filename).exists():
+                    (path / STREAMS[n].filename).unlink()
+        return path
+
+    def _write_files(self, folder: Path) -> None:
+        for n, tab in self.streams().items():
+            write_stream(folder / STREAMS[n].filename, tab, STREAMS[n])
+        save_suite(self.suite, folder / "suite.toml")
+
+
+def _find_gaps(t: np.ndarray, rate_hz: float, factor: float) -> list[Gap]:
+    dt = np.diff(t)
+    nominal = 1.0 / rate_hz if rate_hz > 0 else float(np.median(dt))
+    idx = np.flatnonzero(dt > factor * nominal)
+    return [Gap(float(t[i]), float(dt[i])) for i in idx]
+
+
+def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None) -> Dataset:
+    """Load a dataset directory (``imu.csv`` required; the other streams optional).
+
+    ``suite`` overrides ``suite.toml`` in the directory. Without either, the paper's
+    suite (:func:`vanav.suite.default_suite`) is used and a warning says so.
+    Bad input raises :class:`InputError`; dropped rows and IMU gaps are warned about
+    (:class:`DataWarning`) and recorded in ``faults`` / ``imu_gaps``.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    if is_bag(path):
+        raise InputError(f"{path}: a ROS bag; bag input is not supported yet, convert it to a dataset directory")
+    if not path.is_dir():
+        raise InputError(f"{path}: not a dataset directory (expected a folder with imu.csv)")
+    if isinstance(suite, Suite):
+        the_suite = suite
+    elif suite is not None:
+        the_suite = load_suite(suite)
+    elif (path / "suite.toml").exists():
+        the_suite = load_suite(path / "suite.toml")
+    else:
+        the_suite = default_suite()
+        warnings.warn(f"{path}: no suite.toml; assuming the paper's sensor suite (vanav.suite.default_suite)", DataWarning, stacklevel=2)
+
+    imu_cfg = the_suite.imu
+    limits = (imu_cfg.accel_range_m_s2, math.radians(imu_cfg.gyro_range_deg_s))
+    streams: dict[str, Table] = {}
+    faults: list[Fault] = []
+    for n, spec in STREAMS.items():
+        f = path / spec.filename
+        if n != "imu" and not f.exists():
+            continue
+        tab, fl = read_stream(f, spec, imu_limits=limits if n == "imu" else None)
+        streams[n] = tab
+        faults.extend(fl)
+    for fl in faults:
+        warnings.warn(fl.message(), DataWarning, stacklevel=2)
+    gaps = _find_gaps(streams["imu"].t, imu_cfg.rate_hz, imu_cfg.gap_factor)
+    if gaps:
+        g = max(gaps, key=lambda g: g.duration)
+        warnings.warn(
+            f"{path / 'imu.csv'}: {len(gaps)} gap(s) longer than {imu_cfg.gap_factor / imu_cfg.rate_hz:.3f} s "
+            f"(largest {g.duration:.3f} s at t = {g.t_start:.3f} s)",
+            DataWarning,
+            stacklevel=2,
+        )
+    return Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), **streams)

@@ -1,0 +1,271 @@
+"""Time-ordered sensor streams and their CSV files (the dataset directory of interfaces.md).
+
+A :class:`Table` is one stream: named float64 columns, ``t`` first, strictly increasing.
+:func:`read_stream` parses and validates one CSV file. Fatal faults raise
+:class:`~vanav.errors.InputError` with one line naming file, line and column; recoverable
+ones drop the row and are returned as :class:`Fault` records (and warned about by the caller).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from vanav.errors import InputError
+from vanav.io.atomic import atomic_write
+
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "TAG_COV_COLUMNS", "read_stream", "write_stream"]
+
+_POSE6 = ("x", "y", "z", "rx", "ry", "rz")
+#: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
+#: ``[dt_x, dt_y, dt_z, dphi_x, dphi_y, dphi_z]`` (translation in the tag frame; rotation as a
+#: right perturbation, camera frame), row by row: ``cov_x_x, cov_x_y, ..., cov_rz_rz``.
+TAG_COV_COLUMNS = tuple(f"cov_{_POSE6[i]}_{_POSE6[j]}" for i in range(6) for j in range(i, 6))
+
+
+class Table:
+    """One stream: ``columns`` (``t`` first) over ``data`` of shape ``(N, len(columns))``."""
+
+    __slots__ = ("columns", "data", "_index")
+
+    def __init__(self, columns: Sequence[str], data: np.ndarray):
+        self.columns = tuple(columns)
+        self.data = np.asarray(data, dtype=np.float64).reshape(-1, len(self.columns))
+        self._index = {c: i for i, c in enumerate(self.columns)}
+        if self.columns[0] != "t":
+            raise ValueError("a stream's first column must be 't'")
+
+    @classmethod
+    def from_columns(cls, **cols) -> "Table":
+        names = list(cols)
+        return cls(names, np.column_stack([np.asarray(cols[n], dtype=float) for n in names]))
+
+    def __len__(self) -> int:
+        return self.data.shape[0]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._index
+
+    def __getitem__(self, name: str | Sequence[str]) -> np.ndarray:
+        if isinstance(name, str):
+            return self.data[:, self._index[name]]
+        return self.data[:, [self._index[n] for n in name]]
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.data[:, 0]
+
+    def mask(self, keep: np.ndarray) -> "Table":
+        return Table(self.columns, self.data[keep])
+
+    def between(self, t_start: float = -math.inf, t_end: float = math.inf) -> "Table":
+        """Rows with ``t_start <= t < t_end``."""
+        return self.mask((self.t >= t_start) & (self.t < t_end))
+
+    def equals(self, other: "Table") -> bool:
+        """Exact equality (NaN equal to NaN)."""
+        return self.columns == other.columns and np.array_equal(self.data, other.data, equal_nan=True)
+
+    def __repr__(self) -> str:
+        span = f"{self.t[0]:.3f}..{self.t[-1]:.3f} s" if len(self) else "empty"
+        return f"Table({len(self)} rows, {span}, columns={','.join(self.columns)})"
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A recoverable fault: rows dropped from one file for one reason."""
+
+    file: str
+    reason: str
+    lines: tuple[int, ...]
+
+    def message(self) -> str:
+        shown = ", ".join(str(x) for x in self.lines[:8]) + (", ..." if len(self.lines) > 8 else "")
+        return f"{self.file}: dropped {len(self.lines)} row(s) with {self.reason} (line {shown})"
+
+
+RowCheck = Callable[[Table], list[tuple[str, np.ndarray]]]
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """A stream's file name, columns and the physical checks of its rows."""
+
+    name: str
+    filename: str
+    required: tuple[str, ...]
+    optional: tuple[tuple[str, ...], ...] = ()  # groups of optional columns, each all-or-none
+    integer: tuple[str, ...] = ()  # written without a decimal point
+    quaternion: tuple[str, str, str, str] | None = None
+    checks: tuple[tuple[str, Callable[[Table], np.ndarray]], ...] = field(default=())
+
+
+def _vec_norm(tab: Table, cols) -> np.ndarray:
+    return np.linalg.norm(tab[list(cols)], axis=1)
+
+
+STREAMS: dict[str, StreamSpec] = {
+    "imu": StreamSpec("imu", "imu.csv", ("t", "ax", "ay", "az", "wx", "wy", "wz")),
+    "dvl": StreamSpec(
+        "dvl", "dvl.csv", ("t", "vx", "vy", "vz", "valid"), optional=(("altitude",), ("fom",)), integer=("valid",),
+        checks=(
+            ("'valid' not 0 or 1", lambda tb: (tb["valid"] != 0) & (tb["valid"] != 1)),
+            ("a speed above 100 m/s (not a DVL reading)", lambda tb: _vec_norm(tb, ("vx", "vy", "vz")) > 100.0),
+            # An A50 without bottom lock reports altitude -1; a locked sample must have one >= 0.
+            ("a negative altitude while bottom-locked",
+             lambda tb: (tb["altitude"] < 0) & (tb["valid"] == 1) if "altitude" in tb else np.zeros(len(tb), bool)),
+        ),
+    ),
+    "tag_pose": StreamSpec(
+        "tag_pose", "tag_pose.csv", ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags"),
+        optional=(TAG_COV_COLUMNS,), integer=("n_tags",), quaternion=("qw", "qx", "qy", "qz"),
+        checks=(
+            ("'n_tags' not a whole number >= 0", lambda tb: (tb["n_tags"] < 0) | (tb["n_tags"] != np.round(tb["n_tags"]))),
+            ("a camera-tag distance above 1 km", lambda tb: _vec_norm(tb, ("x", "y", "z")) > 1000.0),
+        ),
+    ),
+    "gnss": StreamSpec(
+        "gnss", "gnss.csv", ("t", "lat_deg", "lon_deg", "alt_m"), optional=(("sigma_m",),),
+        checks=(
+            ("a latitude outside [-90, 90] deg", lambda tb: np.abs(tb["lat_deg"]) > 90.0),
+            ("a longitude outside [-180, 360] deg", lambda tb: (tb["lon_deg"] < -180.0) | (tb["lon_deg"] > 360.0)),
+            ("'sigma_m' <= 0", lambda tb: tb["sigma_m"] <= 0 if "sigma_m" in tb else np.zeros(len(tb), bool)),
+        ),
+    ),
+    "position": StreamSpec(
+        "position", "position.csv", ("t", "n", "e", "d"), optional=(("sigma_m",),),
+        checks=(("'sigma_m' <= 0", lambda tb: tb["sigma_m"] <= 0 if "sigma_m" in tb else np.zeros(len(tb), bool)),),
+    ),
+    "truth": StreamSpec(
+        "truth", "truth.csv", ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
+        optional=(("bax", "bay", "baz", "bgx", "bgy", "bgz"),), quaternion=("qw", "qx", "qy", "qz"),
+    ),
+    # vanav extension: the RTK INS reference as a receiver reports it (noisy), beside the exact truth.
+    "rtk": StreamSpec(
+        "rtk", "rtk.csv", ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
+        quaternion=("qw", "qx", "qy", "qz"),
+    ),
+}
+
+QUAT_NORM_TOL = 0.01  # |norm(q) - 1| above this: not a rotation, the row is dropped
+
+
+def _parse_error_location(path: str, header: list[str], rows: list[list[str]], first_line: int) -> InputError:
+    for i, row in enumerate(rows):
+        for j, cell in enumerate(row):
+            if cell.strip() == "":
+                continue
+            try:
+                float(cell)
+            except ValueError:
+                return InputError(f"{path}: line {first_line + i}, column '{header[j]}': {cell.strip()!r} is not a number")
+    return InputError(f"{path}: could not be parsed as numbers")
+
+
+def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[float, float] | None = None) -> tuple[Table, list[Fault]]:
+    """Read and validate one CSV stream. Returns the table (only the spec's columns) and faults."""
+    path = Path(path)
+    name = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{name}: missing file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    lines = text.splitlines()
+    if not lines or not lines[0].strip():
+        raise InputError(f"{name}: empty file (expected a header line: {','.join(spec.required)})")
+    header = [h.strip() for h in lines[0].split(",")]
+    for col in spec.required:
+        if col not in header:
+            raise InputError(f"{name}: missing column '{col}' (header has: {','.join(header)})")
+    if len(set(header)) != len(header):
+        dup = next(h for h in header if header.count(h) > 1)
+        raise InputError(f"{name}: column '{dup}' appears twice in the header")
+    columns = list(spec.required)
+    for group in spec.optional:
+        present = [c for c in group if c in header]
+        if present and len(present) != len(group):
+            missing = next(c for c in group if c not in header)
+            raise InputError(f"{name}: missing column '{missing}' (columns {group[0]}..{group[-1]} come together)")
+        if present:
+            columns.extend(group)
+
+    # Data rows: keep line numbers (1-based, header = line 1) for messages.
+    line_no: list[int] = []
+    rows: list[list[str]] = []
+    ncol = len(header)
+    for k, ln in enumerate(lines[1:], start=2):
+        if not ln.strip():
+            continue
+        cells = ln.split(",")
+        if len(cells) != ncol:
+            raise InputError(f"{name}: line {k}: {len(cells)} fields, but the header has {ncol}")
+        rows.append(cells)
+        line_no.append(k)
+    if not rows:
+        raise InputError(f"{name}: no data rows")
+    take = [header.index(c) for c in columns]
+    raw = np.array(rows, dtype=str)[:, take]
+    raw = np.char.strip(raw)
+    empty = raw == ""
+    raw[empty] = "nan"
+    try:
+        data = raw.astype(np.float64)
+    except ValueError:
+        raise _parse_error_location(name, columns, [[r[j] for j in take] for r in rows], 2) from None
+    lines_arr = np.asarray(line_no)
+
+    faults: list[Fault] = []
+
+    def drop(bad: np.ndarray, reason: str):
+        nonlocal data, lines_arr
+        if np.any(bad):
+            faults.append(Fault(path.name, reason, tuple(int(x) for x in lines_arr[bad])))
+            data, lines_arr = data[~bad], lines_arr[~bad]
+
+    drop(~np.all(np.isfinite(data), axis=1), "NaN/Inf or empty values")
+    if spec.quaternion is not None:
+        tab = Table(columns, data)
+        drop(np.abs(_vec_norm(tab, spec.quaternion) - 1.0) > QUAT_NORM_TOL, f"a quaternion norm off 1 by more than {QUAT_NORM_TOL}")
+    for reason, check in spec.checks:
+        drop(np.asarray(check(Table(columns, data)), dtype=bool), reason)
+    if imu_limits is not None:
+        acc_lim, gyr_lim = imu_limits
+        tab = Table(columns, data)
+        drop(np.any(np.abs(tab[["ax", "ay", "az"]]) > acc_lim, axis=1), f"specific force beyond the sensor range {acc_lim:g} m/s^2")
+        tab = Table(columns, data)
+        drop(np.any(np.abs(tab[["wx", "wy", "wz"]]) > gyr_lim, axis=1), f"angular rate beyond the sensor range {gyr_lim:g} rad/s")
+    if data.shape[0] == 0:
+        raise InputError(f"{name}: no usable data rows (all {len(rows)} were dropped: {faults[0].reason})")
+
+    dt = np.diff(data[:, 0])
+    bad = np.flatnonzero(dt <= 0.0)
+    if bad.size:
+        i = int(bad[0])
+        what = "repeats" if dt[i] == 0 else "goes backwards from"
+        raise InputError(
+            f"{name}: line {int(lines_arr[i + 1])}, column 't': {data[i + 1, 0]!r} {what} the previous t = {data[i, 0]!r} "
+            "(timestamps must increase)"
+        )
+    return Table(columns, data), faults
+
+
+def _fmt_column(values: np.ndarray, integer: bool) -> list[str]:
+    if integer and np.all(values == np.round(values)):
+        return [str(int(v)) for v in values]
+    return [repr(float(v)) for v in values]
+
+
+def write_stream(path: str | os.PathLike, table: Table, spec: StreamSpec | None = None) -> None:
+    """Write one stream as CSV, atomically, with shortest round-trip float formatting."""
+    integer = set(spec.integer) if spec else set()
+    cols = [_fmt_column(table.data[:, j], c in integer) for j, c in enumerate(table.columns)]
+    with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write(",".join(table.columns) + "\n")
+        fh.writelines(",".join(r) + "\n" for r in zip(*cols))
