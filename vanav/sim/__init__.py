@@ -1,0 +1,80 @@
+"""The harbor simulator: the paper's missions with known truth.
+
+``simulate("exp2", seed=0)`` returns a :class:`~vanav.dataset.Dataset` with IMU, DVL,
+tag-bundle poses (experiment 2 only), GNSS, the RTK INS reference and the exact truth.
+The same seed gives the same samples; ``exp2`` is the first 150 s of ``exp1-s3``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from vanav.dataset import Dataset
+from vanav.earth import gravity
+from vanav.sim.scenarios import MANOEUVRES, SCENARIOS, Scenario, get_scenario
+from vanav.sim.sensors import (
+    SensorSettings,
+    simulate_dvl,
+    simulate_gnss,
+    simulate_imu,
+    simulate_rtk,
+    simulate_tags,
+    truth_table,
+)
+from vanav.sim.trajectory import HarborTrajectory
+from vanav.suite import DatasetInfo, Suite, default_suite
+
+__all__ = ["simulate", "simulation_suite", "trajectory", "SCENARIOS", "Scenario", "SensorSettings", "list_scenarios"]
+
+T0_NS = 1_632_135_600_000_000_000  # 2021-09-20 11:00 UTC, a plausible clock for the recording
+
+
+def list_scenarios() -> list[tuple[str, str]]:
+    return [(s.name, s.description) for s in SCENARIOS.values()]
+
+
+def simulation_suite() -> Suite:
+    """The suite the simulator's sensors follow: the paper's, with the IMU mounted at yaw = pi."""
+    base = default_suite()
+    return base.replace(imu=dataclasses.replace(base.imu, rotation_rpy_deg=(0.0, 0.0, 180.0)))
+
+
+def trajectory(scenario: str, suite: Suite | None = None) -> HarborTrajectory:
+    """The truth manoeuvre of a scenario (the full base manoeuvre, 180 s)."""
+    sc = get_scenario(scenario)
+    suite = suite or simulation_suite()
+    traj = MANOEUVRES[sc.base]()
+    return dataclasses.replace(traj, g=float(gravity(suite.site.latitude_rad)))
+
+
+def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
+             settings: SensorSettings | None = None) -> Dataset:
+    """Simulate a mission. The base manoeuvre's sensors are drawn in full, then cut to the
+    scenario's duration, so scenarios sharing a base share their samples for a seed."""
+    sc = get_scenario(scenario)
+    base = get_scenario(sc.base)
+    suite = suite or simulation_suite()
+    st = settings or SensorSettings()
+    traj = trajectory(scenario, suite)
+    rng_imu, rng_dvl, rng_cam, rng_rtk, rng_gnss = np.random.default_rng(seed).spawn(5)
+    T = base.duration
+    imu, truth, b_acc, b_gyr = simulate_imu(traj, suite, T, rng_imu, st)
+    dvl = simulate_dvl(traj, suite, base, T, rng_dvl, st)  # the base schedule: shared samples
+    tags = simulate_tags(traj, suite, sc, T, rng_cam, st)
+    rtk = simulate_rtk(traj, T, rng_rtk, st)
+    gnss = simulate_gnss(traj, suite, T, rng_gnss, st)
+    every = max(1, int(round(suite.imu.rate_hz / st.rtk_rate_hz)))
+    info = DatasetInfo(name=sc.name, t0_ns=T0_NS, seed=int(seed), scenario=sc.name, description=sc.description)
+    ds = Dataset(
+        suite=suite.replace(dataset=info),
+        imu=imu,
+        dvl=dvl,
+        tag_pose=tags if sc.with_tags else None,
+        gnss=gnss,
+        truth=truth_table(truth, b_acc, b_gyr, every),
+        rtk=rtk,
+        source=f"simulated:{sc.name}:seed={seed}",
+    )
+    return ds.between(0.0, sc.duration) if sc.duration < T else ds

@@ -1,0 +1,142 @@
+"""The paper's experiments as simulator scenarios (Section 3 of Volden et al. 2023).
+
+Each scenario is a manoeuvre in the Trondheim harbor relative to the dockside tag bundle
+at the NED origin, plus schedules of DVL bottom-lock loss and tag dropouts.
+``exp2`` and ``exp2-dropout`` are the first 150 s of ``exp1-s3`` with the same seed
+(the same truth and the same sensor samples), with the tag poses kept.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vanav.sim.trajectory import HarborTrajectory, SmoothSteps, Waves
+
+__all__ = ["Scenario", "SCENARIOS", "get_scenario"]
+
+FACING = math.radians(41.5)  # heading of a vehicle looking straight at the bundle (psi_off = 228.5 deg)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named mission: manoeuvre, duration and sensor schedules."""
+
+    name: str
+    description: str
+    base: str  # the manoeuvre it is cut from (itself for the three 3-minute missions)
+    duration: float  # seconds kept from the base manoeuvre
+    with_tags: bool
+    dvl_outliers: tuple[tuple[float, float, float], ...]  # (t_start, t_end, probability) windows
+    dvl_outlier_base: float  # probability of a lost bottom lock outside the windows
+    tag_dropouts: tuple[tuple[float, float], ...] = ()  # windows with no tag poses at all
+
+
+def _dock_point(along_normal: float, along_quay: float) -> tuple[float, float]:
+    """NED point ``along_normal`` metres out from the quay (negative: on the water) and along it."""
+    n = along_normal * math.cos(FACING) - along_quay * math.sin(FACING)
+    e = along_normal * math.sin(FACING) + along_quay * math.cos(FACING)
+    return n, e
+
+
+def _waves(seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    return dict(
+        sway=Waves.random(rng, 0.06, (23.0, 41.0)),
+        roll_waves=Waves.random(rng, math.radians(3.0), (3.1, 4.3, 5.7)),
+        pitch_waves=Waves.random(rng, math.radians(1.5), (2.7, 3.9, 6.1)),
+        heave=Waves.random(rng, 0.04, (2.9, 4.1)),
+    )
+
+
+def _anchored(surge: SmoothSteps, heading: SmoothSteps, t_anchor: float, along_normal: float, along_quay: float,
+              wave_seed: int) -> HarborTrajectory:
+    """The manoeuvre placed so that at ``t_anchor`` it passes the given dock-frame point."""
+    free = HarborTrajectory(surge, heading, (0.0, 0.0, 0.0), 180.0, **_waves(wave_seed))
+    at = free.sample([t_anchor]).p[0]
+    n, e = _dock_point(along_normal, along_quay)
+    return HarborTrajectory(surge, heading, (n - at[0], e - at[1], 0.0), 180.0, **_waves(wave_seed))
+
+
+def _manoeuvre_s3() -> HarborTrajectory:
+    """Out of tag range for ~42 s, approach the dockside, reverse, creep, turn away, hard acceleration."""
+    surge = SmoothSteps(
+        0.9,
+        (
+            (6.0, 6.0, 0.4),  # 1.3 m/s along the quay
+            (34.0, 6.0, -0.3),  # 1.0 m/s, heading for the tags
+            (44.0, 10.0, -0.5),  # 0.5 m/s approaching
+            (60.0, 8.0, -0.25),  # 0.25 m/s
+            (68.0, 8.0, -0.25),  # stop about 4 m off the quay
+            (80.0, 6.0, -0.5),  # reverse at -0.5 m/s
+            (104.0, 6.0, 0.5),  # stop
+            (110.0, 6.0, 0.4),  # creep forward at 0.4 m/s while turning
+            (150.0, 6.0, 0.8),  # 1.2 m/s away from the quay
+            (158.0, 8.0, 1.15),  # burst to 2.35 m/s
+        ),
+    )
+    heading = SmoothSteps(
+        FACING - math.radians(100.0),
+        (
+            (14.0, 14.0, math.radians(100.0)),  # turn towards the tags
+            (84.0, 6.0, math.radians(-10.0)),  # wiggles while reversing
+            (92.0, 8.0, math.radians(18.0)),
+            (102.0, 6.0, math.radians(-8.0)),
+            (114.0, 14.0, math.radians(-35.0)),  # tags drift to the edge of the view
+            (146.0, 12.0, math.radians(-145.0)),  # turn away from the quay
+        ),
+    )
+    return _anchored(surge, heading, 42.0, -20.0, 1.0, wave_seed=3)
+
+
+def _manoeuvre_s1() -> HarborTrajectory:
+    """A loop in the basin at 0.5-1.2 m/s, well away from the tags."""
+    n0, e0 = _dock_point(-60.0, -10.0)
+    surge = SmoothSteps(0.2, ((0.0, 8.0, 0.8), (40.0, 6.0, 0.2), (90.0, 8.0, -0.5), (120.0, 6.0, 0.6), (160.0, 8.0, -0.4)))
+    heading = SmoothSteps(
+        FACING + math.pi / 2,
+        ((30.0, 12.0, math.radians(90.0)), (70.0, 12.0, math.radians(90.0)), (110.0, 14.0, math.radians(90.0)),
+         (150.0, 10.0, math.radians(45.0))),
+    )
+    return HarborTrajectory(surge, heading, (n0, e0, 0.0), 180.0, **_waves(1))
+
+
+def _manoeuvre_s2() -> HarborTrajectory:
+    """Straight at a near-constant 1 m/s for the first 45 s, then turns and speed changes."""
+    n0, e0 = _dock_point(-70.0, 40.0)
+    surge = SmoothSteps(1.0, ((48.0, 6.0, -0.4), (80.0, 6.0, 0.5), (120.0, 8.0, -0.6), (150.0, 6.0, 0.4)))
+    heading = SmoothSteps(
+        FACING - math.pi / 2,
+        ((50.0, 12.0, math.radians(-80.0)), (95.0, 14.0, math.radians(-100.0)), (135.0, 10.0, math.radians(60.0))),
+    )
+    return HarborTrajectory(surge, heading, (n0, e0, 0.0), 180.0, **_waves(2))
+
+
+MANOEUVRES = {"exp1-s1": _manoeuvre_s1, "exp1-s2": _manoeuvre_s2, "exp1-s3": _manoeuvre_s3}
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("exp1-s1", "Experiment 1, scenario 1: 3 min in the basin, few DVL outliers (DVL + gyro open loop, no tags)",
+                 "exp1-s1", 180.0, False, (), 0.01),
+        Scenario("exp1-s2", "Experiment 1, scenario 2: many DVL outliers in the first 40 s at near-constant velocity",
+                 "exp1-s2", 180.0, False, ((0.0, 40.0, 0.6),), 0.01),
+        Scenario("exp1-s3", "Experiment 1, scenario 3: many DVL outliers at the end while accelerating hard (surge > 2 m/s)",
+                 "exp1-s3", 180.0, False, ((150.0, 180.0, 0.6),), 0.01),
+        Scenario("exp2", "Experiment 2: first 150 s of scenario 3; 42 s out of tag range, then tag-aided approach and reverse",
+                 "exp1-s3", 150.0, True, ((150.0, 180.0, 0.6),), 0.01),
+        Scenario("exp2-dropout", "Experiment 2 with a tag dropout from 110 s to the end",
+                 "exp1-s3", 150.0, True, ((150.0, 180.0, 0.6),), 0.01, ((110.0, 150.0),)),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        from vanav.errors import InputError
+
+        raise InputError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None

@@ -1,0 +1,250 @@
+"""Sensor simulation with the paper's hardware (sensor-suite.md), from a truth trajectory.
+
+* IMU (ADIS16490, 250 Hz): white noise of the suite's densities, first-order Gauss-Markov
+  biases (eqs. (15), (17)) driven by the ``*_random_walk`` densities, timestamp jitter, the
+  IMU-to-body mounting rotation of the suite.
+* DVL (Waterlinked A50 at the bow): the velocity of its own point (lever arm), a ping rate of
+  4-15 Hz that falls with altitude over a rocky sea floor, white noise, and bottom-lock loss
+  in bursts (a two-state Markov chain whose rate follows the scenario's schedule), below the
+  minimum altitude, above 3.75 m/s and at steep pitch.
+* Camera tag-bundle poses (ZED 2i left camera, 15 Hz): tags count only inside the horizontal
+  and vertical field of view, facing the camera, with a detection probability that falls off
+  around 24 m; noise from a pinhole error model that grows with distance (lateral ~ d,
+  depth ~ d^2 / bundle width), with the honest 6x6 covariance written beside each pose;
+  occasional frames with a single tag; dropped frames.
+* RTK INS reference (SBG Ellipse 2D, 50 Hz, 5.6 cm) and standalone GNSS fixes (1 Hz, 1.5 m).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vanav.earth import ned_to_llh
+from vanav.geometry import euler_to_rot, rot_to_quat, so3_exp
+from vanav.io.table import TAG_COV_COLUMNS, Table
+from vanav.models import DvlModel, ImuModel, TagBundleModel, gauss_markov_step
+from vanav.sim.scenarios import FACING, Scenario
+from vanav.sim.trajectory import HarborTrajectory
+from vanav.suite import Suite
+
+__all__ = ["SensorSettings", "simulate_imu", "simulate_dvl", "simulate_tags", "simulate_rtk", "simulate_gnss", "seafloor_depth"]
+
+
+@dataclass(frozen=True)
+class SensorSettings:
+    """Simulation knobs that are not part of the sensor suite."""
+
+    imu_jitter_s: float = 20e-6
+    accel_bias0_sigma: float = 3e-3  # m/s^2, turn-on bias after calibration
+    gyro_bias0_sigma: float = 1e-4  # rad/s
+    dvl_jitter_s: float = 3e-3
+    dvl_invalid_noise_m_s: float = 0.5  # what an unlocked A50 reports: garbage about the truth
+    dvl_max_pitch_rad: float = math.radians(20.0)
+    cam_jitter_s: float = 2e-3
+    cam_frame_drop: float = 0.05
+    tag_miss: float = 0.03  # per-tag miss probability inside range (gives single-tag frames)
+    tag_range_50_m: float = 24.0  # detection probability 1/2 at this distance
+    tag_range_width_m: float = 1.5
+    tag_max_view_angle_rad: float = math.radians(70.0)
+    pixel_sigma: float = 0.5
+    rtk_rate_hz: float = 50.0
+    rtk_sigma_h_m: float = 0.056 / math.sqrt(2.0)  # 5.6 cm horizontal
+    rtk_sigma_v_m: float = 0.1
+    rtk_sigma_vel_m_s: float = 0.03
+    rtk_sigma_att_rad: tuple = (math.radians(0.05), math.radians(0.05), math.radians(0.2))
+    gnss_rate_hz: float = 1.0
+    gnss_sigma_m: float = 1.5
+
+
+def _dock_x(p: np.ndarray) -> np.ndarray:
+    """Distance along the quay normal (negative on the water side)."""
+    return p[..., 0] * math.cos(FACING) + p[..., 1] * math.sin(FACING)
+
+
+def seafloor_depth(p: np.ndarray) -> np.ndarray:
+    """Depth [m] of the rocky harbor floor below the surface at NED position(s) ``p``."""
+    x = np.minimum(_dock_x(p), 0.0)
+    n, e = p[..., 0], p[..., 1]
+    slope = 1.2 + 6.8 * (1.0 - np.exp(x / 15.0))
+    rocks = 0.35 * np.sin(0.31 * n + 1.0) * np.sin(0.23 * e + 0.4) + 0.15 * np.sin(1.3 * n - 0.7 * e)
+    return slope + rocks
+
+
+def simulate_imu(traj: HarborTrajectory, suite: Suite, duration: float, rng: np.random.Generator, st: SensorSettings):
+    """IMU samples in the IMU frame and the true body-frame biases at each sample."""
+    cfg = suite.imu
+    model = ImuModel.from_config(cfg)
+    h = 1.0 / cfg.rate_hz
+    n = int(math.floor(duration * cfg.rate_hz)) + 1
+    t = np.arange(n) * h + np.clip(rng.normal(0.0, st.imu_jitter_s, n), -0.2 * h, 0.2 * h)
+    t[0] = 0.0
+    truth = traj.sample(t)
+    dt = np.diff(t, prepend=t[0] - h)
+    b_acc = np.empty((n, 3))
+    b_gyr = np.empty((n, 3))
+    b_acc[0] = rng.normal(0.0, st.accel_bias0_sigma, 3)
+    b_gyr[0] = rng.normal(0.0, st.gyro_bias0_sigma, 3)
+    e_acc = rng.standard_normal((n, 3))
+    e_gyr = rng.standard_normal((n, 3))
+    for k in range(1, n):
+        pa, sa = gauss_markov_step(cfg.t_acc_s, cfg.accel_random_walk, dt[k])
+        pg, sg = gauss_markov_step(cfg.t_gyro_s, cfg.gyro_random_walk, dt[k])
+        b_acc[k] = pa * b_acc[k - 1] + sa * e_acc[k]
+        b_gyr[k] = pg * b_gyr[k - 1] + sg * e_gyr[k]
+    s_a, s_g = model.white_noise_std(h)
+    f_b = truth.f_b + b_acc + rng.normal(0.0, s_a, (n, 3))
+    w_b = truth.w_b + b_gyr + rng.normal(0.0, s_g, (n, 3))
+    f_i, w_i = model.from_body(f_b, w_b)
+    imu = Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.column_stack([t, f_i, w_i]))
+    return imu, truth, b_acc, b_gyr
+
+
+def _markov_outliers(p: np.ndarray, rng: np.random.Generator, stay: float = 0.7) -> np.ndarray:
+    """Bursty bottom-lock loss: a two-state chain with stationary loss probability ``p[k]``."""
+    out = np.zeros(p.size, dtype=bool)
+    u = rng.random(p.size)
+    for k in range(p.size):
+        if k and out[k - 1]:
+            out[k] = u[k] < stay
+        else:
+            pk = min(p[k], 0.95)
+            out[k] = u[k] < pk * (1.0 - stay) / max(1.0 - pk, 1e-9)
+    return out
+
+
+def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
+    """A50 samples: DVL-frame velocity, bottom-lock flag, altitude, figure of merit."""
+    model = DvlModel.from_config(suite.dvl)
+
+    def altitude_of(s):
+        lever_n = np.einsum("nij,j->ni", s.R, model.lever_arm)
+        return seafloor_depth(s.p) - (s.p[:, 2] + lever_n[:, 2])
+
+    # Ping times: the rate follows the altitude (looked up on a 10 Hz grid).
+    grid = np.arange(0.0, duration + 0.1, 0.1)
+    alt_grid = altitude_of(traj.sample(grid))
+    jitter = rng.normal(0.0, st.dvl_jitter_s, int(duration * 16) + 16)
+    times = []
+    t = 0.05
+    while t < duration:
+        times.append(t)
+        alt = float(np.interp(t, grid, alt_grid))
+        rate = min(max(15.0 * math.sqrt(2.0 / max(alt, 0.1)), 4.0), 15.0)
+        t += 1.0 / rate + jitter[len(times)]
+    t = np.asarray(times)
+    s = traj.sample(t)
+    altitude = altitude_of(s)
+    v_true = model.measure(s.v_b, s.w_b)
+    p_loss = np.full(t.size, sc.dvl_outlier_base)
+    for t0, t1, p in sc.dvl_outliers:
+        p_loss[(t >= t0) & (t < t1)] = p
+    lost = _markov_outliers(p_loss, rng)
+    lost |= altitude < model.min_altitude_m
+    lost |= altitude > model.max_altitude_m
+    lost |= np.linalg.norm(v_true, axis=1) > model.max_speed_m_s
+    lost |= np.abs(s.euler[:, 1]) > st.dvl_max_pitch_rad
+    v = v_true + rng.normal(0.0, model.sigma_m_s, v_true.shape)
+    v[lost] = v_true[lost] + rng.normal(0.0, st.dvl_invalid_noise_m_s, (int(lost.sum()), 3))
+    fom = np.where(lost, 10.0, model.sigma_m_s * (1.0 + 0.1 * altitude))
+    return Table(
+        ("t", "vx", "vy", "vz", "valid", "altitude", "fom"),
+        np.column_stack([t, v, (~lost).astype(float), np.where(lost, -1.0, altitude), fom]),
+    )
+
+
+def _bundle_cov(model: TagBundleModel, R_ct: np.ndarray, centres_cam: np.ndarray, size_m: float, fx: float, px: float) -> np.ndarray:
+    """6x6 covariance of ``T_cam^tag`` ([dt tag frame, dphi camera frame]) for the detected tags."""
+    centroid = centres_cam.mean(axis=0)
+    D = float(np.linalg.norm(centroid))
+    span = size_m
+    if len(centres_cam) > 1:
+        span += max(float(np.linalg.norm(a - b)) for a in centres_cam for b in centres_cam)
+    k = 1.5 / math.sqrt(len(centres_cam))
+    s_lat = 0.003 + k * D * px / fx
+    s_depth = 0.005 + k * D * D * px / (fx * span)
+    s_tilt = 0.001 + k * D * px / (fx * span)
+    s_spin = 0.0005 + 0.3 * k * D * px / (fx * span)
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = R_ct @ np.diag([s_lat**2, s_lat**2, s_depth**2]) @ R_ct.T
+    cov[3:, 3:] = np.diag([s_tilt**2, s_tilt**2, s_spin**2])
+    return cov
+
+
+def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table | None:
+    """Bundle poses ``T_cam^tag`` with ``n_tags`` and the covariance columns; ``None`` if never seen."""
+    cam = suite.camera
+    model = TagBundleModel.from_config(suite.tags, cam)
+    ids = sorted(model.layout)
+    centres = np.array([model.layout[i] for i in ids])
+    n = int(math.floor(duration * cam.rate_hz))
+    t = (np.arange(n) + 0.5) / cam.rate_hz + rng.normal(0.0, st.cam_jitter_s, n)
+    t = t[(t > 0) & (t < duration)]
+    truth = traj.sample(t)
+    rows = []
+    iu = np.triu_indices(6)
+    for k in range(t.size):
+        if any(a <= t[k] < b for a, b in sc.tag_dropouts) or rng.random() < st.cam_frame_drop:
+            continue
+        R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
+        c = (centres - t_ct) @ R_ct  # tag centres in the camera frame (rows)
+        seen = []
+        for j in range(len(ids)):
+            x, y, z = c[j]
+            if z <= 0.5:
+                continue
+            if abs(math.atan2(x, z)) > 0.5 * cam.hfov_rad or abs(math.atan2(y, z)) > 0.5 * cam.vfov_rad:
+                continue
+            ray = t_ct - centres[j]
+            if -ray[2] / np.linalg.norm(ray) < math.cos(st.tag_max_view_angle_rad):
+                continue
+            d = float(np.linalg.norm(c[j]))
+            p_det = (1.0 - st.tag_miss) / (1.0 + math.exp((d - st.tag_range_50_m) / st.tag_range_width_m))
+            if rng.random() < p_det:
+                seen.append(j)
+        if not seen:
+            continue
+        cov = _bundle_cov(model, R_ct, c[seen], model.size_m, cam.fx, st.pixel_sigma)
+        e = rng.multivariate_normal(np.zeros(6), cov)
+        t_meas = t_ct + e[:3]
+        q_meas = rot_to_quat(R_ct @ so3_exp(e[3:]))
+        rows.append(np.concatenate([[t[k]], t_meas, q_meas, [len(seen)], cov[iu]]))
+    if not rows:
+        return None
+    return Table(("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS, np.array(rows))
+
+
+def simulate_rtk(traj, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
+    """The RTK INS reference as recorded: 50 Hz, centimetre position noise, 0.2 deg heading."""
+    t = np.arange(0.0, duration, 1.0 / st.rtk_rate_hz)
+    s = traj.sample(t)
+    p = s.p + rng.normal(0.0, 1.0, s.p.shape) * np.array([st.rtk_sigma_h_m, st.rtk_sigma_h_m, st.rtk_sigma_v_m])
+    v = s.v + rng.normal(0.0, st.rtk_sigma_vel_m_s, s.v.shape)
+    eul = s.euler + rng.normal(0.0, 1.0, s.euler.shape) * np.asarray(st.rtk_sigma_att_rad)
+    q = rot_to_quat(euler_to_rot(eul[:, 0], eul[:, 1], eul[:, 2]))
+    return Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"), np.column_stack([t, p, v, q]))
+
+
+def simulate_gnss(traj, suite: Suite, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
+    """Standalone GNSS fixes (lat/lon/alt) with their 1-sigma."""
+    t = np.arange(0.5, duration, 1.0 / st.gnss_rate_hz)
+    s = traj.sample(t)
+    p = s.p + rng.normal(0.0, st.gnss_sigma_m, s.p.shape)
+    mu0, l0, h0 = suite.site.origin_rad()
+    llh = ned_to_llh(p, mu0, l0, h0)
+    return Table(
+        ("t", "lat_deg", "lon_deg", "alt_m", "sigma_m"),
+        np.column_stack([t, np.degrees(llh[:, 0]), np.degrees(llh[:, 1]), llh[:, 2], np.full(t.size, st.gnss_sigma_m)]),
+    )
+
+
+def truth_table(truth, b_acc: np.ndarray, b_gyr: np.ndarray, every: int) -> Table:
+    """Exact truth at every ``every``-th IMU sample, with the true body-frame biases."""
+    sl = slice(0, None, every)
+    return Table(
+        ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz", "bax", "bay", "baz", "bgx", "bgy", "bgz"),
+        np.column_stack([truth.t[sl], truth.p[sl], truth.v[sl], truth.q[sl], b_acc[sl], b_gyr[sl]]),
+    )
+
