@@ -10,6 +10,8 @@ and ``R`` is the noise covariance (``var`` may be a scalar, a per-axis sequence 
 full matrix). ``imu`` is the IMU sample of that instant (body frame, biases not
 removed); only the DVL (lever-arm rate) and gravity aids read it.
 
+The math itself is in :func:`vanav.models.kernels.eval_aid` (compiled, shared with the
+MEKF's replay loop); these classes hold one measurement and its noise.
 Equation numbers refer to Volden et al., Ocean Engineering 280 (2023) 114675.
 """
 
@@ -17,8 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from vanav.geometry import gibbs_from_quat, skew, ssa, yaw_from_gibbs, yaw_gradient_gibbs, yaw_jacobian
-from vanav.models.state import IDX_BG, IDX_P, IDX_TH, IDX_V, N_ERR, ImuSample, NavState
+from vanav.models.kernels import AID_DVL, AID_GRAVITY, AID_HEADING, AID_POSITION, AID_VELOCITY, eval_aid
+from vanav.models.state import ImuSample, NavState
 
 __all__ = ["Aid", "PositionAid", "VelocityAid", "DvlAid", "GravityAid", "HeadingAid", "noise_matrix"]
 
@@ -42,27 +44,45 @@ def noise_matrix(var, dim: int) -> np.ndarray:
 
 
 class Aid:
-    """Base class: subclasses set ``name``, ``dim``, ``z`` and implement predict/jacobian."""
+    """One measurement: ``typ`` (kernel code), ``z``, noise ``R`` and the aid's extrinsics."""
 
     name: str = "aid"
     dim: int = 0
-    z: np.ndarray
+    typ: int = -1
+    absolute: bool = False  # fixes position (ends a DVL dead-reckoning dropout)
 
-    def __init__(self, var):
+    def __init__(self, z, var, lever_arm=(0.0, 0.0, 0.0), R_d=None, flag: int = 0):
+        self.z = np.asarray(z, dtype=float).reshape(self.dim)
         self.R = noise_matrix(var, self.dim)
+        self.lever_arm = np.asarray(lever_arm, dtype=float).reshape(3)
+        self.R_d = np.eye(3) if R_d is None else np.asarray(R_d, dtype=float).reshape(3, 3)
+        self.flag = int(flag)
 
-    def predict(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
-        raise NotImplementedError
+    def _eval(self, x: NavState, imu: ImuSample | None):
+        z = np.zeros(3)
+        z[: self.dim] = self.z
+        h, r, H = np.zeros(3), np.zeros(3), np.zeros((3, 15))
+        f = np.zeros(3) if imu is None else np.asarray(imu.f, dtype=float)
+        w = np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float)
+        flag = self._flag(imu)
+        d = eval_aid(self.typ, x.to_vector(), f, w, z, self.lever_arm, self.R_d, flag, h, r, H)
+        return z[:d], h[:d], r[:d], H[:d]
 
-    def jacobian(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
-        raise NotImplementedError
+    def _flag(self, imu) -> int:
+        return self.flag
 
     def measured(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
         """The measurement vector (fixed for most aids; the gravity aid derives it from the IMU)."""
-        return self.z
+        return self._eval(x, imu)[0]
+
+    def predict(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
+        return self._eval(x, imu)[1]
 
     def residual(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
-        return self.measured(x, imu) - self.predict(x, imu)
+        return self._eval(x, imu)[2]
+
+    def jacobian(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
+        return self._eval(x, imu)[3]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(z={np.array2string(self.z, precision=4)})"
@@ -77,22 +97,12 @@ class PositionAid(Aid):
 
     name = "position"
     dim = 3
+    typ = AID_POSITION
+    absolute = True
 
     def __init__(self, p_n, var, lever_arm=(0.0, 0.0, 0.0), name: str = "position"):
-        super().__init__(var)
-        self.z = np.asarray(p_n, dtype=float).reshape(3)
-        self.lever_arm = np.asarray(lever_arm, dtype=float).reshape(3)
+        super().__init__(p_n, var, lever_arm)
         self.name = name
-
-    def predict(self, x, imu=None):
-        return x.p + x.R @ self.lever_arm
-
-    def jacobian(self, x, imu=None):
-        H = np.zeros((3, N_ERR))
-        H[:, IDX_P] = np.eye(3)
-        if np.any(self.lever_arm):
-            H[:, IDX_TH] = -x.R @ skew(self.lever_arm)
-        return H
 
 
 class VelocityAid(Aid):
@@ -100,19 +110,11 @@ class VelocityAid(Aid):
 
     name = "velocity"
     dim = 3
+    typ = AID_VELOCITY
 
     def __init__(self, v_n, var, name: str = "velocity"):
-        super().__init__(var)
-        self.z = np.asarray(v_n, dtype=float).reshape(3)
+        super().__init__(v_n, var)
         self.name = name
-
-    def predict(self, x, imu=None):
-        return x.v.copy()
-
-    def jacobian(self, x, imu=None):
-        H = np.zeros((3, N_ERR))
-        H[:, IDX_V] = np.eye(3)
-        return H
 
 
 class DvlAid(Aid):
@@ -129,32 +131,18 @@ class DvlAid(Aid):
 
     name = "dvl"
     dim = 3
+    typ = AID_DVL
 
     def __init__(self, v_dvl, var, lever_arm=(0.0, 0.0, 0.0), R_dvl_to_body=None):
-        super().__init__(var)
-        self.z = np.asarray(v_dvl, dtype=float).reshape(3)
-        self.lever_arm = np.asarray(lever_arm, dtype=float).reshape(3)
-        self.R_d = np.eye(3) if R_dvl_to_body is None else np.asarray(R_dvl_to_body, dtype=float)
+        super().__init__(v_dvl, var, lever_arm, R_dvl_to_body)
 
-    def _rate(self, x, imu):
-        return np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float) - x.b_gyro
-
-    def predict(self, x, imu=None):
-        v_b = x.R.T @ x.v + np.cross(self._rate(x, imu), self.lever_arm)
-        return self.R_d.T @ v_b
-
-    def jacobian(self, x, imu=None):
-        H = np.zeros((3, N_ERR))
-        Rt = x.R.T
-        H[:, IDX_V] = self.R_d.T @ Rt
-        H[:, IDX_TH] = self.R_d.T @ skew(Rt @ x.v)
-        if imu is not None:
-            H[:, IDX_BG] = self.R_d.T @ skew(self.lever_arm)
-        return H
+    def _flag(self, imu) -> int:
+        return 0 if imu is None else 1
 
     def body_velocity(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
         """Eq. (4): the body-origin velocity ``v_b = R_d z - (w - b_g) x l`` implied by the sample."""
-        return self.R_d @ self.z - np.cross(self._rate(x, imu), self.lever_arm)
+        rate = np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float) - x.b_gyro
+        return self.R_d @ self.z - np.cross(rate, self.lever_arm)
 
 
 class GravityAid(Aid):
@@ -168,26 +156,15 @@ class GravityAid(Aid):
 
     name = "gravity"
     dim = 3
+    typ = AID_GRAVITY
 
     def __init__(self, var):
-        super().__init__(var)
+        super().__init__(np.zeros(3), var)
 
-    def measured(self, x, imu=None):
-        if imu is None or x is None:
+    def _eval(self, x, imu):
+        if imu is None:
             raise ValueError("GravityAid needs the IMU sample of its instant")
-        f_ins = np.asarray(imu.f, dtype=float) - x.b_acc
-        n = np.linalg.norm(f_ins)
-        if n < 1e-6:
-            return V01.copy()  # free fall: no direction; fall back on the reference
-        return -f_ins / n
-
-    def predict(self, x, imu=None):
-        return x.R.T @ V01
-
-    def jacobian(self, x, imu=None):
-        H = np.zeros((3, N_ERR))
-        H[:, IDX_TH] = skew(x.R.T @ V01)
-        return H
+        return super()._eval(x, imu)
 
     def __repr__(self) -> str:
         return "GravityAid()"
@@ -209,29 +186,12 @@ class HeadingAid(Aid):
 
     name = "heading"
     dim = 1
+    typ = AID_HEADING
+    absolute = False
 
     def __init__(self, psi, var, gradient: str = "exact", name: str = "heading"):
-        super().__init__(var)
         if gradient not in ("exact", "paper"):
             raise ValueError(f"HeadingAid: gradient must be 'exact' or 'paper', not {gradient!r}")
-        self.z = np.array([float(psi)])
+        super().__init__([float(psi)], var, flag=1 if gradient == "paper" else 0)
         self.gradient = gradient
         self.name = name
-
-    def predict(self, x, imu=None):
-        q = x.q if x.q[0] >= 0 else -x.q
-        if abs(q[0]) < 1e-9:  # Gibbs vector undefined at 180 deg of rotation: same yaw from R
-            R = x.R
-            return np.array([np.arctan2(R[1, 0], R[0, 0])])
-        return np.array([yaw_from_gibbs(gibbs_from_quat(q))])
-
-    def residual(self, x, imu=None):
-        return np.array([ssa(self.z[0] - self.predict(x, imu)[0])])
-
-    def jacobian(self, x, imu=None):
-        H = np.zeros((1, N_ERR))
-        if self.gradient == "paper":
-            H[0, IDX_TH] = yaw_gradient_gibbs(gibbs_from_quat(x.q))
-        else:
-            H[0, IDX_TH] = yaw_jacobian(x.R)
-        return H
