@@ -1,7 +1,14 @@
-"""vanav.filters: the real-time estimators (the multiplicative EKF of Algorithm 2).
+"""vanav.filters: the real-time path, the multiplicative EKF of Algorithm 2.
+
+* :class:`Mekf` -- streaming, one IMU sample per :meth:`Mekf.step`;
+* :class:`MekfConfig` -- dropout, dead reckoning, gates, gravity aid (``[mekf]`` in suite.toml);
+* :func:`run_mekf` -- batch replay of a Dataset through the same compiled core.
 
 Installed as ``vanav.filters`` (setuptools ``package-dir``). The filter reads only the
-shared sensor-model layer (:mod:`vanav.models`); it arrives with the MEKF work.
+shared sensor-model layer (:mod:`vanav.models`).
 """
 
-__all__: list[str] = []
+from vanav.filters.mekf import MODE_NAMES, Mekf, MekfConfig
+from vanav.filters.replay import initial_state, run_mekf
+
+__all__ = ["Mekf", "MekfConfig", "MODE_NAMES", "run_mekf", "initial_state"]

@@ -1,0 +1,351 @@
+"""The compiled core of the MEKF: one pass of Algorithm 2 for one IMU sample.
+
+Both the streaming :class:`vanav.filters.Mekf` and the batch replay loop call
+:func:`step_core`, so there is one implementation of the filter. Measurements come in as
+packed events (type code, z, R, lever arm, DVL rotation, flag, absolute?, gate) and are
+evaluated by the shared kernel :func:`vanav.models.kernels.eval_aid`.
+
+Ordering (Algorithm 2 leaves it open; vanav follows MSS ``ins_mekf_psi.m``, Aug. 2022):
+``R(q)``, ``f_ins = f - b_acc`` and ``w_ins = w - b_gyro`` are computed from the prior state,
+then the stacked update (Joseph form, Gibbs reset ``q <- q (x) dq``, normalisation), then
+the covariance prediction ``P = Ad P Ad' + Ed Qd Ed'`` and the INS propagation, both with
+the *prior* ``R``, ``f_ins`` and ``w_ins``.
+
+Modes (``st[0]``): 0 = INS (accelerometer-driven, eqs. (29)-(33), covariance propagated);
+1 = DVL dead reckoning (Algorithm 2 lines 24-26: position from the held DVL body velocity
+rotated by the gyro-driven attitude). In dead reckoning the velocity slot of the error state
+holds the error of the held body velocity ``dvb`` (see ``_dr_predict``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from vanav.models.kernels import AID_DVL, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
+
+# cfg indices
+C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G = range(8)
+N_CFG = 8
+# st indices
+S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS = range(6)
+N_ST = 6
+# dead-reckoning covariance modes
+DR_OFF, DR_PROPAGATE, DR_FREEZE = 0, 1, 2
+# event status
+EV_UNUSED, EV_ACCEPTED, EV_GATED, EV_HOLD = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _noise(P, R, Qd, h, with_accel):
+    """Add ``Ed Qd Ed'`` (eq. (40), ``Ed = h E``) for a diagonal-block ``Qd``; general ``Qd`` too."""
+    h2 = h * h
+    # E: v <- -R (accel noise 0:3), ba <- I (3:6), th <- -I (gyro 6:9), bg <- I (9:12)
+    E = np.zeros((15, 12))
+    if with_accel:
+        E[3:6, 0:3] = -R
+    for i in range(3):
+        E[6 + i, 3 + i] = 1.0
+        E[9 + i, 6 + i] = -1.0
+        E[12 + i, 9 + i] = 1.0
+    P += h2 * (E @ Qd @ E.T)
+
+
+@njit(cache=True)
+def _symmetrize(P):
+    for i in range(15):
+        for j in range(i + 1, 15):
+            a = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = a
+            P[j, i] = a
+
+
+@njit(cache=True)
+def _repair(P, st):
+    """Keep P symmetric positive definite: clip negative eigenvalues, count the repair."""
+    _symmetrize(P)
+    ok = True
+    for i in range(15):
+        if not (P[i, i] > 0.0) or not math.isfinite(P[i, i]):
+            ok = False
+    if ok:
+        # a cheap PD test: Cholesky
+        L = np.zeros((15, 15))
+        for i in range(15):
+            for j in range(i + 1):
+                s = P[i, j]
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                if i == j:
+                    if s <= 0.0:
+                        ok = False
+                        break
+                    L[i, i] = math.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+            if not ok:
+                break
+    if not ok:
+        w, V = np.linalg.eigh(P)
+        floor = 1e-12 * max(1.0, np.max(np.abs(w)))
+        for i in range(15):
+            if not (w[i] > floor):
+                w[i] = floor
+        P[:, :] = (V * w) @ V.T
+        _symmetrize(P)
+        st[S_N_REPAIRS] += 1.0
+
+
+@njit(cache=True)
+def _ins_predict(x, P, R, f_ins, w_ins, h, Qd, cfg):
+    """Covariance prediction with Ad = I + hA + (hA)^2/2 (eqs. (38), (40)) and INS propagation."""
+    A = np.zeros((15, 15))
+    for i in range(3):
+        A[i, 3 + i] = 1.0
+        A[6 + i, 6 + i] = -1.0 / cfg[C_T_ACC]
+        A[9 + i, 12 + i] = -1.0
+        A[12 + i, 12 + i] = -1.0 / cfg[C_T_GYRO]
+    A[3:6, 6:9] = -R
+    A[3:6, 9:12] = -R @ k_skew(f_ins)
+    A[9:12, 9:12] = -k_skew(w_ins)
+    hA = h * A
+    Ad = np.eye(15) + hA + 0.5 * (hA @ hA)
+    P[:, :] = Ad @ P @ Ad.T
+    _noise(P, R, Qd, h, True)
+    # eqs. (29)-(33): exact discretisation of p, v; exponential map for q
+    a = R @ f_ins
+    a[2] += cfg[C_G]
+    for i in range(3):
+        x[i] += h * x[3 + i] + 0.5 * h * h * a[i]
+        x[3 + i] += h * a[i]
+    q = k_quat_mul(x[9:13], k_quat_exp(w_ins * h))
+    x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+
+
+@njit(cache=True)
+def _dr_predict(x, P, R, w_ins, vhold, h, Qd, cfg):
+    """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
+
+    ``p <- p + h R(q) v_hold``, ``v <- R(q) v_hold``, ``q`` by the gyro. Error model
+    (velocity slot = error of the held body velocity ``dvb``)::
+
+        dp' = R dvb - R S(v_hold) dtheta,   dvb' = w_hold (PSD dr_accel_psd),
+        dtheta' = -S(w_ins) dtheta - db_g - n_g,   db' = -db / T + n_b.
+    """
+    if cfg[C_DR_MODE] == DR_PROPAGATE:
+        A = np.zeros((15, 15))
+        A[0:3, 3:6] = R
+        A[0:3, 9:12] = -R @ k_skew(vhold)
+        for i in range(3):
+            A[6 + i, 6 + i] = -1.0 / cfg[C_T_ACC]
+            A[9 + i, 12 + i] = -1.0
+            A[12 + i, 12 + i] = -1.0 / cfg[C_T_GYRO]
+        A[9:12, 9:12] = -k_skew(w_ins)
+        hA = h * A
+        Ad = np.eye(15) + hA + 0.5 * (hA @ hA)
+        P[:, :] = Ad @ P @ Ad.T
+        _noise(P, R, Qd, h, False)
+        for i in range(3):
+            P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
+    vn = R @ vhold
+    for i in range(3):
+        x[i] += h * vn[i]
+    q = k_quat_mul(x[9:13], k_quat_exp(w_ins * h))
+    x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    x[3:6] = k_quat_to_rot(x[9:13]) @ vhold
+
+
+@njit(cache=True)
+def _dr_to_ins(P, R, vhold):
+    """Map the velocity slot from ``dvb`` to the NED error ``dv_n = R dvb - R S(v_hold) dtheta``."""
+    T = np.eye(15)
+    T[3:6, 3:6] = R
+    T[3:6, 9:12] = -R @ k_skew(vhold)
+    P[:, :] = T @ P @ T.T
+
+
+@njit(cache=True)
+def _set_hold_block(P, Rv):
+    for i in range(15):
+        for j in range(3):
+            P[3 + j, i] = 0.0
+            P[i, 3 + j] = 0.0
+    P[3:6, 3:6] = Rv
+
+
+@njit(cache=True)
+def velocity_cov_ned(P, x, vhold, mode):
+    """3x3 covariance of the NED velocity error (mapping the dead-reckoning slot when needed)."""
+    if mode == 0:
+        return P[3:6, 3:6].copy()
+    R = k_quat_to_rot(x[9:13])
+    Tv = np.zeros((3, 15))
+    Tv[:, 3:6] = R
+    Tv[:, 9:12] = -R @ k_skew(vhold)
+    return Tv @ P @ Tv.T
+
+
+@njit(cache=True)
+def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
+              ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate, j0, j1, ev_nis, ev_status,
+              x_post, P_post):
+    """One pass of Algorithm 2 at time ``t`` with the IMU sample ``(f, w)`` (body frame), then
+    propagation over ``h`` to the next sample. Events ``j0..j1`` are the aids of this instant.
+    The posterior at ``t`` (after the update, before the prediction) is copied to
+    ``x_post`` / ``P_post``; ``x`` / ``P`` end as the prediction at ``t + h``.
+
+    ``Qc`` is the 12x12 process noise in the order of eq. (34)'s ``w`` (accel, accel bias,
+    gyro, gyro bias): a discrete ``Qd`` used as given, or (``cfg[C_Q_IS_PSD] == 1``) a power
+    spectral density, for which ``Qd = Qc / h`` makes ``Ed Qd Ed' = h E Qc E'``.
+    """
+    any_abs = False
+    for j in range(j0, j1):
+        if ev_abs[j]:
+            any_abs = True
+    # -- recovery from a dropout at the first absolute measurement (Algorithm 2, line 7)
+    if st[S_MODE] == 1.0 and any_abs:
+        if cfg[C_RESET] == 1.0 or cfg[C_DR_MODE] == DR_FREEZE:
+            P[:, :] = P0
+            st[S_N_RESETS] += 1.0
+        else:
+            _dr_to_ins(P, k_quat_to_rot(x[9:13]), vhold)
+        st[S_MODE] = 0.0
+    # -- prior quantities (MSS order)
+    R = k_quat_to_rot(x[9:13])
+    f_ins = f - x[6:9]
+    w_ins = w - x[13:16]
+    # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l
+    for j in range(j0, j1):
+        if ev_typ[j] == AID_DVL:
+            vhold[:] = ev_Rd[j] @ ev_z[j] - np.cross(w_ins, ev_lever[j])
+            st[S_HAVE_DVL] = 1.0
+            st[S_HOLD_T] = t
+    # -- enter dead reckoning when no absolute aid came for too long and a DVL exists
+    if (st[S_MODE] == 0.0 and cfg[C_DR_MODE] != DR_OFF and st[S_HAVE_DVL] == 1.0 and not any_abs
+            and t - st[S_LAST_ABS] > cfg[C_DROPOUT_AFTER]):
+        st[S_MODE] = 1.0
+        for j in range(j0, j1):
+            if ev_typ[j] == AID_DVL:
+                _set_hold_block(P, ev_Rd[j] @ ev_R[j] @ ev_Rd[j].T)
+    n_ev = j1 - j0
+    if st[S_MODE] == 0.0 and n_ev > 0:
+        Hs = np.zeros((3 * n_ev, 15))
+        rs = np.zeros(3 * n_ev)
+        Rs = np.zeros((3 * n_ev, 3 * n_ev))
+        m = 0
+        h_ = np.zeros(3)
+        r_ = np.zeros(3)
+        H_ = np.zeros((3, 15))
+        z_ = np.zeros(3)
+        for j in range(j0, j1):
+            z_[:] = ev_z[j]
+            d = eval_aid(ev_typ[j], x, f, w, z_, ev_lever[j], ev_Rd[j], ev_flag[j], h_, r_, H_)
+            Hj = H_[:d]
+            Sj = Hj @ P @ Hj.T + ev_R[j][:d, :d]
+            nis = r_[:d] @ np.linalg.solve(Sj, r_[:d])
+            ev_nis[j] = nis
+            if ev_gate[j] > 0.0 and nis > ev_gate[j]:
+                ev_status[j] = EV_GATED
+                continue
+            ev_status[j] = EV_ACCEPTED
+            Hs[m:m + d] = Hj
+            rs[m:m + d] = r_[:d]
+            Rs[m:m + d, m:m + d] = ev_R[j][:d, :d]
+            if ev_abs[j]:
+                st[S_LAST_ABS] = t
+            m += d
+        if m > 0:
+            H = Hs[:m]
+            Rm = Rs[:m, :m]
+            PHt = P @ H.T
+            S = H @ PHt + Rm
+            K = np.linalg.solve(S, PHt.T).T  # K = P H' S^-1
+            dx = K @ rs[:m]
+            IKH = np.eye(15) - K @ H
+            P[:, :] = IKH @ P @ IKH.T + K @ Rm @ K.T  # Joseph form
+            for i in range(3):
+                x[i] += dx[i]
+                x[3 + i] += dx[3 + i]
+                x[6 + i] += dx[6 + i]
+                x[13 + i] += dx[12 + i]
+            da = dx[9:12]
+            n = math.sqrt(4.0 + da[0] ** 2 + da[1] ** 2 + da[2] ** 2)
+            dq = np.array([2.0 / n, da[0] / n, da[1] / n, da[2] / n])  # eq. (11)
+            q = k_quat_mul(x[9:13], dq)
+            x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+            _repair(P, st)
+    elif st[S_MODE] == 1.0:
+        for j in range(j0, j1):
+            if ev_typ[j] == AID_DVL:
+                ev_status[j] = EV_HOLD
+                if cfg[C_DR_MODE] == DR_PROPAGATE:
+                    _set_hold_block(P, ev_Rd[j] @ ev_R[j] @ ev_Rd[j].T)
+    x_post[:] = x
+    P_post[:, :] = P
+    # -- prediction to the next sample
+    if h > 0.0:
+        Qd = Qc / h if cfg[C_Q_IS_PSD] == 1.0 else Qc
+        if st[S_MODE] == 0.0:
+            _ins_predict(x, P, R, f_ins, w_ins, h, Qd, cfg)
+        else:
+            _dr_predict(x, P, R, w_ins, vhold, h, Qd, cfg)
+        _symmetrize(P)
+
+
+@njit(cache=True)
+def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs,
+                ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, max_dt):
+    """Replay every IMU sample through :func:`step_core`; events sorted by IMU index ``ev_k``.
+
+    Intervals above ``max_dt`` (IMU gaps) are bridged in sub-steps holding the sample.
+    Records the posterior at each sample time. Returns the number of bridged gaps.
+    """
+    n = t.size
+    j = 0
+    n_ev = ev_k.size
+    gaps = 0
+    xp = np.empty(16)
+    Pp = np.empty((15, 15))
+    xs = np.empty(16)
+    Ps = np.empty((15, 15))
+    for k in range(n):
+        j1 = j
+        while j1 < n_ev and ev_k[j1] == k:
+            j1 += 1
+        h = t[k + 1] - t[k] if k + 1 < n else 0.0
+        nsub = 1
+        if h > max_dt:
+            gaps += 1
+            nsub = int(math.ceil(h / max_dt))
+        hs = h / nsub
+        step_core(x, P, P0, vhold, st, t[k], f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd,
+                  ev_flag, ev_abs, ev_gate, j, j1, ev_nis, ev_status, xp, Pp)
+        mode = int(st[S_MODE])
+        vh = vhold.copy()
+        for s in range(1, nsub):
+            step_core(x, P, P0, vhold, st, t[k] + s * hs, f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever,
+                      ev_Rd, ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, xs, Ps)
+        out_x[k] = xp
+        out_mode[k] = mode
+        record(out_sig, out_ppa, k, xp, Pp, vh, mode)
+        j = j1
+    return gaps
+
+
+@njit(cache=True)
+def record(out_sig, out_ppa, k, x, P, vhold, mode):
+    """1-sigma of position, NED velocity and attitude; the pos+att 6x6 covariance block."""
+    for i in range(3):
+        out_sig[k, i] = math.sqrt(max(P[i, i], 0.0))
+        out_sig[k, 6 + i] = math.sqrt(max(P[9 + i, 9 + i], 0.0))
+    Pv = velocity_cov_ned(P, x, vhold, mode)
+    for i in range(3):
+        out_sig[k, 3 + i] = math.sqrt(max(Pv[i, i], 0.0))
+    for a in range(3):
+        for b in range(3):
+            out_ppa[k, a, b] = P[a, b]
+            out_ppa[k, a, 3 + b] = P[a, 9 + b]
+            out_ppa[k, 3 + a, b] = P[9 + a, b]
+            out_ppa[k, 3 + a, 3 + b] = P[9 + a, 9 + b]

@@ -1,0 +1,284 @@
+"""The multiplicative EKF of Volden et al. (2023), Algorithm 2: the real-time path.
+
+INS state ``x = [p_n(3), v_n(3), b_acc(3), q(4), b_gyro(3)]``, error state
+``[dp_n, dv_n, db_acc, da, db_gyro]`` with ``da = 2 x Gibbs vector`` (eq. (11)), error
+dynamics A (38) and E (40) from eqs. (13)-(17), ``Ad = I + hA + (hA)^2/2``, ``Ed = hE``,
+Joseph-form corrector, Gibbs reset ``q <- q (x) dq`` with normalisation, exact quaternion
+propagation ``q <- expm(h T(w)) q``. Measurements (28) are the aids of :mod:`vanav.models`,
+stacked into one update per IMU sample in the order given. Where Algorithm 2 leaves the
+ordering open vanav follows MSS ``ins_mekf_psi.m`` (Aug. 2022): see :mod:`vanav.filters._core`.
+
+Process noise: ``Qd`` is the 12x12 discrete noise of eq. (34)'s ``w`` (accel, accel bias, gyro,
+gyro bias) and enters as ``Ed Qd Ed'``. From the suite's continuous densities vanav sets
+``Qd = Q / h`` per step, so that ``Ed Qd Ed' = h E Q E'`` -- the first-order discretisation of
+the continuous noise (the paper's "Qd = hQ" together with ``Ed = hE`` would scale it by h^2
+and make the covariance far too small).
+
+Dropout (Section 2.5.4): without an absolute aid (tag pose, GNSS, position fix) for longer
+than ``dropout_after_s`` and with a DVL, position is dead-reckoned from the held DVL body
+velocity rotated by the gyro-driven attitude (lines 24-26). The paper leaves the covariance
+unpropagated there and resets it to P0 at the first absolute measurement after the dropout
+(line 7): ``dead_reckoning="freeze"``. vanav's default, ``"propagate"``, propagates an
+honest dead-reckoning covariance instead (held-velocity error, attitude and gyro-bias
+errors), so no reset is needed and the uncertainty stays consistent through the dropout.
+Without DVL data the filter is an ordinary INS that propagates its covariance between fixes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vanav.earth import gravity
+from vanav.errors import InputError
+from vanav.models import Aid, ImuModel, ImuSample, NavState
+from vanav.stats import chi2_ppf
+from vanav.suite import InitialStateConfig, Suite
+
+from vanav.filters import _core as core
+
+__all__ = ["Mekf", "MekfConfig", "MODE_NAMES"]
+
+MODE_NAMES = ("ins", "dead-reckoning")
+_DR = {"off": core.DR_OFF, "propagate": core.DR_PROPAGATE, "freeze": core.DR_FREEZE}
+
+
+@dataclass(frozen=True)
+class MekfConfig:
+    """Filter settings (the ``[mekf]`` section of suite.toml, a vanav extension).
+
+    * ``dropout_after_s``: no absolute aid for longer than this -> DVL dead reckoning;
+    * ``dead_reckoning``: ``"propagate"`` (default, honest covariance), ``"freeze"`` (the
+      paper: covariance untouched, reset to P0 on recovery) or ``"off"`` (always INS);
+    * ``reset_on_recovery``: reset P to P0 at the first absolute aid after a dropout
+      (default: only with ``"freeze"``, where it is needed);
+    * ``dr_accel_psd``: [m^2/s^3] growth of the held DVL velocity's error while it ages;
+    * ``gates``: chi-square gate probability per sensor name (``dvl``, ``tag_position``,
+      ``tag_heading``, ``gravity``, ``gnss``, ``position``); ``None``/absent = off (the paper);
+    * ``gravity_aid``: ``"with-absolute"`` (stacked with tag poses and fixes, as the paper),
+      ``"always"`` (every IMU sample with another aid) or ``"never"``; ``gravity_sigma``: its
+      1-sigma (unitless, per axis);
+    * ``heading_gradient``: ``"exact"`` or ``"paper"`` (eq. (27), for reproducing MSS);
+    * ``use_front_end_cov``: take the tag aids' noise from the front end's covariance;
+    * ``aids``: the streams used (``dvl``, ``tags``, ``gnss``, ``position``);
+    * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted;
+    * ``late_window_s``: how late a measurement may arrive in streaming use.
+    """
+
+    dropout_after_s: float = 1.0
+    dead_reckoning: str = "propagate"
+    reset_on_recovery: bool | None = None
+    dr_accel_psd: float = 0.01
+    gates: dict = field(default_factory=dict)
+    gravity_aid: str = "with-absolute"
+    gravity_sigma: float = 0.02
+    heading_gradient: str = "exact"
+    use_front_end_cov: bool = False
+    aids: tuple = ("dvl", "tags")
+    max_imu_dt_s: float = 0.05
+    late_window_s: float = 0.2
+
+    def __post_init__(self):
+        if self.dead_reckoning not in _DR:
+            raise InputError(f"[mekf] dead_reckoning: {self.dead_reckoning!r} is not one of {', '.join(_DR)}")
+        if self.gravity_aid not in ("with-absolute", "always", "never"):
+            raise InputError(f"[mekf] gravity_aid: {self.gravity_aid!r} is not with-absolute, always or never")
+        if self.heading_gradient not in ("exact", "paper"):
+            raise InputError(f"[mekf] heading_gradient: {self.heading_gradient!r} is not exact or paper")
+        for k, p in self.gates.items():
+            if p is not None and not (0.0 < float(p) < 1.0):
+                raise InputError(f"[mekf] gates.{k}: {p!r} is not a probability in (0, 1)")
+        unknown = set(self.aids) - {"dvl", "tags", "gnss", "position"}
+        if unknown:
+            raise InputError(f"[mekf] aids: unknown stream(s) {', '.join(sorted(unknown))}")
+
+    @classmethod
+    def paper(cls, **changes) -> "MekfConfig":
+        """The paper's filter: frozen dead-reckoning covariance with reset, eq. (27), no gates."""
+        base = dict(dead_reckoning="freeze", reset_on_recovery=True, heading_gradient="paper", use_front_end_cov=False)
+        base.update(changes)
+        return cls(**base)
+
+    @classmethod
+    def from_suite(cls, suite: Suite) -> "MekfConfig":
+        table = dict(suite.extra.get("mekf", {}))
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = set(table) - names
+        if bad:
+            raise InputError(f"suite [mekf]: unknown key(s) {', '.join(sorted(bad))}")
+        if "aids" in table:
+            table["aids"] = tuple(table["aids"])
+        return cls(**table)
+
+    @property
+    def resets(self) -> bool:
+        return self.dead_reckoning == "freeze" if self.reset_on_recovery is None else bool(self.reset_on_recovery)
+
+    def cfg_array(self, t_acc_s: float, t_gyro_s: float, g: float, q_is_psd: bool) -> np.ndarray:
+        cfg = np.zeros(core.N_CFG)
+        cfg[core.C_DROPOUT_AFTER] = self.dropout_after_s
+        cfg[core.C_DR_MODE] = _DR[self.dead_reckoning]
+        cfg[core.C_RESET] = 1.0 if self.resets else 0.0
+        cfg[core.C_DR_ACCEL_PSD] = self.dr_accel_psd
+        cfg[core.C_Q_IS_PSD] = 1.0 if q_is_psd else 0.0
+        cfg[core.C_T_ACC] = t_acc_s
+        cfg[core.C_T_GYRO] = t_gyro_s
+        cfg[core.C_G] = g
+        return cfg
+
+    def gate_threshold(self, sensor: str, dim: int) -> float:
+        p = self.gates.get(sensor)
+        return 0.0 if p is None else chi2_ppf(float(p), dim)
+
+
+class Events:
+    """Aids packed into the arrays the compiled core reads."""
+
+    def __init__(self, n: int):
+        self.typ = np.zeros(n, dtype=np.int64)
+        self.z = np.zeros((n, 3))
+        self.R = np.zeros((n, 3, 3))
+        self.lever = np.zeros((n, 3))
+        self.Rd = np.tile(np.eye(3), (n, 1, 1))
+        self.flag = np.zeros(n, dtype=np.int64)
+        self.absolute = np.zeros(n, dtype=np.bool_)
+        self.gate = np.zeros(n)
+        self.nis = np.full(n, np.nan)
+        self.status = np.zeros(n, dtype=np.int64)
+        self.sensor: list[str] = [""] * n
+
+    def put(self, i: int, aid: Aid, gate: float, imu_present: bool = True) -> None:
+        d = aid.dim
+        self.typ[i] = aid.typ
+        self.z[i, :d] = aid.z
+        self.R[i, :d, :d] = aid.R
+        for k in range(d, 3):
+            self.R[i, k, k] = 1.0
+        self.lever[i] = aid.lever_arm
+        self.Rd[i] = aid.R_d
+        self.flag[i] = aid._flag(ImuSample(np.zeros(3), np.zeros(3)) if imu_present else None)
+        self.absolute[i] = aid.absolute
+        self.gate[i] = gate
+        self.sensor[i] = aid.name
+
+    def args(self):
+        return (self.typ, self.z, self.R, self.lever, self.Rd, self.flag, self.absolute, self.gate)
+
+
+def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:
+    """P0 (15x15, diagonal) from ``[initial_state]`` sigmas (the defaults without it)."""
+    return np.diag((init or InitialStateConfig()).sigmas() ** 2)
+
+
+class Mekf:
+    """The MEKF for streaming use: one :meth:`step` per IMU sample.
+
+    ``Mekf(x0, P0, Qd, t_acc_s, t_gyro_s, latitude_rad)`` as in interfaces.md; ``x0`` in the
+    order of Algorithm 2, ``P0`` 15x15, ``Qd`` 12x12 discrete (or ``Q_psd`` continuous, then
+    ``Qd = Q/h`` per step). IMU samples passed to :meth:`step` are body-frame (FRD).
+    After each step ``p, v, b_acc, q, b_gyro, P`` hold the prediction for the next sample
+    and ``posterior_x`` / ``posterior_P`` the estimate at the sample just processed.
+    """
+
+    def __init__(self, x0, P0, Qd=None, t_acc_s: float = 1000.0, t_gyro_s: float = 1000.0,
+                 latitude_rad: float = math.radians(63.4396), config: MekfConfig | None = None,
+                 Q_psd=None, t0: float = 0.0):
+        if (Qd is None) == (Q_psd is None):
+            raise ValueError("Mekf: give exactly one of Qd (discrete) or Q_psd (continuous)")
+        self.x = np.array(x0, dtype=float).reshape(16)
+        self.x[9:13] /= np.linalg.norm(self.x[9:13])
+        self.P = np.array(P0, dtype=float).reshape(15, 15).copy()
+        self.P0 = self.P.copy()
+        self.Q = np.array(Qd if Qd is not None else Q_psd, dtype=float).reshape(12, 12)
+        self.config = config or MekfConfig()
+        self.g = float(gravity(latitude_rad))
+        self.cfg = self.config.cfg_array(t_acc_s, t_gyro_s, self.g, Q_psd is not None)
+        self.t = float(t0)
+        self.vhold = np.zeros(3)
+        self.st = np.zeros(core.N_ST)
+        self.st[core.S_LAST_ABS] = self.t
+        self.posterior_x = self.x.copy()
+        self.posterior_P = self.P.copy()
+        self.counts = {"imu_nonfinite": 0, "imu_bad_interval": 0, "imu_gap_bridged": 0}
+        self.rejected: dict[str, int] = {}
+        self.nis: list[tuple[float, str, float, bool]] = []
+        self._last_f = np.zeros(3)
+        self._last_w = np.zeros(3)
+        self._have_sample = False
+
+    @classmethod
+    def from_suite(cls, suite: Suite, x0, P0=None, config: MekfConfig | None = None, t0: float = 0.0) -> "Mekf":
+        """From the suite's IMU densities (continuous, ``Qd = Q/h``) and ``[initial_state]`` sigmas."""
+        imu = ImuModel.from_config(suite.imu)
+        P0 = initial_covariance(suite.initial_state) if P0 is None else P0
+        return cls(x0, P0, t_acc_s=imu.t_acc_s, t_gyro_s=imu.t_gyro_s, latitude_rad=suite.site.latitude_rad,
+                   config=config or MekfConfig.from_suite(suite), Q_psd=imu.Q_continuous(), t0=t0)
+
+    # -- state ---------------------------------------------------------------------------
+    p = property(lambda self: self.x[0:3])
+    v = property(lambda self: self.x[3:6])
+    b_acc = property(lambda self: self.x[6:9])
+    q = property(lambda self: self.x[9:13])
+    b_gyro = property(lambda self: self.x[13:16])
+
+    @property
+    def mode(self) -> str:
+        return MODE_NAMES[int(self.st[core.S_MODE])]
+
+    @property
+    def state(self) -> NavState:
+        return NavState.from_vector(self.x)
+
+    @property
+    def n_resets(self) -> int:
+        return int(self.st[core.S_N_RESETS])
+
+    @property
+    def n_repairs(self) -> int:
+        return int(self.st[core.S_N_REPAIRS])
+
+    # -- Algorithm 2 ---------------------------------------------------------------------
+    def step(self, f_imu, w_imu, h: float, aids=()) -> None:
+        """One pass of Algorithm 2: the aids of this instant stacked into one update, then
+        the prediction over ``h`` to the next IMU sample.
+
+        A non-finite IMU sample is replaced by the last good one (and counted); ``h <= 0``
+        skips the step (counted); ``h > max_imu_dt_s`` is bridged in sub-steps (counted).
+        """
+        f = np.asarray(f_imu, dtype=float)
+        w = np.asarray(w_imu, dtype=float)
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(w))):
+            self.counts["imu_nonfinite"] += 1
+            if not self._have_sample:
+                self.t += h if math.isfinite(h) and h > 0 else 0.0
+                return
+            f, w = self._last_f, self._last_w
+        else:
+            self._last_f, self._last_w, self._have_sample = f, w, True
+        if not (math.isfinite(h) and h > 0.0):
+            self.counts["imu_bad_interval"] += 1
+            return
+        aids = list(aids)
+        ev = Events(len(aids))
+        for i, aid in enumerate(aids):
+            ev.put(i, aid, self.config.gate_threshold(aid.name, aid.dim))
+        nsub = 1
+        if h > self.config.max_imu_dt_s:
+            nsub = int(math.ceil(h / self.config.max_imu_dt_s))
+            self.counts["imu_gap_bridged"] += 1
+        hs = h / nsub
+        xp, Pp = self.posterior_x, self.posterior_P
+        core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, hs, self.Q, self.cfg,
+                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp)
+        for s in range(1, nsub):
+            core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t + s * hs, f, w, hs, self.Q, self.cfg,
+                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)))
+        for i, aid in enumerate(aids):
+            if ev.status[i] == core.EV_GATED:
+                self.rejected[aid.name] = self.rejected.get(aid.name, 0) + 1
+            if ev.status[i] in (core.EV_ACCEPTED, core.EV_GATED):
+                self.nis.append((self.t, aid.name, float(ev.nis[i]), ev.status[i] == core.EV_ACCEPTED))
+        self.t += h

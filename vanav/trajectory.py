@@ -1,0 +1,122 @@
+"""The one trajectory format every backend writes: ``trajectory.csv`` and ``trajectory.tum``.
+
+``trajectory.csv`` columns (interfaces.md)::
+
+    t,n,e,d,vn,ve,vd,qw,qx,qy,qz,roll,pitch,yaw,bax,bay,baz,bgx,bgy,bgz,
+    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode
+
+(the 1-sigma columns: NED position and velocity, body-frame attitude error), ``mode`` the
+aiding of that instant. ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
+the dataset's original clock (``t0_ns``) so that evo can read it beside other tools' output.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vanav.errors import InputError
+from vanav.geometry import quat_to_euler
+from vanav.io.atomic import atomic_write
+
+__all__ = ["Trajectory", "CSV_COLUMNS", "load_trajectory"]
+
+CSV_COLUMNS = (
+    "t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw",
+    "bax", "bay", "baz", "bgx", "bgy", "bgz", "sn", "se", "sd", "svn", "sve", "svd", "sroll", "spitch", "syaw", "mode",
+)
+
+
+@dataclass
+class Trajectory:
+    """An estimate over time. ``x`` rows are ``[p, v, b_acc, q, b_gyro]`` (Algorithm 2 order),
+    ``sigma`` rows the nine 1-sigma columns, ``mode`` one label per row, ``cov_pa`` (optional)
+    the 6x6 covariance of ``[dp_n, dtheta]`` per row for NEES."""
+
+    t: np.ndarray
+    x: np.ndarray
+    sigma: np.ndarray
+    mode: np.ndarray
+    backend: str = ""
+    cov_pa: np.ndarray | None = None
+    t0_ns: int = 0
+    stats: dict = field(default_factory=dict)
+    nis: dict = field(default_factory=dict)  # sensor -> (t, nis, accepted) arrays
+
+    p = property(lambda self: self.x[:, 0:3])
+    v = property(lambda self: self.x[:, 3:6])
+    b_acc = property(lambda self: self.x[:, 6:9])
+    q = property(lambda self: self.x[:, 9:13])
+    b_gyro = property(lambda self: self.x[:, 13:16])
+
+    def __len__(self) -> int:
+        return self.t.size
+
+    @property
+    def rpy(self) -> np.ndarray:
+        return quat_to_euler(self.q)
+
+    def every(self, stride: int) -> "Trajectory":
+        sl = slice(0, None, stride)
+        return Trajectory(self.t[sl], self.x[sl], self.sigma[sl], self.mode[sl], self.backend,
+                          None if self.cov_pa is None else self.cov_pa[sl], self.t0_ns, self.stats, self.nis)
+
+    def save(self, folder: str | os.PathLike) -> tuple[Path, Path]:
+        """Write ``trajectory.csv`` and ``trajectory.tum`` into ``folder`` (atomically)."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        csv_path, tum_path = folder / "trajectory.csv", folder / "trajectory.tum"
+        num = np.column_stack([self.t, self.x[:, 0:13], self.rpy, self.x[:, 13:16], self.sigma])
+        with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(",".join(CSV_COLUMNS) + "\n")
+            cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
+            fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode))
+        t_abs = self.t + self.t0_ns * 1e-9
+        q = self.q
+        tum = np.column_stack([t_abs, self.p, q[:, 1:4], q[:, 0]])
+        with atomic_write(tum_path, "w", encoding="utf-8", newline="\n") as fh:
+            fh.writelines(" ".join(f"{v:.9f}" if j == 0 else repr(float(v)) for j, v in enumerate(row)) + "\n" for row in tum)
+        return csv_path, tum_path
+
+
+def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
+    """Read a ``trajectory.csv`` (or the folder that holds one)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "trajectory.csv"
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing file") from None
+    if not lines:
+        raise InputError(f"{path}: empty file")
+    header = lines[0].split(",")
+    missing = [c for c in CSV_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column '{missing[0]}' (not a vanav trajectory.csv)")
+    idx = [header.index(c) for c in CSV_COLUMNS]
+    rows = [ln.split(",") for ln in lines[1:] if ln.strip()]
+    if not rows:
+        raise InputError(f"{path}: no data rows")
+    for k, r in enumerate(rows, start=2):
+        if len(r) != len(header):
+            raise InputError(f"{path}: line {k}: {len(r)} fields, but the header has {len(header)}")
+    arr = np.array(rows, dtype=str)[:, idx]
+    try:
+        num = arr[:, :-1].astype(float)
+    except ValueError:
+        for k, r in enumerate(arr, start=2):
+            for j, c in enumerate(r[:-1]):
+                try:
+                    float(c)
+                except ValueError:
+                    raise InputError(f"{path}: line {k}, column '{CSV_COLUMNS[j]}': {c!r} is not a number") from None
+        raise
+    if np.any(np.diff(num[:, 0]) <= 0):
+        k = int(np.flatnonzero(np.diff(num[:, 0]) <= 0)[0]) + 3
+        raise InputError(f"{path}: line {k}, column 't': timestamps must increase")
+    x = np.column_stack([num[:, 1:7], num[:, 14:17], num[:, 7:11], num[:, 17:20]])  # [p, v, b_acc, q, b_gyro]
+    return Trajectory(num[:, 0], x, num[:, 20:29], arr[:, -1].copy(), backend or path.parent.name)
