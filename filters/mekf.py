@@ -62,7 +62,9 @@ class MekfConfig:
       ``"always"`` (every IMU sample with another aid) or ``"never"``; ``gravity_sigma``: its
       1-sigma (unitless, per axis);
     * ``heading_gradient``: ``"exact"`` or ``"paper"`` (eq. (27), for reproducing MSS);
-    * ``use_front_end_cov``: take the tag aids' noise from the front end's covariance;
+    * ``use_front_end_cov``: take the tag aids' noise from the front end's covariance when
+      ``tag_pose.csv`` has it (default; distance-dependent, the paper's future work), else the
+      suite's ``sigma_pos_m`` / ``sigma_yaw_deg`` (the paper);
     * ``aids``: the streams used (``dvl``, ``tags``, ``gnss``, ``position``);
     * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted;
     * ``late_window_s``: how late a measurement may arrive in streaming use.
@@ -74,9 +76,9 @@ class MekfConfig:
     dr_accel_psd: float = 0.01
     gates: dict = field(default_factory=dict)
     gravity_aid: str = "with-absolute"
-    gravity_sigma: float = 0.02
+    gravity_sigma: float = 0.05
     heading_gradient: str = "exact"
-    use_front_end_cov: bool = False
+    use_front_end_cov: bool = True
     aids: tuple = ("dvl", "tags")
     max_imu_dt_s: float = 0.05
     late_window_s: float = 0.2

@@ -40,13 +40,12 @@ def initial_state(ds: Dataset, tags: TagBundleModel | None, f_b: np.ndarray) -> 
     """
     t = ds.imu.t
     init = ds.suite.initial_state
-    if init is not None:
+    if init is not None and init.has_state:
         t_s = t[0] if init.t_s is None else init.t_s
         k0 = int(np.searchsorted(t, t_s - 1e-9))
         if k0 >= t.size:
             raise InputError(f"suite [initial_state] t_s = {t_s}: after the last IMU sample ({t[-1]:.3f} s)")
-        q = euler_to_quat(*np.radians(init.rpy_deg))
-        return k0, np.concatenate([init.p_n_m, init.v_n_m_s, init.b_acc, q, init.b_gyro]), "initial_state"
+        return k0, init.vector(), "initial_state"
     if ds.truth is not None:
         tr = ds.truth
         k0 = int(np.searchsorted(t, tr.t[0] - 1e-9))

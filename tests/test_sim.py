@@ -134,7 +134,9 @@ def test_dvl_rate_noise_and_lever_arm(sim):
     ideal = model.measure(s.v_b, s.w_b)
     ok = ds.dvl["valid"] == 1
     err = ds.dvl[["vx", "vy", "vz"]][ok] - ideal[ok]
-    np.testing.assert_allclose(err.std(axis=0), ds.suite.dvl.sigma_m_s, rtol=0.1)
+    # white noise plus the constant scale/misalignment errors, inside the suite's stated budget
+    np.testing.assert_allclose(err.std(axis=0), SensorSettings().dvl_white_sigma_m_s, rtol=0.15)
+    assert np.all(err.std(axis=0) < ds.suite.dvl.sigma_m_s)
     # the lever arm matters: the point velocity differs from the body-origin one in turns
     assert np.abs(ideal - s.v_b).max() > 0.02
     alt = ds.dvl["altitude"][ok]

@@ -202,20 +202,37 @@ class PositionConfig:
 
 @dataclass(frozen=True)
 class InitialStateConfig:
-    """``[initial_state]``: the INS state at ``t_s`` and its 1-sigma (P0)."""
+    """``[initial_state]``: the INS state at ``t_s`` and its 1-sigma (P0).
+
+    A section with only ``sigma_*`` keys sets P0 and leaves the state to the next source
+    (the first truth sample, else the first accepted tag pose).
+    """
 
     t_s: float | None = None
-    p_n_m: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
-    v_n_m_s: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
-    rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
-    b_acc: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
-    b_gyro: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    p_n_m: Vec3 | None = field(default=None, metadata=_meta(length=3))
+    v_n_m_s: Vec3 | None = field(default=None, metadata=_meta(length=3))
+    rpy_deg: Vec3 | None = field(default=None, metadata=_meta(length=3))
+    b_acc: Vec3 | None = field(default=None, metadata=_meta(length=3))
+    b_gyro: Vec3 | None = field(default=None, metadata=_meta(length=3))
     sigma_p_m: float = field(default=0.1, metadata=_meta(_positive))
     sigma_v_m_s: float = field(default=0.1, metadata=_meta(_positive))
     sigma_rpy_deg: Vec3 = field(default=(1.0, 1.0, 3.0), metadata=_meta(length=3))
     sigma_b_acc: float = field(default=0.01, metadata=_meta(_positive))
     sigma_b_gyro: float = field(default=0.001, metadata=_meta(_positive))
     extra: dict = field(default_factory=dict)
+
+    @property
+    def has_state(self) -> bool:
+        """True when the section gives the state itself (else it only sets P0's sigmas)."""
+        return any(getattr(self, k) is not None for k in ("p_n_m", "v_n_m_s", "rpy_deg"))
+
+    def vector(self) -> np.ndarray:
+        """The 16-vector ``[p, v, b_acc, q, b_gyro]`` (missing parts zero)."""
+        from vanav.geometry import euler_to_quat
+
+        z = (0.0, 0.0, 0.0)
+        q = euler_to_quat(*np.radians(self.rpy_deg or z))
+        return np.concatenate([self.p_n_m or z, self.v_n_m_s or z, self.b_acc or z, q, self.b_gyro or z])
 
     def sigmas(self) -> np.ndarray:
         """The 15 one-sigma values in the error-state order ``[dp, dv, db_acc, dtheta, db_gyro]``."""
@@ -441,7 +458,8 @@ def default_suite() -> Suite:
             origin_alt_m=42.166,
         ),
         imu=ImuConfig(**imu_noise_from_datasheet(0.09, 0.008, 1.8, 3.6, correlation_time_s=1000.0), t_acc_s=1000.0, t_gyro_s=1000.0),
-        dvl=DvlConfig(lever_arm_m=(0.8, 0.0, 0.35), sigma_m_s=0.01),
+        # 1 cm/s white noise plus the residuals of an imperfect calibration (scale, alignment)
+        dvl=DvlConfig(lever_arm_m=(0.8, 0.0, 0.35), sigma_m_s=0.012),
         camera=CameraConfig(),
         tags=TagsConfig(),
         position=PositionConfig(sigma_m=1.5),

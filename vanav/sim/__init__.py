@@ -16,6 +16,7 @@ from vanav.earth import gravity
 from vanav.sim.scenarios import MANOEUVRES, SCENARIOS, Scenario, get_scenario
 from vanav.sim.sensors import (
     SensorSettings,
+    initial_state_section,
     simulate_dvl,
     simulate_gnss,
     simulate_imu,
@@ -58,7 +59,7 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     suite = suite or simulation_suite()
     st = settings or SensorSettings()
     traj = trajectory(scenario, suite)
-    rng_imu, rng_dvl, rng_cam, rng_rtk, rng_gnss = np.random.default_rng(seed).spawn(5)
+    rng_imu, rng_dvl, rng_cam, rng_rtk, rng_gnss, rng_init = np.random.default_rng(seed).spawn(6)
     T = base.duration
     imu, truth, b_acc, b_gyr = simulate_imu(traj, suite, T, rng_imu, st)
     dvl = simulate_dvl(traj, suite, base, T, rng_dvl, st)  # the base schedule: shared samples
@@ -67,8 +68,9 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     gnss = simulate_gnss(traj, suite, T, rng_gnss, st)
     every = max(1, int(round(suite.imu.rate_hz / st.rtk_rate_hz)))
     info = DatasetInfo(name=sc.name, t0_ns=T0_NS, seed=int(seed), scenario=sc.name, description=sc.description)
+    init = initial_state_section(truth, rng_init, st) if suite.initial_state is None else suite.initial_state
     ds = Dataset(
-        suite=suite.replace(dataset=info),
+        suite=suite.replace(dataset=info, initial_state=init),
         imu=imu,
         dvl=dvl,
         tag_pose=tags if sc.with_tags else None,

@@ -4,7 +4,8 @@
   biases (eqs. (15), (17)) driven by the ``*_random_walk`` densities, timestamp jitter, the
   IMU-to-body mounting rotation of the suite.
 * DVL (Waterlinked A50 at the bow): the velocity of its own point (lever arm), a ping rate of
-  4-15 Hz that falls with altitude over a rocky sea floor, white noise, and bottom-lock loss
+  4-15 Hz that falls with altitude over a rocky sea floor, a constant scale-factor error and
+  misalignment (a calibrated but imperfect sensor), white noise, and bottom-lock loss
   in bursts (a two-state Markov chain whose rate follows the scenario's schedule), below the
   minimum altitude, above 3.75 m/s and at steep pitch.
 * Camera tag-bundle poses (ZED 2i left camera, 15 Hz): tags count only inside the horizontal
@@ -41,6 +42,9 @@ class SensorSettings:
     accel_bias0_sigma: float = 3e-3  # m/s^2, turn-on bias after calibration
     gyro_bias0_sigma: float = 1e-4  # rad/s
     dvl_jitter_s: float = 3e-3
+    dvl_white_sigma_m_s: float = 0.01  # white velocity noise per ping
+    dvl_scale_sigma: float = 0.003  # per-axis scale-factor error, constant over a mission (A50: +-1.01 %)
+    dvl_misalignment_sigma_rad: float = math.radians(0.1)  # residual mounting misalignment
     dvl_invalid_noise_m_s: float = 0.5  # what an unlocked A50 reports: garbage about the truth
     dvl_max_pitch_rad: float = math.radians(20.0)
     cam_jitter_s: float = 2e-3
@@ -102,7 +106,7 @@ def simulate_imu(traj: HarborTrajectory, suite: Suite, duration: float, rng: np.
     return imu, truth, b_acc, b_gyr
 
 
-def _markov_outliers(p: np.ndarray, rng: np.random.Generator, stay: float = 0.7) -> np.ndarray:
+def _markov_outliers(p: np.ndarray, rng: np.random.Generator, stay: float = 0.9) -> np.ndarray:
     """Bursty bottom-lock loss: a two-state chain with stationary loss probability ``p[k]``."""
     out = np.zeros(p.size, dtype=bool)
     u = rng.random(p.size)
@@ -138,6 +142,10 @@ def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.rand
     s = traj.sample(t)
     altitude = altitude_of(s)
     v_true = model.measure(s.v_b, s.w_b)
+    # a real A50 is calibrated only so far: a constant scale error and a small misalignment
+    scale = 1.0 + rng.normal(0.0, st.dvl_scale_sigma, 3)
+    mis = so3_exp(rng.normal(0.0, st.dvl_misalignment_sigma_rad, 3))
+    v_sensed = (v_true @ mis.T) * scale
     p_loss = np.full(t.size, sc.dvl_outlier_base)
     for t0, t1, p in sc.dvl_outliers:
         p_loss[(t >= t0) & (t < t1)] = p
@@ -146,9 +154,9 @@ def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.rand
     lost |= altitude > model.max_altitude_m
     lost |= np.linalg.norm(v_true, axis=1) > model.max_speed_m_s
     lost |= np.abs(s.euler[:, 1]) > st.dvl_max_pitch_rad
-    v = v_true + rng.normal(0.0, model.sigma_m_s, v_true.shape)
+    v = v_sensed + rng.normal(0.0, st.dvl_white_sigma_m_s, v_true.shape)
     v[lost] = v_true[lost] + rng.normal(0.0, st.dvl_invalid_noise_m_s, (int(lost.sum()), 3))
-    fom = np.where(lost, 10.0, model.sigma_m_s * (1.0 + 0.1 * altitude))
+    fom = np.where(lost, 10.0, st.dvl_white_sigma_m_s * (1.0 + 0.1 * altitude))
     return Table(
         ("t", "vx", "vy", "vz", "valid", "altitude", "fom"),
         np.column_stack([t, v, (~lost).astype(float), np.where(lost, -1.0, altitude), fom]),
@@ -237,6 +245,24 @@ def simulate_gnss(traj, suite: Suite, duration: float, rng: np.random.Generator,
     return Table(
         ("t", "lat_deg", "lon_deg", "alt_m", "sigma_m"),
         np.column_stack([t, np.degrees(llh[:, 0]), np.degrees(llh[:, 1]), llh[:, 2], np.full(t.size, st.gnss_sigma_m)]),
+    )
+
+
+def initial_state_section(truth, rng: np.random.Generator, st: SensorSettings):
+    """``[initial_state]`` as an RTK INS would hand it over at t = 0: the truth plus errors drawn
+    from the stated sigmas (so that P0 is honest), zero biases with the turn-on bias spread."""
+    from vanav.geometry import quat_to_euler
+    from vanav.suite import InitialStateConfig
+
+    sig_p, sig_v = 0.05, 0.02
+    sig_rpy = np.array([0.05, 0.05, 0.2])
+    p = truth.p[0] + rng.normal(0.0, sig_p, 3)
+    v = truth.v[0] + rng.normal(0.0, sig_v, 3)
+    rpy = np.degrees(quat_to_euler(truth.q[0])) + rng.normal(0.0, 1.0, 3) * sig_rpy
+    return InitialStateConfig(
+        t_s=float(truth.t[0]), p_n_m=tuple(map(float, p)), v_n_m_s=tuple(map(float, v)), rpy_deg=tuple(map(float, rpy)),
+        b_acc=(0.0, 0.0, 0.0), b_gyro=(0.0, 0.0, 0.0), sigma_p_m=sig_p, sigma_v_m_s=sig_v,
+        sigma_rpy_deg=tuple(map(float, sig_rpy)), sigma_b_acc=st.accel_bias0_sigma, sigma_b_gyro=st.gyro_bias0_sigma,
     )
 
 
