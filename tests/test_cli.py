@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 import vanav
 from vanav.cli import main
 
@@ -40,7 +42,29 @@ def test_demo_writes_report_figures_and_datasets(tmp_path):
     # through the installed console script, as a user runs it
     r = subprocess.run([sys.executable, "-m", "vanav.cli", "demo", "-q", "-o", str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "dataset exp2: 150.0 s of IMU at 250 Hz" in r.stdout
-    for f in ("report.md", "exp2-overview.png", "exp2-dropout-overview.png", "exp2/imu.csv", "exp2-dropout/tag_pose.csv"):
+    row = next(ln for ln in r.stdout.splitlines() if ln.startswith("| exp2 | mekf |"))
+    rmse = float(row.split("|")[3])
+    assert 0.0 < rmse < 0.2  # the table is the measured accuracy, not a placeholder
+    for f in ("report.md", "exp2-overview.png", "exp2-errors.png", "exp2-dropout-errors.png", "exp2/imu.csv",
+              "exp2-dropout/tag_pose.csv", "exp2/mekf/trajectory.csv", "exp2/mekf/trajectory.tum"):
         assert (tmp_path / f).stat().st_size > 1000
     assert (tmp_path / "exp2-overview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_run_and_eval_from_the_command_line(tmp_path, capsys):
+    ds = vanav.simulate("exp2", seed=5).between(30.0, 60.0)
+    ds.save(tmp_path / "m")
+    assert main(["run", str(tmp_path / "m"), "--backend", "mekf", "-o", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "tags     " in out and "rejected: too_few_tags" in out and "horizontal position: RMSE" in out
+    tr = vanav.load_trajectory(tmp_path / "out")
+    assert len(tr) == len(ds.imu)
+    assert main(["eval", str(tmp_path / "out" / "trajectory.csv"), str(tmp_path / "m")]) == 0
+    rmse = float(capsys.readouterr().out.split("RMSE ")[1].split(" m")[0])
+    assert rmse == pytest.approx(vanav.evaluate(tr, ds.truth).metrics["pos_rmse_m"], abs=1e-3)
+
+
+def test_run_on_bad_input_exits_2(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nothing"), "-o", str(tmp_path / "o")]) == 2
+    assert "no such file or directory" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+
+import numpy as np
 import warnings
 from pathlib import Path
 
 from vanav.errors import DataWarning, InputError
+from vanav.run import BACKENDS
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
 
@@ -33,40 +36,113 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_info(args) -> int:
+    ds = _load_quiet(args.input, args.suite)
+    print(ds.summary())
+    return EXIT_OK
+
+
+def _load_quiet(path, suite=None):
+    """Load a dataset, printing its recoverable faults as warnings on stderr."""
     from vanav.dataset import load
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DataWarning)
-        ds = load(args.input, suite=args.suite)
+        ds = load(path, suite=suite)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
-    print(ds.summary())
+    return ds
+
+
+def _run_summary(tr) -> str:
+    st = tr.stats
+    lines = [f"{tr.backend}: {st['imu_samples']} IMU samples in {st['run_time_s']:.2f} s "
+             f"({(tr.t[-1] - tr.t[0]) / max(st['run_time_s'], 1e-9):.0f}x real time), initialised from {st['initialised_from']}"]
+    for sensor in ("dvl", "tags", "gnss", "position"):
+        if sensor in st:
+            c = dict(st[sensor])
+            total = c.pop("total")
+            rej = ", ".join(f"{k} {v}" for k, v in c.items() if v)
+            lines.append(f"  {sensor:8s} {total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))
+    gated = {k: v for k, v in st.get("gated", {}).items() if v}
+    lines.append("  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected"))
+    modes, counts = np.unique(tr.mode, return_counts=True)
+    lines.append("  modes: " + ", ".join(f"{m} {100 * c / len(tr):.0f}%" for m, c in zip(modes, counts)))
+    lines.append(f"  covariance resets {st['covariance_resets']}, repairs {st['covariance_repairs']}, "
+                 f"IMU gaps bridged {st['imu_gaps_bridged']}")
+    return "\n".join(lines)
+
+
+def _cmd_run(args) -> int:
+    from vanav.run import run
+
+    ds = _load_quiet(args.input, args.suite)
+    print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
+    tr = run(ds, backend=args.backend)
+    csv, tum = tr.save(args.output)
+    print(_run_summary(tr))
+    if ds.truth is not None:
+        from vanav.evaluate import evaluate
+
+        print(evaluate(tr, ds.truth))
+    print(f"wrote {csv} and {tum}")
+    return EXIT_OK
+
+
+def _cmd_eval(args) -> int:
+    from vanav.evaluate import evaluate
+    from vanav.io.table import STREAMS, read_stream
+    from vanav.trajectory import load_trajectory
+
+    tr = load_trajectory(args.trajectory)
+    ref_path = Path(args.truth)
+    if ref_path.is_dir():
+        ref_path = ref_path / "truth.csv"
+    ref, _ = read_stream(ref_path, STREAMS["truth"])
+    print(evaluate(tr, ref))
     return EXIT_OK
 
 
 def _cmd_demo(args) -> int:
     from tqdm import tqdm
 
-    from vanav.plots import mission_overview
+    from vanav.evaluate import evaluate
+    from vanav.io.atomic import atomic_write
+    from vanav.plots import error_figure, mission_overview
+    from vanav.run import run
     from vanav.sim import simulate
 
     out = Path(args.output)
     scenarios = ["exp2", "exp2-dropout"]
     lines = ["# vanav demo: the paper's experiment 2, simulated", ""]
-    for name in tqdm(scenarios, desc="simulating", unit="mission", disable=args.quiet):
-        ds = simulate(name, seed=args.seed)
-        ds.save(out / name)
-        fig = mission_overview(ds, out / f"{name}-overview.png")
-        summary = ds.summary()
-        print(summary)
-        lines += [f"## {name}", "", ds.suite.dataset.description, "", "```", summary, "```", "", f"![{name}]({fig.name})", ""]
-    lines += ["The estimators (MEKF, fixed-lag and batch smoothers) are not part of this release yet;",
-              "the datasets above are what they will read (`vanav.load(DIR)`).", ""]
-    from vanav.io.atomic import atomic_write
-
+    rows = []
+    with tqdm(total=2 * len(scenarios), desc="demo", unit="step", disable=args.quiet) as bar:
+        for name in scenarios:
+            ds = simulate(name, seed=args.seed)
+            ds.save(out / name)
+            overview = mission_overview(ds, out / f"{name}-overview.png")
+            bar.update()
+            runs = {}
+            for backend in BACKENDS:
+                tr = run(ds, backend=backend)
+                tr.save(out / name / backend)
+                rep = evaluate(tr, ds.truth)
+                runs[backend] = (tr, rep)
+                m = rep.metrics
+                rows.append(f"| {name} | {backend} | {m['pos_rmse_m']:.3f} | {m['pos_p95_m']:.3f} | {m['pos_max_m']:.3f} | "
+                            f"{m['yaw_rmse_deg']:.3f} | {m['vel_rmse_m_s']:.3f} | {m['nees_mean']:.2f} | "
+                            f"{(tr.t[-1] - tr.t[0]) / tr.stats['run_time_s']:.0f}x |")
+            errors = error_figure(runs, out / f"{name}-errors.png", title=f"{name}: {ds.suite.dataset.description}")
+            bar.update()
+            lines += [f"## {name}", "", ds.suite.dataset.description, "", "```", ds.summary(), "```", "",
+                      f"![{name} overview]({overview.name})", "", f"![{name} errors]({errors.name})", ""]
+    table = ["| mission | backend | RMSE e_p [m] | 95% e_p [m] | max e_p [m] | RMSE e_psi [deg] | RMSE v [m/s] | mean NEES | speed |",
+             "|---|---|---|---|---|---|---|---|---|", *rows]
+    print("\n".join(table))
+    lines[2:2] = ["Accuracy against the simulated truth (NEES of position and attitude, 6 dof; "
+                  "speed in times real time):", "", *table, ""]
     with atomic_write(out / "report.md", "w", encoding="utf-8") as fh:
         fh.write("\n".join(lines))
-    print(f"wrote {out / 'report.md'} with figures and the simulated datasets")
+    print(f"wrote {out / 'report.md'} with figures, the simulated datasets and each backend's trajectory")
     return EXIT_OK
 
 
@@ -88,6 +164,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=["dir"], default="dir", help="output format (dataset directory)")
     s.add_argument("--list", action="store_true", help="list the scenarios")
     s.set_defaults(func=_cmd_simulate)
+
+    r = sub.add_parser("run", help="estimate a mission with one backend; writes trajectory.csv and trajectory.tum")
+    r.add_argument("input", help="dataset directory")
+    r.add_argument("--backend", default="mekf", choices=list(BACKENDS))
+    r.add_argument("--suite", help="suite.toml to use instead of the dataset's")
+    r.add_argument("-o", "--output", required=True, help="output folder")
+    r.set_defaults(func=_cmd_run)
+
+    e = sub.add_parser("eval", help="the metrics of one estimate against a reference")
+    e.add_argument("trajectory", help="trajectory.csv or the folder holding it")
+    e.add_argument("truth", help="truth.csv (t,n,e,d,vn,ve,vd,qw,qx,qy,qz) or a dataset directory")
+    e.set_defaults(func=_cmd_eval)
 
     i = sub.add_parser("info", help="validate a dataset directory and summarise it")
     i.add_argument("input")

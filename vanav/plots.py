@@ -80,3 +80,47 @@ def _rot(q):
 
     q = np.asarray(q, dtype=float)
     return quat_to_rot(q / math.sqrt(float(q @ q)))
+
+
+def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
+    """The paper's Figs.: e_p (41) and e_psi (42) over time with 3-sigma bounds, and the NEES.
+
+    ``runs`` maps a label to ``(trajectory, report)`` (a :class:`vanav.evaluate.Report`).
+    """
+    from vanav.stats import chi2_ppf
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(11, 9), sharex=True)
+    for i, (label, (tr, rep)) in enumerate(runs.items()):
+        color = f"C{i}"
+        k = np.clip(np.searchsorted(tr.t, rep.t), 0, len(tr) - 1)
+        s_h = np.hypot(tr.sigma[k, 0], tr.sigma[k, 1])
+        axes[0].plot(rep.t, rep.e_p, color=color, lw=1.2, label=f"{label}: e_p")
+        axes[0].plot(rep.t, 3 * s_h, color=color, lw=0.8, ls="--", label=f"{label}: 3 sigma")
+        axes[1].plot(rep.t, np.degrees(rep.e_psi), color=color, lw=1.2, label=f"{label}: e_psi")
+        axes[1].plot(rep.t, 3 * np.degrees(tr.sigma[k, 8]), color=color, lw=0.8, ls="--")
+        axes[1].plot(rep.t, -3 * np.degrees(tr.sigma[k, 8]), color=color, lw=0.8, ls="--")
+        axes[2].semilogy(rep.t, np.maximum(rep.nees, 1e-3), color=color, lw=0.6, alpha=0.8, label=f"{label}: NEES")
+        dr = tr.mode[k] == "dead-reckoning"
+        if np.any(dr):
+            axes[0].fill_between(rep.t, 0, 1, where=dr, transform=axes[0].get_xaxis_transform(), color=color, alpha=0.06)
+    axes[0].axhline(1.0, color="k", lw=0.8, ls=":", label="DNV 1 m")
+    axes[0].set_ylabel("horizontal error e_p [m]")
+    axes[0].set_yscale("symlog", linthresh=0.1)
+    axes[1].set_ylabel("heading error e_psi [deg]")
+    lo, hi = chi2_ppf(0.025, 6), chi2_ppf(0.975, 6)
+    axes[2].axhline(lo, color="k", lw=0.8, ls=":")
+    axes[2].axhline(hi, color="k", lw=0.8, ls=":", label="95% band (6 dof)")
+    axes[2].set_ylabel("NEES (pos+att)")
+    axes[2].set_xlabel("time [s]  (shaded: DVL dead reckoning)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+    if title:
+        axes[0].set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+    return path

@@ -69,7 +69,7 @@ class Trajectory:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         csv_path, tum_path = folder / "trajectory.csv", folder / "trajectory.tum"
-        num = np.column_stack([self.t, self.x[:, 0:13], self.rpy, self.x[:, 13:16], self.sigma])
+        num = np.column_stack([self.t, self.p, self.v, self.q, self.rpy, self.b_acc, self.b_gyro, self.sigma])
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(",".join(CSV_COLUMNS) + "\n")
             cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]

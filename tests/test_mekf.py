@@ -1,0 +1,224 @@
+"""The MEKF on the paper's simulated missions: accuracy, dropout behaviour, consistency,
+the streaming and batch paths, gates and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import vanav
+from vanav import geometry as g
+from vanav.filters import Mekf, MekfConfig, run_mekf
+from vanav.filters.replay import _collect_aids, initial_state
+from vanav.models import DvlAid, ImuModel, ImuSample, PositionAid, TagBundleModel
+from vanav.stats import nees_band
+
+
+@pytest.fixture(scope="module")
+def exp2_run():
+    ds = vanav.simulate("exp2", seed=0)
+    return ds, vanav.run(ds)
+
+
+def _first_accepted_tag_time(ds):
+    model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
+    for row in ds.tag_pose.data:
+        if model.reject_reason(row[1:4], int(row[8])) is None:
+            return row[0]
+
+
+def test_exp2_error_collapses_at_the_first_tag_pose_and_stays_below_1m(exp2_run):
+    ds, tr = exp2_run
+    r = vanav.evaluate(tr, ds.truth)
+    t1 = _first_accepted_tag_time(ds)
+    assert 40.0 < t1 < 46.0
+    before = r.e_p[(r.t > t1 - 2) & (r.t < t1)].mean()
+    after = r.e_p[(r.t > t1 + 3) & (r.t < t1 + 10)].mean()
+    assert after < 0.5 * before
+    tagged = r.t > t1 + 3
+    assert np.percentile(r.e_p[tagged], 95) < 0.1  # far inside DNV's 1 m at 95 %
+    assert r.metrics["pos_max_m"] < 1.0 and r.metrics["dnv_1m_95"]
+    assert np.degrees(np.abs(r.e_psi[tagged])).max() < 0.3
+    assert set(tr.mode[(tr.t > 2) & (tr.t < t1 - 1)]) == {"dead-reckoning"}  # no absolute aid: DVL dead reckoning
+    assert set(tr.mode[(tr.t > t1 + 3) & (tr.t < 130)]) == {"tag"}
+    assert tr.stats["tags"]["too_far"] > 0 and tr.stats["tags"]["too_few_tags"] > 0
+    assert tr.stats["covariance_resets"] == 0  # the default propagates the dead-reckoning covariance
+
+
+def test_dropout_grows_linearly_with_dvl_dead_reckoning_and_quadratically_without():
+    tt = np.arange(110.0, 149.9, 0.5)
+    dr, ins = [], []
+    for seed in range(3):
+        ds = vanav.simulate("exp2-dropout", seed=seed)
+        r = vanav.evaluate(vanav.run(ds), ds.truth)
+        dr.append(np.interp(tt, r.t, r.e_p))
+        r2 = vanav.evaluate(vanav.run(ds.without("dvl"), config=MekfConfig(dead_reckoning="off")), ds.truth)
+        ins.append(np.interp(tt, r2.t, r2.e_p))
+    A = np.column_stack([np.ones_like(tt), tt - 110.0, (tt - 110.0) ** 2])
+    c_dr = np.linalg.lstsq(A, np.mean(dr, axis=0), rcond=None)[0]
+    c_ins = np.linalg.lstsq(A, np.mean(ins, axis=0), rcond=None)[0]
+    assert abs(c_dr[2]) * 40**2 < c_dr[1] * 40  # dead reckoning: the linear term dominates
+    assert c_ins[2] * 40**2 > 3 * abs(c_ins[1]) * 40  # free INS: the quadratic term dominates
+    assert np.mean(dr, axis=0)[-1] < 0.3 and np.mean(ins, axis=0)[-1] > 5 * np.mean(dr, axis=0)[-1]
+
+
+def test_experiment1_scenario3_drifts_more_than_2_which_drifts_more_than_1():
+    drift = {}
+    for name in ("exp1-s1", "exp1-s2", "exp1-s3"):
+        errs = []
+        for seed in range(6):
+            ds = vanav.simulate(name, seed=seed)
+            tr = vanav.run(ds)
+            assert ds.tag_pose is None and "tag" not in set(tr.mode)
+            errs.append(vanav.evaluate(tr, ds.truth).metrics["pos_max_m"])
+        drift[name] = float(np.mean(errs))
+    assert drift["exp1-s3"] > drift["exp1-s2"] > drift["exp1-s1"]
+    assert drift["exp1-s3"] < 5.0  # about 1 % of the distance travelled at most
+
+
+def test_average_nees_over_20_seeds_is_inside_the_95_band():
+    grid = np.arange(1.0, 149.0, 1.0)
+    runs = []
+    for seed in range(20):
+        ds = vanav.simulate("exp2", seed=seed)
+        r = vanav.evaluate(vanav.run(ds), ds.truth)
+        runs.append(r.nees[np.clip(np.searchsorted(r.t, grid), 0, r.t.size - 1)])
+    anees = np.mean(runs, axis=0)
+    lo, hi = nees_band(6, 20)
+    assert lo < anees.mean() < hi
+    assert np.mean((anees > lo) & (anees < hi)) > 0.6
+
+
+def test_paper_mode_freezes_covariance_and_resets_to_p0_on_recovery():
+    ds = vanav.simulate("exp2", seed=0).between(0.0, 60.0)
+    tr = run_mekf(ds, MekfConfig.paper())
+    assert tr.stats["covariance_resets"] == 1
+    t1 = _first_accepted_tag_time(ds)
+    dr = (tr.t > 5.0) & (tr.t < t1 - 0.1)
+    assert np.ptp(tr.sigma[dr][:, 0]) == 0.0  # frozen while dead reckoning
+    k = int(np.searchsorted(tr.t, t1))
+    assert tr.sigma[k + 1, 0] < tr.sigma[k - 1, 0]  # the tag update right after the reset
+    r = vanav.evaluate(tr, ds.truth)
+    assert r.e_p[r.t > t1 + 5].max() < 0.2
+
+
+def test_gnss_only_data_is_an_ordinary_ins_with_covariance_between_fixes():
+    ds = vanav.simulate("exp2", seed=1).without("dvl", "tag_pose")
+    tr = run_mekf(ds, MekfConfig(aids=("gnss",)))
+    assert "dead-reckoning" not in set(tr.mode) and tr.stats["covariance_resets"] == 0
+    r = vanav.evaluate(tr, ds.truth)
+    assert r.metrics["pos_rmse_m"] < 1.5  # GNSS of 1.5 m, smoothed by the INS
+    # the covariance grows between 1 Hz fixes and shrinks at each
+    s = tr.sigma[:, 0]
+    sel = (tr.t > 60) & (tr.t < 62)
+    assert np.max(np.diff(s[sel])) > 0 and np.min(np.diff(s[sel])) < 0
+    assert 2.0 < r.metrics["nees_mean"] < 12.0
+
+
+def test_streaming_step_and_batch_replay_are_the_same_filter():
+    ds = vanav.simulate("exp2", seed=2).between(35.0, 50.0)
+    cfg = MekfConfig()
+    batch = run_mekf(ds, cfg)
+    imu = ImuModel.from_config(ds.suite.imu)
+    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, _ = initial_state(ds, TagBundleModel.from_config(ds.suite.tags, ds.suite.camera), f_b)
+    items, _ = _collect_aids(ds, cfg, ds.imu.t, k0, {})
+    by_k = {}
+    for k, aid in items:
+        by_k.setdefault(k, []).append(aid)
+    m = Mekf.from_suite(ds.suite, x0, config=cfg, t0=ds.imu.t[k0])
+    t = ds.imu.t
+    for k in range(k0, t.size):
+        h = t[k + 1] - t[k] if k + 1 < t.size else 0.0
+        if h == 0.0:
+            break
+        m.step(f_b[k], w_b[k], h, by_k.get(k, []))
+        np.testing.assert_allclose(m.posterior_x, batch.x[k - k0], atol=1e-12)
+    assert np.abs(np.sqrt(np.diag(m.posterior_P)[:3]) - batch.sigma[t.size - 2 - k0, :3]).max() < 1e-12
+
+
+def test_chi_square_gate_rejects_dvl_outliers_that_claim_bottom_lock():
+    ds = vanav.simulate("exp2", seed=3)
+    dvl = ds.dvl.data.copy()
+    bad = np.flatnonzero((dvl[:, 0] > 60) & (dvl[:, 0] < 100) & (dvl[:, 4] == 1))[::10][:20]
+    dvl[bad, 1] += 1.5  # 1.5 m/s off, flagged valid
+    import dataclasses
+
+    ds_bad = dataclasses.replace(ds, dvl=vanav.io.Table(ds.dvl.columns, dvl))
+    gated = run_mekf(ds_bad, MekfConfig(gates={"dvl": 0.999}))
+    open_ = run_mekf(ds_bad, MekfConfig())
+    clean = run_mekf(ds, MekfConfig(gates={"dvl": 0.999}))
+    assert len(bad) <= gated.stats["gated"]["dvl"] < len(bad) + 10
+    e = {k: vanav.evaluate(tr, ds.truth).metrics["vel_rmse_m_s"] for k, tr in (("g", gated), ("o", open_), ("c", clean))}
+    assert e["g"] < 1.1 * e["c"] and e["o"] > 1.5 * e["c"]
+    t, nis, acc = gated.nis["dvl"]
+    assert np.mean(nis[acc]) == pytest.approx(3.0, rel=0.5)  # NIS of accepted samples ~ dim
+
+
+def test_dvl_samples_are_rejected_and_counted_by_reason(exp2_run):
+    ds, tr = exp2_run
+    c = tr.stats["dvl"]
+    assert c["total"] == len(ds.dvl) and c["no_bottom_lock"] == int(np.sum(ds.dvl["valid"] == 0))
+    dvl = ds.dvl.data.copy()
+    dvl[100, 1] = 3.9  # beyond the A50's 3.75 m/s
+    import dataclasses
+
+    tr2 = run_mekf(dataclasses.replace(ds.between(0, 30), dvl=vanav.io.Table(ds.dvl.columns, dvl).between(0, 30)))
+    assert tr2.stats["dvl"]["over_speed"] == 1
+
+
+def test_bad_imu_samples_in_streaming_use_are_skipped_and_counted():
+    x0 = np.array([0, 0, 0, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    m = Mekf(x0, np.eye(15) * 1e-4, np.eye(12) * 1e-6)
+    f = np.array([0.0, 0.0, -m.g])
+    w = np.zeros(3)
+    m.step(f, w, 0.004)
+    m.step([np.nan, 0, 0], w, 0.004)
+    m.step(f, w, -0.004)
+    m.step(f, w, 0.5)  # a gap: bridged in sub-steps
+    assert m.counts == {"imu_nonfinite": 1, "imu_bad_interval": 1, "imu_gap_bridged": 1}
+    np.testing.assert_allclose(m.p, 0.0, atol=1e-9)  # at rest it stays put
+    assert m.t == pytest.approx(0.508)
+    assert np.all(np.isfinite(m.P))
+
+
+def test_lever_arm_dvl_update_in_a_turn_has_no_bias():
+    # A vehicle yawing at 0.3 rad/s, at rest at its centre: a bow DVL sees the lever-arm velocity;
+    # with the lever arm in the model the update leaves the velocity at zero.
+    x0 = np.array([0, 0, 0, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    m = Mekf(x0, np.eye(15) * 1e-2, np.eye(12) * 1e-8, config=MekfConfig(dead_reckoning="off"))
+    lever = np.array([0.8, 0.0, 0.35])
+    for _ in range(200):
+        w = np.array([0.0, 0.0, 0.3])
+        R = g.quat_to_rot(m.q)
+        f = R.T @ np.array([0, 0, -m.g])
+        z = np.cross(w, lever)  # the DVL point's velocity (body = DVL frame)
+        m.step(f, w, 0.004, [DvlAid(z, 1e-4, lever_arm=lever)])
+    assert np.abs(m.v).max() < 0.01
+
+
+def test_initialisation_from_the_first_accepted_tag_pose():
+    ds = vanav.simulate("exp2", seed=4)
+    import dataclasses
+
+    ds2 = dataclasses.replace(ds, suite=ds.suite.replace(initial_state=None), truth=None)
+    tr = run_mekf(ds2)
+    assert tr.stats["initialised_from"] == "tag"
+    assert tr.t[0] == pytest.approx(_first_accepted_tag_time(ds), abs=0.005)
+    r = vanav.evaluate(tr, ds.truth)
+    assert r.e_p[r.t > tr.t[0] + 10].max() < 0.3
+
+
+def test_trajectory_files_round_trip_and_tum_is_on_the_original_clock(exp2_run, tmp_path):
+    ds, tr = exp2_run
+    csv, tum = tr.every(25).save(tmp_path)
+    back = vanav.load_trajectory(tmp_path)
+    np.testing.assert_array_equal(back.x, tr.x[::25])
+    np.testing.assert_array_equal(back.sigma, tr.sigma[::25])
+    assert list(back.mode) == list(tr.mode[::25])
+    first = tum.read_text().splitlines()[0].split()
+    assert float(first[0]) == pytest.approx(ds.t0_ns * 1e-9 + tr.t[0], abs=1e-6)
+    np.testing.assert_allclose([float(v) for v in first[1:4]], tr.p[0], atol=1e-12)
+    np.testing.assert_allclose([float(v) for v in first[4:8]], [*tr.q[0, 1:], tr.q[0, 0]], atol=1e-12)
