@@ -27,8 +27,8 @@ from numba import njit
 from vanav.models.kernels import AID_DVL, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
 
 # cfg indices
-C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G = range(8)
-N_CFG = 8
+C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG = range(9)
+N_CFG = 9
 # st indices
 S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS = range(6)
 N_ST = 6
@@ -38,10 +38,24 @@ DR_OFF, DR_PROPAGATE, DR_FREEZE = 0, 1, 2
 EV_UNUSED, EV_ACCEPTED, EV_GATED, EV_HOLD = 0, 1, 2, 3
 
 
-@njit(cache=True)
-def _noise(P, R, Qd, h, with_accel):
-    """Add ``Ed Qd Ed'`` (eq. (40), ``Ed = h E``) for a diagonal-block ``Qd``; general ``Qd`` too."""
-    h2 = h * h
+@njit(cache=True, error_model="numpy")
+def _noise(P, R, Qc, q_scale, h, with_accel, diagonal):
+    """Add ``Ed Qd Ed'`` (eq. (40), ``Ed = h E``) with ``Qd = q_scale Qc``; fast for a diagonal ``Qc``."""
+    h2 = h * h * q_scale
+    Qd = Qc
+    if diagonal:
+        if with_accel:  # v block: h^2 R diag(q_acc) R'
+            for i in range(3):
+                for j in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += R[i, k] * Qd[k, k] * R[j, k]
+                    P[3 + i, 3 + j] += h2 * acc
+        for i in range(3):
+            P[6 + i, 6 + i] += h2 * Qd[3 + i, 3 + i]
+            P[9 + i, 9 + i] += h2 * Qd[6 + i, 6 + i]
+            P[12 + i, 12 + i] += h2 * Qd[9 + i, 9 + i]
+        return
     # E: v <- -R (accel noise 0:3), ba <- I (3:6), th <- -I (gyro 6:9), bg <- I (9:12)
     E = np.zeros((15, 12))
     if with_accel:
@@ -50,10 +64,57 @@ def _noise(P, R, Qd, h, with_accel):
         E[6 + i, 3 + i] = 1.0
         E[9 + i, 6 + i] = -1.0
         E[12 + i, 9 + i] = 1.0
-    P += h2 * (E @ Qd @ E.T)
+    P += h2 * (E @ Qc @ E.T)
 
 
-@njit(cache=True)
+# Block sparsity of Ad = I + hA + (hA)^2/2 (5x5 blocks of 3: p, v, b_acc, theta, b_gyro)
+_PATTERN_INS = np.array([[1, 1, 1, 1, 0], [0, 1, 1, 1, 1], [0, 0, 1, 0, 0], [0, 0, 0, 1, 1], [0, 0, 0, 0, 1]], dtype=np.int64)
+_PATTERN_DR = np.array([[1, 1, 0, 1, 1], [0, 1, 0, 0, 0], [0, 0, 1, 0, 0], [0, 0, 0, 1, 1], [0, 0, 0, 0, 1]], dtype=np.int64)
+
+
+@njit(cache=True, fastmath=True)
+def _block_left_multiply(Phi, pattern, X, out, upper):
+    """``out = Phi X`` for a block-sparse 15x15 ``Phi`` (blocks marked in ``pattern``);
+    with ``upper`` only the upper triangle ``j >= i`` of ``out`` is formed."""
+    out[:, :] = 0.0
+    for bi in range(5):
+        for bk in range(5):
+            if pattern[bi, bk] == 0:
+                continue
+            for r in range(3):
+                i = 3 * bi + r
+                j0 = i if upper else 0
+                for c in range(3):
+                    a = Phi[i, 3 * bk + c]
+                    if a != 0.0:
+                        k = 3 * bk + c
+                        for j in range(j0, 15):
+                            out[i, j] += a * X[k, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _propagate(P, Phi, pattern, ws):
+    """``P <- Phi P Phi'`` as ``Phi (Phi P)'``: two block-sparse products, the second one
+    for the upper triangle only (P is symmetric), then mirrored. (``ws`` is reserved scratch.)"""
+    M = np.empty((15, 15))
+    _block_left_multiply(Phi, pattern, P, M, False)
+    MT = M.T.copy()
+    _block_left_multiply(Phi, pattern, MT, P, True)
+    for i in range(15):
+        for j in range(i + 1, 15):
+            P[j, i] = P[i, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _phi_blocks(Phi, A, h):
+    """``Phi = I + hA + (hA)^2/2`` for the block-sparse ``A`` (dense product, 15x15)."""
+    hA = h * A
+    Phi[:, :] = hA + 0.5 * (hA @ hA)
+    for i in range(15):
+        Phi[i, i] += 1.0
+
+
+@njit(cache=True, error_model="numpy")
 def _symmetrize(P):
     for i in range(15):
         for j in range(i + 1, 15):
@@ -62,7 +123,7 @@ def _symmetrize(P):
             P[j, i] = a
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _repair(P, st):
     """Keep P symmetric positive definite: clip negative eigenvalues, count the repair."""
     _symmetrize(P)
@@ -98,24 +159,62 @@ def _repair(P, st):
         st[S_N_REPAIRS] += 1.0
 
 
-@njit(cache=True)
-def _ins_predict(x, P, R, f_ins, w_ins, h, Qd, cfg):
-    """Covariance prediction with Ad = I + hA + (hA)^2/2 (eqs. (38), (40)) and INS propagation."""
-    A = np.zeros((15, 15))
+@njit(cache=True, error_model="numpy")
+def _mm3(A, B):
+    """3x3 product without a BLAS call (small products dominate the per-sample cost)."""
+    C = np.empty((3, 3))
     for i in range(3):
-        A[i, 3 + i] = 1.0
-        A[6 + i, 6 + i] = -1.0 / cfg[C_T_ACC]
-        A[9 + i, 12 + i] = -1.0
-        A[12 + i, 12 + i] = -1.0 / cfg[C_T_GYRO]
-    A[3:6, 6:9] = -R
-    A[3:6, 9:12] = -R @ k_skew(f_ins)
-    A[9:12, 9:12] = -k_skew(w_ins)
-    hA = h * A
-    Ad = np.eye(15) + hA + 0.5 * (hA @ hA)
-    P[:, :] = Ad @ P @ Ad.T
-    _noise(P, R, Qd, h, True)
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True, error_model="numpy")
+def _phi_ins(Phi, R, f_ins, w_ins, h, t_acc, t_gyro):
+    """``Ad = I + hA + (hA)^2/2`` of eq. (38) block by block (the nonzero blocks of A and A^2):
+
+    A: (p,v) = I, (v,ba) = -R, (v,th) = -R S(f), (ba,ba) = -I/Ta, (th,th) = -S(w), (th,bg) = -I,
+    (bg,bg) = -I/Tg. A^2: (p,ba) = -R, (p,th) = -R S(f), (v,ba) = R/Ta, (v,th) = R S(f) S(w),
+    (v,bg) = R S(f), (ba,ba) = I/Ta^2, (th,th) = S(w)^2, (th,bg) = S(w) + I/Tg, (bg,bg) = I/Tg^2.
+    """
+    Phi[:, :] = 0.0
+    Sf = k_skew(f_ins)
+    Sw = k_skew(w_ins)
+    RSf = _mm3(R, Sf)
+    RSfSw = _mm3(RSf, Sw)
+    Sw2 = _mm3(Sw, Sw)
+    hh = 0.5 * h * h
+    ca = 1.0 - h / t_acc + hh / (t_acc * t_acc)
+    cg = 1.0 - h / t_gyro + hh / (t_gyro * t_gyro)
+    for i in range(3):
+        Phi[i, i] = 1.0
+        Phi[i, 3 + i] = h
+        Phi[3 + i, 3 + i] = 1.0
+        Phi[6 + i, 6 + i] = ca
+        Phi[12 + i, 12 + i] = cg
+        Phi[9 + i, 9 + i] = 1.0
+        Phi[9 + i, 12 + i] = -h + hh / t_gyro
+        for j in range(3):
+            Phi[i, 6 + j] = -hh * R[i, j]
+            Phi[i, 9 + j] = -hh * RSf[i, j]
+            Phi[3 + i, 6 + j] = -h * R[i, j] + hh * R[i, j] / t_acc
+            Phi[3 + i, 9 + j] = -h * RSf[i, j] + hh * RSfSw[i, j]
+            Phi[3 + i, 12 + j] = hh * RSf[i, j]
+            Phi[9 + i, 9 + j] += -h * Sw[i, j] + hh * Sw2[i, j]
+            Phi[9 + i, 12 + j] += hh * Sw[i, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg, ws):
+    """Covariance prediction with Ad = I + hA + (hA)^2/2 (eqs. (38), (40)) and INS propagation."""
+    Phi = np.empty((15, 15))
+    _phi_ins(Phi, R, f_ins, w_ins, h, cfg[C_T_ACC], cfg[C_T_GYRO])
+    _propagate(P, Phi, _PATTERN_INS, ws)
+    _noise(P, R, Qc, q_scale, h, True, cfg[C_Q_DIAG] == 1.0)
     # eqs. (29)-(33): exact discretisation of p, v; exponential map for q
-    a = R @ f_ins
+    a = np.empty(3)
+    for i in range(3):
+        a[i] = R[i, 0] * f_ins[0] + R[i, 1] * f_ins[1] + R[i, 2] * f_ins[2]
     a[2] += cfg[C_G]
     for i in range(3):
         x[i] += h * x[3 + i] + 0.5 * h * h * a[i]
@@ -124,8 +223,8 @@ def _ins_predict(x, P, R, f_ins, w_ins, h, Qd, cfg):
     x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
 
 
-@njit(cache=True)
-def _dr_predict(x, P, R, w_ins, vhold, h, Qd, cfg):
+@njit(cache=True, error_model="numpy")
+def _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg, ws):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
     ``p <- p + h R(q) v_hold``, ``v <- R(q) v_hold``, ``q`` by the gyro. Error model
@@ -143,10 +242,10 @@ def _dr_predict(x, P, R, w_ins, vhold, h, Qd, cfg):
             A[9 + i, 12 + i] = -1.0
             A[12 + i, 12 + i] = -1.0 / cfg[C_T_GYRO]
         A[9:12, 9:12] = -k_skew(w_ins)
-        hA = h * A
-        Ad = np.eye(15) + hA + 0.5 * (hA @ hA)
-        P[:, :] = Ad @ P @ Ad.T
-        _noise(P, R, Qd, h, False)
+        Phi = np.empty((15, 15))
+        _phi_blocks(Phi, A, h)
+        _propagate(P, Phi, _PATTERN_DR, ws)
+        _noise(P, R, Qc, q_scale, h, False, cfg[C_Q_DIAG] == 1.0)
         for i in range(3):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
     vn = R @ vhold
@@ -157,7 +256,7 @@ def _dr_predict(x, P, R, w_ins, vhold, h, Qd, cfg):
     x[3:6] = k_quat_to_rot(x[9:13]) @ vhold
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _dr_to_ins(P, R, vhold):
     """Map the velocity slot from ``dvb`` to the NED error ``dv_n = R dvb - R S(v_hold) dtheta``."""
     T = np.eye(15)
@@ -166,7 +265,7 @@ def _dr_to_ins(P, R, vhold):
     P[:, :] = T @ P @ T.T
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _set_hold_block(P, Rv):
     for i in range(15):
         for j in range(3):
@@ -175,7 +274,7 @@ def _set_hold_block(P, Rv):
     P[3:6, 3:6] = Rv
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def velocity_cov_ned(P, x, vhold, mode):
     """3x3 covariance of the NED velocity error (mapping the dead-reckoning slot when needed)."""
     if mode == 0:
@@ -187,10 +286,10 @@ def velocity_cov_ned(P, x, vhold, mode):
     return Tv @ P @ Tv.T
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
               ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate, j0, j1, ev_nis, ev_status,
-              x_post, P_post):
+              x_post, P_post, ws):
     """One pass of Algorithm 2 at time ``t`` with the IMU sample ``(f, w)`` (body frame), then
     propagation over ``h`` to the next sample. Events ``j0..j1`` are the aids of this instant.
     The posterior at ``t`` (after the update, before the prediction) is copied to
@@ -286,15 +385,14 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
     P_post[:, :] = P
     # -- prediction to the next sample
     if h > 0.0:
-        Qd = Qc / h if cfg[C_Q_IS_PSD] == 1.0 else Qc
+        q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
         if st[S_MODE] == 0.0:
-            _ins_predict(x, P, R, f_ins, w_ins, h, Qd, cfg)
+            _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg, ws)
         else:
-            _dr_predict(x, P, R, w_ins, vhold, h, Qd, cfg)
-        _symmetrize(P)
+            _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg, ws)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs,
                 ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, max_dt):
     """Replay every IMU sample through :func:`step_core`; events sorted by IMU index ``ev_k``.
@@ -310,6 +408,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     Pp = np.empty((15, 15))
     xs = np.empty(16)
     Ps = np.empty((15, 15))
+    ws = np.empty((3, 15, 15))
     for k in range(n):
         j1 = j
         while j1 < n_ev and ev_k[j1] == k:
@@ -321,12 +420,12 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
             nsub = int(math.ceil(h / max_dt))
         hs = h / nsub
         step_core(x, P, P0, vhold, st, t[k], f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd,
-                  ev_flag, ev_abs, ev_gate, j, j1, ev_nis, ev_status, xp, Pp)
+                  ev_flag, ev_abs, ev_gate, j, j1, ev_nis, ev_status, xp, Pp, ws)
         mode = int(st[S_MODE])
         vh = vhold.copy()
         for s in range(1, nsub):
             step_core(x, P, P0, vhold, st, t[k] + s * hs, f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever,
-                      ev_Rd, ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, xs, Ps)
+                      ev_Rd, ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, xs, Ps, ws)
         out_x[k] = xp
         out_mode[k] = mode
         record(out_sig, out_ppa, k, xp, Pp, vh, mode)
@@ -334,7 +433,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     return gaps
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def record(out_sig, out_ppa, k, x, P, vhold, mode):
     """1-sigma of position, NED velocity and attitude; the pos+att 6x6 covariance block."""
     for i in range(3):

@@ -131,6 +131,11 @@ class MekfConfig:
         cfg[core.C_G] = g
         return cfg
 
+    @staticmethod
+    def mark_diagonal(cfg: np.ndarray, Q: np.ndarray) -> np.ndarray:
+        cfg[core.C_Q_DIAG] = 1.0 if np.count_nonzero(Q - np.diag(np.diag(Q))) == 0 else 0.0
+        return cfg
+
     def gate_threshold(self, sensor: str, dim: int) -> float:
         p = self.gates.get(sensor)
         return 0.0 if p is None else chi2_ppf(float(p), dim)
@@ -197,7 +202,7 @@ class Mekf:
         self.Q = np.array(Qd if Qd is not None else Q_psd, dtype=float).reshape(12, 12)
         self.config = config or MekfConfig()
         self.g = float(gravity(latitude_rad))
-        self.cfg = self.config.cfg_array(t_acc_s, t_gyro_s, self.g, Q_psd is not None)
+        self.cfg = MekfConfig.mark_diagonal(self.config.cfg_array(t_acc_s, t_gyro_s, self.g, Q_psd is not None), self.Q)
         self.t = float(t0)
         self.vhold = np.zeros(3)
         self.st = np.zeros(core.N_ST)
@@ -210,6 +215,7 @@ class Mekf:
         self._last_f = np.zeros(3)
         self._last_w = np.zeros(3)
         self._have_sample = False
+        self._ws = np.empty((3, 15, 15))  # scratch of the compiled core
 
     @classmethod
     def from_suite(cls, suite: Suite, x0, P0=None, config: MekfConfig | None = None, t0: float = 0.0) -> "Mekf":
@@ -274,10 +280,10 @@ class Mekf:
         hs = h / nsub
         xp, Pp = self.posterior_x, self.posterior_P
         core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, hs, self.Q, self.cfg,
-                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp)
+                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp, self._ws)
         for s in range(1, nsub):
             core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t + s * hs, f, w, hs, self.Q, self.cfg,
-                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)))
+                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)), self._ws)
         for i, aid in enumerate(aids):
             if ev.status[i] == core.EV_GATED:
                 self.rejected[aid.name] = self.rejected.get(aid.name, 0) + 1

@@ -174,7 +174,7 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     st = np.zeros(core.N_ST)
     t = t_imu[k0:]
     st[core.S_LAST_ABS] = t[0]
-    cfgv = cfg.cfg_array(imu.t_acc_s, imu.t_gyro_s, g, True)
+    cfgv = MekfConfig.mark_diagonal(cfg.cfg_array(imu.t_acc_s, imu.t_gyro_s, g, True), imu.Q_continuous())
     n = t.size
     out_x = np.empty((n, 16))
     out_sig = np.empty((n, 9))

@@ -222,3 +222,53 @@ def test_trajectory_files_round_trip_and_tum_is_on_the_original_clock(exp2_run, 
     assert float(first[0]) == pytest.approx(ds.t0_ns * 1e-9 + tr.t[0], abs=1e-6)
     np.testing.assert_allclose([float(v) for v in first[1:4]], tr.p[0], atol=1e-12)
     np.testing.assert_allclose([float(v) for v in first[4:8]], [*tr.q[0, 1:], tr.q[0, 0]], atol=1e-12)
+
+
+def _stream_inputs(seed=2, t0=38.0, t1=48.0):
+    ds = vanav.simulate("exp2", seed=seed).between(t0, t1)
+    cfg = MekfConfig()
+    imu = ImuModel.from_config(ds.suite.imu)
+    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, _ = initial_state(ds, TagBundleModel.from_config(ds.suite.tags, ds.suite.camera), f_b)
+    items, _ = _collect_aids(ds, cfg, ds.imu.t, k0, {})
+    t = ds.imu.t
+    aids = [(t[k] - 1e-4, aid) for k, aid in items]  # measured just before the sample that closes their interval
+    return ds, cfg, f_b, w_b, k0, x0, t, aids
+
+
+def _feed(delay_s, window_s):
+    from vanav.filters import RealtimeMekf
+
+    ds, cfg, f_b, w_b, k0, x0, t, aids = _stream_inputs()
+    rt = RealtimeMekf(Mekf.from_suite(ds.suite, x0, config=cfg, t0=t[k0]), late_window_s=window_s)
+    queue = sorted(aids, key=lambda a: a[0] + (delay_s if a[1].name.startswith("tag") else 0.0))
+    arrive = [a[0] + (delay_s if a[1].name.startswith("tag") else 0.0) for a in queue]
+    j = 0
+    for k in range(k0, t.size):
+        while j < len(queue) and arrive[j] <= t[k]:
+            rt.add_aid(*queue[j])
+            j += 1
+        rt.add_imu(t[k], f_b[k], w_b[k])
+    for a in queue[j:]:  # still in flight at the end
+        rt.add_aid(*a)
+    return rt
+
+
+def test_late_tag_poses_are_applied_at_their_own_time():
+    on_time = _feed(0.0, 0.2)
+    late = _feed(0.08, 0.2)  # tag poses arrive 80 ms after they were taken
+    assert late.rolled_back > 50 and late.dropped_late == 0 and on_time.rolled_back == 0
+    np.testing.assert_allclose(late.mekf.posterior_x, on_time.mekf.posterior_x, atol=1e-12)
+    np.testing.assert_allclose(late.mekf.posterior_P, on_time.mekf.posterior_P, atol=1e-15)
+    too_late = _feed(0.5, 0.2)
+    assert too_late.dropped_late > 50  # beyond the window: dropped and counted
+
+
+def test_a_covariance_that_is_not_positive_definite_is_repaired_and_counted():
+    x0 = np.array([0, 0, 0, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    P0 = np.eye(15) * 1e-4
+    P0[0, 1] = P0[1, 0] = 2e-4  # indefinite: eigenvalue -1e-4
+    m = Mekf(x0, P0, np.eye(12) * 1e-8)
+    m.step(np.array([0, 0, -m.g]), np.zeros(3), 0.004, [PositionAid(np.zeros(3), 1e-2)])
+    assert m.n_repairs == 1
+    assert np.linalg.eigvalsh(m.posterior_P).min() > 0.0

@@ -51,9 +51,10 @@ def trajectory(scenario: str, suite: Suite | None = None) -> HarborTrajectory:
 
 
 def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
-             settings: SensorSettings | None = None) -> Dataset:
+             settings: SensorSettings | None = None, with_tags: bool | None = None) -> Dataset:
     """Simulate a mission. The base manoeuvre's sensors are drawn in full, then cut to the
-    scenario's duration, so scenarios sharing a base share their samples for a seed."""
+    scenario's duration, so scenarios sharing a base share their samples for a seed.
+    ``with_tags`` overrides whether the tag-pose stream is kept (experiment 1 drops it)."""
     sc = get_scenario(scenario)
     base = get_scenario(sc.base)
     suite = suite or simulation_suite()
@@ -73,7 +74,7 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
         suite=suite.replace(dataset=info, initial_state=init),
         imu=imu,
         dvl=dvl,
-        tag_pose=tags if sc.with_tags else None,
+        tag_pose=tags if (sc.with_tags if with_tags is None else with_tags) else None,
         gnss=gnss,
         truth=truth_table(truth, b_acc, b_gyr, every),
         rtk=rtk,

@@ -1,0 +1,49 @@
+"""The paper's figures on the simulated scenarios: e_p (41) and e_psi (42) for every mission.
+
+For exp1-s1/s2/s3 (DVL + gyro open loop) and exp2 / exp2-dropout (tag-aided recovery), over
+several seeds: RMSE, 95th percentile and maximum of the horizontal error, heading RMSE and
+maximum, mean NEES (position + attitude, 6 dof). Writes e_p / e_psi / NEES figures of seed 0.
+
+    python benchmarks/bench_scenarios.py [--seeds 5] [-o bench-out]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+import vanav
+from vanav.plots import error_figure
+
+SCENARIOS = ("exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("-o", "--output", default="bench-out")
+    args = ap.parse_args()
+    out = Path(args.output)
+    keys = ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg", "nees_mean")
+    print(f"MEKF on the simulated scenarios, mean over {args.seeds} seeds (min..max)")
+    print("| scenario | RMSE e_p [m] | 95% e_p [m] | max e_p [m] | RMSE e_psi [deg] | max e_psi [deg] | mean NEES |")
+    print("|---|---|---|---|---|---|---|")
+    for name in SCENARIOS:
+        rows = []
+        for seed in range(args.seeds):
+            ds = vanav.simulate(name, seed=seed)
+            tr = vanav.run(ds)
+            rep = vanav.evaluate(tr, ds.truth)
+            rows.append([rep.metrics[k] for k in keys])
+            if seed == 0:
+                error_figure({"mekf": (tr, rep)}, out / f"{name}-errors.png", title=name)
+        a = np.array(rows)
+        cells = [f"{m:.3f} ({lo:.2f}..{hi:.2f})" for m, lo, hi in zip(a.mean(0), a.min(0), a.max(0))]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    print(f"figures in {out}/")
+
+
+if __name__ == "__main__":
+    main()
