@@ -371,7 +371,9 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
                 x[13 + i] += dx[12 + i]
             da = dx[9:12]
             n = math.sqrt(4.0 + da[0] ** 2 + da[1] ** 2 + da[2] ** 2)
-            dq = np.array([2.0 / n, da[0] / n, da[1] / n, da[2] / n])  # eq. (11)
+            dq = np.empty(4)  # eq. (11): dq = [2, da] / sqrt(4 + da'da)
+            dq[0] = 2.0 / n
+            dq[1:] = da / n
             q = k_quat_mul(x[9:13], dq)
             x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
             _repair(P, st)
