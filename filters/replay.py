@@ -42,6 +42,8 @@ def initial_state(ds: Dataset, tags: TagBundleModel | None, f_b: np.ndarray) -> 
     init = ds.suite.initial_state
     if init is not None and init.has_state:
         t_s = t[0] if init.t_s is None else init.t_s
+        if t_s < t[0] - 0.05:
+            raise InputError(f"suite [initial_state] t_s = {t_s}: before the first IMU sample ({t[0]:.3f} s)")
         k0 = int(np.searchsorted(t, t_s - 1e-9))
         if k0 >= t.size:
             raise InputError(f"suite [initial_state] t_s = {t_s}: after the last IMU sample ({t[-1]:.3f} s)")

@@ -77,8 +77,8 @@ def test_round_trip_is_exact(tmp_path):
 
 
 def test_unknown_keys_and_sections_are_kept(tmp_path):
-    s = load_suite(_write(tmp_path, "[imu]\nvendor = 'ADI'\n[topics]\nimu = '/adis_imu'\n"))
-    assert s.imu.extra == {"vendor": "ADI"} and s.extra == {"topics": {"imu": "/adis_imu"}}
+    s = load_suite(_write(tmp_path, "[imu]\nvendor = 'ADI'\n[logbook]\nskipper = 'Ola'\n"))
+    assert s.imu.extra == {"vendor": "ADI"} and s.extra == {"logbook": {"skipper": "Ola"}}
     save_suite(s, tmp_path / "b.toml")
     assert load_suite(tmp_path / "b.toml").to_dict() == s.to_dict()
 

@@ -29,7 +29,17 @@ def _cmd_simulate(args) -> int:
     if not args.scenario or not args.output:
         raise InputError("vanav simulate: give a SCENARIO and -o OUT (or --list)")
     ds = simulate(args.scenario, seed=args.seed)
-    out = ds.save(args.output)
+    if args.format == "dir":
+        out = ds.save(args.output)
+    else:
+        from vanav.io.bag import write_bag
+
+        out = write_bag(ds, args.output, args.format)
+        suite_path = Path(str(out) + ".suite.toml") if args.format == "bag1" else out.with_name(out.name + ".suite.toml")
+        from vanav.suite import save_suite
+
+        save_suite(ds.suite, suite_path)
+        print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
     print(f"wrote {out}")
     return EXIT_OK
@@ -79,9 +89,20 @@ def _cmd_run(args) -> int:
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend)
     csv, tum = tr.save(args.output)
+    from vanav.io import is_bag
+
+    if is_bag(args.input):
+        from vanav.io.bag import write_odometry
+
+        fmt = "bag1" if str(args.input).endswith(".bag") else "bag2"
+        odo = write_odometry({args.backend: tr}, Path(args.output) / "odometry", fmt)
+        print(f"wrote {odo} (nav_msgs/Odometry on /vanav/{args.backend.replace('-', '_')}/odometry)")
     print(_run_summary(tr))
     if ds.truth is not None:
         from vanav.evaluate import evaluate
+        from vanav.trajectory import write_tum
+
+        write_tum(Path(args.output) / "truth.tum", ds.truth.t, ds.truth[["n", "e", "d"]], ds.truth[["qw", "qx", "qy", "qz"]], ds.t0_ns)
 
         print(evaluate(tr, ds.truth))
     print(f"wrote {csv} and {tum}")
@@ -161,12 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", nargs="?", help="scenario name (see --list)")
     s.add_argument("-o", "--output", help="output dataset directory")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--format", choices=["dir"], default="dir", help="output format (dataset directory)")
+    s.add_argument("--format", choices=["dir", "bag1", "bag2", "mcap"], default="dir",
+                   help="dataset directory, ROS1 bag, ROS2 sqlite3 bag or ROS2 MCAP bag")
     s.add_argument("--list", action="store_true", help="list the scenarios")
     s.set_defaults(func=_cmd_simulate)
 
     r = sub.add_parser("run", help="estimate a mission with one backend; writes trajectory.csv and trajectory.tum")
-    r.add_argument("input", help="dataset directory")
+    r.add_argument("input", help="dataset directory or ROS bag (.bag, ROS2 folder, .mcap)")
     r.add_argument("--backend", default="mekf", choices=list(BACKENDS))
     r.add_argument("--suite", help="suite.toml to use instead of the dataset's")
     r.add_argument("-o", "--output", required=True, help="output folder")

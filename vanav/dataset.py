@@ -84,6 +84,11 @@ class Dataset:
     def between(self, t_start: float = -math.inf, t_end: float = math.inf) -> "Dataset":
         """A copy restricted to ``t_start <= t < t_end`` (streams left empty become ``None``)."""
         changes = {}
+        init = self.suite.initial_state
+        if init is not None and init.has_state and (init.t_s or 0.0) < t_start:
+            # the initial state no longer applies to the cut; keep its sigmas (P0) only
+            sig = dataclasses.replace(init, t_s=None, p_n_m=None, v_n_m_s=None, rpy_deg=None, b_acc=None, b_gyro=None)
+            changes["suite"] = self.suite.replace(initial_state=sig)
         for n, tab in self.streams().items():
             sub = tab.between(t_start, t_end)
             if n == "imu" and len(sub) == 0:
@@ -164,7 +169,8 @@ def _find_gaps(t: np.ndarray, rate_hz: float, factor: float) -> list[Gap]:
 
 
 def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None) -> Dataset:
-    """Load a dataset directory (``imu.csv`` required; the other streams optional).
+    """Load a dataset directory (``imu.csv`` required; the other streams optional) or a ROS bag
+    (ROS1 ``.bag``, ROS2 sqlite3 or MCAP; see :mod:`vanav.io.bag`).
 
     ``suite`` overrides ``suite.toml`` in the directory. Without either, the paper's
     suite (:func:`vanav.suite.default_suite`) is used and a warning says so.
@@ -175,7 +181,9 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
     if is_bag(path):
-        raise InputError(f"{path}: a ROS bag; bag input is not supported yet, convert it to a dataset directory")
+        from vanav.io.bag import read_bag
+
+        return read_bag(path, suite)
     if not path.is_dir():
         raise InputError(f"{path}: not a dataset directory (expected a folder with imu.csv)")
     if isinstance(suite, Suite):

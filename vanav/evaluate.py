@@ -1,7 +1,7 @@
 """Accuracy and consistency of one estimate against a reference (truth or RTK INS).
 
-Errors are taken at the reference's times, the estimate interpolated linearly in position
-and velocity and taken at the nearest sample in attitude and covariance:
+Errors are taken at the reference's times, each paired with the nearest estimate sample
+within 10 ms (as evo associates; linear interpolation of position and velocity on request):
 
 * horizontal position error ``e_p = sqrt(dn^2 + de^2)`` (eq. (41));
 * heading error ``e_psi = ssa(psi_hat - psi)`` (eq. (42));
@@ -38,21 +38,33 @@ class Report:
     def __str__(self) -> str:
         m = self.metrics
         return (f"horizontal position: RMSE {m['pos_rmse_m']:.3f} m, 95% {m['pos_p95_m']:.3f} m, max {m['pos_max_m']:.3f} m\n"
+                f"3-D position (APE): RMSE {m['ape_rmse_m']:.9f} m\n"
                 f"heading: RMSE {m['yaw_rmse_deg']:.3f} deg, max {m['yaw_max_deg']:.3f} deg; velocity RMSE {m['vel_rmse_m_s']:.3f} m/s\n"
                 f"mean NEES (pos+att, 6 dof) {m['nees_mean']:.2f}, {100 * m['nees_in_band']:.0f}% of time inside the 95% band")
 
 
-def errors_at(traj: Trajectory, ref: Table):
-    """Position, velocity and attitude errors and the NEES at the reference times inside the estimate."""
-    sel = (ref.t >= traj.t[0]) & (ref.t <= traj.t[-1])
+def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_diff: float = 0.01):
+    """Position, velocity and attitude errors and the NEES at the reference times inside the estimate.
+
+    ``association="nearest"`` pairs each reference time with the nearest estimate sample within
+    ``max_diff`` seconds (what evo does, so that the APE agrees with ``evo_ape``);
+    ``"interpolate"`` interpolates the estimate's position and velocity linearly.
+    """
+    k = np.clip(np.searchsorted(traj.t, ref.t, side="right"), 0, len(traj) - 1)
+    k_prev = np.clip(k - 1, 0, len(traj) - 1)
+    k = np.where(np.abs(traj.t[k] - ref.t) < np.abs(ref.t - traj.t[k_prev]), k, k_prev)
+    sel = np.abs(traj.t[k] - ref.t) <= max_diff
     if not np.any(sel):
         raise InputError("the reference does not overlap the estimate in time")
     tr = ref.t[sel]
-    p = np.column_stack([np.interp(tr, traj.t, traj.p[:, i]) for i in range(3)])
-    v = np.column_stack([np.interp(tr, traj.t, traj.v[:, i]) for i in range(3)])
-    k = np.clip(np.searchsorted(traj.t, tr), 0, len(traj) - 1)
-    k_prev = np.clip(k - 1, 0, len(traj) - 1)
-    k = np.where(np.abs(traj.t[k_prev] - tr) < np.abs(traj.t[k] - tr), k_prev, k)
+    k = k[sel]
+    if association == "interpolate":
+        p = np.column_stack([np.interp(tr, traj.t, traj.p[:, i]) for i in range(3)])
+        v = np.column_stack([np.interp(tr, traj.t, traj.v[:, i]) for i in range(3)])
+    elif association == "nearest":
+        p, v = traj.p[k], traj.v[k]
+    else:
+        raise ValueError(f"association must be 'nearest' or 'interpolate', not {association!r}")
     q_hat = traj.q[k]
     q_ref = ref[["qw", "qx", "qy", "qz"]][sel]
     q_ref = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
@@ -70,14 +82,15 @@ def errors_at(traj: Trajectory, ref: Table):
     return tr, dp, dv, e_psi, nees
 
 
-def evaluate(traj: Trajectory, reference: Table, dof: int = 6) -> Report:
+def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str = "nearest") -> Report:
     """The metrics of one estimate (RMSE, 95th percentile and max of e_p; heading; NEES)."""
-    tr, dp, dv, e_psi, nees = errors_at(traj, reference)
+    tr, dp, dv, e_psi, nees = errors_at(traj, reference, association)
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)
     lo, hi = chi2_ppf(0.025, dof), chi2_ppf(0.975, dof)
     metrics = {
         "pos_rmse_m": float(np.sqrt(np.mean(e_p**2))),
+        "ape_rmse_m": float(np.sqrt(np.mean(np.sum(dp**2, axis=1)))),  # 3-D, as evo_ape's translation APE
         "pos_p95_m": float(np.percentile(e_p, 95)),
         "pos_max_m": float(np.max(e_p)),
         "yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(e_psi**2)))),

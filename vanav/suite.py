@@ -33,6 +33,7 @@ __all__ = [
     "PositionConfig",
     "InitialStateConfig",
     "DatasetInfo",
+    "TopicsConfig",
     "Suite",
     "load_suite",
     "save_suite",
@@ -248,6 +249,27 @@ class InitialStateConfig:
 
 
 @dataclass(frozen=True)
+class TopicsConfig:
+    """``[topics]`` (vanav extension): where the bag reader finds each stream.
+
+    Defaults are the recorded system's topics (sensor-suite.md). ``tag_pose_convention`` says
+    what the bundle-pose topic holds: ``"camera_in_bundle"`` (``T_cam^tag``, as tag_pose.csv) or
+    ``"bundle_in_camera"`` (``T_tag^cam``, as apriltag_ros publishes detections).
+    """
+
+    imu: str = "/adis_imu"
+    dvl: str = "/dvl/data"
+    tag_pose: str = "/apriltag_bundle_pose"
+    tag_detections: str = "/tag_detections"
+    rtk_nav: str = "/sbg/ekf_nav"
+    rtk_euler: str = "/sbg/ekf_euler"
+    gnss: str = "/gps/fix"
+    tag_pose_convention: str = field(default="camera_in_bundle", metadata=_meta(
+        lambda v: None if v in ("camera_in_bundle", "bundle_in_camera") else "is not camera_in_bundle or bundle_in_camera"))
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class DatasetInfo:
     """``[dataset]`` (vanav extension): where the data came from and its clock.
 
@@ -271,6 +293,7 @@ _SECTIONS: dict[str, type] = {
     "tags": TagsConfig,
     "position": PositionConfig,
     "initial_state": InitialStateConfig,
+    "topics": TopicsConfig,
 }
 
 _UNIT_SUFFIXES = ("_deg", "_rad", "_m", "_cm", "_mm", "_s", "_ms", "_ns", "_m_s", "_hz", "_m_s2", "_deg_s", "_rad_s", "_g", "_ug", "_mg")
@@ -287,6 +310,7 @@ class Suite:
     tags: TagsConfig | None = None
     position: PositionConfig | None = None
     initial_state: InitialStateConfig | None = None
+    topics: TopicsConfig = field(default_factory=TopicsConfig)
     dataset: DatasetInfo = field(default_factory=DatasetInfo)
     extra: dict = field(default_factory=dict)  # unknown sections, kept for the round trip
 

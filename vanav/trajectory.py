@@ -22,7 +22,19 @@ from vanav.errors import InputError
 from vanav.geometry import quat_to_euler
 from vanav.io.atomic import atomic_write
 
-__all__ = ["Trajectory", "CSV_COLUMNS", "load_trajectory"]
+__all__ = ["Trajectory", "CSV_COLUMNS", "load_trajectory", "write_tum"]
+
+
+def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarray, t0_ns: int = 0) -> Path:
+    """Poses in TUM format (``t x y z qx qy qz qw``, NED positions, absolute seconds), atomically."""
+    path = Path(path)
+    t_abs = np.asarray(t) + t0_ns * 1e-9
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    rows = np.column_stack([t_abs, p, q[:, 1:4], q[:, 0]])
+    with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
+        fh.writelines(f"{r[0]:.9f} " + " ".join(repr(float(v)) for v in r[1:]) + "\n" for r in rows)
+    return path
 
 CSV_COLUMNS = (
     "t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw",
@@ -74,11 +86,7 @@ class Trajectory:
             fh.write(",".join(CSV_COLUMNS) + "\n")
             cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
             fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode))
-        t_abs = self.t + self.t0_ns * 1e-9
-        q = self.q
-        tum = np.column_stack([t_abs, self.p, q[:, 1:4], q[:, 0]])
-        with atomic_write(tum_path, "w", encoding="utf-8", newline="\n") as fh:
-            fh.writelines(" ".join(f"{v:.9f}" if j == 0 else repr(float(v)) for j, v in enumerate(row)) + "\n" for row in tum)
+        write_tum(tum_path, self.t, self.p, self.q, self.t0_ns)
         return csv_path, tum_path
 
 

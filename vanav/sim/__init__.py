@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 
 from vanav.dataset import Dataset
+from vanav.io.table import Table
 from vanav.earth import gravity
 from vanav.sim.scenarios import MANOEUVRES, SCENARIOS, Scenario, get_scenario
 from vanav.sim.sensors import (
@@ -80,4 +81,16 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
         rtk=rtk,
         source=f"simulated:{sc.name}:seed={seed}",
     )
-    return ds.between(0.0, sc.duration) if sc.duration < T else ds
+    ds = ds.between(0.0, sc.duration) if sc.duration < T else ds
+    return _on_the_nanosecond_clock(ds)
+
+
+def _on_the_nanosecond_clock(ds: Dataset) -> Dataset:
+    """Round every time to whole nanoseconds, as bag stamps are, so that a mission written to a
+    bag and read back has exactly the same times as its dataset directory."""
+    changes = {}
+    for name, tab in ds.streams().items():
+        data = tab.data.copy()
+        data[:, 0] = np.round(data[:, 0] * 1e9) / 1e9
+        changes[name] = Table(tab.columns, data)
+    return dataclasses.replace(ds, **changes)

@@ -1,0 +1,188 @@
+"""ROS bags in and out: the recorded system's topics, round trips, evo, foreign bags, bad bags."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import vanav
+from vanav.cli import main
+from vanav.errors import DataWarning, InputError
+from vanav.io.bag import read_bag, write_bag, write_odometry
+from vanav.suite import save_suite
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def mission():
+    """20 s of exp2, with an explicit initial state (a bag carries the RTK INS, not the exact truth)."""
+    import dataclasses
+
+    from vanav.geometry import quat_to_euler
+
+    ds = vanav.simulate("exp2", seed=6).between(38.0, 58.0)
+    tr = ds.truth
+    init = dataclasses.replace(ds.suite.initial_state, t_s=float(ds.imu.t[0]), p_n_m=tuple(tr[["n", "e", "d"]][0]),
+                               v_n_m_s=tuple(tr[["vn", "ve", "vd"]][0]),
+                               rpy_deg=tuple(np.degrees(quat_to_euler(tr[["qw", "qx", "qy", "qz"]][0]))))
+    return dataclasses.replace(ds, suite=ds.suite.replace(initial_state=init))
+
+
+@pytest.mark.parametrize("fmt", ["bag1", "bag2", "mcap"])
+def test_round_trip_gives_identical_streams_and_trajectories(tmp_path, mission, fmt):
+    path = write_bag(mission, tmp_path / "m", fmt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        back = vanav.load(path, suite=mission.suite)
+    for name in ("imu", "dvl", "tag_pose", "gnss"):
+        assert getattr(back, name).equals(getattr(mission, name)), name
+    np.testing.assert_allclose(back.rtk[["n", "e", "d"]], mission.rtk[["n", "e", "d"]], atol=1e-8)
+    a, b = vanav.run(mission), vanav.run(back)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.sigma, b.sigma)
+
+
+def test_bag_has_exactly_the_recorded_systems_topics_and_types(tmp_path, mission):
+    from rosbags.highlevel import AnyReader
+
+    path = write_bag(mission, tmp_path / "m", "bag1")
+    with AnyReader([path]) as r:
+        types = {c.topic: c.msgtype for c in r.connections}
+    assert types == {
+        "/adis_imu": "sensor_msgs/msg/Imu",
+        "/dvl/data": "waterlinked_a50_ros_driver/msg/DVL",
+        "/apriltag_bundle_pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
+        "/tag_detections": "apriltag_ros/msg/AprilTagDetectionArray",
+        "/sbg/ekf_nav": "sbg_driver/msg/SbgEkfNav",
+        "/sbg/ekf_euler": "sbg_driver/msg/SbgEkfEuler",
+        "/gps/fix": "sensor_msgs/msg/NavSatFix",
+    }
+
+
+def _rmse_of(text: str) -> float:
+    return float(re.search(r"rmse\s+([0-9.eE+-]+)", text).group(1))
+
+
+def test_evo_ape_agrees_with_vanav_eval_and_evo_traj_reads_the_odometry(tmp_path, mission, capsys):
+    bag = write_bag(mission, tmp_path / "m2", "bag2")
+    save_suite(mission.suite, tmp_path / "suite.toml")
+    assert main(["run", str(bag), "--suite", str(tmp_path / "suite.toml"), "-o", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    ours = float(re.search(r"3-D position \(APE\): RMSE ([0-9.]+) m", out).group(1))
+    r = subprocess.run([str(BIN / "evo_ape"), "tum", str(tmp_path / "out" / "truth.tum"), str(tmp_path / "out" / "trajectory.tum")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert _rmse_of(r.stdout) == pytest.approx(ours, abs=1e-6)
+    odo = tmp_path / "out" / "odometry"
+    r = subprocess.run([str(BIN / "evo_traj"), "bag2", str(odo), "/vanav/mekf/odometry"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr + r.stdout
+    n = int(re.search(r"(\d+) poses", r.stdout).group(1))
+    assert n == len(mission.imu)
+
+
+def test_a_bag_written_by_another_tool_reads_through_the_topic_map(tmp_path):
+    # A third party's recording: the standard rosbags writer, its own copy of the DVL type, other topics.
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(get_types_from_msg("int64 id\nfloat64 velocity\nfloat64 distance\nfloat64 rssi\nfloat64 nsd\nbool valid\n",
+                                      "waterlinked_a50_ros_driver/msg/DVLBeam"))
+    store.register(get_types_from_msg("std_msgs/Header header\nfloat64 time\ngeometry_msgs/Vector3 velocity\nfloat64 fom\n"
+                                      "float64 altitude\nwaterlinked_a50_ros_driver/DVLBeam[] beams\nbool velocity_valid\n"
+                                      "int64 status\nstring form\n", "waterlinked_a50_ros_driver/msg/DVL"))
+    T = store.types
+    t0 = 1_700_000_000_000_000_000
+    path = tmp_path / "foreign"
+    with Writer(path, version=8) as w:
+        ci = w.add_connection("/sensors/imu", "sensor_msgs/msg/Imu", typestore=store)
+        cd = w.add_connection("/sensors/dvl", "waterlinked_a50_ros_driver/msg/DVL", typestore=store)
+        V = T["geometry_msgs/msg/Vector3"]
+        for k in range(500):
+            ns = t0 + k * 4_000_000
+            st = ns - 8_000_000 if k == 101 else ns  # one header stamp older than its predecessor's
+            hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=st // 10**9, nanosec=st % 10**9), frame_id="imu_link")
+            msg = T["sensor_msgs/msg/Imu"](header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                                           orientation_covariance=np.zeros(9), angular_velocity=V(x=0.0, y=0.0, z=0.01 * k),
+                                           angular_velocity_covariance=np.zeros(9), linear_acceleration=V(x=0.1, y=0.0, z=-9.8),
+                                           linear_acceleration_covariance=np.zeros(9))
+            w.write(ci, ns, store.serialize_cdr(msg, "sensor_msgs/msg/Imu"))
+            if k % 25 == 0:
+                dvl = T["waterlinked_a50_ros_driver/msg/DVL"](header=hdr, time=100.0, velocity=V(x=0.5, y=0.0, z=0.0), fom=0.002,
+                                                              altitude=3.0, beams=[], velocity_valid=True, status=0, form="json_v2")
+                w.write(cd, ns + 1, store.serialize_cdr(dvl, "waterlinked_a50_ros_driver/msg/DVL"))
+    (tmp_path / "suite.toml").write_text('[topics]\nimu = "/sensors/imu"\ndvl = "/sensors/dvl"\n')
+    with pytest.warns(DataWarning, match="header stamp earlier than the previous one"):
+        ds = vanav.load(path, suite=tmp_path / "suite.toml")
+    assert len(ds.imu) == 499 and ds.imu.t[0] == 0.0 and ds.t0_ns == t0 and np.all(np.diff(ds.imu.t) > 0)
+    assert ds.imu["wz"][10] == pytest.approx(0.1) and ds.imu["ax"][3] == pytest.approx(0.1)
+    assert ds.faults[0].lines == (101,)
+    assert len(ds.dvl) == 20 and np.all(ds.dvl["valid"] == 1) and ds.dvl["vx"][0] == 0.5
+    assert ds.tag_pose is None and ds.truth is None
+
+
+def test_duplicate_and_out_of_order_stamps_are_dropped_and_reported(tmp_path, mission):
+    import dataclasses
+
+    imu = mission.imu.data.copy()
+    imu = np.insert(imu, 10, imu[10], axis=0)  # a repeated stamp
+    bad = dataclasses.replace(mission, imu=vanav.io.Table(mission.imu.columns, imu))
+    path = write_bag(bad, tmp_path / "dup", "bag2")
+    with pytest.warns(DataWarning, match="repeated header stamp"):
+        back = vanav.load(path, suite=mission.suite)
+    assert back.imu.equals(mission.imu)
+    assert [f.reason for f in back.faults] == ["a repeated header stamp"]
+
+
+def test_not_a_bag_truncated_bag_and_missing_topic_give_one_line_errors(tmp_path, mission):
+    fake = tmp_path / "notes.bag"
+    fake.write_text("this is not a bag\n")
+    with pytest.raises(InputError, match=r"notes.bag: not a readable ROS bag"):
+        vanav.load(fake)
+    good = write_bag(mission, tmp_path / "m", "bag1")
+    data = good.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=r"cut.bag: "):
+        vanav.load(cut, suite=mission.suite)
+    import dataclasses
+
+    suite = dataclasses.replace(mission.suite, topics=dataclasses.replace(mission.suite.topics, imu="/imu/data"))
+    with pytest.raises(InputError) as err:
+        vanav.load(good, suite=suite)
+    msg = str(err.value)
+    assert "required topic /imu/data missing" in msg and "/adis_imu" in msg and "/dvl/data" in msg and "\n" not in msg
+
+
+def test_odometry_bag_holds_pose_twist_and_covariance(tmp_path, mission):
+    from rosbags.highlevel import AnyReader
+
+    tr = vanav.run(mission)
+    path = write_odometry({"mekf": tr}, tmp_path / "odo", "bag2")
+    with AnyReader([path]) as r:
+        (conn,) = r.connections
+        assert conn.topic == "/vanav/mekf/odometry" and conn.msgtype == "nav_msgs/msg/Odometry"
+        msgs = [r.deserialize(raw, conn.msgtype) for _, _, raw in r.messages()]
+    assert len(msgs) == len(tr)
+    m = msgs[100]
+    assert m.header.frame_id == "ned" and m.child_frame_id == "base_link"
+    np.testing.assert_allclose([m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z], tr.p[100])
+    np.testing.assert_allclose(np.asarray(m.pose.covariance).reshape(6, 6), tr.cov_pa[100])
+    v_b = np.array([m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z])
+    from vanav.geometry import quat_to_rot
+
+    np.testing.assert_allclose(quat_to_rot(tr.q[100]) @ v_b, tr.v[100], atol=1e-12)
+
+
+def test_simulate_writes_bags_from_the_command_line(tmp_path, capsys):
+    assert main(["simulate", "exp1-s1", "-o", str(tmp_path / "s1"), "--format", "mcap"]) == 0
+    assert (tmp_path / "s1" / "metadata.yaml").exists() and (tmp_path / "s1.suite.toml").exists()
+    ds = vanav.load(tmp_path / "s1", suite=tmp_path / "s1.suite.toml")
+    assert len(ds.imu) == 45001 and ds.tag_pose is None

@@ -1,0 +1,8 @@
+std_msgs/Header header
+uint32 time_stamp
+geometry_msgs/Vector3 velocity
+geometry_msgs/Vector3 velocity_accuracy
+geometry_msgs/Vector3 position
+float32 undulation
+geometry_msgs/Vector3 position_accuracy
+sbg_driver/SbgEkfStatus status

@@ -1,0 +1,16 @@
+uint8 solution_mode
+bool attitude_valid
+bool heading_valid
+bool velocity_valid
+bool position_valid
+bool vert_ref_used
+bool mag_ref_used
+bool gps1_vel_used
+bool gps1_pos_used
+bool gps1_course_used
+bool gps1_hdt_used
+bool gps2_vel_used
+bool gps2_pos_used
+bool gps2_course_used
+bool gps2_hdt_used
+bool odo_used

@@ -1,0 +1,36 @@
+"""ROS message types for bags: the standard ones of rosbags' stores plus the recorded system's
+non-standard types shipped with vanav (``vanav/data/msgs``)."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+__all__ = ["typestore", "CUSTOM_TYPES"]
+
+_MSG_DIR = Path(__file__).resolve().parent.parent / "data" / "msgs"
+
+CUSTOM_TYPES = (
+    "waterlinked_a50_ros_driver/msg/DVLBeam",
+    "waterlinked_a50_ros_driver/msg/DVL",
+    "sbg_driver/msg/SbgEkfStatus",
+    "sbg_driver/msg/SbgEkfNav",
+    "sbg_driver/msg/SbgEkfEuler",
+    "apriltag_ros/msg/AprilTagDetection",
+    "apriltag_ros/msg/AprilTagDetectionArray",
+)
+
+
+@functools.lru_cache(maxsize=None)
+def typestore(ros: int = 2):
+    """A type store (ROS1 Noetic or ROS2 Humble) with vanav's custom types registered."""
+    store = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
+    types = {}
+    for name in CUSTOM_TYPES:
+        pkg, _, msg = name.split("/")
+        text = (_MSG_DIR / pkg / "msg" / f"{msg}.msg").read_text()
+        types.update(get_types_from_msg(text, name))
+    store.register(types)
+    return store
