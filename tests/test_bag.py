@@ -148,10 +148,10 @@ def test_not_a_bag_truncated_bag_and_missing_topic_give_one_line_errors(tmp_path
         vanav.load(fake)
     good = write_bag(mission, tmp_path / "m", "bag1")
     data = good.read_bytes()
-    cut = tmp_path / "cut.bag"
-    cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(InputError, match=r"cut.bag: "):
-        vanav.load(cut, suite=mission.suite)
+    head = tmp_path / "head.bag"
+    head.write_bytes(data[:200])  # nothing intact
+    with pytest.raises(InputError, match=r"head.bag: not a readable ROS bag .*no intact message"):
+        vanav.load(head, suite=mission.suite)
     import dataclasses
 
     suite = dataclasses.replace(mission.suite, topics=dataclasses.replace(mission.suite.topics, imu="/imu/data"))
@@ -186,3 +186,21 @@ def test_simulate_writes_bags_from_the_command_line(tmp_path, capsys):
     assert (tmp_path / "s1" / "metadata.yaml").exists() and (tmp_path / "s1.suite.toml").exists()
     ds = vanav.load(tmp_path / "s1", suite=tmp_path / "s1.suite.toml")
     assert len(ds.imu) == 45001 and ds.tag_pose is None
+
+
+@pytest.mark.parametrize("fmt", ["bag1", "mcap"])
+def test_a_truncated_bag_reads_what_is_intact_and_says_where_it_ends(tmp_path, mission, fmt):
+    path = write_bag(mission, tmp_path / "m", fmt)
+    f = path if fmt == "bag1" else next(path.glob("*.mcap"))
+    data = f.read_bytes()
+    f.write_bytes(data[: int(len(data) * 0.6)])  # the recorder lost power
+    with pytest.warns(DataWarning, match=r"truncated or damaged bag .* read the \d+ intact messages, which end at byte \d+ of"):
+        back = vanav.load(path, suite=mission.suite)
+    n = len(back.imu)
+    assert 0.5 * len(mission.imu) < n < 0.65 * len(mission.imu)
+    np.testing.assert_array_equal(back.imu.data, mission.imu.data[:n])  # the intact part is exact
+    for name in ("dvl", "tag_pose"):  # every stream up to the cut, as recorded in time order
+        tab = getattr(back, name)
+        assert tab.t[-1] > back.imu.t[-1] - 0.5 and tab.equals(getattr(mission, name).between(-1, tab.t[-1] + 1e-9))
+    tr = vanav.run(back)  # and it navigates
+    assert len(tr) == n

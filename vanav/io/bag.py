@@ -46,10 +46,24 @@ def _stamp_ns(msg) -> int:
     return int(st.sec) * 1_000_000_000 + int(st.nanosec)
 
 
+def _raw_messages(reader, conns):
+    """The raw messages of ``conns`` in file order, from one pass over the bag (cached)."""
+    cache = getattr(reader, "_vanav_cache", None)
+    if cache is None:
+        cache = {}
+        for conn, _, raw in reader.messages():
+            cache.setdefault(id(conn) if not hasattr(conn, "id") else conn.id, []).append((conn, raw))
+        reader._vanav_cache = cache
+    out = []
+    for c in conns:
+        out.extend(cache.get(id(c) if not hasattr(c, "id") else c.id, []))
+    return out
+
+
 def _collect(reader, conns, name: str, faults: list, source: str):
     """Messages of one topic ordered by header stamp; duplicates and out-of-order dropped."""
     stamps, msgs = [], []
-    for conn, _, raw in reader.messages(connections=conns):
+    for conn, raw in _raw_messages(reader, conns):
         try:
             msg = reader.deserialize(raw, conn.msgtype)
         except Exception as exc:  # a message the type store cannot decode
@@ -135,7 +149,7 @@ def _collect_fixed(reader, conns, faults: list, source: str):
     if layout is None or any(c.msgtype != msgtype for c in conns):
         return None
     ros = 2 if reader.is2 else 1
-    raws = [raw for _, _, raw in reader.messages(connections=conns)]
+    raws = [raw for _, raw in _raw_messages(reader, conns)]
     dec = _decode_fixed(raws, ros, layout)
     if dec is None:
         return None
@@ -163,6 +177,37 @@ def _collect_fixed(reader, conns, faults: list, source: str):
     return stamps[keep], {k: v[keep] for k, v in dec.items()}
 
 
+def _scan_ros1(path: Path):
+    """A complete ROS1 bag of known types, read by one sequential scan of its records (several
+    times faster than the indexed reader); None to use the indexed reader instead."""
+    from vanav.io.salvage import salvage
+
+    try:
+        bag = salvage(path, typestore)
+    except Exception:
+        return None
+    if bag.end != bag.size or not bag.connections or any(c.msgtype not in bag.typestore.types for c in bag.connections):
+        return None
+    return bag
+
+
+def _salvaged(path: Path, exc: Exception):
+    """A bag the indexed reader refused: read what is intact, or stop with one line."""
+    from vanav.io.salvage import salvage
+
+    why = f"{type(exc).__name__}: {exc}"
+    try:
+        bag = salvage(path, typestore)
+    except Exception:
+        raise InputError(f"{path}: not a readable ROS bag ({why})") from None
+    if len(bag) == 0:
+        raise InputError(f"{path}: not a readable ROS bag ({why}); no intact message found")
+    last = max(t for _, t, _ in bag._msgs)
+    warnings.warn(f"{path}: truncated or damaged bag ({why}); read the {len(bag)} intact messages, which end at byte "
+                  f"{bag.end} of {bag.size} (last message logged at {last} ns)", DataWarning, stacklevel=3)
+    return bag
+
+
 def read_bag(path: str | os.PathLike, suite=None):
     """Read a ROS1 ``.bag``, a ROS2 bag folder (sqlite3 or MCAP) or a bare ``.mcap`` / ``.db3``."""
     from rosbags.highlevel import AnyReader
@@ -182,11 +227,13 @@ def read_bag(path: str | os.PathLike, suite=None):
         the_suite = suite
     topics = the_suite.topics
     ros = 1 if path.suffix == ".bag" else 2
-    try:
-        reader = AnyReader([path], default_typestore=typestore(ros))
-        reader.open()
-    except Exception as exc:
-        raise InputError(f"{src}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+    reader = _scan_ros1(path) if ros == 1 else None
+    if reader is None:
+        try:
+            reader = AnyReader([path], default_typestore=typestore(ros))
+            reader.open()
+        except Exception as exc:
+            reader = _salvaged(path, exc)
     faults: list[Fault] = []
     try:
         by_topic = {}
@@ -391,6 +438,28 @@ def _finish(tmp: Path, path: Path) -> None:
     os.replace(tmp, path)
 
 
+class _Queue:
+    """Collects messages and writes them in time order, interleaved as a recorder would."""
+
+    def __init__(self, writer: _BagWriter):
+        self.bw = writer
+        self.items = []
+
+    def T(self, name):
+        return self.bw.T(name)
+
+    def header(self, t_ns, frame, topic):
+        return self.bw.header(t_ns, frame, topic)
+
+    def write(self, topic, msgtype, msg, t_ns):
+        self.items.append((t_ns, len(self.items), topic, msgtype, msg))
+
+    def flush(self):
+        for t_ns, _, topic, msgtype, msg in sorted(self.items, key=lambda it: (it[0], it[1])):
+            self.bw.write(topic, msgtype, msg, t_ns)
+        self.items.clear()
+
+
 def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
     """Write a Dataset with the recorded system's topics and types (atomically)."""
     from vanav.earth import ned_to_llh
@@ -404,7 +473,8 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
     topics = ds.suite.topics
     t0 = ds.t0_ns
     try:
-        with _BagWriter(tmp, fmt) as w:
+        with _BagWriter(tmp, fmt) as bw:
+            w = _Queue(bw)
             Imu = w.T("sensor_msgs/msg/Imu")
             Q0 = w.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
             cov_unknown = np.zeros(9)
@@ -492,6 +562,7 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
                     w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
                         header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
                         accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
+            w.flush()
         _finish(tmp, path)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
