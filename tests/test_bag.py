@@ -204,3 +204,17 @@ def test_a_truncated_bag_reads_what_is_intact_and_says_where_it_ends(tmp_path, m
         assert tab.t[-1] > back.imu.t[-1] - 0.5 and tab.equals(getattr(mission, name).between(-1, tab.t[-1] + 1e-9))
     tr = vanav.run(back)  # and it navigates
     assert len(tr) == n
+
+
+def test_a_topic_of_the_wrong_type_is_named(tmp_path):
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(get_types_from_msg("float64 depth\n", "acme_msgs/msg/Sonar"))
+    path = tmp_path / "acme"
+    with Writer(path, version=8) as w:
+        c = w.add_connection("/adis_imu", "acme_msgs/msg/Sonar", typestore=store)
+        w.write(c, 1, store.serialize_cdr(store.types["acme_msgs/msg/Sonar"](depth=3.0), "acme_msgs/msg/Sonar"))
+    with pytest.raises(InputError, match=r"topic /adis_imu has type acme_msgs/msg/Sonar, vanav reads it as sensor_msgs/msg/Imu"):
+        vanav.load(path)

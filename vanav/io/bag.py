@@ -244,6 +244,15 @@ def read_bag(path: str | os.PathLike, suite=None):
         for c in reader.connections:
             if c.msgtype not in reader.typestore.types:
                 raise InputError(f"{src}: topic {c.topic}: unknown message type {c.msgtype} and no definition in the bag")
+        expected = {topics.imu: "sensor_msgs/msg/Imu", topics.dvl: "waterlinked_a50_ros_driver/msg/DVL",
+                    topics.tag_pose: "geometry_msgs/msg/PoseWithCovarianceStamped",
+                    topics.tag_detections: "apriltag_ros/msg/AprilTagDetectionArray",
+                    topics.rtk_nav: "sbg_driver/msg/SbgEkfNav", topics.rtk_euler: "sbg_driver/msg/SbgEkfEuler",
+                    topics.gnss: "sensor_msgs/msg/NavSatFix"}
+        for c in reader.connections:
+            want = expected.get(c.topic)
+            if want is not None and c.msgtype != want:
+                raise InputError(f"{src}: topic {c.topic} has type {c.msgtype}, vanav reads it as {want} (see [topics])")
 
         def get(topic):
             return _collect(reader, by_topic[topic], topic, faults, src) if topic in by_topic else (np.zeros(0, np.int64), [])
