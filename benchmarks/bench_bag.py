@@ -9,24 +9,15 @@ vanav.load against rosbags' own deserialization of every message (the baseline, 
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
 import vanav
+from _timing import median_time
 from vanav.io.bag import write_bag
 from vanav.io.rostypes import typestore
 
-
-def median_time(fn, repeat):
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
 
 
 def deserialize_all(path, ros):

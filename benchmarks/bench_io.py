@@ -11,23 +11,14 @@ Prints medians of several runs, each as a ratio against a baseline run in the sa
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 import vanav
+from _timing import median_time
 
-
-def _median_time(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -35,7 +26,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
 
-    t_sim = _median_time(lambda: vanav.simulate("exp1-s3", seed=0), args.repeat)
+    t_sim = median_time(lambda: vanav.simulate("exp1-s3", seed=0), args.repeat)
     ds = vanav.simulate("exp1-s3", seed=0)
     print(f"simulate exp1-s3 ({ds.duration:.0f} s, {len(ds.imu)} IMU samples): median {t_sim:.3f} s "
           f"= {ds.duration / t_sim:.0f}x real time")
@@ -43,10 +34,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = ds.save(Path(tmp) / "s3")
         files = sorted(folder.glob("*.csv"))
-        t_base = _median_time(lambda: [np.loadtxt(f, delimiter=",", skiprows=1) for f in files], args.repeat)
-        t_load = _median_time(lambda: vanav.load(folder), args.repeat)
+        t_base = median_time(lambda: [np.loadtxt(f, delimiter=",", skiprows=1) for f in files], args.repeat)
+        t_load = median_time(lambda: vanav.load(folder), args.repeat)
         mb = sum(f.stat().st_size for f in files) / 1e6
-        t_save = _median_time(lambda: ds.save(Path(tmp) / "again"), args.repeat)
+        t_save = median_time(lambda: ds.save(Path(tmp) / "again"), args.repeat)
     print(f"numpy.loadtxt of the {len(files)} CSV files ({mb:.1f} MB): median {t_base:.3f} s (baseline)")
     print(f"vanav.load with validation:                 median {t_load:.3f} s = {t_load / t_base:.2f}x the baseline")
     print(f"Dataset.save (exact floats, atomic):        median {t_save:.3f} s = {t_save / t_base:.2f}x the baseline")

@@ -15,14 +15,13 @@ medians of several runs:
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 import tracemalloc
 
 import gtsam
 import numpy as np
 
 import vanav
+from _timing import median_time
 from vanav.earth import gravity
 from vanav.filters import Mekf, MekfConfig, run_mekf
 from vanav.filters import _core as core
@@ -30,14 +29,6 @@ from vanav.filters.mekf import Events, initial_covariance
 from vanav.filters.replay import _collect_aids, initial_state
 from vanav.models import ImuModel, TagBundleModel
 
-
-def median_time(fn, repeat):
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
 
 
 def main():

@@ -14,7 +14,7 @@ import pytest
 import vanav
 from vanav.cli import main
 from vanav.errors import DataWarning, InputError
-from vanav.io.bag import read_bag, write_bag, write_odometry
+from vanav.io.bag import write_bag, write_odometry
 from vanav.suite import save_suite
 
 BIN = Path(sys.executable).parent

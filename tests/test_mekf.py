@@ -3,7 +3,6 @@ the streaming and batch paths, gates and bad input."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import vanav
 from vanav import geometry as g
 from vanav.filters import Mekf, MekfConfig, run_mekf
 from vanav.filters.replay import _collect_aids, initial_state
-from vanav.models import DvlAid, ImuModel, ImuSample, PositionAid, TagBundleModel
+from vanav.models import DvlAid, ImuModel, PositionAid, TagBundleModel
 from vanav.stats import nees_band
 
 

@@ -67,6 +67,13 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("speed, tag distance and DVL bottom lock")
+    return _save(fig, path)
+
+
+def _save(fig, path) -> Path:
+    """Write a figure as PNG, atomically, and release it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     with atomic_write(path, "wb") as fh:
@@ -118,9 +125,4 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
         ax.legend(loc="upper right", fontsize=7, ncol=2)
     if title:
         axes[0].set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_write(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

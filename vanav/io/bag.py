@@ -10,6 +10,7 @@ from a Dataset (the simulator's missions), and estimates as ``nav_msgs/Odometry`
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import shutil
@@ -46,6 +47,28 @@ def _stamp_ns(msg) -> int:
     return int(st.sec) * 1_000_000_000 + int(st.nanosec)
 
 
+def _in_order(stamps: np.ndarray, topic: str, faults: list, source: str) -> np.ndarray:
+    """Keep-mask of messages in recording order whose header stamp is after the last kept one;
+    repeated and backward stamps are reported as faults (message indices)."""
+    keep = np.ones(stamps.size, dtype=bool)
+    last = -(2**62)
+    dup, back = [], []
+    for i, st in enumerate(stamps.tolist()):
+        if st == last:
+            keep[i] = False
+            dup.append(i)
+        elif st < last:
+            keep[i] = False
+            back.append(i)
+        else:
+            last = st
+    if dup:
+        faults.append(Fault(f"{source}:{topic}", "a repeated header stamp", tuple(dup)))
+    if back:
+        faults.append(Fault(f"{source}:{topic}", "a header stamp earlier than the previous one", tuple(back)))
+    return keep
+
+
 def _raw_messages(reader, conns):
     """The raw messages of ``conns`` in file order, from one pass over the bag (cached)."""
     cache = getattr(reader, "_vanav_cache", None)
@@ -73,23 +96,7 @@ def _collect(reader, conns, name: str, faults: list, source: str):
     if not stamps:
         return np.zeros(0, dtype=np.int64), []
     stamps = np.asarray(stamps, dtype=np.int64)
-    keep = np.ones(stamps.size, dtype=bool)
-    last = -(2**62)
-    dup = back = 0
-    for i, s in enumerate(stamps):  # the recording order; a stamp not after the last kept one is dropped
-        if s == last:
-            keep[i] = False
-            dup += 1
-        elif s < last:
-            keep[i] = False
-            back += 1
-        else:
-            last = s
-    if dup:
-        faults.append(Fault(f"{source}:{conns[0].topic}", "a repeated header stamp", tuple(np.flatnonzero(~keep)[:dup].tolist())))
-    if back:
-        faults.append(Fault(f"{source}:{conns[0].topic}", "a header stamp earlier than the previous one",
-                            tuple(np.flatnonzero(~keep).tolist())))
+    keep = _in_order(stamps, conns[0].topic, faults, source)
     return stamps[keep], [m for m, k in zip(msgs, keep) if k]
 
 
@@ -158,22 +165,7 @@ def _collect_fixed(reader, conns, faults: list, source: str):
     if _stamp_ns(first) != dec["stamp"][0]:
         return None
     stamps = dec["stamp"]
-    keep = np.ones(stamps.size, dtype=bool)
-    last = -(2**62)
-    dup, back = [], []
-    for i, st in enumerate(stamps.tolist()):
-        if st == last:
-            keep[i] = False
-            dup.append(i)
-        elif st < last:
-            keep[i] = False
-            back.append(i)
-        else:
-            last = st
-    if dup:
-        faults.append(Fault(f"{source}:{conns[0].topic}", "a repeated header stamp", tuple(dup)))
-    if back:
-        faults.append(Fault(f"{source}:{conns[0].topic}", "a header stamp earlier than the previous one", tuple(back)))
+    keep = _in_order(stamps, conns[0].topic, faults, source)
     return stamps[keep], {k: v[keep] for k, v in dec.items()}
 
 
@@ -214,7 +206,7 @@ def read_bag(path: str | os.PathLike, suite=None):
 
     from vanav.dataset import Dataset
     from vanav.earth import llh_to_ned
-    from vanav.suite import DatasetInfo, default_suite, load_suite
+    from vanav.suite import default_suite, load_suite
 
     path = Path(path)
     src = str(path)
@@ -438,13 +430,27 @@ def _pose_cov(w, t_vec, q, cov6):
     return w.T("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=np.asarray(cov6, dtype=np.float64).reshape(36))
 
 
-def _finish(tmp: Path, path: Path) -> None:
-    if path.exists():
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink()
-    os.replace(tmp, path)
+@contextlib.contextmanager
+def _atomic_bag(path: str | os.PathLike, fmt: str):
+    """A writer for ``path`` that writes into a temporary sibling and renames it into place only
+    when complete (an interrupted run leaves no bag that looks whole). Yields ``(writer, path)``."""
+    path = Path(path)
+    if fmt == "bag1" and path.suffix != ".bag":
+        path = path.with_suffix(".bag")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    tmp = tmpdir / path.name
+    try:
+        with _BagWriter(tmp, fmt) as w:
+            yield w, path
+        if path.exists():
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
 
 
 class _Queue:
@@ -473,108 +479,98 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
     """Write a Dataset with the recorded system's topics and types (atomically)."""
     from vanav.earth import ned_to_llh
 
-    path = Path(path)
-    if fmt == "bag1" and path.suffix != ".bag":
-        path = path.with_suffix(".bag")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
-    tmp = tmpdir / path.name
     topics = ds.suite.topics
     t0 = ds.t0_ns
-    try:
-        with _BagWriter(tmp, fmt) as bw:
-            w = _Queue(bw)
-            Imu = w.T("sensor_msgs/msg/Imu")
-            Q0 = w.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
-            cov_unknown = np.zeros(9)
-            cov_unknown[0] = -1.0  # ROS: orientation not provided
-            s_a = ds.suite.imu.accel_noise_density ** 2 * ds.suite.imu.rate_hz
-            s_g = ds.suite.imu.gyro_noise_density ** 2 * ds.suite.imu.rate_hz
-            for row in ds.imu.data:
+    with _atomic_bag(path, fmt) as (bw, path):
+        w = _Queue(bw)
+        Imu = w.T("sensor_msgs/msg/Imu")
+        Q0 = w.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
+        cov_unknown = np.zeros(9)
+        cov_unknown[0] = -1.0  # ROS: orientation not provided
+        s_a = ds.suite.imu.accel_noise_density ** 2 * ds.suite.imu.rate_hz
+        s_g = ds.suite.imu.gyro_noise_density ** 2 * ds.suite.imu.rate_hz
+        for row in ds.imu.data:
+            t_ns = _ns(row[0], t0)
+            w.write(topics.imu, "sensor_msgs/msg/Imu", Imu(
+                header=w.header(t_ns, "imu", topics.imu), orientation=Q0, orientation_covariance=cov_unknown,
+                angular_velocity=_vec3(w, row[4:7]), angular_velocity_covariance=np.eye(3).reshape(9) * s_g,
+                linear_acceleration=_vec3(w, row[1:4]), linear_acceleration_covariance=np.eye(3).reshape(9) * s_a), t_ns)
+        if ds.dvl is not None:
+            DVL = w.T("waterlinked_a50_ros_driver/msg/DVL")
+            Beam = w.T("waterlinked_a50_ros_driver/msg/DVLBeam")
+            tab = ds.dvl
+            alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), -1.0)
+            fom = tab["fom"] if "fom" in tab else np.zeros(len(tab))
+            prev = None
+            for i, row in enumerate(tab.data):
                 t_ns = _ns(row[0], t0)
-                w.write(topics.imu, "sensor_msgs/msg/Imu", Imu(
-                    header=w.header(t_ns, "imu", topics.imu), orientation=Q0, orientation_covariance=cov_unknown,
-                    angular_velocity=_vec3(w, row[4:7]), angular_velocity_covariance=np.eye(3).reshape(9) * s_g,
-                    linear_acceleration=_vec3(w, row[1:4]), linear_acceleration_covariance=np.eye(3).reshape(9) * s_a), t_ns)
-            if ds.dvl is not None:
-                DVL = w.T("waterlinked_a50_ros_driver/msg/DVL")
-                Beam = w.T("waterlinked_a50_ros_driver/msg/DVLBeam")
-                tab = ds.dvl
-                alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), -1.0)
-                fom = tab["fom"] if "fom" in tab else np.zeros(len(tab))
-                prev = None
-                for i, row in enumerate(tab.data):
-                    t_ns = _ns(row[0], t0)
-                    v = row[1:4]
-                    valid = bool(row[4])
-                    beams = [Beam(id=k, velocity=float(A50_BEAMS[k] @ v), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
-                                  rssi=-40.0, nsd=-90.0, valid=valid) for k in range(4)]
-                    dt_ms = 0.0 if prev is None else (row[0] - prev) * 1e3
-                    prev = row[0]
-                    w.write(topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", DVL(
-                        header=w.header(t_ns, "dvl", topics.dvl), time=dt_ms, velocity=_vec3(w, v), fom=float(fom[i]),
-                        altitude=float(alt[i]), beams=beams, velocity_valid=valid, status=0, form="json_v2"), t_ns)
-            if ds.tag_pose is not None:
-                PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
-                Det = w.T("apriltag_ros/msg/AprilTagDetection")
-                DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
-                tp = ds.tag_pose
-                ids = sorted(ds.suite.tags.layout) if ds.suite.tags else [0, 1, 2]
-                size = ds.suite.tags.size_m if ds.suite.tags else 0.412
-                iu = np.triu_indices(6)
-                has_cov = "cov_x_x" in tp
-                for row in tp.data:
-                    t_ns = _ns(row[0], t0)
-                    cov = np.zeros((6, 6))
-                    if has_cov:
-                        cov[iu] = row[9:30]
-                        cov = cov + np.triu(cov, 1).T
-                    pwc = _pose_cov(w, row[1:4], row[4:8], cov)
-                    w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
-                            PWCS(header=w.header(t_ns, "tag_bundle", topics.tag_pose), pose=pwc), t_ns)
-                    n = int(row[8])
-                    dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([size]),
-                                pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
-                            for k in range(n)]
-                    w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
-                            DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
-            if ds.gnss is not None:
-                Fix = w.T("sensor_msgs/msg/NavSatFix")
-                Status = w.T("sensor_msgs/msg/NavSatStatus")
-                g = ds.gnss
-                sig = g["sigma_m"] if "sigma_m" in g else np.full(len(g), ds.suite.position.sigma_m if ds.suite.position else 1.0)
-                for i, row in enumerate(g.data):
-                    t_ns = _ns(row[0], t0)
-                    w.write(topics.gnss, "sensor_msgs/msg/NavSatFix", Fix(
-                        header=w.header(t_ns, "gnss", topics.gnss), status=Status(status=0, service=1),
-                        latitude=float(row[1]), longitude=float(row[2]), altitude=float(row[3]),
-                        position_covariance=np.eye(3).reshape(9) * sig[i] ** 2, position_covariance_type=2), t_ns)
-            ref = ds.rtk if ds.rtk is not None else ds.truth
-            if ref is not None and ds.suite.site.origin_lat_deg is not None:
-                Nav = w.T("sbg_driver/msg/SbgEkfNav")
-                Eul = w.T("sbg_driver/msg/SbgEkfEuler")
-                Stat = w.T("sbg_driver/msg/SbgEkfStatus")
-                flags = dict(attitude_valid=True, heading_valid=True, velocity_valid=True, position_valid=True,
-                             vert_ref_used=True, mag_ref_used=False, gps1_vel_used=True, gps1_pos_used=True,
-                             gps1_course_used=False, gps1_hdt_used=True, gps2_vel_used=False, gps2_pos_used=False,
-                             gps2_course_used=False, gps2_hdt_used=False, odo_used=False)
-                mu0, l0, h0 = ds.suite.site.origin_rad()
-                llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
-                eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
-                for i, row in enumerate(ref.data):
-                    t_ns = _ns(row[0], t0)
-                    us = np.uint32((t_ns // 1000) % (2**32))
-                    w.write(topics.rtk_nav, "sbg_driver/msg/SbgEkfNav", Nav(
-                        header=w.header(t_ns, "sbg", topics.rtk_nav), time_stamp=us, velocity=_vec3(w, row[4:7]),
-                        velocity_accuracy=_vec3(w, [0.03] * 3), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
-                        undulation=np.float32(0.0), position_accuracy=_vec3(w, [0.04, 0.04, 0.1]), status=Stat(solution_mode=4, **flags)), t_ns)
-                    w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
-                        header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
-                        accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
-            w.flush()
-        _finish(tmp, path)
-    finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
+                v = row[1:4]
+                valid = bool(row[4])
+                beams = [Beam(id=k, velocity=float(A50_BEAMS[k] @ v), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
+                              rssi=-40.0, nsd=-90.0, valid=valid) for k in range(4)]
+                dt_ms = 0.0 if prev is None else (row[0] - prev) * 1e3
+                prev = row[0]
+                w.write(topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", DVL(
+                    header=w.header(t_ns, "dvl", topics.dvl), time=dt_ms, velocity=_vec3(w, v), fom=float(fom[i]),
+                    altitude=float(alt[i]), beams=beams, velocity_valid=valid, status=0, form="json_v2"), t_ns)
+        if ds.tag_pose is not None:
+            PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
+            Det = w.T("apriltag_ros/msg/AprilTagDetection")
+            DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
+            tp = ds.tag_pose
+            ids = sorted(ds.suite.tags.layout) if ds.suite.tags else [0, 1, 2]
+            size = ds.suite.tags.size_m if ds.suite.tags else 0.412
+            iu = np.triu_indices(6)
+            has_cov = "cov_x_x" in tp
+            for row in tp.data:
+                t_ns = _ns(row[0], t0)
+                cov = np.zeros((6, 6))
+                if has_cov:
+                    cov[iu] = row[9:30]
+                    cov = cov + np.triu(cov, 1).T
+                pwc = _pose_cov(w, row[1:4], row[4:8], cov)
+                w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
+                        PWCS(header=w.header(t_ns, "tag_bundle", topics.tag_pose), pose=pwc), t_ns)
+                n = int(row[8])
+                dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([size]),
+                            pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
+                        for k in range(n)]
+                w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
+                        DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+        if ds.gnss is not None:
+            Fix = w.T("sensor_msgs/msg/NavSatFix")
+            Status = w.T("sensor_msgs/msg/NavSatStatus")
+            g = ds.gnss
+            sig = g["sigma_m"] if "sigma_m" in g else np.full(len(g), ds.suite.position.sigma_m if ds.suite.position else 1.0)
+            for i, row in enumerate(g.data):
+                t_ns = _ns(row[0], t0)
+                w.write(topics.gnss, "sensor_msgs/msg/NavSatFix", Fix(
+                    header=w.header(t_ns, "gnss", topics.gnss), status=Status(status=0, service=1),
+                    latitude=float(row[1]), longitude=float(row[2]), altitude=float(row[3]),
+                    position_covariance=np.eye(3).reshape(9) * sig[i] ** 2, position_covariance_type=2), t_ns)
+        ref = ds.rtk if ds.rtk is not None else ds.truth
+        if ref is not None and ds.suite.site.origin_lat_deg is not None:
+            Nav = w.T("sbg_driver/msg/SbgEkfNav")
+            Eul = w.T("sbg_driver/msg/SbgEkfEuler")
+            Stat = w.T("sbg_driver/msg/SbgEkfStatus")
+            flags = dict(attitude_valid=True, heading_valid=True, velocity_valid=True, position_valid=True,
+                         vert_ref_used=True, mag_ref_used=False, gps1_vel_used=True, gps1_pos_used=True,
+                         gps1_course_used=False, gps1_hdt_used=True, gps2_vel_used=False, gps2_pos_used=False,
+                         gps2_course_used=False, gps2_hdt_used=False, odo_used=False)
+            mu0, l0, h0 = ds.suite.site.origin_rad()
+            llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
+            eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
+            for i, row in enumerate(ref.data):
+                t_ns = _ns(row[0], t0)
+                us = np.uint32((t_ns // 1000) % (2**32))
+                w.write(topics.rtk_nav, "sbg_driver/msg/SbgEkfNav", Nav(
+                    header=w.header(t_ns, "sbg", topics.rtk_nav), time_stamp=us, velocity=_vec3(w, row[4:7]),
+                    velocity_accuracy=_vec3(w, [0.03] * 3), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
+                    undulation=np.float32(0.0), position_accuracy=_vec3(w, [0.04, 0.04, 0.1]), status=Stat(solution_mode=4, **flags)), t_ns)
+                w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
+                    header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
+                    accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
+        w.flush()
     return path
 
 
@@ -583,36 +579,26 @@ def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2
     """Estimates as ``nav_msgs/Odometry`` (pose and twist with covariance), one topic per backend
     (``/vanav/<backend>/odometry``). Pose in the NED frame; twist in the body frame, as ROS defines
     Odometry's twist (in ``child_frame_id``)."""
-    path = Path(path)
-    if fmt == "bag1" and path.suffix != ".bag":
-        path = path.with_suffix(".bag")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
-    tmp = tmpdir / path.name
-    try:
-        with _BagWriter(tmp, fmt) as w:
-            Odom = w.T("nav_msgs/msg/Odometry")
-            TwC = w.T("geometry_msgs/msg/TwistWithCovariance")
-            Tw = w.T("geometry_msgs/msg/Twist")
-            for backend, tr in trajectories.items():
-                topic = f"/vanav/{backend.replace('-', '_')}/odometry"
-                R = quat_to_rot(tr.q)
-                for k in range(len(tr)):
-                    t_ns = _ns(tr.t[k], tr.t0_ns)
-                    cov = np.zeros((6, 6))
-                    if tr.cov_pa is not None:
-                        cov = tr.cov_pa[k]
-                    else:
-                        cov[np.arange(3), np.arange(3)] = tr.sigma[k, 0:3] ** 2
-                        cov[np.arange(3, 6), np.arange(3, 6)] = tr.sigma[k, 6:9] ** 2
-                    v_b = R[k].T @ tr.v[k]
-                    tcov = np.zeros((6, 6))
-                    tcov[np.arange(3), np.arange(3)] = tr.sigma[k, 3:6] ** 2
-                    twist = TwC(twist=Tw(linear=_vec3(w, v_b), angular=_vec3(w, [0.0, 0.0, 0.0])), covariance=tcov.reshape(36))
-                    w.write(topic, "nav_msgs/msg/Odometry", Odom(
-                        header=w.header(t_ns, frame_id, topic), child_frame_id=child_frame_id,
-                        pose=_pose_cov(w, tr.p[k], tr.q[k], cov), twist=twist), t_ns)
-        _finish(tmp, path)
-    finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
+    with _atomic_bag(path, fmt) as (w, path):
+        Odom = w.T("nav_msgs/msg/Odometry")
+        TwC = w.T("geometry_msgs/msg/TwistWithCovariance")
+        Tw = w.T("geometry_msgs/msg/Twist")
+        for backend, tr in trajectories.items():
+            topic = f"/vanav/{backend.replace('-', '_')}/odometry"
+            R = quat_to_rot(tr.q)
+            for k in range(len(tr)):
+                t_ns = _ns(tr.t[k], tr.t0_ns)
+                cov = np.zeros((6, 6))
+                if tr.cov_pa is not None:
+                    cov = tr.cov_pa[k]
+                else:
+                    cov[np.arange(3), np.arange(3)] = tr.sigma[k, 0:3] ** 2
+                    cov[np.arange(3, 6), np.arange(3, 6)] = tr.sigma[k, 6:9] ** 2
+                v_b = R[k].T @ tr.v[k]
+                tcov = np.zeros((6, 6))
+                tcov[np.arange(3), np.arange(3)] = tr.sigma[k, 3:6] ** 2
+                twist = TwC(twist=Tw(linear=_vec3(w, v_b), angular=_vec3(w, [0.0, 0.0, 0.0])), covariance=tcov.reshape(36))
+                w.write(topic, "nav_msgs/msg/Odometry", Odom(
+                    header=w.header(t_ns, frame_id, topic), child_frame_id=child_frame_id,
+                    pose=_pose_cov(w, tr.p[k], tr.q[k], cov), twist=twist), t_ns)
     return path
