@@ -64,7 +64,7 @@ def _noise(P, R, Qc, q_scale, h, with_accel, diagonal):
         E[6 + i, 3 + i] = 1.0
         E[9 + i, 6 + i] = -1.0
         E[12 + i, 9 + i] = 1.0
-    P += h2 * (E @ Qc @ E.T)
+    P += h2 * ((E @ Qc) @ np.ascontiguousarray(E.T))
 
 
 # Block sparsity of Ad = I + hA + (hA)^2/2 (5x5 blocks of 3: p, v, b_acc, theta, b_gyro)
@@ -262,7 +262,7 @@ def _dr_to_ins(P, R, vhold):
     T = np.eye(15)
     T[3:6, 3:6] = R
     T[3:6, 9:12] = -R @ k_skew(vhold)
-    P[:, :] = T @ P @ T.T
+    P[:, :] = (T @ P) @ np.ascontiguousarray(T.T)
 
 
 @njit(cache=True, error_model="numpy")
@@ -283,7 +283,33 @@ def velocity_cov_ned(P, x, vhold, mode):
     Tv = np.zeros((3, 15))
     Tv[:, 3:6] = R
     Tv[:, 9:12] = -R @ k_skew(vhold)
-    return Tv @ P @ Tv.T
+    return (Tv @ P) @ np.ascontiguousarray(Tv.T)
+
+
+@njit(cache=True, error_model="numpy")
+def _nis_small(S, r, o, d):
+    """``r' S^-1 r`` over the block ``o:o+d`` (d <= 3) by a small Cholesky; inf if not PD."""
+    L = np.zeros((3, 3))
+    for i in range(d):
+        for j in range(i + 1):
+            acc = S[o + i, o + j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not acc > 0.0:
+                    return np.inf
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    nis = 0.0
+    y = np.zeros(3)
+    for i in range(d):
+        acc = r[o + i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+        nis += y[i] * y[i]
+    return nis
 
 
 @njit(cache=True, error_model="numpy")
@@ -330,40 +356,58 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
                 _set_hold_block(P, ev_Rd[j] @ ev_R[j] @ ev_Rd[j].T)
     n_ev = j1 - j0
     if st[S_MODE] == 0.0 and n_ev > 0:
-        Hs = np.zeros((3 * n_ev, 15))
-        rs = np.zeros(3 * n_ev)
-        Rs = np.zeros((3 * n_ev, 3 * n_ev))
-        m = 0
+        # all aids of the instant: residuals, Jacobians, noise; S of the stack computed once
+        Ha = np.zeros((3 * n_ev, 15))
+        ra = np.zeros(3 * n_ev)
+        Ra = np.zeros((3 * n_ev, 3 * n_ev))
+        off = np.zeros(n_ev + 1, dtype=np.int64)
         h_ = np.zeros(3)
         r_ = np.zeros(3)
         H_ = np.zeros((3, 15))
         z_ = np.zeros(3)
-        for j in range(j0, j1):
+        for e in range(n_ev):
+            j = j0 + e
             z_[:] = ev_z[j]
             d = eval_aid(ev_typ[j], x, f, w, z_, ev_lever[j], ev_Rd[j], ev_flag[j], h_, r_, H_)
-            Hj = H_[:d]
-            Sj = Hj @ P @ Hj.T + ev_R[j][:d, :d]
-            nis = r_[:d] @ np.linalg.solve(Sj, r_[:d])
+            o = off[e]
+            Ha[o:o + d] = H_[:d]
+            ra[o:o + d] = r_[:d]
+            Ra[o:o + d, o:o + d] = ev_R[j][:d, :d]
+            off[e + 1] = o + d
+        ma = off[n_ev]
+        Ha = Ha[:ma]
+        PHa = P @ np.ascontiguousarray(Ha.T)  # contiguous operands keep '@' on the fast BLAS path
+        Sa = Ha @ PHa + Ra[:ma, :ma]
+        # per-aid NIS from the diagonal blocks of S, and the chi-square gates
+        keep = np.zeros(ma, dtype=np.bool_)
+        for e in range(n_ev):
+            j = j0 + e
+            o, d = off[e], off[e + 1] - off[e]
+            nis = _nis_small(Sa, ra, o, d)
             ev_nis[j] = nis
             if ev_gate[j] > 0.0 and nis > ev_gate[j]:
                 ev_status[j] = EV_GATED
                 continue
             ev_status[j] = EV_ACCEPTED
-            Hs[m:m + d] = Hj
-            rs[m:m + d] = r_[:d]
-            Rs[m:m + d, m:m + d] = ev_R[j][:d, :d]
+            keep[o:o + d] = True
             if ev_abs[j]:
                 st[S_LAST_ABS] = t
-            m += d
+        m = int(np.sum(keep))
         if m > 0:
-            H = Hs[:m]
-            Rm = Rs[:m, :m]
-            PHt = P @ H.T
-            S = H @ PHt + Rm
-            K = np.linalg.solve(S, PHt.T).T  # K = P H' S^-1
-            dx = K @ rs[:m]
+            if m == ma:
+                H, rs, Rm, PHt, S = Ha, ra[:ma], Ra[:ma, :ma], PHa, Sa
+            else:
+                idx = np.flatnonzero(keep)
+                H = Ha[idx]
+                rs = ra[idx]
+                Rm = Ra[idx][:, idx]
+                PHt = PHa[:, idx]
+                S = Sa[idx][:, idx]
+            K = np.ascontiguousarray(np.linalg.solve(S, np.ascontiguousarray(PHt.T)).T)  # K = P H' S^-1
+            dx = K @ rs
             IKH = np.eye(15) - K @ H
-            P[:, :] = IKH @ P @ IKH.T + K @ Rm @ K.T  # Joseph form
+            Kt = np.ascontiguousarray(K.T)
+            P[:, :] = (IKH @ P) @ np.ascontiguousarray(IKH.T) + (K @ Rm) @ Kt  # Joseph form
             for i in range(3):
                 x[i] += dx[i]
                 x[3 + i] += dx[3 + i]
