@@ -93,9 +93,9 @@ def _block_left_multiply(Phi, pattern, X, out, upper):
 
 
 @njit(cache=True, error_model="numpy")
-def _propagate(P, Phi, pattern, ws):
+def _propagate(P, Phi, pattern):
     """``P <- Phi P Phi'`` as ``Phi (Phi P)'``: two block-sparse products, the second one
-    for the upper triangle only (P is symmetric), then mirrored. (``ws`` is reserved scratch.)"""
+    for the upper triangle only (P is symmetric), then mirrored."""
     M = np.empty((15, 15))
     _block_left_multiply(Phi, pattern, P, M, False)
     MT = M.T.copy()
@@ -205,11 +205,11 @@ def _phi_ins(Phi, R, f_ins, w_ins, h, t_acc, t_gyro):
 
 
 @njit(cache=True, error_model="numpy")
-def _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg, ws):
+def _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg):
     """Covariance prediction with Ad = I + hA + (hA)^2/2 (eqs. (38), (40)) and INS propagation."""
     Phi = np.empty((15, 15))
     _phi_ins(Phi, R, f_ins, w_ins, h, cfg[C_T_ACC], cfg[C_T_GYRO])
-    _propagate(P, Phi, _PATTERN_INS, ws)
+    _propagate(P, Phi, _PATTERN_INS)
     _noise(P, R, Qc, q_scale, h, True, cfg[C_Q_DIAG] == 1.0)
     # eqs. (29)-(33): exact discretisation of p, v; exponential map for q
     a = np.empty(3)
@@ -224,7 +224,7 @@ def _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg, ws):
 
 
 @njit(cache=True, error_model="numpy")
-def _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg, ws):
+def _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
     ``p <- p + h R(q) v_hold``, ``v <- R(q) v_hold``, ``q`` by the gyro. Error model
@@ -244,7 +244,7 @@ def _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg, ws):
         A[9:12, 9:12] = -k_skew(w_ins)
         Phi = np.empty((15, 15))
         _phi_blocks(Phi, A, h)
-        _propagate(P, Phi, _PATTERN_DR, ws)
+        _propagate(P, Phi, _PATTERN_DR)
         _noise(P, R, Qc, q_scale, h, False, cfg[C_Q_DIAG] == 1.0)
         for i in range(3):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
@@ -315,7 +315,7 @@ def _nis_small(S, r, o, d):
 @njit(cache=True, error_model="numpy")
 def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
               ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate, j0, j1, ev_nis, ev_status,
-              x_post, P_post, ws):
+              x_post, P_post):
     """One pass of Algorithm 2 at time ``t`` with the IMU sample ``(f, w)`` (body frame), then
     propagation over ``h`` to the next sample. Events ``j0..j1`` are the aids of this instant.
     The posterior at ``t`` (after the update, before the prediction) is copied to
@@ -433,9 +433,9 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
     if h > 0.0:
         q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
         if st[S_MODE] == 0.0:
-            _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg, ws)
+            _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg)
         else:
-            _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg, ws)
+            _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg)
 
 
 @njit(cache=True, error_model="numpy")
@@ -454,7 +454,6 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     Pp = np.empty((15, 15))
     xs = np.empty(16)
     Ps = np.empty((15, 15))
-    ws = np.empty((3, 15, 15))
     for k in range(n):
         j1 = j
         while j1 < n_ev and ev_k[j1] == k:
@@ -466,12 +465,12 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
             nsub = int(math.ceil(h / max_dt))
         hs = h / nsub
         step_core(x, P, P0, vhold, st, t[k], f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd,
-                  ev_flag, ev_abs, ev_gate, j, j1, ev_nis, ev_status, xp, Pp, ws)
+                  ev_flag, ev_abs, ev_gate, j, j1, ev_nis, ev_status, xp, Pp)
         mode = int(st[S_MODE])
         vh = vhold.copy()
         for s in range(1, nsub):
             step_core(x, P, P0, vhold, st, t[k] + s * hs, f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever,
-                      ev_Rd, ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, xs, Ps, ws)
+                      ev_Rd, ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, xs, Ps)
         out_x[k] = xp
         out_mode[k] = mode
         record(out_sig, out_ppa, k, xp, Pp, vh, mode)

@@ -215,7 +215,6 @@ class Mekf:
         self._last_f = np.zeros(3)
         self._last_w = np.zeros(3)
         self._have_sample = False
-        self._ws = np.empty((3, 15, 15))  # scratch of the compiled core
 
     @classmethod
     def from_suite(cls, suite: Suite, x0, P0=None, config: MekfConfig | None = None, t0: float = 0.0) -> "Mekf":
@@ -280,10 +279,10 @@ class Mekf:
         hs = h / nsub
         xp, Pp = self.posterior_x, self.posterior_P
         core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, hs, self.Q, self.cfg,
-                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp, self._ws)
+                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp)
         for s in range(1, nsub):
             core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t + s * hs, f, w, hs, self.Q, self.cfg,
-                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)), self._ws)
+                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)))
         for i, aid in enumerate(aids):
             if ev.status[i] == core.EV_GATED:
                 self.rejected[aid.name] = self.rejected.get(aid.name, 0) + 1

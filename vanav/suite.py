@@ -15,6 +15,7 @@ import dataclasses
 import math
 import os
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -354,7 +355,7 @@ def _convert(where: str, hint, value, meta: dict):
     """Check and convert one TOML value against a dataclass field's type hint."""
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)) and type(None) in args:
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
         (inner,) = [a for a in args if a is not type(None)]
         return _convert(where, inner, value, meta)
     if hint is float:
