@@ -266,6 +266,20 @@ def _dr_to_ins(P, R, vhold):
 
 
 @njit(cache=True, error_model="numpy")
+def _rotate_cov(Rd, C):
+    """``Rd C Rd'`` for 3x3 matrices (the DVL-frame noise in the body frame)."""
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for a in range(3):
+                for b in range(3):
+                    acc += Rd[i, a] * C[a, b] * Rd[j, b]
+            out[i, j] = acc
+    return out
+
+
+@njit(cache=True, error_model="numpy")
 def _set_hold_block(P, Rv):
     for i in range(15):
         for j in range(3):
@@ -353,7 +367,7 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
         st[S_MODE] = 1.0
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
-                _set_hold_block(P, ev_Rd[j] @ ev_R[j] @ ev_Rd[j].T)
+                _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
     n_ev = j1 - j0
     if st[S_MODE] == 0.0 and n_ev > 0:
         # all aids of the instant: residuals, Jacobians, noise; S of the stack computed once
@@ -375,9 +389,10 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
             Ra[o:o + d, o:o + d] = ev_R[j][:d, :d]
             off[e + 1] = o + d
         ma = off[n_ev]
-        Ha = Ha[:ma]
-        PHa = P @ np.ascontiguousarray(Ha.T)  # contiguous operands keep '@' on the fast BLAS path
-        Sa = Ha @ PHa + Ra[:ma, :ma]
+        Ha = np.ascontiguousarray(Ha[:ma])  # contiguous operands keep '@' on the fast BLAS path
+        Ra = np.ascontiguousarray(Ra[:ma, :ma])
+        PHa = P @ np.ascontiguousarray(Ha.T)
+        Sa = Ha @ PHa + Ra
         # per-aid NIS from the diagonal blocks of S, and the chi-square gates
         keep = np.zeros(ma, dtype=np.bool_)
         for e in range(n_ev):
@@ -395,7 +410,7 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
         m = int(np.sum(keep))
         if m > 0:
             if m == ma:
-                H, rs, Rm, PHt, S = Ha, ra[:ma], Ra[:ma, :ma], PHa, Sa
+                H, rs, Rm, PHt, S = Ha, ra[:ma], Ra, PHa, Sa
             else:
                 idx = np.flatnonzero(keep)
                 H = Ha[idx]
@@ -426,7 +441,7 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
             if ev_typ[j] == AID_DVL:
                 ev_status[j] = EV_HOLD
                 if cfg[C_DR_MODE] == DR_PROPAGATE:
-                    _set_hold_block(P, ev_Rd[j] @ ev_R[j] @ ev_Rd[j].T)
+                    _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
     x_post[:] = x
     P_post[:, :] = P
     # -- prediction to the next sample

@@ -136,7 +136,10 @@ def _cmd_demo(args) -> int:
     scenarios = ["exp2", "exp2-dropout"]
     lines = ["# vanav demo: the paper's experiment 2, simulated", ""]
     rows = []
-    with tqdm(total=2 * len(scenarios), desc="demo", unit="step", disable=args.quiet) as bar:
+    with tqdm(total=2 * len(scenarios) + 1, desc="demo", unit="step", disable=args.quiet) as bar:
+        # compile (or load from the cache) the filter core first, so the speed column is the filter's
+        run(simulate("exp2", seed=args.seed).between(40.0, 41.0))
+        bar.update()
         for name in scenarios:
             ds = simulate(name, seed=args.seed)
             ds.save(out / name)
