@@ -147,9 +147,31 @@ def _collect_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int, stat
     return items, tags
 
 
+def _complete_suite(ds: Dataset) -> Dataset:
+    """A stream without its suite section would be ignored silently: use the section's defaults
+    instead and say so."""
+    import dataclasses
+    import warnings
+
+    from vanav.errors import DataWarning
+    from vanav.suite import DvlConfig, TagsConfig
+
+    changes = {}
+    if ds.dvl is not None and ds.suite.dvl is None:
+        changes["dvl"] = DvlConfig()
+        warnings.warn(f"{ds.name}: dvl data but no [dvl] section; using its defaults (lever arm 0, "
+                      f"sigma {DvlConfig().sigma_m_s} m/s)", DataWarning, stacklevel=3)
+    if ds.tag_pose is not None and ds.suite.tags is None:
+        changes["tags"] = TagsConfig()
+        warnings.warn(f"{ds.name}: tag poses but no [tags] section; using its defaults (psi_off "
+                      f"{TagsConfig().psi_off_deg} deg, d_thres {TagsConfig().d_thres_m} m)", DataWarning, stacklevel=3)
+    return dataclasses.replace(ds, suite=ds.suite.replace(**changes)) if changes else ds
+
+
 def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = False) -> Trajectory:
     """Replay a whole mission through the MEKF; returns the trajectory at every IMU sample."""
     wall0 = time.perf_counter()
+    ds = _complete_suite(ds)
     cfg = config or MekfConfig.from_suite(ds.suite)
     imu = ImuModel.from_config(ds.suite.imu)
     t_imu = np.ascontiguousarray(ds.imu.t)

@@ -271,3 +271,15 @@ def test_a_covariance_that_is_not_positive_definite_is_repaired_and_counted():
     m.step(np.array([0, 0, -m.g]), np.zeros(3), 0.004, [PositionAid(np.zeros(3), 1e-2)])
     assert m.n_repairs == 1
     assert np.linalg.eigvalsh(m.posterior_P).min() > 0.0
+
+
+def test_a_stream_without_its_suite_section_is_used_with_defaults_and_a_warning():
+    import dataclasses
+
+    from vanav.errors import DataWarning
+
+    ds = vanav.simulate("exp2", seed=7).between(0.0, 20.0)
+    bare = dataclasses.replace(ds, suite=ds.suite.replace(dvl=None))
+    with pytest.warns(DataWarning, match=r"dvl data but no \[dvl\] section"):
+        tr = run_mekf(bare)
+    assert tr.stats["dvl"]["total"] == len(ds.dvl) and tr.stats["updates"].get("dvl", 0) + tr.stats["dead_reckoning_holds"] > 0
