@@ -6,6 +6,7 @@ extrinsics and limits from ``[dvl]`` and decides which samples may aid at all.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -13,7 +14,13 @@ import numpy as np
 from vanav.models.aids import DvlAid
 from vanav.suite import DvlConfig
 
-__all__ = ["DvlModel", "DVL_REJECT_REASONS"]
+__all__ = ["DvlModel", "DVL_REJECT_REASONS", "A50_BEAMS"]
+
+# Waterlinked A50: a convex Janus array of four beams 22.5 deg off the z axis, at azimuths
+# 45, 135, 225 and 315 deg; beam k measures A50_BEAMS[k] . v (v in the DVL frame).
+_TILT = math.radians(22.5)
+A50_BEAMS = np.array([[math.sin(_TILT) * math.cos(a), math.sin(_TILT) * math.sin(a), math.cos(_TILT)]
+                      for a in np.radians([45.0, 135.0, 225.0, 315.0])])
 
 DVL_REJECT_REASONS = ("no_bottom_lock", "over_speed", "altitude")
 

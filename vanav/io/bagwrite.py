@@ -1,0 +1,260 @@
+"""Writing bags: a Dataset with exactly the recorded system's topics and types, and estimates as
+``nav_msgs/Odometry``. Every bag is written into a temporary sibling and renamed when complete."""
+
+from __future__ import annotations
+
+import math
+import os
+import contextlib
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from vanav.errors import InputError
+from vanav.geometry import quat_to_euler, quat_to_rot
+from vanav.io.rostypes import typestore
+from vanav.models.dvl import A50_BEAMS, _TILT
+
+__all__ = ["write_bag", "write_odometry", "BAG_FORMATS"]
+
+BAG_FORMATS = ("bag1", "bag2", "mcap")
+
+
+def _ns(t: float, t0_ns: int) -> int:
+    return int(t0_ns + round(t * 1e9))
+
+
+class _BagWriter:
+    """One writer for the three formats: ROS1 .bag, ROS2 sqlite3, ROS2 MCAP."""
+
+    def __init__(self, path: Path, fmt: str):
+        if fmt not in BAG_FORMATS:
+            raise InputError(f"unknown bag format {fmt!r} (one of {', '.join(BAG_FORMATS)})")
+        self.fmt = fmt
+        self.ros = 1 if fmt == "bag1" else 2
+        self.store = typestore(self.ros)
+        self.path = path
+        if fmt == "bag1":
+            from rosbags.rosbag1 import Writer
+
+            self.w = Writer(path)
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+
+            plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+            self.w = Writer(path, version=8, storage_plugin=plugin)
+        self.conns = {}
+        self.seq = {}
+
+    def __enter__(self):
+        self.w.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.w.close()
+
+    def T(self, name):
+        return self.store.types[name]
+
+    def header(self, t_ns: int, frame: str, topic: str):
+        Time = self.T("builtin_interfaces/msg/Time")
+        stamp = Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+        if self.ros == 1:
+            self.seq[topic] = self.seq.get(topic, -1) + 1
+            return self.T("std_msgs/msg/Header")(seq=self.seq[topic], stamp=stamp, frame_id=frame)
+        return self.T("std_msgs/msg/Header")(stamp=stamp, frame_id=frame)
+
+    def write(self, topic: str, msgtype: str, msg, t_ns: int):
+        if topic not in self.conns:
+            self.conns[topic] = self.w.add_connection(topic, msgtype, typestore=self.store)
+        data = self.store.serialize_ros1(msg, msgtype) if self.ros == 1 else self.store.serialize_cdr(msg, msgtype)
+        self.w.write(self.conns[topic], t_ns, data)
+
+
+def _vec3(w, v):
+    return w.T("geometry_msgs/msg/Vector3")(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _pose_cov(w, t_vec, q, cov6):
+    Pose = w.T("geometry_msgs/msg/Pose")
+    Point = w.T("geometry_msgs/msg/Point")
+    Quat = w.T("geometry_msgs/msg/Quaternion")
+    pose = Pose(position=Point(x=float(t_vec[0]), y=float(t_vec[1]), z=float(t_vec[2])),
+                orientation=Quat(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))
+    return w.T("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=np.asarray(cov6, dtype=np.float64).reshape(36))
+
+
+@contextlib.contextmanager
+def _atomic_bag(path: str | os.PathLike, fmt: str):
+    """A writer for ``path`` that writes into a temporary sibling and renames it into place only
+    when complete (an interrupted run leaves no bag that looks whole). Yields ``(writer, path)``."""
+    path = Path(path)
+    if fmt == "bag1" and path.suffix != ".bag":
+        path = path.with_suffix(".bag")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    tmp = tmpdir / path.name
+    try:
+        with _BagWriter(tmp, fmt) as w:
+            yield w, path
+        if path.exists():
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+class _Queue:
+    """Collects messages and writes them in time order, interleaved as a recorder would."""
+
+    def __init__(self, writer: _BagWriter):
+        self.bw = writer
+        self.items = []
+
+    def T(self, name):
+        return self.bw.T(name)
+
+    def header(self, t_ns, frame, topic):
+        return self.bw.header(t_ns, frame, topic)
+
+    def write(self, topic, msgtype, msg, t_ns):
+        self.items.append((t_ns, len(self.items), topic, msgtype, msg))
+
+    def flush(self):
+        for t_ns, _, topic, msgtype, msg in sorted(self.items, key=lambda it: (it[0], it[1])):
+            self.bw.write(topic, msgtype, msg, t_ns)
+        self.items.clear()
+
+
+def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
+    """Write a Dataset with the recorded system's topics and types (atomically)."""
+    from vanav.earth import ned_to_llh
+
+    topics = ds.suite.topics
+    t0 = ds.t0_ns
+    with _atomic_bag(path, fmt) as (bw, path):
+        w = _Queue(bw)
+        Imu = w.T("sensor_msgs/msg/Imu")
+        Q0 = w.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
+        cov_unknown = np.zeros(9)
+        cov_unknown[0] = -1.0  # ROS: orientation not provided
+        s_a = ds.suite.imu.accel_noise_density ** 2 * ds.suite.imu.rate_hz
+        s_g = ds.suite.imu.gyro_noise_density ** 2 * ds.suite.imu.rate_hz
+        for row in ds.imu.data:
+            t_ns = _ns(row[0], t0)
+            w.write(topics.imu, "sensor_msgs/msg/Imu", Imu(
+                header=w.header(t_ns, "imu", topics.imu), orientation=Q0, orientation_covariance=cov_unknown,
+                angular_velocity=_vec3(w, row[4:7]), angular_velocity_covariance=np.eye(3).reshape(9) * s_g,
+                linear_acceleration=_vec3(w, row[1:4]), linear_acceleration_covariance=np.eye(3).reshape(9) * s_a), t_ns)
+        if ds.dvl is not None:
+            DVL = w.T("waterlinked_a50_ros_driver/msg/DVL")
+            Beam = w.T("waterlinked_a50_ros_driver/msg/DVLBeam")
+            tab = ds.dvl
+            alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), -1.0)
+            fom = tab["fom"] if "fom" in tab else np.zeros(len(tab))
+            prev = None
+            for i, row in enumerate(tab.data):
+                t_ns = _ns(row[0], t0)
+                v = row[1:4]
+                valid = bool(row[4])
+                beams = [Beam(id=k, velocity=float(A50_BEAMS[k] @ v), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
+                              rssi=-40.0, nsd=-90.0, valid=valid) for k in range(4)]
+                dt_ms = 0.0 if prev is None else (row[0] - prev) * 1e3
+                prev = row[0]
+                w.write(topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", DVL(
+                    header=w.header(t_ns, "dvl", topics.dvl), time=dt_ms, velocity=_vec3(w, v), fom=float(fom[i]),
+                    altitude=float(alt[i]), beams=beams, velocity_valid=valid, status=0, form="json_v2"), t_ns)
+        if ds.tag_pose is not None:
+            PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
+            Det = w.T("apriltag_ros/msg/AprilTagDetection")
+            DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
+            tp = ds.tag_pose
+            ids = sorted(ds.suite.tags.layout) if ds.suite.tags else [0, 1, 2]
+            size = ds.suite.tags.size_m if ds.suite.tags else 0.412
+            iu = np.triu_indices(6)
+            has_cov = "cov_x_x" in tp
+            for row in tp.data:
+                t_ns = _ns(row[0], t0)
+                cov = np.zeros((6, 6))
+                if has_cov:
+                    cov[iu] = row[9:30]
+                    cov = cov + np.triu(cov, 1).T
+                pwc = _pose_cov(w, row[1:4], row[4:8], cov)
+                w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
+                        PWCS(header=w.header(t_ns, "tag_bundle", topics.tag_pose), pose=pwc), t_ns)
+                n = int(row[8])
+                dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([size]),
+                            pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
+                        for k in range(n)]
+                w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
+                        DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+        if ds.gnss is not None:
+            Fix = w.T("sensor_msgs/msg/NavSatFix")
+            Status = w.T("sensor_msgs/msg/NavSatStatus")
+            g = ds.gnss
+            sig = g["sigma_m"] if "sigma_m" in g else np.full(len(g), ds.suite.position.sigma_m if ds.suite.position else 1.0)
+            for i, row in enumerate(g.data):
+                t_ns = _ns(row[0], t0)
+                w.write(topics.gnss, "sensor_msgs/msg/NavSatFix", Fix(
+                    header=w.header(t_ns, "gnss", topics.gnss), status=Status(status=0, service=1),
+                    latitude=float(row[1]), longitude=float(row[2]), altitude=float(row[3]),
+                    position_covariance=np.eye(3).reshape(9) * sig[i] ** 2, position_covariance_type=2), t_ns)
+        ref = ds.rtk if ds.rtk is not None else ds.truth
+        if ref is not None and ds.suite.site.origin_lat_deg is not None:
+            Nav = w.T("sbg_driver/msg/SbgEkfNav")
+            Eul = w.T("sbg_driver/msg/SbgEkfEuler")
+            Stat = w.T("sbg_driver/msg/SbgEkfStatus")
+            flags = dict(attitude_valid=True, heading_valid=True, velocity_valid=True, position_valid=True,
+                         vert_ref_used=True, mag_ref_used=False, gps1_vel_used=True, gps1_pos_used=True,
+                         gps1_course_used=False, gps1_hdt_used=True, gps2_vel_used=False, gps2_pos_used=False,
+                         gps2_course_used=False, gps2_hdt_used=False, odo_used=False)
+            mu0, l0, h0 = ds.suite.site.origin_rad()
+            llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
+            eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
+            for i, row in enumerate(ref.data):
+                t_ns = _ns(row[0], t0)
+                us = np.uint32((t_ns // 1000) % (2**32))
+                w.write(topics.rtk_nav, "sbg_driver/msg/SbgEkfNav", Nav(
+                    header=w.header(t_ns, "sbg", topics.rtk_nav), time_stamp=us, velocity=_vec3(w, row[4:7]),
+                    velocity_accuracy=_vec3(w, [0.03] * 3), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
+                    undulation=np.float32(0.0), position_accuracy=_vec3(w, [0.04, 0.04, 0.1]), status=Stat(solution_mode=4, **flags)), t_ns)
+                w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
+                    header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
+                    accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
+        w.flush()
+    return path
+
+
+def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2", frame_id: str = "ned",
+                   child_frame_id: str = "base_link") -> Path:
+    """Estimates as ``nav_msgs/Odometry`` (pose and twist with covariance), one topic per backend
+    (``/vanav/<backend>/odometry``). Pose in the NED frame; twist in the body frame, as ROS defines
+    Odometry's twist (in ``child_frame_id``)."""
+    with _atomic_bag(path, fmt) as (w, path):
+        Odom = w.T("nav_msgs/msg/Odometry")
+        TwC = w.T("geometry_msgs/msg/TwistWithCovariance")
+        Tw = w.T("geometry_msgs/msg/Twist")
+        for backend, tr in trajectories.items():
+            topic = f"/vanav/{backend.replace('-', '_')}/odometry"
+            R = quat_to_rot(tr.q)
+            for k in range(len(tr)):
+                t_ns = _ns(tr.t[k], tr.t0_ns)
+                cov = np.zeros((6, 6))
+                if tr.cov_pa is not None:
+                    cov = tr.cov_pa[k]
+                else:
+                    cov[np.arange(3), np.arange(3)] = tr.sigma[k, 0:3] ** 2
+                    cov[np.arange(3, 6), np.arange(3, 6)] = tr.sigma[k, 6:9] ** 2
+                v_b = R[k].T @ tr.v[k]
+                tcov = np.zeros((6, 6))
+                tcov[np.arange(3), np.arange(3)] = tr.sigma[k, 3:6] ** 2
+                twist = TwC(twist=Tw(linear=_vec3(w, v_b), angular=_vec3(w, [0.0, 0.0, 0.0])), covariance=tcov.reshape(36))
+                w.write(topic, "nav_msgs/msg/Odometry", Odom(
+                    header=w.header(t_ns, frame_id, topic), child_frame_id=child_frame_id,
+                    pose=_pose_cov(w, tr.p[k], tr.q[k], cov), twist=twist), t_ns)
+    return path
