@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import AID_DVL, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
+from vanav.models.kernels import AID_DVL, dvl_body_velocity, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
 
 # cfg indices
 C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG = range(9)
@@ -358,7 +358,7 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
     # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l
     for j in range(j0, j1):
         if ev_typ[j] == AID_DVL:
-            vhold[:] = ev_Rd[j] @ ev_z[j] - np.cross(w_ins, ev_lever[j])
+            vhold[:] = dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j])
             st[S_HAVE_DVL] = 1.0
             st[S_HOLD_T] = t
     # -- enter dead reckoning when no absolute aid came for too long and a DVL exists

@@ -208,14 +208,14 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
                             ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s)
 
     nis: dict = {}
+    sensors = np.array(ev.sensor, dtype=object)
+    stats["gated"], stats["updates"] = {}, {}
     for name in sorted(set(ev.sensor)):
-        sel = np.array([s == name for s in ev.sensor]) & (ev.status != core.EV_UNUSED)
-        sel &= ev.status != core.EV_HOLD
-        nis[name] = (t[ev_k[sel]], ev.nis[sel], ev.status[sel] == core.EV_ACCEPTED)
-        gated = int(np.sum((np.array([s == name for s in ev.sensor])) & (ev.status == core.EV_GATED)))
-        stats.setdefault("gated", {})[name] = gated
-    used = {name: int(np.sum((np.array([s == name for s in ev.sensor])) & (ev.status == core.EV_ACCEPTED))) for name in set(ev.sensor)}
-    stats["updates"] = used
+        mine = sensors == name
+        seen = mine & (ev.status != core.EV_UNUSED) & (ev.status != core.EV_HOLD)
+        nis[name] = (t[ev_k[seen]], ev.nis[seen], ev.status[seen] == core.EV_ACCEPTED)
+        stats["gated"][name] = int(np.sum(mine & (ev.status == core.EV_GATED)))
+        stats["updates"][name] = int(np.sum(mine & (ev.status == core.EV_ACCEPTED)))
     stats["dead_reckoning_holds"] = int(np.sum(ev.status == core.EV_HOLD))
     stats["covariance_resets"] = int(st[core.S_N_RESETS])
     stats["covariance_repairs"] = int(st[core.S_N_REPAIRS])

@@ -53,6 +53,13 @@ def _positive(v: float) -> str | None:
     return None if v > 0.0 else "must be > 0"
 
 
+def _rpy_to_rot(rpy_deg) -> np.ndarray:
+    """The rotation of a ``rotation_rpy_deg`` key (ZYX, degrees): sensor frame -> body frame."""
+    from vanav.geometry import euler_to_rot
+
+    return euler_to_rot(*np.radians(rpy_deg))
+
+
 def _meta(check=None, length: int | None = None) -> dict:
     return {"check": check, "length": length}
 
@@ -102,9 +109,7 @@ class ImuConfig:
 
     @property
     def R_imu_to_body(self) -> np.ndarray:
-        from vanav.geometry import euler_to_rot
-
-        return euler_to_rot(*np.radians(self.rotation_rpy_deg))
+        return _rpy_to_rot(self.rotation_rpy_deg)
 
 
 @dataclass(frozen=True)
@@ -121,9 +126,7 @@ class DvlConfig:
 
     @property
     def R_dvl_to_body(self) -> np.ndarray:
-        from vanav.geometry import euler_to_rot
-
-        return euler_to_rot(*np.radians(self.rotation_rpy_deg))
+        return _rpy_to_rot(self.rotation_rpy_deg)
 
 
 @dataclass(frozen=True)
@@ -147,6 +150,11 @@ class CameraConfig:
     distortion: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0), metadata=_meta(length=5))
     rate_hz: float = field(default=15.0, metadata=_meta(_positive))
     extra: dict = field(default_factory=dict)
+
+    @property
+    def R_mount_to_body(self) -> np.ndarray:
+        """The camera's forward-looking mount frame -> body."""
+        return _rpy_to_rot(self.rotation_rpy_deg)
 
     @property
     def K(self) -> np.ndarray:

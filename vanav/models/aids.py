@@ -19,7 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from vanav.models.kernels import AID_DVL, AID_GRAVITY, AID_HEADING, AID_POSITION, AID_VELOCITY, eval_aid
+from vanav.models.kernels import (
+    AID_DVL,
+    AID_GRAVITY,
+    AID_HEADING,
+    AID_POSITION,
+    AID_VELOCITY,
+    dvl_body_velocity,
+    eval_aid,
+)
 from vanav.models.state import ImuSample, NavState
 
 __all__ = ["Aid", "PositionAid", "VelocityAid", "DvlAid", "GravityAid", "HeadingAid", "noise_matrix"]
@@ -142,7 +150,7 @@ class DvlAid(Aid):
     def body_velocity(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
         """Eq. (4): the body-origin velocity ``v_b = R_d z - (w - b_g) x l`` implied by the sample."""
         rate = np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float) - x.b_gyro
-        return self.R_d @ self.z - np.cross(rate, self.lever_arm)
+        return dvl_body_velocity(self.z, self.R_d, rate, self.lever_arm)
 
 
 class GravityAid(Aid):

@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_DIMS", "eval_aid",
+__all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_DIMS", "eval_aid", "dvl_body_velocity",
            "k_skew", "k_quat_to_rot", "k_quat_mul", "k_quat_exp", "k_ssa"]
 
 AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING = 0, 1, 2, 3, 4
@@ -75,6 +75,13 @@ def k_quat_exp(th):
 @njit(cache=True)
 def k_ssa(a):
     return math.pi - ((math.pi - a) % (2.0 * math.pi))
+
+
+@njit(cache=True)
+def dvl_body_velocity(z, R_d, w_ins, lever):
+    """Eq. (4) with vanav's lever-arm sign: the body-origin velocity ``v_b = R_d z - w_ins x l``
+    implied by a DVL-frame sample ``z`` (``w_ins``: bias-corrected body rate)."""
+    return R_d @ z - np.cross(w_ins, lever)
 
 
 @njit(cache=True)

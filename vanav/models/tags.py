@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vanav.geometry import euler_to_rot, rot_to_euler, rot_x, rot_z, skew, yaw_jacobian
+from vanav.geometry import rot_to_euler, rot_x, rot_z, skew, yaw_jacobian
 from vanav.models.aids import HeadingAid, PositionAid
 from vanav.suite import CameraConfig, TagsConfig
 
@@ -70,7 +70,7 @@ class TagBundleModel:
     @classmethod
     def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None) -> "TagBundleModel":
         camera = camera or CameraConfig()
-        R_mount = euler_to_rot(*np.radians(camera.rotation_rpy_deg))
+        R_mount = camera.R_mount_to_body
         return cls(
             psi_off=tags.psi_off_rad,
             t_b_cam=np.asarray(camera.t_b_cam_m, dtype=float),
