@@ -122,6 +122,10 @@ class DvlConfig:
     max_speed_m_s: float = field(default=3.75, metadata=_meta(_positive))  # Waterlinked A50
     min_altitude_m: float = field(default=0.05, metadata=_meta(_finite_nonneg))
     max_altitude_m: float = field(default=50.0, metadata=_meta(_positive))
+    # residual calibration error after calibration (1-sigma): per-axis scale factor and mounting
+    # misalignment; the factor graphs estimate both when they are given (0 = perfectly calibrated)
+    scale_sigma: float = field(default=0.0, metadata=_meta(_finite_nonneg))
+    misalignment_sigma_deg: float = field(default=0.0, metadata=_meta(_finite_nonneg))
     extra: dict = field(default_factory=dict)
 
     @property
@@ -492,7 +496,7 @@ def default_suite() -> Suite:
         ),
         imu=ImuConfig(**imu_noise_from_datasheet(0.09, 0.008, 1.8, 3.6, correlation_time_s=1000.0), t_acc_s=1000.0, t_gyro_s=1000.0),
         # 1 cm/s white noise plus the residuals of an imperfect calibration (scale, alignment)
-        dvl=DvlConfig(lever_arm_m=(0.8, 0.0, 0.35), sigma_m_s=0.012),
+        dvl=DvlConfig(lever_arm_m=(0.8, 0.0, 0.35), sigma_m_s=0.012, scale_sigma=0.003, misalignment_sigma_deg=0.1),
         camera=CameraConfig(),
         tags=TagsConfig(),
         position=PositionConfig(sigma_m=1.5),

@@ -57,6 +57,7 @@ class Trajectory:
     t0_ns: int = 0
     stats: dict = field(default_factory=dict)
     nis: dict = field(default_factory=dict)  # sensor -> (t, nis, accepted) arrays
+    variants: dict = field(default_factory=dict)  # other estimates of the same run, e.g. "smoothed"
 
     p = property(lambda self: self.x[:, 0:3])
     v = property(lambda self: self.x[:, 3:6])
