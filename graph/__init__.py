@@ -1,7 +1,15 @@
-"""vanav.graph: the GTSAM factor-graph backends (fixed-lag and full-batch smoothers).
+"""vanav.graph: the factor-graph backends on GTSAM IMU preintegration.
 
-Installed as ``vanav.graph`` (setuptools ``package-dir``). The factors call the shared
-sensor-model layer (:mod:`vanav.models`); they arrive with the factor-graph work.
+* :func:`run_batch` -- the whole mission after the fact (full smoother, every keyframe's marginals);
+* :func:`run_fixed_lag` -- online, an ``IncrementalFixedLagSmoother`` as the MEKF's comparator;
+* :class:`GraphConfig` -- keyframes, lag, robust noise, optimiser (``[graph]`` in suite.toml).
+
+Installed as ``vanav.graph`` (setuptools ``package-dir``). Both read the shared sensor-model
+layer (:mod:`vanav.models`, :mod:`vanav.measurements`) as the MEKF does.
 """
 
-__all__: list[str] = []
+from vanav.graph.common import GraphConfig
+from vanav.graph.batch import run_batch
+from vanav.graph.fixed_lag import run_fixed_lag
+
+__all__ = ["GraphConfig", "run_batch", "run_fixed_lag"]

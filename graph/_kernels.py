@@ -1,0 +1,283 @@
+"""Compiled pieces of the factor graphs: measurement factors linearised at their true time.
+
+A measurement at ``t`` between keyframes ``k`` (at ``t_k``) and ``k+1`` is tied to keyframe
+``k`` through the IMU: the keyframe's state is propagated over the IMU samples from ``t_k`` to
+``t`` exactly (the last sample only for the fraction of its interval up to ``t``) with the INS
+mechanisation of the MEKF and constant biases, the shared aid kernel
+:func:`vanav.models.kernels.eval_aid` is evaluated there, and its Jacobian is carried back to
+the keyframe with the product of the per-sample transition matrices. So a DVL ping 40 ms after
+a keyframe sees the motion of those 40 ms (no time-quantisation bias), and the factor is a
+function of ``X(k), V(k), B(k)`` only.
+
+Jacobians come out in GTSAM's tangent spaces, key by key: ``X`` (Pose3) ``[omega, v_body]``
+with ``R <- R Exp(omega)``, ``t <- t + R v_body``; ``V`` the NED velocity; ``B``
+(``imuBias.ConstantBias``) ``[acc, gyro]``. In the 15 columns: 0:6 X, 6:9 V, 9:15 B.
+Columns 15:21: the DVL calibration ``C`` (``[scale s (3), misalignment mu (3)]``, a vector):
+the sensed velocity is ``diag(1 + s) Exp(mu) h`` for the DVL model's ``h``.
+Rows are whitened by the measurement noise and, with a Huber threshold, by the robust weight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from vanav.filters._core import _phi_ins
+from vanav.models.kernels import AID_DVL, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
+
+N_COLS = 21
+
+MAX_STEPS = 512  # IMU sub-steps from a keyframe to a measurement (the interval, with gap sub-steps)
+_NO_DECAY = 1e300  # bias time constant: biases are constant over a preintegration interval
+
+
+@njit(cache=True, error_model="numpy")
+def _ins_step(x, f, w, h):
+    """One INS step of length ``h`` with the sample ``(f, w)`` (eqs. (29)-(33), biases removed)."""
+    R = k_quat_to_rot(x[9:13])
+    fi = f - x[6:9]
+    wi = w - x[13:16]
+    return R, fi, wi, R @ fi
+
+
+@njit(cache=True, error_model="numpy")
+def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, Phis):
+    """Propagate ``x`` (16, in place) from ``t0`` (in sample ``i0``'s interval) to ``t_end``.
+
+    Stores each step's 15x15 transition in ``Phis`` (when it is not empty) and returns
+    ``(n_steps, j)``: ``j`` is the IMU sample active at ``t_end``.
+    """
+    n = t_imu.size
+    i = i0
+    tc = t0
+    steps = 0
+    while i + 1 < n and t_imu[i + 1] <= tc + 1e-12:
+        i += 1
+    while tc < t_end - 1e-12:
+        t_next = t_imu[i + 1] if i + 1 < n else math.inf
+        h = min(t_next, t_end, tc + max_dt) - tc
+        R, fi, wi, a = _ins_step(x, f[i], w[i], h)
+        if Phis.shape[0] > 0:
+            if steps >= Phis.shape[0]:
+                return -1, i
+            _phi_ins(Phis[steps], R, fi, wi, h, _NO_DECAY, _NO_DECAY)
+        a[2] += g
+        for k in range(3):
+            x[k] += h * x[3 + k] + 0.5 * h * h * a[k]
+            x[3 + k] += h * a[k]
+        q = k_quat_mul(x[9:13], k_quat_exp(wi * h))
+        x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+        tc += h
+        steps += 1
+        if i + 1 < n and tc >= t_imu[i + 1] - 1e-12:
+            i += 1
+    return steps, i
+
+
+@njit(cache=True, error_model="numpy")
+def _chol3(Rm, d, L):
+    """Lower Cholesky factor of the leading ``d x d`` block (d <= 3); False if not positive."""
+    for i in range(d):
+        for j in range(i + 1):
+            s = Rm[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not (s > 0.0):
+                    return False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
+              cal, use_cal, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
+    """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
+
+    ``xk``: keyframe states (K x 16, Algorithm 2 order); ``kf_t``/``kf_i``: their times and the IMU
+    sample each lies in. ``out_e2``: squared Mahalanobis norm of the residual (before the robust
+    weight), ``out_wt``: the Huber weight applied to the rows (1 inside the threshold).
+    ``cal``: the DVL calibration estimate, applied to DVL measurements when ``use_cal``.
+    Returns the number of measurements that could not be evaluated (left with zero rows).
+    """
+    Mcal = k_quat_to_rot(k_quat_exp(cal[3:6]))
+    Hcal = np.zeros((3, 6))
+    Hc = np.zeros((3, 15))
+    Hn = np.zeros((3, 15))
+    m = anchor.size
+    Phis = np.empty((MAX_STEPS if want_jac else 0, 15, 15))
+    x = np.empty(16)
+    hh = np.zeros(3)
+    r = np.zeros(3)
+    H = np.zeros((3, 15))
+    L = np.zeros((3, 3))
+    zz = np.zeros(3)
+    xt = np.empty(16)
+    bad = 0
+    steps, j = 0, 0
+    Rk = np.eye(3)
+    for e in range(m):
+        k = anchor[e]
+        # measurements of one instant (a tag pose's position and heading) share one propagation
+        if e == 0 or anchor[e - 1] != k or t_meas[e - 1] != t_meas[e]:
+            xt[:] = xk[k]
+            Rk = k_quat_to_rot(xk[k, 9:13])
+            steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_meas[e], g, max_dt, Phis)
+        x[:] = xt
+        zz[:] = z[e]
+        d = eval_aid(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
+        out_dim[e] = d
+        calibrated = use_cal and typ[e] == AID_DVL
+        if calibrated:  # z = diag(1+s) M h: residual, Jacobians wrt x (scaled) and wrt C
+            Mh = Mcal @ hh
+            SMS = Mcal @ k_skew(hh.copy())
+            for i in range(3):
+                r[i] = zz[i] - (1.0 + cal[i]) * Mh[i]
+                for c in range(6):
+                    Hcal[i, c] = 0.0
+                Hcal[i, i] = Mh[i]
+                for c in range(3):
+                    Hcal[i, 3 + c] = -(1.0 + cal[i]) * SMS[i, c]
+            H[:3] = (np.diag(1.0 + cal[0:3]) @ Mcal) @ H[:3]
+        if steps < 0 or not _chol3(Rn[e], d, L):
+            bad += 1
+            out_A[e] = 0.0
+            out_b[e] = 0.0
+            out_e2[e] = 0.0
+            out_wt[e] = 0.0
+            continue
+        # whiten: L^-1 r, L^-1 H (forward substitution)
+        e2 = 0.0
+        for i in range(d):
+            s = r[i]
+            for kk in range(i):
+                s -= L[i, kk] * out_b[e, kk]
+            out_b[e, i] = s / L[i, i]
+            e2 += out_b[e, i] ** 2
+        for i in range(d, 3):
+            out_b[e, i] = 0.0
+        out_e2[e] = e2
+        wt = 1.0
+        if huber[e] > 0.0 and e2 > huber[e] * huber[e]:
+            wt = huber[e] / math.sqrt(e2)
+        out_wt[e] = wt
+        sw = math.sqrt(wt)
+        for i in range(d):
+            out_b[e, i] *= sw
+        if not want_jac:
+            continue
+        # carry H back to the keyframe: H <- H Phi_{n-1} ... Phi_0 (preallocated buffers)
+        for i in range(d):
+            for c in range(15):
+                Hc[i, c] = H[i, c]
+        for s_ in range(steps - 1, -1, -1):
+            P = Phis[s_]
+            for i in range(d):
+                for c in range(15):
+                    acc = 0.0
+                    for kk in range(15):
+                        acc += Hc[i, kk] * P[kk, c]
+                    Hn[i, c] = acc
+            for i in range(d):
+                for c in range(15):
+                    Hc[i, c] = Hn[i, c]
+        # error state [dp, dv, dba, dth, dbg] -> tangents [X: omega, v_body | V | B: acc, gyro]
+        Ht = np.zeros((3, 15))
+        for i in range(d):
+            for c in range(3):
+                Ht[i, c] = Hc[i, 9 + c]
+                acc = 0.0
+                for kk in range(3):
+                    acc += Hc[i, kk] * Rk[kk, c]
+                Ht[i, 3 + c] = acc
+                Ht[i, 6 + c] = Hc[i, 3 + c]
+                Ht[i, 9 + c] = Hc[i, 6 + c]
+                Ht[i, 12 + c] = Hc[i, 12 + c]
+        Ht2 = np.zeros((3, N_COLS))
+        Ht2[:, :15] = Ht
+        if calibrated:
+            Ht2[:, 15:] = Hcal
+        for i in range(d):
+            for c in range(N_COLS):
+                s = Ht2[i, c]
+                for kk in range(i):
+                    s -= L[i, kk] * out_A[e, kk, c]
+                out_A[e, i, c] = s / L[i, i]
+        for i in range(d):
+            for c in range(N_COLS):
+                out_A[e, i, c] *= sw
+        for i in range(d, 3):
+            out_A[e, i, :] = 0.0
+    return bad
+
+
+@njit(cache=True, error_model="numpy")
+def robust_cost(e2, huber, dim):
+    """``sum rho(e)``: ``e^2/2`` inside the Huber threshold, ``k|e| - k^2/2`` outside."""
+    total = 0.0
+    for e in range(e2.size):
+        if dim[e] == 0:
+            continue
+        k = huber[e]
+        if k > 0.0 and e2[e] > k * k:
+            total += k * math.sqrt(e2[e]) - 0.5 * k * k
+        else:
+            total += 0.5 * e2[e]
+    return total
+
+
+@njit(cache=True, error_model="numpy")
+def fill_outputs(xk, kf_t, kf_i, xk_next, blend, t_imu, f, w, g, max_dt, out_x, out_kf):
+    """States at every IMU sample from ``kf_i[k]`` to the next keyframe's sample, propagated from
+    keyframe ``k``; with ``blend`` the mismatch to keyframe ``k+1``'s estimate ``xk_next[k]`` is
+    spread linearly over the interval (position, velocity, biases; attitude by its rotation vector),
+    so that a smoothed trajectory is continuous. ``out_kf[i]``: the keyframe each row comes from."""
+    K = kf_t.size
+    n = t_imu.size
+    empty = np.empty((0, 15, 15))
+    x = np.empty(16)
+    for k in range(K):
+        i_end = kf_i[k + 1] if k + 1 < K else n
+        x[:] = xk[k]
+        tc = kf_t[k]
+        i0 = kf_i[k]
+        start = x.copy()
+        # mismatch at the next keyframe
+        corr = np.zeros(15)
+        if blend and k + 1 < K:
+            xe = start.copy()
+            propagate(xe, t_imu, f, w, i0, tc, kf_t[k + 1], g, max_dt, empty)
+            for c in range(9):
+                corr[c] = xk_next[k, c] - xe[c]
+            for c in range(3):
+                corr[12 + c] = xk_next[k, 13 + c] - xe[13 + c]
+            # attitude: rotation vector of q_fwd^-1 q_next
+            qa = xe[9:13]
+            qb = xk_next[k, 9:13]
+            qc = np.array([qa[0], -qa[1], -qa[2], -qa[3]])
+            dq = k_quat_mul(qc, qb)
+            if dq[0] < 0.0:
+                dq = -dq
+            s = math.sqrt(dq[1] ** 2 + dq[2] ** 2 + dq[3] ** 2)
+            ang = 2.0 * math.atan2(s, dq[0])
+            for c in range(3):
+                corr[9 + c] = dq[1 + c] * (ang / s) if s > 1e-12 else 2.0 * dq[1 + c]
+        span = (kf_t[k + 1] - kf_t[k]) if k + 1 < K else 1.0
+        for i in range(i0, i_end):
+            if i > i0 or t_imu[i] > tc:
+                propagate(x, t_imu, f, w, i0 if i == i0 else i - 1, tc, t_imu[i], g, max_dt, empty)
+                tc = t_imu[i]
+            out_x[i] = x
+            out_kf[i] = k
+            if blend and k + 1 < K:
+                a = (t_imu[i] - kf_t[k]) / span
+                for c in range(9):
+                    out_x[i, c] += a * corr[c]
+                for c in range(3):
+                    out_x[i, 13 + c] += a * corr[12 + c]
+                q = k_quat_mul(x[9:13], k_quat_exp(a * corr[9:12]))
+                out_x[i, 9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)

@@ -1,0 +1,239 @@
+"""The full-batch smoother: the whole mission as one factor graph, solved after the mission.
+
+Each iteration, GTSAM linearises the IMU factors and priors (C++), the measurement factors are
+linearised in one compiled pass at their true times (:mod:`vanav.graph._kernels`), both go into
+one Gaussian factor graph, and GTSAM eliminates it (multifrontal Cholesky, COLAMD ordering) for
+the step, which is retracted on the manifold. Levenberg-Marquardt damping is added only when a
+Gauss-Newton step fails to lower the cost; ``optimizer = "gauss-newton"`` never damps.
+Marginal covariances of every keyframe come from the final linearisation (:class:`gtsam.Marginals`).
+
+Linearising the measurement factors in Python-free code and handing GTSAM plain Jacobian
+factors is what makes the batch fast: a Python ``CustomFactor`` would be called from inside the
+optimiser once per factor and iteration, with a copy of the values each time.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from vanav.dataset import Dataset
+from vanav.errors import DataWarning
+from vanav.trajectory import Trajectory
+
+from vanav.graph import _kernels as kern
+from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_state, keyframe_trajectory,
+                                nis_by_sensor, priors, states_from_values, to_bias)
+
+__all__ = ["run_batch", "measurement_factors", "imu_graph"]
+
+
+def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0) -> list:
+    """Whitened :class:`gtsam.JacobianFactor` s, one per keyframe and kind, rows stacked.
+
+    Keys ``X(k), V(k), B(k)``; with the DVL calibration estimated, DVL rows go on
+    ``X(k), V(k), C`` instead (a Jacobian factor has at most three keys here). Their bias
+    columns are then left out: the gyro bias enters a DVL ping only through the lever-arm rate
+    (``|l| db_g``, 1e-5 m/s against a 1-cm/s noise) and the <= 0.1 s propagation to the ping
+    (smaller still); the residual itself is always evaluated with the current biases.
+    """
+    m = prob.meas if meas is None else meas
+    mask = np.arange(3)[None, :] < dim[:, None]
+    is_dvl = (m.sensor == "dvl") if prob.cal_sigma is not None else np.zeros(len(m), dtype=bool)
+    out = []
+    for pick, third in ((~is_dvl, "B"), (is_dvl, "C")):
+        rows_A = A[pick][mask[pick]]
+        rows_b = b[pick][mask[pick]]
+        rows_k = np.repeat(m.anchor[pick], dim[pick])
+        if rows_k.size == 0:
+            continue
+        cut = np.flatnonzero(np.diff(rows_k)) + 1
+        for sl_A, sl_b, ks in zip(np.split(rows_A, cut), np.split(rows_b, cut), np.split(rows_k, cut)):
+            k = int(ks[0]) + offset
+            if third == "B":
+                out.append(gtsam.JacobianFactor(X(k), sl_A[:, 0:6], V(k), sl_A[:, 6:9], B(k), sl_A[:, 9:15], sl_b,
+                                                gtsam.noiseModel.Unit.Create(sl_b.size)))
+            else:
+                out.append(gtsam.JacobianFactor(X(k), sl_A[:, 0:6], V(k), sl_A[:, 6:9], C, sl_A[:, 15:21], sl_b,
+                                                gtsam.noiseModel.Unit.Create(sl_b.size)))
+    return out
+
+
+def calibration_report(cal: np.ndarray, cov: np.ndarray | None) -> dict:
+    sd = np.full(6, np.nan) if cov is None else np.sqrt(np.diag(cov))
+    return {"scale": cal[0:3].tolist(), "scale_sigma": sd[0:3].tolist(),
+            "misalignment_deg": np.degrees(cal[3:6]).tolist(), "misalignment_sigma_deg": np.degrees(sd[3:6]).tolist()}
+
+
+def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.NonlinearFactorGraph:
+    """Priors and the IMU (and bias) factors of every keyframe interval (bias linearisation point from ``xk``)."""
+    graph = priors(prob.x0, prob.sig0)
+    if prob.cal_sigma is not None:
+        graph.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
+    rng = range(prob.K - 1)
+    if progress:
+        from tqdm import tqdm
+
+        rng = tqdm(rng, desc="preintegrating", unit="kf", leave=False)
+    for k in rng:
+        for f in prob.motion_factors(k, to_bias(xk[k]), to_bias(xk[k + 1]))[0]:
+            graph.add(f)
+    return graph
+
+
+def _initial_guess(prob: Problem, init: Trajectory | None) -> np.ndarray:
+    """Keyframe states from a trajectory (default: the MEKF's), or IMU prediction from x0."""
+    cfg = prob.cfg
+    if init is None and cfg.init == "mekf":
+        from vanav.filters import run_mekf
+
+        init = run_mekf(prob.ds)
+    if init is not None:
+        j = np.clip(np.searchsorted(init.t, prob.kf_t - 1e-9), 0, len(init) - 1)
+        xk = init.x[j].copy()
+        xk[0] = prob.x0
+        return xk
+    xk = np.empty((prob.K, 16))
+    x = prob.x0.copy()
+    xk[0] = x
+    empty = np.empty((0, 15, 15))
+    for k in range(1, prob.K):
+        kern.propagate(x, prob.t_imu, prob.f_b, prob.w_b, prob.kf_i[k - 1], prob.kf_t[k - 1], prob.kf_t[k], prob.g,
+                       cfg.max_imu_dt_s, empty)
+        xk[k] = x
+    return xk
+
+
+def _fill_marginals(marg, prob: Problem, values, cov_X, cov_V, stats) -> None:
+    # the joint (X, V) marginal: GTSAM computes V's alone by another path, which reports
+    # indeterminate systems in long DVL-only stretches where the joint one does not
+    for k in range(prob.K):
+        J = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
+        cov_X[k] = J[0:6, 0:6]
+        cov_V[k] = J[6:9, 6:9]
+    if prob.cal_sigma is not None:
+        stats["dvl_calibration"] = calibration_report(values.atVector(C), marg.marginalCovariance(C))
+
+
+def _damped(lin, lam: float, K: int, with_cal: bool):
+    """``lin`` plus Levenberg-Marquardt damping ``lam ||delta||^2`` on every variable."""
+    trial = gtsam.GaussianFactorGraph()
+    trial.push_back(lin)
+    s = np.sqrt(lam)
+    if with_cal:
+        trial.push_back(gtsam.JacobianFactor(C, s * np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6)))
+    I6, I3, z6, z3 = s * np.eye(6), s * np.eye(3), np.zeros(6), np.zeros(3)
+    u6, u3 = gtsam.noiseModel.Unit.Create(6), gtsam.noiseModel.Unit.Create(3)
+    for k in range(K):
+        trial.push_back(gtsam.JacobianFactor(X(k), I6, z6, u6))
+        trial.push_back(gtsam.JacobianFactor(V(k), I3, z3, u3))
+        trial.push_back(gtsam.JacobianFactor(B(k), I6, z6, u6))
+    return trial
+
+
+def _calibration(prob: Problem, values) -> np.ndarray | None:
+    return values.atVector(C) if prob.cal_sigma is not None else None
+
+
+def _cost(prob: Problem, graph, values, K):
+    """Total cost at ``values``, with the measurement linearisation there (reused if accepted)."""
+    xk = states_from_values(values, K)
+    lin = prob.linearize(xk, cal=_calibration(prob, values))
+    e2, dim = lin[2], lin[4]
+    return graph.error(values) + kern.robust_cost(e2, prob.meas.huber, dim), xk, lin
+
+
+def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory | None = None,
+              progress: bool = False) -> Trajectory:
+    """Smooth a whole mission; returns the trajectory (IMU rate by default) with marginal 1-sigma."""
+    wall0 = time.perf_counter()
+    prob = build_problem(ds, config)
+    cfg, K = prob.cfg, prob.K
+    stats = dict(prob.stats)
+    t_init0 = time.perf_counter()
+    xk = _initial_guess(prob, init)
+    stats["init_time_s"] = time.perf_counter() - t_init0
+    graph = imu_graph(prob, xk, progress)
+    values = gtsam.Values()
+    for k in range(K):
+        insert_state(values, k, xk[k])
+    if prob.cal_sigma is not None:
+        values.insert(C, np.zeros(6))
+    lam = 0.0
+    lm = cfg.optimizer == "levenberg-marquardt"
+    iterations = 0
+    converged = False
+    lin = None
+    cost, xk, mlin = _cost(prob, graph, values, K)
+    stats["initial_cost"] = float(cost)
+    for it in range(int(cfg.max_iterations)):
+        iterations = it + 1
+        lin = graph.linearize(values)
+        A, b, e2, wt, dim = mlin
+        for f in measurement_factors(prob, A, b, dim):
+            lin.push_back(f)
+        accepted = False
+        for _ in range(8):  # damping attempts
+            trial = lin if lam == 0.0 else _damped(lin, lam, K, prob.cal_sigma is not None)
+            try:
+                delta = trial.optimize()
+            except RuntimeError:  # Cholesky calls it indeterminate: QR, then damping
+                try:
+                    delta = trial.optimize(gtsam.EliminateQR)
+                    stats["qr_steps"] = stats.get("qr_steps", 0) + 1
+                except RuntimeError as exc:
+                    stats.setdefault("solver_failures", []).append(str(exc).strip().splitlines()[0][:120])
+                    lam = max(lam * 10.0, 1e-3)
+                    continue
+            new_values = values.retract(delta)
+            new_cost, new_xk, new_mlin = _cost(prob, graph, new_values, K)
+            if new_cost <= cost or not lm:
+                accepted = True
+                break
+            if new_cost - cost < cfg.tolerance * cost:  # at the optimum within the tolerance
+                break
+            lam = max(lam * 10.0, 1e-4)
+        if not accepted:
+            converged = True
+            break
+        rel = (cost - new_cost) / max(cost, 1e-300)
+        values, xk, cost, mlin = new_values, new_xk, new_cost, new_mlin
+        lam = lam / 10.0 if lam > 1e-6 else 0.0
+        if abs(rel) < cfg.tolerance or delta.norm() < 1e-9:
+            converged = True
+            break
+    # final linearisation for the marginals (and the NIS at the solution)
+    lin = graph.linearize(values)
+    A, b, e2, wt, dim = mlin
+    for f in measurement_factors(prob, A, b, dim):
+        lin.push_back(f)
+    t_marg = time.perf_counter()
+    cov_X = np.empty((K, 6, 6))
+    cov_V = np.empty((K, 3, 3))
+    try:
+        try:
+            marg = gtsam.Marginals(lin, values)
+            _fill_marginals(marg, prob, values, cov_X, cov_V, stats)
+        except RuntimeError:
+            # Cholesky calls it indeterminate when the information spans too many decades (a long
+            # DVL-only mission: metres of position against the 1e14 of the bias steps): QR
+            marg = lin.eliminateMultifrontal(None, gtsam.EliminateQR)
+            stats["marginals_by_qr"] = True
+            _fill_marginals(marg, prob, values, cov_X, cov_V, stats)
+    except RuntimeError as exc:
+        warnings.warn(f"{ds.name}: batch marginals failed ({str(exc).strip().splitlines()[0]}); 1-sigma set to NaN",
+                      DataWarning, stacklevel=2)
+        cov_X[:] = np.nan
+        cov_V[:] = np.nan
+    stats["marginals_time_s"] = time.perf_counter() - t_marg
+    stats.update(iterations=iterations, converged=converged, final_cost=float(cost),
+                 robust_downweighted=int(np.sum(wt < 1.0)), unevaluated_measurements=int(np.sum(dim == 0)))
+    nis = nis_by_sensor(prob, e2, dim)
+    stats["updates"] = {name: int(v[0].size) for name, v in nis.items()}
+    traj = keyframe_trajectory(prob, xk, cov_X, cov_V, "batch", True, stats, nis)
+    stats["run_time_s"] = time.perf_counter() - wall0
+    return traj

@@ -1,0 +1,314 @@
+"""The fixed-lag smoother: GTSAM's ``IncrementalFixedLagSmoother`` (iSAM2) over a sliding window.
+
+One update per keyframe, in time order, with what a vehicle would have at that moment: the IMU
+factor (and bias factor) from the previous keyframe, and every measurement taken since that
+keyframe as one factor on it (:mod:`vanav.graph._kernels`), linearised at the smoother's current
+estimate and handed over as a :class:`gtsam.LinearContainerFactor` (so no Python runs inside the
+optimiser). A measurement factor is relinearised (removed and added again) when its keyframe's
+estimate has moved beyond ``relinearize_rad`` / ``relinearize_m_s`` from the linearisation point;
+the IMU factors are relinearised by iSAM2 itself.
+
+Outputs: the *online* trajectory -- the newest keyframe's estimate after each update, propagated
+by the IMU to the following samples, what the vehicle would use -- and the *smoothed* one, each
+keyframe's estimate as it leaves the window (``Trajectory.variants["smoothed"]``). Marginal
+covariances of both for NEES.
+
+Failures are survived: an update that throws (an indeterminate system after a long dropout, a
+marginalised key requested) restarts the smoother at the predicted state with the last good
+marginal covariances (inflated), and is counted in ``stats["smoother_restarts"]``; measurements
+whose keyframe has already left the window are counted as ``too_late`` and skipped.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from vanav.dataset import Dataset
+from vanav.errors import DataWarning
+from vanav.geometry import quat_mul, quat_conj, quat_log
+from vanav.trajectory import Trajectory
+
+from vanav.graph.batch import calibration_report, measurement_factors
+from vanav.graph.common import (C, GraphConfig, Problem, build_problem, keyframe_trajectory, nis_by_sensor, priors,
+                                state_vector, to_bias, to_pose)
+
+__all__ = ["run_fixed_lag", "FixedLagRun"]
+
+_INFLATE = 4.0  # variance inflation of the restart priors
+
+
+def _lin_values(k: int, x: np.ndarray, cal) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(X(k), to_pose(x))
+    v.insert(V(k), np.asarray(x[3:6], dtype=float))
+    v.insert(B(k), to_bias(x))
+    if cal is not None:
+        v.insert(C, np.asarray(cal, dtype=float))
+    return v
+
+
+class FixedLagRun:
+    """One pass of the fixed-lag smoother over a :class:`Problem` (see the module doc)."""
+
+    def __init__(self, prob: Problem, smoother_factory=None):
+        self.prob = prob
+        cfg = prob.cfg
+        self.factory = smoother_factory or self._default_smoother
+        self.smoother = self.factory(cfg.lag_s)
+        K = prob.K
+        self.xk = np.full((K, 16), np.nan)
+        self.cov_X = np.full((K, 6, 6), np.nan)
+        self.cov_V = np.full((K, 3, 3), np.nan)
+        self.xs = np.full((K, 16), np.nan)  # smoothed: the last estimate before leaving the window
+        self.cov_Xs = np.full((K, 6, 6), np.nan)
+        self.cov_Vs = np.full((K, 3, 3), np.nan)
+        self.e2 = np.full(len(prob.meas), np.nan)
+        self.dim = np.zeros(len(prob.meas), dtype=np.int64)
+        self.cal = None if prob.cal_sigma is None else np.zeros(6)
+        self.cal_cov = None
+        self.stats = {"smoother_restarts": 0, "restart_reasons": [], "too_late": 0, "relinearized": 0,
+                      "marginal_failures": 0}
+        # measurement groups per anchor keyframe (measurements are in time order)
+        a = prob.meas.anchor
+        self.m_start = np.searchsorted(a, np.arange(K), side="left")
+        self.m_end = np.searchsorted(a, np.arange(K), side="right")
+        self.lin_at: dict[int, tuple[list[int], np.ndarray]] = {}  # anchor -> (factor slots, lin state)
+
+    @staticmethod
+    def _default_smoother(lag: float):
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(0.05)
+        p.relinearizeSkip = 10
+        p.setRelinearizeThreshold(0.1)
+        # QR: the Gauss-Markov bias factors (1e14 information on the gyro bias step) with the
+        # DVL calibration key make Cholesky report indeterminate systems that are not
+        p.setFactorization("QR")
+        return gtsam.IncrementalFixedLagSmoother(lag, p)
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _estimate(self, k: int) -> np.ndarray:
+        sm = self.smoother
+        return state_vector(sm.calculateEstimatePose3(X(k)), sm.calculateEstimateVector(V(k)),
+                            sm.calculateEstimateConstantBias(B(k)))
+
+    def _marginals(self, k: int):
+        try:
+            return self.smoother.marginalCovariance(X(k)), self.smoother.marginalCovariance(V(k))
+        except RuntimeError:
+            self.stats["marginal_failures"] += 1
+            return None, None
+
+    def _meas_factors(self, k: int, xk_row: np.ndarray):
+        """Linearised factors of the measurements anchored at keyframe ``k`` (at state ``xk_row``)."""
+        i0, i1 = self.m_start[k], self.m_end[k]
+        if i1 <= i0:
+            return []
+        prob = self.prob
+        sub = prob.meas.subset(slice(i0, i1))
+        A, b, e2, wt, dim = prob.linearize(xk_row[None, :], sub, cal=self.cal, first_kf=k)
+        self.e2[i0:i1] = e2
+        self.dim[i0:i1] = dim
+        lp = _lin_values(k, xk_row, self.cal)
+        return [gtsam.LinearContainerFactor(f, lp) for f in measurement_factors(prob, A, b, dim, sub)]
+
+    def _first_update(self):
+        prob = self.prob
+        g = priors(prob.x0, prob.sig0)
+        vals = _lin_values(0, prob.x0, self.cal)
+        ts = {X(0): prob.kf_t[0], V(0): prob.kf_t[0], B(0): prob.kf_t[0]}
+        if self.cal is not None:
+            g.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
+            ts[C] = prob.kf_t[0]
+        self.smoother.update(g, vals, ts)
+        self.xk[0] = prob.x0
+        self.cov_X[0], self.cov_V[0] = self._marginals(0)
+
+    def _restart(self, k1: int, x_pred: np.ndarray, reason: str):
+        """A fresh smoother at keyframe ``k1`` with priors from the last good marginals."""
+        self.stats["smoother_restarts"] += 1
+        self.stats["restart_reasons"].append(f"t={self.prob.kf_t[k1]:.2f}: {reason}")
+        self.smoother = self.factory(self.prob.cfg.lag_s)
+        self.lin_at.clear()
+        k_prev = k1 - 1
+        cX = self.cov_X[k_prev] if np.all(np.isfinite(self.cov_X[k_prev])) else np.diag(np.r_[np.radians([1, 1, 5]), 1, 1, 1] ** 2)
+        cV = self.cov_V[k_prev] if np.all(np.isfinite(self.cov_V[k_prev])) else np.eye(3)
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose3(X(k1), to_pose(x_pred), gtsam.noiseModel.Gaussian.Covariance(_INFLATE * cX)))
+        g.add(gtsam.PriorFactorVector(V(k1), np.asarray(x_pred[3:6], float),
+                                      gtsam.noiseModel.Gaussian.Covariance(_INFLATE * cV + 1e-6 * np.eye(3))))
+        sb = np.concatenate([self.prob.sig0[6:9], self.prob.sig0[12:15]])
+        g.add(gtsam.PriorFactorConstantBias(B(k1), to_bias(x_pred), gtsam.noiseModel.Diagonal.Sigmas(sb)))
+        t = self.prob.kf_t[k1]
+        ts = {X(k1): t, V(k1): t, B(k1): t}
+        if self.cal is not None:
+            cc = self.cal_cov if self.cal_cov is not None else np.diag(self.prob.cal_sigma**2)
+            g.add(gtsam.PriorFactorVector(C, self.cal, gtsam.noiseModel.Gaussian.Covariance(_INFLATE * cc)))
+            ts[C] = t
+        self.smoother.update(g, _lin_values(k1, x_pred, self.cal), ts)
+
+    def _relinearize_window(self, k_now: int):
+        """Replace measurement factors whose keyframe moved away from their linearisation point."""
+        cfg = self.prob.cfg
+        t_old = self.prob.kf_t[k_now] - cfg.lag_s + 2.0 / cfg.keyframe_hz
+        redo_remove, redo_add, redo_k = [], gtsam.NonlinearFactorGraph(), []
+        est = self.smoother.calculateEstimate()  # one copy of the window instead of a call per key
+        for k, (slots, x_lin) in list(self.lin_at.items()):
+            if self.prob.kf_t[k] < t_old:
+                del self.lin_at[k]
+                continue
+            x = state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
+            dth = np.linalg.norm(quat_log(quat_mul(quat_conj(x_lin[9:13]), x[9:13])))
+            if dth > cfg.relinearize_rad or np.linalg.norm(x[3:6] - x_lin[3:6]) > cfg.relinearize_m_s:
+                redo_remove.extend(slots)
+                for f in self._meas_factors(k, x):
+                    redo_add.add(f)
+                redo_k.append((k, x))
+        if redo_remove:
+            self.smoother.update(redo_add, gtsam.Values(), {}, redo_remove)
+            new_slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())
+            pos = 0
+            for k, x in redo_k:
+                n = self._n_meas_factors(k)
+                self.lin_at[k] = (new_slots[pos:pos + n], x)
+                pos += n
+            self.stats["relinearized"] += len(redo_k)
+
+    def _n_meas_factors(self, k: int) -> int:
+        i0, i1 = self.m_start[k], self.m_end[k]
+        if i1 <= i0:
+            return 0
+        if self.prob.cal_sigma is None:
+            return 1
+        s = self.prob.meas.sensor[i0:i1]
+        return int(np.any(s == "dvl")) + int(np.any(s != "dvl"))
+
+    # -- the run ------------------------------------------------------------------------------
+    def run(self, progress: bool = False):
+        prob, cfg = self.prob, self.prob.cfg
+        K = prob.K
+        self._first_update()
+        cur = prob.x0.copy()
+        lag_kf = max(int(round(cfg.lag_s * cfg.keyframe_hz)), 1)
+        next_check = prob.kf_t[0] + cfg.relinearize_every_s
+        next_cov = prob.kf_t[0] + cfg.covariance_every_s
+        # the keyframes whose smoothed covariance is computed (on the same schedule)
+        grid = np.arange(prob.kf_t[0], prob.kf_t[-1] + 1e-9, cfg.covariance_every_s)
+        self.cov_due = np.zeros(K, dtype=bool)
+        self.cov_due[np.unique(np.searchsorted(prob.kf_t, grid - 1e-9).clip(0, K - 1))] = True
+        self.cov_due[[0, K - 1]] = True
+        rng = range(K - 1)
+        if progress:
+            from tqdm import tqdm
+
+            rng = tqdm(rng, desc="fixed-lag", unit="kf", leave=False)
+        for k in rng:
+            k1 = k + 1
+            bias = to_bias(cur)
+            motion, pim = prob.motion_factors(k, bias, bias)
+            ns = pim.predict(gtsam.NavState(to_pose(cur), np.asarray(cur[3:6], float)), bias)
+            x_pred = state_vector(ns.pose(), ns.velocity(), bias)
+            new = gtsam.NonlinearFactorGraph()
+            for f in motion:
+                new.add(f)
+            meas = self._meas_factors(k, cur)
+            for f in meas:
+                new.add(f)
+            vals = _lin_values(k1, x_pred, None)
+            t1 = prob.kf_t[k1]
+            ts = {X(k1): t1, V(k1): t1, B(k1): t1}
+            if self.cal is not None:
+                ts[C] = t1  # the calibration never leaves the window
+            try:
+                self.smoother.update(new, vals, ts)
+                if meas:
+                    slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())[len(motion):]
+                    self.lin_at[k] = (slots, cur.copy())
+            except RuntimeError as exc:
+                self._restart(k1, x_pred, str(exc).strip().splitlines()[0][:120])
+                self.stats["too_late"] += int(self.m_end[k] - self.m_start[k])
+            try:
+                cur = self._estimate(k1)
+            except RuntimeError as exc:
+                self._restart(k1, x_pred, str(exc).strip().splitlines()[0][:120])
+                cur = x_pred
+            self.xk[k1] = cur
+            with_cov = k1 == K - 1 or prob.kf_t[k1] >= next_cov
+            if with_cov:
+                next_cov = prob.kf_t[k1] + cfg.covariance_every_s
+                cX, cV = self._marginals(k1)
+                if cX is not None:
+                    self.cov_X[k1], self.cov_V[k1] = cX, cV
+            # the oldest keyframe still in the window: its estimate now is its smoothed value
+            j = k1 - lag_kf + 1
+            if j >= 0:
+                self._record_smoothed(j, with_cov=self.cov_due[j])
+            if self.cal is not None:
+                self.cal = self.smoother.calculateEstimateVector(C)
+            if cfg.relinearize_every_s > 0 and t1 >= next_check:
+                next_check = t1 + cfg.relinearize_every_s
+                try:
+                    self._relinearize_window(k1)
+                except RuntimeError as exc:
+                    self._restart(k1, cur, "relinearisation: " + str(exc).strip().splitlines()[0][:100])
+        for j in range(max(K - lag_kf + 1, 0), K):  # what is left in the window at the end
+            self._record_smoothed(j, with_cov=self.cov_due[j])
+        if self.cal is not None:
+            try:
+                self.cal_cov = self.smoother.marginalCovariance(C)
+            except RuntimeError:
+                self.cal_cov = None
+        return self
+
+    def _record_smoothed(self, j: int, with_cov: bool = True):
+        try:
+            self.xs[j] = self._estimate(j)
+        except (RuntimeError, IndexError):  # lost in a restart: keep the online value
+            self.xs[j] = self.xk[j]
+            self.cov_Xs[j], self.cov_Vs[j] = self.cov_X[j], self.cov_V[j]
+            return
+        if with_cov:
+            cX, cV = self._marginals(j)
+            if cX is not None:
+                self.cov_Xs[j], self.cov_Vs[j] = cX, cV
+
+
+def _fill(t: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Covariances at the keyframes without one, interpolated linearly in time between those with one."""
+    have = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    if have.all() or not have.any():
+        return cov
+    flat = cov.reshape(len(cov), -1)
+    out = np.column_stack([np.interp(t, t[have], flat[have, i]) for i in range(flat.shape[1])])
+    return out.reshape(cov.shape)
+
+
+def run_fixed_lag(ds: Dataset, config: GraphConfig | None = None, progress: bool = False,
+                  smoother_factory=None) -> Trajectory:
+    """Run the fixed-lag smoother over a mission: the online trajectory (IMU rate by default),
+    with the smoothed one in ``variants["smoothed"]``."""
+    wall0 = time.perf_counter()
+    prob = build_problem(ds, config)
+    run = FixedLagRun(prob, smoother_factory).run(progress)
+    stats = dict(prob.stats)
+    stats.update(run.stats)
+    if run.stats["smoother_restarts"]:
+        warnings.warn(f"{ds.name}: the fixed-lag smoother restarted {run.stats['smoother_restarts']} time(s) "
+                      f"({run.stats['restart_reasons'][0]})", DataWarning, stacklevel=2)
+    if run.cal is not None:
+        stats["dvl_calibration"] = calibration_report(run.cal, run.cal_cov)
+    seen = run.dim > 0
+    nis = nis_by_sensor(prob, np.where(seen, run.e2, 0.0), run.dim)
+    stats["updates"] = {name: int(v[0].size) for name, v in nis.items()}
+    stats["lag_s"] = prob.cfg.lag_s
+    t = prob.kf_t
+    online = keyframe_trajectory(prob, run.xk, _fill(t, run.cov_X), _fill(t, run.cov_V), "fixed-lag", False, stats, nis)
+    smoothed = keyframe_trajectory(prob, run.xs, _fill(t, run.cov_Xs), _fill(t, run.cov_Vs), "fixed-lag-smoothed", True,
+                                   stats, nis)
+    online.variants["smoothed"] = smoothed
+    stats["run_time_s"] = time.perf_counter() - wall0
+    return online
