@@ -73,12 +73,26 @@ def _run_summary(tr) -> str:
             total = c.pop("total")
             rej = ", ".join(f"{k} {v}" for k, v in c.items() if v)
             lines.append(f"  {sensor:8s} {total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))
-    gated = {k: v for k, v in st.get("gated", {}).items() if v}
-    lines.append("  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected"))
+    if "gated" in st:
+        gated = {k: v for k, v in st["gated"].items() if v}
+        lines.append("  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected"))
     modes, counts = np.unique(tr.mode, return_counts=True)
     lines.append("  modes: " + ", ".join(f"{m} {100 * c / len(tr):.0f}%" for m, c in zip(modes, counts)))
-    lines.append(f"  covariance resets {st['covariance_resets']}, repairs {st['covariance_repairs']}, "
-                 f"IMU gaps bridged {st['imu_gaps_bridged']}")
+    if "covariance_resets" in st:
+        lines.append(f"  covariance resets {st['covariance_resets']}, repairs {st['covariance_repairs']}, "
+                     f"IMU gaps bridged {st['imu_gaps_bridged']}")
+    if "keyframes" in st:
+        extra = (f", {st['iterations']} iterations ({'converged' if st['converged'] else 'NOT converged'})"
+                 if "iterations" in st else
+                 f", lag {st['lag_s']:g} s, smoother restarts {st['smoother_restarts']}, relinearised {st['relinearized']}, "
+                 f"too late {st['too_late']}")
+        lines.append(f"  {st['keyframes']} keyframes{extra}; IMU gaps bridged {st['imu_gaps_bridged']}")
+        for reason in st.get("restart_reasons", [])[:3]:
+            lines.append(f"    restart: {reason}")
+    if "dvl_calibration" in st:
+        c = st["dvl_calibration"]
+        lines.append("  DVL calibration: scale " + ", ".join(f"{100 * v:+.2f}%" for v in c["scale"])
+                     + "; misalignment " + ", ".join(f"{v:+.3f}" for v in c["misalignment_deg"]) + " deg")
     return "\n".join(lines)
 
 
@@ -87,8 +101,11 @@ def _cmd_run(args) -> int:
 
     ds = _load_quiet(args.input, args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
-    tr = run(ds, backend=args.backend)
+    tr = run(ds, backend=args.backend, progress=sys.stderr.isatty())
     csv, tum = tr.save(args.output)
+    for name, variant in tr.variants.items():  # e.g. the fixed-lag smoother's smoothed trajectory
+        variant.save(Path(args.output) / name)
+        print(f"wrote {Path(args.output) / name / 'trajectory.csv'} ({variant.backend})")
     from vanav.io import is_bag
 
     if is_bag(args.input):
