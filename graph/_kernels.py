@@ -24,51 +24,124 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.filters._core import _phi_ins
 from vanav.models.kernels import AID_DVL, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
 
 N_COLS = 21
 
 MAX_STEPS = 512  # IMU sub-steps from a keyframe to a measurement (the interval, with gap sub-steps)
-_NO_DECAY = 1e300  # bias time constant: biases are constant over a preintegration interval
 
 
 @njit(cache=True, error_model="numpy")
-def _ins_step(x, f, w, h):
-    """One INS step of length ``h`` with the sample ``(f, w)`` (eqs. (29)-(33), biases removed)."""
-    R = k_quat_to_rot(x[9:13])
-    fi = f - x[6:9]
-    wi = w - x[13:16]
-    return R, fi, wi, R @ fi
+def _step(x, fv, wv, h, g, blk):
+    """One INS step of length ``h`` with the sample ``(fv, wv)`` (eqs. (29)-(33), biases removed,
+    biases constant), in place and without allocation. When ``blk`` (5x3x3) is not empty it gets
+    the blocks of this step's transition ``I + hA + (hA)^2/2`` (see :func:`_back_step`):
+    ``R``, ``R S(f)``, ``R S(f) S(w)``, ``S(w)``, ``S(w)^2``."""
+    q0, q1, q2, q3 = x[9], x[10], x[11], x[12]
+    r00 = 1 - 2 * (q2 * q2 + q3 * q3)
+    r01 = 2 * (q1 * q2 - q3 * q0)
+    r02 = 2 * (q1 * q3 + q2 * q0)
+    r10 = 2 * (q1 * q2 + q3 * q0)
+    r11 = 1 - 2 * (q1 * q1 + q3 * q3)
+    r12 = 2 * (q2 * q3 - q1 * q0)
+    r20 = 2 * (q1 * q3 - q2 * q0)
+    r21 = 2 * (q2 * q3 + q1 * q0)
+    r22 = 1 - 2 * (q1 * q1 + q2 * q2)
+    f0, f1, f2 = fv[0] - x[6], fv[1] - x[7], fv[2] - x[8]
+    w0, w1, w2 = wv[0] - x[13], wv[1] - x[14], wv[2] - x[15]
+    if blk.shape[0] > 0:
+        R = blk[0]
+        R[0, 0], R[0, 1], R[0, 2] = r00, r01, r02
+        R[1, 0], R[1, 1], R[1, 2] = r10, r11, r12
+        R[2, 0], R[2, 1], R[2, 2] = r20, r21, r22
+        Sw = blk[3]
+        Sw[0, 0], Sw[0, 1], Sw[0, 2] = 0.0, -w2, w1
+        Sw[1, 0], Sw[1, 1], Sw[1, 2] = w2, 0.0, -w0
+        Sw[2, 0], Sw[2, 1], Sw[2, 2] = -w1, w0, 0.0
+        RSf, RSfSw, Sw2 = blk[1], blk[2], blk[4]
+        for i in range(3):  # R S(f), column by column
+            RSf[i, 0] = R[i, 1] * f2 - R[i, 2] * f1
+            RSf[i, 1] = R[i, 2] * f0 - R[i, 0] * f2
+            RSf[i, 2] = R[i, 0] * f1 - R[i, 1] * f0
+        for i in range(3):
+            for j in range(3):
+                Sw2[i, j] = Sw[i, 0] * Sw[0, j] + Sw[i, 1] * Sw[1, j] + Sw[i, 2] * Sw[2, j]
+        for i in range(3):
+            for j in range(3):
+                RSfSw[i, j] = RSf[i, 0] * Sw[0, j] + RSf[i, 1] * Sw[1, j] + RSf[i, 2] * Sw[2, j]
+    a0 = r00 * f0 + r01 * f1 + r02 * f2
+    a1 = r10 * f0 + r11 * f1 + r12 * f2
+    a2 = r20 * f0 + r21 * f1 + r22 * f2 + g
+    hh = 0.5 * h * h
+    x[0] += h * x[3] + hh * a0
+    x[1] += h * x[4] + hh * a1
+    x[2] += h * x[5] + hh * a2
+    x[3] += h * a0
+    x[4] += h * a1
+    x[5] += h * a2
+    # q <- q (x) exp(w h)
+    t0, t1, t2 = w0 * h, w1 * h, w2 * h
+    ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    c = math.cos(0.5 * ang)
+    k = 0.5 - ang * ang / 48.0 if ang < 1e-8 else math.sin(0.5 * ang) / ang
+    e1, e2, e3 = k * t0, k * t1, k * t2
+    n0 = q0 * c - q1 * e1 - q2 * e2 - q3 * e3
+    n1 = q0 * e1 + q1 * c + q2 * e3 - q3 * e2
+    n2 = q0 * e2 - q1 * e3 + q2 * c + q3 * e1
+    n3 = q0 * e3 + q1 * e2 - q2 * e1 + q3 * c
+    nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    x[9], x[10], x[11], x[12] = n0 / nn, n1 / nn, n2 / nn, n3 / nn
 
 
 @njit(cache=True, error_model="numpy")
-def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, Phis):
+def _back_step(H, d, blk, h, out):
+    """``out = H Phi`` for one step's transition (MEKF's eq. (38) with constant biases):
+    columns p: ``H_p``; v: ``h H_p + H_v``; ba: ``-h^2/2 H_p R - h H_v R + H_ba``;
+    th: ``-h^2/2 H_p RSf + H_v (-h RSf + h^2/2 RSfSw) + H_th (I - h Sw + h^2/2 Sw^2)``;
+    bg: ``h^2/2 H_v RSf + H_th (-h I + h^2/2 Sw) + H_bg``."""
+    R, RSf, RSfSw, Sw, Sw2 = blk[0], blk[1], blk[2], blk[3], blk[4]
+    hh = 0.5 * h * h
+    for i in range(d):
+        for c in range(3):
+            hp_R = H[i, 0] * R[0, c] + H[i, 1] * R[1, c] + H[i, 2] * R[2, c]
+            hv_R = H[i, 3] * R[0, c] + H[i, 4] * R[1, c] + H[i, 5] * R[2, c]
+            hp_RSf = H[i, 0] * RSf[0, c] + H[i, 1] * RSf[1, c] + H[i, 2] * RSf[2, c]
+            hv_RSf = H[i, 3] * RSf[0, c] + H[i, 4] * RSf[1, c] + H[i, 5] * RSf[2, c]
+            hv_RSfSw = H[i, 3] * RSfSw[0, c] + H[i, 4] * RSfSw[1, c] + H[i, 5] * RSfSw[2, c]
+            ht_Sw = H[i, 9] * Sw[0, c] + H[i, 10] * Sw[1, c] + H[i, 11] * Sw[2, c]
+            ht_Sw2 = H[i, 9] * Sw2[0, c] + H[i, 10] * Sw2[1, c] + H[i, 11] * Sw2[2, c]
+            out[i, c] = H[i, c]
+            out[i, 3 + c] = h * H[i, c] + H[i, 3 + c]
+            out[i, 6 + c] = -hh * hp_R - h * hv_R + H[i, 6 + c]
+            out[i, 9 + c] = -hh * hp_RSf - h * hv_RSf + hh * hv_RSfSw + H[i, 9 + c] - h * ht_Sw + hh * ht_Sw2
+            out[i, 12 + c] = hh * hv_RSf - h * H[i, 9 + c] + hh * ht_Sw + H[i, 12 + c]
+
+
+@njit(cache=True, error_model="numpy")
+def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
     """Propagate ``x`` (16, in place) from ``t0`` (in sample ``i0``'s interval) to ``t_end``.
 
-    Stores each step's 15x15 transition in ``Phis`` (when it is not empty) and returns
-    ``(n_steps, j)``: ``j`` is the IMU sample active at ``t_end``.
+    Stores each step's transition blocks in ``blks`` and length in ``hs`` (when ``blks`` is not
+    empty) and returns ``(n_steps, j)``: ``j`` is the IMU sample active at ``t_end``
+    (``n_steps = -1`` when ``blks`` is too short).
     """
     n = t_imu.size
     i = i0
     tc = t0
     steps = 0
+    empty = blks[0:0, 0]
     while i + 1 < n and t_imu[i + 1] <= tc + 1e-12:
         i += 1
     while tc < t_end - 1e-12:
         t_next = t_imu[i + 1] if i + 1 < n else math.inf
         h = min(t_next, t_end, tc + max_dt) - tc
-        R, fi, wi, a = _ins_step(x, f[i], w[i], h)
-        if Phis.shape[0] > 0:
-            if steps >= Phis.shape[0]:
+        if blks.shape[0] > 0:
+            if steps >= blks.shape[0]:
                 return -1, i
-            _phi_ins(Phis[steps], R, fi, wi, h, _NO_DECAY, _NO_DECAY)
-        a[2] += g
-        for k in range(3):
-            x[k] += h * x[3 + k] + 0.5 * h * h * a[k]
-            x[3 + k] += h * a[k]
-        q = k_quat_mul(x[9:13], k_quat_exp(wi * h))
-        x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+            _step(x, f[i], w[i], h, g, blks[steps])
+            hs[steps] = h
+        else:
+            _step(x, f[i], w[i], h, g, empty)
         tc += h
         steps += 1
         if i + 1 < n and tc >= t_imu[i + 1] - 1e-12:
@@ -109,7 +182,8 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     Hc = np.zeros((3, 15))
     Hn = np.zeros((3, 15))
     m = anchor.size
-    Phis = np.empty((MAX_STEPS if want_jac else 0, 15, 15))
+    blks = np.empty((MAX_STEPS if want_jac else 0, 5, 3, 3))
+    hs = np.empty(MAX_STEPS)
     x = np.empty(16)
     hh = np.zeros(3)
     r = np.zeros(3)
@@ -126,7 +200,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         if e == 0 or anchor[e - 1] != k or t_meas[e - 1] != t_meas[e]:
             xt[:] = xk[k]
             Rk = k_quat_to_rot(xk[k, 9:13])
-            steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_meas[e], g, max_dt, Phis)
+            steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_meas[e], g, max_dt, blks, hs)
         x[:] = xt
         zz[:] = z[e]
         d = eval_aid(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
@@ -175,13 +249,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
             for c in range(15):
                 Hc[i, c] = H[i, c]
         for s_ in range(steps - 1, -1, -1):
-            P = Phis[s_]
-            for i in range(d):
-                for c in range(15):
-                    acc = 0.0
-                    for kk in range(15):
-                        acc += Hc[i, kk] * P[kk, c]
-                    Hn[i, c] = acc
+            _back_step(Hc, d, blks[s_], hs[s_], Hn)
             for i in range(d):
                 for c in range(15):
                     Hc[i, c] = Hn[i, c]
@@ -238,7 +306,8 @@ def fill_outputs(xk, kf_t, kf_i, xk_next, blend, t_imu, f, w, g, max_dt, out_x, 
     so that a smoothed trajectory is continuous. ``out_kf[i]``: the keyframe each row comes from."""
     K = kf_t.size
     n = t_imu.size
-    empty = np.empty((0, 15, 15))
+    empty = np.empty((0, 5, 3, 3))
+    hs = np.empty(0)
     x = np.empty(16)
     for k in range(K):
         i_end = kf_i[k + 1] if k + 1 < K else n
@@ -250,7 +319,7 @@ def fill_outputs(xk, kf_t, kf_i, xk_next, blend, t_imu, f, w, g, max_dt, out_x, 
         corr = np.zeros(15)
         if blend and k + 1 < K:
             xe = start.copy()
-            propagate(xe, t_imu, f, w, i0, tc, kf_t[k + 1], g, max_dt, empty)
+            propagate(xe, t_imu, f, w, i0, tc, kf_t[k + 1], g, max_dt, empty, hs)
             for c in range(9):
                 corr[c] = xk_next[k, c] - xe[c]
             for c in range(3):
@@ -269,7 +338,7 @@ def fill_outputs(xk, kf_t, kf_i, xk_next, blend, t_imu, f, w, g, max_dt, out_x, 
         span = (kf_t[k + 1] - kf_t[k]) if k + 1 < K else 1.0
         for i in range(i0, i_end):
             if i > i0 or t_imu[i] > tc:
-                propagate(x, t_imu, f, w, i0 if i == i0 else i - 1, tc, t_imu[i], g, max_dt, empty)
+                propagate(x, t_imu, f, w, i0 if i == i0 else i - 1, tc, t_imu[i], g, max_dt, empty, hs)
                 tc = t_imu[i]
             out_x[i] = x
             out_kf[i] = k

@@ -33,33 +33,33 @@ __all__ = ["run_batch", "measurement_factors", "imu_graph"]
 
 
 def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0) -> list:
-    """Whitened :class:`gtsam.JacobianFactor` s, one per keyframe and kind, rows stacked.
+    """Whitened :class:`gtsam.JacobianFactor` s, one per keyframe with measurements, rows stacked.
 
-    Keys ``X(k), V(k), B(k)``; with the DVL calibration estimated, DVL rows go on
-    ``X(k), V(k), C`` instead (a Jacobian factor has at most three keys here). Their bias
-    columns are then left out: the gyro bias enters a DVL ping only through the lever-arm rate
-    (``|l| db_g``, 1e-5 m/s against a 1-cm/s noise) and the <= 0.1 s propagation to the ping
-    (smaller still); the residual itself is always evaluated with the current biases.
+    Keys ``X(k), V(k), B(k)``; with the DVL calibration estimated, ``X(k), V(k), C`` instead (a
+    Jacobian factor takes at most three keys here), the bias columns then left out: biases enter
+    a measurement only through the <= 0.1 s propagation from its keyframe (``db_a t^2/2``,
+    micrometres) and the DVL's lever-arm rate (``|l| db_g``, 1e-5 m/s against a 1-cm/s noise),
+    while the IMU factors carry all that is known of them; the residual itself is always
+    evaluated with the current biases.
     """
     m = prob.meas if meas is None else meas
     mask = np.arange(3)[None, :] < dim[:, None]
-    is_dvl = (m.sensor == "dvl") if prob.cal_sigma is not None else np.zeros(len(m), dtype=bool)
+    rows_A = A[mask]
+    rows_b = b[mask]
+    rows_k = np.repeat(m.anchor, dim)
+    if rows_k.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(rows_k)) + 1
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [rows_k.size]])
+    cal = prob.cal_sigma is not None
+    third, cols = (C, slice(15, 21)) if cal else (None, slice(9, 15))
     out = []
-    for pick, third in ((~is_dvl, "B"), (is_dvl, "C")):
-        rows_A = A[pick][mask[pick]]
-        rows_b = b[pick][mask[pick]]
-        rows_k = np.repeat(m.anchor[pick], dim[pick])
-        if rows_k.size == 0:
-            continue
-        cut = np.flatnonzero(np.diff(rows_k)) + 1
-        for sl_A, sl_b, ks in zip(np.split(rows_A, cut), np.split(rows_b, cut), np.split(rows_k, cut)):
-            k = int(ks[0]) + offset
-            if third == "B":
-                out.append(gtsam.JacobianFactor(X(k), sl_A[:, 0:6], V(k), sl_A[:, 6:9], B(k), sl_A[:, 9:15], sl_b,
-                                                gtsam.noiseModel.Unit.Create(sl_b.size)))
-            else:
-                out.append(gtsam.JacobianFactor(X(k), sl_A[:, 0:6], V(k), sl_A[:, 6:9], C, sl_A[:, 15:21], sl_b,
-                                                gtsam.noiseModel.Unit.Create(sl_b.size)))
+    for i0, i1 in zip(starts.tolist(), ends.tolist()):
+        k = int(rows_k[i0]) + offset
+        a = rows_A[i0:i1]
+        out.append(gtsam.JacobianFactor(X(k), a[:, 0:6], V(k), a[:, 6:9], third if cal else B(k), a[:, cols],
+                                        rows_b[i0:i1], gtsam.noiseModel.Unit.Create(i1 - i0)))
     return out
 
 
@@ -70,7 +70,8 @@ def calibration_report(cal: np.ndarray, cov: np.ndarray | None) -> dict:
 
 
 def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.NonlinearFactorGraph:
-    """Priors and the IMU (and bias) factors of every keyframe interval (bias linearisation point from ``xk``)."""
+    """Priors and the IMU factors of every keyframe interval (bias linearisation point from ``xk``);
+    the Gauss-Markov bias factors, linear, are added to each linear system (:class:`BiasSteps`)."""
     graph = priors(prob.x0, prob.sig0)
     if prob.cal_sigma is not None:
         graph.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
@@ -80,9 +81,36 @@ def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.No
 
         rng = tqdm(rng, desc="preintegrating", unit="kf", leave=False)
     for k in rng:
-        for f in prob.motion_factors(k, to_bias(xk[k]), to_bias(xk[k + 1]))[0]:
+        for f in prob.motion_factors(k, to_bias(xk[k]), to_bias(xk[k + 1]), with_bias_factor=False)[0]:
             graph.add(f)
     return graph
+
+
+class BiasSteps:
+    """The Gauss-Markov bias factors ``(b(k+1) - phi b(k)) / sd`` of a batch, linear in the biases:
+    their cost and Jacobian factors are computed directly (no linear-container round trip)."""
+
+    def __init__(self, prob: Problem):
+        self.on = not prob.combined and prob.K > 1
+        if self.on:
+            self.phi, self.sd = prob.bias_steps()
+            self.unit = gtsam.noiseModel.Unit.Create(6)
+
+    def _r(self, xk):
+        b = np.concatenate([xk[:, 6:9], xk[:, 13:16]], axis=1)
+        return (b[1:] - self.phi * b[:-1]) / self.sd
+
+    def cost(self, xk) -> float:
+        return 0.5 * float(np.sum(self._r(xk) ** 2)) if self.on else 0.0
+
+    def factors(self, xk) -> list:
+        if not self.on:
+            return []
+        r = self._r(xk)
+        A0 = -self.phi / self.sd
+        A1 = 1.0 / self.sd
+        return [gtsam.JacobianFactor(B(k), np.diag(A0[k]), B(k + 1), np.diag(A1[k]), -r[k], self.unit)
+                for k in range(r.shape[0])]
 
 
 def _initial_guess(prob: Problem, init: Trajectory | None) -> np.ndarray:
@@ -100,21 +128,23 @@ def _initial_guess(prob: Problem, init: Trajectory | None) -> np.ndarray:
     xk = np.empty((prob.K, 16))
     x = prob.x0.copy()
     xk[0] = x
-    empty = np.empty((0, 15, 15))
+    empty, hs = np.empty((0, 5, 3, 3)), np.empty(0)
     for k in range(1, prob.K):
         kern.propagate(x, prob.t_imu, prob.f_b, prob.w_b, prob.kf_i[k - 1], prob.kf_t[k - 1], prob.kf_t[k], prob.g,
-                       cfg.max_imu_dt_s, empty)
+                       cfg.max_imu_dt_s, empty, hs)
         xk[k] = x
     return xk
 
 
 def _fill_marginals(marg, prob: Problem, values, cov_X, cov_V, stats) -> None:
-    # the joint (X, V) marginal: GTSAM computes V's alone by another path, which reports
-    # indeterminate systems in long DVL-only stretches where the joint one does not
+    # V's marginal alone takes a path in GTSAM that reports indeterminate systems in long
+    # DVL-only stretches; the joint (X, V) marginal does not (and costs twice as much)
     for k in range(prob.K):
-        J = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
-        cov_X[k] = J[0:6, 0:6]
-        cov_V[k] = J[6:9, 6:9]
+        cov_X[k] = marg.marginalCovariance(X(k))
+        try:
+            cov_V[k] = marg.marginalCovariance(V(k))
+        except RuntimeError:
+            cov_V[k] = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()[6:9, 6:9]
     if prob.cal_sigma is not None:
         stats["dvl_calibration"] = calibration_report(values.atVector(C), marg.marginalCovariance(C))
 
@@ -139,12 +169,25 @@ def _calibration(prob: Problem, values) -> np.ndarray | None:
     return values.atVector(C) if prob.cal_sigma is not None else None
 
 
-def _cost(prob: Problem, graph, values, K):
+def _cost(prob: Problem, graph, bias_steps: BiasSteps, values, K):
     """Total cost at ``values``, with the measurement linearisation there (reused if accepted)."""
     xk = states_from_values(values, K)
     lin = prob.linearize(xk, cal=_calibration(prob, values))
     e2, dim = lin[2], lin[4]
-    return graph.error(values) + kern.robust_cost(e2, prob.meas.huber, dim), xk, lin
+    return graph.error(values) + bias_steps.cost(xk) + kern.robust_cost(e2, prob.meas.huber, dim), xk, lin
+
+
+def _chain_ordering(K: int, with_cal: bool) -> gtsam.Ordering:
+    """Keyframes in time order (the calibration last): the elimination of a chain, without
+    running COLAMD on every iteration."""
+    o = gtsam.Ordering()
+    for k in range(K):
+        o.push_back(X(k))
+        o.push_back(V(k))
+        o.push_back(B(k))
+    if with_cal:
+        o.push_back(C)
+    return o
 
 
 def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory | None = None,
@@ -154,10 +197,14 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     prob = build_problem(ds, config)
     cfg, K = prob.cfg, prob.K
     stats = dict(prob.stats)
-    t_init0 = time.perf_counter()
+    tm = stats["timings_s"] = {"problem": time.perf_counter() - wall0}
+    t0 = time.perf_counter()
     xk = _initial_guess(prob, init)
-    stats["init_time_s"] = time.perf_counter() - t_init0
+    tm["initial_guess"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     graph = imu_graph(prob, xk, progress)
+    tm["imu_factors"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     values = gtsam.Values()
     for k in range(K):
         insert_state(values, k, xk[k])
@@ -168,19 +215,21 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     iterations = 0
     converged = False
     lin = None
-    cost, xk, mlin = _cost(prob, graph, values, K)
+    steps = BiasSteps(prob)
+    ordering = _chain_ordering(K, prob.cal_sigma is not None)
+    cost, xk, mlin = _cost(prob, graph, steps, values, K)
     stats["initial_cost"] = float(cost)
     for it in range(int(cfg.max_iterations)):
         iterations = it + 1
         lin = graph.linearize(values)
         A, b, e2, wt, dim = mlin
-        for f in measurement_factors(prob, A, b, dim):
+        for f in measurement_factors(prob, A, b, dim) + steps.factors(xk):
             lin.push_back(f)
         accepted = False
         for _ in range(8):  # damping attempts
             trial = lin if lam == 0.0 else _damped(lin, lam, K, prob.cal_sigma is not None)
             try:
-                delta = trial.optimize()
+                delta = trial.optimize(ordering)
             except RuntimeError:  # Cholesky calls it indeterminate: QR, then damping
                 try:
                     delta = trial.optimize(gtsam.EliminateQR)
@@ -190,7 +239,7 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
                     lam = max(lam * 10.0, 1e-3)
                     continue
             new_values = values.retract(delta)
-            new_cost, new_xk, new_mlin = _cost(prob, graph, new_values, K)
+            new_cost, new_xk, new_mlin = _cost(prob, graph, steps, new_values, K)
             if new_cost <= cost or not lm:
                 accepted = True
                 break
@@ -201,15 +250,21 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
             converged = True
             break
         rel = (cost - new_cost) / max(cost, 1e-300)
+        # the decrease the linear model predicts for this step: when it is below the tolerance the
+        # step lands on the optimum, and another iteration would only confirm it
+        zero = gtsam.VectorValues(delta)
+        zero.setZero()
+        predicted = (trial.error(zero) - trial.error(delta)) / max(cost, 1e-300)
         values, xk, cost, mlin = new_values, new_xk, new_cost, new_mlin
         lam = lam / 10.0 if lam > 1e-6 else 0.0
-        if abs(rel) < cfg.tolerance or delta.norm() < 1e-9:
+        if abs(rel) < cfg.tolerance or predicted < cfg.tolerance or delta.norm() < 1e-9:
             converged = True
             break
+    tm["optimise"] = time.perf_counter() - t0
     # final linearisation for the marginals (and the NIS at the solution)
     lin = graph.linearize(values)
     A, b, e2, wt, dim = mlin
-    for f in measurement_factors(prob, A, b, dim):
+    for f in measurement_factors(prob, A, b, dim) + steps.factors(xk):
         lin.push_back(f)
     t_marg = time.perf_counter()
     cov_X = np.empty((K, 6, 6))
@@ -229,11 +284,13 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
                       DataWarning, stacklevel=2)
         cov_X[:] = np.nan
         cov_V[:] = np.nan
-    stats["marginals_time_s"] = time.perf_counter() - t_marg
+    tm["marginals"] = time.perf_counter() - t_marg
+    t0 = time.perf_counter()
     stats.update(iterations=iterations, converged=converged, final_cost=float(cost),
                  robust_downweighted=int(np.sum(wt < 1.0)), unevaluated_measurements=int(np.sum(dim == 0)))
     nis = nis_by_sensor(prob, e2, dim)
     stats["updates"] = {name: int(v[0].size) for name, v in nis.items()}
     traj = keyframe_trajectory(prob, xk, cov_X, cov_V, "batch", True, stats, nis)
+    tm["outputs"] = time.perf_counter() - t0
     stats["run_time_s"] = time.perf_counter() - wall0
     return traj

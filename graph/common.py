@@ -73,7 +73,7 @@ class GraphConfig:
     huber: dict = field(default_factory=dict)
     optimizer: str = "levenberg-marquardt"
     max_iterations: int = 20
-    tolerance: float = 1e-7
+    tolerance: float = 1e-5
     init: str = "mekf"
     output: str = "imu"
     relinearize_rad: float = 0.002
@@ -260,7 +260,20 @@ class Problem:
                     pim.integrateMeasurement(f[j], w[j], h / n)
         return pim
 
-    def motion_factors(self, k: int, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias):
+    def bias_steps(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(phi, sd)`` of every keyframe interval's Gauss-Markov bias step (K-1 x 6, ``[acc, gyro]``):
+        ``b(k+1) = phi b(k) + w``, ``w ~ N(0, sd^2)`` (eqs. (15), (17) discretised exactly)."""
+        dt = np.diff(self.kf_t)
+        Ta, Tg = self.imu.t_acc_s, self.imu.t_gyro_s
+        pa, pg = np.exp(-dt / Ta), np.exp(-dt / Tg)
+        sa = self.imu.accel_random_walk * np.sqrt(Ta / 2.0 * (1.0 - pa**2))
+        sg = self.imu.gyro_random_walk * np.sqrt(Tg / 2.0 * (1.0 - pg**2))
+        phi = np.column_stack([pa, pa, pa, pg, pg, pg])
+        sd = np.maximum(np.column_stack([sa, sa, sa, sg, sg, sg]), 1e-12)
+        return phi, sd
+
+    def motion_factors(self, k: int, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias,
+                       with_bias_factor: bool = True):
         """``(factors, pim)``: the IMU factor from keyframe ``k`` to ``k+1`` and, for Gauss-Markov
         biases, the bias factor (a linear function of the two biases, so its linear container is
         exact at any linearisation point)."""
@@ -268,6 +281,8 @@ class Problem:
         if self.combined:
             return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)], pim
         out = [gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)]
+        if not with_bias_factor:
+            return out, pim
         dt = float(self.kf_t[k + 1] - self.kf_t[k])
         pa, sa = gauss_markov_step(self.imu.t_acc_s, self.imu.accel_random_walk, dt)
         pg, sg = gauss_markov_step(self.imu.t_gyro_s, self.imu.gyro_random_walk, dt)

@@ -179,13 +179,7 @@ class FixedLagRun:
             self.stats["relinearized"] += len(redo_k)
 
     def _n_meas_factors(self, k: int) -> int:
-        i0, i1 = self.m_start[k], self.m_end[k]
-        if i1 <= i0:
-            return 0
-        if self.prob.cal_sigma is None:
-            return 1
-        s = self.prob.meas.sensor[i0:i1]
-        return int(np.any(s == "dvl")) + int(np.any(s != "dvl"))
+        return int(self.m_end[k] > self.m_start[k])
 
     # -- the run ------------------------------------------------------------------------------
     def run(self, progress: bool = False):
