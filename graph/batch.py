@@ -32,7 +32,7 @@ from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_s
 __all__ = ["run_batch", "measurement_factors", "imu_graph"]
 
 
-def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0) -> list:
+def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0, split: bool = False) -> list:
     """Whitened :class:`gtsam.JacobianFactor` s, one per keyframe with measurements, rows stacked.
 
     Keys ``X(k), V(k), B(k)``; with the DVL calibration estimated, ``X(k), V(k), C`` instead (a
@@ -40,19 +40,31 @@ def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0) ->
     a measurement only through the <= 0.1 s propagation from its keyframe (``db_a t^2/2``,
     micrometres) and the DVL's lever-arm rate (``|l| db_g``, 1e-5 m/s against a 1-cm/s noise),
     while the IMU factors carry all that is known of them; the residual itself is always
-    evaluated with the current biases.
+    evaluated with the current biases. ``split``: DVL rows on ``X, V, C`` and the others on
+    ``X, V, B`` (keeps the calibration key out of the tag factors; the fixed-lag smoother's
+    updates are faster so).
     """
     m = prob.meas if meas is None else meas
+    if split and prob.cal_sigma is not None:
+        dvl = m.sensor == "dvl"
+        out = []
+        for pick, use_cal in ((~dvl, False), (dvl, True)):
+            if np.any(pick):
+                out += _factors(prob, A[pick], b[pick], dim[pick], m.anchor[pick], offset, use_cal)
+        return out
+    return _factors(prob, A, b, dim, m.anchor, offset, prob.cal_sigma is not None)
+
+
+def _factors(prob: Problem, A, b, dim, anchor, offset: int, cal: bool) -> list:
     mask = np.arange(3)[None, :] < dim[:, None]
     rows_A = A[mask]
     rows_b = b[mask]
-    rows_k = np.repeat(m.anchor, dim)
+    rows_k = np.repeat(anchor, dim)
     if rows_k.size == 0:
         return []
     cut = np.flatnonzero(np.diff(rows_k)) + 1
     starts = np.concatenate([[0], cut])
     ends = np.concatenate([cut, [rows_k.size]])
-    cal = prob.cal_sigma is not None
     third, cols = (C, slice(15, 21)) if cal else (None, slice(9, 15))
     out = []
     for i0, i1 in zip(starts.tolist(), ends.tolist()):

@@ -59,6 +59,8 @@ class GraphConfig:
     * ``dvl_calibration``: ``"auto"`` (default) estimates the DVL's residual scale factors and
       misalignment (one 6-vector for the mission, prior from ``[dvl] scale_sigma`` and
       ``misalignment_sigma_deg``) when the suite gives them; ``"off"`` never does;
+    * ``factorization``: iSAM2's, ``"qr"`` (default, robust) or ``"cholesky"`` (faster; with the
+      DVL calibration estimated it reports indeterminate systems that are not, and restarts);
     * ``covariance_every_s``: the fixed-lag smoother's marginal covariances are computed this
       often (each costs about a millisecond in iSAM2) and interpolated between;
     * ``integration_sigma``: GTSAM's preintegration integration noise [m/s/sqrt(Hz)];
@@ -80,6 +82,7 @@ class GraphConfig:
     relinearize_m_s: float = 0.02
     relinearize_every_s: float = 1.0
     covariance_every_s: float = 0.5
+    factorization: str = "qr"
     bias_model: str = "gauss-markov"
     dvl_calibration: str = "auto"
     integration_sigma: float = 1e-4
@@ -98,6 +101,8 @@ class GraphConfig:
             raise InputError(f"[graph] output: {self.output!r} is not imu or keyframes")
         if self.bias_model not in ("gauss-markov", "random-walk"):
             raise InputError(f"[graph] bias_model: {self.bias_model!r} is not gauss-markov or random-walk")
+        if self.factorization not in ("qr", "cholesky"):
+            raise InputError(f"[graph] factorization: {self.factorization!r} is not qr or cholesky")
         if self.dvl_calibration not in ("auto", "off"):
             raise InputError(f"[graph] dvl_calibration: {self.dvl_calibration!r} is not auto or off")
         if self.heading_gradient not in ("exact", "paper"):
@@ -146,8 +151,16 @@ def to_bias(x) -> gtsam.imuBias.ConstantBias:
 
 def state_vector(pose: gtsam.Pose3, v, bias: gtsam.imuBias.ConstantBias) -> np.ndarray:
     """The 16-vector ``[p, v, b_acc, q, b_gyro]`` of one keyframe."""
-    q = rot_to_quat(pose.rotation().matrix())
-    return np.concatenate([pose.translation(), v, bias.accelerometer(), q, bias.gyroscope()])
+    q = pose.rotation().toQuaternion()
+    s = 1.0 if q.w() >= 0.0 else -1.0
+    b = bias.vector()
+    out = np.empty(16)
+    out[0:3] = pose.translation()
+    out[3:6] = v
+    out[6:9] = b[0:3]
+    out[9:13] = (s * q.w(), s * q.x(), s * q.y(), s * q.z())
+    out[13:16] = b[3:6]
+    return out
 
 
 def states_from_values(values: gtsam.Values, K: int) -> np.ndarray:

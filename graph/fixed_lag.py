@@ -98,7 +98,8 @@ class FixedLagRun:
 
     def _marginals(self, k: int):
         try:
-            return self.smoother.marginalCovariance(X(k)), self.smoother.marginalCovariance(V(k))
+            J = self.smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
+            return J[0:6, 0:6], J[6:9, 6:9]
         except RuntimeError:
             self.stats["marginal_failures"] += 1
             return None, None
@@ -114,7 +115,7 @@ class FixedLagRun:
         self.e2[i0:i1] = e2
         self.dim[i0:i1] = dim
         lp = _lin_values(k, xk_row, self.cal)
-        return [gtsam.LinearContainerFactor(f, lp) for f in measurement_factors(prob, A, b, dim, sub)]
+        return [gtsam.LinearContainerFactor(f, lp) for f in measurement_factors(prob, A, b, dim, sub, split=True)]
 
     def _first_update(self):
         prob = self.prob
@@ -179,7 +180,13 @@ class FixedLagRun:
             self.stats["relinearized"] += len(redo_k)
 
     def _n_meas_factors(self, k: int) -> int:
-        return int(self.m_end[k] > self.m_start[k])
+        i0, i1 = self.m_start[k], self.m_end[k]
+        if i1 <= i0:
+            return 0
+        if self.prob.cal_sigma is None:
+            return 1
+        s = self.prob.meas.sensor[i0:i1]
+        return int(np.any(s == "dvl")) + int(np.any(s != "dvl"))
 
     # -- the run ------------------------------------------------------------------------------
     def run(self, progress: bool = False):
