@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
 
@@ -42,13 +43,21 @@ def test_demo_writes_report_figures_and_datasets(tmp_path):
     # through the installed console script, as a user runs it
     r = subprocess.run([sys.executable, "-m", "vanav.cli", "demo", "-q", "-o", str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    row = next(ln for ln in r.stdout.splitlines() if ln.startswith("| exp2 | mekf |"))
-    rmse = float(row.split("|")[3])
-    assert 0.0 < rmse < 0.2  # the table is the measured accuracy, not a placeholder
-    for f in ("report.md", "exp2-overview.png", "exp2-errors.png", "exp2-dropout-errors.png", "exp2/imu.csv",
-              "exp2-dropout/tag_pose.csv", "exp2/mekf/trajectory.csv", "exp2/mekf/trajectory.tum"):
-        assert (tmp_path / f).stat().st_size > 1000
+    lines = r.stdout.splitlines()
+    i = lines.index(next(ln for ln in lines if ln.startswith("exp2: ")))
+    rmse = {ln.split()[0]: float(ln.split()[1].rstrip("m")) for ln in lines[i + 2:i + 5]}
+    assert set(rmse) == {"mekf", "fixed-lag", "batch"}
+    assert 0.0 < rmse["batch"] < rmse["mekf"] < 0.2  # the table is the measured accuracy, not a placeholder
+    rows = list(csv.DictReader(open(tmp_path / "exp2" / "comparison" / "comparison.csv")))
+    assert {r["backend"]: float(r["pos_rmse_m"]) for r in rows} == pytest.approx(rmse, abs=6e-4)
+    for f in ("report.md", "exp2-overview.png", "exp2/comparison/errors.png", "exp2-dropout/comparison/errors.png",
+              "exp2/comparison/track.png", "exp2/comparison/dvl.png", "exp2/comparison/report.html", "exp2/imu.csv",
+              "exp2-dropout/tag_pose.csv", "exp2/comparison/mekf/trajectory.csv", "exp2/comparison/batch/trajectory.tum",
+              "exp2/comparison/fixed-lag/smoothed/trajectory.csv"):
+        assert (tmp_path / f).stat().st_size > 1000, f
     assert (tmp_path / "exp2-overview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (tmp_path / "report.md").read_text()
+    assert "exp2/comparison/errors.png" in report and "| batch |" in report
 
 
 def test_run_and_eval_from_the_command_line(tmp_path, capsys):

@@ -12,6 +12,7 @@ frame, Hamilton scalar-first quaternions ``q_b^n``, ZYX Euler angles, SI units a
 
 from vanav.dataset import Dataset, load
 from vanav.errors import DataWarning, InputError, VanavError
+from vanav.compare import compare
 from vanav.evaluate import evaluate
 from vanav.run import run
 from vanav.sim import simulate
@@ -20,5 +21,5 @@ from vanav.suite import Suite, default_suite, load_suite, save_suite
 
 __version__ = "0.1.0"
 
-__all__ = ["Dataset", "load", "simulate", "run", "evaluate", "Trajectory", "load_trajectory", "Suite", "default_suite", "load_suite", "save_suite",
+__all__ = ["Dataset", "load", "simulate", "run", "evaluate", "compare", "Trajectory", "load_trajectory", "Suite", "default_suite", "load_suite", "save_suite",
            "InputError", "VanavError", "DataWarning", "__version__"]

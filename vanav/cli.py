@@ -140,50 +140,107 @@ def _cmd_eval(args) -> int:
     return EXIT_OK
 
 
+def _backends(text: str) -> tuple:
+    names = tuple(b.strip() for b in text.split(",") if b.strip())
+    bad = [b for b in names if b not in BACKENDS]
+    if bad or not names:
+        raise InputError(f"--backends: unknown backend(s) {', '.join(bad) or '(none)'} (available: {', '.join(BACKENDS)})")
+    return names
+
+
+def _cmd_compare(args) -> int:
+    from vanav.compare import compare
+
+    ds = _load_quiet(args.input, args.suite)
+    print(f"comparing {', '.join(_backends(args.backends))} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)
+        cmp = compare(ds, _backends(args.backends), progress=sys.stderr.isatty())
+    print(cmp)
+    report = cmp.write(args.output)
+    print(f"wrote {report} (and report.html), comparison.md, comparison.csv, the figures and each backend's trajectory")
+    return EXIT_OK
+
+
+def _cmd_sweep_montecarlo(args) -> int:
+    from vanav.sweep import montecarlo
+
+    res = montecarlo(args.scenario, args.runs, _backends(args.backends), args.first_seed, args.t_end,
+                     "serial" if args.serial else args.scheduler, args.workers, progress=not args.quiet)
+    print(res.markdown())
+    print(f"wrote {res.write(args.output)}, montecarlo.csv and anees.png")
+    return EXIT_OK
+
+
+def _cmd_sweep_tune(args) -> int:
+    from vanav.sweep import MissionSpec, tune
+
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    missions = MissionSpec.parse(args.input, seeds, args.t_end)
+    if args.check:
+        check = [m for c in args.check for m in MissionSpec.parse(c, seeds, args.t_end)]
+    elif missions[0].path is None:  # a scenario: check on the next seeds
+        n = args.first_seed + args.seeds
+        check = [MissionSpec(missions[0].scenario, s, t_end=args.t_end) for s in range(n, n + 3)]
+    else:
+        check = []
+    params = tuple(p.strip() for p in args.params.split(",") if p.strip())
+    res = tune(missions, check, params, rounds=args.rounds, backend=args.backend, suite_path=args.suite,
+               scheduler="serial" if args.serial else args.scheduler, workers=args.workers, progress=not args.quiet)
+    print(res.markdown())
+    print(f"wrote {res.write(args.output)}, tune.csv and summary.md")
+    return EXIT_OK
+
+
 def _cmd_demo(args) -> int:
     from tqdm import tqdm
 
-    from vanav.evaluate import evaluate
+    from vanav.compare import compare
     from vanav.io.atomic import atomic_write
-    from vanav.plots import error_figure, mission_overview
+    from vanav.plots import mission_overview
     from vanav.run import run
     from vanav.sim import simulate
 
     out = Path(args.output)
     scenarios = ["exp2", "exp2-dropout"]
-    lines = ["# vanav demo: the paper's experiment 2, simulated", ""]
-    rows = []
-    with tqdm(total=2 * len(scenarios) + 1, desc="demo", unit="step", disable=args.quiet) as bar:
-        # compile (or load from the cache) the filter core first, so the speed column is the filter's
-        run(simulate("exp2", seed=args.seed).between(40.0, 41.0))
+    lines = ["# vanav demo: the paper's experiment 2, simulated, through every backend", "",
+             "Each mission is estimated by the MEKF (the real-time path), the fixed-lag smoother (iSAM2, its "
+             "online output) and the full-batch smoother (started from the MEKF run). Errors against the "
+             "simulated truth: horizontal position e_p (41), heading e_psi (42); NEES of position and attitude "
+             "(6 dof) with the share of time inside its 95 % band; NIS per sensor (post-fit for the smoothers); "
+             "rejected measurements by the acceptance rules (Algorithm 1, DVL bottom lock).", ""]
+    tables = []
+    with tqdm(total=1 + 2 * len(scenarios), desc="demo", unit="step", disable=args.quiet) as bar:
+        # compile (or load from the cache) the compiled cores first, so the speed columns are the backends'
+        warm = simulate("exp2", seed=args.seed).between(40.0, 42.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DataWarning)
+            for b in BACKENDS:
+                run(warm, backend=b)
         bar.update()
         for name in scenarios:
             ds = simulate(name, seed=args.seed)
             ds.save(out / name)
             overview = mission_overview(ds, out / f"{name}-overview.png")
             bar.update()
-            runs = {}
-            for backend in BACKENDS:
-                tr = run(ds, backend=backend)
-                tr.save(out / name / backend)
-                rep = evaluate(tr, ds.truth)
-                runs[backend] = (tr, rep)
-                m = rep.metrics
-                rows.append(f"| {name} | {backend} | {m['pos_rmse_m']:.3f} | {m['pos_p95_m']:.3f} | {m['pos_max_m']:.3f} | "
-                            f"{m['yaw_rmse_deg']:.3f} | {m['vel_rmse_m_s']:.3f} | {m['nees_mean']:.2f} | "
-                            f"{(tr.t[-1] - tr.t[0]) / tr.stats['run_time_s']:.0f}x |")
-            errors = error_figure(runs, out / f"{name}-errors.png", title=f"{name}: {ds.suite.dataset.description}")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DataWarning)
+                cmp = compare(ds, BACKENDS)
+            cmp.write(out / name / "comparison", title=f"{name}: {ds.suite.dataset.description}")
             bar.update()
-            lines += [f"## {name}", "", ds.suite.dataset.description, "", "```", ds.summary(), "```", "",
-                      f"![{name} overview]({overview.name})", "", f"![{name} errors]({errors.name})", ""]
-    table = ["| mission | backend | RMSE e_p [m] | 95% e_p [m] | max e_p [m] | RMSE e_psi [deg] | RMSE v [m/s] | mean NEES | speed |",
-             "|---|---|---|---|---|---|---|---|---|", *rows]
-    print("\n".join(table))
-    lines[2:2] = ["Accuracy against the simulated truth (NEES of position and attitude, 6 dof; "
-                  "speed in times real time):", "", *table, ""]
+            tables.append((name, cmp))
+            lines += [f"## {name}", "", ds.suite.dataset.description, "", cmp.markdown(), "",
+                      f"![{name} overview]({overview.name})", "",
+                      f"![{name} errors]({name}/comparison/errors.png)", "",
+                      f"![{name} track]({name}/comparison/track.png)", "",
+                      f"![{name} DVL]({name}/comparison/dvl.png)", "",
+                      f"Full page: [{name}/comparison/report.html]({name}/comparison/report.html)", ""]
+    for name, cmp in tables:
+        print(f"\n{cmp}")
     with atomic_write(out / "report.md", "w", encoding="utf-8") as fh:
         fh.write("\n".join(lines))
-    print(f"wrote {out / 'report.md'} with figures, the simulated datasets and each backend's trajectory")
+    print(f"\nwrote {out / 'report.md'} with figures, the simulated datasets and each backend's trajectory "
+          f"(one page per mission: {out}/<mission>/comparison/report.html)")
     return EXIT_OK
 
 
@@ -213,6 +270,41 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--suite", help="suite.toml to use instead of the dataset's")
     r.add_argument("-o", "--output", required=True, help="output folder")
     r.set_defaults(func=_cmd_run)
+
+    c = sub.add_parser("compare", help="one mission through several backends: table, figures and a report")
+    c.add_argument("input", help="dataset directory or ROS bag with truth.csv or an RTK INS")
+    c.add_argument("-o", "--output", required=True, help="output folder")
+    c.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated (default: {','.join(BACKENDS)})")
+    c.add_argument("--suite", help="suite.toml to use instead of the dataset's")
+    c.set_defaults(func=_cmd_compare)
+
+    w = sub.add_parser("sweep", help="Monte Carlo and tuning sweeps on Dask (a local cluster by default)")
+    wsub = w.add_subparsers(dest="sweep", required=True)
+    for name, helptext in (("montecarlo", "N seeds of a scenario through each backend: ANEES with its band, RMSE spread"),
+                           ("tune", "the paper's tuning: a search over the diagonal of Rd (and Qd), best suite written")):
+        q = wsub.add_parser(name, help=helptext)
+        if name == "montecarlo":
+            q.add_argument("scenario", help="scenario name (vanav simulate --list)")
+            q.add_argument("--runs", type=int, default=10, help="number of seeds (default 10)")
+            q.add_argument("--backends", default=",".join(BACKENDS))
+            q.set_defaults(func=_cmd_sweep_montecarlo)
+        else:
+            q.add_argument("input", help="dataset directory or bag, or a scenario name (exp2, exp2:3 for one seed)")
+            q.add_argument("--seeds", type=int, default=2, help="seeds of a scenario to tune on (default 2)")
+            q.add_argument("--check", nargs="*", help="missions for the consistency check (default: the next 3 seeds)")
+            q.add_argument("--params", default="dvl,tag_pos,tag_yaw",
+                           help="dvl, tag_pos, tag_yaw (Rd), accel_noise, gyro_noise (Qd); comma-separated")
+            q.add_argument("--rounds", type=int, default=2)
+            q.add_argument("--backend", default="mekf", choices=list(BACKENDS))
+            q.add_argument("--suite", help="suite.toml to use instead of the datasets'")
+            q.set_defaults(func=_cmd_sweep_tune)
+        q.add_argument("-o", "--output", required=True, help="output folder")
+        q.add_argument("--first-seed", type=int, default=0)
+        q.add_argument("--t-end", type=float, default=None, help="cut each mission at this time [s]")
+        q.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a local cluster)")
+        q.add_argument("--workers", type=int, default=None, help="local cluster workers (default: one per core)")
+        q.add_argument("--serial", action="store_true", help="run in this process, without Dask")
+        q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("eval", help="the metrics of one estimate against a reference")
     e.add_argument("trajectory", help="trajectory.csv or the folder holding it")

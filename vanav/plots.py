@@ -13,7 +13,7 @@ from vanav.dataset import Dataset
 from vanav.io.atomic import atomic_write
 from vanav.models import TagBundleModel
 
-__all__ = ["mission_overview"]
+__all__ = ["mission_overview", "error_figure", "track_figure", "dvl_figure", "tag_acceptance_transitions"]
 
 
 def _pyplot():
@@ -125,4 +125,109 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
         ax.legend(loc="upper right", fontsize=7, ncol=2)
     if title:
         axes[0].set_title(title)
+    return _save(fig, path)
+
+
+def tag_acceptance_transitions(ds: Dataset, hold_s: float = 0.5) -> list[tuple[float, bool]]:
+    """Times at which tag aiding starts (``True``) or stops (``False``): an accepted tag pose
+    (Algorithm 1) within the last ``hold_s`` seconds counts as aiding."""
+    if ds.tag_pose is None or ds.suite.tags is None:
+        return []
+    model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
+    t_acc = np.array([r[0] for r in ds.tag_pose.data if model.reject_reason(r[1:4], int(r[8])) is None])
+    out: list[tuple[float, bool]] = []
+    if t_acc.size == 0:
+        return out
+    out.append((float(t_acc[0]), True))
+    gaps = np.flatnonzero(np.diff(t_acc) > hold_s)
+    for g in gaps:
+        out.append((float(t_acc[g] + hold_s), False))
+        out.append((float(t_acc[g + 1]), True))
+    if t_acc[-1] + hold_s < ds.imu.t[-1]:
+        out.append((float(t_acc[-1] + hold_s), False))
+    return out
+
+
+def track_figure(ds: Dataset, trajs: dict, reference, path: str | os.PathLike) -> Path:
+    """North/east track and heading of each estimate beside the reference, with the tag bundle and
+    the times tag aiding starts (green) and stops (red)."""
+    from vanav.geometry import quat_to_euler
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(14, 5.5), gridspec_kw={"width_ratios": [1, 1.3]})
+    ax, axh = axes
+    trans = tag_acceptance_transitions(ds)
+    if reference is not None:
+        ax.plot(reference["e"], reference["n"], "k-", lw=1.6, label="reference")
+        yaw_ref = quat_to_euler(reference[["qw", "qx", "qy", "qz"]])[:, 2]
+        axh.plot(reference.t, np.degrees(np.unwrap(yaw_ref)), "k-", lw=1.6, label="reference")
+    for i, (name, tr) in enumerate(trajs.items()):
+        c = f"C{i}"
+        ax.plot(tr.p[:, 1], tr.p[:, 0], color=c, lw=1.0, label=name)
+        axh.plot(tr.t, np.degrees(np.unwrap(tr.rpy[:, 2])), color=c, lw=1.0, label=name)
+        for t_x, on in trans:
+            k = min(int(np.searchsorted(tr.t, t_x)), len(tr) - 1)
+            ax.plot(tr.p[k, 1], tr.p[k, 0], "^" if on else "v", color="g" if on else "r", ms=7)
+    if ds.suite.tags is not None:
+        model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
+        tags = np.array([model.R_tag_n @ np.asarray(c) for c in model.layout.values()])
+        ax.plot(tags[:, 1], tags[:, 0], "rs", ms=6, label="tags")
+    for t_x, on in trans:
+        axh.axvline(t_x, color="g" if on else "r", lw=0.9, ls="--")
+    ax.plot([], [], "g^", label="tag aiding starts")
+    ax.plot([], [], "rv", label="tag aiding stops")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(f"{ds.name}: north/east track")
+    axh.set_xlabel("time [s]  (dashed: tag aiding starts green / stops red)")
+    axh.set_ylabel("heading [deg] (unwrapped)")
+    axh.grid(True, alpha=0.3)
+    axh.legend(loc="best", fontsize=8)
+    axh.set_title("heading")
+    return _save(fig, path)
+
+
+def dvl_figure(ds: Dataset, reference, path: str | os.PathLike) -> Path:
+    """Surge and sway of the reference (its NED velocity in body axes) against the DVL's (rotated
+    into body axes, the lever-arm rate removed; accepted and rejected samples), and the accumulated DVL
+    outliers (rejected samples) against the samples received."""
+    from vanav.geometry import quat_to_rot
+    from vanav.models import DvlModel
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, gridspec_kw={"height_ratios": [1, 1, 0.8]})
+    from vanav.suite import DvlConfig
+
+    dvl = DvlModel.from_config(ds.suite.dvl or DvlConfig())
+    tab = ds.dvl
+    # the DVL point's velocity in body axes, less the lever-arm rate w x l (gyro interpolated)
+    from vanav.models import ImuModel
+
+    _, w_b = ImuModel.from_config(ds.suite.imu).to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    w_at = np.column_stack([np.interp(tab.t, ds.imu.t, w_b[:, i]) for i in range(3)])
+    v_body = tab[["vx", "vy", "vz"]] @ dvl.R_dvl_to_body.T - np.cross(w_at, dvl.lever_arm)
+    alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), np.nan)
+    bad = np.array([dvl.reject_reason(v, bool(ok), a) is not None for v, ok, a in zip(tab[["vx", "vy", "vz"]], tab["valid"], alt)])
+    for j, (ax, name) in enumerate(zip(axes[:2], ("surge u [m/s]", "sway v [m/s]"))):
+        if reference is not None:
+            R = quat_to_rot(reference[["qw", "qx", "qy", "qz"]] / np.linalg.norm(reference[["qw", "qx", "qy", "qz"]], axis=1,
+                                                                                      keepdims=True))
+            vb = np.einsum("nji,nj->ni", R, reference[["vn", "ve", "vd"]])
+            ax.plot(reference.t, vb[:, j], "k-", lw=1.2, label="reference (body axes)")
+        ax.plot(tab.t[~bad], v_body[~bad, j], ".", color="tab:blue", ms=2.5, label="DVL, accepted")
+        ax.plot(tab.t[bad], np.clip(v_body[bad, j], -4, 4), "x", color="tab:red", ms=3, label="DVL, rejected")
+        ax.set_ylabel(name)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+    axes[0].set_title(f"{ds.name}: DVL against the reference")
+    ax = axes[2]
+    ax.plot(tab.t, np.arange(1, len(tab) + 1), "k-", lw=1.0, label="DVL samples received")
+    ax.plot(tab.t, np.cumsum(bad), "r-", lw=1.2, label=f"rejected (outliers): {int(bad.sum())} of {len(tab)}")
+    ax.set_ylabel("accumulated count")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
     return _save(fig, path)
