@@ -42,6 +42,40 @@ def _cmd_simulate(args) -> int:
         print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
     print(f"wrote {out}")
+    if args.images:
+        from vanav.sim.render import render_mission
+
+        folder = Path(args.output) / "images" if args.format == "dir" else Path(str(out) + ".images")
+        t0, t1 = args.images_between if args.images_between else (0.0, None)
+        n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
+        print(f"wrote {n} camera frames and index.csv to {folder} (vanav detect {folder} -o OUT)")
+    return EXIT_OK
+
+
+def _cmd_detect(args) -> int:
+    from vanav.io import write_stream
+    from vanav.io.table import STREAMS
+    from vanav.suite import default_suite, load_suite
+    from vanav.vision.frontend import count_frames, detect_poses, image_source
+
+    if args.suite:
+        suite = load_suite(args.suite)
+    else:
+        p = Path(args.input)
+        cand = [p / "suite.toml", p.parent / "suite.toml", Path(str(p) + ".suite.toml")]
+        found = next((c for c in cand if c.exists()), None)
+        if found is None:
+            warnings.warn(f"{args.input}: no suite given; assuming the paper's camera and tag bundle "
+                          f"(vanav.suite.default_suite)", DataWarning, stacklevel=2)
+            print(f"warning: {args.input}: no suite given; assuming the paper's camera and tag bundle", file=sys.stderr)
+        suite = load_suite(found) if found else default_suite()
+    frames = image_source(args.input, args.topic or suite.topics.images)
+    table, counts = detect_poses(frames, suite, progress=sys.stderr.isatty(), total=count_frames(args.input))
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    write_stream(out / "tag_pose.csv", table, STREAMS["tag_pose"])
+    print(counts)
+    print(f"wrote {out / 'tag_pose.csv'} ({len(table)} bundle poses with covariance)")
     return EXIT_OK
 
 
@@ -262,7 +296,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=["dir", "bag1", "bag2", "mcap"], default="dir",
                    help="dataset directory, ROS1 bag, ROS2 sqlite3 bag or ROS2 MCAP bag")
     s.add_argument("--list", action="store_true", help="list the scenarios")
+    s.add_argument("--images", action="store_true", help="also render the left camera's frames (OUT/images)")
+    s.add_argument("--images-between", nargs=2, type=float, metavar=("T0", "T1"),
+                   help="render only the frames between T0 and T1 seconds")
     s.set_defaults(func=_cmd_simulate)
+
+    dt = sub.add_parser("detect", help="camera images (folder or bag topic) -> tag_pose.csv with covariance")
+    dt.add_argument("input", help="image folder (index.csv or times in the file names) or ROS bag")
+    dt.add_argument("-o", "--output", required=True, help="output folder for tag_pose.csv")
+    dt.add_argument("--suite", help="suite.toml with [camera] and [tags] (default: next to the input, else the paper's)")
+    dt.add_argument("--topic", help="image topic in a bag (default: [topics] images)")
+    dt.set_defaults(func=_cmd_detect)
 
     r = sub.add_parser("run", help="estimate a mission with one backend; writes trajectory.csv and trajectory.tum")
     r.add_argument("input", help="dataset directory or ROS bag (.bag, ROS2 folder, .mcap)")

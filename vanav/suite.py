@@ -153,6 +153,7 @@ class CameraConfig:
     cy: float = 621.0
     distortion: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0), metadata=_meta(length=5))
     rate_hz: float = field(default=15.0, metadata=_meta(_positive))
+    pixel_sigma: float = field(default=0.3, metadata=_meta(_positive))  # corner noise floor [px] (vision front end)
     extra: dict = field(default_factory=dict)
 
     @property
@@ -277,6 +278,7 @@ class TopicsConfig:
     rtk_nav: str = "/sbg/ekf_nav"
     rtk_euler: str = "/sbg/ekf_euler"
     gnss: str = "/gps/fix"
+    images: str = "/zed2i/zed_node/left/image_rect_gray"  # sensor_msgs/Image or CompressedImage (vanav detect)
     tag_pose_convention: str = field(default="camera_in_bundle", metadata=_meta(
         lambda v: None if v in ("camera_in_bundle", "bundle_in_camera") else "is not camera_in_bundle or bundle_in_camera"))
     extra: dict = field(default_factory=dict)

@@ -1,0 +1,174 @@
+"""The fiducial front end: real images against the AprilTag C library, the rotation series,
+rendered frames against their true poses, Algorithm 1 at the threshold, and the command line."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import vanav
+from vanav.cli import main
+from vanav.geometry import quat_to_rot, so3_exp, so3_log
+from vanav.io import STREAMS, read_stream
+from vanav.models import TagBundleModel
+from vanav.sim.render import FrameRenderer, render_mission
+from vanav.vision import TagDetector, detect_tags
+from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
+from vanav.vision.detect import APRILTAG_TO_OPENCV_SHIFT
+from vanav.vision.frontend import _decode_image, detect_poses, image_source
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "apriltag-duckietown"
+if not DATA.exists():  # a fresh clone next to ../shared, or this repository's parent layout
+    DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "apriltag-duckietown"
+needs_data = pytest.mark.skipif(not DATA.exists(), reason="shared/data/apriltag-duckietown not found")
+
+
+@needs_data
+def test_detector_finds_the_reference_tags_with_sub_pixel_agreement():
+    ref = json.loads((DATA / "pupil_apriltags_reference_detections.json").read_text())
+    det = TagDetector()
+    found, total, diffs = 0, 0, []
+    for name, tags in ref.items():
+        img = cv2.imread(str(DATA / name), cv2.IMREAD_GRAYSCALE)
+        got = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in det.detect(img)}
+        for tid, corners in tags.items():
+            total += 1
+            if int(tid) in got:
+                found += 1
+                diffs.append(np.linalg.norm(got[int(tid)] - np.asarray(corners), axis=1))
+    d = np.concatenate(diffs)
+    assert total == 71 and found >= 68  # recall 68/71 = 96 % of what the C library finds
+    assert np.median(d) < 0.25 and np.percentile(d, 90) < 0.6, (np.median(d), np.percentile(d, 90))
+
+
+@needs_data
+def test_rotation_series_recovers_the_turn_of_the_tag():
+    K = np.array([329.8729619143081, 0.0, 528.0, 0.0, 332.94611303946357, 396.0, 0.0, 0.0, 1.0]).reshape(3, 3)
+    layout = BundleLayout(0.065, {76: np.zeros(3)})
+    R = {}
+    for f in sorted(DATA.glob("test_image_rotation_*.png")):
+        angle = int(re.search(r"rotation_(-?\d+)", f.name).group(1))
+        pose = estimate_bundle_pose(detect_tags(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)), layout, K)
+        if pose is not None:
+            R[angle] = pose.R
+    assert len(R) >= 14 and 0 in R  # 70 deg is too oblique for the detector
+    err = {a: abs(np.degrees(np.linalg.norm(so3_log(R[0].T @ R[a]))) - abs(a)) for a in R}
+    assert max(err.values()) < 4.0 and np.median(list(err.values())) < 2.5, err
+    # one axis for the whole series: the tag turns about a fixed axis
+    axes = np.array([so3_log(R[0].T @ R[a]) * np.sign(a) / np.linalg.norm(so3_log(R[0].T @ R[a])) for a in R if abs(a) >= 30])
+    assert np.all(axes @ axes.mean(axis=0) / np.linalg.norm(axes.mean(axis=0)) > 0.99)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    suite = vanav.default_suite()
+    return suite, FrameRenderer(suite, seed=3), BundleLayout.from_config(suite.tags)
+
+
+def _pose_facing(rng, d):
+    R = so3_exp(np.radians(rng.normal(0.0, [3.0, 12.0, 2.0])))
+    return R, np.array([1.0 + rng.normal(0.0, 0.2 * d), rng.normal(0.3, 0.1), -d])
+
+
+def test_rendered_poses_are_accurate_and_their_covariance_honest(renderer):
+    suite, r, layout = renderer
+    det = TagDetector(ids=layout.ids)
+    rng = np.random.default_rng(1)
+    stats = {}
+    for d in (3.0, 6.0, 10.0):
+        errs, nees = [], []
+        for _ in range(8):
+            R, t = _pose_facing(rng, d)
+            p = estimate_bundle_pose(det.detect(r.render(R, t)), layout, suite.camera.K, None, suite.camera.pixel_sigma)
+            assert p is not None and p.n_tags == 3
+            e = np.concatenate([p.t - t, so3_log(R.T @ p.R)])
+            errs.append(np.linalg.norm(e[:3]))
+            nees.append(e @ np.linalg.solve(p.cov, e))
+        stats[d] = (np.mean(errs), np.mean(nees))
+    assert stats[3.0][0] < 0.02 and stats[6.0][0] < 0.1 and stats[10.0][0] < 0.5, stats
+    assert stats[3.0][0] < stats[6.0][0] < stats[10.0][0]  # error grows with distance
+    mean_nees = np.mean([v[1] for v in stats.values()])
+    assert 0.5 < mean_nees < 12.0, stats  # 6 dof; conservative close in, see the README for far range
+
+
+def test_algorithm1_accepts_at_19_m_and_rejects_beyond_the_20_m_threshold(renderer):
+    suite, r, layout = renderer
+    model = TagBundleModel.from_config(suite.tags, suite.camera)
+    frames = []
+    for k, d in enumerate((12.0, 19.0, 21.0, 23.0)):
+        frames.append((float(k), r.render(so3_exp(np.radians([0.0, 2.0, 0.0])), np.array([1.0, 0.3, -d])), f"{d}"))
+    table, counts = detect_poses(iter(frames), suite)
+    dist = [model.horizontal_distance(row[1:4]) for row in table.data]
+    verdict = {round(d): model.reject_reason(row[1:4], int(row[8])) for d, row in zip(dist, table.data)}
+    assert verdict.get(12) is None and verdict.get(19) is None
+    assert all(v is not None for k, v in verdict.items() if k > 20)
+    assert counts.accepted == 2 and counts.frames == 4 and sum(counts.rejected.values()) >= 1
+
+
+def test_images_to_poses_to_filter_end_to_end(tmp_path):
+    ds = vanav.simulate("exp2", seed=0)
+    n = render_mission("exp2", ds.suite, tmp_path / "images", 44.0, 49.0, seed=0)
+    assert n == 75 and (tmp_path / "images" / "index.csv").exists()
+    table, counts = detect_poses(image_source(tmp_path / "images"), ds.suite)
+    assert counts.frames == 75 and counts.accepted >= 70, counts
+    # the poses against the truth, within their covariance
+    model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
+    truth = vanav.sim.trajectory("exp2", ds.suite).sample(table.t)
+    z = []
+    for k, row in enumerate(table.data):
+        R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
+        C = np.zeros((6, 6))
+        C[np.triu_indices(6)] = row[9:30]
+        C = C + np.triu(C, 1).T
+        e = np.concatenate([row[1:4] - t_ct, so3_log(R_ct.T @ quat_to_rot(row[4:8]))])
+        z.append(np.abs(e) / np.sqrt(np.diag(C)))
+    z = np.array(z)
+    assert np.all(np.mean(z[:, :3] < 3.0, axis=0) > 0.9), np.mean(z < 3.0, axis=0)  # 11-18 m from the tags
+    assert np.all(np.mean(z[:, 3:] < 3.0, axis=0) > 0.75), np.mean(z < 3.0, axis=0)  # attitude: see the README
+    # and into the MEKF in place of the simulated poses
+    import dataclasses
+
+    cut = dataclasses.replace(ds, tag_pose=table).between(40.0, 60.0)
+    r = vanav.evaluate(vanav.run(cut), cut.truth)
+    assert r.metrics["pos_rmse_m"] < 0.3
+
+
+def test_detect_from_the_command_line_and_bad_frames(tmp_path, renderer, capsys):
+    suite, r, layout = renderer
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(folder / f"cam_{10.0 + k / 15:.4f}.png"), r.render(np.eye(3), np.array([1.0, 0.3, -6.0 - k])))
+    (folder / "cam_10.9000.png").write_bytes(b"not a png")
+    vanav.save_suite(suite, tmp_path / "suite.toml")
+    assert main(["detect", str(folder), "--suite", str(tmp_path / "suite.toml"), "-o", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "4 frames (1 unreadable" in out and "3 accepted" in out
+    tp, _ = read_stream(tmp_path / "out" / "tag_pose.csv", STREAMS["tag_pose"])
+    assert len(tp) == 3 and "cov_x_x" in tp and np.all(tp["n_tags"] == 3)
+    np.testing.assert_allclose(tp.t, [10.0, 10.0667, 10.1333], atol=1e-4)
+    assert main(["detect", str(tmp_path / "nowhere"), "-o", str(tmp_path / "o2")]) == 2
+    (tmp_path / "empty").mkdir()
+    assert main(["detect", str(tmp_path / "empty"), "--suite", str(tmp_path / "suite.toml"), "-o", str(tmp_path / "o3")]) == 2
+    assert "no images" in capsys.readouterr().err
+
+
+class _Msg:
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def test_ros_image_messages_decode_to_grayscale():
+    gray = (np.arange(12 * 10) % 251).astype(np.uint8).reshape(10, 12)
+    assert np.array_equal(_decode_image(_Msg(encoding="mono8", height=10, width=12, step=16,
+                                             data=np.pad(gray, ((0, 0), (0, 4))).ravel())), gray)
+    bgr = np.dstack([gray, gray, gray])
+    assert np.array_equal(_decode_image(_Msg(encoding="bgr8", height=10, width=12, step=36, data=bgr.ravel())), gray)
+    ok, png = cv2.imencode(".png", gray)
+    assert np.array_equal(_decode_image(_Msg(format="png", data=png.ravel())), gray)
+    assert _decode_image(_Msg(encoding="32FC1", height=10, width=12, step=48, data=np.zeros(480, np.uint8))) is None

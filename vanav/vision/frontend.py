@@ -1,0 +1,201 @@
+"""The fiducial front end: camera images in, ``tag_pose.csv`` out (``vanav detect``).
+
+Sources (:func:`image_source`):
+
+* a folder of images (``.png``, ``.jpg``, ``.pgm``, ...) with an ``index.csv`` (``t,file``), or
+  the time in each file name (the last number in the stem: seconds, or integer nanoseconds
+  when it exceeds 1e12);
+* a ROS bag with ``sensor_msgs/Image`` (``mono8``, ``bgr8``, ``rgb8``, ``bgra8``, ``rgba8``)
+  or ``sensor_msgs/CompressedImage`` on ``[topics] images`` (extension).
+
+Each frame: :class:`~vanav.vision.TagDetector` restricted to the bundle's IDs, then
+:func:`~vanav.vision.bundle.estimate_bundle_pose`; every pose is written (the backends apply
+Algorithm 1 themselves) and the counts say how many frames, detections, poses, accepted and
+rejected poses (by reason) there were. Unreadable frames and frames whose time does not increase
+are skipped and counted.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vanav.errors import InputError
+from vanav.io.table import TAG_COV_COLUMNS, Table
+from vanav.models import TagBundleModel
+from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
+from vanav.vision.detect import TagDetector
+
+__all__ = ["image_source", "detect_poses", "DetectCounts", "TAG_POSE_COLUMNS", "IMAGE_EXTENSIONS"]
+
+TAG_POSE_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
+_NUM = re.compile(r"[-+]?\d+(?:\.\d+)?")
+
+
+@dataclass
+class DetectCounts:
+    frames: int = 0
+    unreadable: int = 0
+    out_of_order: int = 0
+    with_tags: int = 0
+    detections: int = 0
+    poses: int = 0
+    accepted: int = 0
+    rejected: dict = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v) or "none"
+        return (f"{self.frames} frames ({self.unreadable} unreadable, {self.out_of_order} out of order), "
+                f"{self.with_tags} with bundle tags, {self.detections} tag detections, {self.poses} bundle poses: "
+                f"{self.accepted} accepted by Algorithm 1, rejected: {rej}")
+
+
+def _stamp_from_name(stem: str) -> float | None:
+    nums = _NUM.findall(stem)
+    if not nums:
+        return None
+    v = float(nums[-1])
+    return v * 1e-9 if v > 1e12 else v
+
+
+def _folder_frames(folder: Path):
+    index = folder / "index.csv"
+    if index.exists():
+        with open(index, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+        if not rows or [c.strip() for c in rows[0][:2]] != ["t", "file"]:
+            raise InputError(f"{index}: header must start with 't,file'")
+        items = []
+        for k, r in enumerate(rows[1:], start=2):
+            if len(r) < 2:
+                raise InputError(f"{index}: line {k}: expected t,file")
+            try:
+                items.append((float(r[0]), folder / r[1].strip()))
+            except ValueError:
+                raise InputError(f"{index}: line {k}, column 't': {r[0]!r} is not a number") from None
+    else:
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not files:
+            raise InputError(f"{folder}: no images ({', '.join(IMAGE_EXTENSIONS)}) and no index.csv")
+        items = []
+        for p in files:
+            t = _stamp_from_name(p.stem)
+            if t is None:
+                raise InputError(f"{p}: no time in the file name (give an index.csv with t,file)")
+            items.append((t, p))
+        items.sort(key=lambda tp: tp[0])
+    for t, p in items:
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        yield t, img, p.name
+
+
+def _decode_image(msg):
+    """A grayscale uint8 array from ``sensor_msgs/Image`` or ``CompressedImage`` (None if unsupported)."""
+    if hasattr(msg, "format"):  # CompressedImage
+        return cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
+    enc = msg.encoding.lower()
+    buf = np.frombuffer(bytes(msg.data), np.uint8)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if buf.size < h * step:
+        return None
+    rows = buf[: h * step].reshape(h, step)
+    if enc in ("mono8", "8uc1"):
+        return np.ascontiguousarray(rows[:, :w])
+    ch = {"bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4}.get(enc)
+    if ch is None:
+        return None
+    img = rows[:, : w * ch].reshape(h, w, ch)
+    code = {"bgr8": cv2.COLOR_BGR2GRAY, "rgb8": cv2.COLOR_RGB2GRAY, "bgra8": cv2.COLOR_BGRA2GRAY,
+            "rgba8": cv2.COLOR_RGBA2GRAY}[enc]
+    return cv2.cvtColor(np.ascontiguousarray(img), code)
+
+
+def _bag_frames(path: Path, topic: str):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            topics = sorted({c.topic for c in reader.connections})
+            raise InputError(f"{path}: no topic {topic} (set [topics] images; the bag has {', '.join(topics)})")
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            st = msg.header.stamp
+            yield st.sec + st.nanosec * 1e-9, _decode_image(msg), f"{topic}@{st.sec}.{st.nanosec:09d}"
+
+
+def image_source(path, topic: str | None = None):
+    """``(t, gray or None, name)`` for every frame of a folder or bag (see the module doc)."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder")
+    from vanav.io import is_bag
+
+    if is_bag(p):
+        return _bag_frames(p, topic or "/zed2i/zed_node/left/image_rect_gray")
+    if p.is_dir():
+        return _folder_frames(p)
+    raise InputError(f"{p}: not an image folder or a ROS bag")
+
+
+def detect_poses(frames, suite, progress: bool = False, total: int | None = None) -> tuple[Table, DetectCounts]:
+    """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame and the counts."""
+    if suite.tags is None or suite.camera is None:
+        raise InputError("vanav detect: the suite needs [camera] (intrinsics) and [tags] (bundle layout)")
+    cam, tags = suite.camera, suite.tags
+    layout = BundleLayout.from_config(tags)
+    model = TagBundleModel.from_config(tags, cam)
+    det = TagDetector(ids=layout.ids)
+    K, dist = cam.K, np.asarray(cam.distortion, dtype=float)
+    sigma = cam.pixel_sigma
+    counts = DetectCounts(rejected={"too_few_tags": 0, "too_far": 0, "no_pose": 0})
+    rows = []
+    iu = np.triu_indices(6)
+    t_last = -np.inf
+    if progress:
+        from tqdm import tqdm
+
+        frames = tqdm(frames, total=total, desc="detect", unit="frame")
+    for t, img, name in frames:
+        counts.frames += 1
+        if img is None:
+            counts.unreadable += 1
+            continue
+        if not t > t_last:
+            counts.out_of_order += 1
+            continue
+        t_last = t
+        dets = det.detect(img)
+        if not dets:
+            continue
+        counts.with_tags += 1
+        counts.detections += len(dets)
+        pose = estimate_bundle_pose(dets, layout, K, dist, sigma)
+        if pose is None:
+            counts.rejected["no_pose"] += 1
+            continue
+        counts.poses += 1
+        why = model.reject_reason(pose.t, pose.n_tags)
+        if why:
+            counts.rejected[why] += 1
+        else:
+            counts.accepted += 1
+        rows.append(np.concatenate([[t], pose.t, pose.q, [pose.n_tags], pose.cov[iu]]))
+    data = np.array(rows) if rows else np.zeros((0, len(TAG_POSE_COLUMNS)))
+    return Table(TAG_POSE_COLUMNS, data), counts
+
+
+def count_frames(path) -> int | None:
+    p = Path(path)
+    if p.is_dir():
+        idx = p / "index.csv"
+        if idx.exists():
+            return max(sum(1 for _ in open(idx, encoding="utf-8")) - 1, 0)
+        return sum(1 for q in p.iterdir() if q.suffix.lower() in IMAGE_EXTENSIONS)
+    return None
