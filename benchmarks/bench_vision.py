@@ -1,0 +1,159 @@
+"""Benchmark: the fiducial front end on rendered 2208 x 1242 frames of the three-tag bundle.
+
+1. Speed and agreement against the AprilTag 3 C library (``pupil-apriltags``, a benchmark-only
+   dependency: ``pip install pupil-apriltags``) on frames of ``exp2`` where the bundle is in view
+   (3-20 m): median time per frame of our detection plus bundle pose, and of pupil's detection
+   (full resolution, ``quad_decimate=1``, and its default 2); recall of the bundle's tags; corner
+   difference to pupil's corners on the tags both find.
+2. Pose error against distance (2-25 m, static poses facing the bundle with random attitude
+   and offset, several noise draws each): position and attitude RMS error, 1-sigma of the
+   covariance, mean and median NEES (6 dof), Algorithm 1 acceptance; a figure.
+
+    python benchmarks/bench_vision.py [--repeat 3] [--draws 12] [--figure benchmarks/figures/vision-distance.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+import vanav
+from vanav.geometry import so3_exp, so3_log
+from vanav.models import TagBundleModel
+from vanav.sim import trajectory
+from vanav.sim.render import FrameRenderer
+from vanav.vision import TagDetector
+from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
+from vanav.vision.detect import APRILTAG_TO_OPENCV_SHIFT
+
+
+def _median_ms(fn, frames, repeat):
+    per = []
+    for img in frames:
+        ts = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn(img)
+            ts.append(time.perf_counter() - t0)
+        per.append(min(ts))
+    return 1e3 * statistics.median(per)
+
+
+def speed_and_agreement(suite, repeat):
+    import pupil_apriltags
+
+    cam = suite.camera
+    layout = BundleLayout.from_config(suite.tags)
+    model = TagBundleModel.from_config(suite.tags, cam)
+    r = FrameRenderer(suite, seed=7)
+    times = np.arange(43.0, 110.0, 1.7)
+    truth = trajectory("exp2", suite).sample(times)
+    frames = [r.frame_at(truth.p[i], truth.R[i], truth.w_b[i]) for i in range(times.size)]
+    dist = [float(np.linalg.norm(model.camera_pose(truth.p[i], truth.R[i])[1])) for i in range(times.size)]
+    ours = TagDetector(ids=layout.ids)
+
+    def ours_fn(img):
+        return estimate_bundle_pose(ours.detect(img), layout, cam.K, cam.distortion, cam.pixel_sigma)
+
+    p1 = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1)
+    p2 = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=2.0, refine_edges=1)
+    t_ours = _median_ms(ours_fn, frames, repeat)
+    t_p1 = _median_ms(p1.detect, frames, repeat)
+    t_p2 = _median_ms(p2.detect, frames, repeat)
+    found = {"ours": 0, "pupil q1": 0, "pupil q2": 0}
+    diffs = []
+    for img in frames:
+        o = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
+        a = {d.tag_id: d.corners for d in p1.detect(img) if d.tag_id in layout.ids}
+        b = {d.tag_id for d in p2.detect(img) if d.tag_id in layout.ids}
+        found["ours"] += len(o)
+        found["pupil q1"] += len(a)
+        found["pupil q2"] += len(b)
+        for k in set(o) & set(a):
+            diffs.append(np.linalg.norm(o[k] - a[k], axis=1))
+    d = np.concatenate(diffs)
+    n = len(frames)
+    print(f"{n} rendered frames 2208x1242 of exp2, {min(dist):.1f}-{max(dist):.1f} m from the bundle, one core; "
+          f"median of per-frame best of {repeat}")
+    print(f"vanav detection + bundle pose:   {t_ours:6.1f} ms/frame   tags found {found['ours']}")
+    print(f"pupil-apriltags quad_decimate=1: {t_p1:6.1f} ms/frame   tags found {found['pupil q1']}   "
+          f"ratio {t_p1 / t_ours:.1f}x")
+    print(f"pupil-apriltags quad_decimate=2: {t_p2:6.1f} ms/frame   tags found {found['pupil q2']}   "
+          f"ratio {t_p2 / t_ours:.1f}x")
+    print(f"corners vs pupil (q1), {d.size} corners: median {np.median(d):.3f} px, 90% {np.percentile(d, 90):.3f} px, "
+          f"share within 0.3 px {np.mean(d < 0.3):.0%}")
+
+
+def error_vs_distance(suite, draws, figure):
+    cam = suite.camera
+    layout = BundleLayout.from_config(suite.tags)
+    model = TagBundleModel.from_config(suite.tags, cam)
+    r = FrameRenderer(suite, seed=11)
+    det = TagDetector(ids=layout.ids)
+    rng = np.random.default_rng(5)
+    rows = []
+    for d in (2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 18.0, 20.0, 22.0, 25.0):
+        ep, ea, sp, nees, acc, found = [], [], [], [], 0, 0
+        for _ in range(draws):
+            R = so3_exp(np.radians(rng.normal(0.0, [3.0, 12.0, 2.0])))
+            t = np.array([1.0 + rng.normal(0.0, 0.15 * d), rng.normal(0.3, 0.1), -d])
+            p = estimate_bundle_pose(det.detect(r.render(R, t)), layout, cam.K, cam.distortion, cam.pixel_sigma)
+            if p is None:
+                continue
+            found += 1
+            e = np.concatenate([p.t - t, so3_log(R.T @ p.R)])
+            ep.append(np.linalg.norm(e[:3]))
+            ea.append(np.degrees(np.linalg.norm(e[3:])))
+            sp.append(np.sqrt(np.trace(p.cov[:3, :3])))
+            nees.append(float(e @ np.linalg.solve(p.cov, e)))
+            acc += model.reject_reason(p.t, p.n_tags) is None
+        rows.append((d, found, acc, *(np.sqrt(np.mean(np.square(x))) if x else np.nan for x in (ep, ea, sp)),
+                     np.mean(nees) if nees else np.nan, np.median(nees) if nees else np.nan))
+    print(f"\npose error against distance ({draws} draws each; 6-dof NEES; accepted = Algorithm 1, d_thres "
+          f"{suite.tags.d_thres_m:g} m, >= {suite.tags.min_tags} tags)")
+    print("| distance [m] | poses | accepted | RMS position error [m] | RMS attitude error [deg] | RMS 1-sigma position [m] "
+          "| mean NEES | median NEES |")
+    print("|---|---|---|---|---|---|---|---|")
+    for d, f, a, e1, e2, s1, n1, n2 in rows:
+        print(f"| {d:g} | {f}/{draws} | {a} | {e1:.3f} | {e2:.2f} | {s1:.3f} | {n1:.1f} | {n2:.1f} |")
+    if figure:
+        from vanav.plots import _pyplot, _save
+
+        plt = _pyplot()
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+        arr = np.array([[x if x is not None else np.nan for x in row] for row in rows], dtype=float)
+        ax.semilogy(arr[:, 0], arr[:, 3], "o-", label="RMS position error")
+        ax.semilogy(arr[:, 0], arr[:, 5], "s--", label="RMS 1-sigma (covariance)")
+        ax.axvline(suite.tags.d_thres_m, color="r", ls=":", label="d_thres (Algorithm 1)")
+        ax.set_xlabel("distance to the bundle [m]")
+        ax.set_ylabel("[m]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title("bundle pose from rendered frames: position")
+        ax2.semilogy(arr[:, 0], arr[:, 6], "o-", label="mean NEES")
+        ax2.semilogy(arr[:, 0], arr[:, 7], "s-", label="median NEES")
+        ax2.axhline(6.0, color="k", ls=":", label="6 (its dimension)")
+        ax2.axvline(suite.tags.d_thres_m, color="r", ls=":")
+        ax2.set_xlabel("distance to the bundle [m]")
+        ax2.grid(True, alpha=0.3)
+        ax2.legend(fontsize=8)
+        ax2.set_title("consistency of the pose covariance")
+        print(f"wrote {_save(fig, figure)}")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--draws", type=int, default=12)
+    ap.add_argument("--figure", default=None)
+    args = ap.parse_args()
+    suite = vanav.default_suite()
+    speed_and_agreement(suite, args.repeat)
+    error_vs_distance(suite, args.draws, args.figure)
+
+
+if __name__ == "__main__":
+    main()
