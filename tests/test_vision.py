@@ -172,3 +172,18 @@ def test_ros_image_messages_decode_to_grayscale():
     ok, png = cv2.imencode(".png", gray)
     assert np.array_equal(_decode_image(_Msg(format="png", data=png.ravel())), gray)
     assert _decode_image(_Msg(encoding="32FC1", height=10, width=12, step=48, data=np.zeros(480, np.uint8))) is None
+
+
+def test_detect_reads_camera_frames_from_a_bag_on_the_dataset_clock(tmp_path):
+    bag = tmp_path / "mission"
+    assert main(["simulate", "exp2", "-o", str(bag), "--format", "bag2", "--images", "--images-between", "66", "67"]) == 0
+    assert main(["detect", str(bag), "-o", str(tmp_path / "out")]) == 0  # the suite beside the bag is found
+    tp, _ = read_stream(tmp_path / "out" / "tag_pose.csv", STREAMS["tag_pose"])
+    assert len(tp) == 15 and np.all(tp["n_tags"] >= 2)
+    ds = vanav.load(bag, suite=vanav.load_suite(str(bag) + ".suite.toml"))
+    # on the clock of vanav.load(bag): the poses agree with that dataset's own (simulated) ones
+    assert tp.t[0] == pytest.approx(66.0 + 1 / 30, abs=1e-6) and ds.imu.t[0] == pytest.approx(0.0, abs=1e-6)
+    truth = vanav.sim.trajectory("exp2", ds.suite).sample(tp.t)
+    model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
+    err = [np.linalg.norm(row[1:4] - model.camera_pose(truth.p[k], truth.R[k])[1]) for k, row in enumerate(tp.data)]
+    assert np.median(err) < 0.1  # about 4 m off the quay

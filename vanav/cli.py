@@ -29,12 +29,18 @@ def _cmd_simulate(args) -> int:
     if not args.scenario or not args.output:
         raise InputError("vanav simulate: give a SCENARIO and -o OUT (or --list)")
     ds = simulate(args.scenario, seed=args.seed)
+    t0, t1 = args.images_between if args.images_between else (0.0, None)
     if args.format == "dir":
         out = ds.save(args.output)
     else:
         from vanav.io.bag import write_bag
 
-        out = write_bag(ds, args.output, args.format)
+        frames = None
+        if args.images:
+            from vanav.sim.render import mission_frames
+
+            frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
+        out = write_bag(ds, args.output, args.format, images=frames)
         suite_path = Path(str(out) + ".suite.toml") if args.format == "bag1" else out.with_name(out.name + ".suite.toml")
         from vanav.suite import save_suite
 
@@ -42,13 +48,14 @@ def _cmd_simulate(args) -> int:
         print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
     print(f"wrote {out}")
-    if args.images:
+    if args.images and args.format == "dir":
         from vanav.sim.render import render_mission
 
-        folder = Path(args.output) / "images" if args.format == "dir" else Path(str(out) + ".images")
-        t0, t1 = args.images_between if args.images_between else (0.0, None)
+        folder = Path(args.output) / "images"
         n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
         print(f"wrote {n} camera frames and index.csv to {folder} (vanav detect {folder} -o OUT)")
+    elif args.images:
+        print(f"the camera frames are on {ds.suite.topics.images} (sensor_msgs/Image, mono8) in {out}")
     return EXIT_OK
 
 
@@ -69,7 +76,7 @@ def _cmd_detect(args) -> int:
                           f"(vanav.suite.default_suite)", DataWarning, stacklevel=2)
             print(f"warning: {args.input}: no suite given; assuming the paper's camera and tag bundle", file=sys.stderr)
         suite = load_suite(found) if found else default_suite()
-    frames = image_source(args.input, args.topic or suite.topics.images)
+    frames = image_source(args.input, args.topic or suite.topics.images, suite.dataset.t0_ns, suite.topics.imu)
     table, counts = detect_poses(frames, suite, progress=sys.stderr.isatty(), total=count_frames(args.input))
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)

@@ -131,8 +131,11 @@ class _Queue:
         self.items.clear()
 
 
-def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
-    """Write a Dataset with the recorded system's topics and types (atomically)."""
+def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None) -> Path:
+    """Write a Dataset with the recorded system's topics and types (atomically).
+
+    ``images``: optional ``(t, gray uint8)`` camera frames, written as ``sensor_msgs/Image``
+    (``mono8``) on ``[topics] images``, one at a time (a mission's frames do not fit in memory)."""
     from vanav.earth import ned_to_llh
 
     topics = ds.suite.topics
@@ -227,6 +230,15 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2") -> Path:
                     header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
                     accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
         w.flush()
+        if images is not None:
+            Image = bw.T("sensor_msgs/msg/Image")
+            for t, img in images:
+                t_ns = _ns(t, t0)
+                img = np.ascontiguousarray(img, dtype=np.uint8)
+                h, wd = img.shape
+                bw.write(topics.images, "sensor_msgs/msg/Image", Image(
+                    header=bw.header(t_ns, "zed2i_left_camera_optical_frame", topics.images), height=h, width=wd,
+                    encoding="mono8", is_bigendian=0, step=wd, data=img.ravel()), t_ns)
     return path
 
 

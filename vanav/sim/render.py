@@ -152,6 +152,28 @@ class FrameRenderer:
         return self.render(R_ct, t_ct, w_cam, gain)
 
 
+def mission_frames(scenario: str, suite, t_start: float = 0.0, t_end: float | None = None, seed: int = 0,
+                   settings: RenderSettings | None = None, progress: bool = False):
+    """``(t, frame)`` at the camera rate, ``(k + 0.5) / rate_hz``, between ``t_start`` and ``t_end``."""
+    from vanav.sim import trajectory
+    from vanav.sim.scenarios import get_scenario
+
+    sc = get_scenario(scenario)
+    t_end = sc.duration if t_end is None else min(t_end, sc.duration)
+    rate = suite.camera.rate_hz
+    ks = np.arange(int(math.ceil(t_start * rate - 0.5)), int(math.floor(t_end * rate - 0.5)) + 1)
+    times = (ks + 0.5) / rate
+    truth = trajectory(scenario, suite).sample(times)
+    r = FrameRenderer(suite, seed, settings)
+    it = range(times.size)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="rendering", unit="frame")
+    for i in it:
+        yield float(times[i]), r.frame_at(truth.p[i], truth.R[i], truth.w_b[i])
+
+
 def render_mission(scenario: str, suite, folder, t_start: float = 0.0, t_end: float | None = None, seed: int = 0,
                    settings: RenderSettings | None = None, progress: bool = False, every: int = 1):
     """Render the left camera's frames of a simulated mission at the camera rate into ``folder``
@@ -163,31 +185,18 @@ def render_mission(scenario: str, suite, folder, t_start: float = 0.0, t_end: fl
     from pathlib import Path
 
     from vanav.io.atomic import atomic_write
-    from vanav.sim import trajectory
-    from vanav.sim.scenarios import get_scenario
 
-    sc = get_scenario(scenario)
-    t_end = sc.duration if t_end is None else min(t_end, sc.duration)
-    rate = suite.camera.rate_hz
-    ks = np.arange(int(math.ceil(t_start * rate - 0.5)), int(math.floor(t_end * rate - 0.5)) + 1)[::max(1, every)]
-    times = (ks + 0.5) / rate
-    truth = trajectory(scenario, suite).sample(times)
-    r = FrameRenderer(suite, seed, settings)
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-    it = range(times.size)
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc="rendering", unit="frame")
-    names = []
-    for i in it:
-        img = r.frame_at(truth.p[i], truth.R[i], truth.w_b[i])
+    rows = []
+    for i, (t, img) in enumerate(mission_frames(scenario, suite, t_start, t_end, seed, settings, progress)):
+        if i % max(1, every):
+            continue
         ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        name = f"frame_{ks[i]:06d}.png"
+        name = f"frame_{int(round(t * suite.camera.rate_hz - 0.5)):06d}.png"
         with atomic_write(out / name, "wb") as fh:
             fh.write(buf.tobytes())
-        names.append(name)
+        rows.append((t, name))
     with atomic_write(out / "index.csv", "w", encoding="utf-8", newline="\n") as fh:
-        fh.write("t,file\n" + "".join(f"{float(t)!r},{n}\n" for t, n in zip(times, names)))
-    return len(names)
+        fh.write("t,file\n" + "".join(f"{t!r},{n}\n" for t, n in rows))
+    return len(rows)

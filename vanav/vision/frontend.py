@@ -116,7 +116,15 @@ def _decode_image(msg):
     return cv2.cvtColor(np.ascontiguousarray(img), code)
 
 
-def _bag_frames(path: Path, topic: str):
+def _first_stamp_ns(reader, topic: str) -> int | None:
+    conns = [c for c in reader.connections if c.topic == topic]
+    for conn, _, raw in reader.messages(connections=conns):
+        st = reader.deserialize(raw, conn.msgtype).header.stamp
+        return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+    return None
+
+
+def _bag_frames(path: Path, topic: str, t0_ns: int | None, imu_topic: str):
     from rosbags.highlevel import AnyReader
 
     with AnyReader([path]) as reader:
@@ -124,21 +132,25 @@ def _bag_frames(path: Path, topic: str):
         if not conns:
             topics = sorted({c.topic for c in reader.connections})
             raise InputError(f"{path}: no topic {topic} (set [topics] images; the bag has {', '.join(topics)})")
+        if not t0_ns:  # the clock vanav.load gives the same bag: [dataset] t0_ns, else the first IMU stamp
+            t0_ns = _first_stamp_ns(reader, imu_topic) or _first_stamp_ns(reader, topic) or 0
         for conn, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
             st = msg.header.stamp
-            yield st.sec + st.nanosec * 1e-9, _decode_image(msg), f"{topic}@{st.sec}.{st.nanosec:09d}"
+            ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+            yield (ns - t0_ns) * 1e-9, _decode_image(msg), f"{topic}@{st.sec}.{st.nanosec:09d}"
 
 
-def image_source(path, topic: str | None = None):
-    """``(t, gray or None, name)`` for every frame of a folder or bag (see the module doc)."""
+def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_topic: str = "/adis_imu"):
+    """``(t, gray or None, name)`` for every frame of a folder or bag (see the module doc). Bag
+    times are on the clock :func:`vanav.load` gives that bag (``t0_ns``, else its first IMU stamp)."""
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
     from vanav.io import is_bag
 
     if is_bag(p):
-        return _bag_frames(p, topic or "/zed2i/zed_node/left/image_rect_gray")
+        return _bag_frames(p, topic or "/zed2i/zed_node/left/image_rect_gray", t0_ns, imu_topic)
     if p.is_dir():
         return _folder_frames(p)
     raise InputError(f"{p}: not an image folder or a ROS bag")
