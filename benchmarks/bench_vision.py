@@ -56,7 +56,7 @@ def speed_and_agreement(suite, repeat):
     ours = TagDetector(ids=layout.ids)
 
     def ours_fn(img):
-        return estimate_bundle_pose(ours.detect(img), layout, cam.K, cam.distortion, cam.pixel_sigma)
+        return estimate_bundle_pose(ours.detect(img), layout, cam.K, cam.distortion, cam.pixel_sigma, cam.tag_sigma_px)
 
     p1 = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1)
     p2 = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=2.0, refine_edges=1)
@@ -100,7 +100,8 @@ def error_vs_distance(suite, draws, figure):
         for _ in range(draws):
             R = so3_exp(np.radians(rng.normal(0.0, [3.0, 12.0, 2.0])))
             t = np.array([1.0 + rng.normal(0.0, 0.15 * d), rng.normal(0.3, 0.1), -d])
-            p = estimate_bundle_pose(det.detect(r.render(R, t)), layout, cam.K, cam.distortion, cam.pixel_sigma)
+            p = estimate_bundle_pose(det.detect(r.render(R, t)), layout, cam.K, cam.distortion, cam.pixel_sigma,
+                                     cam.tag_sigma_px)
             if p is None:
                 continue
             found += 1

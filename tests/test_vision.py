@@ -42,7 +42,7 @@ def test_detector_finds_the_reference_tags_with_sub_pixel_agreement():
                 found += 1
                 diffs.append(np.linalg.norm(got[int(tid)] - np.asarray(corners), axis=1))
     d = np.concatenate(diffs)
-    assert total == 71 and found >= 68  # recall 68/71 = 96 % of what the C library finds
+    assert total == 71 and found >= 70  # recall 70/71 of what the C library finds (70 deg oblique: missed)
     assert np.median(d) < 0.25 and np.percentile(d, 90) < 0.6, (np.median(d), np.percentile(d, 90))
 
 
@@ -84,7 +84,8 @@ def test_rendered_poses_are_accurate_and_their_covariance_honest(renderer):
         errs, nees = [], []
         for _ in range(8):
             R, t = _pose_facing(rng, d)
-            p = estimate_bundle_pose(det.detect(r.render(R, t)), layout, suite.camera.K, None, suite.camera.pixel_sigma)
+            p = estimate_bundle_pose(det.detect(r.render(R, t)), layout, suite.camera.K, None, suite.camera.pixel_sigma,
+                                     suite.camera.tag_sigma_px)
             assert p is not None and p.n_tags == 3
             e = np.concatenate([p.t - t, so3_log(R.T @ p.R)])
             errs.append(np.linalg.norm(e[:3]))
@@ -187,3 +188,18 @@ def test_detect_reads_camera_frames_from_a_bag_on_the_dataset_clock(tmp_path):
     model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
     err = [np.linalg.norm(row[1:4] - model.camera_pose(truth.p[k], truth.R[k])[1]) for k, row in enumerate(tp.data)]
     assert np.median(err) < 0.1  # about 4 m off the quay
+
+
+def test_one_misplaced_tag_does_not_spoil_the_bundle_pose():
+    suite = vanav.default_suite()
+    r = FrameRenderer(suite, seed=3)
+    # a bundle whose table puts tag 2 half a metre from where it hangs (a mis-surveyed tag)
+    import dataclasses
+
+    wrong = BundleLayout(suite.tags.size_m, {0: np.zeros(3), 1: np.array([1.0, 0, 0]), 2: np.array([2.5, 0, 0])})
+    R, t = so3_exp(np.radians([2.0, 5.0, 0.0])), np.array([1.0, 0.3, -5.0])
+    dets = TagDetector(ids={0, 1, 2}).detect(r.render(R, t))
+    p = estimate_bundle_pose(dets, wrong, suite.camera.K, None, suite.camera.pixel_sigma, suite.camera.tag_sigma_px)
+    assert p.ids == (0, 1) and p.rms_px < 0.5
+    assert np.all(np.abs(p.t - t) < 3.0 * np.sqrt(np.diag(p.cov)[:3])) and np.linalg.norm(p.t - t) < 0.3
+    assert dataclasses.is_dataclass(p)

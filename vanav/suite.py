@@ -153,7 +153,8 @@ class CameraConfig:
     cy: float = 621.0
     distortion: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0), metadata=_meta(length=5))
     rate_hz: float = field(default=15.0, metadata=_meta(_positive))
-    pixel_sigma: float = field(default=0.3, metadata=_meta(_positive))  # corner noise floor [px] (vision front end)
+    pixel_sigma: float = field(default=0.2, metadata=_meta(_positive))  # corner noise floor [px] (vision front end)
+    tag_sigma_px: float = field(default=0.3, metadata=_meta(_finite_nonneg))  # error common to a tag's 4 corners [px]
     extra: dict = field(default_factory=dict)
 
     @property

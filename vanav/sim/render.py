@@ -138,6 +138,7 @@ class FrameRenderer:
         if s > 0.05:
             img = cv2.GaussianBlur(img, (0, 0), s)
         noise = np.empty_like(img)
+        cv2.setRNGSeed(int(self.rng.integers(2**31 - 1)))  # OpenCV's generator, reproducible per renderer
         cv2.randn(noise, 0.0, st.noise_sigma)
         img += noise
         return np.clip(img, 0, 255).astype(np.uint8)

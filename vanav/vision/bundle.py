@@ -11,7 +11,9 @@ is planar -- the planar-pose ambiguity -- or SQPnP when it is not), then Levenbe
 all corners with the camera matrix and radial-tangential distortion; the solution with the lower
 reprojection error wins. The 6x6 covariance is ``sigma^2 (J^T J)^-1`` from the reprojection
 Jacobian, with ``sigma`` the pixel noise (the residual's own estimate, at least ``pixel_sigma``),
-mapped to the convention of ``tag_pose.csv``: ``[dt (camera position, bundle frame), dphi
+plus the effect of an error common to each tag's four corners (``tag_sigma``, per axis: a tag's
+edges found a little out, in or shifted together, which the residual cannot show), mapped to the
+convention of ``tag_pose.csv``: ``[dt (camera position, bundle frame), dphi
 (camera-frame rotation error, R = R_hat Exp(dphi))]``. Its growth with distance comes from the
 geometry itself -- the paper's named future work, a distance-dependent R.
 """
@@ -95,12 +97,27 @@ def _camera_in_bundle(rvec, tvec):
 
 
 def estimate_bundle_pose(detections: list[Detection], layout: BundleLayout, K, dist=None,
-                         pixel_sigma: float = 0.3) -> BundlePose | None:
+                         pixel_sigma: float = 0.3, tag_sigma: float = 0.0, outlier_px: float = 3.0) -> BundlePose | None:
     """The bundle pose from the detections of the bundle's tags (others are ignored); ``None``
-    without any."""
+    without any. Robust to one bad tag (a misread ID, a corner on a reflection, a mis-surveyed
+    tag): with three or more tags and a reprojection RMS above ``outlier_px``, each tag is left
+    out in turn, and the best of those poses replaces the full one if it fits four times better."""
     dets = [d for d in detections if d.id in layout.centres]
     if not dets:
         return None
+    pose = _solve(dets, layout, K, dist, pixel_sigma, tag_sigma)
+    if pose is None or len(dets) < 3 or pose.rms_px <= outlier_px:
+        return pose
+    # leave one tag out: a bad tag shows as a solution that fits the others far better
+    best = None
+    for i in range(len(dets)):
+        p = _solve(dets[:i] + dets[i + 1:], layout, K, dist, pixel_sigma, tag_sigma)
+        if p is not None and (best is None or p.rms_px < best.rms_px):
+            best = p
+    return best if best is not None and best.rms_px < 0.25 * pose.rms_px else pose
+
+
+def _solve(dets, layout, K, dist, pixel_sigma, tag_sigma) -> BundlePose | None:
     obj = np.concatenate([layout.object_points(d.id) for d in dets]).astype(np.float64)
     img = np.concatenate([d.corners for d in dets]).astype(np.float64)
     K = np.asarray(K, dtype=np.float64)
@@ -140,9 +157,21 @@ def estimate_bundle_pose(detections: list[Detection], layout: BundleLayout, K, d
     dof = 2 * n - 6
     sigma = max(pixel_sigma, math.sqrt(ssr / dof)) if dof > 0 else pixel_sigma
     try:
-        C_rt = sigma**2 * np.linalg.inv(J.T @ J)
+        JtJ_inv = np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         return None
+    C_rt = sigma**2 * JtJ_inv
+    if tag_sigma > 0.0:
+        # an error common to the four corners of one tag (x and y apart): a tag's edges found a
+        # little out or in, or shifted, all together -- invisible in the residual, which the pose
+        # absorbs; the least-squares estimate's covariance is then the sandwich (J'J)^-1 J'S J (J'J)^-1
+        Jx, Jy = J[0::2], J[1::2]
+        M = np.zeros((6, 6))
+        for i in range(len(dets)):
+            for Jc in (Jx, Jy):
+                s = Jc[4 * i:4 * i + 4].sum(axis=0)
+                M += np.outer(s, s)
+        C_rt = C_rt + tag_sigma**2 * JtJ_inv @ M @ JtJ_inv
     t_ct, R_ct = _camera_in_bundle(rvec, tvec)
     G = np.empty((6, 6))  # d[dt, dphi] / d[rvec, tvec], central differences
     eps = 1e-7

@@ -7,7 +7,7 @@ each of the four sides of the black border the intensity step is located to a fr
 it), a line is fitted through these edge points, and each corner is the intersection of its two
 sides. Measured on the real images of ``shared/data/apriltag-duckietown`` against the AprilTag 3 C
 library (tests, benchmark): OpenCV's own corner refinements agree to 0.8-1 px (subpix, contour) or
-miss tags (its AprilTag refinement); the edge fit agrees to a few tenths.
+miss tags (its AprilTag refinement); the edge fit agrees to about 0.2 px.
 
 Corner order and pixel convention (``Detection.corners``, 4 x 2): AprilTag's order -- as seen on
 an upright tag, bottom-left, bottom-right, top-right, top-left (counter-clockwise with the image
@@ -125,6 +125,9 @@ class TagDetector:
         dic = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
         p = cv2.aruco.DetectorParameters()
         p.minMarkerPerimeterRate = min_perimeter_rate  # small, distant tags (default 0.03 of the image)
+        # up to 4 of 36h11's 5 correctable bits (OpenCV's default: 3): 70 instead of 68 of the 71
+        # reference tags, no false detections on the real images or on random block images
+        p.errorCorrectionRate = 0.8
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX if refine == "subpix" else cv2.aruco.CORNER_REFINE_NONE
         self._det = cv2.aruco.ArucoDetector(dic, p)
         self.ids = None if ids is None else {int(i) for i in ids}

@@ -165,7 +165,7 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
     model = TagBundleModel.from_config(tags, cam)
     det = TagDetector(ids=layout.ids)
     K, dist = cam.K, np.asarray(cam.distortion, dtype=float)
-    sigma = cam.pixel_sigma
+    sigma, tag_sigma = cam.pixel_sigma, cam.tag_sigma_px
     counts = DetectCounts(rejected={"too_few_tags": 0, "too_far": 0, "no_pose": 0})
     rows = []
     iu = np.triu_indices(6)
@@ -188,7 +188,7 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
             continue
         counts.with_tags += 1
         counts.detections += len(dets)
-        pose = estimate_bundle_pose(dets, layout, K, dist, sigma)
+        pose = estimate_bundle_pose(dets, layout, K, dist, sigma, tag_sigma)
         if pose is None:
             counts.rejected["no_pose"] += 1
             continue
