@@ -26,7 +26,6 @@ Without DVL data the filter is an ordinary INS that propagates its covariance be
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -36,7 +35,7 @@ from vanav.earth import gravity
 from vanav.errors import InputError
 from vanav.models import Aid, ImuModel, ImuSample, NavState
 from vanav.stats import chi2_ppf
-from vanav.suite import InitialStateConfig, Suite
+from vanav.suite import InitialStateConfig, Suite, extension_table
 
 from vanav.filters import _core as core
 
@@ -106,14 +105,7 @@ class MekfConfig:
 
     @classmethod
     def from_suite(cls, suite: Suite) -> "MekfConfig":
-        table = dict(suite.extra.get("mekf", {}))
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = set(table) - names
-        if bad:
-            raise InputError(f"suite [mekf]: unknown key(s) {', '.join(sorted(bad))}")
-        if "aids" in table:
-            table["aids"] = tuple(table["aids"])
-        return cls(**table)
+        return cls(**extension_table(suite, "mekf", cls))
 
     @property
     def resets(self) -> bool:

@@ -23,9 +23,9 @@ from vanav.dataset import Dataset
 from vanav.earth import gravity
 from vanav.errors import InputError
 from vanav.geometry import quat_to_rot, rot_to_quat
-from vanav.measurements import STREAMS, collect_measurements, complete_suite, initial_state
+from vanav.measurements import STREAMS, collect_measurements, complete_suite, initial_state, tag_model
 from vanav.models import ImuModel, gauss_markov_step
-from vanav.suite import InitialStateConfig, Suite
+from vanav.suite import InitialStateConfig, Suite, extension_table
 from vanav.trajectory import Trajectory
 
 from vanav.graph import _kernels as kern
@@ -118,15 +118,7 @@ class GraphConfig:
 
     @classmethod
     def from_suite(cls, suite: Suite, **changes) -> "GraphConfig":
-        table = dict(suite.extra.get("graph", {}))
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = set(table) - names
-        if bad:
-            raise InputError(f"suite [graph]: unknown key(s) {', '.join(sorted(bad))}")
-        if "aids" in table:
-            table["aids"] = tuple(table["aids"])
-        table.update(changes)
-        return cls(**table)
+        return cls(**{**extension_table(suite, "graph", cls), **changes})
 
 
 def imu_params(imu: ImuModel, g: float, integration_sigma: float, combined: bool):
@@ -348,8 +340,6 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     cfg = cfg or GraphConfig.from_suite(ds.suite)
     imu = ImuModel.from_config(ds.suite.imu)
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
-    from vanav.measurements import tag_model
-
     k0, x0, source = initial_state(ds, tag_model(ds), f_b)
     t_imu = np.ascontiguousarray(ds.imu.t[k0:])
     f_b, w_b = _midpoints(f_b[k0:]), _midpoints(w_b[k0:])

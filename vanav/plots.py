@@ -46,12 +46,7 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
         ax.plot(pts[acc, 1], pts[acc, 0], ".", color="tab:blue", ms=2, label="accepted tag poses (Alg. 1)")
         ax.plot(pts[~acc, 1], pts[~acc, 0], ".", color="tab:orange", ms=2, label="rejected tag poses")
         status = f", {int(acc.sum())}/{len(tp)} tag poses accepted"
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"{ds.name}: track{status}")
+    _track_axes(ax, f"{ds.name}: track{status}")
 
     ax = axes[1]
     if truth is not None:
@@ -68,6 +63,16 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("speed, tag distance and DVL bottom lock")
     return _save(fig, path)
+
+
+def _track_axes(ax, title: str) -> None:
+    """A north-up, east-right track panel at true scale."""
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
 
 
 def _save(fig, path) -> Path:
@@ -176,12 +181,7 @@ def track_figure(ds: Dataset, trajs: dict, reference, path: str | os.PathLike) -
         axh.axvline(t_x, color="g" if on else "r", lw=0.9, ls="--")
     ax.plot([], [], "g^", label="tag aiding starts")
     ax.plot([], [], "rv", label="tag aiding stops")
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"{ds.name}: north/east track")
+    _track_axes(ax, f"{ds.name}: north/east track")
     axh.set_xlabel("time [s]  (dashed: tag aiding starts green / stops red)")
     axh.set_ylabel("heading [deg] (unwrapped)")
     axh.grid(True, alpha=0.3)

@@ -453,6 +453,18 @@ def _build_section(cls, name: str, table: dict, source: str):
         raise InputError(f"{source}: {exc}") from None
 
 
+def extension_table(suite: Suite, section: str, cls) -> dict:
+    """The keyword arguments of a backend's settings dataclass ``cls`` from the suite's extension
+    section (``[mekf]``, ``[graph]``): unknown keys are an error, ``aids`` becomes a tuple."""
+    table = dict(suite.extra.get(section, {}))
+    bad = set(table) - {f.name for f in dataclasses.fields(cls)}
+    if bad:
+        raise InputError(f"suite [{section}]: unknown key(s) {', '.join(sorted(bad))}")
+    if "aids" in table:
+        table["aids"] = tuple(table["aids"])
+    return table
+
+
 def suite_from_dict(data: dict, source: str = "suite") -> Suite:
     """Build a :class:`Suite` from a parsed TOML dictionary, checking every key."""
     kwargs: dict[str, Any] = {}
