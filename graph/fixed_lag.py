@@ -79,15 +79,13 @@ class FixedLagRun:
         self.m_end = np.searchsorted(a, np.arange(K), side="right")
         self.lin_at: dict[int, tuple[list[int], np.ndarray]] = {}  # anchor -> (factor slots, lin state)
 
-    @staticmethod
-    def _default_smoother(lag: float):
+    def _default_smoother(self, lag: float):
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(0.05)
         p.relinearizeSkip = 10
         p.setRelinearizeThreshold(0.1)
-        # QR: the Gauss-Markov bias factors (1e14 information on the gyro bias step) with the
-        # DVL calibration key make Cholesky report indeterminate systems that are not
-        p.setFactorization("QR")
+        # QR by default: with the DVL calibration key, Cholesky reports indeterminate systems that
+        # are not (the Gauss-Markov bias steps carry 1e14 of information) and the smoother restarts
+        p.setFactorization("QR" if self.prob.cfg.factorization == "qr" else "CHOLESKY")
         return gtsam.IncrementalFixedLagSmoother(lag, p)
 
     # -- helpers -------------------------------------------------------------------------------
