@@ -203,3 +203,34 @@ def test_one_misplaced_tag_does_not_spoil_the_bundle_pose():
     assert p.ids == (0, 1) and p.rms_px < 0.5
     assert np.all(np.abs(p.t - t) < 3.0 * np.sqrt(np.diag(p.cov)[:3])) and np.linalg.norm(p.t - t) < 0.3
     assert dataclasses.is_dataclass(p)
+
+
+def test_a_source_that_breaks_part_way_keeps_the_frames_before(renderer):
+    suite, r, _ = renderer
+    img = r.render(np.eye(3), np.array([1.0, 0.3, -6.0]))
+
+    def frames():
+        yield 1.0, img, "a"
+        yield 1.1, img, "b"
+        raise vanav.InputError("mission.bag: cannot read the bag (truncated chunk)")
+
+    table, counts = detect_poses(frames(), suite)
+    assert len(table) == 2 and counts.stopped.startswith("mission.bag") and "STOPPED EARLY" in str(counts)
+
+    def broken():
+        raise vanav.InputError("x.bag: cannot read the bag")
+        yield  # pragma: no cover
+
+    with pytest.raises(vanav.InputError, match="x.bag"):
+        detect_poses(broken(), suite)
+
+
+def test_a_truncated_bag_stops_with_one_line_naming_it(tmp_path, capsys):
+    bag = tmp_path / "m.bag"
+    assert main(["simulate", "exp2", "-o", str(bag), "--format", "bag1", "--images", "--images-between", "66", "66.5"]) == 0
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(bag.read_bytes()[: int(bag.stat().st_size * 0.7)])
+    capsys.readouterr()
+    assert main(["detect", str(cut), "--suite", str(bag) + ".suite.toml", "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cut.bag" in err[0] and not (tmp_path / "out" / "tag_pose.csv").exists()

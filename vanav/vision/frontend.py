@@ -48,12 +48,14 @@ class DetectCounts:
     poses: int = 0
     accepted: int = 0
     rejected: dict = field(default_factory=dict)
+    stopped: str | None = None  # why the source ended early (the frames before it are kept)
 
     def __str__(self) -> str:
         rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v) or "none"
-        return (f"{self.frames} frames ({self.unreadable} unreadable, {self.out_of_order} out of order), "
-                f"{self.with_tags} with bundle tags, {self.detections} tag detections, {self.poses} bundle poses: "
-                f"{self.accepted} accepted by Algorithm 1, rejected: {rej}")
+        out = (f"{self.frames} frames ({self.unreadable} unreadable, {self.out_of_order} out of order), "
+               f"{self.with_tags} with bundle tags, {self.detections} tag detections, {self.poses} bundle poses: "
+               f"{self.accepted} accepted by Algorithm 1, rejected: {rej}")
+        return out + (f"; STOPPED EARLY: {self.stopped}" if self.stopped else "")
 
 
 def _stamp_from_name(stem: str) -> float | None:
@@ -125,6 +127,17 @@ def _first_stamp_ns(reader, topic: str) -> int | None:
 
 
 def _bag_frames(path: Path, topic: str, t0_ns: int | None, imu_topic: str):
+    """The frames of a bag; damage (a truncated bag, a bad chunk) ends them with an InputError
+    naming the bag (:func:`detect_poses` keeps the frames read before it)."""
+    try:
+        yield from _bag_frames_unchecked(path, topic, t0_ns, imu_topic)
+    except InputError:
+        raise
+    except Exception as exc:  # rosbags' reader errors: truncated chunks, bad headers, unknown storage
+        raise InputError(f"{path}: cannot read the bag ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+
+
+def _bag_frames_unchecked(path: Path, topic: str, t0_ns: int | None, imu_topic: str):
     from rosbags.highlevel import AnyReader
 
     with AnyReader([path]) as reader:
@@ -170,11 +183,24 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
     rows = []
     iu = np.triu_indices(6)
     t_last = -np.inf
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        frames = tqdm(frames, total=total, desc="detect", unit="frame")
-    for t, img, name in frames:
+        bar = tqdm(total=total, desc="detect", unit="frame")
+    it = iter(frames)
+    while True:
+        try:
+            t, img, name = next(it)
+        except StopIteration:
+            break
+        except InputError as exc:  # damage part-way: keep what was read, say why it ended
+            if counts.frames == 0:
+                raise
+            counts.stopped = str(exc)
+            break
+        if bar is not None:
+            bar.update()
         counts.frames += 1
         if img is None:
             counts.unreadable += 1
@@ -199,6 +225,8 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
         else:
             counts.accepted += 1
         rows.append(np.concatenate([[t], pose.t, pose.q, [pose.n_tags], pose.cov[iu]]))
+    if bar is not None:
+        bar.close()
     data = np.array(rows) if rows else np.zeros((0, len(TAG_POSE_COLUMNS)))
     return Table(TAG_POSE_COLUMNS, data), counts
 
