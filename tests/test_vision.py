@@ -22,9 +22,22 @@ from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import APRILTAG_TO_OPENCV_SHIFT
 from vanav.vision.frontend import _decode_image, detect_poses, image_source
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "apriltag-duckietown"
-if not DATA.exists():  # a fresh clone next to ../shared, or this repository's parent layout
-    DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "apriltag-duckietown"
+def _shared_data() -> Path:
+    """``shared/data/apriltag-duckietown`` (real images nobody here wrote, kept outside the
+    repository): ``$VANAV_SHARED_DATA``, else beside any parent folder of this checkout."""
+    import os
+
+    env = os.environ.get("VANAV_SHARED_DATA")
+    if env:
+        return Path(env) / "apriltag-duckietown"
+    for parent in Path(__file__).resolve().parents:
+        cand = parent / "shared" / "data" / "apriltag-duckietown"
+        if cand.exists():
+            return cand
+    return Path("/work/shared/data/apriltag-duckietown")
+
+
+DATA = _shared_data()
 needs_data = pytest.mark.skipif(not DATA.exists(), reason="shared/data/apriltag-duckietown not found")
 
 
