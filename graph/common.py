@@ -239,6 +239,7 @@ class Problem:
     meas: Measurements
     stats: dict
     cal_sigma: np.ndarray | None = None  # prior 1-sigma of the DVL calibration, None: not estimated
+    _bias_steps: tuple | None = field(default=None, repr=False)
 
     @property
     def K(self) -> int:
@@ -267,15 +268,18 @@ class Problem:
 
     def bias_steps(self) -> tuple[np.ndarray, np.ndarray]:
         """``(phi, sd)`` of every keyframe interval's Gauss-Markov bias step (K-1 x 6, ``[acc, gyro]``):
-        ``b(k+1) = phi b(k) + w``, ``w ~ N(0, sd^2)`` (eqs. (15), (17) discretised exactly)."""
-        dt = np.diff(self.kf_t)
-        Ta, Tg = self.imu.t_acc_s, self.imu.t_gyro_s
-        pa, pg = np.exp(-dt / Ta), np.exp(-dt / Tg)
-        sa = self.imu.accel_random_walk * np.sqrt(Ta / 2.0 * (1.0 - pa**2))
-        sg = self.imu.gyro_random_walk * np.sqrt(Tg / 2.0 * (1.0 - pg**2))
-        phi = np.column_stack([pa, pa, pa, pg, pg, pg])
-        sd = np.maximum(np.column_stack([sa, sa, sa, sg, sg, sg]), 1e-12)
-        return phi, sd
+        ``b(k+1) = phi b(k) + w``, ``w ~ N(0, sd^2)`` -- the shared IMU model's exact discretisation
+        of eqs. (15), (17)."""
+        if self._bias_steps is None:
+            phi = np.empty((self.K - 1, 6))
+            sd = np.empty((self.K - 1, 6))
+            for k, dt in enumerate(np.diff(self.kf_t)):
+                pa, sa = gauss_markov_step(self.imu.t_acc_s, self.imu.accel_random_walk, float(dt))
+                pg, sg = gauss_markov_step(self.imu.t_gyro_s, self.imu.gyro_random_walk, float(dt))
+                phi[k] = (pa, pa, pa, pg, pg, pg)
+                sd[k] = (sa, sa, sa, sg, sg, sg)
+            self._bias_steps = (phi, np.maximum(sd, 1e-12))
+        return self._bias_steps
 
     def motion_factors(self, k: int, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias,
                        with_bias_factor: bool = True):
@@ -288,11 +292,7 @@ class Problem:
         out = [gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)]
         if not with_bias_factor:
             return out, pim
-        dt = float(self.kf_t[k + 1] - self.kf_t[k])
-        pa, sa = gauss_markov_step(self.imu.t_acc_s, self.imu.accel_random_walk, dt)
-        pg, sg = gauss_markov_step(self.imu.t_gyro_s, self.imu.gyro_random_walk, dt)
-        phi = np.array([pa] * 3 + [pg] * 3)
-        sd = np.maximum(np.array([sa] * 3 + [sg] * 3), 1e-12)
+        phi, sd = (a[k] for a in self.bias_steps())
         b0, b1 = bias_k.vector(), bias_k1.vector()
         jf = gtsam.JacobianFactor(B(k), -np.diag(phi / sd), B(k + 1), np.diag(1.0 / sd), -(b1 - phi * b0) / sd,
                                   gtsam.noiseModel.Unit.Create(6))
