@@ -17,6 +17,8 @@ Equation numbers refer to Volden et al., Ocean Engineering 280 (2023) 114675.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from vanav.models.kernels import (
@@ -39,14 +41,19 @@ def noise_matrix(var, dim: int) -> np.ndarray:
     """Covariance from a scalar variance, a per-axis sequence of variances or a full matrix."""
     a = np.asarray(var, dtype=float)
     if a.ndim == 0:
-        out = np.eye(dim) * float(a)
+        v = float(a)
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError("measurement variances must be finite and > 0")
+        out = np.eye(dim) * v
     elif a.shape == (dim,):
         out = np.diag(a)
     elif a.shape == (dim, dim):
         out = a.copy()
     else:
         raise ValueError(f"variance of shape {a.shape} does not fit a {dim}-dimensional measurement")
-    if not np.all(np.isfinite(out)) or np.any(np.diag(out) <= 0.0):
+    # (a sum is finite only if every term is; ndarray methods skip numpy's Python-level wrappers,
+    # this runs once per measurement)
+    if not math.isfinite(float(out.sum())) or not float(out.diagonal().min()) > 0.0:
         raise ValueError("measurement variances must be finite and > 0")
     return out
 

@@ -15,6 +15,7 @@ The front end measures ``T_cam^tag`` (``tag_pose.csv``); ``T_b^cam`` comes from 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -84,10 +85,12 @@ class TagBundleModel:
         )
 
     # --- eq. (1) -------------------------------------------------------------------------
-    @property
+    @functools.cached_property
     def R_tag_n(self) -> np.ndarray:
-        """Rotation of ``T_tag^n``: ``R_z(-psi_off) R_x(pi/2)``."""
-        return rot_z(-self.psi_off) @ rot_x(math.pi / 2.0)
+        """Rotation of ``T_tag^n``: ``R_z(-psi_off) R_x(pi/2)`` (computed once per model)."""
+        R = rot_z(-self.psi_off) @ rot_x(math.pi / 2.0)
+        R.setflags(write=False)
+        return R
 
     @property
     def facing_yaw(self) -> float:
