@@ -385,7 +385,8 @@ def keyframe_trajectory(prob: Problem, xk: np.ndarray, cov_X: np.ndarray, cov_V:
 
     States between keyframes: the keyframe's estimate propagated by the IMU (``blend``: with the
     mismatch to the next keyframe spread over the interval, for a smoother). 1-sigma columns and
-    the NEES covariance: the keyframes' marginals, interpolated linearly in time between them.
+    the NEES covariance: the keyframes' marginals, interpolated linearly in time between them for a
+    smoother (``blend``); held from the keyframe for an online estimate, which cannot know the next.
     """
     K = prob.K
     Rk = quat_to_rot(xk[:, 9:13])
@@ -407,7 +408,7 @@ def keyframe_trajectory(prob: Problem, xk: np.ndarray, cov_X: np.ndarray, cov_V:
         t = prob.t_imu.copy()
         nxt = np.minimum(kf_of + 1, K - 1)
         span = np.where(nxt > kf_of, prob.kf_t[nxt] - prob.kf_t[kf_of], 1.0)
-        a = np.clip((t - prob.kf_t[kf_of]) / span, 0.0, 1.0)
+        a = np.clip((t - prob.kf_t[kf_of]) / span, 0.0, 1.0) if blend else np.zeros(t.size)
         cpa = (1 - a)[:, None, None] * cov_pa[kf_of] + a[:, None, None] * cov_pa[nxt]
         sig = (1 - a)[:, None] * sig_k[kf_of] + a[:, None] * sig_k[nxt]
     mode = _mode_labels(prob, t)

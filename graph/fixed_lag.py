@@ -276,12 +276,16 @@ class FixedLagRun:
                 self.cov_Xs[j], self.cov_Vs[j] = cX, cV
 
 
-def _fill(t: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Covariances at the keyframes without one, interpolated linearly in time between those with one."""
-    have = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+def _fill(t: np.ndarray, cov: np.ndarray, causal: bool = False) -> np.ndarray:
+    """Covariances at the keyframes without one: interpolated linearly in time between those with
+    one, or (``causal``, for the online estimate) the last one computed, held."""
+    flat = cov.reshape(len(cov), -1)
+    have = np.all(np.isfinite(flat), axis=1)
     if have.all() or not have.any():
         return cov
-    flat = cov.reshape(len(cov), -1)
+    if causal:
+        idx = np.maximum.accumulate(np.where(have, np.arange(len(cov)), 0))
+        return cov[idx]
     out = np.column_stack([np.interp(t, t[have], flat[have, i]) for i in range(flat.shape[1])])
     return out.reshape(cov.shape)
 
@@ -305,7 +309,8 @@ def run_fixed_lag(ds: Dataset, config: GraphConfig | None = None, progress: bool
     stats["updates"] = {name: int(v[0].size) for name, v in nis.items()}
     stats["lag_s"] = prob.cfg.lag_s
     t = prob.kf_t
-    online = keyframe_trajectory(prob, run.xk, _fill(t, run.cov_X), _fill(t, run.cov_V), "fixed-lag", False, stats, nis)
+    online = keyframe_trajectory(prob, run.xk, _fill(t, run.cov_X, True), _fill(t, run.cov_V, True), "fixed-lag", False,
+                                 stats, nis)
     smoothed = keyframe_trajectory(prob, run.xs, _fill(t, run.cov_Xs), _fill(t, run.cov_Vs), "fixed-lag-smoothed", True,
                                    stats, nis)
     online.variants["smoothed"] = smoothed
