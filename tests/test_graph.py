@@ -242,3 +242,20 @@ def test_outputs_at_imu_rate_with_honest_columns():
     j = np.searchsorted(b.t, k.t)
     np.testing.assert_allclose(b.p[j], k.p, atol=1e-9)  # the IMU-rate output passes through the keyframes
     assert np.max(np.linalg.norm(np.diff(b.p, axis=0), axis=1)) < 0.02  # and is continuous between them
+
+
+def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
+    ds = vanav.simulate("exp1-s1", seed=2).between(0.0, 120.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        free = run_batch(ds, GraphConfig(init="imu"))
+        fixed = run_batch(ds, GraphConfig(init="imu", aids=("dvl", "gnss")))
+        online = run_fixed_lag(ds, GraphConfig(aids=("dvl", "gnss")))
+    e_free = vanav.evaluate(free, ds.truth).metrics
+    e_fix = vanav.evaluate(fixed, ds.truth).metrics
+    e_on = vanav.evaluate(online, ds.truth).metrics
+    assert fixed.stats["updates"]["gnss"] == 120
+    # 1.5-m fixes at 1 Hz: the smoothed track within a few decimetres, far below one fix's error
+    assert e_fix["pos_rmse_m"] < 0.5 and e_on["pos_rmse_m"] < 1.0
+    assert e_fix["nees_mean"] < 12.0 and e_on["nees_mean"] < 12.0
+    assert e_free["pos_rmse_m"] > 0.0 and fixed.sigma[-1, 0] < free.sigma[-1, 0]
