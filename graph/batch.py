@@ -32,7 +32,7 @@ from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_s
 __all__ = ["run_batch", "measurement_factors", "imu_graph"]
 
 
-def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0, split: bool = False) -> list:
+def measurement_factors(prob: Problem, A, b, dim, meas=None, split: bool = False) -> list:
     """Whitened :class:`gtsam.JacobianFactor` s, one per keyframe with measurements, rows stacked.
 
     Keys ``X(k), V(k), B(k)``; with the DVL calibration estimated, ``X(k), V(k), C`` instead (a
@@ -50,12 +50,12 @@ def measurement_factors(prob: Problem, A, b, dim, meas=None, offset: int = 0, sp
         out = []
         for pick, use_cal in ((~dvl, False), (dvl, True)):
             if np.any(pick):
-                out += _factors(prob, A[pick], b[pick], dim[pick], m.anchor[pick], offset, use_cal)
+                out += _factors(prob, A[pick], b[pick], dim[pick], m.anchor[pick], use_cal)
         return out
-    return _factors(prob, A, b, dim, m.anchor, offset, prob.cal_sigma is not None)
+    return _factors(prob, A, b, dim, m.anchor, prob.cal_sigma is not None)
 
 
-def _factors(prob: Problem, A, b, dim, anchor, offset: int, cal: bool) -> list:
+def _factors(prob: Problem, A, b, dim, anchor, cal: bool) -> list:
     mask = np.arange(3)[None, :] < dim[:, None]
     rows_A = A[mask]
     rows_b = b[mask]
@@ -68,7 +68,7 @@ def _factors(prob: Problem, A, b, dim, anchor, offset: int, cal: bool) -> list:
     third, cols = (C, slice(15, 21)) if cal else (None, slice(9, 15))
     out = []
     for i0, i1 in zip(starts.tolist(), ends.tolist()):
-        k = int(rows_k[i0]) + offset
+        k = int(rows_k[i0])
         a = rows_A[i0:i1]
         out.append(gtsam.JacobianFactor(X(k), a[:, 0:6], V(k), a[:, 6:9], third if cal else B(k), a[:, cols],
                                         rows_b[i0:i1], gtsam.noiseModel.Unit.Create(i1 - i0)))

@@ -36,6 +36,18 @@ __all__ = ["GraphConfig", "Problem", "build_problem", "keyframe_trajectory", "C"
 C = gtsam.symbol("c", 0)
 
 
+#: the settings that take one of a few words, and those words (the first is the default)
+_CHOICES = {
+    "optimizer": ("levenberg-marquardt", "gauss-newton"),
+    "init": ("mekf", "imu"),
+    "output": ("imu", "keyframes"),
+    "bias_model": ("gauss-markov", "random-walk"),
+    "factorization": ("qr", "cholesky"),
+    "dvl_calibration": ("auto", "off"),
+    "heading_gradient": ("exact", "paper"),
+}
+
+
 @dataclass(frozen=True)
 class GraphConfig:
     """Factor-graph settings (the ``[graph]`` section of suite.toml, a vanav extension).
@@ -93,20 +105,9 @@ class GraphConfig:
             raise InputError(f"[graph] keyframe_hz: {self.keyframe_hz!r} is not in [0.1, 1000]")
         if not (self.lag_s > 0.0):
             raise InputError(f"[graph] lag_s: {self.lag_s!r} must be > 0")
-        if self.optimizer not in ("levenberg-marquardt", "gauss-newton"):
-            raise InputError(f"[graph] optimizer: {self.optimizer!r} is not levenberg-marquardt or gauss-newton")
-        if self.init not in ("mekf", "imu"):
-            raise InputError(f"[graph] init: {self.init!r} is not mekf or imu")
-        if self.output not in ("imu", "keyframes"):
-            raise InputError(f"[graph] output: {self.output!r} is not imu or keyframes")
-        if self.bias_model not in ("gauss-markov", "random-walk"):
-            raise InputError(f"[graph] bias_model: {self.bias_model!r} is not gauss-markov or random-walk")
-        if self.factorization not in ("qr", "cholesky"):
-            raise InputError(f"[graph] factorization: {self.factorization!r} is not qr or cholesky")
-        if self.dvl_calibration not in ("auto", "off"):
-            raise InputError(f"[graph] dvl_calibration: {self.dvl_calibration!r} is not auto or off")
-        if self.heading_gradient not in ("exact", "paper"):
-            raise InputError(f"[graph] heading_gradient: {self.heading_gradient!r} is not exact or paper")
+        for key, allowed in _CHOICES.items():
+            if getattr(self, key) not in allowed:
+                raise InputError(f"[graph] {key}: {getattr(self, key)!r} is not {' or '.join(allowed)}")
         unknown = set(self.aids) - set(STREAMS)
         if unknown:
             raise InputError(f"[graph] aids: unknown stream(s) {', '.join(sorted(unknown))}")
@@ -430,11 +431,10 @@ def _mode_labels(prob: Problem, t: np.ndarray) -> np.ndarray:
     return labels.astype(str)
 
 
-def nis_by_sensor(prob: Problem, e2: np.ndarray, dim: np.ndarray, accepted=None) -> dict:
+def nis_by_sensor(prob: Problem, e2: np.ndarray, dim: np.ndarray) -> dict:
     """Normalised residuals per sensor: ``(t, e^2, used)`` arrays (e^2 of the whitened residual)."""
     out = {}
     for name in sorted(set(prob.meas.sensor)):
         mine = (prob.meas.sensor == name) & (dim > 0)
-        out[name] = (prob.meas.t[mine], e2[mine], np.ones(int(mine.sum()), dtype=bool) if accepted is None
-                     else accepted[mine])
+        out[name] = (prob.meas.t[mine], e2[mine], np.ones(int(mine.sum()), dtype=bool))
     return out

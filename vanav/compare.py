@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vanav.dataset import Dataset
+from vanav.dataset import Dataset, load
 from vanav.errors import InputError
 from vanav.evaluate import Report, evaluate
 from vanav.io.atomic import atomic_write
@@ -230,7 +230,7 @@ def compare(data, backends=DEFAULT_BACKENDS, suite=None, configs: dict | None = 
     """
     from vanav.run import BACKENDS, run
 
-    ds = data if isinstance(data, Dataset) else _load(data, suite)
+    ds = data if isinstance(data, Dataset) else load(data, suite=suite)
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:
         raise InputError(f"unknown backend(s) {', '.join(unknown) or '(none given)'} (available: {', '.join(BACKENDS)})")
@@ -266,8 +266,3 @@ def compare(data, backends=DEFAULT_BACKENDS, suite=None, configs: dict | None = 
     results = {b: results[b] for b in backends}
     return Comparison(ds, results, "truth" if ds.truth is not None else "RTK INS")
 
-
-def _load(path, suite):
-    from vanav.dataset import load
-
-    return load(path, suite=suite)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vanav.geometry import rot_to_quat, so3_exp, so3_log
+from vanav.geometry import rot_to_quat, so3_log
 from vanav.vision.detect import Detection
 
 __all__ = ["BundleLayout", "BundlePose", "estimate_bundle_pose", "tag_corners"]
@@ -197,7 +197,3 @@ def _solve(dets, layout, K, dist, pixel_sigma, tag_sigma) -> BundlePose | None:
     rms = math.sqrt(ssr / n)
     return BundlePose(t_ct, R_ct, 0.5 * (cov + cov.T), tuple(d.id for d in dets), rms, sigma)
 
-
-def perturbed(pose: BundlePose, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(t + e[:3], R Exp(e[3:]))``: the convention of the covariance."""
-    return pose.t + e[:3], pose.R @ so3_exp(e[3:])

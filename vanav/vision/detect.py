@@ -34,11 +34,10 @@ _ARUCO_TO_APRILTAG = np.array([1, 0, 3, 2])
 
 @dataclass(frozen=True)
 class Detection:
-    """One decoded tag: ``id``, ``corners`` (4 x 2 px, see the module doc), ``hamming`` (corrected bits)."""
+    """One decoded tag: ``id`` and ``corners`` (4 x 2 px, see the module doc)."""
 
     id: int
     corners: np.ndarray
-    hamming: int = 0
 
     @property
     def center(self) -> np.ndarray:
