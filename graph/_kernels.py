@@ -24,7 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import AID_DVL, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
+from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, eval_aid, ins_blocks, ins_mechanise, k_quat_exp, k_quat_mul,
+                                  k_quat_to_rot, k_skew, rot_into)
 
 N_COLS = 21
 
@@ -32,65 +33,18 @@ MAX_STEPS = 512  # IMU sub-steps from a keyframe to a measurement (the interval,
 
 
 @njit(cache=True, error_model="numpy")
-def _step(x, fv, wv, h, g, blk):
-    """One INS step of length ``h`` with the sample ``(fv, wv)`` (eqs. (29)-(33), biases removed,
-    biases constant), in place and without allocation. When ``blk`` (5x3x3) is not empty it gets
-    the blocks of this step's transition ``I + hA + (hA)^2/2`` (see :func:`_back_step`):
-    ``R``, ``R S(f)``, ``R S(f) S(w)``, ``S(w)``, ``S(w)^2``."""
-    q0, q1, q2, q3 = x[9], x[10], x[11], x[12]
-    r00 = 1 - 2 * (q2 * q2 + q3 * q3)
-    r01 = 2 * (q1 * q2 - q3 * q0)
-    r02 = 2 * (q1 * q3 + q2 * q0)
-    r10 = 2 * (q1 * q2 + q3 * q0)
-    r11 = 1 - 2 * (q1 * q1 + q3 * q3)
-    r12 = 2 * (q2 * q3 - q1 * q0)
-    r20 = 2 * (q1 * q3 - q2 * q0)
-    r21 = 2 * (q2 * q3 + q1 * q0)
-    r22 = 1 - 2 * (q1 * q1 + q2 * q2)
-    f0, f1, f2 = fv[0] - x[6], fv[1] - x[7], fv[2] - x[8]
-    w0, w1, w2 = wv[0] - x[13], wv[1] - x[14], wv[2] - x[15]
-    if blk.shape[0] > 0:
-        R = blk[0]
-        R[0, 0], R[0, 1], R[0, 2] = r00, r01, r02
-        R[1, 0], R[1, 1], R[1, 2] = r10, r11, r12
-        R[2, 0], R[2, 1], R[2, 2] = r20, r21, r22
-        Sw = blk[3]
-        Sw[0, 0], Sw[0, 1], Sw[0, 2] = 0.0, -w2, w1
-        Sw[1, 0], Sw[1, 1], Sw[1, 2] = w2, 0.0, -w0
-        Sw[2, 0], Sw[2, 1], Sw[2, 2] = -w1, w0, 0.0
-        RSf, RSfSw, Sw2 = blk[1], blk[2], blk[4]
-        for i in range(3):  # R S(f), column by column
-            RSf[i, 0] = R[i, 1] * f2 - R[i, 2] * f1
-            RSf[i, 1] = R[i, 2] * f0 - R[i, 0] * f2
-            RSf[i, 2] = R[i, 0] * f1 - R[i, 1] * f0
-        for i in range(3):
-            for j in range(3):
-                Sw2[i, j] = Sw[i, 0] * Sw[0, j] + Sw[i, 1] * Sw[1, j] + Sw[i, 2] * Sw[2, j]
-        for i in range(3):
-            for j in range(3):
-                RSfSw[i, j] = RSf[i, 0] * Sw[0, j] + RSf[i, 1] * Sw[1, j] + RSf[i, 2] * Sw[2, j]
-    a0 = r00 * f0 + r01 * f1 + r02 * f2
-    a1 = r10 * f0 + r11 * f1 + r12 * f2
-    a2 = r20 * f0 + r21 * f1 + r22 * f2 + g
-    hh = 0.5 * h * h
-    x[0] += h * x[3] + hh * a0
-    x[1] += h * x[4] + hh * a1
-    x[2] += h * x[5] + hh * a2
-    x[3] += h * a0
-    x[4] += h * a1
-    x[5] += h * a2
-    # q <- q (x) exp(w h)
-    t0, t1, t2 = w0 * h, w1 * h, w2 * h
-    ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-    c = math.cos(0.5 * ang)
-    k = 0.5 - ang * ang / 48.0 if ang < 1e-8 else math.sin(0.5 * ang) / ang
-    e1, e2, e3 = k * t0, k * t1, k * t2
-    n0 = q0 * c - q1 * e1 - q2 * e2 - q3 * e3
-    n1 = q0 * e1 + q1 * c + q2 * e3 - q3 * e2
-    n2 = q0 * e2 - q1 * e3 + q2 * c + q3 * e1
-    n3 = q0 * e3 + q1 * e2 - q2 * e1 + q3 * c
-    nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
-    x[9], x[10], x[11], x[12] = n0 / nn, n1 / nn, n2 / nn, n3 / nn
+def _step(x, fv, wv, h, g, blk, fw):
+    """One INS step of length ``h`` with the sample ``(fv, wv)`` (biases removed, biases constant),
+    in place and without allocation, by the shared mechanisation
+    :func:`vanav.models.kernels.ins_mechanise`. ``blk`` (5x3x3) gets the blocks of this step's
+    transition ``I + hA + (hA)^2/2`` (see :func:`_back_step`): ``R``, ``R S(f)``, ``R S(f) S(w)``,
+    ``S(w)``, ``S(w)^2``; ``fw`` (2x3) the bias-compensated sample."""
+    for i in range(3):
+        fw[0, i] = fv[i] - x[6 + i]
+        fw[1, i] = wv[i] - x[13 + i]
+    rot_into(x[9:13], blk[INS_R])
+    ins_blocks(blk, fw[0], fw[1])
+    ins_mechanise(x, blk[INS_R], fw[0], fw[1], h, g)
 
 
 @njit(cache=True, error_model="numpy")
@@ -129,7 +83,8 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
     i = i0
     tc = t0
     steps = 0
-    empty = blks[0:0, 0]
+    scratch = np.empty((INS_NBLK, 3, 3))
+    fw = np.empty((2, 3))
     while i + 1 < n and t_imu[i + 1] <= tc + 1e-12:
         i += 1
     while tc < t_end - 1e-12:
@@ -138,10 +93,10 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
         if blks.shape[0] > 0:
             if steps >= blks.shape[0]:
                 return -1, i
-            _step(x, f[i], w[i], h, g, blks[steps])
+            _step(x, f[i], w[i], h, g, blks[steps], fw)
             hs[steps] = h
         else:
-            _step(x, f[i], w[i], h, g, empty)
+            _step(x, f[i], w[i], h, g, scratch, fw)
         tc += h
         steps += 1
         if i + 1 < n and tc >= t_imu[i + 1] - 1e-12:

@@ -16,7 +16,9 @@ import numpy as np
 from numba import njit
 
 __all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_DIMS", "eval_aid", "dvl_body_velocity",
-           "k_skew", "k_quat_to_rot", "k_quat_mul", "k_quat_exp", "k_ssa"]
+           "k_skew", "k_quat_to_rot", "k_quat_mul", "k_quat_exp", "k_ssa", "rot_into", "ins_blocks", "ins_mechanise", "quat_rotate_body",
+           "mv3", "mtv3", "mm3", "mtm3", "cross3",
+           "INS_R", "INS_RSF", "INS_RSFSW", "INS_SW", "INS_SW2", "INS_NBLK"]
 
 AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING = 0, 1, 2, 3, 4
 AID_DIMS = np.array([3, 3, 3, 3, 1], dtype=np.int64)
@@ -77,11 +79,136 @@ def k_ssa(a):
     return math.pi - ((math.pi - a) % (2.0 * math.pi))
 
 
+# The INS mechanisation (eqs. (29)-(33)), shared by the MEKF and the factor graphs' propagation.
+# ``blk`` (INS_NBLK x 3 x 3) holds one step's rotation and the products its transition
+# ``Ad = I + hA + (hA)^2/2`` (eq. (38)) is made of.
+INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2 = 0, 1, 2, 3, 4
+INS_NBLK = 5
+
+
+@njit(cache=True)
+def rot_into(q, R):
+    """``R(q)`` (Hamilton, scalar first, body to NED) written into ``R`` (3x3) without allocation."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - z * w)
+    R[0, 2] = 2 * (x * z + y * w)
+    R[1, 0] = 2 * (x * y + z * w)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - x * w)
+    R[2, 0] = 2 * (x * z - y * w)
+    R[2, 1] = 2 * (y * z + x * w)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True)
+def ins_blocks(blk, f, w):
+    """From ``blk[INS_R] = R`` and the bias-compensated sample ``f``, ``w``: ``R S(f)``,
+    ``R S(f) S(w)``, ``S(w)`` and ``S(w)^2`` into ``blk`` (no allocation)."""
+    R, RSf, RSfSw, Sw, Sw2 = blk[INS_R], blk[INS_RSF], blk[INS_RSFSW], blk[INS_SW], blk[INS_SW2]
+    w0, w1, w2 = w[0], w[1], w[2]
+    Sw[0, 0], Sw[0, 1], Sw[0, 2] = 0.0, -w2, w1
+    Sw[1, 0], Sw[1, 1], Sw[1, 2] = w2, 0.0, -w0
+    Sw[2, 0], Sw[2, 1], Sw[2, 2] = -w1, w0, 0.0
+    for i in range(3):  # R S(f), column by column
+        RSf[i, 0] = R[i, 1] * f[2] - R[i, 2] * f[1]
+        RSf[i, 1] = R[i, 2] * f[0] - R[i, 0] * f[2]
+        RSf[i, 2] = R[i, 0] * f[1] - R[i, 1] * f[0]
+    for i in range(3):
+        for j in range(3):
+            Sw2[i, j] = Sw[i, 0] * Sw[0, j] + Sw[i, 1] * Sw[1, j] + Sw[i, 2] * Sw[2, j]
+            RSfSw[i, j] = RSf[i, 0] * Sw[0, j] + RSf[i, 1] * Sw[1, j] + RSf[i, 2] * Sw[2, j]
+
+
+@njit(cache=True)
+def ins_mechanise(x, R, f, w, h, g):
+    """One INS step of length ``h`` in place (eqs. (29)-(33)), without allocation: ``a = R f + g_n``,
+    ``p += h v + h^2/2 a``, ``v += h a``, ``q <- q (x) exp(w h)`` normalised. ``R``, ``f``, ``w`` are
+    given (rotation and bias-compensated sample of the step's start) so that a caller can hold
+    them from before a measurement update, as MSS does; biases are left as they are."""
+    a0 = R[0, 0] * f[0] + R[0, 1] * f[1] + R[0, 2] * f[2]
+    a1 = R[1, 0] * f[0] + R[1, 1] * f[1] + R[1, 2] * f[2]
+    a2 = R[2, 0] * f[0] + R[2, 1] * f[1] + R[2, 2] * f[2] + g
+    hh = 0.5 * h * h
+    x[0] += h * x[3] + hh * a0
+    x[1] += h * x[4] + hh * a1
+    x[2] += h * x[5] + hh * a2
+    x[3] += h * a0
+    x[4] += h * a1
+    x[5] += h * a2
+    quat_rotate_body(x, w[0] * h, w[1] * h, w[2] * h)
+
+
+@njit(cache=True)
+def quat_rotate_body(x, t0, t1, t2):
+    """``q <- q (x) exp([t0, t1, t2])`` on ``x[9:13]``, normalised, without allocation."""
+    q0, q1, q2, q3 = x[9], x[10], x[11], x[12]
+    ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    c = math.cos(0.5 * ang)
+    k = 0.5 - ang * ang / 48.0 if ang < 1e-8 else math.sin(0.5 * ang) / ang
+    e1, e2, e3 = k * t0, k * t1, k * t2
+    n0 = q0 * c - q1 * e1 - q2 * e2 - q3 * e3
+    n1 = q0 * e1 + q1 * c + q2 * e3 - q3 * e2
+    n2 = q0 * e2 - q1 * e3 + q2 * c + q3 * e1
+    n3 = q0 * e3 + q1 * e2 - q2 * e1 + q3 * c
+    nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    x[9], x[10], x[11], x[12] = n0 / nn, n1 / nn, n2 / nn, n3 / nn
+
+
+# 3-vector and 3x3 products written out: numba sends '@' to BLAS, whose call costs more than
+# these products (the MEKF's update and the graphs' linearisation call them per measurement).
+@njit(cache=True)
+def mv3(A, v):
+    """``A v``."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
+    return out
+
+
+@njit(cache=True)
+def mtv3(A, v):
+    """``A' v``."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[0, i] * v[0] + A[1, i] * v[1] + A[2, i] * v[2]
+    return out
+
+
+@njit(cache=True)
+def mm3(A, B):
+    """``A B``."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit(cache=True)
+def mtm3(A, B):
+    """``A' B``."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
+    return out
+
+
+@njit(cache=True)
+def cross3(a, b):
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
 @njit(cache=True)
 def dvl_body_velocity(z, R_d, w_ins, lever):
     """Eq. (4) with vanav's lever-arm sign: the body-origin velocity ``v_b = R_d z - w_ins x l``
     implied by a DVL-frame sample ``z`` (``w_ins``: bias-corrected body rate)."""
-    return R_d @ z - np.cross(w_ins, lever)
+    return mv3(R_d, z) - cross3(w_ins, lever)
 
 
 @njit(cache=True)
@@ -123,8 +250,8 @@ def eval_aid(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
         for j in range(15):
             H[i, j] = 0.0
     if typ == AID_POSITION:
-        Rl = R @ lever
-        Hth = -R @ k_skew(lever)
+        Rl = mv3(R, lever)
+        Hth = -mm3(R, k_skew(lever))
         for i in range(3):
             h[i] = x[i] + Rl[i]
             H[i, i] = 1.0
@@ -137,16 +264,15 @@ def eval_aid(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
             H[i, 3 + i] = 1.0
         dim = 3
     elif typ == AID_DVL:
-        Rt = R.T
-        vb = Rt @ x[3:6]
+        vb0 = mtv3(R, x[3:6])  # R' v_n
+        vb = vb0
         if flag == 1:
             wr = w_imu - x[13:16]
-            vb = vb + np.cross(wr, lever)
-        Rdt = R_d.T
-        hv = Rdt @ vb
-        Hv = Rdt @ Rt
-        Hth = Rdt @ k_skew(Rt @ x[3:6])
-        Hbg = Rdt @ k_skew(lever)
+            vb = vb0 + cross3(wr, lever)
+        hv = mtv3(R_d, vb)
+        Hv = mtm3(R_d, R.T)
+        Hth = mtm3(R_d, k_skew(vb0))
+        Hbg = mtm3(R_d, k_skew(lever))
         for i in range(3):
             h[i] = hv[i]
             for j in range(3):
