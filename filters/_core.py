@@ -24,7 +24,9 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import AID_DVL, dvl_body_velocity, eval_aid, k_quat_exp, k_quat_mul, k_quat_to_rot, k_skew
+from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, dvl_body_velocity,
+                                  eval_aid, ins_blocks, ins_mechanise, k_quat_mul, k_quat_to_rot, k_skew,
+                                  quat_rotate_body, rot_into)
 
 # cfg indices
 C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG = range(9)
@@ -67,51 +69,108 @@ def _noise(P, R, Qc, q_scale, h, with_accel, diagonal):
     P += h2 * ((E @ Qc) @ np.ascontiguousarray(E.T))
 
 
-# Block sparsity of Ad = I + hA + (hA)^2/2 (5x5 blocks of 3: p, v, b_acc, theta, b_gyro)
-_PATTERN_INS = np.array([[1, 1, 1, 1, 0], [0, 1, 1, 1, 1], [0, 0, 1, 0, 0], [0, 0, 0, 1, 1], [0, 0, 0, 0, 1]], dtype=np.int64)
-_PATTERN_DR = np.array([[1, 1, 0, 1, 1], [0, 1, 0, 0, 0], [0, 0, 1, 0, 0], [0, 0, 0, 1, 1], [0, 0, 0, 0, 1]], dtype=np.int64)
+# Workspace (allocated once per filter / replay, so that a step allocates nothing):
+# ``ws15`` (2x15x15): the two products of the covariance prediction; ``ws3`` (N_W3x3x3): the INS
+# blocks of the step (``vanav.models.kernels.INS_*``, from the prior state), the general 3x3
+# blocks of ``Ad`` (W3_G ...), the bias-compensated sample (row 0 ``f_ins``, row 1 ``w_ins``) and a scratch.
+W3_G = INS_NBLK
+W3_NG = 8
+W3_FW = W3_G + W3_NG
+W3_TMP = W3_FW + 1
+N_W3 = W3_TMP + 1
+
+
+def workspace():
+    """A fresh ``(ws15, ws3)`` for :func:`step_core`."""
+    return np.zeros((2, 15, 15)), np.zeros((N_W3, 3, 3))
+
+
+# Ad = diag(1, 1, ca, 1, cg) (blocks of 3: p, v, b_acc, theta, b_gyro) + general 3x3 blocks at
+# (row block, column block): INS (eq. (38)) and dead reckoning (see _dr_predict).
+_GI_INS = np.array([0, 0, 0, 1, 1, 1, 3, 3], dtype=np.int64)
+_GK_INS = np.array([1, 2, 3, 2, 3, 4, 3, 4], dtype=np.int64)
+_GI_DR = np.array([0, 0, 0, 3, 3], dtype=np.int64)
+_GK_DR = np.array([1, 3, 4, 3, 4], dtype=np.int64)
 
 
 @njit(cache=True, fastmath=True)
-def _block_left_multiply(Phi, pattern, X, out, upper):
-    """``out = Phi X`` for a block-sparse 15x15 ``Phi`` (blocks marked in ``pattern``);
-    with ``upper`` only the upper triangle ``j >= i`` of ``out`` is formed."""
-    out[:, :] = 0.0
+def _block_left(G, gi, gk, ca, cg, X, out, upper):
+    """``out = Ad X`` for the block-structured ``Ad`` above (``G[g]`` at block ``(gi[g], gk[g])``);
+    with ``upper`` only the columns ``j >= 3 * (row block)`` of ``out`` are formed."""
     for bi in range(5):
-        for bk in range(5):
-            if pattern[bi, bk] == 0:
-                continue
-            for r in range(3):
-                i = 3 * bi + r
-                j0 = i if upper else 0
-                for c in range(3):
-                    a = Phi[i, 3 * bk + c]
-                    if a != 0.0:
-                        k = 3 * bk + c
-                        for j in range(j0, 15):
-                            out[i, j] += a * X[k, j]
+        dd = ca if bi == 2 else (cg if bi == 4 else 1.0)
+        j0 = 3 * bi if upper else 0
+        for i in range(3 * bi, 3 * bi + 3):
+            for j in range(j0, 15):
+                out[i, j] = dd * X[i, j]
+    for g in range(gi.size):
+        bi = gi[g]
+        k0 = 3 * gk[g]
+        j0 = 3 * bi if upper else 0
+        for r in range(3):
+            i = 3 * bi + r
+            a0, a1, a2 = G[g, r, 0], G[g, r, 1], G[g, r, 2]
+            for j in range(j0, 15):
+                out[i, j] += a0 * X[k0, j] + a1 * X[k0 + 1, j] + a2 * X[k0 + 2, j]
+
+
+@njit(cache=True, fastmath=True)
+def _ins_left(G, ca, cg, X, out, upper):
+    """:func:`_block_left` for the INS pattern (``_GI_INS``, ``_GK_INS``) written out: each output
+    row formed in one pass (about 30 % faster than the general loop; tested equal to it)."""
+    j0v = 3 if upper else 0
+    j0t = 9 if upper else 0
+    for r in range(3):  # p: X_p + G0 X_v + G1 X_ba + G2 X_th
+        a0, a1, a2 = G[0, r, 0], G[0, r, 1], G[0, r, 2]
+        b0, b1, b2 = G[1, r, 0], G[1, r, 1], G[1, r, 2]
+        c0, c1, c2 = G[2, r, 0], G[2, r, 1], G[2, r, 2]
+        for j in range(15):
+            out[r, j] = (X[r, j] + a0 * X[3, j] + a1 * X[4, j] + a2 * X[5, j] + b0 * X[6, j] + b1 * X[7, j]
+                         + b2 * X[8, j] + c0 * X[9, j] + c1 * X[10, j] + c2 * X[11, j])
+    for r in range(3):  # v: X_v + G3 X_ba + G4 X_th + G5 X_bg
+        a0, a1, a2 = G[3, r, 0], G[3, r, 1], G[3, r, 2]
+        b0, b1, b2 = G[4, r, 0], G[4, r, 1], G[4, r, 2]
+        c0, c1, c2 = G[5, r, 0], G[5, r, 1], G[5, r, 2]
+        for j in range(j0v, 15):
+            out[3 + r, j] = (X[3 + r, j] + a0 * X[6, j] + a1 * X[7, j] + a2 * X[8, j] + b0 * X[9, j]
+                             + b1 * X[10, j] + b2 * X[11, j] + c0 * X[12, j] + c1 * X[13, j] + c2 * X[14, j])
+    for r in range(3):  # th: X_th + G6 X_th + G7 X_bg
+        a0, a1, a2 = G[6, r, 0], G[6, r, 1], G[6, r, 2]
+        b0, b1, b2 = G[7, r, 0], G[7, r, 1], G[7, r, 2]
+        for j in range(j0t, 15):
+            out[9 + r, j] = (X[9 + r, j] + a0 * X[9, j] + a1 * X[10, j] + a2 * X[11, j] + b0 * X[12, j]
+                             + b1 * X[13, j] + b2 * X[14, j])
+    for r in range(3):  # the biases' rows are scaled
+        for j in range(15):
+            out[6 + r, j] = ca * X[6 + r, j]
+            out[12 + r, j] = cg * X[12 + r, j]
 
 
 @njit(cache=True, error_model="numpy")
-def _propagate(P, Phi, pattern):
-    """``P <- Phi P Phi'`` as ``Phi (Phi P)'``: two block-sparse products, the second one
-    for the upper triangle only (P is symmetric), then mirrored."""
-    M = np.empty((15, 15))
-    _block_left_multiply(Phi, pattern, P, M, False)
-    MT = M.T.copy()
-    _block_left_multiply(Phi, pattern, MT, P, True)
+def _propagate_cov(P, G, gi, gk, ca, cg, M, N, ins):
+    """``P <- Ad P Ad'`` as ``Ad (Ad P)'`` (P symmetric): two block-sparse products, the second
+    for the upper block triangle only, then mirrored. ``M``, ``N``: 15x15 workspace. ``ins``:
+    the INS pattern, by its written-out kernel."""
+    if ins:
+        _ins_left(G, ca, cg, P, M, False)
+    else:
+        _block_left(G, gi, gk, ca, cg, P, M, False)
+    for i in range(15):
+        for j in range(15):
+            N[i, j] = M[j, i]
+    if ins:
+        _ins_left(G, ca, cg, N, P, True)
+    else:
+        _block_left(G, gi, gk, ca, cg, N, P, True)
     for i in range(15):
         for j in range(i + 1, 15):
             P[j, i] = P[i, j]
 
 
 @njit(cache=True, error_model="numpy")
-def _phi_blocks(Phi, A, h):
-    """``Phi = I + hA + (hA)^2/2`` for the block-sparse ``A`` (dense product, 15x15)."""
-    hA = h * A
-    Phi[:, :] = hA + 0.5 * (hA @ hA)
-    for i in range(15):
-        Phi[i, i] += 1.0
+def _decay(h, tau):
+    """Diagonal of ``I + hA + (hA)^2/2`` for a first-order Gauss-Markov bias, ``A = -1/tau``."""
+    return 1.0 - h / tau + 0.5 * h * h / (tau * tau)
 
 
 @njit(cache=True, error_model="numpy")
@@ -124,8 +183,9 @@ def _symmetrize(P):
 
 
 @njit(cache=True, error_model="numpy")
-def _repair(P, st):
-    """Keep P symmetric positive definite: clip negative eigenvalues, count the repair."""
+def _repair(P, st, L):
+    """Keep P symmetric positive definite: clip negative eigenvalues, count the repair.
+    ``L``: 15x15 workspace for the Cholesky test."""
     _symmetrize(P)
     ok = True
     for i in range(15):
@@ -133,7 +193,6 @@ def _repair(P, st):
             ok = False
     if ok:
         # a cheap PD test: Cholesky
-        L = np.zeros((15, 15))
         for i in range(15):
             for j in range(i + 1):
                 s = P[i, j]
@@ -160,71 +219,36 @@ def _repair(P, st):
 
 
 @njit(cache=True, error_model="numpy")
-def _mm3(A, B):
-    """3x3 product without a BLAS call (small products dominate the per-sample cost)."""
-    C = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return C
+def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws15, ws3):
+    """Covariance prediction with ``Ad = I + hA + (hA)^2/2`` (eqs. (38), (40)) and the INS
+    propagation (eqs. (29)-(33)), from the prior-state blocks ``blk`` and sample ``fw``.
 
-
-@njit(cache=True, error_model="numpy")
-def _phi_ins(Phi, R, f_ins, w_ins, h, t_acc, t_gyro):
-    """``Ad = I + hA + (hA)^2/2`` of eq. (38) block by block (the nonzero blocks of A and A^2):
-
-    A: (p,v) = I, (v,ba) = -R, (v,th) = -R S(f), (ba,ba) = -I/Ta, (th,th) = -S(w), (th,bg) = -I,
-    (bg,bg) = -I/Tg. A^2: (p,ba) = -R, (p,th) = -R S(f), (v,ba) = R/Ta, (v,th) = R S(f) S(w),
-    (v,bg) = R S(f), (ba,ba) = I/Ta^2, (th,th) = S(w)^2, (th,bg) = S(w) + I/Tg, (bg,bg) = I/Tg^2.
+    The nonzero blocks of A: (p,v) = I, (v,ba) = -R, (v,th) = -R S(f), (ba,ba) = -I/Ta,
+    (th,th) = -S(w), (th,bg) = -I, (bg,bg) = -I/Tg; of A^2: (p,ba) = -R, (p,th) = -R S(f),
+    (v,ba) = R/Ta, (v,th) = R S(f) S(w), (v,bg) = R S(f), (ba,ba) = I/Ta^2, (th,th) = S(w)^2,
+    (th,bg) = S(w) + I/Tg, (bg,bg) = I/Tg^2.
     """
-    Phi[:, :] = 0.0
-    Sf = k_skew(f_ins)
-    Sw = k_skew(w_ins)
-    RSf = _mm3(R, Sf)
-    RSfSw = _mm3(RSf, Sw)
-    Sw2 = _mm3(Sw, Sw)
+    R, RSf, RSfSw, Sw, Sw2 = blk[INS_R], blk[INS_RSF], blk[INS_RSFSW], blk[INS_SW], blk[INS_SW2]
+    G = ws3[W3_G:W3_G + W3_NG]
     hh = 0.5 * h * h
-    ca = 1.0 - h / t_acc + hh / (t_acc * t_acc)
-    cg = 1.0 - h / t_gyro + hh / (t_gyro * t_gyro)
+    t_acc, t_gyro = cfg[C_T_ACC], cfg[C_T_GYRO]
     for i in range(3):
-        Phi[i, i] = 1.0
-        Phi[i, 3 + i] = h
-        Phi[3 + i, 3 + i] = 1.0
-        Phi[6 + i, 6 + i] = ca
-        Phi[12 + i, 12 + i] = cg
-        Phi[9 + i, 9 + i] = 1.0
-        Phi[9 + i, 12 + i] = -h + hh / t_gyro
         for j in range(3):
-            Phi[i, 6 + j] = -hh * R[i, j]
-            Phi[i, 9 + j] = -hh * RSf[i, j]
-            Phi[3 + i, 6 + j] = -h * R[i, j] + hh * R[i, j] / t_acc
-            Phi[3 + i, 9 + j] = -h * RSf[i, j] + hh * RSfSw[i, j]
-            Phi[3 + i, 12 + j] = hh * RSf[i, j]
-            Phi[9 + i, 9 + j] += -h * Sw[i, j] + hh * Sw2[i, j]
-            Phi[9 + i, 12 + j] += hh * Sw[i, j]
-
-
-@njit(cache=True, error_model="numpy")
-def _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg):
-    """Covariance prediction with Ad = I + hA + (hA)^2/2 (eqs. (38), (40)) and INS propagation."""
-    Phi = np.empty((15, 15))
-    _phi_ins(Phi, R, f_ins, w_ins, h, cfg[C_T_ACC], cfg[C_T_GYRO])
-    _propagate(P, Phi, _PATTERN_INS)
+            G[0, i, j] = h if i == j else 0.0  # (p, v)
+            G[1, i, j] = -hh * R[i, j]  # (p, ba)
+            G[2, i, j] = -hh * RSf[i, j]  # (p, th)
+            G[3, i, j] = -h * R[i, j] + hh * R[i, j] / t_acc  # (v, ba)
+            G[4, i, j] = -h * RSf[i, j] + hh * RSfSw[i, j]  # (v, th)
+            G[5, i, j] = hh * RSf[i, j]  # (v, bg)
+            G[6, i, j] = -h * Sw[i, j] + hh * Sw2[i, j]  # (th, th) minus I
+            G[7, i, j] = hh * Sw[i, j] + ((-h + hh / t_gyro) if i == j else 0.0)  # (th, bg)
+    _propagate_cov(P, G, _GI_INS, _GK_INS, _decay(h, t_acc), _decay(h, t_gyro), ws15[0], ws15[1], True)
     _noise(P, R, Qc, q_scale, h, True, cfg[C_Q_DIAG] == 1.0)
-    # eqs. (29)-(33): exact discretisation of p, v; exponential map for q
-    a = np.empty(3)
-    for i in range(3):
-        a[i] = R[i, 0] * f_ins[0] + R[i, 1] * f_ins[1] + R[i, 2] * f_ins[2]
-    a[2] += cfg[C_G]
-    for i in range(3):
-        x[i] += h * x[3 + i] + 0.5 * h * h * a[i]
-        x[3 + i] += h * a[i]
-    q = k_quat_mul(x[9:13], k_quat_exp(w_ins * h))
-    x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    ins_mechanise(x, R, fw[0], fw[1], h, cfg[C_G])
 
 
 @njit(cache=True, error_model="numpy")
-def _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg):
+def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws15, ws3):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
     ``p <- p + h R(q) v_hold``, ``v <- R(q) v_hold``, ``q`` by the gyro. Error model
@@ -232,28 +256,40 @@ def _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg):
 
         dp' = R dvb - R S(v_hold) dtheta,   dvb' = w_hold (PSD dr_accel_psd),
         dtheta' = -S(w_ins) dtheta - db_g - n_g,   db' = -db / T + n_b.
+
+    So A: (p,v) = R, (p,th) = -R S(v_hold), (th,th) = -S(w), (th,bg) = -I and the bias decays;
+    A^2: (p,th) = R S(v_hold) S(w), (p,bg) = R S(v_hold), (th,th) = S(w)^2, (th,bg) = S(w) + I/Tg.
     """
+    R, Sw, Sw2 = blk[INS_R], blk[INS_SW], blk[INS_SW2]
     if cfg[C_DR_MODE] == DR_PROPAGATE:
-        A = np.zeros((15, 15))
-        A[0:3, 3:6] = R
-        A[0:3, 9:12] = -R @ k_skew(vhold)
+        G = ws3[W3_G:W3_G + W3_NG]
+        RSv = ws3[W3_TMP]
+        for i in range(3):  # R S(v_hold), column by column
+            RSv[i, 0] = R[i, 1] * vhold[2] - R[i, 2] * vhold[1]
+            RSv[i, 1] = R[i, 2] * vhold[0] - R[i, 0] * vhold[2]
+            RSv[i, 2] = R[i, 0] * vhold[1] - R[i, 1] * vhold[0]
+        hh = 0.5 * h * h
+        t_gyro = cfg[C_T_GYRO]
         for i in range(3):
-            A[6 + i, 6 + i] = -1.0 / cfg[C_T_ACC]
-            A[9 + i, 12 + i] = -1.0
-            A[12 + i, 12 + i] = -1.0 / cfg[C_T_GYRO]
-        A[9:12, 9:12] = -k_skew(w_ins)
-        Phi = np.empty((15, 15))
-        _phi_blocks(Phi, A, h)
-        _propagate(P, Phi, _PATTERN_DR)
+            for j in range(3):
+                rsvsw = RSv[i, 0] * Sw[0, j] + RSv[i, 1] * Sw[1, j] + RSv[i, 2] * Sw[2, j]
+                G[0, i, j] = h * R[i, j]  # (p, v)
+                G[1, i, j] = -h * RSv[i, j] + hh * rsvsw  # (p, th)
+                G[2, i, j] = hh * RSv[i, j]  # (p, bg)
+                G[3, i, j] = -h * Sw[i, j] + hh * Sw2[i, j]  # (th, th) minus I
+                G[4, i, j] = hh * Sw[i, j] + ((-h + hh / t_gyro) if i == j else 0.0)  # (th, bg)
+        _propagate_cov(P, G, _GI_DR, _GK_DR, _decay(h, cfg[C_T_ACC]), _decay(h, t_gyro), ws15[0], ws15[1], False)
         _noise(P, R, Qc, q_scale, h, False, cfg[C_Q_DIAG] == 1.0)
         for i in range(3):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
-    vn = R @ vhold
     for i in range(3):
-        x[i] += h * vn[i]
-    q = k_quat_mul(x[9:13], k_quat_exp(w_ins * h))
-    x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-    x[3:6] = k_quat_to_rot(x[9:13]) @ vhold
+        x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
+    w = fw[1]
+    quat_rotate_body(x, w[0] * h, w[1] * h, w[2] * h)
+    Rn = ws3[W3_TMP]
+    rot_into(x[9:13], Rn)
+    for i in range(3):
+        x[3 + i] = Rn[i, 0] * vhold[0] + Rn[i, 1] * vhold[1] + Rn[i, 2] * vhold[2]
 
 
 @njit(cache=True, error_model="numpy")
@@ -326,18 +362,145 @@ def _nis_small(S, r, o, d):
     return nis
 
 
+# The stacked update in loops over the rows of ``H P`` (m x 15, contiguous): for m <= ~10 rows a
+# BLAS or LAPACK call costs more than the work, and row-wise loops vectorise.
+@njit(cache=True, fastmath=True)
+def _hp(H, P, HP):
+    """``HP = H P`` (``H`` mostly zeros: the zero entries are skipped)."""
+    for a in range(H.shape[0]):
+        for j in range(15):
+            HP[a, j] = 0.0
+        for k in range(15):
+            c = H[a, k]
+            if c != 0.0:
+                for j in range(15):
+                    HP[a, j] += c * P[k, j]
+
+
+@njit(cache=True, fastmath=True)
+def _innovation_cov(HP, H, R, S):
+    """``S = (H P) H' + R``."""
+    m = H.shape[0]
+    for a in range(m):
+        for b in range(m):
+            acc = R[a, b]
+            for k in range(15):
+                acc += HP[a, k] * H[b, k]
+            S[a, b] = acc
+
+
+@njit(cache=True, fastmath=True)
+def _gain_t(HP, S):
+    """``K' = S^-1 (H P)`` (m x 15; ``K = P H' S^-1``) by a Cholesky factorisation of the symmetric
+    ``S``, all 15 right-hand sides at once; LU when ``S`` is not positive definite."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = S[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not acc > 0.0:
+                    return np.linalg.solve(S, HP)
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    Kt = HP.copy()
+    for i in range(m):  # L Y = HP
+        for k in range(i):
+            c = L[i, k]
+            for j in range(15):
+                Kt[i, j] -= c * Kt[k, j]
+        c = 1.0 / L[i, i]
+        for j in range(15):
+            Kt[i, j] *= c
+    for i in range(m - 1, -1, -1):  # L' K' = Y
+        for k in range(i + 1, m):
+            c = L[k, i]
+            for j in range(15):
+                Kt[i, j] -= c * Kt[k, j]
+        c = 1.0 / L[i, i]
+        for j in range(15):
+            Kt[i, j] *= c
+    return Kt
+
+
+@njit(cache=True, fastmath=True)
+def _joseph(P, Kt, H, Rm, HP, T):
+    """Joseph form ``P <- (I - K H) P (I - K H)' + K R K'``, its products grouped so that the cost is
+    ``O(n^2 m)`` rather than ``O(n^3)``: ``T = (I - K H) P = P - K (H P)``, then
+    ``T (I - K H)' = T - (T H') K'``. The upper triangle is formed, then mirrored.
+    ``Kt = K'`` and ``HP = H P`` (m x 15); ``T``: 15x15 workspace."""
+    m = Kt.shape[0]
+    for i in range(15):  # T = P - K (H P)
+        for j in range(15):
+            T[i, j] = P[i, j]
+        for a in range(m):
+            c = Kt[a, i]
+            for j in range(15):
+                T[i, j] -= c * HP[a, j]
+    u = np.empty(m)
+    for i in range(15):  # u = row i of T H' - K R, then P[i, j >= i] = T[i, j] - u . K'[:, j]
+        for a in range(m):
+            acc = 0.0
+            for k in range(15):
+                acc += T[i, k] * H[a, k]
+            for b in range(m):
+                acc -= Kt[b, i] * Rm[b, a]
+            u[a] = acc
+        for a in range(m):
+            c = u[a]
+            for j in range(i, 15):
+                T[i, j] -= c * Kt[a, j]
+    for i in range(15):
+        for j in range(i, 15):
+            P[i, j] = T[i, j]
+            P[j, i] = T[i, j]
+
+
 @njit(cache=True, error_model="numpy")
 def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
               ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate, j0, j1, ev_nis, ev_status,
-              x_post, P_post):
+              x_post, P_post, ws15, ws3):
     """One pass of Algorithm 2 at time ``t`` with the IMU sample ``(f, w)`` (body frame), then
-    propagation over ``h`` to the next sample. Events ``j0..j1`` are the aids of this instant.
-    The posterior at ``t`` (after the update, before the prediction) is copied to
-    ``x_post`` / ``P_post``; ``x`` / ``P`` end as the prediction at ``t + h``.
+    propagation over ``h`` to the next sample: :func:`update_core`, the posterior at ``t``
+    copied to ``x_post`` / ``P_post``, then :func:`predict_core`; ``x`` / ``P`` end as the
+    prediction at ``t + h``.
+    """
+    update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate,
+                j0, j1, ev_nis, ev_status, ws15, ws3)
+    x_post[:] = x
+    P_post[:, :] = P
+    predict_core(x, P, vhold, st, h, Qc, cfg, ws15, ws3)
+
+
+@njit(cache=True, error_model="numpy")
+def predict_core(x, P, vhold, st, h, Qc, cfg, ws15, ws3):
+    """The prediction over ``h`` after :func:`update_core` (from the prior-state blocks it left in
+    ``ws3``): INS (eqs. (29)-(33), (38)-(40)) or, in dropout, DVL dead reckoning.
 
     ``Qc`` is the 12x12 process noise in the order of eq. (34)'s ``w`` (accel, accel bias,
     gyro, gyro bias): a discrete ``Qd`` used as given, or (``cfg[C_Q_IS_PSD] == 1``) a power
     spectral density, for which ``Qd = Qc / h`` makes ``Ed Qd Ed' = h E Qc E'``.
+    """
+    if h > 0.0:
+        blk = ws3[0:INS_NBLK]
+        fw = ws3[W3_FW]
+        q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
+        if st[S_MODE] == 0.0:
+            _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws15, ws3)
+        else:
+            _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws15, ws3)
+
+
+@njit(cache=True, error_model="numpy")
+def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate,
+                j0, j1, ev_nis, ev_status, ws15, ws3):
+    """Algorithm 2 at time ``t`` up to the posterior: dropout recovery, the DVL hold, the dropout
+    decision, and the stacked update of the aids ``j0..j1`` (or the dead-reckoning holds).
+    Leaves the prior-state blocks of the coming prediction in ``ws3`` (MSS order).
+    ``ws15``, ``ws3``: the workspace of :func:`workspace` (a step without aids allocates nothing).
     """
     any_abs = False
     for j in range(j0, j1):
@@ -351,10 +514,15 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
         else:
             _dr_to_ins(P, k_quat_to_rot(x[9:13]), vhold)
         st[S_MODE] = 0.0
-    # -- prior quantities (MSS order)
-    R = k_quat_to_rot(x[9:13])
-    f_ins = f - x[6:9]
-    w_ins = w - x[13:16]
+    # -- prior quantities (MSS order): R(q), f_ins, w_ins and the transition's blocks
+    blk = ws3[0:INS_NBLK]
+    fw = ws3[W3_FW]
+    for i in range(3):
+        fw[0, i] = f[i] - x[6 + i]
+        fw[1, i] = w[i] - x[13 + i]
+    rot_into(x[9:13], blk[INS_R])
+    ins_blocks(blk, fw[0], fw[1])
+    w_ins = fw[1]
     # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l
     for j in range(j0, j1):
         if ev_typ[j] == AID_DVL:
@@ -389,10 +557,12 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
             Ra[o:o + d, o:o + d] = ev_R[j][:d, :d]
             off[e + 1] = o + d
         ma = off[n_ev]
-        Ha = np.ascontiguousarray(Ha[:ma])  # contiguous operands keep '@' on the fast BLAS path
-        Ra = np.ascontiguousarray(Ra[:ma, :ma])
-        PHa = P @ np.ascontiguousarray(Ha.T)
-        Sa = Ha @ PHa + Ra
+        Ha = Ha[:ma]
+        Ra = Ra[:ma, :ma]
+        HPa = np.empty((ma, 15))
+        _hp(Ha, P, HPa)
+        Sa = np.empty((ma, ma))
+        _innovation_cov(HPa, Ha, Ra, Sa)
         # per-aid NIS from the diagonal blocks of S, and the chi-square gates
         keep = np.zeros(ma, dtype=np.bool_)
         for e in range(n_ev):
@@ -410,19 +580,20 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
         m = int(np.sum(keep))
         if m > 0:
             if m == ma:
-                H, rs, Rm, PHt, S = Ha, ra[:ma], Ra, PHa, Sa
+                H, rs, Rm, HP, S = Ha, ra[:ma], Ra, HPa, Sa
             else:
                 idx = np.flatnonzero(keep)
                 H = Ha[idx]
                 rs = ra[idx]
                 Rm = Ra[idx][:, idx]
-                PHt = PHa[:, idx]
+                HP = HPa[idx]
                 S = Sa[idx][:, idx]
-            K = np.ascontiguousarray(np.linalg.solve(S, np.ascontiguousarray(PHt.T)).T)  # K = P H' S^-1
-            dx = K @ rs
-            IKH = np.eye(15) - K @ H
-            Kt = np.ascontiguousarray(K.T)
-            P[:, :] = (IKH @ P) @ np.ascontiguousarray(IKH.T) + (K @ Rm) @ Kt  # Joseph form
+            Kt = _gain_t(HP, S)  # K' = S^-1 H P
+            dx = np.zeros(15)
+            for a in range(m):
+                for i in range(15):
+                    dx[i] += Kt[a, i] * rs[a]
+            _joseph(P, Kt, H, Rm, HP, ws15[0])
             for i in range(3):
                 x[i] += dx[i]
                 x[3 + i] += dx[3 + i]
@@ -435,28 +606,20 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
             dq[1:] = da / n
             q = k_quat_mul(x[9:13], dq)
             x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-            _repair(P, st)
+            _repair(P, st, ws15[1])
     elif st[S_MODE] == 1.0:
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
                 ev_status[j] = EV_HOLD
                 if cfg[C_DR_MODE] == DR_PROPAGATE:
                     _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
-    x_post[:] = x
-    P_post[:, :] = P
-    # -- prediction to the next sample
-    if h > 0.0:
-        q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
-        if st[S_MODE] == 0.0:
-            _ins_predict(x, P, R, f_ins, w_ins, h, Qc, q_scale, cfg)
-        else:
-            _dr_predict(x, P, R, w_ins, vhold, h, Qc, q_scale, cfg)
 
 
 @njit(cache=True, error_model="numpy")
 def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs,
                 ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, max_dt):
-    """Replay every IMU sample through :func:`step_core`; events sorted by IMU index ``ev_k``.
+    """Replay every IMU sample through :func:`update_core` and :func:`predict_core` (the steps of
+    :func:`step_core`); events sorted by IMU index ``ev_k``.
 
     Intervals above ``max_dt`` (IMU gaps) are bridged in sub-steps holding the sample.
     Records the posterior at each sample time. Returns the number of bridged gaps.
@@ -465,10 +628,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     j = 0
     n_ev = ev_k.size
     gaps = 0
-    xp = np.empty(16)
-    Pp = np.empty((15, 15))
-    xs = np.empty(16)
-    Ps = np.empty((15, 15))
+    ws15, ws3 = np.zeros((2, 15, 15)), np.zeros((N_W3, 3, 3))
     for k in range(n):
         j1 = j
         while j1 < n_ev and ev_k[j1] == k:
@@ -479,16 +639,17 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
             gaps += 1
             nsub = int(math.ceil(h / max_dt))
         hs = h / nsub
-        step_core(x, P, P0, vhold, st, t[k], f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd,
-                  ev_flag, ev_abs, ev_gate, j, j1, ev_nis, ev_status, xp, Pp)
+        update_core(x, P, P0, vhold, st, t[k], f[k], w[k], cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag,
+                    ev_abs, ev_gate, j, j1, ev_nis, ev_status, ws15, ws3)
         mode = int(st[S_MODE])
-        vh = vhold.copy()
-        for s in range(1, nsub):
-            step_core(x, P, P0, vhold, st, t[k] + s * hs, f[k], w[k], hs, Qc, cfg, ev_typ, ev_z, ev_R, ev_lever,
-                      ev_Rd, ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, xs, Ps)
-        out_x[k] = xp
+        out_x[k] = x
         out_mode[k] = mode
-        record(out_sig, out_ppa, k, xp, Pp, vh, mode)
+        record(out_sig, out_ppa, k, x, P, vhold, mode)
+        predict_core(x, P, vhold, st, hs, Qc, cfg, ws15, ws3)
+        for s in range(1, nsub):
+            update_core(x, P, P0, vhold, st, t[k] + s * hs, f[k], w[k], cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd,
+                        ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, ws15, ws3)
+            predict_core(x, P, vhold, st, hs, Qc, cfg, ws15, ws3)
         j = j1
     return gaps
 
@@ -499,9 +660,13 @@ def record(out_sig, out_ppa, k, x, P, vhold, mode):
     for i in range(3):
         out_sig[k, i] = math.sqrt(max(P[i, i], 0.0))
         out_sig[k, 6 + i] = math.sqrt(max(P[9 + i, 9 + i], 0.0))
-    Pv = velocity_cov_ned(P, x, vhold, mode)
-    for i in range(3):
-        out_sig[k, 3 + i] = math.sqrt(max(Pv[i, i], 0.0))
+    if mode == 0:
+        for i in range(3):
+            out_sig[k, 3 + i] = math.sqrt(max(P[3 + i, 3 + i], 0.0))
+    else:
+        Pv = velocity_cov_ned(P, x, vhold, mode)
+        for i in range(3):
+            out_sig[k, 3 + i] = math.sqrt(max(Pv[i, i], 0.0))
     for a in range(3):
         for b in range(3):
             out_ppa[k, a, b] = P[a, b]

@@ -201,6 +201,7 @@ class Mekf:
         self.st[core.S_LAST_ABS] = self.t
         self.posterior_x = self.x.copy()
         self.posterior_P = self.P.copy()
+        self._ws = core.workspace()
         self.counts = {"imu_nonfinite": 0, "imu_bad_interval": 0, "imu_gap_bridged": 0}
         self.rejected: dict[str, int] = {}
         self.nis: list[tuple[float, str, float, bool]] = []
@@ -271,10 +272,10 @@ class Mekf:
         hs = h / nsub
         xp, Pp = self.posterior_x, self.posterior_P
         core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, hs, self.Q, self.cfg,
-                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp)
+                       *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp, *self._ws)
         for s in range(1, nsub):
             core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t + s * hs, f, w, hs, self.Q, self.cfg,
-                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)))
+                           *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)), *self._ws)
         for i, aid in enumerate(aids):
             if ev.status[i] == core.EV_GATED:
                 self.rejected[aid.name] = self.rejected.get(aid.name, 0) + 1
