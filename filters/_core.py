@@ -70,7 +70,8 @@ def _noise(P, R, Qc, q_scale, h, with_accel, diagonal):
 
 
 # Workspace (allocated once per filter / replay, so that a step allocates nothing):
-# ``ws15`` (2x15x15): the two products of the covariance prediction; ``ws3`` (N_W3x3x3): the INS
+# ``ws15`` (2x15x15): the update's 15x15 products; ``wsf``
+# (flat): the covariance prediction (see _propagate_cov); ``ws3`` (N_W3x3x3): the INS
 # blocks of the step (``vanav.models.kernels.INS_*``, from the prior state), the general 3x3
 # blocks of ``Ad`` (W3_G ...), the bias-compensated sample (row 0 ``f_ins``, row 1 ``w_ins``) and a scratch.
 W3_G = INS_NBLK
@@ -80,91 +81,120 @@ W3_TMP = W3_FW + 1
 N_W3 = W3_TMP + 1
 
 
+WF_ROW = 16  # row length of the flat prediction workspace: 15 and a zero pad (two AVX-512 vectors)
+WF_X, WF_M, WF_N = 0, 15 * WF_ROW, 30 * WF_ROW  # P, Ad P and (Ad P)' in the flat workspace
+N_WF = 45 * WF_ROW
+
+
+@njit(cache=True)
 def workspace():
-    """A fresh ``(ws15, ws3)`` for :func:`step_core`."""
-    return np.zeros((2, 15, 15)), np.zeros((N_W3, 3, 3))
+    """A fresh ``(ws15, ws3, wsf)`` for :func:`step_core`; ``wsf`` is flat (its rows at constant
+    offsets in one buffer, which lets the compiler vectorise the INS covariance prediction)."""
+    return np.zeros((2, 15, 15)), np.zeros((N_W3, 3, 3)), np.zeros(N_WF)
 
 
-# Ad = diag(1, 1, ca, 1, cg) (blocks of 3: p, v, b_acc, theta, b_gyro) + general 3x3 blocks at
-# (row block, column block): INS (eq. (38)) and dead reckoning (see _dr_predict).
-_GI_INS = np.array([0, 0, 0, 1, 1, 1, 3, 3], dtype=np.int64)
-_GK_INS = np.array([1, 2, 3, 2, 3, 4, 3, 4], dtype=np.int64)
-_GI_DR = np.array([0, 0, 0, 3, 3], dtype=np.int64)
-_GK_DR = np.array([1, 3, 4, 3, 4], dtype=np.int64)
-
-
-@njit(cache=True, fastmath=True)
-def _block_left(G, gi, gk, ca, cg, X, out, upper):
-    """``out = Ad X`` for the block-structured ``Ad`` above (``G[g]`` at block ``(gi[g], gk[g])``);
-    with ``upper`` only the columns ``j >= 3 * (row block)`` of ``out`` are formed."""
-    for bi in range(5):
-        dd = ca if bi == 2 else (cg if bi == 4 else 1.0)
-        j0 = 3 * bi if upper else 0
-        for i in range(3 * bi, 3 * bi + 3):
-            for j in range(j0, 15):
-                out[i, j] = dd * X[i, j]
-    for g in range(gi.size):
-        bi = gi[g]
-        k0 = 3 * gk[g]
-        j0 = 3 * bi if upper else 0
-        for r in range(3):
-            i = 3 * bi + r
-            a0, a1, a2 = G[g, r, 0], G[g, r, 1], G[g, r, 2]
-            for j in range(j0, 15):
-                out[i, j] += a0 * X[k0, j] + a1 * X[k0 + 1, j] + a2 * X[k0 + 2, j]
+# Ad = diag(1, 1, ca, 1, cg) (blocks of 3: p, v, b_acc, theta, b_gyro) plus general 3x3 blocks G[g]:
+# INS (eq. (38)): G0 (p,v), G1 (p,ba), G2 (p,th), G3 (v,ba), G4 (v,th), G5 (v,bg), G6 (th,th) - I,
+# G7 (th,bg); dead reckoning: G0 (p,v), G1 (p,th), G2 (p,bg), G3 (th,th) - I, G4 (th,bg).
+PATTERN_INS, PATTERN_DR = 0, 1
 
 
 @njit(cache=True, fastmath=True)
-def _ins_left(G, ca, cg, X, out, upper):
-    """:func:`_block_left` for the INS pattern (``_GI_INS``, ``_GK_INS``) written out: each output
-    row formed in one pass (about 30 % faster than the general loop; tested equal to it)."""
-    j0v = 3 if upper else 0
-    j0t = 9 if upper else 0
+def _ins_left(G, ca, cg, W, xo, oo):
+    """``out = Ad X`` for the INS pattern on the flat workspace ``W`` (rows of ``WF_ROW``; ``X`` at
+    offset ``xo``, ``out`` at ``oo``), each output row in one pass. Rows at constant offsets in one
+    buffer let the compiler prove they do not overlap, so the loops vectorise."""
+    n = WF_ROW
     for r in range(3):  # p: X_p + G0 X_v + G1 X_ba + G2 X_th
         a0, a1, a2 = G[0, r, 0], G[0, r, 1], G[0, r, 2]
         b0, b1, b2 = G[1, r, 0], G[1, r, 1], G[1, r, 2]
         c0, c1, c2 = G[2, r, 0], G[2, r, 1], G[2, r, 2]
-        for j in range(15):
-            out[r, j] = (X[r, j] + a0 * X[3, j] + a1 * X[4, j] + a2 * X[5, j] + b0 * X[6, j] + b1 * X[7, j]
-                         + b2 * X[8, j] + c0 * X[9, j] + c1 * X[10, j] + c2 * X[11, j])
+        o = oo + r * n
+        x = xo + r * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xo + 3 * n + j] + a1 * W[xo + 4 * n + j] + a2 * W[xo + 5 * n + j]
+                        + b0 * W[xo + 6 * n + j] + b1 * W[xo + 7 * n + j] + b2 * W[xo + 8 * n + j]
+                        + c0 * W[xo + 9 * n + j] + c1 * W[xo + 10 * n + j] + c2 * W[xo + 11 * n + j])
     for r in range(3):  # v: X_v + G3 X_ba + G4 X_th + G5 X_bg
         a0, a1, a2 = G[3, r, 0], G[3, r, 1], G[3, r, 2]
         b0, b1, b2 = G[4, r, 0], G[4, r, 1], G[4, r, 2]
         c0, c1, c2 = G[5, r, 0], G[5, r, 1], G[5, r, 2]
-        for j in range(j0v, 15):
-            out[3 + r, j] = (X[3 + r, j] + a0 * X[6, j] + a1 * X[7, j] + a2 * X[8, j] + b0 * X[9, j]
-                             + b1 * X[10, j] + b2 * X[11, j] + c0 * X[12, j] + c1 * X[13, j] + c2 * X[14, j])
+        o = oo + (3 + r) * n
+        x = xo + (3 + r) * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xo + 6 * n + j] + a1 * W[xo + 7 * n + j] + a2 * W[xo + 8 * n + j]
+                        + b0 * W[xo + 9 * n + j] + b1 * W[xo + 10 * n + j] + b2 * W[xo + 11 * n + j]
+                        + c0 * W[xo + 12 * n + j] + c1 * W[xo + 13 * n + j] + c2 * W[xo + 14 * n + j])
     for r in range(3):  # th: X_th + G6 X_th + G7 X_bg
         a0, a1, a2 = G[6, r, 0], G[6, r, 1], G[6, r, 2]
         b0, b1, b2 = G[7, r, 0], G[7, r, 1], G[7, r, 2]
-        for j in range(j0t, 15):
-            out[9 + r, j] = (X[9 + r, j] + a0 * X[9, j] + a1 * X[10, j] + a2 * X[11, j] + b0 * X[12, j]
-                             + b1 * X[13, j] + b2 * X[14, j])
+        o = oo + (9 + r) * n
+        x = xo + (9 + r) * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xo + 9 * n + j] + a1 * W[xo + 10 * n + j] + a2 * W[xo + 11 * n + j]
+                        + b0 * W[xo + 12 * n + j] + b1 * W[xo + 13 * n + j] + b2 * W[xo + 14 * n + j])
     for r in range(3):  # the biases' rows are scaled
-        for j in range(15):
-            out[6 + r, j] = ca * X[6 + r, j]
-            out[12 + r, j] = cg * X[12 + r, j]
+        for j in range(n):
+            W[oo + (6 + r) * n + j] = ca * W[xo + (6 + r) * n + j]
+            W[oo + (12 + r) * n + j] = cg * W[xo + (12 + r) * n + j]
+
+
+@njit(cache=True, fastmath=True)
+def _dr_left(G, ca, cg, W, xo, oo):
+    """:func:`_ins_left` for the dead-reckoning pattern."""
+    n = WF_ROW
+    for r in range(3):  # p: X_p + G0 X_v + G1 X_th + G2 X_bg
+        a0, a1, a2 = G[0, r, 0], G[0, r, 1], G[0, r, 2]
+        b0, b1, b2 = G[1, r, 0], G[1, r, 1], G[1, r, 2]
+        c0, c1, c2 = G[2, r, 0], G[2, r, 1], G[2, r, 2]
+        o = oo + r * n
+        x = xo + r * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xo + 3 * n + j] + a1 * W[xo + 4 * n + j] + a2 * W[xo + 5 * n + j]
+                        + b0 * W[xo + 9 * n + j] + b1 * W[xo + 10 * n + j] + b2 * W[xo + 11 * n + j]
+                        + c0 * W[xo + 12 * n + j] + c1 * W[xo + 13 * n + j] + c2 * W[xo + 14 * n + j])
+    for r in range(3):  # th: X_th + G3 X_th + G4 X_bg
+        a0, a1, a2 = G[3, r, 0], G[3, r, 1], G[3, r, 2]
+        b0, b1, b2 = G[4, r, 0], G[4, r, 1], G[4, r, 2]
+        o = oo + (9 + r) * n
+        x = xo + (9 + r) * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xo + 9 * n + j] + a1 * W[xo + 10 * n + j] + a2 * W[xo + 11 * n + j]
+                        + b0 * W[xo + 12 * n + j] + b1 * W[xo + 13 * n + j] + b2 * W[xo + 14 * n + j])
+    for r in range(3):  # v (the held body velocity) unchanged; the biases' rows scaled
+        for j in range(n):
+            W[oo + (3 + r) * n + j] = W[xo + (3 + r) * n + j]
+            W[oo + (6 + r) * n + j] = ca * W[xo + (6 + r) * n + j]
+            W[oo + (12 + r) * n + j] = cg * W[xo + (12 + r) * n + j]
 
 
 @njit(cache=True, error_model="numpy")
-def _propagate_cov(P, G, gi, gk, ca, cg, M, N, ins):
-    """``P <- Ad P Ad'`` as ``Ad (Ad P)'`` (P symmetric): two block-sparse products, the second
-    for the upper block triangle only, then mirrored. ``M``, ``N``: 15x15 workspace. ``ins``:
-    the INS pattern, by its written-out kernel."""
-    if ins:
-        _ins_left(G, ca, cg, P, M, False)
-    else:
-        _block_left(G, gi, gk, ca, cg, P, M, False)
+def _propagate_cov(P, G, ca, cg, W, pattern):
+    """``P <- Ad P Ad'`` (P symmetric) through the flat workspace ``W``: P copied in (pad column
+    zero), ``M = Ad P``, ``N = M'``, ``Ad N``, whose upper triangle is copied back to both
+    triangles of P (exactly symmetric)."""
+    n = WF_ROW
     for i in range(15):
         for j in range(15):
-            N[i, j] = M[j, i]
-    if ins:
-        _ins_left(G, ca, cg, N, P, True)
+            W[WF_X + i * n + j] = P[i, j]
+        W[WF_X + i * n + 15] = 0.0
+    if pattern == PATTERN_INS:
+        _ins_left(G, ca, cg, W, WF_X, WF_M)
     else:
-        _block_left(G, gi, gk, ca, cg, N, P, True)
+        _dr_left(G, ca, cg, W, WF_X, WF_M)
     for i in range(15):
-        for j in range(i + 1, 15):
-            P[j, i] = P[i, j]
+        for j in range(15):
+            W[WF_N + i * n + j] = W[WF_M + j * n + i]
+        W[WF_N + i * n + 15] = 0.0
+    if pattern == PATTERN_INS:
+        _ins_left(G, ca, cg, W, WF_N, WF_X)
+    else:
+        _dr_left(G, ca, cg, W, WF_N, WF_X)
+    for i in range(15):
+        for j in range(i, 15):
+            a = W[WF_X + i * n + j]
+            P[i, j] = a
+            P[j, i] = a
 
 
 @njit(cache=True, error_model="numpy")
@@ -218,8 +248,8 @@ def _repair(P, st, L):
         st[S_N_REPAIRS] += 1.0
 
 
-@njit(cache=True, error_model="numpy")
-def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws15, ws3):
+@njit(cache=True, error_model="numpy", inline="always")
+def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
     """Covariance prediction with ``Ad = I + hA + (hA)^2/2`` (eqs. (38), (40)) and the INS
     propagation (eqs. (29)-(33)), from the prior-state blocks ``blk`` and sample ``fw``.
 
@@ -242,13 +272,13 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws15, ws3):
             G[5, i, j] = hh * RSf[i, j]  # (v, bg)
             G[6, i, j] = -h * Sw[i, j] + hh * Sw2[i, j]  # (th, th) minus I
             G[7, i, j] = hh * Sw[i, j] + ((-h + hh / t_gyro) if i == j else 0.0)  # (th, bg)
-    _propagate_cov(P, G, _GI_INS, _GK_INS, _decay(h, t_acc), _decay(h, t_gyro), ws15[0], ws15[1], True)
+    _propagate_cov(P, G, _decay(h, t_acc), _decay(h, t_gyro), wsf, PATTERN_INS)
     _noise(P, R, Qc, q_scale, h, True, cfg[C_Q_DIAG] == 1.0)
     ins_mechanise(x, R, fw[0], fw[1], h, cfg[C_G])
 
 
-@njit(cache=True, error_model="numpy")
-def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws15, ws3):
+@njit(cache=True, error_model="numpy", inline="always")
+def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
     ``p <- p + h R(q) v_hold``, ``v <- R(q) v_hold``, ``q`` by the gyro. Error model
@@ -278,7 +308,7 @@ def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws15, ws3):
                 G[2, i, j] = hh * RSv[i, j]  # (p, bg)
                 G[3, i, j] = -h * Sw[i, j] + hh * Sw2[i, j]  # (th, th) minus I
                 G[4, i, j] = hh * Sw[i, j] + ((-h + hh / t_gyro) if i == j else 0.0)  # (th, bg)
-        _propagate_cov(P, G, _GI_DR, _GK_DR, _decay(h, cfg[C_T_ACC]), _decay(h, t_gyro), ws15[0], ws15[1], False)
+        _propagate_cov(P, G, _decay(h, cfg[C_T_ACC]), _decay(h, t_gyro), wsf, PATTERN_DR)
         _noise(P, R, Qc, q_scale, h, False, cfg[C_Q_DIAG] == 1.0)
         for i in range(3):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
@@ -462,21 +492,21 @@ def _joseph(P, Kt, H, Rm, HP, T):
 @njit(cache=True, error_model="numpy")
 def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
               ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate, j0, j1, ev_nis, ev_status,
-              x_post, P_post, ws15, ws3):
+              x_post, P_post, ws15, ws3, wsf):
     """One pass of Algorithm 2 at time ``t`` with the IMU sample ``(f, w)`` (body frame), then
     propagation over ``h`` to the next sample: :func:`update_core`, the posterior at ``t``
     copied to ``x_post`` / ``P_post``, then :func:`predict_core`; ``x`` / ``P`` end as the
     prediction at ``t + h``.
     """
     update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate,
-                j0, j1, ev_nis, ev_status, ws15, ws3)
+                j0, j1, ev_nis, ev_status, ws15, ws3, wsf)
     x_post[:] = x
     P_post[:, :] = P
-    predict_core(x, P, vhold, st, h, Qc, cfg, ws15, ws3)
+    predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf)
 
 
-@njit(cache=True, error_model="numpy")
-def predict_core(x, P, vhold, st, h, Qc, cfg, ws15, ws3):
+@njit(cache=True, error_model="numpy", inline="always")
+def predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf):
     """The prediction over ``h`` after :func:`update_core` (from the prior-state blocks it left in
     ``ws3``): INS (eqs. (29)-(33), (38)-(40)) or, in dropout, DVL dead reckoning.
 
@@ -489,18 +519,42 @@ def predict_core(x, P, vhold, st, h, Qc, cfg, ws15, ws3):
         fw = ws3[W3_FW]
         q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
         if st[S_MODE] == 0.0:
-            _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws15, ws3)
+            _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf)
         else:
-            _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws15, ws3)
+            _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def prior_blocks(x, f, w, ws3):
+    """The prior quantities of the step (MSS order): ``R(q)``, ``f_ins``, ``w_ins`` and the blocks
+    of the transition, into ``ws3``."""
+    blk = ws3[0:INS_NBLK]
+    fw = ws3[W3_FW]
+    for i in range(3):
+        fw[0, i] = f[i] - x[6 + i]
+        fw[1, i] = w[i] - x[13 + i]
+    rot_into(x[9:13], blk[INS_R])
+    ins_blocks(blk, fw[0], fw[1])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def enter_dropout(st, t, cfg, any_abs):
+    """Enter dead reckoning when no absolute aid came for too long and a DVL exists (the mode
+    follows sensor availability, never sample counts). True when it starts at this step."""
+    if (st[S_MODE] == 0.0 and cfg[C_DR_MODE] != DR_OFF and st[S_HAVE_DVL] == 1.0 and not any_abs
+            and t - st[S_LAST_ABS] > cfg[C_DROPOUT_AFTER]):
+        st[S_MODE] = 1.0
+        return True
+    return False
 
 
 @njit(cache=True, error_model="numpy")
 def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate,
-                j0, j1, ev_nis, ev_status, ws15, ws3):
+                j0, j1, ev_nis, ev_status, ws15, ws3, wsf):
     """Algorithm 2 at time ``t`` up to the posterior: dropout recovery, the DVL hold, the dropout
     decision, and the stacked update of the aids ``j0..j1`` (or the dead-reckoning holds).
     Leaves the prior-state blocks of the coming prediction in ``ws3`` (MSS order).
-    ``ws15``, ``ws3``: the workspace of :func:`workspace` (a step without aids allocates nothing).
+    ``ws15``, ``ws3``, ``wsf``: the workspace of :func:`workspace` (a step without aids allocates nothing).
     """
     any_abs = False
     for j in range(j0, j1):
@@ -514,25 +568,15 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
         else:
             _dr_to_ins(P, k_quat_to_rot(x[9:13]), vhold)
         st[S_MODE] = 0.0
-    # -- prior quantities (MSS order): R(q), f_ins, w_ins and the transition's blocks
-    blk = ws3[0:INS_NBLK]
-    fw = ws3[W3_FW]
-    for i in range(3):
-        fw[0, i] = f[i] - x[6 + i]
-        fw[1, i] = w[i] - x[13 + i]
-    rot_into(x[9:13], blk[INS_R])
-    ins_blocks(blk, fw[0], fw[1])
-    w_ins = fw[1]
+    prior_blocks(x, f, w, ws3)
+    w_ins = ws3[W3_FW, 1]
     # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l
     for j in range(j0, j1):
         if ev_typ[j] == AID_DVL:
             vhold[:] = dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j])
             st[S_HAVE_DVL] = 1.0
             st[S_HOLD_T] = t
-    # -- enter dead reckoning when no absolute aid came for too long and a DVL exists
-    if (st[S_MODE] == 0.0 and cfg[C_DR_MODE] != DR_OFF and st[S_HAVE_DVL] == 1.0 and not any_abs
-            and t - st[S_LAST_ABS] > cfg[C_DROPOUT_AFTER]):
-        st[S_MODE] = 1.0
+    if enter_dropout(st, t, cfg, any_abs):
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
                 _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
@@ -628,7 +672,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     j = 0
     n_ev = ev_k.size
     gaps = 0
-    ws15, ws3 = np.zeros((2, 15, 15)), np.zeros((N_W3, 3, 3))
+    ws15, ws3, wsf = workspace()
     for k in range(n):
         j1 = j
         while j1 < n_ev and ev_k[j1] == k:
@@ -639,22 +683,26 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
             gaps += 1
             nsub = int(math.ceil(h / max_dt))
         hs = h / nsub
-        update_core(x, P, P0, vhold, st, t[k], f[k], w[k], cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag,
-                    ev_abs, ev_gate, j, j1, ev_nis, ev_status, ws15, ws3)
+        if j1 > j:
+            update_core(x, P, P0, vhold, st, t[k], f[k], w[k], cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag,
+                        ev_abs, ev_gate, j, j1, ev_nis, ev_status, ws15, ws3, wsf)
+        else:  # what update_core does without aids (its long argument list costs per call)
+            prior_blocks(x, f[k], w[k], ws3)
+            enter_dropout(st, t[k], cfg, False)
         mode = int(st[S_MODE])
         out_x[k] = x
         out_mode[k] = mode
         record(out_sig, out_ppa, k, x, P, vhold, mode)
-        predict_core(x, P, vhold, st, hs, Qc, cfg, ws15, ws3)
+        predict_core(x, P, vhold, st, hs, Qc, cfg, ws3, wsf)
         for s in range(1, nsub):
-            update_core(x, P, P0, vhold, st, t[k] + s * hs, f[k], w[k], cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd,
-                        ev_flag, ev_abs, ev_gate, j1, j1, ev_nis, ev_status, ws15, ws3)
-            predict_core(x, P, vhold, st, hs, Qc, cfg, ws15, ws3)
+            prior_blocks(x, f[k], w[k], ws3)
+            enter_dropout(st, t[k] + s * hs, cfg, False)
+            predict_core(x, P, vhold, st, hs, Qc, cfg, ws3, wsf)
         j = j1
     return gaps
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def record(out_sig, out_ppa, k, x, P, vhold, mode):
     """1-sigma of position, NED velocity and attitude; the pos+att 6x6 covariance block."""
     for i in range(3):

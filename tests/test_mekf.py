@@ -283,3 +283,82 @@ def test_a_stream_without_its_suite_section_is_used_with_defaults_and_a_warning(
     with pytest.warns(DataWarning, match=r"dvl data but no \[dvl\] section"):
         tr = run_mekf(bare)
     assert tr.stats["dvl"]["total"] == len(ds.dvl) and tr.stats["updates"].get("dvl", 0) + tr.stats["dead_reckoning_holds"] > 0
+
+
+def _dense_transition(kind, R, f, w, vhold, h, t_acc, t_gyro):
+    """Ad = I + hA + (hA)^2/2 from the dense 15x15 A of eq. (38) (INS) or of the dead-reckoning
+    error model (velocity slot = held body velocity), built from the equations, not the blocks."""
+    A = np.zeros((15, 15))
+    I3 = np.eye(3)
+    if kind == "ins":
+        A[0:3, 3:6] = I3
+        A[3:6, 6:9] = -R
+        A[3:6, 9:12] = -R @ g.skew(f)
+    else:
+        A[0:3, 3:6] = R
+        A[0:3, 9:12] = -R @ g.skew(vhold)
+    A[6:9, 6:9] = -I3 / t_acc
+    A[9:12, 9:12] = -g.skew(w)
+    A[9:12, 12:15] = -I3
+    A[12:15, 12:15] = -I3 / t_gyro
+    hA = h * A
+    return np.eye(15) + hA + 0.5 * hA @ hA
+
+
+@pytest.mark.parametrize("kind", ["ins", "dr"])
+def test_compiled_covariance_prediction_equals_the_dense_transition(kind):
+    from vanav.filters import _core as core
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        x = np.zeros(16)
+        x[9:13] = q
+        x[6:9] = rng.normal(size=3) * 0.01
+        x[13:16] = rng.normal(size=3) * 0.001
+        f, w = np.array([0.3, -0.2, -9.8]) + rng.normal(size=3), rng.normal(size=3) * 0.3
+        vhold = rng.normal(size=3)
+        h, t_acc, t_gyro = 0.004 + 0.01 * rng.random(), 300.0, 900.0
+        B = rng.normal(size=(15, 15))
+        P = B @ B.T * 1e-2 + np.eye(15) * 1e-4
+        cfg = np.zeros(core.N_CFG)
+        cfg[core.C_T_ACC], cfg[core.C_T_GYRO], cfg[core.C_G], cfg[core.C_Q_DIAG] = t_acc, t_gyro, 9.81, 1.0
+        cfg[core.C_DR_MODE] = core.DR_PROPAGATE
+        st = np.zeros(core.N_ST)
+        st[core.S_MODE] = 0.0 if kind == "ins" else 1.0
+        ws15, ws3, wsf = core.workspace()
+        core.prior_blocks(x, f, w, ws3)
+        Pc = P.copy()
+        core.predict_core(x.copy(), Pc, vhold, st, h, np.zeros((12, 12)), cfg, ws3, wsf)  # no process noise
+        Phi = _dense_transition(kind, g.quat_to_rot(q), f - x[6:9], w - x[13:16], vhold, h, t_acc, t_gyro)
+        ref = Phi @ P @ Phi.T
+        np.testing.assert_allclose(Pc, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+        assert np.array_equal(Pc, Pc.T)
+
+
+def test_compiled_stacked_update_equals_the_textbook_joseph_form():
+    from vanav.filters import _core as core
+
+    rng = np.random.default_rng(5)
+    for m in (1, 3, 7, 10):
+        B = rng.normal(size=(15, 15))
+        P = B @ B.T * 1e-2 + np.eye(15) * 1e-4
+        H = rng.normal(size=(m, 15)) * (rng.random((m, 15)) < 0.4)
+        C = rng.normal(size=(m, m))
+        Rm = C @ C.T * 1e-3 + np.eye(m) * 1e-3
+        HP = np.empty((m, 15))
+        core._hp(H, P, HP)
+        S = np.empty((m, m))
+        core._innovation_cov(HP, H, Rm, S)
+        Kt = core._gain_t(HP, S)
+        Pc = P.copy()
+        core._joseph(Pc, Kt, H, Rm, HP, np.empty((15, 15)))
+        S_ref = H @ P @ H.T + Rm
+        K_ref = P @ H.T @ np.linalg.inv(S_ref)
+        IKH = np.eye(15) - K_ref @ H
+        P_ref = IKH @ P @ IKH.T + K_ref @ Rm @ K_ref.T
+        np.testing.assert_allclose(S, S_ref, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(Kt.T, K_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(Pc, P_ref, rtol=0, atol=1e-12 * np.abs(P_ref).max())
+        assert np.array_equal(Pc, Pc.T)
