@@ -74,7 +74,12 @@ class GraphConfig:
     * ``factorization``: iSAM2's, ``"qr"`` (default, robust) or ``"cholesky"`` (faster; with the
       DVL calibration estimated it reports indeterminate systems that are not, and restarts);
     * ``covariance_every_s``: the fixed-lag smoother's marginal covariances are computed this
-      often (each costs about a millisecond in iSAM2) and interpolated between;
+      often (each costs about 1.4 ms in iSAM2) and interpolated between;
+    * ``marginalize_every_s``: the fixed-lag smoother marginalises old keyframes a block of this
+      length (at most ``lag_s``) at a time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``): iSAM2
+      re-eliminates the whole window whenever it marginalises, so doing it once a second
+      instead of at every keyframe makes the other updates about three times cheaper; 0 = at
+      every update;
     * ``integration_sigma``: GTSAM's preintegration integration noise [m/s/sqrt(Hz)];
     * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted.
     """
@@ -94,6 +99,7 @@ class GraphConfig:
     relinearize_m_s: float = 0.02
     relinearize_every_s: float = 1.0
     covariance_every_s: float = 0.5
+    marginalize_every_s: float = 1.0
     factorization: str = "qr"
     bias_model: str = "gauss-markov"
     dvl_calibration: str = "auto"
@@ -105,6 +111,8 @@ class GraphConfig:
             raise InputError(f"[graph] keyframe_hz: {self.keyframe_hz!r} is not in [0.1, 1000]")
         if not (self.lag_s > 0.0):
             raise InputError(f"[graph] lag_s: {self.lag_s!r} must be > 0")
+        if not (self.marginalize_every_s >= 0.0):
+            raise InputError(f"[graph] marginalize_every_s: {self.marginalize_every_s!r} must be >= 0")
         for key, allowed in _CHOICES.items():
             if getattr(self, key) not in allowed:
                 raise InputError(f"[graph] {key}: {getattr(self, key)!r} is not {' or '.join(allowed)}")

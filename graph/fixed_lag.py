@@ -89,6 +89,14 @@ class FixedLagRun:
         return gtsam.IncrementalFixedLagSmoother(lag, p)
 
     # -- helpers -------------------------------------------------------------------------------
+    def _stamp(self, t: float) -> float:
+        """The smoother's timestamp of a key made at ``t``: floored to a block of
+        ``marginalize_every_s`` (at most ``lag_s``), so that old keys leave the window a block at a time (the window
+        spans ``lag_s`` to ``lag_s + marginalize_every_s``)."""
+        blk = min(self.prob.cfg.marginalize_every_s, self.prob.cfg.lag_s)
+        t0 = self.prob.kf_t[0]
+        return t0 + np.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
+
     def _estimate(self, k: int) -> np.ndarray:
         sm = self.smoother
         return state_vector(sm.calculateEstimatePose3(X(k)), sm.calculateEstimateVector(V(k)),
@@ -119,10 +127,11 @@ class FixedLagRun:
         prob = self.prob
         g = priors(prob.x0, prob.sig0)
         vals = _lin_values(0, prob.x0, self.cal)
-        ts = {X(0): prob.kf_t[0], V(0): prob.kf_t[0], B(0): prob.kf_t[0]}
+        t0 = self._stamp(prob.kf_t[0])
+        ts = {X(0): t0, V(0): t0, B(0): t0}
         if self.cal is not None:
             g.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
-            ts[C] = prob.kf_t[0]
+            ts[C] = t0
         self.smoother.update(g, vals, ts)
         self.xk[0] = prob.x0
         self.cov_X[0], self.cov_V[0] = self._marginals(0)
@@ -142,7 +151,7 @@ class FixedLagRun:
                                       gtsam.noiseModel.Gaussian.Covariance(_INFLATE * cV + 1e-6 * np.eye(3))))
         sb = np.concatenate([self.prob.sig0[6:9], self.prob.sig0[12:15]])
         g.add(gtsam.PriorFactorConstantBias(B(k1), to_bias(x_pred), gtsam.noiseModel.Diagonal.Sigmas(sb)))
-        t = self.prob.kf_t[k1]
+        t = self._stamp(self.prob.kf_t[k1])
         ts = {X(k1): t, V(k1): t, B(k1): t}
         if self.cal is not None:
             cc = self.cal_cov if self.cal_cov is not None else np.diag(self.prob.cal_sigma**2)
@@ -157,7 +166,7 @@ class FixedLagRun:
         redo_remove, redo_add, redo_k = [], gtsam.NonlinearFactorGraph(), []
         est = self.smoother.calculateEstimate()  # one copy of the window instead of a call per key
         for k, (slots, x_lin) in list(self.lin_at.items()):
-            if self.prob.kf_t[k] < t_old:
+            if self.prob.kf_t[k] < t_old or not est.exists(X(k)):  # leaving or left the window
                 del self.lin_at[k]
                 continue
             x = state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
@@ -219,9 +228,10 @@ class FixedLagRun:
                 new.add(f)
             vals = _lin_values(k1, x_pred, None)
             t1 = prob.kf_t[k1]
-            ts = {X(k1): t1, V(k1): t1, B(k1): t1}
+            ts1 = self._stamp(t1)
+            ts = {X(k1): ts1, V(k1): ts1, B(k1): ts1}
             if self.cal is not None:
-                ts[C] = t1  # the calibration never leaves the window
+                ts[C] = ts1  # the calibration never leaves the window
             try:
                 self.smoother.update(new, vals, ts)
                 if meas:

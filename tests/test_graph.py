@@ -259,3 +259,19 @@ def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
     assert e_fix["pos_rmse_m"] < 0.5 and e_on["pos_rmse_m"] < 1.0
     assert e_fix["nees_mean"] < 12.0 and e_on["nees_mean"] < 12.0
     assert e_free["pos_rmse_m"] > 0.0 and fixed.sigma[-1, 0] < free.sigma[-1, 0]
+
+
+def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearisation():
+    """Marginalising a second of keyframes at a time (the default) instead of one per update:
+    marginalisation is exact on the linearised system, so the online estimate and its covariance
+    are those of per-update marginalisation; the relinearisation step skips keys that already left
+    the window (this mission once restarted the smoother at t = 66 s when it did not)."""
+    ds = vanav.simulate("exp2", seed=1).between(30.0, 90.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        every = run_fixed_lag(ds, GraphConfig(marginalize_every_s=0.0))
+        block = run_fixed_lag(ds, GraphConfig())
+    assert block.stats["smoother_restarts"] == 0
+    np.testing.assert_allclose(block.x[:, :3], every.x[:, :3], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(block.sigma, every.sigma, rtol=1e-6)
+    assert np.max(np.abs(block.variants["smoothed"].x[:, :3] - every.variants["smoothed"].x[:, :3])) < 0.01
