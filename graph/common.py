@@ -74,7 +74,8 @@ class GraphConfig:
     * ``factorization``: iSAM2's, ``"qr"`` (default, robust) or ``"cholesky"`` (faster; with the
       DVL calibration estimated it reports indeterminate systems that are not, and restarts);
     * ``covariance_every_s``: the fixed-lag smoother's marginal covariances are computed this
-      often (each costs about 1.4 ms in iSAM2) and interpolated between;
+      often (iSAM2: about 0.1 ms for the newest keyframe, a few ms for the first of the old keyframes
+      leaving the window together) and interpolated between;
     * ``marginalize_every_s``: the fixed-lag smoother marginalises old keyframes a block of this
       length (at most ``lag_s``) at a time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``): iSAM2
       re-eliminates the whole window whenever it marginalises, so doing it once a second

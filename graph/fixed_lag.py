@@ -103,8 +103,16 @@ class FixedLagRun:
                             sm.calculateEstimateConstantBias(B(k)))
 
     def _marginals(self, k: int):
+        """Marginal covariances of ``X(k)`` and ``V(k)``, one key at a time (iSAM2 caches the
+        Bayes-tree shortcuts this needs, so keys near each other share the cost; its joint
+        marginal does not), the joint one when that fails."""
+        isam = self.smoother.getISAM2()
         try:
-            J = self.smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
+            return isam.marginalCovariance(X(k)), isam.marginalCovariance(V(k))
+        except RuntimeError:
+            pass
+        try:
+            J = isam.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
             return J[0:6, 0:6], J[6:9, 6:9]
         except RuntimeError:
             self.stats["marginal_failures"] += 1
@@ -140,6 +148,8 @@ class FixedLagRun:
         """A fresh smoother at keyframe ``k1`` with priors from the last good marginals."""
         self.stats["smoother_restarts"] += 1
         self.stats["restart_reasons"].append(f"t={self.prob.kf_t[k1]:.2f}: {reason}")
+        self._record_smoothed(range(self.next_smooth, k1))  # what the old window still knows
+        self.next_smooth = max(self.next_smooth, k1)
         self.smoother = self.factory(self.prob.cfg.lag_s)
         self.lin_at.clear()
         k_prev = k1 - 1
@@ -201,7 +211,7 @@ class FixedLagRun:
         K = prob.K
         self._first_update()
         cur = prob.x0.copy()
-        lag_kf = max(int(round(cfg.lag_s * cfg.keyframe_hz)), 1)
+        self.next_smooth = 0  # the first keyframe whose smoothed value is not recorded yet
         next_check = prob.kf_t[0] + cfg.relinearize_every_s
         next_cov = prob.kf_t[0] + cfg.covariance_every_s
         # the keyframes whose smoothed covariance is computed (on the same schedule)
@@ -232,6 +242,7 @@ class FixedLagRun:
             ts = {X(k1): ts1, V(k1): ts1, B(k1): ts1}
             if self.cal is not None:
                 ts[C] = ts1  # the calibration never leaves the window
+            self._record_leaving(ts1, k)
             try:
                 self.smoother.update(new, vals, ts)
                 if meas:
@@ -252,10 +263,6 @@ class FixedLagRun:
                 cX, cV = self._marginals(k1)
                 if cX is not None:
                     self.cov_X[k1], self.cov_V[k1] = cX, cV
-            # the oldest keyframe still in the window: its estimate now is its smoothed value
-            j = k1 - lag_kf + 1
-            if j >= 0:
-                self._record_smoothed(j, with_cov=self.cov_due[j])
             if self.cal is not None:
                 self.cal = self.smoother.calculateEstimateVector(C)
             if cfg.relinearize_every_s > 0 and t1 >= next_check:
@@ -264,8 +271,8 @@ class FixedLagRun:
                     self._relinearize_window(k1)
                 except RuntimeError as exc:
                     self._restart(k1, cur, "relinearisation: " + str(exc).strip().splitlines()[0][:100])
-        for j in range(max(K - lag_kf + 1, 0), K):  # what is left in the window at the end
-            self._record_smoothed(j, with_cov=self.cov_due[j])
+        self._record_smoothed(range(self.next_smooth, K))  # what is left in the window at the end
+        self.next_smooth = K
         if self.cal is not None:
             try:
                 self.cal_cov = self.smoother.marginalCovariance(C)
@@ -273,17 +280,42 @@ class FixedLagRun:
                 self.cal_cov = None
         return self
 
-    def _record_smoothed(self, j: int, with_cov: bool = True):
-        try:
-            self.xs[j] = self._estimate(j)
-        except (RuntimeError, IndexError):  # lost in a restart: keep the online value
-            self.xs[j] = self.xk[j]
-            self.cov_Xs[j], self.cov_Vs[j] = self.cov_X[j], self.cov_V[j]
+    def _record_leaving(self, ts_new: float, k_last: int):
+        """Record the smoothed value of the keyframes that the coming update (whose newest keys are
+        stamped ``ts_new``) will marginalise: their last estimate in the window."""
+        cut = ts_new - self.prob.cfg.lag_s + 1e-6
+        j1 = self.next_smooth
+        while j1 <= k_last and self._stamp(self.prob.kf_t[j1]) < cut:
+            j1 += 1
+        if j1 > self.next_smooth:
+            self._record_smoothed(range(self.next_smooth, j1))
+            self.next_smooth = j1
+
+    def _record_smoothed(self, keys):
+        """The smoothed value (estimate and, where ``cov_due``, marginals) of keyframes ``keys``,
+        all at once: a block of keys near each other shares the Bayes tree's cached shortcuts,
+        so after the first marginal the others cost little."""
+        keys = list(keys)
+        if not keys:
             return
-        if with_cov:
-            cX, cV = self._marginals(j)
-            if cX is not None:
-                self.cov_Xs[j], self.cov_Vs[j] = cX, cV
+        try:
+            est = self.smoother.calculateEstimate() if len(keys) > 2 else None
+        except RuntimeError:
+            est = None
+        for j in keys:
+            try:
+                if est is not None and est.exists(X(j)):
+                    self.xs[j] = state_vector(est.atPose3(X(j)), est.atVector(V(j)), est.atConstantBias(B(j)))
+                else:
+                    self.xs[j] = self._estimate(j)
+            except (RuntimeError, IndexError):  # lost in a restart: keep the online value
+                self.xs[j] = self.xk[j]
+                self.cov_Xs[j], self.cov_Vs[j] = self.cov_X[j], self.cov_V[j]
+                continue
+            if self.cov_due[j]:
+                cX, cV = self._marginals(j)
+                if cX is not None:
+                    self.cov_Xs[j], self.cov_Vs[j] = cX, cV
 
 
 def _fill(t: np.ndarray, cov: np.ndarray, causal: bool = False) -> np.ndarray:

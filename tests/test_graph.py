@@ -264,8 +264,9 @@ def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
 def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearisation():
     """Marginalising a second of keyframes at a time (the default) instead of one per update:
     marginalisation is exact on the linearised system, so the online estimate and its covariance
-    are those of per-update marginalisation; the relinearisation step skips keys that already left
-    the window (this mission once restarted the smoother at t = 66 s when it did not)."""
+    are those of per-update marginalisation (measured: equal to 1e-13); the relinearisation step
+    skips keys that already left the window (this mission once restarted the smoother at t = 66 s
+    when it did not). Measured smoothed RMSE 8.5 mm vs 9.1 mm, NEES 2.92 vs 2.93."""
     ds = vanav.simulate("exp2", seed=1).between(30.0, 90.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -274,4 +275,8 @@ def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearis
     assert block.stats["smoother_restarts"] == 0
     np.testing.assert_allclose(block.x[:, :3], every.x[:, :3], rtol=0, atol=1e-6)
     np.testing.assert_allclose(block.sigma, every.sigma, rtol=1e-6)
-    assert np.max(np.abs(block.variants["smoothed"].x[:, :3] - every.variants["smoothed"].x[:, :3])) < 0.01
+    # the smoothed values are taken as keyframes leave the window: 5-6 s of smoothing instead of 5
+    mb = vanav.evaluate(block.variants["smoothed"], ds.truth).metrics
+    me = vanav.evaluate(every.variants["smoothed"], ds.truth).metrics
+    assert mb["pos_rmse_m"] <= me["pos_rmse_m"] + 1e-4
+    assert abs(mb["nees_mean"] - me["nees_mean"]) < 0.1 * me["nees_mean"]
