@@ -144,7 +144,9 @@ def imu_params(imu: ImuModel, g: float, integration_sigma: float, combined: bool
 
 
 def to_pose(x) -> gtsam.Pose3:
-    return gtsam.Pose3(gtsam.Rot3(quat_to_rot(x[9:13])), np.asarray(x[0:3], dtype=float))
+    """``Pose3`` of a state 16-vector (its quaternion is unit: the filters and graphs keep it so)."""
+    return gtsam.Pose3(gtsam.Rot3.Quaternion(float(x[9]), float(x[10]), float(x[11]), float(x[12])),
+                       np.asarray(x[0:3], dtype=float))
 
 
 def to_bias(x) -> gtsam.imuBias.ConstantBias:

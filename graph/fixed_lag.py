@@ -30,7 +30,6 @@ from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
 from vanav.errors import DataWarning
-from vanav.geometry import quat_mul, quat_conj, quat_log
 from vanav.trajectory import Trajectory
 
 from vanav.graph.batch import calibration_report, measurement_factors
@@ -97,10 +96,12 @@ class FixedLagRun:
         t0 = self.prob.kf_t[0]
         return t0 + np.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
 
-    def _estimate(self, k: int) -> np.ndarray:
-        sm = self.smoother
-        return state_vector(sm.calculateEstimatePose3(X(k)), sm.calculateEstimateVector(V(k)),
-                            sm.calculateEstimateConstantBias(B(k)))
+    def _estimate(self, k: int, est: gtsam.Values | None = None) -> np.ndarray:
+        # the whole window's estimate is cheaper than one key's (iSAM2 solves per key otherwise)
+        est = self.smoother.calculateEstimate() if est is None else est
+        if not est.exists(X(k)):
+            raise RuntimeError(f"keyframe {k} is not in the window")
+        return state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
 
     def _marginals(self, k: int):
         """Marginal covariances of ``X(k)`` and ``V(k)``, one key at a time (iSAM2 caches the
@@ -180,7 +181,7 @@ class FixedLagRun:
                 del self.lin_at[k]
                 continue
             x = state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
-            dth = np.linalg.norm(quat_log(quat_mul(quat_conj(x_lin[9:13]), x[9:13])))
+            dth = 2.0 * np.arccos(min(1.0, abs(float(np.dot(x_lin[9:13], x[9:13])))))  # angle between
             if dth > cfg.relinearize_rad or np.linalg.norm(x[3:6] - x_lin[3:6]) > cfg.relinearize_m_s:
                 redo_remove.extend(slots)
                 for f in self._meas_factors(k, x):
@@ -252,7 +253,10 @@ class FixedLagRun:
                 self._restart(k1, x_pred, str(exc).strip().splitlines()[0][:120])
                 self.stats["too_late"] += int(self.m_end[k] - self.m_start[k])
             try:
-                cur = self._estimate(k1)
+                est = self.smoother.calculateEstimate()
+                cur = self._estimate(k1, est)
+                if self.cal is not None:
+                    self.cal = est.atVector(C)
             except RuntimeError as exc:
                 self._restart(k1, x_pred, str(exc).strip().splitlines()[0][:120])
                 cur = x_pred
@@ -263,8 +267,6 @@ class FixedLagRun:
                 cX, cV = self._marginals(k1)
                 if cX is not None:
                     self.cov_X[k1], self.cov_V[k1] = cX, cV
-            if self.cal is not None:
-                self.cal = self.smoother.calculateEstimateVector(C)
             if cfg.relinearize_every_s > 0 and t1 >= next_check:
                 next_check = t1 + cfg.relinearize_every_s
                 try:
