@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, dvl_body_velocity,
-                                  eval_aid, ins_blocks, ins_mechanise, k_quat_mul, k_quat_to_rot, k_skew,
+                                  eval_aid, ins_blocks, ins_mechanise, k_cholesky, k_quat_mul, k_quat_to_rot, k_skew,
                                   quat_rotate_body, rot_into)
 
 # cfg indices
@@ -99,73 +99,67 @@ def workspace():
 PATTERN_INS, PATTERN_DR = 0, 1
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _rows3(W, xo, oo, row, G, ga, ka, gb, kb, gc, kc):
+    """Rows of block ``row`` of ``out = Ad X`` on the flat workspace ``W`` (``X`` at offset ``xo``,
+    ``out`` at ``oo``, rows of ``WF_ROW``): ``X_row + G[ga] X_ka + G[gb] X_kb + G[gc] X_kc`` (``k*``:
+    column blocks), each output row in one pass."""
+    n = WF_ROW
+    for r in range(3):
+        a0, a1, a2 = G[ga, r, 0], G[ga, r, 1], G[ga, r, 2]
+        b0, b1, b2 = G[gb, r, 0], G[gb, r, 1], G[gb, r, 2]
+        c0, c1, c2 = G[gc, r, 0], G[gc, r, 1], G[gc, r, 2]
+        o = oo + (3 * row + r) * n
+        x = xo + (3 * row + r) * n
+        xa, xb, xc = xo + 3 * ka * n, xo + 3 * kb * n, xo + 3 * kc * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xa + j] + a1 * W[xa + n + j] + a2 * W[xa + 2 * n + j]
+                        + b0 * W[xb + j] + b1 * W[xb + n + j] + b2 * W[xb + 2 * n + j]
+                        + c0 * W[xc + j] + c1 * W[xc + n + j] + c2 * W[xc + 2 * n + j])
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _rows2(W, xo, oo, row, G, ga, ka, gb, kb):
+    """:func:`_rows3` with two general blocks."""
+    n = WF_ROW
+    for r in range(3):
+        a0, a1, a2 = G[ga, r, 0], G[ga, r, 1], G[ga, r, 2]
+        b0, b1, b2 = G[gb, r, 0], G[gb, r, 1], G[gb, r, 2]
+        o = oo + (3 * row + r) * n
+        x = xo + (3 * row + r) * n
+        xa, xb = xo + 3 * ka * n, xo + 3 * kb * n
+        for j in range(n):
+            W[o + j] = (W[x + j] + a0 * W[xa + j] + a1 * W[xa + n + j] + a2 * W[xa + 2 * n + j]
+                        + b0 * W[xb + j] + b1 * W[xb + n + j] + b2 * W[xb + 2 * n + j])
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _rows_scaled(W, xo, oo, row, c):
+    """Rows of block ``row``: ``out = c X_row`` (a diagonal block of ``Ad``, nothing else in its row)."""
+    n = WF_ROW
+    for i in range(3 * row * n, (3 * row + 3) * n):
+        W[oo + i] = c * W[xo + i]
+
+
 @njit(cache=True, fastmath=True)
 def _ins_left(G, ca, cg, W, xo, oo):
-    """``out = Ad X`` for the INS pattern on the flat workspace ``W`` (rows of ``WF_ROW``; ``X`` at
-    offset ``xo``, ``out`` at ``oo``), each output row in one pass. Rows at constant offsets in one
+    """``out = Ad X`` for the INS pattern (see ``PATTERN_INS``). Rows at constant offsets in one
     buffer let the compiler prove they do not overlap, so the loops vectorise."""
-    n = WF_ROW
-    for r in range(3):  # p: X_p + G0 X_v + G1 X_ba + G2 X_th
-        a0, a1, a2 = G[0, r, 0], G[0, r, 1], G[0, r, 2]
-        b0, b1, b2 = G[1, r, 0], G[1, r, 1], G[1, r, 2]
-        c0, c1, c2 = G[2, r, 0], G[2, r, 1], G[2, r, 2]
-        o = oo + r * n
-        x = xo + r * n
-        for j in range(n):
-            W[o + j] = (W[x + j] + a0 * W[xo + 3 * n + j] + a1 * W[xo + 4 * n + j] + a2 * W[xo + 5 * n + j]
-                        + b0 * W[xo + 6 * n + j] + b1 * W[xo + 7 * n + j] + b2 * W[xo + 8 * n + j]
-                        + c0 * W[xo + 9 * n + j] + c1 * W[xo + 10 * n + j] + c2 * W[xo + 11 * n + j])
-    for r in range(3):  # v: X_v + G3 X_ba + G4 X_th + G5 X_bg
-        a0, a1, a2 = G[3, r, 0], G[3, r, 1], G[3, r, 2]
-        b0, b1, b2 = G[4, r, 0], G[4, r, 1], G[4, r, 2]
-        c0, c1, c2 = G[5, r, 0], G[5, r, 1], G[5, r, 2]
-        o = oo + (3 + r) * n
-        x = xo + (3 + r) * n
-        for j in range(n):
-            W[o + j] = (W[x + j] + a0 * W[xo + 6 * n + j] + a1 * W[xo + 7 * n + j] + a2 * W[xo + 8 * n + j]
-                        + b0 * W[xo + 9 * n + j] + b1 * W[xo + 10 * n + j] + b2 * W[xo + 11 * n + j]
-                        + c0 * W[xo + 12 * n + j] + c1 * W[xo + 13 * n + j] + c2 * W[xo + 14 * n + j])
-    for r in range(3):  # th: X_th + G6 X_th + G7 X_bg
-        a0, a1, a2 = G[6, r, 0], G[6, r, 1], G[6, r, 2]
-        b0, b1, b2 = G[7, r, 0], G[7, r, 1], G[7, r, 2]
-        o = oo + (9 + r) * n
-        x = xo + (9 + r) * n
-        for j in range(n):
-            W[o + j] = (W[x + j] + a0 * W[xo + 9 * n + j] + a1 * W[xo + 10 * n + j] + a2 * W[xo + 11 * n + j]
-                        + b0 * W[xo + 12 * n + j] + b1 * W[xo + 13 * n + j] + b2 * W[xo + 14 * n + j])
-    for r in range(3):  # the biases' rows are scaled
-        for j in range(n):
-            W[oo + (6 + r) * n + j] = ca * W[xo + (6 + r) * n + j]
-            W[oo + (12 + r) * n + j] = cg * W[xo + (12 + r) * n + j]
+    _rows3(W, xo, oo, 0, G, 0, 1, 1, 2, 2, 3)  # p: X_p + G0 X_v + G1 X_ba + G2 X_th
+    _rows3(W, xo, oo, 1, G, 3, 2, 4, 3, 5, 4)  # v: X_v + G3 X_ba + G4 X_th + G5 X_bg
+    _rows_scaled(W, xo, oo, 2, ca)  # ba
+    _rows2(W, xo, oo, 3, G, 6, 3, 7, 4)  # th: X_th + G6 X_th + G7 X_bg
+    _rows_scaled(W, xo, oo, 4, cg)  # bg
 
 
 @njit(cache=True, fastmath=True)
 def _dr_left(G, ca, cg, W, xo, oo):
-    """:func:`_ins_left` for the dead-reckoning pattern."""
-    n = WF_ROW
-    for r in range(3):  # p: X_p + G0 X_v + G1 X_th + G2 X_bg
-        a0, a1, a2 = G[0, r, 0], G[0, r, 1], G[0, r, 2]
-        b0, b1, b2 = G[1, r, 0], G[1, r, 1], G[1, r, 2]
-        c0, c1, c2 = G[2, r, 0], G[2, r, 1], G[2, r, 2]
-        o = oo + r * n
-        x = xo + r * n
-        for j in range(n):
-            W[o + j] = (W[x + j] + a0 * W[xo + 3 * n + j] + a1 * W[xo + 4 * n + j] + a2 * W[xo + 5 * n + j]
-                        + b0 * W[xo + 9 * n + j] + b1 * W[xo + 10 * n + j] + b2 * W[xo + 11 * n + j]
-                        + c0 * W[xo + 12 * n + j] + c1 * W[xo + 13 * n + j] + c2 * W[xo + 14 * n + j])
-    for r in range(3):  # th: X_th + G3 X_th + G4 X_bg
-        a0, a1, a2 = G[3, r, 0], G[3, r, 1], G[3, r, 2]
-        b0, b1, b2 = G[4, r, 0], G[4, r, 1], G[4, r, 2]
-        o = oo + (9 + r) * n
-        x = xo + (9 + r) * n
-        for j in range(n):
-            W[o + j] = (W[x + j] + a0 * W[xo + 9 * n + j] + a1 * W[xo + 10 * n + j] + a2 * W[xo + 11 * n + j]
-                        + b0 * W[xo + 12 * n + j] + b1 * W[xo + 13 * n + j] + b2 * W[xo + 14 * n + j])
-    for r in range(3):  # v (the held body velocity) unchanged; the biases' rows scaled
-        for j in range(n):
-            W[oo + (3 + r) * n + j] = W[xo + (3 + r) * n + j]
-            W[oo + (6 + r) * n + j] = ca * W[xo + (6 + r) * n + j]
-            W[oo + (12 + r) * n + j] = cg * W[xo + (12 + r) * n + j]
+    """:func:`_ins_left` for the dead-reckoning pattern (``PATTERN_DR``)."""
+    _rows3(W, xo, oo, 0, G, 0, 1, 1, 3, 2, 4)  # p: X_p + G0 X_v + G1 X_th + G2 X_bg
+    _rows_scaled(W, xo, oo, 1, 1.0)  # v: the held body velocity, unchanged
+    _rows_scaled(W, xo, oo, 2, ca)  # ba
+    _rows2(W, xo, oo, 3, G, 3, 3, 4, 4)  # th: X_th + G3 X_th + G4 X_bg
+    _rows_scaled(W, xo, oo, 4, cg)  # bg
 
 
 @njit(cache=True, error_model="numpy")
@@ -222,21 +216,7 @@ def _repair(P, st, L):
         if not (P[i, i] > 0.0) or not math.isfinite(P[i, i]):
             ok = False
     if ok:
-        # a cheap PD test: Cholesky
-        for i in range(15):
-            for j in range(i + 1):
-                s = P[i, j]
-                for k in range(j):
-                    s -= L[i, k] * L[j, k]
-                if i == j:
-                    if s <= 0.0:
-                        ok = False
-                        break
-                    L[i, i] = math.sqrt(s)
-                else:
-                    L[i, j] = s / L[j, j]
-            if not ok:
-                break
+        ok = k_cholesky(P, 0, 15, L)  # a cheap test of positive definiteness
     if not ok:
         w, V = np.linalg.eigh(P)
         floor = 1e-12 * max(1.0, np.max(np.abs(w)))
@@ -370,17 +350,8 @@ def velocity_cov_ned(P, x, vhold, mode):
 def _nis_small(S, r, o, d):
     """``r' S^-1 r`` over the block ``o:o+d`` (d <= 3) by a small Cholesky; inf if not PD."""
     L = np.zeros((3, 3))
-    for i in range(d):
-        for j in range(i + 1):
-            acc = S[o + i, o + j]
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
-            if i == j:
-                if not acc > 0.0:
-                    return np.inf
-                L[i, i] = math.sqrt(acc)
-            else:
-                L[i, j] = acc / L[j, j]
+    if not k_cholesky(S, o, d, L):
+        return np.inf
     nis = 0.0
     y = np.zeros(3)
     for i in range(d):
@@ -425,17 +396,8 @@ def _gain_t(HP, S):
     ``S``, all 15 right-hand sides at once; LU when ``S`` is not positive definite."""
     m = S.shape[0]
     L = np.zeros((m, m))
-    for i in range(m):
-        for j in range(i + 1):
-            acc = S[i, j]
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
-            if i == j:
-                if not acc > 0.0:
-                    return np.linalg.solve(S, HP)
-                L[i, i] = math.sqrt(acc)
-            else:
-                L[i, j] = acc / L[j, j]
+    if not k_cholesky(S, 0, m, L):
+        return np.linalg.solve(S, HP)
     Kt = HP.copy()
     for i in range(m):  # L Y = HP
         for k in range(i):

@@ -24,8 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, eval_aid, ins_blocks, ins_mechanise, k_quat_exp, k_quat_mul,
-                                  k_quat_to_rot, k_skew, rot_into)
+from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, eval_aid, ins_blocks, ins_mechanise, k_cholesky, k_quat_exp,
+                                  k_quat_mul, k_quat_to_rot, k_skew, rot_into)
 
 N_COLS = 21
 
@@ -105,23 +105,6 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
 
 
 @njit(cache=True, error_model="numpy")
-def _chol3(Rm, d, L):
-    """Lower Cholesky factor of the leading ``d x d`` block (d <= 3); False if not positive."""
-    for i in range(d):
-        for j in range(i + 1):
-            s = Rm[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not (s > 0.0):
-                    return False
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    return True
-
-
-@njit(cache=True, error_model="numpy")
 def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
               cal, use_cal, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
     """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
@@ -172,7 +155,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(3):
                     Hcal[i, 3 + c] = -(1.0 + cal[i]) * SMS[i, c]
             H[:3] = (np.diag(1.0 + cal[0:3]) @ Mcal) @ H[:3]
-        if steps < 0 or not _chol3(Rn[e], d, L):
+        if steps < 0 or not k_cholesky(Rn[e], 0, d, L):
             bad += 1
             out_A[e] = 0.0
             out_b[e] = 0.0

@@ -17,7 +17,7 @@ from numba import njit
 
 __all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_DIMS", "eval_aid", "dvl_body_velocity",
            "k_skew", "k_quat_to_rot", "k_quat_mul", "k_quat_exp", "k_ssa", "rot_into", "ins_blocks", "ins_mechanise", "quat_rotate_body",
-           "mv3", "mtv3", "mm3", "mtm3", "cross3",
+           "mv3", "mtv3", "mm3", "mtm3", "cross3", "k_cholesky",
            "INS_R", "INS_RSF", "INS_RSFSW", "INS_SW", "INS_SW2", "INS_NBLK"]
 
 AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING = 0, 1, 2, 3, 4
@@ -38,17 +38,8 @@ def k_skew(v):
 
 @njit(cache=True)
 def k_quat_to_rot(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
     R = np.empty((3, 3))
-    R[0, 0] = 1 - 2 * (y * y + z * z)
-    R[0, 1] = 2 * (x * y - z * w)
-    R[0, 2] = 2 * (x * z + y * w)
-    R[1, 0] = 2 * (x * y + z * w)
-    R[1, 1] = 1 - 2 * (x * x + z * z)
-    R[1, 2] = 2 * (y * z - x * w)
-    R[2, 0] = 2 * (x * z - y * w)
-    R[2, 1] = 2 * (y * z + x * w)
-    R[2, 2] = 1 - 2 * (x * x + y * y)
+    rot_into(q, R)
     return R
 
 
@@ -153,6 +144,24 @@ def quat_rotate_body(x, t0, t1, t2):
     n3 = q0 * e3 + q1 * e2 - q2 * e1 + q3 * c
     nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
     x[9], x[10], x[11], x[12] = n0 / nn, n1 / nn, n2 / nn, n3 / nn
+
+
+@njit(cache=True)
+def k_cholesky(A, o, d, L):
+    """Lower Cholesky factor of the block ``A[o:o+d, o:o+d]`` into ``L[:d, :d]`` (only the lower
+    triangle is written); False when the block is not positive definite (or holds a NaN)."""
+    for i in range(d):
+        for j in range(i + 1):
+            acc = A[o + i, o + j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not (acc > 0.0):
+                    return False
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    return True
 
 
 # 3-vector and 3x3 products written out: numba sends '@' to BLAS, whose call costs more than
