@@ -98,8 +98,13 @@ def workspace():
 # G7 (th,bg); dead reckoning: G0 (p,v), G1 (p,th), G2 (p,bg), G3 (th,th) - I, G4 (th,bg).
 PATTERN_INS, PATTERN_DR = 0, 1
 
+# The kernels below allow fused multiply-add ("contract") and ignore the sign of zero, but not
+# reassociation: with full fastmath a cold compile and a load from numba's cache gave results
+# 1e-15 apart, and a Monte Carlo on Dask workers no longer equalled the serial one bit for bit.
+_FM = {"contract", "nsz"}
 
-@njit(cache=True, fastmath=True, inline="always")
+
+@njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def _rows3(W, xo, oo, row, G, ga, ka, gb, kb, gc, kc):
     """Rows of block ``row`` of ``out = Ad X`` on the flat workspace ``W`` (``X`` at offset ``xo``,
     ``out`` at ``oo``, rows of ``WF_ROW``): ``X_row + G[ga] X_ka + G[gb] X_kb + G[gc] X_kc`` (``k*``:
@@ -118,7 +123,7 @@ def _rows3(W, xo, oo, row, G, ga, ka, gb, kb, gc, kc):
                         + c0 * W[xc + j] + c1 * W[xc + n + j] + c2 * W[xc + 2 * n + j])
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def _rows2(W, xo, oo, row, G, ga, ka, gb, kb):
     """:func:`_rows3` with two general blocks."""
     n = WF_ROW
@@ -133,7 +138,7 @@ def _rows2(W, xo, oo, row, G, ga, ka, gb, kb):
                         + b0 * W[xb + j] + b1 * W[xb + n + j] + b2 * W[xb + 2 * n + j])
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def _rows_scaled(W, xo, oo, row, c):
     """Rows of block ``row``: ``out = c X_row`` (a diagonal block of ``Ad``, nothing else in its row)."""
     n = WF_ROW
@@ -141,7 +146,7 @@ def _rows_scaled(W, xo, oo, row, c):
         W[oo + i] = c * W[xo + i]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _ins_left(G, ca, cg, W, xo, oo):
     """``out = Ad X`` for the INS pattern (see ``PATTERN_INS``). Rows at constant offsets in one
     buffer let the compiler prove they do not overlap, so the loops vectorise."""
@@ -152,7 +157,7 @@ def _ins_left(G, ca, cg, W, xo, oo):
     _rows_scaled(W, xo, oo, 4, cg)  # bg
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _dr_left(G, ca, cg, W, xo, oo):
     """:func:`_ins_left` for the dead-reckoning pattern (``PATTERN_DR``)."""
     _rows3(W, xo, oo, 0, G, 0, 1, 1, 3, 2, 4)  # p: X_p + G0 X_v + G1 X_th + G2 X_bg
@@ -365,7 +370,7 @@ def _nis_small(S, r, o, d):
 
 # The stacked update in loops over the rows of ``H P`` (m x 15, contiguous): for m <= ~10 rows a
 # BLAS or LAPACK call costs more than the work, and row-wise loops vectorise.
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _hp(H, P, HP):
     """``HP = H P`` (``H`` mostly zeros: the zero entries are skipped)."""
     for a in range(H.shape[0]):
@@ -378,7 +383,7 @@ def _hp(H, P, HP):
                     HP[a, j] += c * P[k, j]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _innovation_cov(HP, H, R, S):
     """``S = (H P) H' + R``."""
     m = H.shape[0]
@@ -390,7 +395,7 @@ def _innovation_cov(HP, H, R, S):
             S[a, b] = acc
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _gain_t(HP, S):
     """``K' = S^-1 (H P)`` (m x 15; ``K = P H' S^-1``) by a Cholesky factorisation of the symmetric
     ``S``, all 15 right-hand sides at once; LU when ``S`` is not positive definite."""
@@ -418,7 +423,7 @@ def _gain_t(HP, S):
     return Kt
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _joseph(P, Kt, H, Rm, HP, T):
     """Joseph form ``P <- (I - K H) P (I - K H)' + K R K'``, its products grouped so that the cost is
     ``O(n^2 m)`` rather than ``O(n^3)``: ``T = (I - K H) P = P - K (H P)``, then
