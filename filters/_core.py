@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, dvl_body_velocity,
-                                  eval_aid, ins_blocks, ins_mechanise, k_cholesky, k_quat_mul, k_quat_to_rot, k_skew,
+                                  eval_aid, ins_blocks, ins_mechanise, k_cholesky, k_quat_mul, k_quat_to_rot, k_skew, mm3,
                                   quat_rotate_body, rot_into)
 
 # cfg indices
@@ -344,11 +344,27 @@ def velocity_cov_ned(P, x, vhold, mode):
     """3x3 covariance of the NED velocity error (mapping the dead-reckoning slot when needed)."""
     if mode == 0:
         return P[3:6, 3:6].copy()
+    # dv_n = R dvb - R S(v_hold) dtheta: T = [R, -R S(v_hold)] on the (dvb, dtheta) columns
     R = k_quat_to_rot(x[9:13])
-    Tv = np.zeros((3, 15))
-    Tv[:, 3:6] = R
-    Tv[:, 9:12] = -R @ k_skew(vhold)
-    return (Tv @ P) @ np.ascontiguousarray(Tv.T)
+    RS = mm3(R, k_skew(vhold))
+    T = np.empty((3, 6))
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = R[i, j]
+            T[i, 3 + j] = -RS[i, j]
+    TP = np.zeros((3, 6))  # T P_sub, P_sub = P[(3:6, 9:12), (3:6, 9:12)]
+    for i in range(3):
+        for a in range(6):
+            ka = 3 + a if a < 3 else 6 + a
+            for b in range(6):
+                kb = 3 + b if b < 3 else 6 + b
+                TP[i, b] += T[i, a] * P[ka, kb]
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for b in range(6):
+                out[i, j] += TP[i, b] * T[j, b]
+    return out
 
 
 @njit(cache=True, error_model="numpy")
