@@ -90,8 +90,8 @@ class FixedLagRun:
     # -- helpers -------------------------------------------------------------------------------
     def _stamp(self, t: float) -> float:
         """The smoother's timestamp of a key made at ``t``: floored to a block of
-        ``marginalize_every_s`` (at most ``lag_s``), so that old keys leave the window a block at a time (the window
-        spans ``lag_s`` to ``lag_s + marginalize_every_s``)."""
+        ``marginalize_every_s`` (at most ``lag_s``), so that old keys leave the window a block at a
+        time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``)."""
         blk = min(self.prob.cfg.marginalize_every_s, self.prob.cfg.lag_s)
         t0 = self.prob.kf_t[0]
         return t0 + np.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
@@ -180,7 +180,7 @@ class FixedLagRun:
             if self.prob.kf_t[k] < t_old or not est.exists(X(k)):  # leaving or left the window
                 del self.lin_at[k]
                 continue
-            x = state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
+            x = self._estimate(k, est)
             dth = 2.0 * np.arccos(min(1.0, abs(float(np.dot(x_lin[9:13], x[9:13])))))  # angle between
             if dth > cfg.relinearize_rad or np.linalg.norm(x[3:6] - x_lin[3:6]) > cfg.relinearize_m_s:
                 redo_remove.extend(slots)
@@ -301,15 +301,12 @@ class FixedLagRun:
         if not keys:
             return
         try:
-            est = self.smoother.calculateEstimate() if len(keys) > 2 else None
+            est = self.smoother.calculateEstimate()
         except RuntimeError:
-            est = None
+            est = gtsam.Values()
         for j in keys:
             try:
-                if est is not None and est.exists(X(j)):
-                    self.xs[j] = state_vector(est.atPose3(X(j)), est.atVector(V(j)), est.atConstantBias(B(j)))
-                else:
-                    self.xs[j] = self._estimate(j)
+                self.xs[j] = self._estimate(j, est)
             except (RuntimeError, IndexError):  # lost in a restart: keep the online value
                 self.xs[j] = self.xk[j]
                 self.cov_Xs[j], self.cov_Vs[j] = self.cov_X[j], self.cov_V[j]
