@@ -167,6 +167,15 @@ def _dr_left(G, ca, cg, W, xo, oo):
     _rows_scaled(W, xo, oo, 4, cg)  # bg
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _ad_left(G, ca, cg, W, xo, oo, pattern):
+    """``out = Ad X`` for the step's sparsity pattern."""
+    if pattern == PATTERN_INS:
+        _ins_left(G, ca, cg, W, xo, oo)
+    else:
+        _dr_left(G, ca, cg, W, xo, oo)
+
+
 @njit(cache=True, error_model="numpy")
 def _propagate_cov(P, G, ca, cg, W, pattern):
     """``P <- Ad P Ad'`` (P symmetric) through the flat workspace ``W``: P copied in (pad column
@@ -177,18 +186,12 @@ def _propagate_cov(P, G, ca, cg, W, pattern):
         for j in range(15):
             W[WF_X + i * n + j] = P[i, j]
         W[WF_X + i * n + 15] = 0.0
-    if pattern == PATTERN_INS:
-        _ins_left(G, ca, cg, W, WF_X, WF_M)
-    else:
-        _dr_left(G, ca, cg, W, WF_X, WF_M)
+    _ad_left(G, ca, cg, W, WF_X, WF_M, pattern)
     for i in range(15):
         for j in range(15):
             W[WF_N + i * n + j] = W[WF_M + j * n + i]
         W[WF_N + i * n + 15] = 0.0
-    if pattern == PATTERN_INS:
-        _ins_left(G, ca, cg, W, WF_N, WF_X)
-    else:
-        _dr_left(G, ca, cg, W, WF_N, WF_X)
+    _ad_left(G, ca, cg, W, WF_N, WF_X, pattern)
     for i in range(15):
         for j in range(i, 15):
             a = W[WF_X + i * n + j]

@@ -17,7 +17,7 @@ from numba import njit
 
 __all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_DIMS", "eval_aid", "dvl_body_velocity",
            "k_skew", "k_quat_to_rot", "k_quat_mul", "k_quat_exp", "k_ssa", "rot_into", "ins_blocks", "ins_mechanise", "quat_rotate_body",
-           "mv3", "mtv3", "mm3", "mtm3", "cross3", "k_cholesky",
+           "mv3", "mm3", "cross3", "k_cholesky",
            "INS_R", "INS_RSF", "INS_RSFSW", "INS_SW", "INS_SW2", "INS_NBLK"]
 
 AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING = 0, 1, 2, 3, 4
@@ -176,31 +176,12 @@ def mv3(A, v):
 
 
 @njit(cache=True)
-def mtv3(A, v):
-    """``A' v``."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = A[0, i] * v[0] + A[1, i] * v[1] + A[2, i] * v[2]
-    return out
-
-
-@njit(cache=True)
 def mm3(A, B):
     """``A B``."""
     out = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return out
-
-
-@njit(cache=True)
-def mtm3(A, B):
-    """``A' B``."""
-    out = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
     return out
 
 
@@ -273,15 +254,16 @@ def eval_aid(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
             H[i, 3 + i] = 1.0
         dim = 3
     elif typ == AID_DVL:
-        vb0 = mtv3(R, x[3:6])  # R' v_n
+        Rt, Rdt = R.T, R_d.T
+        vb0 = mv3(Rt, x[3:6])  # R' v_n
         vb = vb0
         if flag == 1:
             wr = w_imu - x[13:16]
             vb = vb0 + cross3(wr, lever)
-        hv = mtv3(R_d, vb)
-        Hv = mtm3(R_d, R.T)
-        Hth = mtm3(R_d, k_skew(vb0))
-        Hbg = mtm3(R_d, k_skew(lever))
+        hv = mv3(Rdt, vb)
+        Hv = mm3(Rdt, Rt)
+        Hth = mm3(Rdt, k_skew(vb0))
+        Hbg = mm3(Rdt, k_skew(lever))
         for i in range(3):
             h[i] = hv[i]
             for j in range(3):
