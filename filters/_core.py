@@ -600,7 +600,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             o, d = off[e], off[e + 1] - off[e]
             nis = _nis_small(Sa, ra, o, d)
             ev_nis[j] = nis
-            if ev_gate[j] > 0.0 and nis > ev_gate[j]:
+            if not math.isfinite(nis) or (ev_gate[j] > 0.0 and nis > ev_gate[j]):  # NaN/Inf: rejected too
                 ev_status[j] = EV_GATED
                 continue
             ev_status[j] = EV_ACCEPTED

@@ -362,3 +362,16 @@ def test_compiled_stacked_update_equals_the_textbook_joseph_form():
         np.testing.assert_allclose(Kt.T, K_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(Pc, P_ref, rtol=0, atol=1e-12 * np.abs(P_ref).max())
         assert np.array_equal(Pc, Pc.T)
+
+
+def test_a_non_finite_measurement_is_rejected_and_counted_not_fused():
+    x0 = np.zeros(16)
+    x0[9] = 1.0
+    m = Mekf.from_suite(vanav.default_suite(), x0)
+    P_before = m.P.copy()
+    bad = PositionAid(np.array([np.nan, 0.0, 0.0]), np.eye(3))
+    good = DvlAid(np.array([0.5, 0.0, 0.0]), np.eye(3) * 1e-4)
+    m.step(np.array([0.0, 0.0, -9.82]), np.zeros(3), 0.004, [bad, good])
+    assert np.all(np.isfinite(m.x)) and np.all(np.isfinite(m.P))
+    assert m.rejected == {bad.name: 1}
+    assert m.posterior_P[3, 3] < P_before[3, 3]  # the finite DVL sample was still used
