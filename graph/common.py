@@ -182,10 +182,45 @@ def states_from_values(values: gtsam.Values, K: int) -> np.ndarray:
     return out
 
 
+def _keyword_insert() -> bool:
+    """Whether ``Values.insert`` takes its value by keyword (GTSAM 4.3's bindings do). Positional,
+    pybind11 tries the overloads in order, converting the value for each: a ConstantBias (the 44th)
+    then costs ~45 us to insert, by keyword ~9 us."""
+    try:
+        v = gtsam.Values()
+        v.insert(0, pose3=gtsam.Pose3())
+        v.insert(1, constant_bias=gtsam.imuBias.ConstantBias())
+        v.insert(2, vector=np.zeros(3))
+        return True
+    except TypeError:
+        return False
+
+
+if _keyword_insert():
+    def insert_pose(values: gtsam.Values, key: int, pose: gtsam.Pose3) -> None:
+        values.insert(key, pose3=pose)
+
+    def insert_vector(values: gtsam.Values, key: int, vec) -> None:
+        values.insert(key, vector=np.asarray(vec, dtype=float))
+
+    def insert_bias(values: gtsam.Values, key: int, bias: gtsam.imuBias.ConstantBias) -> None:
+        values.insert(key, constant_bias=bias)
+else:  # pragma: no cover - older bindings
+    def insert_pose(values: gtsam.Values, key: int, pose: gtsam.Pose3) -> None:
+        values.insert(key, pose)
+
+    def insert_vector(values: gtsam.Values, key: int, vec) -> None:
+        values.insert(key, np.asarray(vec, dtype=float))
+
+    def insert_bias(values: gtsam.Values, key: int, bias: gtsam.imuBias.ConstantBias) -> None:
+        values.insert(key, bias)
+
+
 def insert_state(values: gtsam.Values, k: int, x) -> None:
-    values.insert(X(k), to_pose(x))
-    values.insert(V(k), np.asarray(x[3:6], dtype=float))
-    values.insert(B(k), to_bias(x))
+    """Insert keyframe ``k``'s ``X, V, B`` from a state 16-vector."""
+    insert_pose(values, X(k), to_pose(x))
+    insert_vector(values, V(k), x[3:6])
+    insert_bias(values, B(k), to_bias(x))
 
 
 def covariance_to_error_state(R: np.ndarray, cov_X: np.ndarray) -> np.ndarray:
@@ -267,15 +302,20 @@ class Problem:
             self.params, bias)
         i0, i1 = self.kf_i[k], self.kf_i[k + 1]
         t, f, w = self.t_imu, self.f_b, self.w_b
-        dt = np.diff(t[i0:i1 + 1])
+        dt = (t[i0 + 1:i1 + 1] - t[i0:i1]).tolist()
         mx = self.cfg.max_imu_dt_s
-        for j, h in zip(range(i0, i1), dt):
+        step = pim.integrateMeasurement
+        if dt and max(dt) <= mx:  # no gap: the plain loop
+            for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
+                step(fj, wj, h)
+            return pim
+        for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
             if h <= mx:
-                pim.integrateMeasurement(f[j], w[j], h)
+                step(fj, wj, h)
             else:
                 n = int(math.ceil(h / mx))
                 for _ in range(n):
-                    pim.integrateMeasurement(f[j], w[j], h / n)
+                    step(fj, wj, h / n)
         return pim
 
     def bias_steps(self) -> tuple[np.ndarray, np.ndarray]:
@@ -294,10 +334,11 @@ class Problem:
         return self._bias_steps
 
     def motion_factors(self, k: int, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias,
-                       with_bias_factor: bool = True):
+                       with_bias_factor: bool = True, lin_point: gtsam.Values | None = None):
         """``(factors, pim)``: the IMU factor from keyframe ``k`` to ``k+1`` and, for Gauss-Markov
         biases, the bias factor (a linear function of the two biases, so its linear container is
-        exact at any linearisation point)."""
+        exact at any linearisation point). ``lin_point``: a Values already holding ``B(k) = bias_k``
+        and ``B(k+1) = bias_k1`` (and maybe more) for the bias factor's container, instead of a new one."""
         pim = self.preintegrate(k, bias_k)
         if self.combined:
             return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)], pim
@@ -308,9 +349,11 @@ class Problem:
         b0, b1 = bias_k.vector(), bias_k1.vector()
         jf = gtsam.JacobianFactor(B(k), -np.diag(phi / sd), B(k + 1), np.diag(1.0 / sd), -(b1 - phi * b0) / sd,
                                   gtsam.noiseModel.Unit.Create(6))
-        lp = gtsam.Values()
-        lp.insert(B(k), bias_k)
-        lp.insert(B(k + 1), bias_k1)
+        lp = lin_point
+        if lp is None:
+            lp = gtsam.Values()
+            insert_bias(lp, B(k), bias_k)
+            insert_bias(lp, B(k + 1), bias_k1)
         out.append(gtsam.LinearContainerFactor(jf, lp))
         return out, pim
 
@@ -321,7 +364,7 @@ class Problem:
         keyframe tangents, 15:21 the calibration)."""
         m = self.meas if meas is None else meas
         anchor = m.anchor - first_kf if first_kf else m.anchor
-        n = len(m)
+        n = anchor.size
         A = np.zeros((n, 3, kern.N_COLS))
         b = np.zeros((n, 3))
         e2 = np.zeros(n)

@@ -30,11 +30,13 @@ from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
 from vanav.errors import DataWarning
+from vanav.geometry import rot_to_quat
 from vanav.trajectory import Trajectory
 
-from vanav.graph.batch import calibration_report, measurement_factors
-from vanav.graph.common import (C, GraphConfig, Problem, build_problem, keyframe_trajectory, nis_by_sensor, priors,
-                                state_vector, to_bias, to_pose)
+from vanav.graph.batch import calibration_report
+from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_bias, insert_pose, insert_state,
+                                insert_vector, keyframe_trajectory, nis_by_sensor, priors, state_vector, to_bias,
+                                to_pose)
 
 __all__ = ["run_fixed_lag", "FixedLagRun"]
 
@@ -43,11 +45,9 @@ _INFLATE = 4.0  # variance inflation of the restart priors
 
 def _lin_values(k: int, x: np.ndarray, cal) -> gtsam.Values:
     v = gtsam.Values()
-    v.insert(X(k), to_pose(x))
-    v.insert(V(k), np.asarray(x[3:6], dtype=float))
-    v.insert(B(k), to_bias(x))
+    insert_state(v, k, x)
     if cal is not None:
-        v.insert(C, np.asarray(cal, dtype=float))
+        insert_vector(v, C, cal)
     return v
 
 
@@ -77,11 +77,14 @@ class FixedLagRun:
         self.m_start = np.searchsorted(a, np.arange(K), side="left")
         self.m_end = np.searchsorted(a, np.arange(K), side="right")
         self.lin_at: dict[int, tuple[list[int], np.ndarray]] = {}  # anchor -> (factor slots, lin state)
+        self.is_dvl = np.asarray(prob.meas.sensor == "dvl", dtype=bool)
+        self._unit: dict[int, object] = {}
 
     def _default_smoother(self, lag: float):
         p = gtsam.ISAM2Params()
         p.relinearizeSkip = 10
         p.setRelinearizeThreshold(0.1)
+        p.findUnusedFactorSlots = True  # the marginalised factors' slots are reused: the factor list stays window-sized
         # QR by default: with the DVL calibration key, Cholesky reports indeterminate systems that
         # are not (the Gauss-Markov bias steps carry 1e14 of information) and the smoother restarts
         p.setFactorization("QR" if self.prob.cfg.factorization == "qr" else "CHOLESKY")
@@ -103,6 +106,16 @@ class FixedLagRun:
             raise RuntimeError(f"keyframe {k} is not in the window")
         return state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
 
+    def _newest(self, k: int):
+        """Keyframe ``k``'s estimate (and the DVL calibration's) key by key, where
+        ``calculateEstimate()`` would copy the whole window: ``(state 16-vector, (Pose3, velocity,
+        bias))``."""
+        sm = self.smoother
+        objs = (sm.calculateEstimatePose3(X(k)), sm.calculateEstimateVector(V(k)), sm.calculateEstimateConstantBias(B(k)))
+        if self.cal is not None:
+            self.cal = sm.calculateEstimateVector(C)
+        return state_vector(*objs), objs
+
     def _marginals(self, k: int):
         """Marginal covariances of ``X(k)`` and ``V(k)``, one key at a time (iSAM2 caches the
         Bayes-tree shortcuts this needs, so keys near each other share the cost; its joint
@@ -110,17 +123,21 @@ class FixedLagRun:
         isam = self.smoother.getISAM2()
         try:
             return isam.marginalCovariance(X(k)), isam.marginalCovariance(V(k))
-        except RuntimeError:
+        except (RuntimeError, IndexError):  # IndexError: the key is not in the Bayes tree
             pass
         try:
             J = isam.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
             return J[0:6, 0:6], J[6:9, 6:9]
-        except RuntimeError:
+        except (RuntimeError, IndexError):
             self.stats["marginal_failures"] += 1
             return None, None
 
-    def _meas_factors(self, k: int, xk_row: np.ndarray):
-        """Linearised factors of the measurements anchored at keyframe ``k`` (at state ``xk_row``)."""
+    def _meas_factors(self, k: int, xk_row: np.ndarray, lp: gtsam.Values | None = None):
+        """Linearised factors of the measurements anchored at keyframe ``k`` (at state ``xk_row``;
+        ``lp``: a Values holding it, and the calibration, for the containers): the rows of
+        :func:`vanav.graph.batch.measurement_factors` (``split``), built here without its
+        vectorised bookkeeping, which costs more than it saves on the one to three measurements of
+        a keyframe."""
         i0, i1 = self.m_start[k], self.m_end[k]
         if i1 <= i0:
             return []
@@ -129,8 +146,29 @@ class FixedLagRun:
         A, b, e2, wt, dim = prob.linearize(xk_row[None, :], sub, cal=self.cal, first_kf=k)
         self.e2[i0:i1] = e2
         self.dim[i0:i1] = dim
-        lp = _lin_values(k, xk_row, self.cal)
-        return [gtsam.LinearContainerFactor(f, lp) for f in measurement_factors(prob, A, b, dim, sub, split=True)]
+        if lp is None:
+            lp = _lin_values(k, xk_row, self.cal)
+        dims = dim.tolist()
+        dvl = self.is_dvl[i0:i1].tolist()
+        parts = ((False, B(k), slice(9, 15)), (True, C, slice(15, 21))) if self.cal is not None else \
+            ((None, B(k), slice(9, 15)),)
+        out = []
+        for want, third, cols in parts:
+            sel = [i for i, d in enumerate(dims) if d and (want is None or dvl[i] == want)]
+            if not sel:
+                continue
+            if len(sel) == 1:
+                a, r = A[sel[0], :dims[sel[0]]], b[sel[0], :dims[sel[0]]]
+            else:
+                a = np.concatenate([A[i, :dims[i]] for i in sel])
+                r = np.concatenate([b[i, :dims[i]] for i in sel])
+            n = r.shape[0]
+            unit = self._unit.get(n)
+            if unit is None:
+                unit = self._unit[n] = gtsam.noiseModel.Unit.Create(n)
+            out.append(gtsam.LinearContainerFactor(
+                gtsam.JacobianFactor(X(k), a[:, 0:6], V(k), a[:, 6:9], third, a[:, cols], r, unit), lp))
+        return out
 
     def _first_update(self):
         prob = self.prob
@@ -176,14 +214,28 @@ class FixedLagRun:
         t_old = self.prob.kf_t[k_now] - cfg.lag_s + 2.0 / cfg.keyframe_hz
         redo_remove, redo_add, redo_k = [], gtsam.NonlinearFactorGraph(), []
         est = self.smoother.calculateEstimate()  # one copy of the window instead of a call per key
-        for k, (slots, x_lin) in list(self.lin_at.items()):
-            if self.prob.kf_t[k] < t_old or not est.exists(X(k)):  # leaving or left the window
-                del self.lin_at[k]
-                continue
-            x = self._estimate(k, est)
-            dth = 2.0 * np.arccos(min(1.0, abs(float(np.dot(x_lin[9:13], x[9:13])))))  # angle between
-            if dth > cfg.relinearize_rad or np.linalg.norm(x[3:6] - x_lin[3:6]) > cfg.relinearize_m_s:
-                redo_remove.extend(slots)
+        # the window's attitudes and velocities at once (Values keeps its keys sorted)
+        keys = np.asarray(est.keys(), dtype=np.uint64)
+        in_win = (keys[(keys >> np.uint64(56)) == ord("x")] & np.uint64((1 << 56) - 1)).astype(np.int64)
+        q_now = rot_to_quat(gtsam.utilities.extractPose3(est)[:, 0:9].reshape(-1, 3, 3))
+        v_now = gtsam.utilities.extractVectors(est, "v")
+        ks = np.fromiter(self.lin_at.keys(), dtype=np.int64, count=len(self.lin_at))
+        if in_win.size:
+            row = np.searchsorted(in_win, ks).clip(0, in_win.size - 1)
+            keep = (in_win[row] == ks) & (self.prob.kf_t[ks] >= t_old)
+        else:
+            row, keep = np.zeros(ks.size, dtype=np.int64), np.zeros(ks.size, dtype=bool)
+        for k in ks[~keep].tolist():  # leaving or left the window
+            del self.lin_at[k]
+        ks, row = ks[keep], row[keep]
+        if ks.size:
+            x_lin = np.stack([self.lin_at[k][1] for k in ks.tolist()])
+            cos = np.minimum(1.0, np.abs(np.einsum("ij,ij->i", x_lin[:, 9:13], q_now[row])))
+            moved = (2.0 * np.arccos(cos) > cfg.relinearize_rad) | \
+                (np.linalg.norm(v_now[row] - x_lin[:, 3:6], axis=1) > cfg.relinearize_m_s)
+            for k in ks[moved].tolist():
+                x = self._estimate(k, est)
+                redo_remove.extend(self.lin_at[k][0])
                 for f in self._meas_factors(k, x):
                     redo_add.add(f)
                 redo_k.append((k, x))
@@ -225,20 +277,34 @@ class FixedLagRun:
             from tqdm import tqdm
 
             rng = tqdm(rng, desc="fixed-lag", unit="kf", leave=False)
+        kf_t = prob.kf_t.tolist()
+        objs = None  # cur's Pose3, velocity and bias when they came from the smoother
         for k in rng:
             k1 = k + 1
-            bias = to_bias(cur)
-            motion, pim = prob.motion_factors(k, bias, bias)
-            ns = pim.predict(gtsam.NavState(to_pose(cur), np.asarray(cur[3:6], float)), bias)
-            x_pred = state_vector(ns.pose(), ns.velocity(), bias)
+            pose, vel, bias = objs if objs is not None else (to_pose(cur), np.asarray(cur[3:6], float), to_bias(cur))
+            # one linearisation point for this step's containers: X, V, B of k (and the
+            # calibration) for the measurements, B(k), B(k+1) for the bias factor
+            lp = gtsam.Values()
+            insert_pose(lp, X(k), pose)
+            insert_vector(lp, V(k), vel)
+            insert_bias(lp, B(k), bias)
+            insert_bias(lp, B(k1), bias)
+            if self.cal is not None:
+                insert_vector(lp, C, self.cal)
+            motion, pim = prob.motion_factors(k, bias, bias, lin_point=lp)
+            ns = pim.predict(gtsam.NavState(pose, vel), bias)
             new = gtsam.NonlinearFactorGraph()
             for f in motion:
                 new.add(f)
-            meas = self._meas_factors(k, cur)
+            meas = self._meas_factors(k, cur, lp)
             for f in meas:
                 new.add(f)
-            vals = _lin_values(k1, x_pred, None)
-            t1 = prob.kf_t[k1]
+            vals = gtsam.Values()
+            p1, v1 = ns.pose(), ns.velocity()
+            insert_pose(vals, X(k1), p1)
+            insert_vector(vals, V(k1), v1)
+            insert_bias(vals, B(k1), bias)
+            t1 = kf_t[k1]
             ts1 = self._stamp(t1)
             ts = {X(k1): ts1, V(k1): ts1, B(k1): ts1}
             if self.cal is not None:
@@ -250,16 +316,13 @@ class FixedLagRun:
                     slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())[len(motion):]
                     self.lin_at[k] = (slots, cur.copy())
             except RuntimeError as exc:
-                self._restart(k1, x_pred, str(exc).strip().splitlines()[0][:120])
+                self._restart(k1, state_vector(p1, v1, bias), str(exc).strip().splitlines()[0][:120])
                 self.stats["too_late"] += int(self.m_end[k] - self.m_start[k])
             try:
-                est = self.smoother.calculateEstimate()
-                cur = self._estimate(k1, est)
-                if self.cal is not None:
-                    self.cal = est.atVector(C)
-            except RuntimeError as exc:
-                self._restart(k1, x_pred, str(exc).strip().splitlines()[0][:120])
-                cur = x_pred
+                cur, objs = self._newest(k1)
+            except (RuntimeError, IndexError) as exc:
+                cur, objs = state_vector(p1, v1, bias), None
+                self._restart(k1, cur, str(exc).strip().splitlines()[0][:120])
             self.xk[k1] = cur
             with_cov = k1 == K - 1 or prob.kf_t[k1] >= next_cov
             if with_cov:
@@ -273,6 +336,7 @@ class FixedLagRun:
                     self._relinearize_window(k1)
                 except RuntimeError as exc:
                     self._restart(k1, cur, "relinearisation: " + str(exc).strip().splitlines()[0][:100])
+                    objs = None
         self._record_smoothed(range(self.next_smooth, K))  # what is left in the window at the end
         self.next_smooth = K
         if self.cal is not None:
