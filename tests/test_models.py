@@ -187,6 +187,32 @@ def test_tag_aids_use_suite_sigmas_or_propagated_covariance():
     assert not np.allclose(pos2.R, pos.R)
 
 
+def test_tag_aids_of_a_stack_follow_eq_1_pose_by_pose():
+    """The stacked chain (used for a whole tag_pose.csv at once) against eq. (1) written out for
+    each pose, and the yaw variance against a numerical yaw derivative."""
+    rng = np.random.default_rng(11)
+    model = TagBundleModel.from_config(default_suite().tags, default_suite().camera)
+    n = 7
+    R_ct = np.stack([g.so3_exp(rng.normal(0, 0.5, 3)) for _ in range(n)])
+    t_ct = rng.normal(0, 3, (n, 3))
+    A = rng.normal(0, 1, (n, 6, 6))
+    cov = 1e-4 * (A @ np.swapaxes(A, 1, 2) + np.eye(6))
+    pairs = model.aids_many(R_ct, t_ct, cov, use_front_end_cov=True)
+    R_tn, R_bc, t_bc = model.R_tag_n, model.R_b_cam, model.t_b_cam
+    for i, (pos, head) in enumerate(pairs):
+        R_bn = R_tn @ R_ct[i] @ R_bc
+        np.testing.assert_allclose(pos.z, R_tn @ (R_ct[i] @ t_bc + t_ct[i]), atol=1e-12)
+        assert head.z[0] == pytest.approx(math.atan2(R_bn[1, 0], R_bn[0, 0]), abs=1e-12)
+        C_b = model.body_pose_covariance(R_ct[i], cov[i])
+        np.testing.assert_allclose(pos.R, C_b[:3, :3], rtol=1e-12, atol=1e-18)
+        h = 1e-6
+        J = np.array([(g.rot_to_euler(R_bn @ g.so3_exp(h * e))[2] - g.rot_to_euler(R_bn @ g.so3_exp(-h * e))[2]) / (2 * h)
+                      for e in np.eye(3)])
+        assert head.R[0, 0] == pytest.approx(J @ C_b[3:, 3:] @ J, rel=1e-6)
+    one = model.aids(R_ct[3], t_ct[3], cov[3], use_front_end_cov=True)
+    np.testing.assert_allclose(one[0].z, pairs[3][0].z, rtol=0, atol=0)
+
+
 def test_body_pose_covariance_matches_monte_carlo():
     rng = np.random.default_rng(6)
     model = TagBundleModel.from_config(default_suite().tags, default_suite().camera)

@@ -294,16 +294,18 @@ def yaw_gradient_gibbs(a: np.ndarray) -> np.ndarray:
 
 
 def yaw_jacobian(R: np.ndarray) -> np.ndarray:
-    """Exact ``d yaw / d dtheta`` for the body-frame perturbation ``R Exp(dtheta)``.
+    """Exact ``d yaw / d dtheta`` for the body-frame perturbation ``R Exp(dtheta)`` (one matrix or
+    a stack: ``(..., 3, 3) -> (..., 3)``).
 
     With ``yaw = atan2(R21, R11)`` and ``dR = R S(dtheta)``:
     ``dR11 = R12 dth3 - R13 dth2`` and ``dR21 = R22 dth3 - R23 dth2``.
     """
     R = np.asarray(R, dtype=float)
-    r11, r21 = R[0, 0], R[1, 0]
+    r11, r21 = R[..., 0, 0, None], R[..., 1, 0, None]
     den = r11 * r11 + r21 * r21
-    d_r11 = np.array([0.0, -R[0, 2], R[0, 1]])
-    d_r21 = np.array([0.0, -R[1, 2], R[1, 1]])
+    zero = np.zeros_like(R[..., 0, 2])
+    d_r11 = np.stack([zero, -R[..., 0, 2], R[..., 0, 1]], axis=-1)
+    d_r21 = np.stack([zero, -R[..., 1, 2], R[..., 1, 1]], axis=-1)
     return (r11 * d_r21 - r21 * d_r11) / den
 
 

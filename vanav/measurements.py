@@ -127,22 +127,26 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         has_cov = "cov_x_x" in tp
         iu = np.triu_indices(6)
         counts = {"total": len(tp), "too_few_tags": 0, "too_far": 0}
-        for row in tp.data:
+        use = []
+        for i, row in enumerate(tp.data):
             why = tags.reject_reason(row[1:4], int(row[8]))
             if why:
                 counts[why] += 1
-                continue
-            if not inside(row[0]):
-                continue
-            cov = None
-            if has_cov:
-                cov = np.zeros((6, 6))
-                cov[iu] = row[9:30]
-                cov = cov + np.triu(cov, 1).T
-            R_ct = quat_to_rot(unit_quaternions(row[4:8]))
-            for aid in tags.aids(R_ct, row[1:4], cov, use_front_end_cov=use_front_end_cov and has_cov,
-                                 gradient=heading_gradient):
-                items.append((float(row[0]), aid))
+            elif inside(row[0]):
+                use.append(i)
+        rows = tp.data[use]  # the accepted ones, their chain evaluated at once
+        cov = None
+        if has_cov and len(use):
+            cov = np.zeros((len(use), 6, 6))
+            cov[:, iu[0], iu[1]] = rows[:, 9:30]
+            cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
+        if len(use):
+            R_ct = quat_to_rot(unit_quaternions(rows[:, 4:8]))
+            pairs = tags.aids_many(R_ct, rows[:, 1:4], cov, use_front_end_cov=use_front_end_cov and has_cov,
+                                   gradient=heading_gradient)
+            for tm, pair in zip(rows[:, 0].tolist(), pairs):
+                items.append((tm, pair[0]))
+                items.append((tm, pair[1]))
         stats["tags"] = counts
     if "gnss" in aids and ds.gnss is not None:
         model = GnssModel(suite.site.origin_rad(), suite.position.sigma_m if suite.position else 1.0)

@@ -99,11 +99,13 @@ class TagBundleModel:
         return math.atan2(z_n[1], z_n[0])
 
     def body_pose(self, R_cam_tag: np.ndarray, t_cam_tag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``T_b^n = T_tag^n T_cam^tag T_b^cam`` -> ``(p_n, R_b^n)``."""
+        """``T_b^n = T_tag^n T_cam^tag T_b^cam`` -> ``(p_n, R_b^n)``, for one pose or a stack
+        (``R_cam_tag`` ``(..., 3, 3)``, ``t_cam_tag`` ``(..., 3)``)."""
         R_tn = self.R_tag_n
+        R_cam_tag = np.asarray(R_cam_tag, dtype=float)
         R_bn = R_tn @ R_cam_tag @ self.R_b_cam
-        p_n = R_tn @ (R_cam_tag @ self.t_b_cam + np.asarray(t_cam_tag, dtype=float))
-        return p_n, R_bn
+        t_tag = (R_cam_tag @ self.t_b_cam + np.asarray(t_cam_tag, dtype=float))[..., None]
+        return (R_tn @ t_tag)[..., 0], R_bn
 
     def camera_pose(self, p_n: np.ndarray, R_bn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inverse chain, ``T_cam^tag = (T_tag^n)^-1 T_b^n (T_b^cam)^-1`` -> ``(R_cam^tag, t_cam^tag)``."""
@@ -113,18 +115,20 @@ class TagBundleModel:
         return R_ct, t_ct
 
     def body_pose_covariance(self, R_cam_tag: np.ndarray, cov_cam_tag: np.ndarray) -> np.ndarray:
-        """Propagate a 6x6 covariance of ``T_cam^tag`` to ``[dp_n, dtheta]`` of the body.
+        """Propagate a 6x6 covariance of ``T_cam^tag`` to ``[dp_n, dtheta]`` of the body (one pose
+        or a stack).
 
         Front-end convention: ``[dt (tag frame), dphi]`` with ``R = R_hat Exp(dphi)`` (camera
         frame). Then ``dp_n = R_tag^n dt - R_tag^n R_cam^tag S(t_b^cam) dphi`` and
         ``dtheta = (R_b^cam)^T dphi``.
         """
         R_tn = self.R_tag_n
-        J = np.zeros((6, 6))
-        J[:3, :3] = R_tn
-        J[:3, 3:] = -R_tn @ R_cam_tag @ skew(self.t_b_cam)
-        J[3:, 3:] = self.R_b_cam.T
-        return J @ cov_cam_tag @ J.T
+        R_cam_tag = np.asarray(R_cam_tag, dtype=float)
+        J = np.zeros(R_cam_tag.shape[:-2] + (6, 6))
+        J[..., :3, :3] = R_tn
+        J[..., :3, 3:] = -R_tn @ R_cam_tag @ skew(self.t_b_cam)
+        J[..., 3:, 3:] = self.R_b_cam.T
+        return J @ np.asarray(cov_cam_tag, dtype=float) @ np.swapaxes(J, -1, -2)
 
     # --- Algorithm 1 ----------------------------------------------------------------------
     def known_ids(self, ids) -> list[int]:
@@ -162,12 +166,25 @@ class TagBundleModel:
         propagated front-end covariance (distance-dependent); otherwise from
         ``sigma_pos_m`` / ``sigma_yaw_deg`` of the suite, as the paper does.
         """
-        pose = self.tag_pose(R_cam_tag, t_cam_tag, cov_cam_tag if use_front_end_cov else None)
+        cov = None if cov_cam_tag is None else np.asarray(cov_cam_tag, dtype=float)[None]
+        return self.aids_many(np.asarray(R_cam_tag, dtype=float)[None], np.asarray(t_cam_tag, dtype=float)[None],
+                              cov, use_front_end_cov, gradient)[0]
+
+    def aids_many(self, R_cam_tag, t_cam_tag, cov_cam_tag=None, use_front_end_cov: bool = False,
+                  gradient: str = "exact") -> list[list]:
+        """:meth:`aids` of a stack of bundle poses (``(n, 3, 3)``, ``(n, 3)``, ``(n, 6, 6)`` or
+        None), the chain evaluated for all of them at once: ``[[position, heading], ...]``."""
+        p_n, R_bn = self.body_pose(R_cam_tag, t_cam_tag)
+        yaw = rot_to_euler(R_bn)[:, 2]
+        n = p_n.shape[0]
         if use_front_end_cov and cov_cam_tag is not None:
-            pos_var, yaw_var = pose.cov[:3, :3], pose.yaw_variance()
+            cov = self.body_pose_covariance(R_cam_tag, cov_cam_tag)
+            J = yaw_jacobian(R_bn)
+            pos_var = cov[:, :3, :3]
+            yaw_var = np.einsum("ni,nij,nj->n", J, cov[:, 3:, 3:], J)
         else:
-            pos_var, yaw_var = self.sigma_pos_m**2, self.sigma_yaw_rad**2
-        return [
-            PositionAid(pose.p_n, pos_var, name="tag_position"),
-            HeadingAid(pose.yaw, yaw_var, gradient=gradient, name="tag_heading"),
-        ]
+            pos_var = np.full(n, self.sigma_pos_m**2)
+            yaw_var = np.full(n, self.sigma_yaw_rad**2)
+        return [[PositionAid(p_n[i], pos_var[i], name="tag_position"),
+                 HeadingAid(float(yaw[i]), float(yaw_var[i]), gradient=gradient, name="tag_heading")]
+                for i in range(n)]
