@@ -78,9 +78,10 @@ class GraphConfig:
       leaving the window together) and interpolated between;
     * ``marginalize_every_s``: the fixed-lag smoother marginalises old keyframes a block of this
       length (at most ``lag_s``) at a time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``): iSAM2
-      re-eliminates the whole window whenever it marginalises, so doing it once a second
-      instead of at every keyframe makes the other updates about three times cheaper; 0 = at
-      every update;
+      re-eliminates the whole window whenever it marginalises, and the first marginal asked of
+      a leaving block recomputes the Bayes tree's shortcuts down the window, so the default
+      2.5 s costs a third of the updates' time and a sixth of the smoothed marginals' of
+      marginalising at every keyframe (0 = at every update; 1 s: 1.5x slower than 2.5 s, 5 s: no faster);
     * ``integration_sigma``: GTSAM's preintegration integration noise [m/s/sqrt(Hz)];
     * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted.
     """
@@ -100,7 +101,7 @@ class GraphConfig:
     relinearize_m_s: float = 0.02
     relinearize_every_s: float = 1.0
     covariance_every_s: float = 0.5
-    marginalize_every_s: float = 1.0
+    marginalize_every_s: float = 2.5
     factorization: str = "qr"
     bias_model: str = "gauss-markov"
     dvl_calibration: str = "auto"

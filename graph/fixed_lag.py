@@ -21,6 +21,7 @@ whose keyframe has already left the window are counted as ``too_late`` and skipp
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 
@@ -30,7 +31,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
 from vanav.errors import DataWarning
-from vanav.geometry import rot_to_quat
+from vanav.geometry import quat_to_rot
 from vanav.trajectory import Trajectory
 
 from vanav.graph.batch import calibration_report
@@ -56,9 +57,9 @@ class FixedLagRun:
 
     def __init__(self, prob: Problem, smoother_factory=None):
         self.prob = prob
-        cfg = prob.cfg
         self.factory = smoother_factory or self._default_smoother
-        self.smoother = self.factory(cfg.lag_s)
+        self.lag = self._smoother_lag()
+        self.smoother = self.factory(self.lag)
         K = prob.K
         self.xk = np.full((K, 16), np.nan)
         self.cov_X = np.full((K, 6, 6), np.nan)
@@ -91,13 +92,28 @@ class FixedLagRun:
         return gtsam.IncrementalFixedLagSmoother(lag, p)
 
     # -- helpers -------------------------------------------------------------------------------
+    def _block(self) -> float:
+        return min(self.prob.cfg.marginalize_every_s, self.prob.cfg.lag_s)
+
+    def _smoother_lag(self) -> float:
+        """The lag handed to the smoother. It marginalises keys stamped before ``newest - lag``;
+        stamps are multiples of the block (or keyframe times), so a lag that is a multiple of
+        them would make a block's fate hang on a rounding error in that comparison (it did: the
+        smoothed values of some blocks were recorded a block early). The lag used keeps
+        ``ceil(lag_s / block)`` whole blocks behind the newest one, half a block to spare."""
+        cfg = self.prob.cfg
+        blk = self._block()
+        if blk <= 0:
+            return cfg.lag_s + 0.5 / cfg.keyframe_hz
+        return (math.ceil(cfg.lag_s / blk - 1e-9) + 0.5) * blk
+
     def _stamp(self, t: float) -> float:
         """The smoother's timestamp of a key made at ``t``: floored to a block of
         ``marginalize_every_s`` (at most ``lag_s``), so that old keys leave the window a block at a
         time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``)."""
-        blk = min(self.prob.cfg.marginalize_every_s, self.prob.cfg.lag_s)
+        blk = self._block()
         t0 = self.prob.kf_t[0]
-        return t0 + np.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
+        return t0 + math.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
 
     def _estimate(self, k: int, est: gtsam.Values | None = None) -> np.ndarray:
         # the whole window's estimate is cheaper than one key's (iSAM2 solves per key otherwise)
@@ -189,7 +205,7 @@ class FixedLagRun:
         self.stats["restart_reasons"].append(f"t={self.prob.kf_t[k1]:.2f}: {reason}")
         self._record_smoothed(range(self.next_smooth, k1))  # what the old window still knows
         self.next_smooth = max(self.next_smooth, k1)
-        self.smoother = self.factory(self.prob.cfg.lag_s)
+        self.smoother = self.factory(self.lag)
         self.lin_at.clear()
         k_prev = k1 - 1
         cX = self.cov_X[k_prev] if np.all(np.isfinite(self.cov_X[k_prev])) else np.diag(np.r_[np.radians([1, 1, 5]), 1, 1, 1] ** 2)
@@ -217,7 +233,7 @@ class FixedLagRun:
         # the window's attitudes and velocities at once (Values keeps its keys sorted)
         keys = np.asarray(est.keys(), dtype=np.uint64)
         in_win = (keys[(keys >> np.uint64(56)) == ord("x")] & np.uint64((1 << 56) - 1)).astype(np.int64)
-        q_now = rot_to_quat(gtsam.utilities.extractPose3(est)[:, 0:9].reshape(-1, 3, 3))
+        R_now = gtsam.utilities.extractPose3(est)[:, 0:9].reshape(-1, 3, 3)
         v_now = gtsam.utilities.extractVectors(est, "v")
         ks = np.fromiter(self.lin_at.keys(), dtype=np.int64, count=len(self.lin_at))
         if in_win.size:
@@ -230,8 +246,9 @@ class FixedLagRun:
         ks, row = ks[keep], row[keep]
         if ks.size:
             x_lin = np.stack([self.lin_at[k][1] for k in ks.tolist()])
-            cos = np.minimum(1.0, np.abs(np.einsum("ij,ij->i", x_lin[:, 9:13], q_now[row])))
-            moved = (2.0 * np.arccos(cos) > cfg.relinearize_rad) | \
+            # the angle between the two attitudes: cos = (trace(R_lin' R_now) - 1) / 2
+            cos = 0.5 * (np.einsum("kij,kij->k", quat_to_rot(x_lin[:, 9:13]), R_now[row]) - 1.0)
+            moved = (np.arccos(np.clip(cos, -1.0, 1.0)) > cfg.relinearize_rad) | \
                 (np.linalg.norm(v_now[row] - x_lin[:, 3:6], axis=1) > cfg.relinearize_m_s)
             for k in ks[moved].tolist():
                 x = self._estimate(k, est)
@@ -349,7 +366,7 @@ class FixedLagRun:
     def _record_leaving(self, ts_new: float, k_last: int):
         """Record the smoothed value of the keyframes that the coming update (whose newest keys are
         stamped ``ts_new``) will marginalise: their last estimate in the window."""
-        cut = ts_new - self.prob.cfg.lag_s + 1e-6
+        cut = ts_new - self.lag  # the smoother's own test (keys stamped before it leave)
         j1 = self.next_smooth
         while j1 <= k_last and self._stamp(self.prob.kf_t[j1]) < cut:
             j1 += 1

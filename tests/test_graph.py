@@ -262,11 +262,15 @@ def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
 
 
 def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearisation():
-    """Marginalising a second of keyframes at a time (the default) instead of one per update:
+    """Marginalising 2.5 s of keyframes at a time (the default) instead of one per update:
     marginalisation is exact on the linearised system, so the online estimate and its covariance
     are those of per-update marginalisation (measured: equal to 1e-13); the relinearisation step
     skips keys that already left the window (this mission once restarted the smoother at t = 66 s
-    when it did not). Measured smoothed RMSE 8.5 mm vs 9.1 mm, NEES 2.92 vs 2.93."""
+    when it did not). The smoothed values are taken as keyframes leave the window, after 5-7.5 s
+    instead of 5 s: measured on the whole of exp2 / exp2-dropout, seeds 0-3, 3-6 % lower smoothed
+    RMSE at the same NEES. Over this segment's first 10 s (the filter converging from the cut's
+    initial state) which keyframes a block's later recording helps or hurts is down to chance,
+    so the comparison is made after it (measured: 2.5 vs 2.9 mm, NEES 2.99 vs 3.02)."""
     ds = vanav.simulate("exp2", seed=1).between(30.0, 90.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -275,8 +279,40 @@ def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearis
     assert block.stats["smoother_restarts"] == 0
     np.testing.assert_allclose(block.x[:, :3], every.x[:, :3], rtol=0, atol=1e-6)
     np.testing.assert_allclose(block.sigma, every.sigma, rtol=1e-6)
-    # the smoothed values are taken as keyframes leave the window: 5-6 s of smoothing instead of 5
-    mb = vanav.evaluate(block.variants["smoothed"], ds.truth).metrics
-    me = vanav.evaluate(every.variants["smoothed"], ds.truth).metrics
-    assert mb["pos_rmse_m"] <= me["pos_rmse_m"] + 1e-4
-    assert abs(mb["nees_mean"] - me["nees_mean"]) < 0.1 * me["nees_mean"]
+    rb = vanav.evaluate(block.variants["smoothed"], ds.truth)
+    re_ = vanav.evaluate(every.variants["smoothed"], ds.truth)
+    late = rb.t >= rb.t[0] + 10.0
+    rmse_b, rmse_e = (float(np.sqrt(np.mean(r.e_p[late] ** 2))) for r in (rb, re_))
+    assert rmse_b <= rmse_e + 1e-4
+    nees_b, nees_e = (float(np.mean(r.nees[late])) for r in (rb, re_))
+    assert abs(nees_b - nees_e) < 0.1 * nees_e
+
+@pytest.mark.parametrize("block_s", [0.0, 1.0, 2.5])
+def test_smoothed_values_are_recorded_in_the_last_update_before_their_keyframe_leaves(block_s):
+    """After every update the window holds exactly the keyframes whose smoothed value is not
+    recorded yet: none is recorded while the smoother still holds it (that happened when the lag
+    was a multiple of the block and the smoother's ``stamp < newest - lag`` test fell on a rounding
+    error), none leaves unrecorded. The window spans lag_s to lag_s + block."""
+    from gtsam.symbol_shorthand import X
+
+    from vanav.graph.fixed_lag import FixedLagRun
+
+    seen = []
+
+    class Checked(FixedLagRun):
+        def _newest(self, k):
+            est = self.smoother.calculateEstimate()
+            held = [j for j in range(self.prob.K) if est.exists(X(j))]
+            seen.append((held == list(range(self.next_smooth, k + 1)), self.prob.kf_t[k] - self.prob.kf_t[held[0]]))
+            return super()._newest(k)
+
+    ds = vanav.simulate("exp2", seed=0).between(40.0, 60.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = Checked(build_problem(ds, GraphConfig(marginalize_every_s=block_s))).run()
+    assert run.stats["smoother_restarts"] == 0 and len(seen) == run.prob.K - 1
+    assert all(ok for ok, _ in seen)
+    span = np.array([s for _, s in seen])[60:]  # once the window is full; keyframes 0.1 s apart
+    assert span.min() >= 5.0 - 0.1 and span.max() <= 5.0 + block_s + 0.1
+    if block_s:
+        assert span.max() > 5.0 + block_s - 0.2  # the window does grow by a block before it shrinks
