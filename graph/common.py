@@ -225,11 +225,13 @@ def insert_state(values: gtsam.Values, k: int, x) -> None:
 
 
 def covariance_to_error_state(R: np.ndarray, cov_X: np.ndarray) -> np.ndarray:
-    """Pose3 marginal ``[omega, v_body]`` -> the ``[dp_n, dtheta]`` 6x6 of the trajectory (NEES)."""
-    T = np.zeros((6, 6))
-    T[0:3, 3:6] = R
-    T[3:6, 0:3] = np.eye(3)
-    return T @ cov_X @ T.T
+    """Pose3 marginal ``[omega, v_body]`` -> the ``[dp_n, dtheta]`` 6x6 of the trajectory (NEES),
+    for one keyframe or a stack (``R`` ``(..., 3, 3)``, ``cov_X`` ``(..., 6, 6)``)."""
+    R = np.asarray(R, dtype=float)
+    T = np.zeros(R.shape[:-2] + (6, 6))
+    T[..., 0:3, 3:6] = R
+    T[..., 3:6, 0:3] = np.eye(3)
+    return T @ cov_X @ np.swapaxes(T, -1, -2)
 
 
 def priors(x0: np.ndarray, sig: np.ndarray):
@@ -446,9 +448,7 @@ def keyframe_trajectory(prob: Problem, xk: np.ndarray, cov_X: np.ndarray, cov_V:
     """
     K = prob.K
     Rk = quat_to_rot(xk[:, 9:13])
-    cov_pa = np.empty((K, 6, 6))
-    for k in range(K):
-        cov_pa[k] = covariance_to_error_state(Rk[k], cov_X[k])
+    cov_pa = covariance_to_error_state(Rk, cov_X)
     sig_k = np.column_stack([np.sqrt(np.einsum("kii->ki", cov_pa[:, 0:3, 0:3])),
                              np.sqrt(np.einsum("kii->ki", cov_V)),
                              np.sqrt(np.einsum("kii->ki", cov_pa[:, 3:6, 3:6]))])
