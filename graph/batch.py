@@ -26,7 +26,7 @@ from vanav.errors import DataWarning
 from vanav.trajectory import Trajectory
 
 from vanav.graph import _kernels as kern
-from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_state, keyframe_trajectory,
+from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_bias, insert_state, keyframe_trajectory,
                                 nis_by_sensor, priors, states_from_values, to_bias)
 
 __all__ = ["run_batch", "measurement_factors", "imu_graph"]
@@ -82,8 +82,11 @@ def calibration_report(cal: np.ndarray, cov: np.ndarray | None) -> dict:
 
 
 def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.NonlinearFactorGraph:
-    """Priors and the IMU factors of every keyframe interval (bias linearisation point from ``xk``);
-    the Gauss-Markov bias factors, linear, are added to each linear system (:class:`BiasSteps`)."""
+    """Priors, the IMU factors of every keyframe interval (bias linearisation point from ``xk``)
+    and, for Gauss-Markov biases, the bias steps ``(b(k+1) - phi b(k)) / sd``: linear in the
+    biases, so a linear container of the Jacobian factor at zero biases is exact at any values,
+    and GTSAM relinearises (and costs) them with the IMU factors, in C++ (building them again in
+    Python at every iteration cost 26 ms an iteration on a 3-minute mission)."""
     graph = priors(prob.x0, prob.sig0)
     if prob.cal_sigma is not None:
         graph.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
@@ -95,34 +98,17 @@ def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.No
     for k in rng:
         for f in prob.motion_factors(k, to_bias(xk[k]), to_bias(xk[k + 1]), with_bias_factor=False)[0]:
             graph.add(f)
+    if not prob.combined and prob.K > 1:
+        phi, sd = prob.bias_steps()
+        zero = gtsam.Values()  # one linearisation point for all of them (each takes its two keys)
+        b0 = gtsam.imuBias.ConstantBias()
+        for k in range(prob.K):
+            insert_bias(zero, B(k), b0)
+        unit, z6 = gtsam.noiseModel.Unit.Create(6), np.zeros(6)
+        for k in range(prob.K - 1):
+            graph.add(gtsam.LinearContainerFactor(
+                gtsam.JacobianFactor(B(k), np.diag(-phi[k] / sd[k]), B(k + 1), np.diag(1.0 / sd[k]), z6, unit), zero))
     return graph
-
-
-class BiasSteps:
-    """The Gauss-Markov bias factors ``(b(k+1) - phi b(k)) / sd`` of a batch, linear in the biases:
-    their cost and Jacobian factors are computed directly (no linear-container round trip)."""
-
-    def __init__(self, prob: Problem):
-        self.on = not prob.combined and prob.K > 1
-        if self.on:
-            self.phi, self.sd = prob.bias_steps()
-            self.unit = gtsam.noiseModel.Unit.Create(6)
-
-    def _r(self, xk):
-        b = np.concatenate([xk[:, 6:9], xk[:, 13:16]], axis=1)
-        return (b[1:] - self.phi * b[:-1]) / self.sd
-
-    def cost(self, xk) -> float:
-        return 0.5 * float(np.sum(self._r(xk) ** 2)) if self.on else 0.0
-
-    def factors(self, xk) -> list:
-        if not self.on:
-            return []
-        r = self._r(xk)
-        A0 = -self.phi / self.sd
-        A1 = 1.0 / self.sd
-        return [gtsam.JacobianFactor(B(k), np.diag(A0[k]), B(k + 1), np.diag(A1[k]), -r[k], self.unit)
-                for k in range(r.shape[0])]
 
 
 def _initial_guess(prob: Problem, init: Trajectory | None) -> np.ndarray:
@@ -181,12 +167,12 @@ def _calibration(prob: Problem, values) -> np.ndarray | None:
     return values.atVector(C) if prob.cal_sigma is not None else None
 
 
-def _cost(prob: Problem, graph, bias_steps: BiasSteps, values, K):
+def _cost(prob: Problem, graph, values, K):
     """Total cost at ``values``, with the measurement linearisation there (reused if accepted)."""
     xk = states_from_values(values, K)
     lin = prob.linearize(xk, cal=_calibration(prob, values))
     e2, dim = lin[2], lin[4]
-    return graph.error(values) + bias_steps.cost(xk) + kern.robust_cost(e2, prob.meas.huber, dim), xk, lin
+    return graph.error(values) + kern.robust_cost(e2, prob.meas.huber, dim), xk, lin
 
 
 def _chain_ordering(K: int, with_cal: bool) -> gtsam.Ordering:
@@ -227,15 +213,14 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     iterations = 0
     converged = False
     lin = None
-    steps = BiasSteps(prob)
     ordering = _chain_ordering(K, prob.cal_sigma is not None)
-    cost, xk, mlin = _cost(prob, graph, steps, values, K)
+    cost, xk, mlin = _cost(prob, graph, values, K)
     stats["initial_cost"] = float(cost)
     for it in range(int(cfg.max_iterations)):
         iterations = it + 1
         lin = graph.linearize(values)
         A, b, e2, wt, dim = mlin
-        for f in measurement_factors(prob, A, b, dim) + steps.factors(xk):
+        for f in measurement_factors(prob, A, b, dim):
             lin.push_back(f)
         accepted = False
         for _ in range(8):  # damping attempts
@@ -251,7 +236,7 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
                     lam = max(lam * 10.0, 1e-3)
                     continue
             new_values = values.retract(delta)
-            new_cost, new_xk, new_mlin = _cost(prob, graph, steps, new_values, K)
+            new_cost, new_xk, new_mlin = _cost(prob, graph, new_values, K)
             if new_cost <= cost or not lm:
                 accepted = True
                 break
@@ -276,7 +261,7 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     # final linearisation for the marginals (and the NIS at the solution)
     lin = graph.linearize(values)
     A, b, e2, wt, dim = mlin
-    for f in measurement_factors(prob, A, b, dim) + steps.factors(xk):
+    for f in measurement_factors(prob, A, b, dim):
         lin.push_back(f)
     t_marg = time.perf_counter()
     cov_X = np.empty((K, 6, 6))
