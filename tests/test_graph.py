@@ -213,6 +213,30 @@ def test_fixed_lag_survives_failed_updates_and_reports_them():
     assert r.metrics["pos_rmse_m"] < 0.1 and r.metrics["nees_mean"] < 20.0
 
 
+def test_marginals_of_a_key_gone_from_the_window_are_counted_not_raised():
+    """iSAM2 raises IndexError (not RuntimeError) for a marginal of a key that is not in its Bayes
+    tree; a restart with Cholesky once asked for one and the run crashed."""
+    from vanav.graph.fixed_lag import FixedLagRun
+
+    ds = vanav.simulate("exp2", seed=2).between(44.0, 54.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = FixedLagRun(build_problem(ds)).run()
+    before = run.stats["marginal_failures"]
+    assert run._marginals(0) == (None, None)  # keyframe 0 left the 5-7.5 s window of this 10-s run
+    assert run.stats["marginal_failures"] == before + 1
+    cX, cV = run._marginals(run.prob.K - 1)  # the newest is there
+    assert np.all(np.linalg.eigvalsh(cX) > 0) and np.all(np.linalg.eigvalsh(cV) > 0)
+    # Cholesky with the DVL calibration calls this mission's systems indeterminate after 30 s
+    # (the bias steps carry 1e13 of information): restarts, each reported, and no crash
+    ds = vanav.simulate("exp1-s1", seed=0).between(20.0, 40.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_fixed_lag(ds, GraphConfig(factorization="cholesky"))
+    assert len(tr.stats["restart_reasons"]) == tr.stats["smoother_restarts"]
+    assert np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.sigma))
+
+
 def test_a_lag_shorter_than_the_keyframe_interval_does_not_crash():
     ds = vanav.simulate("exp2", seed=2).between(44.0, 50.0)
     with warnings.catch_warnings():
