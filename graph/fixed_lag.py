@@ -52,6 +52,18 @@ def _lin_values(k: int, x: np.ndarray, cal) -> gtsam.Values:
     return v
 
 
+def default_smoother(cfg: GraphConfig, lag: float) -> gtsam.IncrementalFixedLagSmoother:
+    """The smoother a run uses unless given a factory: iSAM2 with ``cfg.factorization``."""
+    p = gtsam.ISAM2Params()
+    p.relinearizeSkip = 10
+    p.setRelinearizeThreshold(0.1)
+    p.findUnusedFactorSlots = True  # the marginalised factors' slots are reused: the factor list stays window-sized
+    # QR by default: with the DVL calibration key, Cholesky reports indeterminate systems that
+    # are not (the Gauss-Markov bias steps carry 1e13 of information) and the smoother restarts
+    p.setFactorization("QR" if cfg.factorization == "qr" else "CHOLESKY")
+    return gtsam.IncrementalFixedLagSmoother(lag, p)
+
+
 class FixedLagRun:
     """One pass of the fixed-lag smoother over a :class:`Problem` (see the module doc)."""
 
@@ -82,14 +94,7 @@ class FixedLagRun:
         self._unit: dict[int, object] = {}
 
     def _default_smoother(self, lag: float):
-        p = gtsam.ISAM2Params()
-        p.relinearizeSkip = 10
-        p.setRelinearizeThreshold(0.1)
-        p.findUnusedFactorSlots = True  # the marginalised factors' slots are reused: the factor list stays window-sized
-        # QR by default: with the DVL calibration key, Cholesky reports indeterminate systems that
-        # are not (the Gauss-Markov bias steps carry 1e14 of information) and the smoother restarts
-        p.setFactorization("QR" if self.prob.cfg.factorization == "qr" else "CHOLESKY")
-        return gtsam.IncrementalFixedLagSmoother(lag, p)
+        return default_smoother(self.prob.cfg, lag)
 
     # -- helpers -------------------------------------------------------------------------------
     def _block(self) -> float:
