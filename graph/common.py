@@ -197,31 +197,40 @@ def _keyword_insert() -> bool:
         return False
 
 
-if _keyword_insert():
-    def insert_pose(values: gtsam.Values, key: int, pose: gtsam.Pose3) -> None:
+_BY_KEYWORD = _keyword_insert()
+
+
+def insert_pose(values: gtsam.Values, key: int, pose: gtsam.Pose3) -> None:
+    if _BY_KEYWORD:
         values.insert(key, pose3=pose)
-
-    def insert_vector(values: gtsam.Values, key: int, vec) -> None:
-        values.insert(key, vector=np.asarray(vec, dtype=float))
-
-    def insert_bias(values: gtsam.Values, key: int, bias: gtsam.imuBias.ConstantBias) -> None:
-        values.insert(key, constant_bias=bias)
-else:  # pragma: no cover - older bindings
-    def insert_pose(values: gtsam.Values, key: int, pose: gtsam.Pose3) -> None:
+    else:  # pragma: no cover - older bindings
         values.insert(key, pose)
 
-    def insert_vector(values: gtsam.Values, key: int, vec) -> None:
+
+def insert_vector(values: gtsam.Values, key: int, vec) -> None:
+    if _BY_KEYWORD:
+        values.insert(key, vector=np.asarray(vec, dtype=float))
+    else:  # pragma: no cover
         values.insert(key, np.asarray(vec, dtype=float))
 
-    def insert_bias(values: gtsam.Values, key: int, bias: gtsam.imuBias.ConstantBias) -> None:
+
+def insert_bias(values: gtsam.Values, key: int, bias: gtsam.imuBias.ConstantBias) -> None:
+    if _BY_KEYWORD:
+        values.insert(key, constant_bias=bias)
+    else:  # pragma: no cover
         values.insert(key, bias)
+
+
+def insert_keyframe(values: gtsam.Values, k: int, pose: gtsam.Pose3, v, bias: gtsam.imuBias.ConstantBias) -> None:
+    """Insert keyframe ``k``'s ``X, V, B``."""
+    insert_pose(values, X(k), pose)
+    insert_vector(values, V(k), v)
+    insert_bias(values, B(k), bias)
 
 
 def insert_state(values: gtsam.Values, k: int, x) -> None:
     """Insert keyframe ``k``'s ``X, V, B`` from a state 16-vector."""
-    insert_pose(values, X(k), to_pose(x))
-    insert_vector(values, V(k), x[3:6])
-    insert_bias(values, B(k), to_bias(x))
+    insert_keyframe(values, k, to_pose(x), x[3:6], to_bias(x))
 
 
 def covariance_to_error_state(R: np.ndarray, cov_X: np.ndarray) -> np.ndarray:
@@ -308,10 +317,6 @@ class Problem:
         dt = (t[i0 + 1:i1 + 1] - t[i0:i1]).tolist()
         mx = self.cfg.max_imu_dt_s
         step = pim.integrateMeasurement
-        if dt and max(dt) <= mx:  # no gap: the plain loop
-            for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
-                step(fj, wj, h)
-            return pim
         for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
             if h <= mx:
                 step(fj, wj, h)
@@ -367,7 +372,7 @@ class Problem:
         keyframe tangents, 15:21 the calibration)."""
         m = self.meas if meas is None else meas
         anchor = m.anchor - first_kf if first_kf else m.anchor
-        n = anchor.size
+        n = len(m)
         A = np.zeros((n, 3, kern.N_COLS))
         b = np.zeros((n, 3))
         e2 = np.zeros(n)

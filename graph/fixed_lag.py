@@ -35,7 +35,7 @@ from vanav.geometry import quat_to_rot
 from vanav.trajectory import Trajectory
 
 from vanav.graph.batch import calibration_report
-from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_bias, insert_pose, insert_state,
+from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_bias, insert_keyframe, insert_state,
                                 insert_vector, keyframe_trajectory, nis_by_sensor, priors, state_vector, to_bias,
                                 to_pose)
 
@@ -121,7 +121,7 @@ class FixedLagRun:
         return t0 + math.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
 
     def _estimate(self, k: int, est: gtsam.Values | None = None) -> np.ndarray:
-        # the whole window's estimate is cheaper than one key's (iSAM2 solves per key otherwise)
+        # for reading many keys: one copy of the window's estimate instead of three binding calls a key
         est = self.smoother.calculateEstimate() if est is None else est
         if not est.exists(X(k)):
             raise RuntimeError(f"keyframe {k} is not in the window")
@@ -307,9 +307,7 @@ class FixedLagRun:
             # one linearisation point for this step's containers: X, V, B of k (and the
             # calibration) for the measurements, B(k), B(k+1) for the bias factor
             lp = gtsam.Values()
-            insert_pose(lp, X(k), pose)
-            insert_vector(lp, V(k), vel)
-            insert_bias(lp, B(k), bias)
+            insert_keyframe(lp, k, pose, vel, bias)
             insert_bias(lp, B(k1), bias)
             if self.cal is not None:
                 insert_vector(lp, C, self.cal)
@@ -323,9 +321,7 @@ class FixedLagRun:
                 new.add(f)
             vals = gtsam.Values()
             p1, v1 = ns.pose(), ns.velocity()
-            insert_pose(vals, X(k1), p1)
-            insert_vector(vals, V(k1), v1)
-            insert_bias(vals, B(k1), bias)
+            insert_keyframe(vals, k1, p1, v1, bias)
             t1 = kf_t[k1]
             ts1 = self._stamp(t1)
             ts = {X(k1): ts1, V(k1): ts1, B(k1): ts1}
