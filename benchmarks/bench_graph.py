@@ -23,7 +23,6 @@ import statistics
 import time
 import warnings
 
-
 import vanav
 from vanav.filters import run_mekf
 from vanav.graph import GraphConfig, run_batch, run_fixed_lag

@@ -134,13 +134,13 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
                 counts[why] += 1
             elif inside(row[0]):
                 use.append(i)
-        rows = tp.data[use]  # the accepted ones, their chain evaluated at once
-        cov = None
-        if has_cov and len(use):
-            cov = np.zeros((len(use), 6, 6))
-            cov[:, iu[0], iu[1]] = rows[:, 9:30]
-            cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
-        if len(use):
+        if use:  # the accepted ones, their chain evaluated at once
+            rows = tp.data[use]
+            cov = None
+            if has_cov:
+                cov = np.zeros((len(use), 6, 6))
+                cov[:, iu[0], iu[1]] = rows[:, 9:30]
+                cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
             R_ct = quat_to_rot(unit_quaternions(rows[:, 4:8]))
             pairs = tags.aids_many(R_ct, rows[:, 1:4], cov, use_front_end_cov=use_front_end_cov and has_cov,
                                    gradient=heading_gradient)

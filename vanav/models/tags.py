@@ -33,6 +33,12 @@ R_OPTICAL_FROM_FORWARD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 
 TAG_REJECT_REASONS = ("too_few_tags", "too_far")
 
 
+def _yaw_variance(R_bn: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Variance of the yaw of ``R_bn`` from the ``[dp_n, dtheta]`` covariance (one or a stack)."""
+    J = yaw_jacobian(R_bn)
+    return np.einsum("...i,...ij,...j->...", J, cov[..., 3:, 3:], J)
+
+
 @dataclass(frozen=True)
 class TagPose:
     """A body pose in NED derived from one bundle pose, with its covariance.
@@ -50,8 +56,7 @@ class TagPose:
         return float(rot_to_euler(self.R_bn)[2])
 
     def yaw_variance(self) -> float:
-        J = yaw_jacobian(self.R_bn)
-        return float(J @ self.cov[3:, 3:] @ J)
+        return float(_yaw_variance(self.R_bn, self.cov))
 
 
 @dataclass(frozen=True)
@@ -179,9 +184,7 @@ class TagBundleModel:
         n = p_n.shape[0]
         if use_front_end_cov and cov_cam_tag is not None:
             cov = self.body_pose_covariance(R_cam_tag, cov_cam_tag)
-            J = yaw_jacobian(R_bn)
-            pos_var = cov[:, :3, :3]
-            yaw_var = np.einsum("ni,nij,nj->n", J, cov[:, 3:, 3:], J)
+            pos_var, yaw_var = cov[:, :3, :3], _yaw_variance(R_bn, cov)
         else:
             pos_var = np.full(n, self.sigma_pos_m**2)
             yaw_var = np.full(n, self.sigma_yaw_rad**2)
