@@ -78,10 +78,10 @@ class GraphConfig:
       leaving the window together) and interpolated between;
     * ``marginalize_every_s``: the fixed-lag smoother marginalises old keyframes a block of this
       length (at most ``lag_s``) at a time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``): iSAM2
-      re-eliminates the whole window whenever it marginalises, and the first marginal asked of
-      a leaving block recomputes the Bayes tree's shortcuts down the window, so the default
-      2.5 s costs a third of the updates' time and a sixth of the smoothed marginals' of
-      marginalising at every keyframe (0 = at every update; 1 s: 1.5x slower than 2.5 s, 5 s: no faster);
+      re-eliminates the whole window whenever it marginalises (on exp1-s3 the updates took 3.1 s
+      marginalising at every keyframe, 0.5 s in 2.5-s blocks), and the first marginal asked of a
+      leaving block recomputes the Bayes tree's shortcuts down the window; 1-s blocks take 1.5x
+      the time of the default 2.5 s, 5-s blocks are no faster; 0 = at every update;
     * ``integration_sigma``: GTSAM's preintegration integration noise [m/s/sqrt(Hz)];
     * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted.
     """
