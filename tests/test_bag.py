@@ -133,7 +133,7 @@ def test_duplicate_and_out_of_order_stamps_are_dropped_and_reported(tmp_path, mi
 
     imu = mission.imu.data.copy()
     imu = np.insert(imu, 10, imu[10], axis=0)  # a repeated stamp
-    bad = dataclasses.replace(mission, imu=vanav.io.Table(mission.imu.columns, imu))
+    bad = dataclasses.replace(mission, imu=vanav.streams.Table(mission.imu.columns, imu))
     path = write_bag(bad, tmp_path / "dup", "bag2")
     with pytest.warns(DataWarning, match="repeated header stamp"):
         back = vanav.load(path, suite=mission.suite)

@@ -14,7 +14,7 @@ import vanav
 from vanav.cli import main
 from vanav.compare import compare, nis_summary, rejections
 from vanav.geometry import euler_to_quat
-from vanav.io.table import Table
+from vanav.streams import Table
 from vanav.stats import chi2_cdf, chi2_ppf, nees_band
 from vanav.sweep import MissionSpec, montecarlo, tune
 from vanav.trajectory import Trajectory

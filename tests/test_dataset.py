@@ -10,7 +10,8 @@ import pytest
 import vanav
 from vanav.cli import main
 from vanav.errors import DataWarning, InputError
-from vanav.io import Table, atomic_write
+from vanav.io import atomic_write
+from vanav.streams import Table
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ import pytest
 
 import vanav
 from vanav.errors import InputError
-from vanav.io.table import Table
+from vanav.streams import Table
 from vanav.filters import run_mekf
 from vanav.graph import GraphConfig, run_batch, run_fixed_lag
 from vanav.graph.common import build_problem, state_vector, to_bias, to_pose

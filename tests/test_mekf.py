@@ -145,7 +145,7 @@ def test_chi_square_gate_rejects_dvl_outliers_that_claim_bottom_lock():
     dvl[bad, 1] += 1.5  # 1.5 m/s off, flagged valid
     import dataclasses
 
-    ds_bad = dataclasses.replace(ds, dvl=vanav.io.Table(ds.dvl.columns, dvl))
+    ds_bad = dataclasses.replace(ds, dvl=vanav.streams.Table(ds.dvl.columns, dvl))
     gated = run_mekf(ds_bad, MekfConfig(gates={"dvl": 0.999}))
     open_ = run_mekf(ds_bad, MekfConfig())
     clean = run_mekf(ds, MekfConfig(gates={"dvl": 0.999}))
@@ -164,7 +164,7 @@ def test_dvl_samples_are_rejected_and_counted_by_reason(exp2_run):
     dvl[100, 1] = 3.9  # beyond the A50's 3.75 m/s
     import dataclasses
 
-    tr2 = run_mekf(dataclasses.replace(ds.between(0, 30), dvl=vanav.io.Table(ds.dvl.columns, dvl).between(0, 30)))
+    tr2 = run_mekf(dataclasses.replace(ds.between(0, 30), dvl=vanav.streams.Table(ds.dvl.columns, dvl).between(0, 30)))
     assert tr2.stats["dvl"]["over_speed"] == 1
 
 

@@ -14,7 +14,8 @@ import pytest
 import vanav
 from vanav.cli import main
 from vanav.geometry import quat_to_rot, so3_exp, so3_log
-from vanav.io import STREAMS, read_stream
+from vanav.io import read_stream
+from vanav.streams import STREAMS
 from vanav.models import TagBundleModel
 from vanav.sim.render import FrameRenderer, render_mission
 from vanav.vision import TagDetector, detect_tags

@@ -60,22 +60,16 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_detect(args) -> int:
+    from vanav.dataset import resolve_suite
     from vanav.io import write_stream
-    from vanav.io.table import STREAMS
-    from vanav.suite import default_suite, load_suite
+    from vanav.streams import STREAMS
     from vanav.vision.frontend import count_frames, detect_poses, image_source
 
-    if args.suite:
-        suite = load_suite(args.suite)
-    else:
-        p = Path(args.input)
-        cand = [p / "suite.toml", p.parent / "suite.toml", Path(str(p) + ".suite.toml")]
-        found = next((c for c in cand if c.exists()), None)
-        if found is None:
-            warnings.warn(f"{args.input}: no suite given; assuming the paper's camera and tag bundle "
-                          f"(vanav.suite.default_suite)", DataWarning, stacklevel=2)
-            print(f"warning: {args.input}: no suite given; assuming the paper's camera and tag bundle", file=sys.stderr)
-        suite = load_suite(found) if found else default_suite()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DataWarning)
+        suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
     frames = image_source(args.input, args.topic or suite.topics.images, suite.dataset.t0_ns, suite.topics.imu)
     table, counts = detect_poses(frames, suite, progress=sys.stderr.isatty(), total=count_frames(args.input))
     out = Path(args.output)
@@ -169,7 +163,8 @@ def _cmd_run(args) -> int:
 
 def _cmd_eval(args) -> int:
     from vanav.evaluate import evaluate
-    from vanav.io.table import STREAMS, read_stream
+    from vanav.io import read_stream
+    from vanav.streams import STREAMS
     from vanav.trajectory import load_trajectory
 
     tr = load_trajectory(args.trajectory)

@@ -1,7 +1,9 @@
 """The :class:`Dataset`: every stream of one mission plus its sensor suite.
 
-Both backends read a Dataset; :func:`load` makes one from a dataset directory
-(the format of interfaces.md) and :meth:`Dataset.save` writes it back exactly.
+Both backends read a Dataset. :func:`load` assembles one from what a reader returns (a dataset
+directory of CSV streams, or a ROS bag), with the suite chosen by :func:`resolve_suite` -- the
+one place that decides which suite applies when none is given; :meth:`Dataset.save` writes the
+directory back exactly.
 """
 
 from __future__ import annotations
@@ -18,14 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from vanav.errors import DataWarning, InputError
-from vanav.io import is_bag
+from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import default_mode
-from vanav.io.table import STREAMS, Fault, Table, read_stream, write_stream
+from vanav.streams import STREAM_NAMES, STREAMS, Fault, Table
 from vanav.suite import Suite, default_suite, load_suite, save_suite
 
-__all__ = ["Dataset", "load", "STREAM_NAMES"]
-
-STREAM_NAMES = tuple(STREAMS)
+__all__ = ["Dataset", "load", "resolve_suite", "suite_candidates", "STREAM_NAMES"]
 
 
 @dataclass(frozen=True)
@@ -168,36 +168,84 @@ def _find_gaps(t: np.ndarray, rate_hz: float, factor: float) -> list[Gap]:
     return [Gap(float(t[i]), float(dt[i])) for i in idx]
 
 
+def suite_candidates(path: str | os.PathLike) -> list[Path]:
+    """Where the suite of an input is looked for when none is given, in order: a dataset
+    directory's ``suite.toml``; ``INPUT.suite.toml`` beside a bag or an image folder (what
+    ``vanav simulate`` writes); for an image folder, the ``suite.toml`` of the folder holding it."""
+    path = Path(path)
+    out = []
+    if path.is_dir() and not is_bag(path):
+        out.append(path / "suite.toml")
+    out.append(Path(str(path) + ".suite.toml"))
+    if path.is_dir() and not is_bag(path) and not (path / STREAMS["imu"].filename).exists():
+        out.append(path.parent / "suite.toml")
+    return out
+
+
+def resolve_suite(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None,
+                  what: str = "sensor suite") -> Suite:
+    """The suite for the input at ``path``: ``suite`` itself (a :class:`Suite` or a file), else the
+    first of :func:`suite_candidates` that exists, else the paper's suite with a :class:`DataWarning`
+    that says so (``what`` names the part of the suite the caller relies on)."""
+    if isinstance(suite, Suite):
+        return suite
+    if suite is not None:
+        return load_suite(suite)
+    path = Path(path)
+    found = next((c for c in suite_candidates(path) if c.is_file()), None)
+    if found is not None:
+        return load_suite(found)
+    looked = ", ".join(c.name for c in suite_candidates(path))
+    warnings.warn(f"{path}: no suite.toml (looked for {looked}); assuming the paper's {what} "
+                  "(vanav.suite.default_suite)", DataWarning, stacklevel=3)
+    return default_suite()
+
+
 def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None) -> Dataset:
     """Load a dataset directory (``imu.csv`` required; the other streams optional) or a ROS bag
     (ROS1 ``.bag``, ROS2 sqlite3 or MCAP; see :mod:`vanav.io.bag`).
 
-    ``suite`` overrides ``suite.toml`` in the directory. Without either, the paper's
-    suite (:func:`vanav.suite.default_suite`) is used and a warning says so.
+    ``suite`` (a :class:`Suite` or a file) overrides the input's own; without it the suite is
+    found by :func:`resolve_suite` (``suite.toml`` in the directory, ``INPUT.suite.toml`` beside a
+    bag), else the paper's suite is used and a warning says so.
     Bad input raises :class:`InputError`; dropped rows and IMU gaps are warned about
     (:class:`DataWarning`) and recorded in ``faults`` / ``imu_gaps``.
     """
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
-    if is_bag(path):
-        from vanav.io.bag import read_bag
-
-        return read_bag(path, suite)
-    if not path.is_dir():
+    bag = is_bag(path)
+    if not bag and not path.is_dir():
         raise InputError(f"{path}: not a dataset directory (expected a folder with imu.csv)")
-    if isinstance(suite, Suite):
-        the_suite = suite
-    elif suite is not None:
-        the_suite = load_suite(suite)
-    elif (path / "suite.toml").exists():
-        the_suite = load_suite(path / "suite.toml")
-    else:
-        the_suite = default_suite()
-        warnings.warn(f"{path}: no suite.toml; assuming the paper's sensor suite (vanav.suite.default_suite)", DataWarning, stacklevel=2)
+    the_suite = resolve_suite(path, suite)
+    if bag:
+        from vanav.io.bag import read_bag  # rosbags loads only for bags
 
-    imu_cfg = the_suite.imu
-    limits = (imu_cfg.accel_range_m_s2, math.radians(imu_cfg.gyro_range_deg_s))
+        streams, faults, t0_ns = read_bag(path, the_suite)
+        info = the_suite.dataset
+        if not info.t0_ns:
+            the_suite = the_suite.replace(dataset=dataclasses.replace(info, t0_ns=t0_ns, name=info.name or path.stem))
+        gaps: list[Gap] = []
+    else:
+        streams, faults = _read_directory(path, the_suite)
+        imu_cfg = the_suite.imu
+        gaps = _find_gaps(streams["imu"].t, imu_cfg.rate_hz, imu_cfg.gap_factor)
+        if gaps:
+            g = max(gaps, key=lambda g: g.duration)
+            warnings.warn(
+                f"{path / 'imu.csv'}: {len(gaps)} gap(s) longer than {imu_cfg.gap_factor / imu_cfg.rate_hz:.3f} s "
+                f"(largest {g.duration:.3f} s at t = {g.t_start:.3f} s)",
+                DataWarning,
+                stacklevel=2,
+            )
+    for fl in faults:
+        warnings.warn(fl.message(), DataWarning, stacklevel=2)
+    return Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), **streams)
+
+
+def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fault]]:
+    """The CSV streams of a dataset directory that are present (``imu.csv`` required)."""
+    limits = (suite.imu.accel_range_m_s2, math.radians(suite.imu.gyro_range_deg_s))
     streams: dict[str, Table] = {}
     faults: list[Fault] = []
     for n, spec in STREAMS.items():
@@ -207,15 +255,4 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
         tab, fl = read_stream(f, spec, imu_limits=limits if n == "imu" else None)
         streams[n] = tab
         faults.extend(fl)
-    for fl in faults:
-        warnings.warn(fl.message(), DataWarning, stacklevel=2)
-    gaps = _find_gaps(streams["imu"].t, imu_cfg.rate_hz, imu_cfg.gap_factor)
-    if gaps:
-        g = max(gaps, key=lambda g: g.duration)
-        warnings.warn(
-            f"{path / 'imu.csv'}: {len(gaps)} gap(s) longer than {imu_cfg.gap_factor / imu_cfg.rate_hz:.3f} s "
-            f"(largest {g.duration:.3f} s at t = {g.t_start:.3f} s)",
-            DataWarning,
-            stacklevel=2,
-        )
-    return Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), **streams)
+    return streams, faults

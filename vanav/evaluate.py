@@ -17,7 +17,7 @@ import numpy as np
 
 from vanav.errors import InputError
 from vanav.geometry import quat_conj, quat_log, quat_mul, quat_to_euler, ssa
-from vanav.io.table import Table
+from vanav.streams import Table
 from vanav.stats import chi2_ppf
 from vanav.trajectory import Trajectory
 

@@ -1,13 +1,18 @@
-"""Files in and out: dataset directories (CSV + suite.toml) and atomic output."""
+"""Readers and writers: dataset directories (CSV streams), ROS bags, atomic output.
+
+Readers turn files into the stream model of :mod:`vanav.streams` (tables, faults) plus what the
+file says of its suite and clock; :mod:`vanav.dataset` assembles the :class:`~vanav.dataset.Dataset`.
+The bag modules (:mod:`vanav.io.bag`) load rosbags on first use.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from vanav.io.atomic import atomic_write
-from vanav.io.table import STREAMS, TAG_COV_COLUMNS, Fault, StreamSpec, Table, read_stream, write_stream
+from vanav.io.csvstream import read_stream, write_stream
 
-__all__ = ["atomic_write", "STREAMS", "TAG_COV_COLUMNS", "Fault", "StreamSpec", "Table", "read_stream", "write_stream", "is_bag"]
+__all__ = ["atomic_write", "read_stream", "write_stream", "is_bag", "BAG_SUFFIXES"]
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 

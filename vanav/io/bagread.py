@@ -1,4 +1,4 @@
-"""Reading ROS1 / ROS2 (sqlite3, MCAP) bags of the recorded system into a Dataset.
+"""Reading ROS1 / ROS2 (sqlite3, MCAP) bags of the recorded system into the stream model.
 
 Header stamps, not receive times, are the measurement times; duplicate and out-of-order
 messages are dropped per topic and reported. The RTK INS (``sbg_driver``) becomes the ``truth``
@@ -14,14 +14,18 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from rosbags.highlevel import AnyReader
 
+from vanav.earth import llh_to_ned
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_quat
 from vanav.io.rostypes import typestore
-from vanav.io.table import TAG_COV_COLUMNS, Fault, Table
+from vanav.io.salvage import salvage
 from vanav.models.dvl import A50_BEAMS
+from vanav.streams import TAG_COV_COLUMNS, Fault, Table
+from vanav.suite import Suite
 
-__all__ = ["read_bag", "BEAM_TOLERANCE_M_S"]
+__all__ = ["read_bag", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES"]
 
 BEAM_TOLERANCE_M_S = 0.05  # reported velocity vs the beams' least-squares solution
 
@@ -156,8 +160,6 @@ def _collect_fixed(reader, conns, faults: list, source: str):
 def _scan_ros1(path: Path):
     """A complete ROS1 bag of known types, read by one sequential scan of its records (several
     times faster than the indexed reader); None to use the indexed reader instead."""
-    from vanav.io.salvage import salvage
-
     try:
         bag = salvage(path, typestore)
     except Exception:
@@ -169,8 +171,6 @@ def _scan_ros1(path: Path):
 
 def _salvaged(path: Path, exc: Exception):
     """A bag the indexed reader refused: read what is intact, or stop with one line."""
-    from vanav.io.salvage import salvage
-
     why = f"{type(exc).__name__}: {exc}"
     try:
         bag = salvage(path, typestore)
@@ -184,154 +184,176 @@ def _salvaged(path: Path, exc: Exception):
     return bag
 
 
-def read_bag(path: str | os.PathLike, suite=None):
-    """Read a ROS1 ``.bag``, a ROS2 bag folder (sqlite3 or MCAP) or a bare ``.mcap`` / ``.db3``."""
-    from rosbags.highlevel import AnyReader
+#: the message type vanav reads on each of the suite's ``[topics]``
+TOPIC_TYPES = {"imu": "sensor_msgs/msg/Imu", "dvl": "waterlinked_a50_ros_driver/msg/DVL",
+               "tag_pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
+               "tag_detections": "apriltag_ros/msg/AprilTagDetectionArray",
+               "rtk_nav": "sbg_driver/msg/SbgEkfNav", "rtk_euler": "sbg_driver/msg/SbgEkfEuler",
+               "gnss": "sensor_msgs/msg/NavSatFix"}
 
-    from vanav.dataset import Dataset
-    from vanav.earth import llh_to_ned
-    from vanav.suite import default_suite, load_suite
 
+def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], list[Fault], int]:
+    """Read a ROS1 ``.bag``, a ROS2 bag folder (sqlite3 or MCAP) or a bare ``.mcap`` / ``.db3``
+    with the topics of ``suite.topics``: ``(streams, faults, t0_ns)``, the streams on the clock
+    ``t0_ns`` (the suite's, else the first IMU stamp). :func:`vanav.load` makes the Dataset."""
     path = Path(path)
     src = str(path)
-    if suite is None:
-        the_suite = default_suite()
-        warnings.warn(f"{src}: no suite given; assuming the paper's sensor suite (vanav.suite.default_suite)", DataWarning, stacklevel=2)
-    elif isinstance(suite, (str, os.PathLike)):
-        the_suite = load_suite(suite)
-    else:
-        the_suite = suite
-    topics = the_suite.topics
-    ros = 1 if path.suffix == ".bag" else 2
-    reader = _scan_ros1(path) if ros == 1 else None
-    if reader is None:
-        try:
-            reader = AnyReader([path], default_typestore=typestore(ros))
-            reader.open()
-        except Exception as exc:
-            reader = _salvaged(path, exc)
+    topics = suite.topics
+    reader = _open(path)
     faults: list[Fault] = []
     try:
-        by_topic = {}
-        for c in reader.connections:
-            by_topic.setdefault(c.topic, []).append(c)
-        if topics.imu not in by_topic:
-            raise InputError(f"{src}: required topic {topics.imu} missing (topics in the bag: {', '.join(sorted(by_topic)) or 'none'})")
-        for c in reader.connections:
-            if c.msgtype not in reader.typestore.types:
-                raise InputError(f"{src}: topic {c.topic}: unknown message type {c.msgtype} and no definition in the bag")
-        expected = {topics.imu: "sensor_msgs/msg/Imu", topics.dvl: "waterlinked_a50_ros_driver/msg/DVL",
-                    topics.tag_pose: "geometry_msgs/msg/PoseWithCovarianceStamped",
-                    topics.tag_detections: "apriltag_ros/msg/AprilTagDetectionArray",
-                    topics.rtk_nav: "sbg_driver/msg/SbgEkfNav", topics.rtk_euler: "sbg_driver/msg/SbgEkfEuler",
-                    topics.gnss: "sensor_msgs/msg/NavSatFix"}
-        for c in reader.connections:
-            want = expected.get(c.topic)
-            if want is not None and c.msgtype != want:
-                raise InputError(f"{src}: topic {c.topic} has type {c.msgtype}, vanav reads it as {want} (see [topics])")
+        by_topic = _check_topics(reader, topics, src)
 
         def get(topic):
             return _collect(reader, by_topic[topic], topic, faults, src) if topic in by_topic else (np.zeros(0, np.int64), [])
 
-        fast = _collect_fixed(reader, by_topic[topics.imu], faults, src)
-        if fast is not None:
-            s_imu, f = fast
-            acc, gyr = f["linear_acceleration"], f["angular_velocity"]
-        else:
-            s_imu, m_imu = get(topics.imu)
-            acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in m_imu])
-            gyr = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in m_imu])
-        if s_imu.size == 0:
-            raise InputError(f"{src}: topic {topics.imu}: no messages")
-        t0 = the_suite.dataset.t0_ns if the_suite.dataset.t0_ns else int(s_imu[0])
+        s_imu, imu = _read_imu(reader, by_topic, topics.imu, get, faults, src)
+        t0 = suite.dataset.t0_ns if suite.dataset.t0_ns else int(s_imu[0])
 
         def secs(stamps):
             return (stamps - t0) / 1e9
 
-        streams = {"imu": Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.column_stack([secs(s_imu), acc, gyr]))}
-
+        streams = {"imu": Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.column_stack([secs(s_imu), imu]))}
         s_dvl, m_dvl = get(topics.dvl)
         if m_dvl:
-            rows = []
-            inconsistent = []
-            for i, m in enumerate(m_dvl):
-                v = np.array([m.velocity.x, m.velocity.y, m.velocity.z])
-                valid = bool(m.velocity_valid)
-                beams = list(m.beams)
-                if beams:
-                    valid = valid and len(beams) == 4 and all(b.valid for b in beams)
-                    if valid:
-                        bv = np.array([b.velocity for b in sorted(beams, key=lambda b: b.id)])
-                        v_ls = np.linalg.lstsq(A50_BEAMS, bv, rcond=None)[0]
-                        if np.linalg.norm(v_ls - v) > BEAM_TOLERANCE_M_S:
-                            valid = False
-                            inconsistent.append(i)
-                rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
-            if inconsistent:
-                faults.append(Fault(f"{src}:{topics.dvl}", "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent)))
-            streams["dvl"] = Table(("t", "vx", "vy", "vz", "valid", "altitude", "fom"), np.column_stack([secs(s_dvl), rows]))
-
+            streams["dvl"] = Table(("t", "vx", "vy", "vz", "valid", "altitude", "fom"),
+                                   np.column_stack([secs(s_dvl), _dvl_rows(m_dvl, faults, f"{src}:{topics.dvl}")]))
         s_tag, m_tag = get(topics.tag_pose)
         if m_tag:
-            s_det, m_det = get(topics.tag_detections)
-            det_count = {int(s): len(m.detections) for s, m in zip(s_det, m_det)}
-            if not det_count:
-                warnings.warn(f"{src}: no {topics.tag_detections}; assuming {the_suite.tags.min_tags if the_suite.tags else 2} "
-                              "tags in every bundle pose", DataWarning, stacklevel=2)
-            n_default = the_suite.tags.min_tags if the_suite.tags else 2
-            iu = np.triu_indices(6)
-            rows = []
-            for s, m in zip(s_tag, m_tag):
-                p = m.pose.pose.position
-                o = m.pose.pose.orientation
-                t_vec = np.array([p.x, p.y, p.z])
-                q = np.array([o.w, o.x, o.y, o.z])
-                cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6)
-                if topics.tag_pose_convention == "bundle_in_camera":
-                    R = quat_to_rot(q / np.linalg.norm(q))
-                    t_vec = -R.T @ t_vec
-                    q = rot_to_quat(R.T)
-                rows.append([*t_vec, *q, det_count.get(int(s), n_default), *cov[iu]])
             streams["tag_pose"] = Table(("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS,
-                                        np.column_stack([secs(s_tag), rows]))
-
+                                        np.column_stack([secs(s_tag), _tag_rows(s_tag, m_tag, get, suite, src)]))
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
             streams["gnss"] = Table(("t", "lat_deg", "lon_deg", "alt_m", "sigma_m"), np.column_stack([
                 secs(s_gnss), [[m.latitude, m.longitude, m.altitude,
                                 math.sqrt(max(m.position_covariance[0], 0.0)) or float("nan")] for m in m_gnss]]))
-
-        nav = _read_rtk(reader, by_topic, topics, faults, src)
-        if nav is not None:
-            s_nav, vel, llh, s_eul, ang = nav
-            mu0, l0, h0 = the_suite.site.origin_rad()
-            j = np.clip(np.searchsorted(s_eul, s_nav), 0, len(s_eul) - 1)
-            jm = np.clip(j - 1, 0, len(s_eul) - 1)
-            j = np.where(np.abs(s_eul[jm] - s_nav) < np.abs(s_eul[j] - s_nav), jm, j)
-            ok = np.abs(s_eul[j] - s_nav) <= 20_000_000  # an attitude within 20 ms
-            if np.any(ok):
-                p = llh_to_ned(np.radians(llh[ok, 0]), np.radians(llh[ok, 1]), llh[ok, 2], mu0, l0, h0)
-                a = ang[j[ok]]
-                q = euler_to_quat(a[:, 0], a[:, 1], a[:, 2])
-                rtk = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-                            np.column_stack([secs(s_nav[ok]), p, vel[ok], q]))
-                streams["rtk"] = rtk
-                streams["truth"] = rtk
+        rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
+        if rtk is not None:
+            streams["rtk"] = streams["truth"] = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
+                                                      np.column_stack([secs(rtk[0]), rtk[1]]))
     except InputError:
         raise
     except Exception as exc:  # a truncated or corrupt bag: say so, with the topic counts read so far
         raise InputError(f"{src}: the bag ends early or is corrupt ({type(exc).__name__}: {exc})") from None
     finally:
         reader.close()
-    for f in faults:
-        warnings.warn(f.message(), DataWarning, stacklevel=2)
-    info = the_suite.dataset
-    if not info.t0_ns:
-        import dataclasses
+    return streams, faults, t0
 
-        info = dataclasses.replace(info, t0_ns=t0, name=info.name or path.stem)
-    ds = Dataset(suite=the_suite.replace(dataset=info), faults=faults, source=src, **streams)
-    return ds
+
+def _open(path: Path):
+    """A reader over the bag: one sequential scan for a complete ROS1 bag, rosbags' reader
+    otherwise, and the salvaged intact part of a bag that reader refuses."""
+    reader = _scan_ros1(path) if path.suffix == ".bag" else None
+    if reader is None:
+        try:
+            reader = AnyReader([path], default_typestore=typestore(1 if path.suffix == ".bag" else 2))
+            reader.open()
+        except Exception as exc:
+            reader = _salvaged(path, exc)
+    return reader
+
+
+def _check_topics(reader, topics, src: str) -> dict:
+    """The bag's connections by topic, after checking that the IMU topic is there and that every
+    topic vanav reads has the type it reads it as."""
+    by_topic: dict = {}
+    for c in reader.connections:
+        by_topic.setdefault(c.topic, []).append(c)
+    if topics.imu not in by_topic:
+        raise InputError(f"{src}: required topic {topics.imu} missing (topics in the bag: {', '.join(sorted(by_topic)) or 'none'})")
+    for c in reader.connections:
+        if c.msgtype not in reader.typestore.types:
+            raise InputError(f"{src}: topic {c.topic}: unknown message type {c.msgtype} and no definition in the bag")
+    expected = {getattr(topics, key): want for key, want in TOPIC_TYPES.items()}
+    for c in reader.connections:
+        want = expected.get(c.topic)
+        if want is not None and c.msgtype != want:
+            raise InputError(f"{src}: topic {c.topic} has type {c.msgtype}, vanav reads it as {want} (see [topics])")
+    return by_topic
+
+
+def _read_imu(reader, by_topic, topic: str, get, faults: list, src: str):
+    """``(stamps, [f(3), w(3)] rows)`` of the IMU topic, decoded from the bytes where the layout allows."""
+    fast = _collect_fixed(reader, by_topic[topic], faults, src)
+    if fast is not None:
+        s_imu, f = fast
+        acc, gyr = f["linear_acceleration"], f["angular_velocity"]
+    else:
+        s_imu, m_imu = get(topic)
+        acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in m_imu])
+        gyr = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in m_imu])
+    if s_imu.size == 0:
+        raise InputError(f"{src}: topic {topic}: no messages")
+    return s_imu, np.column_stack([acc, gyr])
+
+
+def _dvl_rows(msgs, faults: list, source: str) -> list:
+    """``[vx, vy, vz, valid, altitude, fom]`` per A50 report; valid only with all four beams
+    locked and the reported velocity consistent with the beams' least-squares solution."""
+    rows = []
+    inconsistent = []
+    for i, m in enumerate(msgs):
+        v = np.array([m.velocity.x, m.velocity.y, m.velocity.z])
+        valid = bool(m.velocity_valid)
+        beams = list(m.beams)
+        if beams:
+            valid = valid and len(beams) == 4 and all(b.valid for b in beams)
+            if valid:
+                bv = np.array([b.velocity for b in sorted(beams, key=lambda b: b.id)])
+                v_ls = np.linalg.lstsq(A50_BEAMS, bv, rcond=None)[0]
+                if np.linalg.norm(v_ls - v) > BEAM_TOLERANCE_M_S:
+                    valid = False
+                    inconsistent.append(i)
+        rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
+    if inconsistent:
+        faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent)))
+    return rows
+
+
+def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
+    """``[x, y, z, qw, qx, qy, qz, n_tags, cov(21)]`` per bundle pose, as ``T_cam^tag``; the tag
+    count from the detections topic at the same stamp."""
+    topics = suite.topics
+    s_det, m_det = get(topics.tag_detections)
+    det_count = {int(s): len(m.detections) for s, m in zip(s_det, m_det)}
+    n_default = suite.tags.min_tags if suite.tags else 2
+    if not det_count:
+        warnings.warn(f"{src}: no {topics.tag_detections}; assuming {n_default} tags in every bundle pose",
+                      DataWarning, stacklevel=4)
+    iu = np.triu_indices(6)
+    rows = []
+    for s, m in zip(stamps, msgs):
+        p = m.pose.pose.position
+        o = m.pose.pose.orientation
+        t_vec = np.array([p.x, p.y, p.z])
+        q = np.array([o.w, o.x, o.y, o.z])
+        cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6)
+        if topics.tag_pose_convention == "bundle_in_camera":
+            R = quat_to_rot(q / np.linalg.norm(q))
+            t_vec = -R.T @ t_vec
+            q = rot_to_quat(R.T)
+        rows.append([*t_vec, *q, det_count.get(int(s), n_default), *cov[iu]])
+    return rows
+
+
+def _rtk_rows(reader, by_topic, topics, faults: list, src: str, suite: Suite):
+    """``(stamps, [n, e, d, vn, ve, vd, qw, qx, qy, qz] rows)`` of the RTK INS, each navigation
+    solution paired with the attitude within 20 ms; None without both topics."""
+    nav = _read_rtk(reader, by_topic, topics, faults, src)
+    if nav is None:
+        return None
+    s_nav, vel, llh, s_eul, ang = nav
+    mu0, l0, h0 = suite.site.origin_rad()
+    j = np.clip(np.searchsorted(s_eul, s_nav), 0, len(s_eul) - 1)
+    jm = np.clip(j - 1, 0, len(s_eul) - 1)
+    j = np.where(np.abs(s_eul[jm] - s_nav) < np.abs(s_eul[j] - s_nav), jm, j)
+    ok = np.abs(s_eul[j] - s_nav) <= 20_000_000  # an attitude within 20 ms
+    if not np.any(ok):
+        return None
+    p = llh_to_ned(np.radians(llh[ok, 0]), np.radians(llh[ok, 1]), llh[ok, 2], mu0, l0, h0)
+    a = ang[j[ok]]
+    q = euler_to_quat(a[:, 0], a[:, 1], a[:, 2])
+    return s_nav[ok], np.column_stack([p, vel[ok], q])
 
 
 def _read_rtk(reader, by_topic, topics, faults, src):

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from vanav.dataset import Dataset
-from vanav.io.table import Table
+from vanav.streams import Table
 from vanav.earth import gravity
 from vanav.sim.scenarios import MANOEUVRES, SCENARIOS, Scenario, get_scenario
 from vanav.sim.sensors import (

@@ -25,7 +25,7 @@ import numpy as np
 
 from vanav.earth import ned_to_llh
 from vanav.geometry import euler_to_rot, rot_to_quat, so3_exp
-from vanav.io.table import TAG_COV_COLUMNS, Table
+from vanav.streams import TAG_COV_COLUMNS, Table
 from vanav.models import DvlModel, ImuModel, TagBundleModel, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory

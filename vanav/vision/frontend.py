@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from vanav.errors import InputError
-from vanav.io.table import TAG_COV_COLUMNS, Table
+from vanav.streams import TAG_COV_COLUMNS, Table
 from vanav.models import TagBundleModel
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import TagDetector

@@ -1,25 +1,24 @@
-"""Time-ordered sensor streams and their CSV files (the dataset directory of interfaces.md).
+"""The in-memory stream model: what a mission's sensor streams are, independent of any file.
 
 A :class:`Table` is one stream: named float64 columns, ``t`` first, strictly increasing.
-:func:`read_stream` parses and validates one CSV file. Fatal faults raise
-:class:`~vanav.errors.InputError` with one line naming file, line and column; recoverable
-ones drop the row and are returned as :class:`Fault` records (and warned about by the caller).
+:data:`STREAMS` names every stream of a dataset with its columns and the physical checks of its
+rows (:class:`StreamSpec`); :func:`validate_rows` applies them, the same for every reader
+(CSV files, bags): fatal faults raise :class:`~vanav.errors.InputError` with one line naming
+the source, row and column; recoverable ones drop the row and come back as :class:`Fault`
+records (the caller warns about them). Nothing here reads or writes a file.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from vanav.errors import InputError
-from vanav.io.atomic import atomic_write
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "TAG_COV_COLUMNS", "read_stream", "write_stream"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TAG_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
@@ -152,82 +151,37 @@ STREAMS: dict[str, StreamSpec] = {
     ),
 }
 
+#: the dataset's streams in their canonical order (``imu`` first, the only required one)
+STREAM_NAMES = tuple(STREAMS)
+
 QUAT_NORM_TOL = 0.01  # |norm(q) - 1| above this: not a rotation, the row is dropped
 
 
-def _parse_error_location(path: str, header: list[str], rows: list[list[str]], first_line: int) -> InputError:
-    for i, row in enumerate(rows):
-        for j, cell in enumerate(row):
-            if cell.strip() == "":
-                continue
-            try:
-                float(cell)
-            except ValueError:
-                return InputError(f"{path}: line {first_line + i}, column '{header[j]}': {cell.strip()!r} is not a number")
-    return InputError(f"{path}: could not be parsed as numbers")
 
 
-def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[float, float] | None = None) -> tuple[Table, list[Fault]]:
-    """Read and validate one CSV stream. Returns the table (only the spec's columns) and faults."""
-    path = Path(path)
-    name = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{name}: missing file") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
-    lines = text.splitlines()
-    if not lines or not lines[0].strip():
-        raise InputError(f"{name}: empty file (expected a header line: {','.join(spec.required)})")
-    header = [h.strip() for h in lines[0].split(",")]
-    for col in spec.required:
-        if col not in header:
-            raise InputError(f"{name}: missing column '{col}' (header has: {','.join(header)})")
-    if len(set(header)) != len(header):
-        dup = next(h for h in header if header.count(h) > 1)
-        raise InputError(f"{name}: column '{dup}' appears twice in the header")
-    columns = list(spec.required)
-    for group in spec.optional:
-        present = [c for c in group if c in header]
-        if present and len(present) != len(group):
-            missing = next(c for c in group if c not in header)
-            raise InputError(f"{name}: missing column '{missing}' (columns {group[0]}..{group[-1]} come together)")
-        if present:
-            columns.extend(group)
+def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, rows: np.ndarray, source: str,
+                  fault_source: str | None = None, imu_limits: tuple[float, float] | None = None,
+                  row_word: str = "line") -> tuple[Table, list[Fault]]:
+    """Check one stream's rows as every reader must: drop (and return as faults) rows with
+    non-finite values, quaternions off unit norm, values that fail the spec's physical checks or
+    an IMU's sensor range; stop with one line on timestamps that repeat or go backwards.
 
-    # Data rows: keep line numbers (1-based, header = line 1) for messages.
-    line_no: list[int] = []
-    rows: list[list[str]] = []
-    ncol = len(header)
-    for k, ln in enumerate(lines[1:], start=2):
-        if not ln.strip():
-            continue
-        cells = ln.split(",")
-        if len(cells) != ncol:
-            raise InputError(f"{name}: line {k}: {len(cells)} fields, but the header has {ncol}")
-        rows.append(cells)
-        line_no.append(k)
-    if not rows:
-        raise InputError(f"{name}: no data rows")
-    take = [header.index(c) for c in columns]
-    raw = np.array(rows, dtype=str)[:, take]
-    raw = np.char.strip(raw)
-    empty = raw == ""
-    raw[empty] = "nan"
-    try:
-        data = raw.astype(np.float64)
-    except ValueError:
-        raise _parse_error_location(name, columns, [[r[j] for j in take] for r in rows], 2) from None
-    lines_arr = np.asarray(line_no)
-
+    ``rows`` numbers the rows for messages (file lines, or message indices in a topic, named by
+    ``row_word``); ``source`` names the stream in errors, ``fault_source`` (default ``source``) in
+    the fault records.
+    """
+    columns = list(columns)
+    data = np.asarray(data, dtype=np.float64).reshape(-1, len(columns))
+    rows = np.asarray(rows)
+    n_rows = data.shape[0]
+    fault_source = source if fault_source is None else fault_source
     faults: list[Fault] = []
 
     def drop(bad: np.ndarray, reason: str):
-        nonlocal data, lines_arr
+        nonlocal data, rows
         if np.any(bad):
-            faults.append(Fault(path.name, reason, tuple(int(x) for x in lines_arr[bad])))
-            data, lines_arr = data[~bad], lines_arr[~bad]
+            faults.append(Fault(fault_source, reason, tuple(int(x) for x in rows[bad])))
+            data, rows = data[~bad], rows[~bad]
 
     drop(~np.all(np.isfinite(data), axis=1), "NaN/Inf or empty values")
     if spec.quaternion is not None:
@@ -242,7 +196,7 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
         tab = Table(columns, data)
         drop(np.any(np.abs(tab[["wx", "wy", "wz"]]) > gyr_lim, axis=1), f"angular rate beyond the sensor range {gyr_lim:g} rad/s")
     if data.shape[0] == 0:
-        raise InputError(f"{name}: no usable data rows (all {len(rows)} were dropped: {faults[0].reason})")
+        raise InputError(f"{source}: no usable data rows (all {n_rows} were dropped: {faults[0].reason})")
 
     dt = np.diff(data[:, 0])
     bad = np.flatnonzero(dt <= 0.0)
@@ -250,22 +204,7 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
         i = int(bad[0])
         what = "repeats" if dt[i] == 0 else "goes backwards from"
         raise InputError(
-            f"{name}: line {int(lines_arr[i + 1])}, column 't': {data[i + 1, 0]!r} {what} the previous t = {data[i, 0]!r} "
+            f"{source}: {row_word} {int(rows[i + 1])}, column 't': {data[i + 1, 0]!r} {what} the previous t = {data[i, 0]!r} "
             "(timestamps must increase)"
         )
     return Table(columns, data), faults
-
-
-def _fmt_column(values: np.ndarray, integer: bool) -> list[str]:
-    if integer and np.all(values == np.round(values)):
-        return [str(int(v)) for v in values]
-    return [repr(float(v)) for v in values]
-
-
-def write_stream(path: str | os.PathLike, table: Table, spec: StreamSpec | None = None) -> None:
-    """Write one stream as CSV, atomically, with shortest round-trip float formatting."""
-    integer = set(spec.integer) if spec else set()
-    cols = [_fmt_column(table.data[:, j], c in integer) for j, c in enumerate(table.columns)]
-    with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
-        fh.write(",".join(table.columns) + "\n")
-        fh.writelines(",".join(r) + "\n" for r in zip(*cols))
