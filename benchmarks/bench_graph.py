@@ -81,7 +81,7 @@ def _breakdown(ds, config, repeat):
         tr = run_fixed_lag(ds, config, smoother_factory=lambda lag: _TimedSmoother(default_smoother(config, lag), clock))
         total = time.perf_counter() - t0
         if best is None or total < best[0]:
-            best = (total, dict(clock), tr.stats["keyframes"])
+            best = (total, dict(clock), tr.stats.keyframes)
     total, clock, K = best
     g = sum(clock.values())
     parts = ", ".join(f"{k} {v:.3f} s" for k, v in sorted(clock.items(), key=lambda kv: -kv[1]))
@@ -100,7 +100,7 @@ def main():
     T = ds.duration
     print(f"mission: {T:.0f} s, {len(ds.imu)} IMU samples, {len(ds.dvl)} DVL, {len(ds.tag_pose)} tag poses")
     warm = ds.between(40.0, 50.0)  # compile / load the numba caches first
-    run_mekf(warm), run_batch(warm), run_fixed_lag(warm)
+    run_batch(warm, init=run_mekf(warm)), run_fixed_lag(warm)
 
     t_mekf, m = _median(lambda: run_mekf(ds), args.repeat)
     t_batch, b = _median(lambda: run_batch(ds, init=m), args.repeat)
@@ -118,8 +118,8 @@ def main():
     row("batch smoother incl. its MEKF init", t_batch + t_mekf, b)
     row("fixed-lag smoother", t_fl, fl)
     row("fixed-lag smoother, DVL calibration off", t_fl_off, fl_off)
-    parts = ", ".join(f"{k} {v:.3f} s" for k, v in b.stats["timings_s"].items())
-    print(f"batch parts (last run): {parts}; {b.stats['iterations']} iterations, {b.stats['keyframes']} keyframes")
+    parts = ", ".join(f"{k} {v:.3f} s" for k, v in b.stats.timings_s.items())
+    print(f"batch parts (last run): {parts}; {b.stats.iterations} iterations, {b.stats.keyframes} keyframes")
     if args.breakdown:
         print("fixed-lag breakdown (best of the runs):", _breakdown(ds, GraphConfig(), args.repeat))
         print("  DVL calibration off:", _breakdown(ds, GraphConfig(dvl_calibration="off"), args.repeat))

@@ -11,6 +11,6 @@ shared sensor-model layer (:mod:`vanav.models`).
 
 from vanav.filters.mekf import MODE_NAMES, Mekf, MekfConfig
 from vanav.filters.realtime import RealtimeMekf
-from vanav.filters.replay import initial_state, run_mekf
+from vanav.filters.replay import initial_state, run_mekf, schedule_aids
 
-__all__ = ["Mekf", "MekfConfig", "MODE_NAMES", "RealtimeMekf", "run_mekf", "initial_state"]
+__all__ = ["Mekf", "MekfConfig", "MODE_NAMES", "RealtimeMekf", "run_mekf", "schedule_aids", "initial_state"]

@@ -33,7 +33,8 @@ import numpy as np
 
 from vanav.earth import gravity
 from vanav.errors import InputError
-from vanav.models import Aid, ImuModel, ImuSample, NavState
+from vanav.measurements import AID_STREAMS, MODES, Events
+from vanav.models import ImuModel, NavState
 from vanav.stats import chi2_ppf
 from vanav.suite import InitialStateConfig, Suite, extension_table
 
@@ -41,7 +42,9 @@ from vanav.filters import _core as core
 
 __all__ = ["Mekf", "MekfConfig", "MODE_NAMES"]
 
+#: the compiled core's mode codes (``S_MODE``) as the trajectory's labels of :data:`vanav.measurements.MODES`
 MODE_NAMES = ("ins", "dead-reckoning")
+assert set(MODE_NAMES) <= set(MODES)
 _DR = {"off": core.DR_OFF, "propagate": core.DR_PROPAGATE, "freeze": core.DR_FREEZE}
 
 
@@ -92,7 +95,7 @@ class MekfConfig:
         for k, p in self.gates.items():
             if p is not None and not (0.0 < float(p) < 1.0):
                 raise InputError(f"[mekf] gates.{k}: {p!r} is not a probability in (0, 1)")
-        unknown = set(self.aids) - {"dvl", "tags", "gnss", "position"}
+        unknown = set(self.aids) - set(AID_STREAMS)
         if unknown:
             raise InputError(f"[mekf] aids: unknown stream(s) {', '.join(sorted(unknown))}")
 
@@ -131,40 +134,6 @@ class MekfConfig:
     def gate_threshold(self, sensor: str, dim: int) -> float:
         p = self.gates.get(sensor)
         return 0.0 if p is None else chi2_ppf(float(p), dim)
-
-
-class Events:
-    """Aids packed into the arrays the compiled core reads."""
-
-    def __init__(self, n: int):
-        self.typ = np.zeros(n, dtype=np.int64)
-        self.z = np.zeros((n, 3))
-        self.R = np.zeros((n, 3, 3))
-        self.lever = np.zeros((n, 3))
-        self.Rd = np.tile(np.eye(3), (n, 1, 1))
-        self.flag = np.zeros(n, dtype=np.int64)
-        self.absolute = np.zeros(n, dtype=np.bool_)
-        self.gate = np.zeros(n)
-        self.nis = np.full(n, np.nan)
-        self.status = np.zeros(n, dtype=np.int64)
-        self.sensor: list[str] = [""] * n
-
-    def put(self, i: int, aid: Aid, gate: float, imu_present: bool = True) -> None:
-        d = aid.dim
-        self.typ[i] = aid.typ
-        self.z[i, :d] = aid.z
-        self.R[i, :d, :d] = aid.R
-        for k in range(d, 3):
-            self.R[i, k, k] = 1.0
-        self.lever[i] = aid.lever_arm
-        self.Rd[i] = aid.R_d
-        self.flag[i] = aid._flag(ImuSample(np.zeros(3), np.zeros(3)) if imu_present else None)
-        self.absolute[i] = aid.absolute
-        self.gate[i] = gate
-        self.sensor[i] = aid.name
-
-    def args(self):
-        return (self.typ, self.z, self.R, self.lever, self.Rd, self.flag, self.absolute, self.gate)
 
 
 def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:

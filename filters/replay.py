@@ -13,30 +13,33 @@ import time
 import numpy as np
 
 from vanav.dataset import Dataset
-from vanav.measurements import collect_measurements, complete_suite, initial_state, tag_model
+from vanav.earth import gravity
+from vanav.measurements import Events, collect_measurements, complete_suite, initial_state, mode_labels, tag_model
 from vanav.models import GravityAid, ImuModel
+from vanav.runstats import MekfStats, NisSeries
 from vanav.trajectory import Trajectory
 
 from vanav.filters import _core as core
-from vanav.filters.mekf import MODE_NAMES, Events, MekfConfig, initial_covariance
+from vanav.filters.mekf import MODE_NAMES, MekfConfig, initial_covariance
 
-__all__ = ["run_mekf", "initial_state"]
+__all__ = ["run_mekf", "schedule_aids", "initial_state"]
 
 _PRIORITY = {"tag_position": 0, "tag_heading": 1, "gnss": 2, "position": 3, "gravity": 4, "dvl": 5}
 
 
-def _collect_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int, stats: dict):
-    """(imu index, aid) pairs for every usable measurement (at the first IMU sample at or after
-    its time), the gravity aids stacked with them, and the tag model."""
-    meas, counts, tags = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient)
-    stats.update(counts)
+def schedule_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int = 0):
+    """``(items, counts)``: ``(imu index, aid)`` pairs for every usable measurement, at the first
+    IMU sample at or after its time and from sample ``k0`` on, with the gravity aids stacked with
+    them, in the order the filter stacks them; and the acceptance counts per stream. Feeding each
+    sample's aids to :meth:`Mekf.step` reproduces :func:`run_mekf`."""
+    meas, counts, _ = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient)
     ks = np.searchsorted(t_imu, np.array([tm for tm, _ in meas]) - 1e-9) if meas else np.zeros(0, dtype=np.int64)
     items = [(int(k), aid) for k, (_, aid) in zip(ks, meas) if k0 <= k < t_imu.size]
     if cfg.gravity_aid != "never":
         kk = sorted({k for k, a in items if (a.absolute or cfg.gravity_aid == "always")})
         items.extend((k, GravityAid(cfg.gravity_sigma**2)) for k in kk)
     items.sort(key=lambda ka: (ka[0], _PRIORITY.get(ka[1].name, 9)))
-    return items, tags
+    return items, counts
 
 
 def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = False) -> Trajectory:
@@ -50,16 +53,14 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     f_b, w_b = np.ascontiguousarray(f_b), np.ascontiguousarray(w_b)
     tags = tag_model(ds)
     k0, x0, init_source = initial_state(ds, tags, f_b)
-    stats: dict = {"initialised_from": init_source}
-    items, _ = _collect_aids(ds, cfg, t_imu, k0, stats)
+    stats = MekfStats(backend="mekf", initialised_from=init_source)
+    items, stats.streams = schedule_aids(ds, cfg, t_imu, k0)
 
     ev = Events(len(items))
     ev_k = np.empty(len(items), dtype=np.int64)
     for i, (k, aid) in enumerate(items):
         ev.put(i, aid, cfg.gate_threshold(aid.name, aid.dim))
         ev_k[i] = k - k0
-
-    from vanav.earth import gravity
 
     g = float(gravity(ds.suite.site.latitude_rad))
     P0 = initial_covariance(ds.suite.initial_state)
@@ -78,43 +79,22 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     gaps = core.replay_core(t, f_b[k0:], w_b[k0:], x, P, P0, vhold, st, imu.Q_continuous(), cfgv, ev_k, *ev.args(),
                             ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s)
 
-    nis: dict = {}
+    nis: dict[str, NisSeries] = {}
     sensors = np.array(ev.sensor, dtype=object)
-    stats["gated"], stats["updates"] = {}, {}
     for name in sorted(set(ev.sensor)):
         mine = sensors == name
         seen = mine & (ev.status != core.EV_UNUSED) & (ev.status != core.EV_HOLD)
-        nis[name] = (t[ev_k[seen]], ev.nis[seen], ev.status[seen] == core.EV_ACCEPTED)
-        stats["gated"][name] = int(np.sum(mine & (ev.status == core.EV_GATED)))
-        stats["updates"][name] = int(np.sum(mine & (ev.status == core.EV_ACCEPTED)))
-    stats["dead_reckoning_holds"] = int(np.sum(ev.status == core.EV_HOLD))
-    stats["covariance_resets"] = int(st[core.S_N_RESETS])
-    stats["covariance_repairs"] = int(st[core.S_N_REPAIRS])
-    stats["imu_gaps_bridged"] = int(gaps)
-    stats["imu_samples"] = int(n)
-    stats["run_time_s"] = time.perf_counter() - wall0
+        dim = int(ev.dim[mine][0])
+        nis[name] = NisSeries(t[ev_k[seen]], ev.nis[seen], ev.status[seen] == core.EV_ACCEPTED, dim)
+        stats.gated[name] = int(np.sum(mine & (ev.status == core.EV_GATED)))
+        stats.updates[name] = int(np.sum(mine & (ev.status == core.EV_ACCEPTED)))
+    stats.dead_reckoning_holds = int(np.sum(ev.status == core.EV_HOLD))
+    stats.covariance_resets = int(st[core.S_N_RESETS])
+    stats.covariance_repairs = int(st[core.S_N_REPAIRS])
+    stats.imu_gaps_bridged = int(gaps)
+    stats.imu_samples = int(n)
+    stats.run_time_s = time.perf_counter() - wall0
     mode_names = np.array(MODE_NAMES, dtype=object)[out_mode]
     # label INS instants by what aided them most recently: tag/gnss/position or dvl
-    return Trajectory(t.copy(), out_x, out_sig, _mode_labels(mode_names, t, items, k0), "mekf", out_ppa,
+    return Trajectory(t.copy(), out_x, out_sig, mode_labels(t, ev.sensor, t[ev_k], base=mode_names), "mekf", out_ppa,
                       ds.t0_ns, stats, nis)
-
-
-def _mode_labels(mode_names: np.ndarray, t: np.ndarray, items, k0: int) -> np.ndarray:
-    """``dead-reckoning`` in dropout; otherwise ``tag``/``gnss``/``position`` if such an aid came
-    within the last second, else ``dvl`` if a DVL sample did, else ``ins``."""
-    labels = np.array(mode_names, dtype=object)
-    last = {"tag": -np.inf, "gnss": -np.inf, "position": -np.inf, "dvl": -np.inf}
-    by_k: dict[int, set] = {}
-    for k, aid in items:
-        key = "tag" if aid.name.startswith("tag") else aid.name
-        if key in last:
-            by_k.setdefault(k - k0, set()).add(key)
-    for k in range(t.size):
-        for key in by_k.get(k, ()):
-            last[key] = t[k]
-        if labels[k] == "dead-reckoning":
-            continue
-        recent = [key for key in ("tag", "gnss", "position", "dvl") if t[k] - last[key] <= 1.0]
-        labels[k] = recent[0] if recent else "ins"
-    return labels.astype(str)
-

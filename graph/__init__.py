@@ -8,7 +8,7 @@ Installed as ``vanav.graph`` (setuptools ``package-dir``). Both read the shared 
 layer (:mod:`vanav.models`, :mod:`vanav.measurements`) as the MEKF does.
 """
 
-from vanav.graph.common import GraphConfig
+from vanav.graph.config import GraphConfig
 from vanav.graph.batch import run_batch
 from vanav.graph.fixed_lag import run_fixed_lag
 

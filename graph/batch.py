@@ -23,13 +23,16 @@ from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
 from vanav.errors import DataWarning
+from vanav.runstats import BatchStats, DvlCalibration
 from vanav.trajectory import Trajectory
 
 from vanav.graph import _kernels as kern
-from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_bias, insert_state, keyframe_trajectory,
-                                nis_by_sensor, priors, states_from_values, to_bias)
+from vanav.graph.config import GraphConfig
+from vanav.graph.gtsam_shims import C, insert_bias, insert_state, states_from_values, to_bias
+from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
+from vanav.graph.problem import Problem, build_problem, priors
 
-__all__ = ["run_batch", "measurement_factors", "imu_graph"]
+__all__ = ["run_batch", "optimise", "marginals", "measurement_factors", "imu_graph"]
 
 
 def measurement_factors(prob: Problem, A, b, dim, meas=None, split: bool = False) -> list:
@@ -75,12 +78,6 @@ def _factors(prob: Problem, A, b, dim, anchor, cal: bool) -> list:
     return out
 
 
-def calibration_report(cal: np.ndarray, cov: np.ndarray | None) -> dict:
-    sd = np.full(6, np.nan) if cov is None else np.sqrt(np.diag(cov))
-    return {"scale": cal[0:3].tolist(), "scale_sigma": sd[0:3].tolist(),
-            "misalignment_deg": np.degrees(cal[3:6]).tolist(), "misalignment_sigma_deg": np.degrees(sd[3:6]).tolist()}
-
-
 def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.NonlinearFactorGraph:
     """Priors, the IMU factors of every keyframe interval (bias linearisation point from ``xk``)
     and, for Gauss-Markov biases, the bias steps ``(b(k+1) - phi b(k)) / sd``: linear in the
@@ -112,12 +109,11 @@ def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.No
 
 
 def _initial_guess(prob: Problem, init: Trajectory | None) -> np.ndarray:
-    """Keyframe states from a trajectory (default: the MEKF's), or IMU prediction from x0."""
+    """Keyframe states from a trajectory (``init``, e.g. the MEKF's), or IMU prediction from x0."""
     cfg = prob.cfg
     if init is None and cfg.init == "mekf":
-        from vanav.filters import run_mekf
-
-        init = run_mekf(prob.ds)
+        raise ValueError("run_batch: [graph] init = \"mekf\" needs the MEKF's trajectory as init= "
+                         "(vanav.run(ds, \"batch\") runs the MEKF first and passes it)")
     if init is not None:
         j = np.clip(np.searchsorted(init.t, prob.kf_t - 1e-9), 0, len(init) - 1)
         xk = init.x[j].copy()
@@ -144,7 +140,7 @@ def _fill_marginals(marg, prob: Problem, values, cov_X, cov_V, stats) -> None:
         except RuntimeError:
             cov_V[k] = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()[6:9, 6:9]
     if prob.cal_sigma is not None:
-        stats["dvl_calibration"] = calibration_report(values.atVector(C), marg.marginalCovariance(C))
+        stats.dvl_calibration = DvlCalibration.from_estimate(values.atVector(C), marg.marginalCovariance(C))
 
 
 def _damped(lin, lam: float, K: int, with_cal: bool):
@@ -190,12 +186,16 @@ def _chain_ordering(K: int, with_cal: bool) -> gtsam.Ordering:
 
 def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory | None = None,
               progress: bool = False) -> Trajectory:
-    """Smooth a whole mission; returns the trajectory (IMU rate by default) with marginal 1-sigma."""
+    """Smooth a whole mission; returns the trajectory (IMU rate by default) with marginal 1-sigma.
+
+    ``init``: the trajectory to start from (the MEKF's, for ``[graph] init = "mekf"``, the default;
+    :func:`vanav.run` runs the MEKF first and passes it).
+    """
     wall0 = time.perf_counter()
     prob = build_problem(ds, config)
-    cfg, K = prob.cfg, prob.K
-    stats = dict(prob.stats)
-    tm = stats["timings_s"] = {"problem": time.perf_counter() - wall0}
+    stats = prob.new_stats(BatchStats, "batch")
+    tm = stats.timings_s
+    tm["problem"] = time.perf_counter() - wall0
     t0 = time.perf_counter()
     xk = _initial_guess(prob, init)
     tm["initial_guess"] = time.perf_counter() - t0
@@ -203,6 +203,28 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     graph = imu_graph(prob, xk, progress)
     tm["imu_factors"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    values, xk, mlin = optimise(prob, graph, xk, stats)
+    tm["optimise"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cov_X, cov_V = marginals(prob, graph, values, mlin, stats)
+    tm["marginals"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, _, e2, wt, dim = mlin
+    stats.robust_downweighted = int(np.sum(wt < 1.0))
+    stats.unevaluated_measurements = int(np.sum(dim == 0))
+    nis = nis_by_sensor(prob, e2, dim)
+    stats.updates = {name: int(v.t.size) for name, v in nis.items()}
+    traj = keyframe_trajectory(prob, xk, cov_X, cov_V, "batch", True, stats, nis)
+    tm["outputs"] = time.perf_counter() - t0
+    stats.run_time_s = time.perf_counter() - wall0
+    return traj
+
+
+def optimise(prob: Problem, graph: gtsam.NonlinearFactorGraph, xk: np.ndarray, stats: BatchStats):
+    """Gauss-Newton steps from the keyframe states ``xk``, damped (Levenberg-Marquardt) only when a
+    step fails to lower the cost; ``(values, xk, measurement linearisation)`` at the solution.
+    Fills ``stats``' iterations, convergence, costs and solver fall-backs."""
+    cfg, K = prob.cfg, prob.K
     values = gtsam.Values()
     for k in range(K):
         insert_state(values, k, xk[k])
@@ -210,18 +232,12 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
         values.insert(C, np.zeros(6))
     lam = 0.0
     lm = cfg.optimizer == "levenberg-marquardt"
-    iterations = 0
-    converged = False
-    lin = None
     ordering = _chain_ordering(K, prob.cal_sigma is not None)
     cost, xk, mlin = _cost(prob, graph, values, K)
-    stats["initial_cost"] = float(cost)
+    stats.initial_cost = float(cost)
     for it in range(int(cfg.max_iterations)):
-        iterations = it + 1
-        lin = graph.linearize(values)
-        A, b, e2, wt, dim = mlin
-        for f in measurement_factors(prob, A, b, dim):
-            lin.push_back(f)
+        stats.iterations = it + 1
+        lin = _linear_system(prob, graph, values, mlin)
         accepted = False
         for _ in range(8):  # damping attempts
             trial = lin if lam == 0.0 else _damped(lin, lam, K, prob.cal_sigma is not None)
@@ -230,9 +246,9 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
             except RuntimeError:  # Cholesky calls it indeterminate: QR, then damping
                 try:
                     delta = trial.optimize(gtsam.EliminateQR)
-                    stats["qr_steps"] = stats.get("qr_steps", 0) + 1
+                    stats.qr_steps += 1
                 except RuntimeError as exc:
-                    stats.setdefault("solver_failures", []).append(str(exc).strip().splitlines()[0][:120])
+                    stats.solver_failures.append(str(exc).strip().splitlines()[0][:120])
                     lam = max(lam * 10.0, 1e-3)
                     continue
             new_values = values.retract(delta)
@@ -244,7 +260,7 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
                 break
             lam = max(lam * 10.0, 1e-4)
         if not accepted:
-            converged = True
+            stats.converged = True
             break
         rel = (cost - new_cost) / max(cost, 1e-300)
         # the decrease the linear model predicts for this step: when it is below the tolerance the
@@ -255,15 +271,26 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
         values, xk, cost, mlin = new_values, new_xk, new_cost, new_mlin
         lam = lam / 10.0 if lam > 1e-6 else 0.0
         if abs(rel) < cfg.tolerance or predicted < cfg.tolerance or delta.norm() < 1e-9:
-            converged = True
+            stats.converged = True
             break
-    tm["optimise"] = time.perf_counter() - t0
-    # final linearisation for the marginals (and the NIS at the solution)
+    stats.final_cost = float(cost)
+    return values, xk, mlin
+
+
+def _linear_system(prob: Problem, graph, values, mlin) -> gtsam.GaussianFactorGraph:
+    """The IMU factors and priors linearised by GTSAM, with the measurement factors of ``mlin``."""
     lin = graph.linearize(values)
-    A, b, e2, wt, dim = mlin
+    A, b, _, _, dim = mlin
     for f in measurement_factors(prob, A, b, dim):
         lin.push_back(f)
-    t_marg = time.perf_counter()
+    return lin
+
+
+def marginals(prob: Problem, graph, values, mlin, stats: BatchStats) -> tuple[np.ndarray, np.ndarray]:
+    """Every keyframe's pose (K x 6 x 6) and velocity (K x 3 x 3) marginal at the solution (NaN,
+    with a warning, where GTSAM cannot give them); the DVL calibration's into ``stats``."""
+    K = prob.K
+    lin = _linear_system(prob, graph, values, mlin)
     cov_X = np.empty((K, 6, 6))
     cov_V = np.empty((K, 3, 3))
     try:
@@ -274,20 +301,11 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
             # Cholesky calls it indeterminate when the information spans too many decades (a long
             # DVL-only mission: metres of position against the 1e14 of the bias steps): QR
             marg = lin.eliminateMultifrontal(None, gtsam.EliminateQR)
-            stats["marginals_by_qr"] = True
+            stats.marginals_by_qr = True
             _fill_marginals(marg, prob, values, cov_X, cov_V, stats)
     except RuntimeError as exc:
-        warnings.warn(f"{ds.name}: batch marginals failed ({str(exc).strip().splitlines()[0]}); 1-sigma set to NaN",
-                      DataWarning, stacklevel=2)
+        warnings.warn(f"{prob.ds.name}: batch marginals failed ({str(exc).strip().splitlines()[0]}); 1-sigma set to NaN",
+                      DataWarning, stacklevel=3)
         cov_X[:] = np.nan
         cov_V[:] = np.nan
-    tm["marginals"] = time.perf_counter() - t_marg
-    t0 = time.perf_counter()
-    stats.update(iterations=iterations, converged=converged, final_cost=float(cost),
-                 robust_downweighted=int(np.sum(wt < 1.0)), unevaluated_measurements=int(np.sum(dim == 0)))
-    nis = nis_by_sensor(prob, e2, dim)
-    stats["updates"] = {name: int(v[0].size) for name, v in nis.items()}
-    traj = keyframe_trajectory(prob, xk, cov_X, cov_V, "batch", True, stats, nis)
-    tm["outputs"] = time.perf_counter() - t0
-    stats["run_time_s"] = time.perf_counter() - wall0
-    return traj
+    return cov_X, cov_V

@@ -15,7 +15,7 @@ covariances of both for NEES.
 
 Failures are survived: an update that throws (an indeterminate system after a long dropout, a
 marginalised key requested) restarts the smoother at the predicted state with the last good
-marginal covariances (inflated), and is counted in ``stats["smoother_restarts"]``; measurements
+marginal covariances (inflated), and is counted in ``stats.smoother_restarts``; measurements
 whose keyframe has already left the window are counted as ``too_late`` and skipped.
 """
 
@@ -32,12 +32,14 @@ from gtsam.symbol_shorthand import B, V, X
 from vanav.dataset import Dataset
 from vanav.errors import DataWarning
 from vanav.geometry import quat_to_rot
+from vanav.runstats import DvlCalibration, FixedLagStats
 from vanav.trajectory import Trajectory
 
-from vanav.graph.batch import calibration_report
-from vanav.graph.common import (C, GraphConfig, Problem, build_problem, insert_bias, insert_keyframe, insert_state,
-                                insert_vector, keyframe_trajectory, nis_by_sensor, priors, state_vector, to_bias,
-                                to_pose)
+from vanav.graph.config import GraphConfig
+from vanav.graph.gtsam_shims import (C, insert_bias, insert_keyframe, insert_state, insert_vector, state_vector, to_bias,
+                                     to_pose)
+from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
+from vanav.graph.problem import Problem, build_problem, priors
 
 __all__ = ["run_fixed_lag", "FixedLagRun"]
 
@@ -83,8 +85,8 @@ class FixedLagRun:
         self.dim = np.zeros(len(prob.meas), dtype=np.int64)
         self.cal = None if prob.cal_sigma is None else np.zeros(6)
         self.cal_cov = None
-        self.stats = {"smoother_restarts": 0, "restart_reasons": [], "too_late": 0, "relinearized": 0,
-                      "marginal_failures": 0}
+        self.stats = prob.new_stats(FixedLagStats, "fixed-lag")
+        self.stats.lag_s = prob.cfg.lag_s
         # measurement groups per anchor keyframe (measurements are in time order)
         a = prob.meas.anchor
         self.m_start = np.searchsorted(a, np.arange(K), side="left")
@@ -150,7 +152,7 @@ class FixedLagRun:
             J = isam.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()
             return J[0:6, 0:6], J[6:9, 6:9]
         except (RuntimeError, IndexError):
-            self.stats["marginal_failures"] += 1
+            self.stats.marginal_failures += 1
             return None, None
 
     def _meas_factors(self, k: int, xk_row: np.ndarray, lp: gtsam.Values | None = None):
@@ -206,8 +208,8 @@ class FixedLagRun:
 
     def _restart(self, k1: int, x_pred: np.ndarray, reason: str):
         """A fresh smoother at keyframe ``k1`` with priors from the last good marginals."""
-        self.stats["smoother_restarts"] += 1
-        self.stats["restart_reasons"].append(f"t={self.prob.kf_t[k1]:.2f}: {reason}")
+        self.stats.smoother_restarts += 1
+        self.stats.restart_reasons.append(f"t={self.prob.kf_t[k1]:.2f}: {reason}")
         self._record_smoothed(range(self.next_smooth, k1))  # what the old window still knows
         self.next_smooth = max(self.next_smooth, k1)
         self.smoother = self.factory(self.lag)
@@ -269,7 +271,7 @@ class FixedLagRun:
                 n = self._n_meas_factors(k)
                 self.lin_at[k] = (new_slots[pos:pos + n], x)
                 pos += n
-            self.stats["relinearized"] += len(redo_k)
+            self.stats.relinearized += len(redo_k)
 
     def _n_meas_factors(self, k: int) -> int:
         i0, i1 = self.m_start[k], self.m_end[k]
@@ -335,7 +337,7 @@ class FixedLagRun:
                     self.lin_at[k] = (slots, cur.copy())
             except RuntimeError as exc:
                 self._restart(k1, state_vector(p1, v1, bias), str(exc).strip().splitlines()[0][:120])
-                self.stats["too_late"] += int(self.m_end[k] - self.m_start[k])
+                self.stats.too_late += int(self.m_end[k] - self.m_start[k])
             try:
                 cur, objs = self._newest(k1)
             except (RuntimeError, IndexError) as exc:
@@ -420,22 +422,20 @@ def run_fixed_lag(ds: Dataset, config: GraphConfig | None = None, progress: bool
     wall0 = time.perf_counter()
     prob = build_problem(ds, config)
     run = FixedLagRun(prob, smoother_factory).run(progress)
-    stats = dict(prob.stats)
-    stats.update(run.stats)
-    if run.stats["smoother_restarts"]:
-        warnings.warn(f"{ds.name}: the fixed-lag smoother restarted {run.stats['smoother_restarts']} time(s) "
-                      f"({run.stats['restart_reasons'][0]})", DataWarning, stacklevel=2)
+    stats = run.stats
+    if stats.smoother_restarts:
+        warnings.warn(f"{ds.name}: the fixed-lag smoother restarted {stats.smoother_restarts} time(s) "
+                      f"({stats.restart_reasons[0]})", DataWarning, stacklevel=2)
     if run.cal is not None:
-        stats["dvl_calibration"] = calibration_report(run.cal, run.cal_cov)
+        stats.dvl_calibration = DvlCalibration.from_estimate(run.cal, run.cal_cov)
     seen = run.dim > 0
     nis = nis_by_sensor(prob, np.where(seen, run.e2, 0.0), run.dim)
-    stats["updates"] = {name: int(v[0].size) for name, v in nis.items()}
-    stats["lag_s"] = prob.cfg.lag_s
+    stats.updates = {name: int(v.t.size) for name, v in nis.items()}
     t = prob.kf_t
     online = keyframe_trajectory(prob, run.xk, _fill(t, run.cov_X, True), _fill(t, run.cov_V, True), "fixed-lag", False,
                                  stats, nis)
     smoothed = keyframe_trajectory(prob, run.xs, _fill(t, run.cov_Xs), _fill(t, run.cov_Vs), "fixed-lag-smoothed", True,
                                    stats, nis)
     online.variants["smoothed"] = smoothed
-    stats["run_time_s"] = time.perf_counter() - wall0
+    stats.run_time_s = time.perf_counter() - wall0
     return online

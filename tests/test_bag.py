@@ -218,3 +218,17 @@ def test_a_topic_of_the_wrong_type_is_named(tmp_path):
         w.write(c, 1, store.serialize_cdr(store.types["acme_msgs/msg/Sonar"](depth=3.0), "acme_msgs/msg/Sonar"))
     with pytest.raises(InputError, match=r"topic /adis_imu has type acme_msgs/msg/Sonar, vanav reads it as sensor_msgs/msg/Imu"):
         vanav.load(path)
+
+
+@pytest.mark.parametrize("fmt", ["bag1", "bag2"])
+def test_a_bag_is_loaded_with_the_suite_beside_it(tmp_path, mission, fmt):
+    # vanav simulate writes INPUT.suite.toml beside a bag; vanav run and vanav detect both find it
+    path = write_bag(mission, tmp_path / "m", fmt)
+    with pytest.warns(DataWarning, match="no suite.toml"):
+        paper = vanav.load(path)
+    save_suite(mission.suite, Path(str(path) + ".suite.toml"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        ds = vanav.load(path)
+    assert ds.suite.initial_state == mission.suite.initial_state != paper.suite.initial_state
+    assert ds.suite.imu == mission.suite.imu

@@ -12,7 +12,8 @@ from scipy import stats as sps
 
 import vanav
 from vanav.cli import main
-from vanav.compare import compare, nis_summary, rejections
+from vanav.compare import compare, nis_summary
+from vanav.runstats import NisSeries, RunStats, StreamCounts
 from vanav.geometry import euler_to_quat
 from vanav.streams import Table
 from vanav.stats import chi2_cdf, chi2_ppf, nees_band
@@ -87,12 +88,12 @@ def test_chi_square_bounds_agree_with_scipy(dof):
 
 
 def test_nis_summary_and_rejection_counts():
-    nis = {"dvl": (np.arange(4.0), np.array([0.1, 3.0, 50.0, np.nan]), np.ones(4, bool))}
+    nis = {"dvl": NisSeries(np.arange(4.0), np.array([0.1, 3.0, 50.0, np.nan]), np.ones(4, bool), 3)}
     mean, share, n = nis_summary(nis)["dvl"]
     assert n == 3 and mean == pytest.approx((0.1 + 3.0 + 50.0) / 3)
     assert share == pytest.approx(1 / 3)  # 0.1 is below chi2(3) 2.5 % (0.216), 50 above 97.5 %
-    rej = rejections({"dvl": {"total": 10, "no_bottom_lock": 2, "over_speed": 1}, "gated": {"dvl": 3, "tag_heading": 1},
-                      "tags": {"total": 5, "too_far": 1}})
+    rej = RunStats(streams={"dvl": StreamCounts(10, {"no_bottom_lock": 2, "over_speed": 1}),
+                            "tags": StreamCounts(5, {"too_far": 1})}, gated={"dvl": 3, "tag_heading": 1}).rejections()
     assert rej == {"dvl": {"total": 10, "no_bottom_lock": 2, "over_speed": 1, "gated": 3},
                    "tags": {"total": 5, "too_far": 1, "gated": 1}}
 
@@ -109,7 +110,7 @@ def test_compare_runs_every_backend_and_tabulates_them(short_comparison, tmp_pat
     for name, res in cmp.results.items():
         m = vanav.evaluate(res.traj, ds.truth).metrics
         assert res.row["pos_rmse_m"] == pytest.approx(m["pos_rmse_m"], rel=1e-12)
-        assert res.row["rejected_tags"] == sum(v for k, v in rejections(res.traj.stats)["tags"].items() if k != "total")
+        assert res.row["rejected_tags"] == sum(v for k, v in res.traj.stats.rejections()["tags"].items() if k != "total")
         assert res.row["x_real_time"] == pytest.approx(ds.duration / res.run_time_s)
     # the batch's cost includes the MEKF run that starts it
     assert cmp.results["batch"].run_time_s > cmp.results["mekf"].run_time_s

@@ -16,7 +16,8 @@ from vanav.errors import InputError
 from vanav.streams import Table
 from vanav.filters import run_mekf
 from vanav.graph import GraphConfig, run_batch, run_fixed_lag
-from vanav.graph.common import build_problem, state_vector, to_bias, to_pose
+from vanav.graph.gtsam_shims import state_vector, to_bias, to_pose
+from vanav.graph.problem import build_problem
 from vanav.models import DvlModel
 from vanav.sim import trajectory as truth_trajectory
 from vanav.sim.sensors import SensorSettings
@@ -119,7 +120,7 @@ def _run_all(scenario: str):
             r = vanav.evaluate(T, ds.truth)
             out[T.backend].append(r.metrics["pos_rmse_m"])
             nees[T.backend].append(r.nees[np.clip(np.searchsorted(r.t, GRID), 0, r.t.size - 1)])
-        assert fl.stats["smoother_restarts"] == 0 and b.stats["converged"]
+        assert fl.stats.smoother_restarts == 0 and b.stats.converged
     return {k: np.array(v) for k, v in out.items()}, {k: np.mean(v, axis=0) for k, v in nees.items()}
 
 
@@ -172,7 +173,7 @@ def test_huber_noise_resists_unflagged_dvl_outliers():
     robust = run_batch(ds, GraphConfig(init="imu", huber={"dvl": 1.345}))
     eg = vanav.evaluate(gauss, ds.truth).metrics["pos_rmse_m"]
     er = vanav.evaluate(robust, ds.truth).metrics["pos_rmse_m"]
-    assert robust.stats["robust_downweighted"] >= 0.8 * bad.sum()
+    assert robust.stats.robust_downweighted >= 0.8 * bad.sum()
     assert er < 0.7 * eg, (er, eg)
 
 
@@ -206,8 +207,8 @@ def test_fixed_lag_survives_failed_updates_and_reports_them():
 
     with pytest.warns(vanav.DataWarning, match="restarted 2 time"):
         tr = run_fixed_lag(ds, smoother_factory=factory)
-    assert tr.stats["smoother_restarts"] == 2
-    assert all("Indeterminate" in r for r in tr.stats["restart_reasons"])
+    assert tr.stats.smoother_restarts == 2
+    assert all("Indeterminate" in r for r in tr.stats.restart_reasons)
     assert np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.sigma))
     r = vanav.evaluate(tr, ds.truth)
     assert r.metrics["pos_rmse_m"] < 0.1 and r.metrics["nees_mean"] < 20.0
@@ -222,9 +223,9 @@ def test_marginals_of_a_key_gone_from_the_window_are_counted_not_raised():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         run = FixedLagRun(build_problem(ds)).run()
-    before = run.stats["marginal_failures"]
+    before = run.stats.marginal_failures
     assert run._marginals(0) == (None, None)  # keyframe 0 left the 5-7.5 s window of this 10-s run
-    assert run.stats["marginal_failures"] == before + 1
+    assert run.stats.marginal_failures == before + 1
     cX, cV = run._marginals(run.prob.K - 1)  # the newest is there
     assert np.all(np.linalg.eigvalsh(cX) > 0) and np.all(np.linalg.eigvalsh(cV) > 0)
     # Cholesky with the DVL calibration calls this mission's systems indeterminate after 30 s
@@ -233,7 +234,7 @@ def test_marginals_of_a_key_gone_from_the_window_are_counted_not_raised():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tr = run_fixed_lag(ds, GraphConfig(factorization="cholesky"))
-    assert len(tr.stats["restart_reasons"]) == tr.stats["smoother_restarts"]
+    assert len(tr.stats.restart_reasons) == tr.stats.smoother_restarts
     assert np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.sigma))
 
 
@@ -259,9 +260,9 @@ def test_graph_settings_are_checked():
 
 def test_outputs_at_imu_rate_with_honest_columns():
     ds = vanav.simulate("exp2", seed=0).between(40.0, 50.0)
-    b = run_batch(ds)
-    k = run_batch(ds, GraphConfig(output="keyframes"))
-    assert len(b) == ds.imu.t[ds.imu.t >= b.t[0]].size and len(k) == b.stats["keyframes"]
+    b = vanav.run(ds, "batch")
+    k = vanav.run(ds, "batch", config=GraphConfig(output="keyframes"))
+    assert len(b) == ds.imu.t[ds.imu.t >= b.t[0]].size and len(k) == b.stats.keyframes
     assert np.all(b.sigma > 0) and b.cov_pa.shape == (len(b), 6, 6)
     j = np.searchsorted(b.t, k.t)
     np.testing.assert_allclose(b.p[j], k.p, atol=1e-9)  # the IMU-rate output passes through the keyframes
@@ -278,7 +279,7 @@ def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
     e_free = vanav.evaluate(free, ds.truth).metrics
     e_fix = vanav.evaluate(fixed, ds.truth).metrics
     e_on = vanav.evaluate(online, ds.truth).metrics
-    assert fixed.stats["updates"]["gnss"] == 120
+    assert fixed.stats.updates["gnss"] == 120
     # 1.5-m fixes at 1 Hz: the smoothed track within a few decimetres, far below one fix's error
     assert e_fix["pos_rmse_m"] < 0.5 and e_on["pos_rmse_m"] < 1.0
     assert e_fix["nees_mean"] < 12.0 and e_on["nees_mean"] < 12.0
@@ -300,7 +301,7 @@ def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearis
         warnings.simplefilter("ignore")
         every = run_fixed_lag(ds, GraphConfig(marginalize_every_s=0.0))
         block = run_fixed_lag(ds, GraphConfig())
-    assert block.stats["smoother_restarts"] == 0
+    assert block.stats.smoother_restarts == 0
     np.testing.assert_allclose(block.x[:, :3], every.x[:, :3], rtol=0, atol=1e-6)
     np.testing.assert_allclose(block.sigma, every.sigma, rtol=1e-6)
     rb = vanav.evaluate(block.variants["smoothed"], ds.truth)
@@ -334,7 +335,7 @@ def test_smoothed_values_are_recorded_in_the_last_update_before_their_keyframe_l
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         run = Checked(build_problem(ds, GraphConfig(marginalize_every_s=block_s))).run()
-    assert run.stats["smoother_restarts"] == 0 and len(seen) == run.prob.K - 1
+    assert run.stats.smoother_restarts == 0 and len(seen) == run.prob.K - 1
     assert all(ok for ok, _ in seen)
     span = np.array([s for _, s in seen])[60:]  # once the window is full; keyframes 0.1 s apart
     assert span.min() >= 5.0 - 0.1 and span.max() <= 5.0 + block_s + 0.1

@@ -9,8 +9,7 @@ import pytest
 
 import vanav
 from vanav import geometry as g
-from vanav.filters import Mekf, MekfConfig, run_mekf
-from vanav.filters.replay import _collect_aids, initial_state
+from vanav.filters import Mekf, MekfConfig, initial_state, run_mekf, schedule_aids
 from vanav.models import DvlAid, ImuModel, PositionAid, TagBundleModel
 from vanav.stats import nees_band
 
@@ -42,8 +41,8 @@ def test_exp2_error_collapses_at_the_first_tag_pose_and_stays_below_1m(exp2_run)
     assert np.degrees(np.abs(r.e_psi[tagged])).max() < 0.3
     assert set(tr.mode[(tr.t > 2) & (tr.t < t1 - 1)]) == {"dead-reckoning"}  # no absolute aid: DVL dead reckoning
     assert set(tr.mode[(tr.t > t1 + 3) & (tr.t < 130)]) == {"tag"}
-    assert tr.stats["tags"]["too_far"] > 0 and tr.stats["tags"]["too_few_tags"] > 0
-    assert tr.stats["covariance_resets"] == 0  # the default propagates the dead-reckoning covariance
+    assert tr.stats.streams["tags"].rejected["too_far"] > 0 and tr.stats.streams["tags"].rejected["too_few_tags"] > 0
+    assert tr.stats.covariance_resets == 0  # the default propagates the dead-reckoning covariance
 
 
 def test_dropout_grows_linearly_with_dvl_dead_reckoning_and_quadratically_without():
@@ -93,7 +92,7 @@ def test_average_nees_over_20_seeds_is_inside_the_95_band():
 def test_paper_mode_freezes_covariance_and_resets_to_p0_on_recovery():
     ds = vanav.simulate("exp2", seed=0).between(0.0, 60.0)
     tr = run_mekf(ds, MekfConfig.paper())
-    assert tr.stats["covariance_resets"] == 1
+    assert tr.stats.covariance_resets == 1
     t1 = _first_accepted_tag_time(ds)
     dr = (tr.t > 5.0) & (tr.t < t1 - 0.1)
     assert np.ptp(tr.sigma[dr][:, 0]) == 0.0  # frozen while dead reckoning
@@ -106,7 +105,7 @@ def test_paper_mode_freezes_covariance_and_resets_to_p0_on_recovery():
 def test_gnss_only_data_is_an_ordinary_ins_with_covariance_between_fixes():
     ds = vanav.simulate("exp2", seed=1).without("dvl", "tag_pose")
     tr = run_mekf(ds, MekfConfig(aids=("gnss",)))
-    assert "dead-reckoning" not in set(tr.mode) and tr.stats["covariance_resets"] == 0
+    assert "dead-reckoning" not in set(tr.mode) and tr.stats.covariance_resets == 0
     r = vanav.evaluate(tr, ds.truth)
     assert r.metrics["pos_rmse_m"] < 1.5  # GNSS of 1.5 m, smoothed by the INS
     # the covariance grows between 1 Hz fixes and shrinks at each
@@ -123,7 +122,7 @@ def test_streaming_step_and_batch_replay_are_the_same_filter():
     imu = ImuModel.from_config(ds.suite.imu)
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     k0, x0, _ = initial_state(ds, TagBundleModel.from_config(ds.suite.tags, ds.suite.camera), f_b)
-    items, _ = _collect_aids(ds, cfg, ds.imu.t, k0, {})
+    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
     by_k = {}
     for k, aid in items:
         by_k.setdefault(k, []).append(aid)
@@ -149,23 +148,24 @@ def test_chi_square_gate_rejects_dvl_outliers_that_claim_bottom_lock():
     gated = run_mekf(ds_bad, MekfConfig(gates={"dvl": 0.999}))
     open_ = run_mekf(ds_bad, MekfConfig())
     clean = run_mekf(ds, MekfConfig(gates={"dvl": 0.999}))
-    assert len(bad) <= gated.stats["gated"]["dvl"] < len(bad) + 10
+    assert len(bad) <= gated.stats.gated["dvl"] < len(bad) + 10
     e = {k: vanav.evaluate(tr, ds.truth).metrics["vel_rmse_m_s"] for k, tr in (("g", gated), ("o", open_), ("c", clean))}
     assert e["g"] < 1.1 * e["c"] and e["o"] > 1.5 * e["c"]
-    t, nis, acc = gated.nis["dvl"]
+    series = gated.nis["dvl"]
+    nis, acc = series.value, series.accepted
     assert np.mean(nis[acc]) == pytest.approx(3.0, rel=0.5)  # NIS of accepted samples ~ dim
 
 
 def test_dvl_samples_are_rejected_and_counted_by_reason(exp2_run):
     ds, tr = exp2_run
-    c = tr.stats["dvl"]
-    assert c["total"] == len(ds.dvl) and c["no_bottom_lock"] == int(np.sum(ds.dvl["valid"] == 0))
+    c = tr.stats.streams["dvl"]
+    assert c.total == len(ds.dvl) and c.rejected["no_bottom_lock"] == int(np.sum(ds.dvl["valid"] == 0))
     dvl = ds.dvl.data.copy()
     dvl[100, 1] = 3.9  # beyond the A50's 3.75 m/s
     import dataclasses
 
     tr2 = run_mekf(dataclasses.replace(ds.between(0, 30), dvl=vanav.streams.Table(ds.dvl.columns, dvl).between(0, 30)))
-    assert tr2.stats["dvl"]["over_speed"] == 1
+    assert tr2.stats.streams["dvl"].rejected["over_speed"] == 1
 
 
 def test_bad_imu_samples_in_streaming_use_are_skipped_and_counted():
@@ -204,7 +204,7 @@ def test_initialisation_from_the_first_accepted_tag_pose():
 
     ds2 = dataclasses.replace(ds, suite=ds.suite.replace(initial_state=None), truth=None)
     tr = run_mekf(ds2)
-    assert tr.stats["initialised_from"] == "tag"
+    assert tr.stats.initialised_from == "tag"
     assert tr.t[0] == pytest.approx(_first_accepted_tag_time(ds), abs=0.005)
     r = vanav.evaluate(tr, ds.truth)
     assert r.e_p[r.t > tr.t[0] + 10].max() < 0.3
@@ -229,7 +229,7 @@ def _stream_inputs(seed=2, t0=38.0, t1=48.0):
     imu = ImuModel.from_config(ds.suite.imu)
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     k0, x0, _ = initial_state(ds, TagBundleModel.from_config(ds.suite.tags, ds.suite.camera), f_b)
-    items, _ = _collect_aids(ds, cfg, ds.imu.t, k0, {})
+    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
     t = ds.imu.t
     aids = [(t[k] - 1e-4, aid) for k, aid in items]  # measured just before the sample that closes their interval
     return ds, cfg, f_b, w_b, k0, x0, t, aids
@@ -282,7 +282,7 @@ def test_a_stream_without_its_suite_section_is_used_with_defaults_and_a_warning(
     bare = dataclasses.replace(ds, suite=ds.suite.replace(dvl=None))
     with pytest.warns(DataWarning, match=r"dvl data but no \[dvl\] section"):
         tr = run_mekf(bare)
-    assert tr.stats["dvl"]["total"] == len(ds.dvl) and tr.stats["updates"].get("dvl", 0) + tr.stats["dead_reckoning_holds"] > 0
+    assert tr.stats.streams["dvl"].total == len(ds.dvl) and tr.stats.updates.get("dvl", 0) + tr.stats.dead_reckoning_holds > 0
 
 
 def _dense_transition(kind, R, f, w, vhold, h, t_acc, t_gyro):

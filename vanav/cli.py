@@ -99,36 +99,7 @@ def _load_quiet(path, suite=None):
 
 
 def _run_summary(tr) -> str:
-    st = tr.stats
-    lines = [f"{tr.backend}: {st['imu_samples']} IMU samples in {st['run_time_s']:.2f} s "
-             f"({(tr.t[-1] - tr.t[0]) / max(st['run_time_s'], 1e-9):.0f}x real time), initialised from {st['initialised_from']}"]
-    for sensor in ("dvl", "tags", "gnss", "position"):
-        if sensor in st:
-            c = dict(st[sensor])
-            total = c.pop("total")
-            rej = ", ".join(f"{k} {v}" for k, v in c.items() if v)
-            lines.append(f"  {sensor:8s} {total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))
-    if "gated" in st:
-        gated = {k: v for k, v in st["gated"].items() if v}
-        lines.append("  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected"))
-    modes, counts = np.unique(tr.mode, return_counts=True)
-    lines.append("  modes: " + ", ".join(f"{m} {100 * c / len(tr):.0f}%" for m, c in zip(modes, counts)))
-    if "covariance_resets" in st:
-        lines.append(f"  covariance resets {st['covariance_resets']}, repairs {st['covariance_repairs']}, "
-                     f"IMU gaps bridged {st['imu_gaps_bridged']}")
-    if "keyframes" in st:
-        extra = (f", {st['iterations']} iterations ({'converged' if st['converged'] else 'NOT converged'})"
-                 if "iterations" in st else
-                 f", lag {st['lag_s']:g} s, smoother restarts {st['smoother_restarts']}, relinearised {st['relinearized']}, "
-                 f"too late {st['too_late']}")
-        lines.append(f"  {st['keyframes']} keyframes{extra}; IMU gaps bridged {st['imu_gaps_bridged']}")
-        for reason in st.get("restart_reasons", [])[:3]:
-            lines.append(f"    restart: {reason}")
-    if "dvl_calibration" in st:
-        c = st["dvl_calibration"]
-        lines.append("  DVL calibration: scale " + ", ".join(f"{100 * v:+.2f}%" for v in c["scale"])
-                     + "; misalignment " + ", ".join(f"{v:+.3f}" for v in c["misalignment_deg"]) + " deg")
-    return "\n".join(lines)
+    return tr.stats.summary(tr.t, tr.mode)
 
 
 def _cmd_run(args) -> int:

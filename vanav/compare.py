@@ -25,40 +25,24 @@ from vanav.dataset import Dataset, load
 from vanav.errors import InputError
 from vanav.evaluate import Report, evaluate
 from vanav.io.atomic import atomic_write
+from vanav.run import BACKENDS, run
+from vanav.runstats import NisSeries
 from vanav.stats import chi2_ppf
 from vanav.trajectory import Trajectory
 
-__all__ = ["compare", "Comparison", "BackendResult", "DEFAULT_BACKENDS", "nis_summary", "rejections"]
-
-DEFAULT_BACKENDS = ("mekf", "fixed-lag", "batch")
+__all__ = ["compare", "Comparison", "BackendResult", "nis_summary"]
 
 
-def nis_summary(nis: dict) -> dict:
+def nis_summary(nis: dict[str, NisSeries]) -> dict:
     """Per sensor: ``(mean NIS, share inside the two-sided 95 % band of its dimension, n)``."""
-    dims = {"dvl": 3, "tag_position": 3, "tag_heading": 1, "gravity": 3, "gnss": 3, "position": 3, "velocity": 3}
     out = {}
-    for name, (t, v, used) in sorted(nis.items()):
-        v = np.asarray(v, dtype=float)
+    for name, series in sorted(nis.items()):
+        v = np.asarray(series.value, dtype=float)
         v = v[np.isfinite(v)]
         if v.size == 0:
             continue
-        d = dims.get(name, 3)
-        lo, hi = chi2_ppf(0.025, d), chi2_ppf(0.975, d)
+        lo, hi = chi2_ppf(0.025, series.dim), chi2_ppf(0.975, series.dim)
         out[name] = (float(np.mean(v)), float(np.mean((v >= lo) & (v <= hi))), int(v.size))
-    return out
-
-
-def rejections(stats: dict) -> dict:
-    """Measurements not used, per stream: acceptance rules (by reason) plus chi-square gates."""
-    out = {}
-    for stream in ("dvl", "tags", "gnss", "position"):
-        if stream in stats:
-            c = {k: int(v) for k, v in stats[stream].items() if k != "total"}
-            out[stream] = {"total": int(stats[stream].get("total", 0)), **c}
-    for sensor, n in stats.get("gated", {}).items():
-        stream = "tags" if sensor.startswith("tag") else sensor
-        if stream in out and n:
-            out[stream]["gated"] = out[stream].get("gated", 0) + int(n)
     return out
 
 
@@ -85,7 +69,7 @@ def _row(res: BackendResult, duration: float) -> dict:
     for sensor, (mean, share, n) in nis_summary(res.traj.nis).items():
         row[f"nis_{sensor}"] = mean
         row[f"nis_{sensor}_in_band"] = share
-    for stream, c in rejections(res.traj.stats).items():
+    for stream, c in res.traj.stats.rejections().items():
         row[f"rejected_{stream}"] = sum(v for k, v in c.items() if k != "total")
         row[f"total_{stream}"] = c["total"]
     return row
@@ -222,14 +206,12 @@ def _html(title: str, desc: str, cmp: Comparison, figs: list) -> str:
     return "\n".join(parts)
 
 
-def compare(data, backends=DEFAULT_BACKENDS, suite=None, configs: dict | None = None, progress: bool = False) -> Comparison:
+def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, progress: bool = False) -> Comparison:
     """Run ``backends`` on a dataset (or a path to a dataset directory or bag) and evaluate them.
 
     ``configs`` maps a backend to its ``config=`` (a MekfConfig or GraphConfig). The batch is
     initialised from the MEKF run when both are compared. Needs a reference: truth or RTK INS.
     """
-    from vanav.run import BACKENDS, run
-
     ds = data if isinstance(data, Dataset) else load(data, suite=suite)
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:

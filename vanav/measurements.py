@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
+from typing import Sequence
 
 import numpy as np
 
@@ -18,12 +19,20 @@ from vanav.dataset import Dataset
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel
+from vanav.runstats import StreamCounts
 from vanav.suite import DvlConfig, TagsConfig
 
-__all__ = ["initial_state", "complete_suite", "collect_measurements", "unit_quaternions", "STREAMS"]
+__all__ = ["initial_state", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
+           "AID_STREAMS", "MODES"]
 
-#: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``)
-STREAMS = ("dvl", "tags", "gnss", "position")
+#: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``), each with
+#: its acceptance counts in the run statistics
+AID_STREAMS = ("dvl", "tags", "gnss", "position")
+
+#: the ``mode`` labels of a trajectory row: what aided the estimate within the last second (in
+#: this precedence), plain INS without any aid, or the MEKF's DVL dead reckoning in a dropout
+MODES = ("tag", "gnss", "position", "dvl", "ins", "dead-reckoning")
+_AIDED = MODES[:4]
 
 
 def unit_quaternions(q) -> np.ndarray:
@@ -94,8 +103,9 @@ def initial_state(ds: Dataset, tags: TagBundleModel | None, f_b: np.ndarray) -> 
 
 def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: bool = True,
                          heading_gradient: str = "exact", t_min: float = -math.inf, t_max: float = math.inf):
-    """``(items, stats, tags)``: ``(t, aid)`` for every accepted measurement with ``t_min <= t <= t_max``
-    in time order, the per-sensor counts (totals and rejections by reason) and the tag model.
+    """``(items, counts, tags)``: ``(t, aid)`` for every accepted measurement with ``t_min <= t <= t_max``
+    in time order, the :class:`~vanav.runstats.StreamCounts` per stream (totals and rejections by
+    reason) and the tag model.
 
     Acceptance is the shared models' (:meth:`DvlModel.reject_reason`, Algorithm 1 in
     :meth:`TagBundleModel.reject_reason`); a tag pose gives a position and a heading aid, with the
@@ -103,7 +113,7 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
     """
     suite = ds.suite
     items: list = []
-    stats: dict = {}
+    stats: dict[str, StreamCounts] = {}
 
     def inside(tm):
         return t_min - 1e-9 <= tm <= t_max + 1e-9
@@ -113,11 +123,11 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         tab = ds.dvl
         alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), np.nan)
         vel = tab[["vx", "vy", "vz"]]
-        counts = {"total": len(tab), "no_bottom_lock": 0, "over_speed": 0, "altitude": 0}
+        counts = StreamCounts(len(tab), {"no_bottom_lock": 0, "over_speed": 0, "altitude": 0})
         for i, tm in enumerate(tab.t):
             why = dvl.reject_reason(vel[i], bool(tab["valid"][i]), alt[i])
             if why:
-                counts[why] += 1
+                counts.rejected[why] += 1
             elif inside(tm):
                 items.append((float(tm), dvl.aid(vel[i])))
         stats["dvl"] = counts
@@ -126,12 +136,12 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         tp = ds.tag_pose
         has_cov = "cov_x_x" in tp
         iu = np.triu_indices(6)
-        counts = {"total": len(tp), "too_few_tags": 0, "too_far": 0}
+        counts = StreamCounts(len(tp), {"too_few_tags": 0, "too_far": 0})
         use = []
         for i, row in enumerate(tp.data):
             why = tags.reject_reason(row[1:4], int(row[8]))
             if why:
-                counts[why] += 1
+                counts.rejected[why] += 1
             elif inside(row[0]):
                 use.append(i)
         if use:  # the accepted ones, their chain evaluated at once
@@ -154,13 +164,82 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         p = model.to_ned(g["lat_deg"], g["lon_deg"], g["alt_m"])
         sig = g["sigma_m"] if "sigma_m" in g else np.full(len(g), np.nan)
         items.extend((float(tm), model.aid(pi, si)) for tm, pi, si in zip(g.t, p, sig) if inside(tm))
-        stats["gnss"] = {"total": len(g)}
+        stats["gnss"] = StreamCounts(len(g))
     if "position" in aids and ds.position is not None:
         pos = ds.position
         s0 = suite.position.sigma_m if suite.position else 1.0
         sig = pos["sigma_m"] if "sigma_m" in pos else np.full(len(pos), s0)
         items.extend((float(tm), PositionAid(pi, si * si)) for tm, pi, si in zip(pos.t, pos[["n", "e", "d"]], sig)
                      if inside(tm))
-        stats["position"] = {"total": len(pos)}
+        stats["position"] = StreamCounts(len(pos))
     items.sort(key=lambda ta: ta[0])
     return items, stats, tags
+
+
+class Events:
+    """Aids packed into the arrays the compiled kernels read (the MEKF's update, the factor
+    graphs' measurement factors): one row per aid, ``z`` and ``R`` padded to 3 (unit variance
+    beyond the aid's dimension), ``gate`` the chi-square threshold (0: none), ``nis`` and
+    ``status`` filled by the consumer."""
+
+    def __init__(self, n: int):
+        self.typ = np.zeros(n, dtype=np.int64)
+        self.z = np.zeros((n, 3))
+        self.R = np.zeros((n, 3, 3))
+        self.lever = np.zeros((n, 3))
+        self.Rd = np.tile(np.eye(3), (n, 1, 1))
+        self.flag = np.zeros(n, dtype=np.int64)
+        self.absolute = np.zeros(n, dtype=np.bool_)
+        self.gate = np.zeros(n)
+        self.nis = np.full(n, np.nan)
+        self.status = np.zeros(n, dtype=np.int64)
+        self.sensor: list[str] = [""] * n
+        self.dim = np.zeros(n, dtype=np.int64)
+
+    def put(self, i: int, aid: Aid, gate: float, imu_present: bool = True) -> None:
+        d = aid.dim
+        self.typ[i] = aid.typ
+        self.z[i, :d] = aid.z
+        self.R[i, :d, :d] = aid.R
+        for k in range(d, 3):
+            self.R[i, k, k] = 1.0
+        self.lever[i] = aid.lever_arm
+        self.Rd[i] = aid.R_d
+        self.flag[i] = aid.kernel_flag(imu_present)
+        self.absolute[i] = aid.absolute
+        self.gate[i] = gate
+        self.sensor[i] = aid.name
+        self.dim[i] = d
+
+    @classmethod
+    def pack(cls, aids, gates=None) -> "Events":
+        """Every aid of ``aids`` packed in order (``gates``: one threshold per aid, default none)."""
+        ev = cls(len(aids))
+        for i, aid in enumerate(aids):
+            ev.put(i, aid, 0.0 if gates is None else gates[i])
+        return ev
+
+    def args(self):
+        return (self.typ, self.z, self.R, self.lever, self.Rd, self.flag, self.absolute, self.gate)
+
+
+def mode_labels(t: np.ndarray, sensor: Sequence[str], t_meas: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
+    """The ``mode`` of each instant ``t``: the first of ``tag``, ``gnss``, ``position``, ``dvl``
+    with a measurement (sensor names ``sensor``, used at times ``t_meas``) within the last second,
+    else ``ins``. Rows where ``base`` says ``dead-reckoning`` keep it."""
+    t = np.asarray(t, dtype=float)
+    labels = np.full(t.size, "ins", dtype=object)
+    sensor = np.asarray(sensor, dtype=object)
+    key = np.array(["tag" if s.startswith("tag") else s for s in sensor], dtype=object)
+    t_meas = np.asarray(t_meas, dtype=float)
+    for k in reversed(_AIDED):  # later assignments take precedence
+        tm = np.unique(t_meas[key == k]) if key.size else np.zeros(0)
+        if tm.size == 0:
+            continue
+        j = np.searchsorted(tm, t, side="right") - 1
+        recent = (j >= 0) & (t - tm[np.clip(j, 0, None)] <= 1.0)
+        labels[recent] = k
+    if base is not None:
+        dr = np.asarray(base) == "dead-reckoning"
+        labels[dr] = "dead-reckoning"
+    return labels.astype(str)

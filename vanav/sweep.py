@@ -27,6 +27,7 @@ import numpy as np
 
 from vanav.errors import InputError
 from vanav.io.atomic import atomic_write
+from vanav.run import BACKENDS
 from vanav.stats import nees_band
 
 __all__ = ["montecarlo", "MonteCarloResult", "tune", "TuneResult", "TUNABLE", "run_tasks", "MissionSpec"]
@@ -235,11 +236,10 @@ def _anees_figure(res: MonteCarloResult, path) -> Path:
     return _save(fig, path)
 
 
-def montecarlo(scenario: str, runs: int = 10, backends=("mekf", "fixed-lag", "batch"), first_seed: int = 0,
+def montecarlo(scenario: str, runs: int = 10, backends=BACKENDS, first_seed: int = 0,
                t_end: float | None = None, scheduler: str | None = None, workers: int | None = None,
                progress: bool = False) -> MonteCarloResult:
     """``runs`` seeds of ``scenario`` through each backend (see the module doc)."""
-    from vanav.run import BACKENDS
     from vanav.sim.scenarios import get_scenario
 
     sc = get_scenario(scenario)

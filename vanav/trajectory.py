@@ -21,6 +21,7 @@ import numpy as np
 from vanav.errors import InputError
 from vanav.geometry import quat_to_euler
 from vanav.io.atomic import atomic_write
+from vanav.runstats import NisSeries, RunStats
 
 __all__ = ["Trajectory", "CSV_COLUMNS", "load_trajectory", "write_tum"]
 
@@ -46,7 +47,8 @@ CSV_COLUMNS = (
 class Trajectory:
     """An estimate over time. ``x`` rows are ``[p, v, b_acc, q, b_gyro]`` (Algorithm 2 order),
     ``sigma`` rows the nine 1-sigma columns, ``mode`` one label per row, ``cov_pa`` (optional)
-    the 6x6 covariance of ``[dp_n, dtheta]`` per row for NEES."""
+    the 6x6 covariance of ``[dp_n, dtheta]`` per row for NEES; ``stats`` what the backend reports
+    of its run, ``nis`` its normalised innovations per sensor."""
 
     t: np.ndarray
     x: np.ndarray
@@ -55,8 +57,8 @@ class Trajectory:
     backend: str = ""
     cov_pa: np.ndarray | None = None
     t0_ns: int = 0
-    stats: dict = field(default_factory=dict)
-    nis: dict = field(default_factory=dict)  # sensor -> (t, nis, accepted) arrays
+    stats: RunStats = field(default_factory=RunStats)
+    nis: dict[str, NisSeries] = field(default_factory=dict)  # per sensor
     variants: dict = field(default_factory=dict)  # other estimates of the same run, e.g. "smoothed"
 
     p = property(lambda self: self.x[:, 0:3])

@@ -79,11 +79,13 @@ class Aid:
         h, r, H = np.zeros(3), np.zeros(3), np.zeros((3, 15))
         f = np.zeros(3) if imu is None else np.asarray(imu.f, dtype=float)
         w = np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float)
-        flag = self._flag(imu)
+        flag = self.kernel_flag(imu is not None)
         d = eval_aid(self.typ, x.to_vector(), f, w, z, self.lever_arm, self.R_d, flag, h, r, H)
         return z[:d], h[:d], r[:d], H[:d]
 
-    def _flag(self, imu) -> int:
+    def kernel_flag(self, imu_present: bool = True) -> int:
+        """The variant code :func:`~vanav.models.kernels.eval_aid` takes for this aid (e.g. the
+        heading's gradient, whether the DVL's lever-arm rate term applies)."""
         return self.flag
 
     def measured(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
@@ -151,8 +153,8 @@ class DvlAid(Aid):
     def __init__(self, v_dvl, var, lever_arm=(0.0, 0.0, 0.0), R_dvl_to_body=None):
         super().__init__(v_dvl, var, lever_arm, R_dvl_to_body)
 
-    def _flag(self, imu) -> int:
-        return 0 if imu is None else 1
+    def kernel_flag(self, imu_present: bool = True) -> int:
+        return 1 if imu_present else 0
 
     def body_velocity(self, x: NavState, imu: ImuSample | None = None) -> np.ndarray:
         """Eq. (4): the body-origin velocity ``v_b = R_d z - (w - b_g) x l`` implied by the sample."""

@@ -1,0 +1,234 @@
+"""One mission as the smoothers see it: keyframes, the IMU between them, the prior, and every
+other measurement packed as a factor on the keyframe before it.
+
+States live at keyframes (``X(k)`` Pose3 of the body in NED, ``V(k)`` NED velocity, ``B(k)``
+the IMU bias), one every ``1/keyframe_hz`` seconds on an IMU sample. Between keyframes the IMU
+is preintegrated into a :class:`gtsam.ImuFactor` (or a :class:`gtsam.CombinedImuFactor` for
+random-walk biases; ``MakeSharedD`` with the WGS-84 ``g(mu)`` of the site, the suite's noise
+densities and bias random walks). Every other measurement is a factor on the keyframe before
+it, evaluated at its own time (see :mod:`vanav.graph._kernels`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from vanav.dataset import Dataset
+from vanav.earth import gravity
+from vanav.errors import InputError
+from vanav.geometry import quat_to_rot
+from vanav.measurements import Events, collect_measurements, complete_suite, initial_state, tag_model
+from vanav.models import ImuModel, gauss_markov_step
+from vanav.runstats import StreamCounts
+from vanav.suite import InitialStateConfig
+
+from vanav.graph import _kernels as kern
+from vanav.graph.config import GraphConfig
+from vanav.graph.gtsam_shims import imu_params, insert_bias, to_bias, to_pose
+
+__all__ = ["Measurements", "Problem", "build_problem", "priors"]
+
+
+def priors(x0: np.ndarray, sig: np.ndarray):
+    """Prior factors on ``X(0), V(0), B(0)`` from the initial state and its 1-sigma (15, error order)."""
+    R0 = quat_to_rot(x0[9:13])
+    cov_X = np.zeros((6, 6))
+    cov_X[0:3, 0:3] = np.diag(sig[9:12] ** 2)
+    cov_X[3:6, 3:6] = R0.T @ np.diag(sig[0:3] ** 2) @ R0
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose3(X(0), to_pose(x0), gtsam.noiseModel.Gaussian.Covariance(cov_X)))
+    g.add(gtsam.PriorFactorVector(V(0), np.asarray(x0[3:6], float), gtsam.noiseModel.Diagonal.Sigmas(sig[3:6])))
+    g.add(gtsam.PriorFactorConstantBias(B(0), to_bias(x0),
+                                        gtsam.noiseModel.Diagonal.Sigmas(np.concatenate([sig[6:9], sig[12:15]]))))
+    return g
+
+
+@dataclass
+class Measurements:
+    """Measurement factors packed for :func:`vanav.graph._kernels.linearize`."""
+
+    t: np.ndarray
+    anchor: np.ndarray  # keyframe index
+    typ: np.ndarray
+    z: np.ndarray
+    R: np.ndarray
+    lever: np.ndarray
+    Rd: np.ndarray
+    flag: np.ndarray
+    huber: np.ndarray
+    sensor: np.ndarray  # names
+    dim: np.ndarray  # the measurement's dimension
+
+    def __len__(self) -> int:
+        return self.t.size
+
+    def subset(self, idx) -> "Measurements":
+        return Measurements(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+
+@dataclass
+class Problem:
+    """One mission, ready for either smoother."""
+
+    ds: Dataset
+    cfg: GraphConfig
+    t_imu: np.ndarray  # from the start sample on
+    f_b: np.ndarray
+    w_b: np.ndarray
+    g: float
+    imu: ImuModel
+    params: object  # gtsam.PreintegrationParams or PreintegrationCombinedParams
+    x0: np.ndarray
+    sig0: np.ndarray
+    kf_i: np.ndarray  # IMU index of each keyframe
+    kf_t: np.ndarray
+    meas: Measurements
+    counts: dict[str, StreamCounts]  # acceptance per aiding stream
+    initialised_from: str
+    cal_sigma: np.ndarray | None = None  # prior 1-sigma of the DVL calibration, None: not estimated
+    _bias_steps: tuple | None = field(default=None, repr=False)
+
+    @property
+    def K(self) -> int:
+        return self.kf_t.size
+
+    def new_stats(self, cls, backend: str):
+        """A smoother's run statistics (``cls`` a :class:`~vanav.runstats.SmootherStats`) with what
+        the problem knows: initial state, IMU samples and gaps, keyframes, stream acceptance."""
+        gaps = int(np.sum(np.diff(self.t_imu) > self.cfg.max_imu_dt_s))
+        return cls(backend=backend, initialised_from=self.initialised_from, imu_samples=int(self.t_imu.size),
+                   imu_gaps_bridged=gaps, streams=dict(self.counts), keyframes=int(self.K))
+
+    @property
+    def combined(self) -> bool:
+        return self.cfg.bias_model == "random-walk"
+
+    def preintegrate(self, k: int, bias: gtsam.imuBias.ConstantBias):
+        """The IMU from keyframe ``k`` to ``k+1`` (gaps longer than ``max_imu_dt_s`` in sub-steps)."""
+        pim = (gtsam.PreintegratedCombinedMeasurements if self.combined else gtsam.PreintegratedImuMeasurements)(
+            self.params, bias)
+        i0, i1 = self.kf_i[k], self.kf_i[k + 1]
+        t, f, w = self.t_imu, self.f_b, self.w_b
+        dt = (t[i0 + 1:i1 + 1] - t[i0:i1]).tolist()
+        mx = self.cfg.max_imu_dt_s
+        step = pim.integrateMeasurement
+        for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
+            if h <= mx:
+                step(fj, wj, h)
+            else:
+                n = int(math.ceil(h / mx))
+                for _ in range(n):
+                    step(fj, wj, h / n)
+        return pim
+
+    def bias_steps(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(phi, sd)`` of every keyframe interval's Gauss-Markov bias step (K-1 x 6, ``[acc, gyro]``):
+        ``b(k+1) = phi b(k) + w``, ``w ~ N(0, sd^2)`` -- the shared IMU model's exact discretisation
+        of eqs. (15), (17)."""
+        if self._bias_steps is None:
+            phi = np.empty((self.K - 1, 6))
+            sd = np.empty((self.K - 1, 6))
+            for k, dt in enumerate(np.diff(self.kf_t)):
+                pa, sa = gauss_markov_step(self.imu.t_acc_s, self.imu.accel_random_walk, float(dt))
+                pg, sg = gauss_markov_step(self.imu.t_gyro_s, self.imu.gyro_random_walk, float(dt))
+                phi[k] = (pa, pa, pa, pg, pg, pg)
+                sd[k] = (sa, sa, sa, sg, sg, sg)
+            self._bias_steps = (phi, np.maximum(sd, 1e-12))
+        return self._bias_steps
+
+    def motion_factors(self, k: int, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias,
+                       with_bias_factor: bool = True, lin_point: gtsam.Values | None = None):
+        """``(factors, pim)``: the IMU factor from keyframe ``k`` to ``k+1`` and, for Gauss-Markov
+        biases, the bias factor (a linear function of the two biases, so its linear container is
+        exact at any linearisation point). ``lin_point``: a Values already holding ``B(k) = bias_k``
+        and ``B(k+1) = bias_k1`` (and maybe more) for the bias factor's container, instead of a new one."""
+        pim = self.preintegrate(k, bias_k)
+        if self.combined:
+            return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)], pim
+        out = [gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)]
+        if not with_bias_factor:
+            return out, pim
+        phi, sd = (a[k] for a in self.bias_steps())
+        b0, b1 = bias_k.vector(), bias_k1.vector()
+        jf = gtsam.JacobianFactor(B(k), -np.diag(phi / sd), B(k + 1), np.diag(1.0 / sd), -(b1 - phi * b0) / sd,
+                                  gtsam.noiseModel.Unit.Create(6))
+        lp = lin_point
+        if lp is None:
+            lp = gtsam.Values()
+            insert_bias(lp, B(k), bias_k)
+            insert_bias(lp, B(k + 1), bias_k1)
+        out.append(gtsam.LinearContainerFactor(jf, lp))
+        return out, pim
+
+    def linearize(self, xk: np.ndarray, meas: Measurements | None = None, want_jac: bool = True, cal=None,
+                  first_kf: int = 0):
+        """``(A, b, e2, wt, dim)`` for the measurements (all by default) at keyframe states ``xk``
+        (rows: keyframes ``first_kf, first_kf + 1, ...``) and DVL calibration ``cal`` (columns 0:15
+        keyframe tangents, 15:21 the calibration)."""
+        m = self.meas if meas is None else meas
+        anchor = m.anchor - first_kf if first_kf else m.anchor
+        n = len(m)
+        A = np.zeros((n, 3, kern.N_COLS))
+        b = np.zeros((n, 3))
+        e2 = np.zeros(n)
+        wt = np.zeros(n)
+        dim = np.zeros(n, dtype=np.int64)
+        kern.linearize(xk, self.kf_t[first_kf:], self.kf_i[first_kf:], self.t_imu, self.f_b, self.w_b, self.g,
+                       self.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd, m.flag, m.huber,
+                       np.zeros(6) if cal is None else np.asarray(cal, dtype=float), self.cal_sigma is not None,
+                       want_jac, A, b, e2, wt, dim)
+        return A, b, e2, wt, dim
+
+
+def _midpoints(a: np.ndarray) -> np.ndarray:
+    """Each sample replaced by the mean of it and the next: the value at the middle of the
+    interval it is held over. Holding the sample itself (zero-order hold) lags the motion by half
+    an IMU interval, which in 3-deg roll waves is an attitude error several times the batch
+    smoother's own roll/pitch 1-sigma."""
+    out = np.array(a, dtype=float)
+    out[:-1] = 0.5 * (out[:-1] + out[1:])
+    return np.ascontiguousarray(out)
+
+
+def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
+    """Keyframes, IMU, initial state and packed measurements of a dataset."""
+    ds = complete_suite(ds)
+    cfg = cfg or GraphConfig.from_suite(ds.suite)
+    imu = ImuModel.from_config(ds.suite.imu)
+    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, source = initial_state(ds, tag_model(ds), f_b)
+    t_imu = np.ascontiguousarray(ds.imu.t[k0:])
+    f_b, w_b = _midpoints(f_b[k0:]), _midpoints(w_b[k0:])
+    if t_imu.size < 2:
+        raise InputError(f"{ds.name}: fewer than two IMU samples after the initial state")
+    # keyframes on IMU samples, every 1/keyframe_hz seconds
+    grid = np.arange(t_imu[0], t_imu[-1] + 1e-9, 1.0 / cfg.keyframe_hz)
+    kf_i = np.unique(np.searchsorted(t_imu, grid - 1e-9).clip(0, t_imu.size - 1))
+    if kf_i[-1] != t_imu.size - 1:
+        kf_i = np.append(kf_i, t_imu.size - 1)
+    kf_t = t_imu[kf_i]
+    items, counts, _ = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient,
+                                            t_min=kf_t[0], t_max=kf_t[-1])
+    ev = Events.pack([aid for _, aid in items])
+    tm = np.array([t for t, _ in items], dtype=float)
+    # anchor: the keyframe at or before the measurement (the last keyframe only for t == t_K)
+    anchor = np.clip(np.searchsorted(kf_t, tm + 1e-12, side="right") - 1, 0, max(kf_t.size - 2, 0))
+    sensor = np.array(ev.sensor, dtype=object)
+    huber = np.array([float(cfg.huber.get(s) or 0.0) for s in ev.sensor])
+    meas = Measurements(tm, anchor.astype(np.int64), ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, huber, sensor, ev.dim)
+    init = ds.suite.initial_state or InitialStateConfig()
+    g = float(gravity(ds.suite.site.latitude_rad))
+    params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk")
+    cal_sigma = None
+    dv = ds.suite.dvl
+    if (cfg.dvl_calibration == "auto" and dv is not None and np.any(meas.sensor == "dvl")
+            and (dv.scale_sigma > 0 or dv.misalignment_sigma_deg > 0)):
+        cal_sigma = np.array([max(dv.scale_sigma, 1e-9)] * 3 + [max(math.radians(dv.misalignment_sigma_deg), 1e-9)] * 3)
+    return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
+                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma)

@@ -1,0 +1,181 @@
+"""What a backend reports of its run, typed: the counts, choices and costs beside the estimate.
+
+Every backend fills one of these (:class:`MekfStats`, :class:`FixedLagStats`,
+:class:`BatchStats`, all :class:`RunStats`) into :attr:`vanav.Trajectory.stats`, and the command
+line, comparisons and sweeps read their fields. Per-sensor normalised innovations travel beside
+them as :class:`NisSeries` in :attr:`vanav.Trajectory.nis`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["StreamCounts", "NisSeries", "DvlCalibration", "RunStats", "MekfStats", "SmootherStats", "FixedLagStats",
+           "BatchStats"]
+
+
+@dataclass
+class StreamCounts:
+    """One aiding stream's rows: how many there were and how many each acceptance rule rejected
+    (DVL bottom lock, speed and altitude; Algorithm 1's tag count and distance)."""
+
+    total: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class NisSeries:
+    """One sensor's normalised innovations (MEKF) or whitened squared residuals (smoothers):
+    the time of each, its value, whether it was used (not gated) and the measurement's dimension
+    (the chi-square degrees of freedom it should follow)."""
+
+    t: np.ndarray
+    value: np.ndarray
+    accepted: np.ndarray
+    dim: int
+
+
+@dataclass
+class DvlCalibration:
+    """The DVL's residual scale factors and misalignment as the smoothers estimate them, 1-sigma beside."""
+
+    scale: list[float]
+    scale_sigma: list[float]
+    misalignment_deg: list[float]
+    misalignment_sigma_deg: list[float]
+
+    @classmethod
+    def from_estimate(cls, cal: np.ndarray, cov: np.ndarray | None) -> "DvlCalibration":
+        """From the 6-vector ``[scale (3), misalignment (3) rad]`` and its covariance (None: unknown)."""
+        sd = np.full(6, np.nan) if cov is None else np.sqrt(np.diag(cov))
+        return cls(cal[0:3].tolist(), sd[0:3].tolist(), np.degrees(cal[3:6]).tolist(), np.degrees(sd[3:6]).tolist())
+
+
+@dataclass
+class RunStats:
+    """What every backend reports.
+
+    ``streams``: acceptance counts per aiding stream (``dvl``, ``tags``, ``gnss``, ``position``);
+    ``updates`` and ``gated``: measurements used and rejected by a chi-square gate, per sensor
+    (``dvl``, ``tag_position``, ``tag_heading``, ``gravity``, ``gnss``, ``position``).
+    """
+
+    backend: str = ""
+    initialised_from: str = ""
+    imu_samples: int = 0
+    imu_gaps_bridged: int = 0
+    run_time_s: float = 0.0
+    streams: dict[str, StreamCounts] = field(default_factory=dict)
+    updates: dict[str, int] = field(default_factory=dict)
+    gated: dict[str, int] = field(default_factory=dict)
+
+    def rejections(self) -> dict[str, dict[str, int]]:
+        """Measurements not used, per stream: ``total`` and the count per acceptance rule, plus
+        ``gated`` where a chi-square gate rejected some."""
+        out = {s: {"total": int(c.total), **{k: int(v) for k, v in c.rejected.items()}} for s, c in self.streams.items()}
+        for sensor, n in self.gated.items():
+            stream = "tags" if sensor.startswith("tag") else sensor
+            if stream in out and n:
+                out[stream]["gated"] = out[stream].get("gated", 0) + int(n)
+        return out
+
+    def summary(self, t: np.ndarray, mode: np.ndarray) -> str:
+        """A few lines for the command line: speed, acceptance, gates, modes and the backend's own."""
+        span = float(t[-1] - t[0]) if len(t) else 0.0
+        lines = [f"{self.backend}: {self.imu_samples} IMU samples in {self.run_time_s:.2f} s "
+                 f"({span / max(self.run_time_s, 1e-9):.0f}x real time), initialised from {self.initialised_from}"]
+        for sensor, c in self.streams.items():
+            rej = ", ".join(f"{k} {v}" for k, v in c.rejected.items() if v)
+            lines.append(f"  {sensor:8s} {c.total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))
+        lines.extend(self._gate_lines())
+        modes, counts = np.unique(mode, return_counts=True)
+        lines.append("  modes: " + ", ".join(f"{m} {100 * c / len(mode):.0f}%" for m, c in zip(modes, counts)))
+        lines.extend(self._backend_lines())
+        return "\n".join(lines)
+
+    def _gate_lines(self) -> list[str]:
+        return []
+
+    def _backend_lines(self) -> list[str]:
+        return []
+
+
+@dataclass
+class MekfStats(RunStats):
+    """The MEKF's: aids held for dead reckoning, covariance resets (the paper's recovery) and repairs."""
+
+    dead_reckoning_holds: int = 0
+    covariance_resets: int = 0
+    covariance_repairs: int = 0
+
+    def _gate_lines(self) -> list[str]:
+        gated = {k: v for k, v in self.gated.items() if v}
+        return ["  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected")]
+
+    def _backend_lines(self) -> list[str]:
+        return [f"  covariance resets {self.covariance_resets}, repairs {self.covariance_repairs}, "
+                f"IMU gaps bridged {self.imu_gaps_bridged}"]
+
+
+@dataclass
+class SmootherStats(RunStats):
+    """What both smoothers report: keyframes, the DVL calibration (when estimated), time per part."""
+
+    keyframes: int = 0
+    robust_downweighted: int = 0
+    dvl_calibration: DvlCalibration | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def _details(self) -> str:
+        return ""
+
+    def _backend_lines(self) -> list[str]:
+        lines = [f"  {self.keyframes} keyframes{self._details()}; IMU gaps bridged {self.imu_gaps_bridged}"]
+        lines.extend(self._more_lines())
+        c = self.dvl_calibration
+        if c is not None:
+            lines.append("  DVL calibration: scale " + ", ".join(f"{100 * v:+.2f}%" for v in c.scale)
+                         + "; misalignment " + ", ".join(f"{v:+.3f}" for v in c.misalignment_deg) + " deg")
+        return lines
+
+    def _more_lines(self) -> list[str]:
+        return []
+
+
+@dataclass
+class FixedLagStats(SmootherStats):
+    """The fixed-lag smoother's: its window, restarts (with reasons), measurements that arrived
+    after their keyframe left the window, relinearisations, marginals that could not be had."""
+
+    lag_s: float = 0.0
+    smoother_restarts: int = 0
+    restart_reasons: list[str] = field(default_factory=list)
+    too_late: int = 0
+    relinearized: int = 0
+    marginal_failures: int = 0
+
+    def _details(self) -> str:
+        return (f", lag {self.lag_s:g} s, smoother restarts {self.smoother_restarts}, relinearised {self.relinearized}, "
+                f"too late {self.too_late}")
+
+    def _more_lines(self) -> list[str]:
+        return [f"    restart: {reason}" for reason in self.restart_reasons[:3]]
+
+
+@dataclass
+class BatchStats(SmootherStats):
+    """The batch smoother's: iterations and whether they converged, costs, solver fall-backs."""
+
+    iterations: int = 0
+    converged: bool = False
+    initial_cost: float = float("nan")
+    final_cost: float = float("nan")
+    unevaluated_measurements: int = 0
+    qr_steps: int = 0
+    solver_failures: list[str] = field(default_factory=list)
+    marginals_by_qr: bool = False
+
+    def _details(self) -> str:
+        return f", {self.iterations} iterations ({'converged' if self.converged else 'NOT converged'})"
