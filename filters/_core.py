@@ -3,7 +3,7 @@
 Both the streaming :class:`vanav.filters.Mekf` and the batch replay loop call
 :func:`step_core`, so there is one implementation of the filter. Measurements come in as
 packed events (type code, z, R, lever arm, DVL rotation, flag, absolute?, gate) and are
-evaluated by the shared kernel :func:`vanav.models.kernels.eval_aid`.
+evaluated by the shared kernel :func:`vanav.models.kernels.eval_aid_into`.
 
 Ordering (Algorithm 2 leaves it open; vanav follows MSS ``ins_mekf_psi.m``, Aug. 2022):
 ``R(q)``, ``f_ins = f - b_acc`` and ``w_ins = w - b_gyro`` are computed from the prior state,
@@ -24,9 +24,9 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, dvl_body_velocity,
-                                  eval_aid, ins_blocks, ins_mechanise, k_cholesky, k_quat_mul, k_quat_to_rot, k_skew, mm3,
-                                  quat_rotate_body, rot_into)
+from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, cholesky_into,
+                                  dvl_body_velocity, eval_aid_into, ins_blocks_into, ins_mechanise_into, mm3, quat_mul,
+                                  quat_retract_into, quat_to_rot, quat_to_rot_into, skew)
 
 # cfg indices
 C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG = range(9)
@@ -224,7 +224,7 @@ def _repair(P, st, L):
         if not (P[i, i] > 0.0) or not math.isfinite(P[i, i]):
             ok = False
     if ok:
-        ok = k_cholesky(P, 0, 15, L)  # a cheap test of positive definiteness
+        ok = cholesky_into(P, 0, 15, L)  # a cheap test of positive definiteness
     if not ok:
         w, V = np.linalg.eigh(P)
         floor = 1e-12 * max(1.0, np.max(np.abs(w)))
@@ -262,7 +262,7 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
             G[7, i, j] = hh * Sw[i, j] + ((-h + hh / t_gyro) if i == j else 0.0)  # (th, bg)
     _propagate_cov(P, G, _decay(h, t_acc), _decay(h, t_gyro), wsf, PATTERN_INS)
     _noise(P, R, Qc, q_scale, h, True, cfg[C_Q_DIAG] == 1.0)
-    ins_mechanise(x, R, fw[0], fw[1], h, cfg[C_G])
+    ins_mechanise_into(x, R, fw[0], fw[1], h, cfg[C_G])
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -303,9 +303,9 @@ def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf):
     for i in range(3):
         x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
     w = fw[1]
-    quat_rotate_body(x, w[0] * h, w[1] * h, w[2] * h)
+    quat_retract_into(x, w[0] * h, w[1] * h, w[2] * h)
     Rn = ws3[W3_TMP]
-    rot_into(x[9:13], Rn)
+    quat_to_rot_into(x[9:13], Rn)
     for i in range(3):
         x[3 + i] = Rn[i, 0] * vhold[0] + Rn[i, 1] * vhold[1] + Rn[i, 2] * vhold[2]
 
@@ -315,7 +315,7 @@ def _dr_to_ins(P, R, vhold):
     """Map the velocity slot from ``dvb`` to the NED error ``dv_n = R dvb - R S(v_hold) dtheta``."""
     T = np.eye(15)
     T[3:6, 3:6] = R
-    T[3:6, 9:12] = -R @ k_skew(vhold)
+    T[3:6, 9:12] = -R @ skew(vhold)
     P[:, :] = (T @ P) @ np.ascontiguousarray(T.T)
 
 
@@ -348,8 +348,8 @@ def velocity_cov_ned(P, x, vhold, mode):
     if mode == 0:
         return P[3:6, 3:6].copy()
     # dv_n = R dvb - R S(v_hold) dtheta: T = [R, -R S(v_hold)] on the (dvb, dtheta) columns
-    R = k_quat_to_rot(x[9:13])
-    RS = mm3(R, k_skew(vhold))
+    R = quat_to_rot(x[9:13])
+    RS = mm3(R, skew(vhold))
     T = np.empty((3, 6))
     for i in range(3):
         for j in range(3):
@@ -374,7 +374,7 @@ def velocity_cov_ned(P, x, vhold, mode):
 def _nis_small(S, r, o, d):
     """``r' S^-1 r`` over the block ``o:o+d`` (d <= 3) by a small Cholesky; inf if not PD."""
     L = np.zeros((3, 3))
-    if not k_cholesky(S, o, d, L):
+    if not cholesky_into(S, o, d, L):
         return np.inf
     nis = 0.0
     y = np.zeros(3)
@@ -420,7 +420,7 @@ def _gain_t(HP, S):
     ``S``, all 15 right-hand sides at once; LU when ``S`` is not positive definite."""
     m = S.shape[0]
     L = np.zeros((m, m))
-    if not k_cholesky(S, 0, m, L):
+    if not cholesky_into(S, 0, m, L):
         return np.linalg.solve(S, HP)
     Kt = HP.copy()
     for i in range(m):  # L Y = HP
@@ -519,8 +519,8 @@ def prior_blocks(x, f, w, ws3):
     for i in range(3):
         fw[0, i] = f[i] - x[6 + i]
         fw[1, i] = w[i] - x[13 + i]
-    rot_into(x[9:13], blk[INS_R])
-    ins_blocks(blk, fw[0], fw[1])
+    quat_to_rot_into(x[9:13], blk[INS_R])
+    ins_blocks_into(blk, fw[0], fw[1])
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -552,7 +552,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             P[:, :] = P0
             st[S_N_RESETS] += 1.0
         else:
-            _dr_to_ins(P, k_quat_to_rot(x[9:13]), vhold)
+            _dr_to_ins(P, quat_to_rot(x[9:13]), vhold)
         st[S_MODE] = 0.0
     prior_blocks(x, f, w, ws3)
     w_ins = ws3[W3_FW, 1]
@@ -580,7 +580,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
         for e in range(n_ev):
             j = j0 + e
             z_[:] = ev_z[j]
-            d = eval_aid(ev_typ[j], x, f, w, z_, ev_lever[j], ev_Rd[j], ev_flag[j], h_, r_, H_)
+            d = eval_aid_into(ev_typ[j], x, f, w, z_, ev_lever[j], ev_Rd[j], ev_flag[j], h_, r_, H_)
             o = off[e]
             Ha[o:o + d] = H_[:d]
             ra[o:o + d] = r_[:d]
@@ -634,7 +634,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             dq = np.empty(4)  # eq. (11): dq = [2, da] / sqrt(4 + da'da)
             dq[0] = 2.0 / n
             dq[1:] = da / n
-            q = k_quat_mul(x[9:13], dq)
+            q = quat_mul(x[9:13], dq)
             x[9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
             _repair(P, st, ws15[1])
     elif st[S_MODE] == 1.0:

@@ -4,7 +4,7 @@ A measurement at ``t`` between keyframes ``k`` (at ``t_k``) and ``k+1`` is tied 
 ``k`` through the IMU: the keyframe's state is propagated over the IMU samples from ``t_k`` to
 ``t`` exactly (the last sample only for the fraction of its interval up to ``t``) with the INS
 mechanisation of the MEKF and constant biases, the shared aid kernel
-:func:`vanav.models.kernels.eval_aid` is evaluated there, and its Jacobian is carried back to
+:func:`vanav.models.kernels.eval_aid_into` is evaluated there, and its Jacobian is carried back to
 the keyframe with the product of the per-sample transition matrices. So a DVL ping 40 ms after
 a keyframe sees the motion of those 40 ms (no time-quantisation bias), and the factor is a
 function of ``X(k), V(k), B(k)`` only.
@@ -24,8 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, eval_aid, ins_blocks, ins_mechanise, k_cholesky, k_quat_exp,
-                                  k_quat_mul, k_quat_to_rot, k_skew, rot_into)
+from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, cholesky_into, eval_aid_into, ins_blocks_into,
+                                  ins_mechanise_into, quat_exp, quat_log, quat_mul, quat_to_rot, quat_to_rot_into, skew)
 
 N_COLS = 21
 
@@ -36,15 +36,15 @@ MAX_STEPS = 512  # IMU sub-steps from a keyframe to a measurement (the interval,
 def _step(x, fv, wv, h, g, blk, fw):
     """One INS step of length ``h`` with the sample ``(fv, wv)`` (biases removed, biases constant),
     in place and without allocation, by the shared mechanisation
-    :func:`vanav.models.kernels.ins_mechanise`. ``blk`` (5x3x3) gets the blocks of this step's
+    :func:`vanav.models.kernels.ins_mechanise_into`. ``blk`` (5x3x3) gets the blocks of this step's
     transition ``I + hA + (hA)^2/2`` (see :func:`_back_step`): ``R``, ``R S(f)``, ``R S(f) S(w)``,
     ``S(w)``, ``S(w)^2``; ``fw`` (2x3) the bias-compensated sample."""
     for i in range(3):
         fw[0, i] = fv[i] - x[6 + i]
         fw[1, i] = wv[i] - x[13 + i]
-    rot_into(x[9:13], blk[INS_R])
-    ins_blocks(blk, fw[0], fw[1])
-    ins_mechanise(x, blk[INS_R], fw[0], fw[1], h, g)
+    quat_to_rot_into(x[9:13], blk[INS_R])
+    ins_blocks_into(blk, fw[0], fw[1])
+    ins_mechanise_into(x, blk[INS_R], fw[0], fw[1], h, g)
 
 
 @njit(cache=True, error_model="numpy")
@@ -115,7 +115,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     ``cal``: the DVL calibration estimate, applied to DVL measurements when ``use_cal``.
     Returns the number of measurements that could not be evaluated (left with zero rows).
     """
-    Mcal = k_quat_to_rot(k_quat_exp(cal[3:6]))
+    Mcal = quat_to_rot(quat_exp(cal[3:6]))
     Hcal = np.zeros((3, 6))
     Hc = np.zeros((3, 15))
     Hn = np.zeros((3, 15))
@@ -137,16 +137,16 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         # measurements of one instant (a tag pose's position and heading) share one propagation
         if e == 0 or anchor[e - 1] != k or t_meas[e - 1] != t_meas[e]:
             xt[:] = xk[k]
-            Rk = k_quat_to_rot(xk[k, 9:13])
+            Rk = quat_to_rot(xk[k, 9:13])
             steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_meas[e], g, max_dt, blks, hs)
         x[:] = xt
         zz[:] = z[e]
-        d = eval_aid(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
+        d = eval_aid_into(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
         out_dim[e] = d
         calibrated = use_cal and typ[e] == AID_DVL
         if calibrated:  # z = diag(1+s) M h: residual, Jacobians wrt x (scaled) and wrt C
             Mh = Mcal @ hh
-            SMS = Mcal @ k_skew(hh.copy())
+            SMS = Mcal @ skew(hh.copy())
             for i in range(3):
                 r[i] = zz[i] - (1.0 + cal[i]) * Mh[i]
                 for c in range(6):
@@ -155,7 +155,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(3):
                     Hcal[i, 3 + c] = -(1.0 + cal[i]) * SMS[i, c]
             H[:3] = (np.diag(1.0 + cal[0:3]) @ Mcal) @ H[:3]
-        if steps < 0 or not k_cholesky(Rn[e], 0, d, L):
+        if steps < 0 or not cholesky_into(Rn[e], 0, d, L):
             bad += 1
             out_A[e] = 0.0
             out_b[e] = 0.0
@@ -266,13 +266,7 @@ def fill_outputs(xk, kf_t, kf_i, xk_next, blend, t_imu, f, w, g, max_dt, out_x, 
             qa = xe[9:13]
             qb = xk_next[k, 9:13]
             qc = np.array([qa[0], -qa[1], -qa[2], -qa[3]])
-            dq = k_quat_mul(qc, qb)
-            if dq[0] < 0.0:
-                dq = -dq
-            s = math.sqrt(dq[1] ** 2 + dq[2] ** 2 + dq[3] ** 2)
-            ang = 2.0 * math.atan2(s, dq[0])
-            for c in range(3):
-                corr[9 + c] = dq[1 + c] * (ang / s) if s > 1e-12 else 2.0 * dq[1 + c]
+            corr[9:12] = quat_log(quat_mul(qc, qb))
         span = (kf_t[k + 1] - kf_t[k]) if k + 1 < K else 1.0
         for i in range(i0, i_end):
             if i > i0 or t_imu[i] > tc:
@@ -286,5 +280,5 @@ def fill_outputs(xk, kf_t, kf_i, xk_next, blend, t_imu, f, w, g, max_dt, out_x, 
                     out_x[i, c] += a * corr[c]
                 for c in range(3):
                     out_x[i, 13 + c] += a * corr[12 + c]
-                q = k_quat_mul(x[9:13], k_quat_exp(a * corr[9:12]))
+                q = quat_mul(x[9:13], quat_exp(a * corr[9:12]))
                 out_x[i, 9:13] = q / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)

@@ -19,6 +19,7 @@ import warnings
 
 import gtsam
 import numpy as np
+from tqdm import tqdm
 from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
@@ -89,8 +90,6 @@ def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.No
         graph.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
     rng = range(prob.K - 1)
     if progress:
-        from tqdm import tqdm
-
         rng = tqdm(rng, desc="preintegrating", unit="kf", leave=False)
     for k in rng:
         for f in prob.motion_factors(k, to_bias(xk[k]), to_bias(xk[k + 1]), with_bias_factor=False)[0]:

@@ -27,6 +27,7 @@ import warnings
 
 import gtsam
 import numpy as np
+from tqdm import tqdm
 from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
@@ -298,8 +299,6 @@ class FixedLagRun:
         self.cov_due[[0, K - 1]] = True
         rng = range(K - 1)
         if progress:
-            from tqdm import tqdm
-
             rng = tqdm(rng, desc="fixed-lag", unit="kf", leave=False)
         kf_t = prob.kf_t.tolist()
         objs = None  # cur's Pose3, velocity and bias when they came from the smoother

@@ -8,19 +8,30 @@ from __future__ import annotations
 
 import argparse
 import sys
-
-import numpy as np
 import warnings
 from pathlib import Path
 
+import numpy as np
+from tqdm import tqdm
+
+from vanav.compare import compare
+from vanav.dataset import load, resolve_suite
 from vanav.errors import DataWarning, InputError
-from vanav.run import BACKENDS
+from vanav.evaluate import evaluate
+from vanav.io import is_bag, read_stream, write_stream
+from vanav.io.atomic import atomic_write
+from vanav.plots import mission_overview
+from vanav.run import BACKENDS, run
+from vanav.sim import list_scenarios, simulate
+from vanav.streams import STREAMS
+from vanav.suite import save_suite
+from vanav.sweep import MissionSpec, montecarlo, tune
+from vanav.trajectory import load_trajectory, write_tum
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
 
 
 def _cmd_simulate(args) -> int:
-    from vanav.sim import list_scenarios, simulate
 
     if args.list:
         for name, desc in list_scenarios():
@@ -33,23 +44,22 @@ def _cmd_simulate(args) -> int:
     if args.format == "dir":
         out = ds.save(args.output)
     else:
-        from vanav.io.bag import write_bag
+        from vanav.io.bag import write_bag  # rosbags loads only for bags
 
         frames = None
         if args.images:
-            from vanav.sim.render import mission_frames
+            from vanav.sim.render import mission_frames  # cv2 loads only for images
 
             frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
         out = write_bag(ds, args.output, args.format, images=frames)
         suite_path = Path(str(out) + ".suite.toml") if args.format == "bag1" else out.with_name(out.name + ".suite.toml")
-        from vanav.suite import save_suite
 
         save_suite(ds.suite, suite_path)
         print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
     print(f"wrote {out}")
     if args.images and args.format == "dir":
-        from vanav.sim.render import render_mission
+        from vanav.sim.render import render_mission  # cv2 loads only for images
 
         folder = Path(args.output) / "images"
         n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
@@ -60,10 +70,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_detect(args) -> int:
-    from vanav.dataset import resolve_suite
-    from vanav.io import write_stream
-    from vanav.streams import STREAMS
-    from vanav.vision.frontend import count_frames, detect_poses, image_source
+    from vanav.vision.frontend import count_frames, detect_poses, image_source  # cv2 loads here
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DataWarning)
@@ -88,7 +95,6 @@ def _cmd_info(args) -> int:
 
 def _load_quiet(path, suite=None):
     """Load a dataset, printing its recoverable faults as warnings on stderr."""
-    from vanav.dataset import load
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DataWarning)
@@ -103,7 +109,6 @@ def _run_summary(tr) -> str:
 
 
 def _cmd_run(args) -> int:
-    from vanav.run import run
 
     ds = _load_quiet(args.input, args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
@@ -112,18 +117,15 @@ def _cmd_run(args) -> int:
     for name, variant in tr.variants.items():  # e.g. the fixed-lag smoother's smoothed trajectory
         variant.save(Path(args.output) / name)
         print(f"wrote {Path(args.output) / name / 'trajectory.csv'} ({variant.backend})")
-    from vanav.io import is_bag
 
     if is_bag(args.input):
-        from vanav.io.bag import write_odometry
+        from vanav.io.bag import write_odometry  # rosbags loads only for bags
 
         fmt = "bag1" if str(args.input).endswith(".bag") else "bag2"
         odo = write_odometry({args.backend: tr}, Path(args.output) / "odometry", fmt)
         print(f"wrote {odo} (nav_msgs/Odometry on /vanav/{args.backend.replace('-', '_')}/odometry)")
     print(_run_summary(tr))
     if ds.truth is not None:
-        from vanav.evaluate import evaluate
-        from vanav.trajectory import write_tum
 
         write_tum(Path(args.output) / "truth.tum", ds.truth.t, ds.truth[["n", "e", "d"]], ds.truth[["qw", "qx", "qy", "qz"]], ds.t0_ns)
 
@@ -133,10 +135,6 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_eval(args) -> int:
-    from vanav.evaluate import evaluate
-    from vanav.io import read_stream
-    from vanav.streams import STREAMS
-    from vanav.trajectory import load_trajectory
 
     tr = load_trajectory(args.trajectory)
     ref_path = Path(args.truth)
@@ -156,7 +154,6 @@ def _backends(text: str) -> tuple:
 
 
 def _cmd_compare(args) -> int:
-    from vanav.compare import compare
 
     ds = _load_quiet(args.input, args.suite)
     print(f"comparing {', '.join(_backends(args.backends))} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
@@ -170,7 +167,6 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_sweep_montecarlo(args) -> int:
-    from vanav.sweep import montecarlo
 
     res = montecarlo(args.scenario, args.runs, _backends(args.backends), args.first_seed, args.t_end,
                      "serial" if args.serial else args.scheduler, args.workers, progress=not args.quiet)
@@ -180,7 +176,6 @@ def _cmd_sweep_montecarlo(args) -> int:
 
 
 def _cmd_sweep_tune(args) -> int:
-    from vanav.sweep import MissionSpec, tune
 
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     missions = MissionSpec.parse(args.input, seeds, args.t_end)
@@ -200,13 +195,7 @@ def _cmd_sweep_tune(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from tqdm import tqdm
 
-    from vanav.compare import compare
-    from vanav.io.atomic import atomic_write
-    from vanav.plots import mission_overview
-    from vanav.run import run
-    from vanav.sim import simulate
 
     out = Path(args.output)
     scenarios = ["exp2", "exp2-dropout"]

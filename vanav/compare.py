@@ -12,6 +12,7 @@ measurements per sensor (acceptance rules and gates); run time and times real ti
 from __future__ import annotations
 
 import csv
+import html
 import io
 import math
 import os
@@ -20,7 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from vanav import plots
 from vanav.dataset import Dataset, load
 from vanav.errors import InputError
 from vanav.evaluate import Report, evaluate
@@ -134,7 +137,6 @@ class Comparison:
               title: str | None = None) -> Path:
         """``comparison.md``, ``comparison.csv``, the figures, each backend's trajectory and
         ``report.md`` / ``report.html`` (the page to open); returns the report's path."""
-        from vanav import plots
 
         out = Path(folder)
         out.mkdir(parents=True, exist_ok=True)
@@ -187,7 +189,6 @@ def _write_report(cmp: Comparison, out: Path, md: str, figs: list, title: str | 
 
 
 def _html(title: str, desc: str, cmp: Comparison, figs: list) -> str:
-    import html
 
     rows = cmp.markdown().splitlines()
     head = [c.strip() for c in rows[0].strip("|").split("|")]
@@ -224,8 +225,6 @@ def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, pr
     order = sorted(backends, key=lambda b: 0 if b == "mekf" else 1)  # the MEKF first: it starts the batch
     it = order
     if progress:
-        from tqdm import tqdm
-
         it = tqdm(order, desc="backends", unit="backend", leave=False)
     for b in it:
         opts = {}

@@ -10,13 +10,17 @@ from pathlib import Path
 import numpy as np
 
 from vanav.dataset import Dataset
+from vanav.geometry import quat_to_euler, quat_to_rot
 from vanav.io.atomic import atomic_write
-from vanav.models import TagBundleModel
+from vanav.models import DvlModel, ImuModel, TagBundleModel
+from vanav.stats import chi2_ppf
+from vanav.suite import DvlConfig
 
-__all__ = ["mission_overview", "error_figure", "track_figure", "dvl_figure", "tag_acceptance_transitions"]
+__all__ = ["pyplot", "save_figure", "mission_overview", "error_figure", "track_figure", "dvl_figure", "tag_acceptance_transitions"]
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (matplotlib loads here, on the first figure)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,7 +31,7 @@ def _pyplot():
 
 def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     """Track with the tag bundle and accepted tag poses; speed; DVL bottom lock; tag distance."""
-    plt = _pyplot()
+    plt = pyplot()
     truth = ds.truth if ds.truth is not None else ds.rtk
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
     ax = axes[0]
@@ -62,7 +66,7 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("speed, tag distance and DVL bottom lock")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _track_axes(ax, title: str) -> None:
@@ -75,7 +79,7 @@ def _track_axes(ax, title: str) -> None:
     ax.set_title(title)
 
 
-def _save(fig, path) -> Path:
+def save_figure(fig, path) -> Path:
     """Write a figure as PNG, atomically, and release it."""
     import matplotlib.pyplot as plt
 
@@ -88,7 +92,6 @@ def _save(fig, path) -> Path:
 
 
 def _rot(q):
-    from vanav.geometry import quat_to_rot
 
     q = np.asarray(q, dtype=float)
     return quat_to_rot(q / math.sqrt(float(q @ q)))
@@ -99,9 +102,8 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
 
     ``runs`` maps a label to ``(trajectory, report)`` (a :class:`vanav.evaluate.Report`).
     """
-    from vanav.stats import chi2_ppf
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(11, 9), sharex=True)
     for i, (label, (tr, rep)) in enumerate(runs.items()):
         color = f"C{i}"
@@ -130,7 +132,7 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
         ax.legend(loc="upper right", fontsize=7, ncol=2)
     if title:
         axes[0].set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def tag_acceptance_transitions(ds: Dataset, hold_s: float = 0.5) -> list[tuple[float, bool]]:
@@ -156,9 +158,8 @@ def tag_acceptance_transitions(ds: Dataset, hold_s: float = 0.5) -> list[tuple[f
 def track_figure(ds: Dataset, trajs: dict, reference, path: str | os.PathLike) -> Path:
     """North/east track and heading of each estimate beside the reference, with the tag bundle and
     the times tag aiding starts (green) and stops (red)."""
-    from vanav.geometry import quat_to_euler
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(14, 5.5), gridspec_kw={"width_ratios": [1, 1.3]})
     ax, axh = axes
     trans = tag_acceptance_transitions(ds)
@@ -187,24 +188,20 @@ def track_figure(ds: Dataset, trajs: dict, reference, path: str | os.PathLike) -
     axh.grid(True, alpha=0.3)
     axh.legend(loc="best", fontsize=8)
     axh.set_title("heading")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def dvl_figure(ds: Dataset, reference, path: str | os.PathLike) -> Path:
     """Surge and sway of the reference (its NED velocity in body axes) against the DVL's (rotated
     into body axes, the lever-arm rate removed; accepted and rejected samples), and the accumulated DVL
     outliers (rejected samples) against the samples received."""
-    from vanav.geometry import quat_to_rot
-    from vanav.models import DvlModel
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, gridspec_kw={"height_ratios": [1, 1, 0.8]})
-    from vanav.suite import DvlConfig
 
     dvl = DvlModel.from_config(ds.suite.dvl or DvlConfig())
     tab = ds.dvl
     # the DVL point's velocity in body axes, less the lever-arm rate w x l (gyro interpolated)
-    from vanav.models import ImuModel
 
     _, w_b = ImuModel.from_config(ds.suite.imu).to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     w_at = np.column_stack([np.interp(tab.t, ds.imu.t, w_b[:, i]) for i in range(3)])
@@ -230,4 +227,4 @@ def dvl_figure(ds: Dataset, reference, path: str | os.PathLike) -> Path:
     ax.set_xlabel("time [s]")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -22,8 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from vanav.errors import InputError
+from vanav.geometry import euler_to_quat, euler_to_rot
+from vanav.io.atomic import atomic_write
 
 __all__ = [
     "SiteConfig",
@@ -55,8 +58,6 @@ def _positive(v: float) -> str | None:
 
 def _rpy_to_rot(rpy_deg) -> np.ndarray:
     """The rotation of a ``rotation_rpy_deg`` key (ZYX, degrees): sensor frame -> body frame."""
-    from vanav.geometry import euler_to_rot
-
     return euler_to_rot(*np.radians(rpy_deg))
 
 
@@ -244,8 +245,6 @@ class InitialStateConfig:
 
     def vector(self) -> np.ndarray:
         """The 16-vector ``[p, v, b_acc, q, b_gyro]`` (missing parts zero)."""
-        from vanav.geometry import euler_to_quat
-
         z = (0.0, 0.0, 0.0)
         q = euler_to_quat(*np.radians(self.rpy_deg or z))
         return np.concatenate([self.p_n_m or z, self.v_n_m_s or z, self.b_acc or z, q, self.b_gyro or z])
@@ -492,10 +491,6 @@ def load_suite(path: str | os.PathLike) -> Suite:
 
 def save_suite(suite: Suite, path: str | os.PathLike) -> None:
     """Write ``suite.toml`` atomically (a temporary file renamed into place)."""
-    import tomli_w
-
-    from vanav.io.atomic import atomic_write
-
     with atomic_write(path, "wb") as fh:
         tomli_w.dump(suite.to_dict(), fh)
 

@@ -20,22 +20,31 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from vanav.compare import compare
+from vanav.dataset import load
 from vanav.errors import InputError
+from vanav.evaluate import evaluate
 from vanav.io.atomic import atomic_write
-from vanav.run import BACKENDS
+from vanav.plots import pyplot, save_figure
+from vanav.run import BACKENDS, run
+from vanav.sim import simulate
+from vanav.sim.scenarios import SCENARIOS, get_scenario
 from vanav.stats import nees_band
+from vanav.suite import load_suite, save_suite
 
 __all__ = ["montecarlo", "MonteCarloResult", "tune", "TuneResult", "TUNABLE", "run_tasks", "MissionSpec"]
 
 
 # -- running tasks --------------------------------------------------------------------------------
 def _client(scheduler: str | None, workers: int | None):
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client, LocalCluster  # dask loads only for a cluster run
 
     if scheduler:
         return Client(scheduler), None
@@ -50,8 +59,6 @@ def run_tasks(fn, args: list[tuple], scheduler: str | None = None, workers: int 
     cluster unless ``scheduler`` is an address); results in the order of ``args``."""
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(args), desc=desc, unit="task")
     try:
         if scheduler == "serial":
@@ -61,7 +68,7 @@ def run_tasks(fn, args: list[tuple], scheduler: str | None = None, workers: int 
                 if bar is not None:
                     bar.update()
             return out
-        from dask.distributed import as_completed
+        from dask.distributed import as_completed  # dask loads only for a cluster run
 
         client, cluster = _client(scheduler, workers)
         try:
@@ -93,12 +100,10 @@ class MissionSpec:
     t_end: float | None = None  # cut the mission at this time (tests, quick looks)
 
     def load(self, suite=None):
-        import vanav
-
         if self.path is not None:
-            ds = vanav.load(self.path, suite=suite)
+            ds = load(self.path, suite=suite)
         else:
-            ds = vanav.simulate(self.scenario, seed=self.seed)
+            ds = simulate(self.scenario, seed=self.seed)
         if self.t_end is not None:
             ds = ds.between(-math.inf, self.t_end)
         return ds
@@ -110,8 +115,6 @@ class MissionSpec:
     @classmethod
     def parse(cls, text: str, seeds=(0,), t_end: float | None = None) -> list["MissionSpec"]:
         """A dataset path or bag, else a scenario name (``exp2``, or ``exp2:3`` for one seed)."""
-        from vanav.sim.scenarios import SCENARIOS
-
         if os.path.exists(text):
             return [cls(path=text, t_end=t_end)]
         name, _, seed = text.partition(":")
@@ -121,8 +124,6 @@ class MissionSpec:
 
 
 def _warnings_off():
-    import warnings
-
     warnings.simplefilter("ignore")
 
 
@@ -134,8 +135,6 @@ METRICS = ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg"
 def _mc_task(spec: MissionSpec, backends: tuple, grid: np.ndarray) -> dict:
     """One seed through every backend: metrics, run times and the NEES on ``grid``."""
     _warnings_off()
-    from vanav.compare import compare
-
     ds = spec.load()
     cmp = compare(ds, backends)
     out = {}
@@ -213,9 +212,8 @@ class MonteCarloResult:
 
 
 def _anees_figure(res: MonteCarloResult, path) -> Path:
-    from vanav.plots import _pyplot, _save
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [2.2, 1]})
     lo, hi = res.band
     for i, b in enumerate(res.backends):
@@ -233,15 +231,13 @@ def _anees_figure(res: MonteCarloResult, path) -> Path:
     ax2.set_ylabel("RMSE e_p [m]")
     ax2.grid(True, alpha=0.3)
     ax2.set_title("RMSE spread over the seeds")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def montecarlo(scenario: str, runs: int = 10, backends=BACKENDS, first_seed: int = 0,
                t_end: float | None = None, scheduler: str | None = None, workers: int | None = None,
                progress: bool = False) -> MonteCarloResult:
     """``runs`` seeds of ``scenario`` through each backend (see the module doc)."""
-    from vanav.sim.scenarios import get_scenario
-
     sc = get_scenario(scenario)
     if runs < 2:
         raise InputError("montecarlo: --runs must be at least 2")
@@ -289,17 +285,14 @@ def _with_values(suite, values: dict):
 
 def _tune_task(spec: MissionSpec, suite_path: str | None, values: dict, backend: str) -> dict:
     _warnings_off()
-    import vanav
-    from vanav.suite import load_suite
-
     base = load_suite(suite_path) if suite_path else None
     ds = spec.load(base)
     ds = dataclasses.replace(ds, suite=_with_values(ds.suite, values))
-    tr = vanav.run(ds, backend=backend)
+    tr = run(ds, backend=backend)
     ref = ds.truth if ds.truth is not None else ds.rtk
     if ref is None:
         raise InputError(f"{spec.label}: no truth or RTK INS to tune against")
-    m = vanav.evaluate(tr, ref).metrics
+    m = evaluate(tr, ref).metrics
     return {"pos_rmse_m": m["pos_rmse_m"], "nees_mean": m["nees_mean"], "yaw_rmse_deg": m["yaw_rmse_deg"]}
 
 
@@ -336,8 +329,6 @@ class TuneResult:
         return "\n".join(lines)
 
     def write(self, folder) -> Path:
-        from vanav.suite import save_suite
-
         out = Path(folder)
         out.mkdir(parents=True, exist_ok=True)
         rows = [",".join(self.params) + ",mean_rmse_m,mean_nees"]
@@ -356,8 +347,6 @@ def tune(missions: list, check: list | None = None, params=("dvl", "tag_pos", "t
     """Coordinate search over ``params`` (see :data:`TUNABLE`): each round tries every parameter
     at ``scales`` times its current value with the others held, keeps the best mean RMSE over
     ``missions`` (:class:`MissionSpec` s); then the best is checked on ``check``."""
-    from vanav.suite import load_suite
-
     bad = [p for p in params if p not in TUNABLE]
     if bad or not params:
         raise InputError(f"tune: unknown parameter(s) {', '.join(bad) or '(none)'} (known: {', '.join(TUNABLE)})")

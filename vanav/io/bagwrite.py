@@ -11,7 +11,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
 
+from vanav.earth import ned_to_llh
 from vanav.errors import InputError
 from vanav.geometry import quat_to_euler, quat_to_rot
 from vanav.io.rostypes import typestore
@@ -37,14 +41,10 @@ class _BagWriter:
         self.store = typestore(self.ros)
         self.path = path
         if fmt == "bag1":
-            from rosbags.rosbag1 import Writer
-
-            self.w = Writer(path)
+            self.w = Writer1(path)
         else:
-            from rosbags.rosbag2 import StoragePlugin, Writer
-
             plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
-            self.w = Writer(path, version=8, storage_plugin=plugin)
+            self.w = Writer2(path, version=8, storage_plugin=plugin)
         self.conns = {}
         self.seq = {}
 
@@ -136,8 +136,6 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None) -> Pa
 
     ``images``: optional ``(t, gray uint8)`` camera frames, written as ``sensor_msgs/Image``
     (``mono8``) on ``[topics] images``, one at a time (a mission's frames do not fit in memory)."""
-    from vanav.earth import ned_to_llh
-
     topics = ds.suite.topics
     t0 = ds.t0_ns
     with _atomic_bag(path, fmt) as (bw, path):

@@ -8,9 +8,12 @@ and says at which byte the intact part ends.
 
 from __future__ import annotations
 
+import bz2
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+
+from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
 
 __all__ = ["SalvagedBag", "salvage"]
 
@@ -81,8 +84,6 @@ def _ros1_records(buf: bytes, start: int, limit: int):
 
 
 def _salvage_ros1(path: Path, typestore) -> SalvagedBag:
-    import bz2
-
     buf = path.read_bytes()
     magic = b"#ROSBAG V2.0\n"
     if not buf.startswith(magic):
@@ -109,7 +110,7 @@ def _salvage_ros1(path: Path, typestore) -> SalvagedBag:
             if comp == "bz2":
                 data = bz2.decompress(data)
             elif comp == "lz4":
-                from lz4.frame import decompress
+                from lz4.frame import decompress  # an optional package, needed only for lz4 chunks
 
                 data = decompress(data)
             inner_end = 0
@@ -135,8 +136,6 @@ def _mcap_str(b: bytes, i: int):
 
 
 def _salvage_mcap(path: Path, typestore) -> SalvagedBag:
-    from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
-
     buf = path.read_bytes()
     magic = b"\x89MCAP0\r\n"
     if not buf.startswith(magic):

@@ -10,7 +10,7 @@ and ``R`` is the noise covariance (``var`` may be a scalar, a per-axis sequence 
 full matrix). ``imu`` is the IMU sample of that instant (body frame, biases not
 removed); only the DVL (lever-arm rate) and gravity aids read it.
 
-The math itself is in :func:`vanav.models.kernels.eval_aid` (compiled, shared with the
+The math itself is in :func:`vanav.models.kernels.eval_aid_into` (compiled, shared with the
 MEKF's replay loop); these classes hold one measurement and its noise.
 Equation numbers refer to Volden et al., Ocean Engineering 280 (2023) 114675.
 """
@@ -28,7 +28,7 @@ from vanav.models.kernels import (
     AID_POSITION,
     AID_VELOCITY,
     dvl_body_velocity,
-    eval_aid,
+    eval_aid_into,
 )
 from vanav.models.state import ImuSample, NavState
 
@@ -80,11 +80,11 @@ class Aid:
         f = np.zeros(3) if imu is None else np.asarray(imu.f, dtype=float)
         w = np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float)
         flag = self.kernel_flag(imu is not None)
-        d = eval_aid(self.typ, x.to_vector(), f, w, z, self.lever_arm, self.R_d, flag, h, r, H)
+        d = eval_aid_into(self.typ, x.to_vector(), f, w, z, self.lever_arm, self.R_d, flag, h, r, H)
         return z[:d], h[:d], r[:d], H[:d]
 
     def kernel_flag(self, imu_present: bool = True) -> int:
-        """The variant code :func:`~vanav.models.kernels.eval_aid` takes for this aid (e.g. the
+        """The variant code :func:`~vanav.models.kernels.eval_aid_into` takes for this aid (e.g. the
         heading's gradient, whether the DVL's lever-arm rate term applies)."""
         return self.flag
 

@@ -14,7 +14,8 @@ import numpy as np
 from vanav.dataset import Dataset
 from vanav.streams import Table
 from vanav.earth import gravity
-from vanav.sim.scenarios import MANOEUVRES, SCENARIOS, Scenario, get_scenario
+from vanav.sim.scenarios import MANOEUVRES, SCENARIOS, Scenario, get_scenario, simulation_suite
+from vanav.sim.scenarios import scenario_trajectory as trajectory
 from vanav.sim.sensors import (
     SensorSettings,
     initial_state_section,
@@ -35,20 +36,6 @@ T0_NS = 1_632_135_600_000_000_000  # 2021-09-20 11:00 UTC, a plausible clock for
 
 def list_scenarios() -> list[tuple[str, str]]:
     return [(s.name, s.description) for s in SCENARIOS.values()]
-
-
-def simulation_suite() -> Suite:
-    """The suite the simulator's sensors follow: the paper's, with the IMU mounted at yaw = pi."""
-    base = default_suite()
-    return base.replace(imu=dataclasses.replace(base.imu, rotation_rpy_deg=(0.0, 0.0, 180.0)))
-
-
-def trajectory(scenario: str, suite: Suite | None = None) -> HarborTrajectory:
-    """The truth manoeuvre of a scenario (the full base manoeuvre, 180 s)."""
-    sc = get_scenario(scenario)
-    suite = suite or simulation_suite()
-    traj = MANOEUVRES[sc.base]()
-    return dataclasses.replace(traj, g=float(gravity(suite.site.latitude_rad)))
 
 
 def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,

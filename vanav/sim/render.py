@@ -15,10 +15,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pathlib import Path
+
 import cv2
 import numpy as np
+from tqdm import tqdm
 
+from vanav.io.atomic import atomic_write
 from vanav.models import TagBundleModel
+from vanav.sim.scenarios import get_scenario, scenario_trajectory
 from vanav.vision.bundle import BundleLayout, tag_corners
 
 __all__ = ["FrameRenderer", "RenderSettings"]
@@ -156,20 +161,15 @@ class FrameRenderer:
 def mission_frames(scenario: str, suite, t_start: float = 0.0, t_end: float | None = None, seed: int = 0,
                    settings: RenderSettings | None = None, progress: bool = False):
     """``(t, frame)`` at the camera rate, ``(k + 0.5) / rate_hz``, between ``t_start`` and ``t_end``."""
-    from vanav.sim import trajectory
-    from vanav.sim.scenarios import get_scenario
-
     sc = get_scenario(scenario)
     t_end = sc.duration if t_end is None else min(t_end, sc.duration)
     rate = suite.camera.rate_hz
     ks = np.arange(int(math.ceil(t_start * rate - 0.5)), int(math.floor(t_end * rate - 0.5)) + 1)
     times = (ks + 0.5) / rate
-    truth = trajectory(scenario, suite).sample(times)
+    truth = scenario_trajectory(scenario, suite).sample(times)
     r = FrameRenderer(suite, seed, settings)
     it = range(times.size)
     if progress:
-        from tqdm import tqdm
-
         it = tqdm(it, desc="rendering", unit="frame")
     for i in it:
         yield float(times[i]), r.frame_at(truth.p[i], truth.R[i], truth.w_b[i])
@@ -183,10 +183,6 @@ def render_mission(scenario: str, suite, folder, t_start: float = 0.0, t_end: fl
     Frames fall on ``(k + 0.5) / rate_hz`` (the simulator's camera schedule, without its jitter
     and drops); each is written atomically, the index last, so an interrupted run leaves no index
     that names a missing frame."""
-    from pathlib import Path
-
-    from vanav.io.atomic import atomic_write
-
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -8,14 +8,18 @@ at the NED origin, plus schedules of DVL bottom-lock loss and tag dropouts.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from vanav.earth import gravity
+from vanav.errors import InputError
 from vanav.sim.trajectory import HarborTrajectory, SmoothSteps, Waves
+from vanav.suite import Suite, default_suite
 
-__all__ = ["Scenario", "SCENARIOS", "get_scenario"]
+__all__ = ["Scenario", "SCENARIOS", "get_scenario", "simulation_suite", "scenario_trajectory"]
 
 FACING = math.radians(41.5)  # heading of a vehicle looking straight at the bundle (psi_off = 228.5 deg)
 
@@ -137,6 +141,18 @@ def get_scenario(name: str) -> Scenario:
     try:
         return SCENARIOS[name]
     except KeyError:
-        from vanav.errors import InputError
-
         raise InputError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+
+
+def simulation_suite() -> Suite:
+    """The suite the simulator's sensors follow: the paper's, with the IMU mounted at yaw = pi."""
+    base = default_suite()
+    return base.replace(imu=dataclasses.replace(base.imu, rotation_rpy_deg=(0.0, 0.0, 180.0)))
+
+
+def scenario_trajectory(scenario: str, suite: Suite | None = None) -> HarborTrajectory:
+    """The truth manoeuvre of a scenario (the full base manoeuvre, 180 s)."""
+    sc = get_scenario(scenario)
+    suite = suite or simulation_suite()
+    traj = MANOEUVRES[sc.base]()
+    return dataclasses.replace(traj, g=float(gravity(suite.site.latitude_rad)))

@@ -24,12 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from vanav.earth import ned_to_llh
-from vanav.geometry import euler_to_rot, rot_to_quat, so3_exp
+from vanav.geometry import euler_to_rot, quat_to_euler, rot_to_quat, so3_exp
 from vanav.streams import TAG_COV_COLUMNS, Table
 from vanav.models import DvlModel, ImuModel, TagBundleModel, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory
-from vanav.suite import Suite
+from vanav.suite import InitialStateConfig, Suite
 
 __all__ = ["SensorSettings", "simulate_imu", "simulate_dvl", "simulate_tags", "simulate_rtk", "simulate_gnss", "seafloor_depth"]
 
@@ -251,9 +251,6 @@ def simulate_gnss(traj, suite: Suite, duration: float, rng: np.random.Generator,
 def initial_state_section(truth, rng: np.random.Generator, st: SensorSettings):
     """``[initial_state]`` as an RTK INS would hand it over at t = 0: the truth plus errors drawn
     from the stated sigmas (so that P0 is honest), zero biases with the turn-on bias spread."""
-    from vanav.geometry import quat_to_euler
-    from vanav.suite import InitialStateConfig
-
     sig_p, sig_v = 0.05, 0.02
     sig_rpy = np.array([0.05, 0.05, 0.2])
     p = truth.p[0] + rng.normal(0.0, sig_p, 3)

@@ -24,8 +24,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from vanav.errors import InputError
+from vanav.io import is_bag
 from vanav.streams import TAG_COV_COLUMNS, Table
 from vanav.models import TagBundleModel
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
@@ -138,7 +140,7 @@ def _bag_frames(path: Path, topic: str, t0_ns: int | None, imu_topic: str):
 
 
 def _bag_frames_unchecked(path: Path, topic: str, t0_ns: int | None, imu_topic: str):
-    from rosbags.highlevel import AnyReader
+    from rosbags.highlevel import AnyReader  # rosbags loads only for a bag
 
     with AnyReader([path]) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
@@ -160,8 +162,6 @@ def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_t
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
-    from vanav.io import is_bag
-
     if is_bag(p):
         return _bag_frames(p, topic or "/zed2i/zed_node/left/image_rect_gray", t0_ns, imu_topic)
     if p.is_dir():
@@ -185,8 +185,6 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
     t_last = -np.inf
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=total, desc="detect", unit="frame")
     it = iter(frames)
     while True:
