@@ -130,7 +130,7 @@ class FixedLagRun:
             raise RuntimeError(f"keyframe {k} is not in the window")
         return state_vector(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
 
-    def _newest(self, k: int):
+    def newest(self, k: int):
         """Keyframe ``k``'s estimate (and the DVL calibration's) key by key, where
         ``calculateEstimate()`` would copy the whole window: ``(state 16-vector, (Pose3, velocity,
         bias))``."""
@@ -140,7 +140,7 @@ class FixedLagRun:
             self.cal = sm.calculateEstimateVector(C)
         return state_vector(*objs), objs
 
-    def _marginals(self, k: int):
+    def marginals(self, k: int):
         """Marginal covariances of ``X(k)`` and ``V(k)``, one key at a time (iSAM2 caches the
         Bayes-tree shortcuts this needs, so keys near each other share the cost; its joint
         marginal does not), the joint one when that fails."""
@@ -205,7 +205,7 @@ class FixedLagRun:
             ts[C] = t0
         self.smoother.update(g, vals, ts)
         self.xk[0] = prob.x0
-        self.cov_X[0], self.cov_V[0] = self._marginals(0)
+        self.cov_X[0], self.cov_V[0] = self.marginals(0)
 
     def _restart(self, k1: int, x_pred: np.ndarray, reason: str):
         """A fresh smoother at keyframe ``k1`` with priors from the last good marginals."""
@@ -338,7 +338,7 @@ class FixedLagRun:
                 self._restart(k1, state_vector(p1, v1, bias), str(exc).strip().splitlines()[0][:120])
                 self.stats.too_late += int(self.m_end[k] - self.m_start[k])
             try:
-                cur, objs = self._newest(k1)
+                cur, objs = self.newest(k1)
             except (RuntimeError, IndexError) as exc:
                 cur, objs = state_vector(p1, v1, bias), None
                 self._restart(k1, cur, str(exc).strip().splitlines()[0][:120])
@@ -346,7 +346,7 @@ class FixedLagRun:
             with_cov = k1 == K - 1 or prob.kf_t[k1] >= next_cov
             if with_cov:
                 next_cov = prob.kf_t[k1] + cfg.covariance_every_s
-                cX, cV = self._marginals(k1)
+                cX, cV = self.marginals(k1)
                 if cX is not None:
                     self.cov_X[k1], self.cov_V[k1] = cX, cV
             if cfg.relinearize_every_s > 0 and t1 >= next_check:
@@ -395,7 +395,7 @@ class FixedLagRun:
                 self.cov_Xs[j], self.cov_Vs[j] = self.cov_X[j], self.cov_V[j]
                 continue
             if self.cov_due[j]:
-                cX, cV = self._marginals(j)
+                cX, cV = self.marginals(j)
                 if cX is not None:
                     self.cov_Xs[j], self.cov_Vs[j] = cX, cV
 

@@ -70,6 +70,7 @@ def _rmse_of(text: str) -> float:
     return float(re.search(r"rmse\s+([0-9.eE+-]+)", text).group(1))
 
 
+@pytest.mark.slow
 def test_evo_ape_agrees_with_vanav_eval_and_evo_traj_reads_the_odometry(tmp_path, mission, capsys):
     bag = write_bag(mission, tmp_path / "m2", "bag2")
     save_suite(mission.suite, tmp_path / "suite.toml")
@@ -181,6 +182,7 @@ def test_odometry_bag_holds_pose_twist_and_covariance(tmp_path, mission):
     np.testing.assert_allclose(quat_to_rot(tr.q[100]) @ v_b, tr.v[100], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_simulate_writes_bags_from_the_command_line(tmp_path, capsys):
     assert main(["simulate", "exp1-s1", "-o", str(tmp_path / "s1"), "--format", "mcap"]) == 0
     assert (tmp_path / "s1" / "metadata.yaml").exists() and (tmp_path / "s1.suite.toml").exists()

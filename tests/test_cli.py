@@ -19,6 +19,7 @@ def test_simulate_list_names_every_scenario(capsys):
         assert name in out
 
 
+@pytest.mark.slow
 def test_simulate_writes_a_loadable_dataset(tmp_path, capsys):
     assert main(["simulate", "exp1-s2", "-o", str(tmp_path / "s2"), "--seed", "3"]) == 0
     ds = vanav.load(tmp_path / "s2")
@@ -39,6 +40,7 @@ def test_info_on_missing_input_exits_2(capsys):
     assert "no such file or directory" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demo_writes_report_figures_and_datasets(tmp_path):
     # through the installed console script, as a user runs it
     r = subprocess.run([sys.executable, "-m", "vanav.cli", "demo", "-q", "-o", str(tmp_path)], capture_output=True, text=True)
@@ -60,6 +62,7 @@ def test_demo_writes_report_figures_and_datasets(tmp_path):
     assert "exp2/comparison/errors.png" in report and "| batch |" in report
 
 
+@pytest.mark.slow
 def test_run_and_eval_from_the_command_line(tmp_path, capsys):
     ds = vanav.simulate("exp2", seed=5).between(30.0, 60.0)
     ds.save(tmp_path / "m")

@@ -104,6 +104,7 @@ def short_comparison():
     return ds, compare(ds)
 
 
+@pytest.mark.slow
 def test_compare_runs_every_backend_and_tabulates_them(short_comparison, tmp_path):
     ds, cmp = short_comparison
     assert list(cmp.results) == ["mekf", "fixed-lag", "batch"]
@@ -137,6 +138,7 @@ def test_compare_needs_a_reference_and_known_backends():
         compare(dataclasses.replace(ds, truth=None, rtk=None), ("mekf",))
 
 
+@pytest.mark.slow
 def test_a_dask_sweep_gives_the_serial_numbers():
     serial = montecarlo("exp2", 2, ("mekf", "batch"), t_end=50.0, scheduler="serial")
     dask = montecarlo("exp2", 2, ("mekf", "batch"), t_end=50.0, workers=2)
@@ -149,6 +151,7 @@ def test_a_dask_sweep_gives_the_serial_numbers():
     assert serial.band == pytest.approx(nees_band(6, 2))
 
 
+@pytest.mark.slow
 def test_tuning_lowers_the_rmse_and_writes_a_loadable_suite(tmp_path):
     missions = [MissionSpec("exp2", 0, t_end=60.0)]
     check = [MissionSpec("exp2", 1, t_end=60.0), MissionSpec("exp2", 2, t_end=60.0)]
@@ -162,6 +165,7 @@ def test_tuning_lowers_the_rmse_and_writes_a_loadable_suite(tmp_path):
     assert (tmp_path / "tune.csv").read_text().count("\n") == 4
 
 
+@pytest.mark.slow
 def test_compare_and_sweep_from_the_command_line(tmp_path, capsys):
     ds = vanav.simulate("exp2", seed=1).between(40.0, 55.0)
     ds.save(tmp_path / "m")

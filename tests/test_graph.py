@@ -131,6 +131,7 @@ def seeds_run(request):
         return request.param, *_run_all(request.param)
 
 
+@pytest.mark.slow
 def test_batch_beats_fixed_lag_beats_mekf_in_rmse(seeds_run):
     name, rmse, _ = seeds_run
     mean = {k: v.mean() for k, v in rmse.items()}
@@ -142,6 +143,7 @@ def test_batch_beats_fixed_lag_beats_mekf_in_rmse(seeds_run):
     assert np.all(rmse["batch"] < 0.05), rmse["batch"]
 
 
+@pytest.mark.slow
 def test_mean_nees_of_each_backend_is_inside_the_95_band(seeds_run):
     name, _, anees = seeds_run
     lo, hi = nees_band(6, len(SEEDS))
@@ -150,6 +152,7 @@ def test_mean_nees_of_each_backend_is_inside_the_95_band(seeds_run):
         assert np.mean((a > lo) & (a < hi)) > 0.6, (name, backend)
 
 
+@pytest.mark.slow
 def test_dvl_only_stretch_agrees_with_mekf_dead_reckoning():
     ds = vanav.simulate("exp1-s2", seed=3).between(0.0, 90.0)
     m = run_mekf(ds)
@@ -162,6 +165,7 @@ def test_dvl_only_stretch_agrees_with_mekf_dead_reckoning():
         assert np.max(d) > 0.0
 
 
+@pytest.mark.slow
 def test_huber_noise_resists_unflagged_dvl_outliers():
     ds = vanav.simulate("exp2", seed=4).between(40.0, 100.0)
     rng = np.random.default_rng(0)
@@ -214,6 +218,7 @@ def test_fixed_lag_survives_failed_updates_and_reports_them():
     assert r.metrics["pos_rmse_m"] < 0.1 and r.metrics["nees_mean"] < 20.0
 
 
+@pytest.mark.slow
 def test_marginals_of_a_key_gone_from_the_window_are_counted_not_raised():
     """iSAM2 raises IndexError (not RuntimeError) for a marginal of a key that is not in its Bayes
     tree; a restart with Cholesky once asked for one and the run crashed."""
@@ -224,9 +229,9 @@ def test_marginals_of_a_key_gone_from_the_window_are_counted_not_raised():
         warnings.simplefilter("ignore")
         run = FixedLagRun(build_problem(ds)).run()
     before = run.stats.marginal_failures
-    assert run._marginals(0) == (None, None)  # keyframe 0 left the 5-7.5 s window of this 10-s run
+    assert run.marginals(0) == (None, None)  # keyframe 0 left the 5-7.5 s window of this 10-s run
     assert run.stats.marginal_failures == before + 1
-    cX, cV = run._marginals(run.prob.K - 1)  # the newest is there
+    cX, cV = run.marginals(run.prob.K - 1)  # the newest is there
     assert np.all(np.linalg.eigvalsh(cX) > 0) and np.all(np.linalg.eigvalsh(cV) > 0)
     # Cholesky with the DVL calibration calls this mission's systems indeterminate after 30 s
     # (the bias steps carry 1e13 of information): restarts, each reported, and no crash
@@ -269,6 +274,7 @@ def test_outputs_at_imu_rate_with_honest_columns():
     assert np.max(np.linalg.norm(np.diff(b.p, axis=0), axis=1)) < 0.02  # and is continuous between them
 
 
+@pytest.mark.slow
 def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
     ds = vanav.simulate("exp1-s1", seed=2).between(0.0, 120.0)
     with warnings.catch_warnings():
@@ -286,6 +292,7 @@ def test_gnss_fixes_bound_the_drift_of_a_dvl_only_mission():
     assert e_free["pos_rmse_m"] > 0.0 and fixed.sigma[-1, 0] < free.sigma[-1, 0]
 
 
+@pytest.mark.slow
 def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearisation():
     """Marginalising 2.5 s of keyframes at a time (the default) instead of one per update:
     marginalisation is exact on the linearised system, so the online estimate and its covariance
@@ -312,6 +319,7 @@ def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearis
     nees_b, nees_e = (float(np.mean(r.nees[late])) for r in (rb, re_))
     assert abs(nees_b - nees_e) < 0.1 * nees_e
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block_s", [0.0, 1.0, 2.5])
 def test_smoothed_values_are_recorded_in_the_last_update_before_their_keyframe_leaves(block_s):
     """After every update the window holds exactly the keyframes whose smoothed value is not
@@ -325,11 +333,11 @@ def test_smoothed_values_are_recorded_in_the_last_update_before_their_keyframe_l
     seen = []
 
     class Checked(FixedLagRun):
-        def _newest(self, k):
+        def newest(self, k):
             est = self.smoother.calculateEstimate()
             held = [j for j in range(self.prob.K) if est.exists(X(j))]
             seen.append((held == list(range(self.next_smooth, k + 1)), self.prob.kf_t[k] - self.prob.kf_t[held[0]]))
-            return super()._newest(k)
+            return super().newest(k)
 
     ds = vanav.simulate("exp2", seed=0).between(40.0, 60.0)
     with warnings.catch_warnings():

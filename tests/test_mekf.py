@@ -45,6 +45,7 @@ def test_exp2_error_collapses_at_the_first_tag_pose_and_stays_below_1m(exp2_run)
     assert tr.stats.covariance_resets == 0  # the default propagates the dead-reckoning covariance
 
 
+@pytest.mark.slow
 def test_dropout_grows_linearly_with_dvl_dead_reckoning_and_quadratically_without():
     tt = np.arange(110.0, 149.9, 0.5)
     dr, ins = [], []
@@ -62,6 +63,7 @@ def test_dropout_grows_linearly_with_dvl_dead_reckoning_and_quadratically_withou
     assert np.mean(dr, axis=0)[-1] < 0.3 and np.mean(ins, axis=0)[-1] > 5 * np.mean(dr, axis=0)[-1]
 
 
+@pytest.mark.slow
 def test_experiment1_scenario3_drifts_more_than_2_which_drifts_more_than_1():
     drift = {}
     for name in ("exp1-s1", "exp1-s2", "exp1-s3"):
@@ -76,6 +78,7 @@ def test_experiment1_scenario3_drifts_more_than_2_which_drifts_more_than_1():
     assert drift["exp1-s3"] < 5.0  # about 1 % of the distance travelled at most
 
 
+@pytest.mark.slow
 def test_average_nees_over_20_seeds_is_inside_the_95_band():
     grid = np.arange(1.0, 149.0, 1.0)
     runs = []
@@ -137,6 +140,7 @@ def test_streaming_step_and_batch_replay_are_the_same_filter():
     assert np.abs(np.sqrt(np.diag(m.posterior_P)[:3]) - batch.sigma[t.size - 2 - k0, :3]).max() < 1e-12
 
 
+@pytest.mark.slow
 def test_chi_square_gate_rejects_dvl_outliers_that_claim_bottom_lock():
     ds = vanav.simulate("exp2", seed=3)
     dvl = ds.dvl.data.copy()
@@ -253,6 +257,7 @@ def _feed(delay_s, window_s):
     return rt
 
 
+@pytest.mark.slow
 def test_late_tag_poses_are_applied_at_their_own_time():
     on_time = _feed(0.0, 0.2)
     late = _feed(0.08, 0.2)  # tag poses arrive 80 ms after they were taken
@@ -307,6 +312,7 @@ def _dense_transition(kind, R, f, w, vhold, h, t_acc, t_gyro):
 
 @pytest.mark.parametrize("kind", ["ins", "dr"])
 def test_compiled_covariance_prediction_equals_the_dense_transition(kind):
+    # the compiled core's pieces have no public API: they are tested here directly
     from vanav.filters import _core as core
 
     rng = np.random.default_rng(3)
@@ -338,6 +344,7 @@ def test_compiled_covariance_prediction_equals_the_dense_transition(kind):
 
 
 def test_compiled_stacked_update_equals_the_textbook_joseph_form():
+    # the compiled core's pieces have no public API: they are tested here directly
     from vanav.filters import _core as core
 
     rng = np.random.default_rng(5)

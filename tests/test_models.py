@@ -213,6 +213,7 @@ def test_tag_aids_of_a_stack_follow_eq_1_pose_by_pose():
     np.testing.assert_allclose(one[0].z, pairs[3][0].z, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_body_pose_covariance_matches_monte_carlo():
     rng = np.random.default_rng(6)
     model = TagBundleModel.from_config(default_suite().tags, default_suite().camera)

@@ -108,6 +108,7 @@ def test_gauss_markov_biases_have_the_configured_stationary_spread():
     assert b_acc[2500:].std() == pytest.approx(cfg.accel_random_walk * math.sqrt(1.0), rel=0.1)
 
 
+@pytest.mark.slow
 def test_same_seed_same_mission_other_seed_other_noise(sim):
     a, b, c = sim("exp2", 0), vanav.simulate("exp2", seed=0), sim("exp2", 1)
     assert a.equals(b)

@@ -21,7 +21,7 @@ from vanav.sim.render import FrameRenderer, render_mission
 from vanav.vision import TagDetector, detect_tags
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import APRILTAG_TO_OPENCV_SHIFT
-from vanav.vision.frontend import _decode_image, detect_poses, image_source
+from vanav.vision.frontend import decode_image, detect_poses, image_source
 
 def _shared_data() -> Path:
     """``shared/data/apriltag-duckietown`` (real images nobody here wrote, kept outside the
@@ -89,6 +89,7 @@ def _pose_facing(rng, d):
     return R, np.array([1.0 + rng.normal(0.0, 0.2 * d), rng.normal(0.3, 0.1), -d])
 
 
+@pytest.mark.slow
 def test_rendered_poses_are_accurate_and_their_covariance_honest(renderer):
     suite, r, layout = renderer
     det = TagDetector(ids=layout.ids)
@@ -125,6 +126,7 @@ def test_algorithm1_accepts_at_19_m_and_rejects_beyond_the_20_m_threshold(render
     assert counts.accepted == 2 and counts.frames == 4 and sum(counts.rejected.values()) >= 1
 
 
+@pytest.mark.slow
 def test_images_to_poses_to_filter_end_to_end(tmp_path):
     ds = vanav.simulate("exp2", seed=0)
     n = render_mission("exp2", ds.suite, tmp_path / "images", 44.0, 49.0, seed=0)
@@ -180,15 +182,16 @@ class _Msg:
 
 def test_ros_image_messages_decode_to_grayscale():
     gray = (np.arange(12 * 10) % 251).astype(np.uint8).reshape(10, 12)
-    assert np.array_equal(_decode_image(_Msg(encoding="mono8", height=10, width=12, step=16,
+    assert np.array_equal(decode_image(_Msg(encoding="mono8", height=10, width=12, step=16,
                                              data=np.pad(gray, ((0, 0), (0, 4))).ravel())), gray)
     bgr = np.dstack([gray, gray, gray])
-    assert np.array_equal(_decode_image(_Msg(encoding="bgr8", height=10, width=12, step=36, data=bgr.ravel())), gray)
+    assert np.array_equal(decode_image(_Msg(encoding="bgr8", height=10, width=12, step=36, data=bgr.ravel())), gray)
     ok, png = cv2.imencode(".png", gray)
-    assert np.array_equal(_decode_image(_Msg(format="png", data=png.ravel())), gray)
-    assert _decode_image(_Msg(encoding="32FC1", height=10, width=12, step=48, data=np.zeros(480, np.uint8))) is None
+    assert np.array_equal(decode_image(_Msg(format="png", data=png.ravel())), gray)
+    assert decode_image(_Msg(encoding="32FC1", height=10, width=12, step=48, data=np.zeros(480, np.uint8))) is None
 
 
+@pytest.mark.slow
 def test_detect_reads_camera_frames_from_a_bag_on_the_dataset_clock(tmp_path):
     bag = tmp_path / "mission"
     assert main(["simulate", "exp2", "-o", str(bag), "--format", "bag2", "--images", "--images-between", "66", "67"]) == 0
@@ -239,6 +242,7 @@ def test_a_source_that_breaks_part_way_keeps_the_frames_before(renderer):
         detect_poses(broken(), suite)
 
 
+@pytest.mark.slow
 def test_a_truncated_bag_stops_with_one_line_naming_it(tmp_path, capsys):
     bag = tmp_path / "m.bag"
     assert main(["simulate", "exp2", "-o", str(bag), "--format", "bag1", "--images", "--images-between", "66", "66.5"]) == 0

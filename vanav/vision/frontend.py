@@ -33,7 +33,7 @@ from vanav.models import TagBundleModel
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import TagDetector
 
-__all__ = ["image_source", "detect_poses", "DetectCounts", "TAG_POSE_COLUMNS", "IMAGE_EXTENSIONS"]
+__all__ = ["image_source", "decode_image", "detect_poses", "DetectCounts", "TAG_POSE_COLUMNS", "IMAGE_EXTENSIONS"]
 
 TAG_POSE_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
@@ -99,7 +99,7 @@ def _folder_frames(folder: Path):
         yield t, img, p.name
 
 
-def _decode_image(msg):
+def decode_image(msg):
     """A grayscale uint8 array from ``sensor_msgs/Image`` or ``CompressedImage`` (None if unsupported)."""
     if hasattr(msg, "format"):  # CompressedImage
         return cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -153,7 +153,7 @@ def _bag_frames_unchecked(path: Path, topic: str, t0_ns: int | None, imu_topic: 
             msg = reader.deserialize(raw, conn.msgtype)
             st = msg.header.stamp
             ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
-            yield (ns - t0_ns) * 1e-9, _decode_image(msg), f"{topic}@{st.sec}.{st.nanosec:09d}"
+            yield (ns - t0_ns) * 1e-9, decode_image(msg), f"{topic}@{st.sec}.{st.nanosec:09d}"
 
 
 def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_topic: str = "/adis_imu"):
