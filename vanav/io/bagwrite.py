@@ -136,108 +136,142 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None) -> Pa
 
     ``images``: optional ``(t, gray uint8)`` camera frames, written as ``sensor_msgs/Image``
     (``mono8``) on ``[topics] images``, one at a time (a mission's frames do not fit in memory)."""
-    topics = ds.suite.topics
-    t0 = ds.t0_ns
     with _atomic_bag(path, fmt) as (bw, path):
         w = _Queue(bw)
-        Imu = w.T("sensor_msgs/msg/Imu")
-        Q0 = w.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
-        cov_unknown = np.zeros(9)
-        cov_unknown[0] = -1.0  # ROS: orientation not provided
-        s_a = ds.suite.imu.accel_noise_density ** 2 * ds.suite.imu.rate_hz
-        s_g = ds.suite.imu.gyro_noise_density ** 2 * ds.suite.imu.rate_hz
-        for row in ds.imu.data:
-            t_ns = _ns(row[0], t0)
-            w.write(topics.imu, "sensor_msgs/msg/Imu", Imu(
-                header=w.header(t_ns, "imu", topics.imu), orientation=Q0, orientation_covariance=cov_unknown,
-                angular_velocity=_vec3(w, row[4:7]), angular_velocity_covariance=np.eye(3).reshape(9) * s_g,
-                linear_acceleration=_vec3(w, row[1:4]), linear_acceleration_covariance=np.eye(3).reshape(9) * s_a), t_ns)
+        _write_imu(w, ds)
         if ds.dvl is not None:
-            DVL = w.T("waterlinked_a50_ros_driver/msg/DVL")
-            Beam = w.T("waterlinked_a50_ros_driver/msg/DVLBeam")
-            tab = ds.dvl
-            alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), -1.0)
-            fom = tab["fom"] if "fom" in tab else np.zeros(len(tab))
-            prev = None
-            for i, row in enumerate(tab.data):
-                t_ns = _ns(row[0], t0)
-                v = row[1:4]
-                valid = bool(row[4])
-                beams = [Beam(id=k, velocity=float(A50_BEAMS[k] @ v), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
-                              rssi=-40.0, nsd=-90.0, valid=valid) for k in range(4)]
-                dt_ms = 0.0 if prev is None else (row[0] - prev) * 1e3
-                prev = row[0]
-                w.write(topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", DVL(
-                    header=w.header(t_ns, "dvl", topics.dvl), time=dt_ms, velocity=_vec3(w, v), fom=float(fom[i]),
-                    altitude=float(alt[i]), beams=beams, velocity_valid=valid, status=0, form="json_v2"), t_ns)
+            _write_dvl(w, ds)
         if ds.tag_pose is not None:
-            PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
-            Det = w.T("apriltag_ros/msg/AprilTagDetection")
-            DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
-            tp = ds.tag_pose
-            ids = sorted(ds.suite.tags.layout) if ds.suite.tags else [0, 1, 2]
-            size = ds.suite.tags.size_m if ds.suite.tags else 0.412
-            iu = np.triu_indices(6)
-            has_cov = "cov_x_x" in tp
-            for row in tp.data:
-                t_ns = _ns(row[0], t0)
-                cov = np.zeros((6, 6))
-                if has_cov:
-                    cov[iu] = row[9:30]
-                    cov = cov + np.triu(cov, 1).T
-                pwc = _pose_cov(w, row[1:4], row[4:8], cov)
-                w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
-                        PWCS(header=w.header(t_ns, "tag_bundle", topics.tag_pose), pose=pwc), t_ns)
-                n = int(row[8])
-                dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([size]),
-                            pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
-                        for k in range(n)]
-                w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
-                        DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+            _write_tag_poses(w, ds)
         if ds.gnss is not None:
-            Fix = w.T("sensor_msgs/msg/NavSatFix")
-            Status = w.T("sensor_msgs/msg/NavSatStatus")
-            g = ds.gnss
-            sig = g["sigma_m"] if "sigma_m" in g else np.full(len(g), ds.suite.position.sigma_m if ds.suite.position else 1.0)
-            for i, row in enumerate(g.data):
-                t_ns = _ns(row[0], t0)
-                w.write(topics.gnss, "sensor_msgs/msg/NavSatFix", Fix(
-                    header=w.header(t_ns, "gnss", topics.gnss), status=Status(status=0, service=1),
-                    latitude=float(row[1]), longitude=float(row[2]), altitude=float(row[3]),
-                    position_covariance=np.eye(3).reshape(9) * sig[i] ** 2, position_covariance_type=2), t_ns)
+            _write_gnss(w, ds)
         ref = ds.rtk if ds.rtk is not None else ds.truth
         if ref is not None and ds.suite.site.origin_lat_deg is not None:
-            Nav = w.T("sbg_driver/msg/SbgEkfNav")
-            Eul = w.T("sbg_driver/msg/SbgEkfEuler")
-            Stat = w.T("sbg_driver/msg/SbgEkfStatus")
-            flags = dict(attitude_valid=True, heading_valid=True, velocity_valid=True, position_valid=True,
-                         vert_ref_used=True, mag_ref_used=False, gps1_vel_used=True, gps1_pos_used=True,
-                         gps1_course_used=False, gps1_hdt_used=True, gps2_vel_used=False, gps2_pos_used=False,
-                         gps2_course_used=False, gps2_hdt_used=False, odo_used=False)
-            mu0, l0, h0 = ds.suite.site.origin_rad()
-            llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
-            eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
-            for i, row in enumerate(ref.data):
-                t_ns = _ns(row[0], t0)
-                us = np.uint32((t_ns // 1000) % (2**32))
-                w.write(topics.rtk_nav, "sbg_driver/msg/SbgEkfNav", Nav(
-                    header=w.header(t_ns, "sbg", topics.rtk_nav), time_stamp=us, velocity=_vec3(w, row[4:7]),
-                    velocity_accuracy=_vec3(w, [0.03] * 3), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
-                    undulation=np.float32(0.0), position_accuracy=_vec3(w, [0.04, 0.04, 0.1]), status=Stat(solution_mode=4, **flags)), t_ns)
-                w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
-                    header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
-                    accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
+            _write_rtk(w, ds, ref)
         w.flush()
         if images is not None:
-            Image = bw.T("sensor_msgs/msg/Image")
-            for t, img in images:
-                t_ns = _ns(t, t0)
-                img = np.ascontiguousarray(img, dtype=np.uint8)
-                h, wd = img.shape
-                bw.write(topics.images, "sensor_msgs/msg/Image", Image(
-                    header=bw.header(t_ns, "zed2i_left_camera_optical_frame", topics.images), height=h, width=wd,
-                    encoding="mono8", is_bigendian=0, step=wd, data=img.ravel()), t_ns)
+            _write_images(bw, ds, images)
     return path
+
+
+def _write_imu(w, ds) -> None:
+    """``sensor_msgs/Imu`` with the suite's white-noise variances (orientation not provided)."""
+    topics, t0 = ds.suite.topics, ds.t0_ns
+    Imu = w.T("sensor_msgs/msg/Imu")
+    Q0 = w.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
+    cov_unknown = np.zeros(9)
+    cov_unknown[0] = -1.0  # ROS: orientation not provided
+    s_a = ds.suite.imu.accel_noise_density ** 2 * ds.suite.imu.rate_hz
+    s_g = ds.suite.imu.gyro_noise_density ** 2 * ds.suite.imu.rate_hz
+    for row in ds.imu.data:
+        t_ns = _ns(row[0], t0)
+        w.write(topics.imu, "sensor_msgs/msg/Imu", Imu(
+            header=w.header(t_ns, "imu", topics.imu), orientation=Q0, orientation_covariance=cov_unknown,
+            angular_velocity=_vec3(w, row[4:7]), angular_velocity_covariance=np.eye(3).reshape(9) * s_g,
+            linear_acceleration=_vec3(w, row[1:4]), linear_acceleration_covariance=np.eye(3).reshape(9) * s_a), t_ns)
+
+
+def _write_dvl(w, ds) -> None:
+    """Water Linked A50 reports with the four beams the velocity implies."""
+    topics, t0 = ds.suite.topics, ds.t0_ns
+    DVL = w.T("waterlinked_a50_ros_driver/msg/DVL")
+    Beam = w.T("waterlinked_a50_ros_driver/msg/DVLBeam")
+    tab = ds.dvl
+    alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), -1.0)
+    fom = tab["fom"] if "fom" in tab else np.zeros(len(tab))
+    prev = None
+    for i, row in enumerate(tab.data):
+        t_ns = _ns(row[0], t0)
+        v = row[1:4]
+        valid = bool(row[4])
+        beams = [Beam(id=k, velocity=float(A50_BEAMS[k] @ v), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
+                      rssi=-40.0, nsd=-90.0, valid=valid) for k in range(4)]
+        dt_ms = 0.0 if prev is None else (row[0] - prev) * 1e3
+        prev = row[0]
+        w.write(topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", DVL(
+            header=w.header(t_ns, "dvl", topics.dvl), time=dt_ms, velocity=_vec3(w, v), fom=float(fom[i]),
+            altitude=float(alt[i]), beams=beams, velocity_valid=valid, status=0, form="json_v2"), t_ns)
+
+
+def _write_tag_poses(w, ds) -> None:
+    """Bundle poses (``PoseWithCovarianceStamped``) and their detections (the tag count)."""
+    topics, t0 = ds.suite.topics, ds.t0_ns
+    PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
+    Det = w.T("apriltag_ros/msg/AprilTagDetection")
+    DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
+    tp = ds.tag_pose
+    ids = sorted(ds.suite.tags.layout) if ds.suite.tags else [0, 1, 2]
+    size = ds.suite.tags.size_m if ds.suite.tags else 0.412
+    iu = np.triu_indices(6)
+    has_cov = "cov_x_x" in tp
+    for row in tp.data:
+        t_ns = _ns(row[0], t0)
+        cov = np.zeros((6, 6))
+        if has_cov:
+            cov[iu] = row[9:30]
+            cov = cov + np.triu(cov, 1).T
+        pwc = _pose_cov(w, row[1:4], row[4:8], cov)
+        w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
+                PWCS(header=w.header(t_ns, "tag_bundle", topics.tag_pose), pose=pwc), t_ns)
+        n = int(row[8])
+        dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([size]),
+                    pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
+                for k in range(n)]
+        w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
+                DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+
+
+def _write_gnss(w, ds) -> None:
+    """``sensor_msgs/NavSatFix`` with each fix's variance."""
+    topics, t0 = ds.suite.topics, ds.t0_ns
+    Fix = w.T("sensor_msgs/msg/NavSatFix")
+    Status = w.T("sensor_msgs/msg/NavSatStatus")
+    g = ds.gnss
+    sig = g["sigma_m"] if "sigma_m" in g else np.full(len(g), ds.suite.position.sigma_m if ds.suite.position else 1.0)
+    for i, row in enumerate(g.data):
+        t_ns = _ns(row[0], t0)
+        w.write(topics.gnss, "sensor_msgs/msg/NavSatFix", Fix(
+            header=w.header(t_ns, "gnss", topics.gnss), status=Status(status=0, service=1),
+            latitude=float(row[1]), longitude=float(row[2]), altitude=float(row[3]),
+            position_covariance=np.eye(3).reshape(9) * sig[i] ** 2, position_covariance_type=2), t_ns)
+
+
+def _write_rtk(w, ds, ref) -> None:
+    """The RTK INS reference as ``sbg_driver`` navigation and attitude messages."""
+    topics, t0 = ds.suite.topics, ds.t0_ns
+    Nav = w.T("sbg_driver/msg/SbgEkfNav")
+    Eul = w.T("sbg_driver/msg/SbgEkfEuler")
+    Stat = w.T("sbg_driver/msg/SbgEkfStatus")
+    flags = dict(attitude_valid=True, heading_valid=True, velocity_valid=True, position_valid=True,
+                 vert_ref_used=True, mag_ref_used=False, gps1_vel_used=True, gps1_pos_used=True,
+                 gps1_course_used=False, gps1_hdt_used=True, gps2_vel_used=False, gps2_pos_used=False,
+                 gps2_course_used=False, gps2_hdt_used=False, odo_used=False)
+    mu0, l0, h0 = ds.suite.site.origin_rad()
+    llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
+    eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
+    for i, row in enumerate(ref.data):
+        t_ns = _ns(row[0], t0)
+        us = np.uint32((t_ns // 1000) % (2**32))
+        w.write(topics.rtk_nav, "sbg_driver/msg/SbgEkfNav", Nav(
+            header=w.header(t_ns, "sbg", topics.rtk_nav), time_stamp=us, velocity=_vec3(w, row[4:7]),
+            velocity_accuracy=_vec3(w, [0.03] * 3), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
+            undulation=np.float32(0.0), position_accuracy=_vec3(w, [0.04, 0.04, 0.1]), status=Stat(solution_mode=4, **flags)), t_ns)
+        w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
+            header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
+            accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
+
+
+def _write_images(bw, ds, images) -> None:
+    """Camera frames as ``mono8`` ``sensor_msgs/Image``, straight to the bag (not queued)."""
+    topics, t0 = ds.suite.topics, ds.t0_ns
+    Image = bw.T("sensor_msgs/msg/Image")
+    for t, img in images:
+        t_ns = _ns(t, t0)
+        img = np.ascontiguousarray(img, dtype=np.uint8)
+        h, wd = img.shape
+        bw.write(topics.images, "sensor_msgs/msg/Image", Image(
+            header=bw.header(t_ns, "zed2i_left_camera_optical_frame", topics.images), height=h, width=wd,
+            encoding="mono8", is_bigendian=0, step=wd, data=img.ravel()), t_ns)
 
 
 def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2", frame_id: str = "ned",
