@@ -50,26 +50,10 @@ _DR = {"off": core.DR_OFF, "propagate": core.DR_PROPAGATE, "freeze": core.DR_FRE
 
 @dataclass(frozen=True)
 class MekfConfig:
-    """Filter settings (the ``[mekf]`` section of suite.toml, a vanav extension).
+    """Filter settings: the ``[mekf]`` section of suite.toml (a vanav extension).
 
-    * ``dropout_after_s``: no absolute aid for longer than this -> DVL dead reckoning;
-    * ``dead_reckoning``: ``"propagate"`` (default, honest covariance), ``"freeze"`` (the
-      paper: covariance untouched, reset to P0 on recovery) or ``"off"`` (always INS);
-    * ``reset_on_recovery``: reset P to P0 at the first absolute aid after a dropout
-      (default: only with ``"freeze"``, where it is needed);
-    * ``dr_accel_psd``: [m^2/s^3] growth of the held DVL velocity's error while it ages;
-    * ``gates``: chi-square gate probability per sensor name (``dvl``, ``tag_position``,
-      ``tag_heading``, ``gravity``, ``gnss``, ``position``); ``None``/absent = off (the paper);
-    * ``gravity_aid``: ``"with-absolute"`` (stacked with tag poses and fixes, as the paper),
-      ``"always"`` (every IMU sample with another aid) or ``"never"``; ``gravity_sigma``: its
-      1-sigma (unitless, per axis);
-    * ``heading_gradient``: ``"exact"`` or ``"paper"`` (eq. (27), for reproducing MSS);
-    * ``use_front_end_cov``: take the tag aids' noise from the front end's covariance when
-      ``tag_pose.csv`` has it (default; distance-dependent, the paper's future work), else the
-      suite's ``sigma_pos_m`` / ``sigma_yaw_deg`` (the paper);
-    * ``aids``: the streams used (``dvl``, ``tags``, ``gnss``, ``position``);
-    * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted;
-    * ``late_window_s``: how late a measurement may arrive in streaming use.
+    Every field is documented once, in the ``[mekf]`` table of the README (a test holds the
+    table and these fields to the same names and defaults). Values are checked here.
     """
 
     dropout_after_s: float = 1.0
@@ -144,7 +128,7 @@ def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:
 class Mekf:
     """The MEKF for streaming use: one :meth:`step` per IMU sample.
 
-    ``Mekf(x0, P0, Qd, t_acc_s, t_gyro_s, latitude_rad)`` as in interfaces.md; ``x0`` in the
+    ``Mekf(x0, P0, Qd, t_acc_s, t_gyro_s, latitude_rad)`` (the public constructor); ``x0`` in the
     order of Algorithm 2, ``P0`` 15x15, ``Qd`` 12x12 discrete (or ``Q_psd`` continuous, then
     ``Qd = Q/h`` per step). IMU samples passed to :meth:`step` are body-frame (FRD).
     After each step ``p, v, b_acc, q, b_gyro, P`` hold the prediction for the next sample

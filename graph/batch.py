@@ -83,8 +83,8 @@ def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.No
     """Priors, the IMU factors of every keyframe interval (bias linearisation point from ``xk``)
     and, for Gauss-Markov biases, the bias steps ``(b(k+1) - phi b(k)) / sd``: linear in the
     biases, so a linear container of the Jacobian factor at zero biases is exact at any values,
-    and GTSAM relinearises (and costs) them with the IMU factors, in C++ (building them again in
-    Python at every iteration cost 26 ms an iteration on a 3-minute mission)."""
+    and GTSAM relinearises (and costs) them with the IMU factors, in C++ (rather than building them
+    again in Python at every iteration)."""
     graph = priors(prob.x0, prob.sig0)
     if prob.cal_sigma is not None:
         graph.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))

@@ -25,40 +25,10 @@ _CHOICES = {
 
 @dataclass(frozen=True)
 class GraphConfig:
-    """Factor-graph settings (the ``[graph]`` section of suite.toml, a vanav extension).
+    """Factor-graph settings: the ``[graph]`` section of suite.toml (a vanav extension).
 
-    * ``keyframe_hz``: keyframe rate (default 10 Hz); ``lag_s``: fixed-lag window (default 5 s);
-    * ``aids``: the streams used (as ``[mekf]``); ``use_front_end_cov``, ``heading_gradient``:
-      as ``[mekf]``, so both backends see the same measurements;
-    * ``huber``: Huber threshold (in sigmas of the whitened residual) per sensor name
-      (``dvl``, ``tag_position``, ``tag_heading``, ``gnss``, ``position``); absent = Gaussian;
-    * ``optimizer``: ``"levenberg-marquardt"`` (default) or ``"gauss-newton"`` for the batch;
-      ``max_iterations``, ``tolerance`` (relative cost decrease that ends it);
-    * ``init``: the batch's initial guess, ``"mekf"`` (default) or ``"imu"`` (IMU prediction
-      from the initial state alone);
-    * ``output``: ``"imu"`` (every IMU sample, default) or ``"keyframes"``;
-    * ``relinearize_rad``, ``relinearize_m_s``: the fixed-lag smoother relinearises a
-      measurement factor when its keyframe's attitude or velocity moved this far from the
-      linearisation point (checked every ``relinearize_every_s``);
-    * ``bias_model``: ``"gauss-markov"`` (default: the paper's first-order Gauss-Markov biases,
-      eqs. (15), (17), as the MEKF -- a ``gtsam.ImuFactor`` per interval and a linear factor
-      ``b(k+1) = exp(-dt/T) b(k) + w``) or ``"random-walk"`` (``gtsam.CombinedImuFactor``);
-    * ``dvl_calibration``: ``"auto"`` (default) estimates the DVL's residual scale factors and
-      misalignment (one 6-vector for the mission, prior from ``[dvl] scale_sigma`` and
-      ``misalignment_sigma_deg``) when the suite gives them; ``"off"`` never does;
-    * ``factorization``: iSAM2's, ``"qr"`` (default, robust) or ``"cholesky"`` (faster; with the
-      DVL calibration estimated it reports indeterminate systems that are not, and restarts);
-    * ``covariance_every_s``: the fixed-lag smoother's marginal covariances are computed this
-      often (iSAM2: about 0.1 ms for the newest keyframe, a few ms for the first of the old keyframes
-      leaving the window together) and interpolated between;
-    * ``marginalize_every_s``: the fixed-lag smoother marginalises old keyframes a block of this
-      length (at most ``lag_s``) at a time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``): iSAM2
-      re-eliminates the whole window whenever it marginalises (on exp1-s3 the updates took 3.1 s
-      marginalising at every keyframe, 0.5 s in 2.5-s blocks), and the first marginal asked of a
-      leaving block recomputes the Bayes tree's shortcuts down the window; 1-s blocks take 1.5x
-      the time of the default 2.5 s, 5-s blocks are no faster; 0 = at every update;
-    * ``integration_sigma``: GTSAM's preintegration integration noise [m/s/sqrt(Hz)];
-    * ``max_imu_dt_s``: longer IMU intervals are gaps, bridged in sub-steps and counted.
+    Every field is documented once, in the ``[graph]`` table of the README (a test holds the
+    table and these fields to the same names and defaults). Values are checked here.
     """
 
     keyframe_hz: float = 10.0

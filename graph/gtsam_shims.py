@@ -75,7 +75,7 @@ def states_from_values(values: gtsam.Values, K: int) -> np.ndarray:
 def _keyword_insert() -> bool:
     """Whether ``Values.insert`` takes its value by keyword (GTSAM 4.3's bindings do). Positional,
     pybind11 tries the overloads in order, converting the value for each: a ConstantBias (the 44th)
-    then costs ~45 us to insert, by keyword ~9 us."""
+    then costs several times as much to insert as by keyword."""
     try:
         v = gtsam.Values()
         v.insert(0, pose3=gtsam.Pose3())

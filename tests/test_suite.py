@@ -1,4 +1,4 @@
-"""suite.toml: the keys of interfaces.md, typed loading, one-line errors, exact round trip."""
+"""suite.toml: the keys every loader must understand, typed loading, one-line errors, exact round trip."""
 
 from __future__ import annotations
 
@@ -117,7 +117,7 @@ def test_missing_suite_file_is_named(tmp_path):
 
 def test_datasheet_helper_gives_the_authors_adis16490_densities():
     d = imu_noise_from_datasheet(0.09, 0.008, 1.8, 3.6, correlation_time_s=1000.0)
-    # The white-noise figures of the authors' Qd (sensor-suite.md): 2.618e-5 and 1.333e-4.
+    # The white-noise figures of the authors' Qd (the recorded system): 2.618e-5 and 1.333e-4.
     assert d["gyro_noise_density"] == pytest.approx(2.618e-5, rel=1e-3)
     assert d["accel_noise_density"] == pytest.approx(1.333e-4, rel=1e-3)
     # Gauss-Markov driving densities sigma_b sqrt(2/T).

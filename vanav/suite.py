@@ -266,7 +266,7 @@ class InitialStateConfig:
 class TopicsConfig:
     """``[topics]`` (vanav extension): where the bag reader finds each stream.
 
-    Defaults are the recorded system's topics (sensor-suite.md). ``tag_pose_convention`` says
+    Defaults are the topics of the authors' recorded system. ``tag_pose_convention`` says
     what the bundle-pose topic holds: ``"camera_in_bundle"`` (``T_cam^tag``, as tag_pose.csv) or
     ``"bundle_in_camera"`` (``T_tag^cam``, as apriltag_ros publishes detections).
     """

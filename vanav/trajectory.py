@@ -1,6 +1,6 @@
 """The one trajectory format every backend writes: ``trajectory.csv`` and ``trajectory.tum``.
 
-``trajectory.csv`` columns (interfaces.md)::
+``trajectory.csv`` columns (the format every backend and outside tool relies on)::
 
     t,n,e,d,vn,ve,vd,qw,qx,qy,qz,roll,pitch,yaw,bax,bay,baz,bgx,bgy,bgz,
     sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode

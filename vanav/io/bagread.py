@@ -90,7 +90,7 @@ def _collect(reader, conns, name: str, faults: list, source: str):
 
 
 # Fixed-layout messages (everything after the header has a fixed size) are decoded straight from
-# their bytes with numpy: per-message deserialization costs tens of microseconds, and a 3-minute
+# their bytes with numpy: per-message deserialization is slow from Python, and a 3-minute
 # recording has ~60 000 of them. Layouts: (name, dtype, count) after std_msgs/Header.
 _F8, _F4, _U4, _U1 = np.dtype("<f8"), np.dtype("<f4"), np.dtype("<u4"), np.dtype("<u1")
 FIXED_LAYOUTS = {

@@ -1,4 +1,4 @@
-"""Sensor simulation with the paper's hardware (sensor-suite.md), from a truth trajectory.
+"""Sensor simulation with the paper's hardware (the authors' recorded system), from a truth trajectory.
 
 * IMU (ADIS16490, 250 Hz): white noise of the suite's densities, first-order Gauss-Markov
   biases (eqs. (15), (17)) driven by the ``*_random_walk`` densities, timestamp jitter, the
