@@ -37,7 +37,7 @@ def main() -> None:
         t_base = median_time(lambda: [np.loadtxt(f, delimiter=",", skiprows=1) for f in files], args.repeat)
         t_load = median_time(lambda: vanav.load(folder), args.repeat)
         mb = sum(f.stat().st_size for f in files) / 1e6
-        t_save = median_time(lambda: ds.save(Path(tmp) / "again"), args.repeat)
+        t_save = median_time(lambda: ds.save(Path(tmp) / "again", overwrite=True), args.repeat)
     print(f"numpy.loadtxt of the {len(files)} CSV files ({mb:.1f} MB): median {t_base:.3f} s (baseline)")
     print(f"vanav.load with validation:                 median {t_load:.3f} s = {t_load / t_base:.2f}x the baseline")
     print(f"Dataset.save (exact floats, atomic):        median {t_save:.3f} s = {t_save / t_base:.2f}x the baseline")

@@ -40,7 +40,7 @@ def test_round_trip_is_exact(small):
 
 def test_saving_twice_removes_streams_the_new_dataset_lacks(small):
     ds, folder = small
-    ds.without("tag_pose").save(folder)
+    ds.without("tag_pose").save(folder, overwrite=True)
     assert not (folder / "tag_pose.csv").exists()
     assert vanav.load(folder).tag_pose is None
 

@@ -20,6 +20,7 @@ from vanav.errors import DataWarning, InputError
 from vanav.evaluate import evaluate
 from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import atomic_write
+from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir
 from vanav.plots import mission_overview
 from vanav.run import BACKENDS, run
 from vanav.sim import list_scenarios, simulate
@@ -32,28 +33,34 @@ EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
 
 
 def _cmd_simulate(args) -> int:
-
     if args.list:
         for name, desc in list_scenarios():
             print(f"{name:14s} {desc}")
         return EXIT_OK
     if not args.scenario or not args.output:
         raise InputError("vanav simulate: give a SCENARIO and -o OUT (or --list)")
+    if args.seed < 0:
+        raise InputError(f"vanav simulate: --seed {args.seed}: a seed is a whole number >= 0")
+    if args.format == "dir":
+        claim_dataset_dir(args.output, args.force)
+    else:
+        from vanav.io.bag import bag_path, write_bag  # rosbags loads only for bags
+
+        target = claim_bag(bag_path(args.output, args.format), args.force)
+        suite_path = Path(str(target) + ".suite.toml")
+        if suite_path.exists() and not args.force:
+            raise InputError(f"{suite_path}: exists; vanav does not overwrite it (choose another path, or --force)")
     ds = simulate(args.scenario, seed=args.seed)
     t0, t1 = args.images_between if args.images_between else (0.0, None)
     if args.format == "dir":
-        out = ds.save(args.output)
+        out = ds.save(args.output, overwrite=args.force)
     else:
-        from vanav.io.bag import write_bag  # rosbags loads only for bags
-
         frames = None
         if args.images:
             from vanav.sim.render import mission_frames  # cv2 loads only for images
 
             frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
-        out = write_bag(ds, args.output, args.format, images=frames)
-        suite_path = Path(str(out) + ".suite.toml") if args.format == "bag1" else out.with_name(out.name + ".suite.toml")
-
+        out = write_bag(ds, target, args.format, images=frames, overwrite=args.force)
         save_suite(ds.suite, suite_path)
         print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
@@ -71,6 +78,7 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_detect(args) -> int:
     from vanav.vision.frontend import count_frames, detect_poses, image_source  # cv2 loads here
+    claim_output_dir(args.output)
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DataWarning)
@@ -108,9 +116,13 @@ def _run_summary(tr) -> str:
     return tr.stats.summary(tr.t, tr.mode)
 
 
-def _cmd_run(args) -> int:
+#: what ``vanav run`` writes into its output folder (each replaced only when vanav wrote it)
+RUN_OUTPUTS = ("trajectory.csv", "trajectory.tum", "truth.tum", "odometry", "odometry.bag", "smoothed")
 
+
+def _cmd_run(args) -> int:
     ds = _load_quiet(args.input, args.suite)
+    claim_output_dir(args.output, RUN_OUTPUTS)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend, progress=sys.stderr.isatty())
     csv, tum = tr.save(args.output)
@@ -122,7 +134,7 @@ def _cmd_run(args) -> int:
         from vanav.io.bag import write_odometry  # rosbags loads only for bags
 
         fmt = "bag1" if str(args.input).endswith(".bag") else "bag2"
-        odo = write_odometry({args.backend: tr}, Path(args.output) / "odometry", fmt)
+        odo = write_odometry({args.backend: tr}, Path(args.output) / "odometry", fmt, overwrite=True)
         print(f"wrote {odo} (nav_msgs/Odometry on /vanav/{args.backend.replace('-', '_')}/odometry)")
     print(_run_summary(tr))
     if ds.truth is not None:
@@ -135,7 +147,6 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_eval(args) -> int:
-
     tr = load_trajectory(args.trajectory)
     ref_path = Path(args.truth)
     if ref_path.is_dir():
@@ -154,8 +165,8 @@ def _backends(text: str) -> tuple:
 
 
 def _cmd_compare(args) -> int:
-
     ds = _load_quiet(args.input, args.suite)
+    claim_output_dir(args.output)
     print(f"comparing {', '.join(_backends(args.backends))} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataWarning)
@@ -167,7 +178,7 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_sweep_montecarlo(args) -> int:
-
+    claim_output_dir(args.output)
     res = montecarlo(args.scenario, args.runs, _backends(args.backends), args.first_seed, args.t_end,
                      "serial" if args.serial else args.scheduler, args.workers, progress=not args.quiet)
     print(res.markdown())
@@ -176,7 +187,10 @@ def _cmd_sweep_montecarlo(args) -> int:
 
 
 def _cmd_sweep_tune(args) -> int:
-
+    claim_output_dir(args.output)
+    if args.seeds < 1 or args.first_seed < 0:
+        raise InputError(f"vanav sweep tune: --seeds {args.seeds} --first-seed {args.first_seed}: "
+                         "at least one seed, seeds are whole numbers >= 0")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     missions = MissionSpec.parse(args.input, seeds, args.t_end)
     if args.check:
@@ -195,9 +209,8 @@ def _cmd_sweep_tune(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-
-
-    out = Path(args.output)
+    out = claim_output_dir(args.output)
+    out.mkdir(parents=True, exist_ok=True)
     scenarios = ["exp2", "exp2-dropout"]
     lines = ["# vanav demo: the paper's experiment 2, simulated, through every backend", "",
              "Each mission is estimated by the MEKF (the real-time path), the fixed-lag smoother (iSAM2, its "
@@ -216,7 +229,7 @@ def _cmd_demo(args) -> int:
         bar.update()
         for name in scenarios:
             ds = simulate(name, seed=args.seed)
-            ds.save(out / name)
+            ds.save(out / name, overwrite=True)  # the demo's own folder, rerun
             overview = mission_overview(ds, out / f"{name}-overview.png")
             bar.update()
             with warnings.catch_warnings():
@@ -258,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=["dir", "bag1", "bag2", "mcap"], default="dir",
                    help="dataset directory, ROS1 bag, ROS2 sqlite3 bag or ROS2 MCAP bag")
     s.add_argument("--list", action="store_true", help="list the scenarios")
+    s.add_argument("--force", action="store_true",
+                   help="replace OUT if it is a vanav dataset or bag (never anything else)")
     s.add_argument("--images", action="store_true", help="also render the left camera's frames (OUT/images)")
     s.add_argument("--images-between", nargs=2, type=float, metavar=("T0", "T1"),
                    help="render only the frames between T0 and T1 seconds")

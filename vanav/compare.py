@@ -189,7 +189,6 @@ def _write_report(cmp: Comparison, out: Path, md: str, figs: list, title: str | 
 
 
 def _html(title: str, desc: str, cmp: Comparison, figs: list) -> str:
-
     rows = cmp.markdown().splitlines()
     head = [c.strip() for c in rows[0].strip("|").split("|")]
     body = [[c.strip() for c in r.strip("|").split("|")] for r in rows[2:]]

@@ -22,6 +22,7 @@ import numpy as np
 from vanav.errors import DataWarning, InputError
 from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import default_mode
+from vanav.io.outputs import claim_dataset_dir
 from vanav.streams import STREAM_NAMES, STREAMS, Fault, Table
 from vanav.suite import Suite, default_suite, load_suite, save_suite
 
@@ -133,11 +134,13 @@ class Dataset:
         return float(1.0 / np.median(dt)) if dt.size else float("nan")
 
     # -- files -----------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the dataset directory. A new directory appears complete or not at all."""
-        path = Path(path)
-        if path.exists() and not path.is_dir():
-            raise InputError(f"{path}: exists and is not a directory")
+    def save(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
+        """Write the dataset directory. A new directory appears complete or not at all.
+
+        An existing ``path`` is refused unless ``overwrite`` and it is a vanav dataset directory
+        (nothing in it but what vanav writes there, :data:`vanav.io.outputs.DATASET_ENTRIES`);
+        then its streams are replaced one file at a time and streams this dataset lacks removed."""
+        path = claim_dataset_dir(path, overwrite, hint="overwrite=True")
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))

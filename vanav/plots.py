@@ -92,7 +92,6 @@ def save_figure(fig, path) -> Path:
 
 
 def _rot(q):
-
     q = np.asarray(q, dtype=float)
     return quat_to_rot(q / math.sqrt(float(q @ q)))
 

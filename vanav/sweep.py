@@ -43,11 +43,21 @@ __all__ = ["montecarlo", "MonteCarloResult", "tune", "TuneResult", "TUNABLE", "r
 
 
 # -- running tasks --------------------------------------------------------------------------------
+#: how long a connection to an existing Dask scheduler may take before it is an error
+SCHEDULER_TIMEOUT_S = 10.0
+
+
 def _client(scheduler: str | None, workers: int | None):
     from dask.distributed import Client, LocalCluster  # dask loads only for a cluster run
 
     if scheduler:
-        return Client(scheduler), None
+        try:
+            return Client(scheduler, timeout=SCHEDULER_TIMEOUT_S), None
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"--scheduler {scheduler}: no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s "
+                             f"({type(exc).__name__})") from None
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers {workers}: a local cluster needs at least one worker")
     cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
                            dashboard_address=None)
     return Client(cluster), cluster
@@ -212,7 +222,6 @@ class MonteCarloResult:
 
 
 def _anees_figure(res: MonteCarloResult, path) -> Path:
-
     plt = pyplot()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [2.2, 1]})
     lo, hi = res.band
@@ -241,6 +250,8 @@ def montecarlo(scenario: str, runs: int = 10, backends=BACKENDS, first_seed: int
     sc = get_scenario(scenario)
     if runs < 2:
         raise InputError("montecarlo: --runs must be at least 2")
+    if first_seed < 0:
+        raise InputError(f"montecarlo: --first-seed {first_seed}: seeds are whole numbers >= 0")
     bad = [b for b in backends if b not in BACKENDS]
     if bad:
         raise InputError(f"unknown backend(s) {', '.join(bad)} (available: {', '.join(BACKENDS)})")
@@ -352,6 +363,8 @@ def tune(missions: list, check: list | None = None, params=("dvl", "tag_pos", "t
         raise InputError(f"tune: unknown parameter(s) {', '.join(bad) or '(none)'} (known: {', '.join(TUNABLE)})")
     if not missions:
         raise InputError("tune: no missions to tune on")
+    if int(rounds) < 1:
+        raise InputError(f"tune: --rounds {rounds}: at least one round")
     suite = missions[0].load(load_suite(suite_path) if suite_path else None).suite
     start = {}
     for p in params:

@@ -9,7 +9,7 @@ from a Dataset (the simulator's missions), and estimates as ``nav_msgs/Odometry`
 """
 
 from vanav.io.bagread import BEAM_TOLERANCE_M_S, read_bag
-from vanav.io.bagwrite import BAG_FORMATS, write_bag, write_odometry
+from vanav.io.bagwrite import BAG_FORMATS, bag_path, write_bag, write_odometry
 from vanav.models.dvl import A50_BEAMS
 
-__all__ = ["read_bag", "write_bag", "write_odometry", "BAG_FORMATS", "A50_BEAMS", "BEAM_TOLERANCE_M_S"]
+__all__ = ["read_bag", "write_bag", "write_odometry", "bag_path", "BAG_FORMATS", "A50_BEAMS", "BEAM_TOLERANCE_M_S"]

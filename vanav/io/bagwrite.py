@@ -18,10 +18,11 @@ from rosbags.rosbag2 import Writer as Writer2
 from vanav.earth import ned_to_llh
 from vanav.errors import InputError
 from vanav.geometry import quat_to_euler, quat_to_rot
+from vanav.io.outputs import claim_bag
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
 
-__all__ = ["write_bag", "write_odometry", "BAG_FORMATS"]
+__all__ = ["write_bag", "write_odometry", "bag_path", "BAG_FORMATS"]
 
 BAG_FORMATS = ("bag1", "bag2", "mcap")
 
@@ -86,24 +87,27 @@ def _pose_cov(w, t_vec, q, cov6):
     return w.T("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=np.asarray(cov6, dtype=np.float64).reshape(36))
 
 
-@contextlib.contextmanager
-def _atomic_bag(path: str | os.PathLike, fmt: str):
-    """A writer for ``path`` that writes into a temporary sibling and renames it into place only
-    when complete (an interrupted run leaves no bag that looks whole). Yields ``(writer, path)``."""
+def bag_path(path: str | os.PathLike, fmt: str) -> Path:
+    """Where a bag of format ``fmt`` asked for at ``path`` is written (a ROS1 bag ends in ``.bag``)."""
     path = Path(path)
-    if fmt == "bag1" and path.suffix != ".bag":
-        path = path.with_suffix(".bag")
+    return path.with_suffix(".bag") if fmt == "bag1" and path.suffix != ".bag" else path
+
+
+@contextlib.contextmanager
+def _atomic_bag(path: str | os.PathLike, fmt: str, overwrite: bool = False):
+    """A writer for ``path`` that writes into a temporary sibling and renames it into place only
+    when complete (an interrupted run leaves no bag that looks whole). Yields ``(writer, path)``.
+    An existing path is replaced only with ``overwrite`` and when it is a bag (checked first)."""
+    path = claim_bag(bag_path(path, fmt), overwrite, hint="overwrite=True")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
     tmp = tmpdir / path.name
     try:
         with _BagWriter(tmp, fmt) as w:
             yield w, path
-        if path.exists():
-            if path.is_dir():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+        if path.exists():  # a bag, as claim_bag checked: moved aside, then removed once the new one is in place
+            old = tmpdir / (path.name + ".old")
+            os.replace(path, old)
         os.replace(tmp, path)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
@@ -131,12 +135,13 @@ class _Queue:
         self.items.clear()
 
 
-def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None) -> Path:
-    """Write a Dataset with the recorded system's topics and types (atomically).
+def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None, overwrite: bool = False) -> Path:
+    """Write a Dataset with the recorded system's topics and types (atomically; an existing bag
+    is replaced only with ``overwrite``, anything else at ``path`` never).
 
     ``images``: optional ``(t, gray uint8)`` camera frames, written as ``sensor_msgs/Image``
     (``mono8``) on ``[topics] images``, one at a time (a mission's frames do not fit in memory)."""
-    with _atomic_bag(path, fmt) as (bw, path):
+    with _atomic_bag(path, fmt, overwrite) as (bw, path):
         w = _Queue(bw)
         _write_imu(w, ds)
         if ds.dvl is not None:
@@ -275,11 +280,11 @@ def _write_images(bw, ds, images) -> None:
 
 
 def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2", frame_id: str = "ned",
-                   child_frame_id: str = "base_link") -> Path:
+                   child_frame_id: str = "base_link", overwrite: bool = False) -> Path:
     """Estimates as ``nav_msgs/Odometry`` (pose and twist with covariance), one topic per backend
     (``/vanav/<backend>/odometry``). Pose in the NED frame; twist in the body frame, as ROS defines
     Odometry's twist (in ``child_frame_id``)."""
-    with _atomic_bag(path, fmt) as (w, path):
+    with _atomic_bag(path, fmt, overwrite) as (w, path):
         Odom = w.T("nav_msgs/msg/Odometry")
         TwC = w.T("geometry_msgs/msg/TwistWithCovariance")
         Tw = w.T("geometry_msgs/msg/Twist")

@@ -1,0 +1,119 @@
+"""Where vanav may write: checked before any work, so that nothing a user wrote is lost.
+
+vanav never deletes or overwrites what it did not write. A dataset directory or a bag is only
+replaced when the caller asks for it (``overwrite=True``, ``--force``) and the path holds a vanav
+output and nothing else; an output folder (``run -o``, ``compare -o``) may exist, but a file in it
+that vanav would replace must be one vanav wrote. Every refusal is an :class:`InputError` with one
+line naming the path, raised before the work starts.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from vanav.errors import InputError
+from vanav.streams import STREAMS
+from vanav.trajectory import CSV_COLUMNS
+
+__all__ = ["DATASET_ENTRIES", "claim_dataset_dir", "claim_bag", "claim_output_dir", "is_vanav_bag"]
+
+#: what may stand in a vanav dataset directory: its streams, its suite, and the folders vanav
+#: writes beside them (rendered camera frames, the demo's comparison)
+DATASET_ENTRIES = frozenset({spec.filename for spec in STREAMS.values()} | {"suite.toml", "images", "comparison"})
+
+#: the files of a ROS2 bag folder as rosbags writes it (sqlite3 or MCAP storage)
+_BAG2_SUFFIXES = (".db3", ".mcap", ".db3-shm", ".db3-wal")
+
+
+def _refuse(path: Path, what: str, force_hint: str) -> InputError:
+    return InputError(f"{path}: {what}; vanav does not overwrite it (choose another path{force_hint})")
+
+
+def claim_dataset_dir(path: str | os.PathLike, overwrite: bool = False, hint: str = "--force") -> Path:
+    """Check that a dataset directory may be written at ``path``: a new path, or (``overwrite``) a
+    vanav dataset directory, which holds only :data:`DATASET_ENTRIES`."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        _check_parent(path)
+        return path
+    if not path.is_dir():
+        raise _refuse(path, "exists and is not a dataset directory", "")
+    if not overwrite:
+        raise _refuse(path, "exists", f", or {hint} to replace a vanav dataset")
+    foreign = sorted(e.name for e in path.iterdir() if e.name not in DATASET_ENTRIES)
+    if foreign:
+        raise _refuse(path, f"holds {foreign[0]!r}, which vanav did not write", "")
+    return path
+
+
+def is_vanav_bag(path: Path) -> bool:
+    """A ROS1 ``.bag`` / bare ``.mcap`` / ``.db3`` file, or a ROS2 bag folder holding only its
+    ``metadata.yaml`` and storage files."""
+    if path.is_file():
+        return path.suffix.lower() in (".bag", ".mcap", ".db3")
+    if path.is_dir():
+        names = [e.name for e in path.iterdir()]
+        return "metadata.yaml" in names and all(n == "metadata.yaml" or n.endswith(_BAG2_SUFFIXES) for n in names)
+    return False
+
+
+def claim_bag(path: str | os.PathLike, overwrite: bool = False, hint: str = "--force") -> Path:
+    """Check that a bag may be written at ``path``: a new path, or (``overwrite``) a bag."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        _check_parent(path)
+        return path
+    if not overwrite:
+        raise _refuse(path, "exists", f", or {hint} to replace a bag")
+    if not is_vanav_bag(path):
+        raise _refuse(path, "is not a bag (a ROS2 bag folder holds only metadata.yaml and its storage files)", "")
+    return path
+
+
+def claim_output_dir(path: str | os.PathLike, replaces: tuple[str, ...] = ()) -> Path:
+    """Check the output folder ``path`` before any work: it must be a folder vanav can write into
+    (or one it can create), and each of ``replaces`` already in it must be a file vanav wrote (a
+    ``trajectory.csv`` is recognised by its header, bags by their layout). Nothing is created."""
+    path = Path(path)
+    if os.path.lexists(path) and not path.is_dir():
+        raise InputError(f"{path}: exists and is not a folder (the output goes into a folder)")
+    if not path.exists():
+        _check_parent(path)
+        return path
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".vanav-write-check.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write there ({exc.strerror or type(exc).__name__})") from None
+    for name in replaces:
+        f = path / name
+        if os.path.lexists(f) and not _written_by_vanav(f):
+            raise _refuse(f, "exists and is not a vanav output", "")
+    return path
+
+
+def _written_by_vanav(f: Path) -> bool:
+    if f.name == "trajectory.csv":
+        try:
+            with open(f, encoding="utf-8") as fh:
+                return fh.readline().strip() == ",".join(CSV_COLUMNS)
+        except (OSError, UnicodeDecodeError):
+            return False
+    if f.suffix == ".tum":
+        return f.is_file()
+    if f.is_dir() and not is_vanav_bag(f):  # e.g. smoothed/: a folder vanav fills with its own files
+        return all(_written_by_vanav(e) for e in f.iterdir())
+    return is_vanav_bag(f)
+
+
+def _check_parent(path: Path) -> None:
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{path}: cannot write there ({parent} is not a folder)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write there ({parent} is not writable)")
