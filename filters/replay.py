@@ -14,7 +14,7 @@ import numpy as np
 
 from vanav.dataset import Dataset
 from vanav.earth import gravity
-from vanav.measurements import Events, collect_measurements, complete_suite, initial_state, mode_labels, tag_model
+from vanav.measurements import Events, collect_measurements, initial_state, prepare, mode_labels, tag_model
 from vanav.models import GravityAid, ImuModel
 from vanav.runstats import MekfStats, NisSeries
 from vanav.trajectory import Trajectory
@@ -45,7 +45,7 @@ def schedule_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int = 0):
 def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = False) -> Trajectory:
     """Replay a whole mission through the MEKF; returns the trajectory at every IMU sample."""
     wall0 = time.perf_counter()
-    ds = complete_suite(ds)
+    ds = prepare(ds)
     cfg = config or MekfConfig.from_suite(ds.suite)
     imu = ImuModel.from_config(ds.suite.imu)
     t_imu = np.ascontiguousarray(ds.imu.t)
@@ -53,7 +53,7 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     f_b, w_b = np.ascontiguousarray(f_b), np.ascontiguousarray(w_b)
     tags = tag_model(ds)
     k0, x0, init_source = initial_state(ds, tags, f_b)
-    stats = MekfStats(backend="mekf", initialised_from=init_source)
+    stats = MekfStats(backend="mekf", initialised_from=init_source, input_faults=[f.message() for f in ds.faults])
     items, stats.streams = schedule_aids(ds, cfg, t_imu, k0)
 
     ev = Events(len(items))

@@ -23,7 +23,7 @@ from vanav.dataset import Dataset
 from vanav.earth import gravity
 from vanav.errors import InputError
 from vanav.geometry import quat_to_rot
-from vanav.measurements import Events, collect_measurements, complete_suite, initial_state, tag_model
+from vanav.measurements import Events, collect_measurements, initial_state, prepare, tag_model
 from vanav.models import ImuModel, gauss_markov_step
 from vanav.runstats import StreamCounts
 from vanav.suite import InitialStateConfig
@@ -103,7 +103,8 @@ class Problem:
         the problem knows: initial state, IMU samples and gaps, keyframes, stream acceptance."""
         gaps = int(np.sum(np.diff(self.t_imu) > self.cfg.max_imu_dt_s))
         return cls(backend=backend, initialised_from=self.initialised_from, imu_samples=int(self.t_imu.size),
-                   imu_gaps_bridged=gaps, streams=dict(self.counts), keyframes=int(self.K))
+                   imu_gaps_bridged=gaps, streams=dict(self.counts), keyframes=int(self.K),
+                   input_faults=[f.message() for f in self.ds.faults])
 
     @property
     def combined(self) -> bool:
@@ -198,7 +199,7 @@ def _midpoints(a: np.ndarray) -> np.ndarray:
 
 def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     """Keyframes, IMU, initial state and packed measurements of a dataset."""
-    ds = complete_suite(ds)
+    ds = prepare(ds)
     cfg = cfg or GraphConfig.from_suite(ds.suite)
     imu = ImuModel.from_config(ds.suite.imu)
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])

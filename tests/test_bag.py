@@ -111,7 +111,7 @@ def test_a_bag_written_by_another_tool_reads_through_the_topic_map(tmp_path):
             st = ns - 8_000_000 if k == 101 else ns  # one header stamp older than its predecessor's
             hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=st // 10**9, nanosec=st % 10**9), frame_id="imu_link")
             msg = T["sensor_msgs/msg/Imu"](header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-                                           orientation_covariance=np.zeros(9), angular_velocity=V(x=0.0, y=0.0, z=0.01 * k),
+                                           orientation_covariance=np.zeros(9), angular_velocity=V(x=0.0, y=0.0, z=0.002 * k),
                                            angular_velocity_covariance=np.zeros(9), linear_acceleration=V(x=0.1, y=0.0, z=-9.8),
                                            linear_acceleration_covariance=np.zeros(9))
             w.write(ci, ns, store.serialize_cdr(msg, "sensor_msgs/msg/Imu"))
@@ -123,7 +123,7 @@ def test_a_bag_written_by_another_tool_reads_through_the_topic_map(tmp_path):
     with pytest.warns(DataWarning, match="header stamp earlier than the previous one"):
         ds = vanav.load(path, suite=tmp_path / "suite.toml")
     assert len(ds.imu) == 499 and ds.imu.t[0] == 0.0 and ds.t0_ns == t0 and np.all(np.diff(ds.imu.t) > 0)
-    assert ds.imu["wz"][10] == pytest.approx(0.1) and ds.imu["ax"][3] == pytest.approx(0.1)
+    assert ds.imu["wz"][10] == pytest.approx(0.02) and ds.imu["ax"][3] == pytest.approx(0.1)
     assert ds.faults[0].lines == (101,)
     assert len(ds.dvl) == 20 and np.all(ds.dvl["valid"] == 1) and ds.dvl["vx"][0] == 0.5
     assert ds.tag_pose is None and ds.truth is None

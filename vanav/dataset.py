@@ -248,7 +248,7 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
 
 def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fault]]:
     """The CSV streams of a dataset directory that are present (``imu.csv`` required)."""
-    limits = (suite.imu.accel_range_m_s2, math.radians(suite.imu.gyro_range_deg_s))
+    limits = suite.imu.sensor_range()
     streams: dict[str, Table] = {}
     faults: list[Fault] = []
     for n, spec in STREAMS.items():

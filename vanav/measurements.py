@@ -20,9 +20,10 @@ from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel
 from vanav.runstats import StreamCounts
+from vanav.streams import STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
-__all__ = ["initial_state", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
+__all__ = ["initial_state", "prepare", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
            "AID_STREAMS", "MODES"]
 
 #: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``), each with
@@ -38,6 +39,26 @@ _AIDED = MODES[:4]
 def unit_quaternions(q) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def prepare(ds: Dataset) -> Dataset:
+    """The dataset as every backend reads it: each stream through the stream model's row checks
+    (a Dataset made in Python gets the same as a loaded one: non-finite and impossible rows are
+    dropped, warned about and added to ``faults``; times that do not increase stop with one line),
+    and the suite completed by :func:`complete_suite`."""
+    streams, new = {}, []
+    for name, tab in ds.streams().items():
+        limits = ds.suite.imu.sensor_range() if name == "imu" else None
+        checked, fl = validate_rows(STREAMS[name], tab.columns, tab.data, np.arange(len(tab)), f"{ds.name}: {name}",
+                                    imu_limits=limits, row_word="row")
+        if fl:
+            streams[name] = checked
+            new.extend(fl)
+    for fl in new:
+        warnings.warn(fl.message(), DataWarning, stacklevel=3)
+    if new:
+        ds = dataclasses.replace(ds, faults=[*ds.faults, *new], **streams)
+    return complete_suite(ds)
 
 
 def complete_suite(ds: Dataset) -> Dataset:

@@ -58,6 +58,7 @@ class RunStats:
     """What every backend reports.
 
     ``streams``: acceptance counts per aiding stream (``dvl``, ``tags``, ``gnss``, ``position``);
+    ``input_faults``: the rows the input lost before estimation (non-finite, impossible), as lines;
     ``updates`` and ``gated``: measurements used and rejected by a chi-square gate, per sensor
     (``dvl``, ``tag_position``, ``tag_heading``, ``gravity``, ``gnss``, ``position``).
     """
@@ -70,6 +71,7 @@ class RunStats:
     streams: dict[str, StreamCounts] = field(default_factory=dict)
     updates: dict[str, int] = field(default_factory=dict)
     gated: dict[str, int] = field(default_factory=dict)
+    input_faults: list[str] = field(default_factory=list)  # rows dropped from the input, one line per file and reason
 
     def rejections(self) -> dict[str, dict[str, int]]:
         """Measurements not used, per stream: ``total`` and the count per acceptance rule, plus
@@ -86,6 +88,7 @@ class RunStats:
         span = float(t[-1] - t[0]) if len(t) else 0.0
         lines = [f"{self.backend}: {self.imu_samples} IMU samples in {self.run_time_s:.2f} s "
                  f"({span / max(self.run_time_s, 1e-9):.0f}x real time), initialised from {self.initialised_from}"]
+        lines.extend(f"  input: {f}" for f in self.input_faults)
         for sensor, c in self.streams.items():
             rej = ", ".join(f"{k} {v}" for k, v in c.rejected.items() if v)
             lines.append(f"  {sensor:8s} {c.total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))

@@ -82,10 +82,11 @@ class Fault:
     file: str
     reason: str
     lines: tuple[int, ...]
+    unit: str = "line"  # what ``lines`` number: file lines, messages of a topic, rows of a table
 
     def message(self) -> str:
         shown = ", ".join(str(x) for x in self.lines[:8]) + (", ..." if len(self.lines) > 8 else "")
-        return f"{self.file}: dropped {len(self.lines)} row(s) with {self.reason} (line {shown})"
+        return f"{self.file}: dropped {len(self.lines)} row(s) with {self.reason} ({self.unit} {shown})"
 
 
 RowCheck = Callable[[Table], list[tuple[str, np.ndarray]]]
@@ -108,6 +109,20 @@ def _vec_norm(tab: Table, cols) -> np.ndarray:
     return np.linalg.norm(tab[list(cols)], axis=1)
 
 
+def _not_positive_definite(tab: Table, upper: tuple[str, ...]) -> np.ndarray:
+    """Rows whose covariance (``upper``: its upper triangle, row by row) is not positive definite;
+    none where the table has no covariance columns."""
+    if upper[0] not in tab or len(tab) == 0:
+        return np.zeros(len(tab), dtype=bool)
+    n = int(round((np.sqrt(8 * len(upper) + 1) - 1) / 2))
+    iu = np.triu_indices(n)
+    C = np.zeros((len(tab), n, n))
+    C[:, iu[0], iu[1]] = tab[list(upper)]
+    C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return ~(np.linalg.eigvalsh(C)[:, 0] > 0.0)
+
+
 STREAMS: dict[str, StreamSpec] = {
     "imu": StreamSpec("imu", "imu.csv", ("t", "ax", "ay", "az", "wx", "wy", "wz")),
     "dvl": StreamSpec(
@@ -126,6 +141,7 @@ STREAMS: dict[str, StreamSpec] = {
         checks=(
             ("'n_tags' not a whole number >= 0", lambda tb: (tb["n_tags"] < 0) | (tb["n_tags"] != np.round(tb["n_tags"]))),
             ("a camera-tag distance above 1 km", lambda tb: _vec_norm(tb, ("x", "y", "z")) > 1000.0),
+            ("a covariance that is not positive definite", lambda tb: _not_positive_definite(tb, TAG_COV_COLUMNS)),
         ),
     ),
     "gnss": StreamSpec(
@@ -180,7 +196,7 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
     def drop(bad: np.ndarray, reason: str):
         nonlocal data, rows
         if np.any(bad):
-            faults.append(Fault(fault_source, reason, tuple(int(x) for x in rows[bad])))
+            faults.append(Fault(fault_source, reason, tuple(int(x) for x in rows[bad]), row_word))
             data, rows = data[~bad], rows[~bad]
 
     drop(~np.all(np.isfinite(data), axis=1), "NaN/Inf or empty values")

@@ -108,6 +108,10 @@ class ImuConfig:
     gap_factor: float = field(default=5.0, metadata=_meta(_positive))  # gap = dt > gap_factor / rate_hz
     extra: dict = field(default_factory=dict)
 
+    def sensor_range(self) -> tuple[float, float]:
+        """``(specific force [m/s^2], angular rate [rad/s])`` beyond which a sample is not a reading."""
+        return float(self.accel_range_m_s2), math.radians(self.gyro_range_deg_s)
+
     @property
     def R_imu_to_body(self) -> np.ndarray:
         return _rpy_to_rot(self.rotation_rpy_deg)

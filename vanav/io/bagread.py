@@ -22,7 +22,7 @@ from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_quat
 from vanav.io.rostypes import typestore
 from vanav.io.salvage import salvage
 from vanav.models.dvl import A50_BEAMS
-from vanav.streams import TAG_COV_COLUMNS, Fault, Table
+from vanav.streams import STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
 from vanav.suite import Suite
 
 __all__ = ["read_bag", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES"]
@@ -51,9 +51,9 @@ def _in_order(stamps: np.ndarray, topic: str, faults: list, source: str) -> np.n
         else:
             last = st
     if dup:
-        faults.append(Fault(f"{source}:{topic}", "a repeated header stamp", tuple(dup)))
+        faults.append(Fault(f"{source}:{topic}", "a repeated header stamp", tuple(dup), "message"))
     if back:
-        faults.append(Fault(f"{source}:{topic}", "a header stamp earlier than the previous one", tuple(back)))
+        faults.append(Fault(f"{source}:{topic}", "a header stamp earlier than the previous one", tuple(back), "message"))
     return keep
 
 
@@ -220,8 +220,11 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
                                    np.column_stack([secs(s_dvl), _dvl_rows(m_dvl, faults, f"{src}:{topics.dvl}")]))
         s_tag, m_tag = get(topics.tag_pose)
         if m_tag:
-            streams["tag_pose"] = Table(("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS,
-                                        np.column_stack([secs(s_tag), _tag_rows(s_tag, m_tag, get, suite, src)]))
+            rows = np.asarray(_tag_rows(s_tag, m_tag, get, suite, src), dtype=float).reshape(len(m_tag), -1)
+            columns = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS
+            if not np.any(rows[:, 8:]):  # ROS: an all-zero covariance is "not known" -- the suite's sigmas apply
+                rows, columns = rows[:, :8], columns[:9]
+            streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag), rows]))
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
             streams["gnss"] = Table(("t", "lat_deg", "lon_deg", "alt_m", "sigma_m"), np.column_stack([
@@ -237,7 +240,24 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         raise InputError(f"{src}: the bag ends early or is corrupt ({type(exc).__name__}: {exc})") from None
     finally:
         reader.close()
-    return streams, faults, t0
+    return _validated(streams, faults, suite, src), faults, t0
+
+
+def _validated(streams: dict[str, Table], faults: list[Fault], suite: Suite, src: str) -> dict[str, Table]:
+    """Every stream through the stream model's row checks, exactly as a CSV file's (rows are
+    numbered by message in their topic, duplicates already dropped)."""
+    topic = {"imu": suite.topics.imu, "dvl": suite.topics.dvl, "tag_pose": suite.topics.tag_pose,
+             "gnss": suite.topics.gnss, "truth": suite.topics.rtk_nav, "rtk": suite.topics.rtk_nav}
+    out = {}
+    for name, tab in streams.items():
+        if name == "truth" and "rtk" in out:  # one table, the RTK INS, serves as both
+            out[name] = out["rtk"]
+            continue
+        limits = suite.imu.sensor_range() if name == "imu" else None
+        out[name], fl = validate_rows(STREAMS[name], tab.columns, tab.data, np.arange(len(tab)), f"{src}:{topic[name]}",
+                                      imu_limits=limits, row_word="message")
+        faults.extend(fl)
+    return out
 
 
 def _open(path: Path):
@@ -306,7 +326,7 @@ def _dvl_rows(msgs, faults: list, source: str) -> list:
                     inconsistent.append(i)
         rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
     if inconsistent:
-        faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent)))
+        faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent), "message"))
     return rows
 
 

@@ -1,0 +1,224 @@
+"""The fault catalogue: bad input a hostile but realistic user brings, one case a row.
+
+Each row builds its input in a fresh folder, runs the command line (or the Python API) on it,
+and states what vanav must do: the exit status and the one line it prints (2 for bad input, never
+a traceback or exit 1), the rows it skips and counts, and what it must not lose. Add a row for
+every new fault found; the catalogue only grows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import shutil
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+
+import vanav
+from vanav.cli import main
+from vanav.errors import DataWarning, InputError
+from vanav.streams import Table
+
+
+@dataclass(frozen=True)
+class Case:
+    """One bad input: ``build(tmp, mission)`` makes it and returns the command line; ``rc`` and
+    ``err`` (a regex on stderr, which must be one line when ``rc == 2``) are what vanav answers;
+    ``after(tmp)`` checks what is left (nothing lost, the skip counted)."""
+
+    name: str
+    build: Callable[[Path, Path], list[str]]
+    rc: int
+    err: str = ""
+    after: Callable[[Path], None] | None = None
+
+
+@pytest.fixture(scope="session")
+def mission_dir(tmp_path_factory) -> Path:
+    """A 10-s tag-aided mission as a dataset directory (copied for each case)."""
+    folder = tmp_path_factory.mktemp("mission") / "m"
+    vanav.simulate("exp2", seed=1).between(40.0, 50.0).save(folder)
+    return folder
+
+
+def _copy(mission: Path, tmp: Path, name: str = "m") -> Path:
+    return Path(shutil.copytree(mission, tmp / name))
+
+
+def _edit_csv(folder: Path, name: str, row: int, col: str, value: str) -> None:
+    """Set one cell of a stream's CSV (``row`` counts data rows from 0)."""
+    f = folder / name
+    lines = f.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[1 + row].split(",")
+    cells[header.index(col)] = value
+    lines[1 + row] = ",".join(cells)
+    f.write_text("\n".join(lines) + "\n")
+
+
+def _my_file_survives(path: Path) -> Callable[[Path], None]:
+    def check(tmp: Path) -> None:
+        assert (tmp / path).read_text() == "mine\n"
+    return check
+
+
+# -- data loss ---------------------------------------------------------------------------------------
+def _bag_over_a_folder_of_mine(tmp, mission):
+    (tmp / "r4").mkdir()
+    (tmp / "r4" / "notes.txt").write_text("mine\n")
+    return ["simulate", "exp2", "-o", str(tmp / "r4"), "--format", "mcap"]
+
+
+def _forced_bag_over_a_folder_of_mine(tmp, mission):
+    return _bag_over_a_folder_of_mine(tmp, mission) + ["--force"]
+
+
+def _dataset_over_a_dataset(tmp, mission):
+    _copy(mission, tmp)
+    (tmp / "m" / "imu.csv").write_text((tmp / "m" / "imu.csv").read_text())
+    return ["simulate", "exp2", "-o", str(tmp / "m")]
+
+
+def _forced_dataset_over_my_dataset(tmp, mission):
+    m = _copy(mission, tmp)
+    (m / "notes.txt").write_text("mine\n")
+    return ["simulate", "exp2", "-o", str(m), "--force"]
+
+
+def _unchanged_imu(tmp):
+    assert len((tmp / "m" / "imu.csv").read_text().splitlines()) == 2501  # the 10-s mission, not exp2 of 150 s
+
+
+# -- outputs --------------------------------------------------------------------------------------------
+def _run_onto_a_file(tmp, mission):
+    _copy(mission, tmp)
+    (tmp / "out").write_text("mine\n")
+    return ["run", str(tmp / "m"), "-o", str(tmp / "out")]
+
+
+def _run_over_my_trajectory(tmp, mission):
+    _copy(mission, tmp)
+    (tmp / "out").mkdir()
+    (tmp / "out" / "trajectory.csv").write_text("mine\n")
+    return ["run", str(tmp / "m"), "-o", str(tmp / "out")]
+
+
+def _run_under_a_file(tmp, mission):
+    _copy(mission, tmp)
+    (tmp / "afile").write_text("mine\n")
+    return ["run", str(tmp / "m"), "-o", str(tmp / "afile" / "out")]
+
+
+# -- values -------------------------------------------------------------------------------------------
+def _nan_in_a_bag(tmp, mission):
+    from vanav.io.bag import write_bag
+
+    ds = vanav.load(mission)
+    imu = ds.imu.data.copy()
+    imu[[100, 700], 1] = np.nan
+    bag = write_bag(dataclasses.replace(ds, imu=Table(ds.imu.columns, imu)), tmp / "m.bag", "bag1")
+    vanav.save_suite(ds.suite, str(bag) + ".suite.toml")
+    return ["run", str(bag), "-o", str(tmp / "out")]
+
+
+def _no_nan_rows(tmp):
+    tr = vanav.load_trajectory(tmp / "out")
+    assert len(tr) > 2000 and np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.sigma))
+
+
+def _zero_quaternion_in_tag_pose(tmp, mission):
+    m = _copy(mission, tmp)
+    for col in ("qw", "qx", "qy", "qz"):
+        _edit_csv(m, "tag_pose.csv", 5, col, "0.0")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
+def _not_positive_definite_tag_covariance(tmp, mission):
+    m = _copy(mission, tmp)
+    _edit_csv(m, "tag_pose.csv", 7, "cov_x_x", "-1.0")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
+# -- settings and arguments ------------------------------------------------------------------------------
+def _negative_seed(tmp, mission):
+    return ["simulate", "exp2", "--seed", "-1", "-o", str(tmp / "s")]
+
+
+def _negative_workers(tmp, mission):
+    return ["sweep", "montecarlo", "exp2", "--runs", "2", "--t-end", "3", "--workers", "-4", "-o", str(tmp / "mc"), "-q"]
+
+
+def _tune_on_no_seeds(tmp, mission):
+    return ["sweep", "tune", "exp2", "--seeds", "0", "-o", str(tmp / "t"), "-q"]
+
+
+CASES = [
+    Case("a bag written over a folder of mine", _bag_over_a_folder_of_mine, 2, r"r4: exists; vanav does not overwrite",
+         _my_file_survives(Path("r4/notes.txt"))),
+    Case("a forced bag over a folder that is not a bag", _forced_bag_over_a_folder_of_mine, 2, r"r4: is not a bag",
+         _my_file_survives(Path("r4/notes.txt"))),
+    Case("simulate over an existing dataset", _dataset_over_a_dataset, 2, r"m: exists; .*--force", _unchanged_imu),
+    Case("a forced dataset over a folder with a file of mine", _forced_dataset_over_my_dataset, 2,
+         r"holds 'notes.txt', which vanav did not write", _my_file_survives(Path("m/notes.txt"))),
+    Case("run -o onto an existing file", _run_onto_a_file, 2, r"out: exists and is not a folder",
+         _my_file_survives(Path("out"))),
+    Case("run -o over a trajectory.csv vanav did not write", _run_over_my_trajectory, 2,
+         r"trajectory.csv: exists and is not a vanav output", _my_file_survives(Path("out/trajectory.csv"))),
+    Case("run -o under a file", _run_under_a_file, 2, r"cannot write there", _my_file_survives(Path("afile"))),
+    Case("two NaN accelerometer samples in a bag", _nan_in_a_bag, 0,
+         r"m\.bag:/adis_imu: dropped 2 row\(s\) with NaN/Inf or empty values \(message 100, 700\)", _no_nan_rows),
+    Case("a zero quaternion in tag_pose.csv", _zero_quaternion_in_tag_pose, 0,
+         r"tag_pose.csv: dropped 1 row\(s\) with a quaternion norm off 1 .*\(line 7\)", _no_nan_rows),
+    Case("a covariance in tag_pose.csv that is not positive definite", _not_positive_definite_tag_covariance, 0,
+         r"tag_pose.csv: dropped 1 row\(s\) with a covariance that is not positive definite \(line 9\)", _no_nan_rows),
+    Case("simulate --seed -1", _negative_seed, 2, r"--seed -1"),
+    Case("sweep --workers -4", _negative_workers, 2, r"--workers -4"),
+    Case("sweep tune --seeds 0", _tune_on_no_seeds, 2, r"--seeds 0"),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_fault(case: Case, mission_dir, tmp_path, capsys):
+    argv = case.build(tmp_path, mission_dir)
+    capsys.readouterr()
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == case.rc, err
+    assert re.search(case.err, err), err
+    if rc == 2:
+        lines = [ln for ln in err.splitlines() if ln.startswith("vanav: error:")]
+        assert len(lines) == 1 and "Traceback" not in err, err
+    if case.after is not None:
+        case.after(tmp_path)
+
+
+# -- the Python API ---------------------------------------------------------------------------------------
+def test_a_dataset_whose_arrays_hold_a_nan_is_run_with_the_rows_skipped_and_counted():
+    ds = vanav.simulate("exp2", seed=1).between(40.0, 50.0)
+    imu = ds.imu.data.copy()
+    imu[[10, 20], 4] = np.inf
+    dvl = ds.dvl.data.copy()
+    dvl[3, 1] = np.nan
+    bad = dataclasses.replace(ds, imu=Table(ds.imu.columns, imu), dvl=Table(ds.dvl.columns, dvl))
+    for backend in ("mekf", "fixed-lag", "batch"):
+        with pytest.warns(DataWarning, match=r"imu: dropped 2 row\(s\) with NaN/Inf or empty values \(row 10, 20\)"):
+            tr = vanav.run(bad, backend)
+        assert np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.sigma)), backend
+        assert len(tr.stats.input_faults) == 2 and "dvl: dropped 1 row(s)" in tr.stats.input_faults[1]
+
+
+def test_save_over_an_existing_dataset_needs_overwrite_and_keeps_what_is_not_vanavs(tmp_path):
+    ds = vanav.simulate("exp2", seed=1).between(40.0, 41.0)
+    folder = ds.save(tmp_path / "m")
+    with pytest.raises(InputError, match="exists; vanav does not overwrite it .*overwrite=True"):
+        ds.save(folder)
+    ds.save(folder, overwrite=True)
+    (folder / "notes.txt").write_text("mine\n")
+    with pytest.raises(InputError, match="holds 'notes.txt'"):
+        ds.save(folder, overwrite=True)
+    assert (folder / "notes.txt").read_text() == "mine\n"
