@@ -36,7 +36,7 @@ from vanav.errors import InputError
 from vanav.measurements import AID_STREAMS, MODES, Events
 from vanav.models import ImuModel, NavState
 from vanav.stats import chi2_ppf
-from vanav.suite import InitialStateConfig, Suite, extension_table
+from vanav.suite import InitialStateConfig, Suite, check_settings, extension_table
 
 from vanav.filters import _core as core
 
@@ -70,6 +70,9 @@ class MekfConfig:
     late_window_s: float = 0.2
 
     def __post_init__(self):
+        check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "gravity_sigma": (0.0, 10.0),
+                                      "max_imu_dt_s": (0.0, 10.0), "late_window_s": (0.0, 3600.0)},
+                       positive=("gravity_sigma", "max_imu_dt_s"))
         if self.dead_reckoning not in _DR:
             raise InputError(f"[mekf] dead_reckoning: {self.dead_reckoning!r} is not one of {', '.join(_DR)}")
         if self.gravity_aid not in ("with-absolute", "always", "never"):

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from vanav.errors import InputError
 from vanav.measurements import AID_STREAMS
-from vanav.suite import Suite, extension_table
+from vanav.suite import Suite, check_settings, extension_table
 
 __all__ = ["GraphConfig"]
 
@@ -54,6 +54,13 @@ class GraphConfig:
     max_imu_dt_s: float = 0.05
 
     def __post_init__(self):
+        check_settings("graph", self, {"lag_s": (0.0, 1e5), "tolerance": (0.0, 1.0), "max_iterations": (1, 10000),
+                                       "relinearize_rad": (0.0, 3.2), "relinearize_m_s": (0.0, 100.0),
+                                       "relinearize_every_s": (0.0, 1e5), "covariance_every_s": (0.0, 1e5),
+                                       "marginalize_every_s": (0.0, 1e5), "integration_sigma": (0.0, 1.0),
+                                       "max_imu_dt_s": (0.0, 10.0)},
+                       positive=("lag_s", "tolerance", "relinearize_rad", "relinearize_m_s", "relinearize_every_s",
+                                 "covariance_every_s", "integration_sigma", "max_imu_dt_s"))
         if not (0.1 <= self.keyframe_hz <= 1000.0):
             raise InputError(f"[graph] keyframe_hz: {self.keyframe_hz!r} is not in [0.1, 1000]")
         if not (self.lag_s > 0.0):

@@ -6,6 +6,8 @@ import math
 
 import pytest
 
+from vanav.errors import DataWarning
+
 from vanav.errors import InputError
 from vanav.suite import Suite, default_suite, imu_noise_from_datasheet, load_suite, save_suite
 
@@ -77,10 +79,12 @@ def test_round_trip_is_exact(tmp_path):
 
 
 def test_unknown_keys_and_sections_are_kept(tmp_path):
-    s = load_suite(_write(tmp_path, "[imu]\nvendor = 'ADI'\n[logbook]\nskipper = 'Ola'\n"))
+    with pytest.warns(DataWarning, match=r"\[imu\] vendor: unknown key, kept but not used"):
+        s = load_suite(_write(tmp_path, "[imu]\nvendor = 'ADI'\n[logbook]\nskipper = 'Ola'\n"))
     assert s.imu.extra == {"vendor": "ADI"} and s.extra == {"logbook": {"skipper": "Ola"}}
     save_suite(s, tmp_path / "b.toml")
-    assert load_suite(tmp_path / "b.toml").to_dict() == s.to_dict()
+    with pytest.warns(DataWarning, match="vendor"):
+        assert load_suite(tmp_path / "b.toml").to_dict() == s.to_dict()
 
 
 def test_tag_layout_is_the_id_lookup_table(tmp_path):

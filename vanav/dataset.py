@@ -195,7 +195,7 @@ def resolve_suite(path: str | os.PathLike, suite: Suite | str | os.PathLike | No
     if suite is not None:
         return load_suite(suite)
     path = Path(path)
-    found = next((c for c in suite_candidates(path) if c.is_file()), None)
+    found = next((c for c in suite_candidates(path) if os.path.lexists(c)), None)
     if found is not None:
         return load_suite(found)
     looked = ", ".join(c.name for c in suite_candidates(path))
@@ -253,7 +253,7 @@ def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fa
     faults: list[Fault] = []
     for n, spec in STREAMS.items():
         f = path / spec.filename
-        if n != "imu" and not f.exists():
+        if n != "imu" and not os.path.lexists(f):  # a broken link is there, and an error, not an absent stream
             continue
         tab, fl = read_stream(f, spec, imu_limits=limits if n == "imu" else None)
         streams[n] = tab

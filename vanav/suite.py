@@ -12,11 +12,13 @@ IMU datasheet figures to the Kalibr/GTSAM noise densities.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import os
 import tomllib
 import types
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from vanav.errors import InputError
+from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, euler_to_rot
 from vanav.io.atomic import atomic_write
 
@@ -54,6 +56,26 @@ def _finite_nonneg(v: float) -> str | None:
 
 def _positive(v: float) -> str | None:
     return None if v > 0.0 else "must be > 0"
+
+
+def _within(lo: float, hi: float, positive: bool = False, unit: str = ""):
+    """A check that a value lies in ``[lo, hi]`` (``(0, hi]`` with ``positive``): bounds beyond any
+    sensor or mission, so that a typo (a missing minus, ``1e308``) is an error, not an overflow."""
+    unit = f" {unit}" if unit else ""
+
+    def check(v) -> str | None:
+        values = v if isinstance(v, tuple) else (v,)
+        for x in values:
+            if positive and not x > 0.0:
+                return "must be > 0"
+            if not lo <= x <= hi:
+                return f"must be in [{lo:g}, {hi:g}]{unit}"
+        return None
+    return check
+
+
+_DENSITY = _within(0.0, 10.0)  # IMU noise densities and random walks: 10 is beyond any IMU
+_ANGLES = _within(-360.0, 360.0, unit="degrees")
 
 
 def _rpy_to_rot(rpy_deg) -> np.ndarray:
@@ -95,17 +117,17 @@ class SiteConfig:
 class ImuConfig:
     """``[imu]``: IMU noise (Kalibr/GTSAM densities), bias time constants, frame, range."""
 
-    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
-    accel_noise_density: float = field(default=1.333e-4, metadata=_meta(_finite_nonneg))  # m/s^2/sqrt(Hz)
-    gyro_noise_density: float = field(default=2.618e-5, metadata=_meta(_finite_nonneg))  # rad/s/sqrt(Hz)
-    accel_random_walk: float = field(default=1.58e-6, metadata=_meta(_finite_nonneg))  # m/s^3/sqrt(Hz)
-    gyro_random_walk: float = field(default=3.9e-7, metadata=_meta(_finite_nonneg))  # rad/s^2/sqrt(Hz)
-    t_acc_s: float = field(default=1000.0, metadata=_meta(_positive))
-    t_gyro_s: float = field(default=1000.0, metadata=_meta(_positive))
-    rate_hz: float = field(default=250.0, metadata=_meta(_positive))
+    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(_ANGLES, length=3))
+    accel_noise_density: float = field(default=1.333e-4, metadata=_meta(_DENSITY))  # m/s^2/sqrt(Hz)
+    gyro_noise_density: float = field(default=2.618e-5, metadata=_meta(_DENSITY))  # rad/s/sqrt(Hz)
+    accel_random_walk: float = field(default=1.58e-6, metadata=_meta(_DENSITY))  # m/s^3/sqrt(Hz)
+    gyro_random_walk: float = field(default=3.9e-7, metadata=_meta(_DENSITY))  # rad/s^2/sqrt(Hz)
+    t_acc_s: float = field(default=1000.0, metadata=_meta(_within(0.0, 1e9, positive=True, unit="s")))
+    t_gyro_s: float = field(default=1000.0, metadata=_meta(_within(0.0, 1e9, positive=True, unit="s")))
+    rate_hz: float = field(default=250.0, metadata=_meta(_within(0.0, 1e5, positive=True, unit="Hz")))
     accel_range_m_s2: float = field(default=8.0 * 9.80665, metadata=_meta(_positive))  # ADIS16490: +-8 g
     gyro_range_deg_s: float = field(default=100.0, metadata=_meta(_positive))  # ADIS16490: +-100 deg/s
-    gap_factor: float = field(default=5.0, metadata=_meta(_positive))  # gap = dt > gap_factor / rate_hz
+    gap_factor: float = field(default=5.0, metadata=_meta(_within(1.0, 1e6)))  # gap = dt > gap_factor / rate_hz
     extra: dict = field(default_factory=dict)
 
     def sensor_range(self) -> tuple[float, float]:
@@ -121,16 +143,16 @@ class ImuConfig:
 class DvlConfig:
     """``[dvl]``: lever arm (the DVL's position in the body frame), frame, noise, limits."""
 
-    lever_arm_m: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
-    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))  # DVL frame -> body
-    sigma_m_s: float = field(default=0.01, metadata=_meta(_positive))
+    lever_arm_m: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(_within(-100.0, 100.0, unit="m"), length=3))
+    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(_ANGLES, length=3))  # DVL frame -> body
+    sigma_m_s: float = field(default=0.01, metadata=_meta(_within(0.0, 10.0, positive=True, unit="m/s")))
     max_speed_m_s: float = field(default=3.75, metadata=_meta(_positive))  # Waterlinked A50
     min_altitude_m: float = field(default=0.05, metadata=_meta(_finite_nonneg))
     max_altitude_m: float = field(default=50.0, metadata=_meta(_positive))
     # residual calibration error after calibration (1-sigma): per-axis scale factor and mounting
     # misalignment; the factor graphs estimate both when they are given (0 = perfectly calibrated)
-    scale_sigma: float = field(default=0.0, metadata=_meta(_finite_nonneg))
-    misalignment_sigma_deg: float = field(default=0.0, metadata=_meta(_finite_nonneg))
+    scale_sigma: float = field(default=0.0, metadata=_meta(_within(0.0, 1.0)))
+    misalignment_sigma_deg: float = field(default=0.0, metadata=_meta(_within(0.0, 180.0, unit="degrees")))
     extra: dict = field(default_factory=dict)
 
     @property
@@ -149,8 +171,8 @@ class CameraConfig:
     rotates the camera's forward-looking mount frame into the body frame.
     """
 
-    t_b_cam_m: Vec3 = field(default=(0.06, 0.3115, 0.033), metadata=_meta(length=3))
-    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(length=3))
+    t_b_cam_m: Vec3 = field(default=(0.06, 0.3115, 0.033), metadata=_meta(_within(-100.0, 100.0, unit="m"), length=3))
+    rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(_ANGLES, length=3))
     image_size: tuple[int, int] = field(default=(2208, 1242), metadata=_meta(length=2))
     fx: float = field(default=773.0, metadata=_meta(_positive))
     fy: float = field(default=773.0, metadata=_meta(_positive))
@@ -194,11 +216,11 @@ class TagsConfig:
     ID lookup table of Algorithm 1. In TOML: ``[tags.layout]`` with ``"0" = [0, 0, 0]``.
     """
 
-    psi_off_deg: float = 228.5
-    d_thres_m: float = field(default=20.0, metadata=_meta(_positive))
+    psi_off_deg: float = field(default=228.5, metadata=_meta(_ANGLES))
+    d_thres_m: float = field(default=20.0, metadata=_meta(_within(0.0, 1e4, positive=True, unit="m")))
     min_tags: int = field(default=2, metadata=_meta(lambda v: None if v >= 1 else "must be >= 1"))
-    sigma_pos_m: float = field(default=0.1, metadata=_meta(_positive))
-    sigma_yaw_deg: float = field(default=1.0, metadata=_meta(_positive))
+    sigma_pos_m: float = field(default=0.1, metadata=_meta(_within(0.0, 1e3, positive=True, unit="m")))
+    sigma_yaw_deg: float = field(default=1.0, metadata=_meta(_within(0.0, 180.0, positive=True, unit="degrees")))
     family: str = "tag36h11"
     size_m: float = field(default=0.412, metadata=_meta(_positive))
     layout: dict = field(default_factory=_default_layout)
@@ -217,7 +239,7 @@ class TagsConfig:
 class PositionConfig:
     """``[position]``: noise of ``gnss.csv`` / ``position.csv`` fixes without ``sigma_m``."""
 
-    sigma_m: float = field(default=1.0, metadata=_meta(_positive))
+    sigma_m: float = field(default=1.0, metadata=_meta(_within(0.0, 1e4, positive=True, unit="m")))
     extra: dict = field(default_factory=dict)
 
 
@@ -230,16 +252,16 @@ class InitialStateConfig:
     """
 
     t_s: float | None = None
-    p_n_m: Vec3 | None = field(default=None, metadata=_meta(length=3))
-    v_n_m_s: Vec3 | None = field(default=None, metadata=_meta(length=3))
-    rpy_deg: Vec3 | None = field(default=None, metadata=_meta(length=3))
-    b_acc: Vec3 | None = field(default=None, metadata=_meta(length=3))
-    b_gyro: Vec3 | None = field(default=None, metadata=_meta(length=3))
-    sigma_p_m: float = field(default=0.1, metadata=_meta(_positive))
-    sigma_v_m_s: float = field(default=0.1, metadata=_meta(_positive))
-    sigma_rpy_deg: Vec3 = field(default=(1.0, 1.0, 3.0), metadata=_meta(length=3))
-    sigma_b_acc: float = field(default=0.01, metadata=_meta(_positive))
-    sigma_b_gyro: float = field(default=0.001, metadata=_meta(_positive))
+    p_n_m: Vec3 | None = field(default=None, metadata=_meta(_within(-1e7, 1e7, unit="m"), length=3))
+    v_n_m_s: Vec3 | None = field(default=None, metadata=_meta(_within(-100.0, 100.0, unit="m/s"), length=3))
+    rpy_deg: Vec3 | None = field(default=None, metadata=_meta(_ANGLES, length=3))
+    b_acc: Vec3 | None = field(default=None, metadata=_meta(_within(-10.0, 10.0, unit="m/s^2"), length=3))
+    b_gyro: Vec3 | None = field(default=None, metadata=_meta(_within(-1.0, 1.0, unit="rad/s"), length=3))
+    sigma_p_m: float = field(default=0.1, metadata=_meta(_within(0.0, 1e4, positive=True, unit="m")))
+    sigma_v_m_s: float = field(default=0.1, metadata=_meta(_within(0.0, 100.0, positive=True, unit="m/s")))
+    sigma_rpy_deg: Vec3 = field(default=(1.0, 1.0, 3.0), metadata=_meta(_within(0.0, 180.0, positive=True, unit="degrees"), length=3))
+    sigma_b_acc: float = field(default=0.01, metadata=_meta(_within(0.0, 10.0, positive=True, unit="m/s^2")))
+    sigma_b_gyro: float = field(default=0.001, metadata=_meta(_within(0.0, 1.0, positive=True, unit="rad/s")))
     extra: dict = field(default_factory=dict)
 
     @property
@@ -394,7 +416,6 @@ def _convert(where: str, hint, value, meta: dict):
             raise _type_error(where, f"a list of {n} numbers", value)
         elem = args[0]
         value = tuple(_convert(f"{where}[{i}]", elem, x, {}) for i, x in enumerate(value))
-        return value
     elif hint is dict:
         if not isinstance(value, dict):
             raise _type_error(where, "a table", value)
@@ -424,6 +445,8 @@ def _parse_layout(where: str, value) -> dict[int, Vec3]:
             raise InputError(f"{where}: tag id {k!r} is not an integer") from None
         if tag_id < 0:
             raise InputError(f"{where}: tag id {tag_id} is negative")
+        if tag_id in out:
+            raise InputError(f'{where}: tag id {tag_id} appears twice (as "{tag_id}" and "{k}")')
         out[tag_id] = _convert(f'{where}."{k}"', Vec3, xyz, {"length": 3})
     return out
 
@@ -449,6 +472,7 @@ def _build_section(cls, name: str, table: dict, source: str):
         twins = [k for k in known if _stem(k) == stem and k != key and stem != k]
         if twins and stem != key:
             raise InputError(f"{where}: wrong unit; vanav reads this quantity as {twins[0]}")
+        warnings.warn(f"{where}: unknown key, kept but not used{_did_you_mean(key, known)}", DataWarning, stacklevel=4)
         extra[key] = value
     try:
         return cls(**kwargs, extra=extra)
@@ -456,13 +480,47 @@ def _build_section(cls, name: str, table: dict, source: str):
         raise InputError(f"{source}: {exc}") from None
 
 
+def _did_you_mean(key: str, known) -> str:
+    near = difflib.get_close_matches(key, list(known), n=1, cutoff=0.6)
+    return f" (did you mean {near[0]}?)" if near else ""
+
+
+def check_settings(section: str, obj, bounds: dict[str, tuple[float, float]], positive: tuple[str, ...] = ()) -> None:
+    """Type and range checks of a backend's settings dataclass, where it is built: every number
+    field must be a finite number of its type (not a string, not a bool), each of ``bounds`` in
+    ``[lo, hi]`` and each of ``positive`` above zero -- a setting that makes no sense stops with
+    one line naming ``[section] key`` instead of misbehaving later."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        hint = hints[f.name]
+        where = f"[{section}] {f.name}"
+        if hint is float or hint is int:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (hint is int and not float(v).is_integer()):
+                raise _type_error(where, "a number" if hint is float else "an integer", v)
+            if not math.isfinite(v):
+                raise InputError(f"{where}: must be finite, got {v!r}")
+        elif hint is bool or hint == (bool | None):
+            if v is not None and not isinstance(v, bool):
+                raise _type_error(where, "true or false", v)
+        elif hint is str and not isinstance(v, str):
+            raise _type_error(where, "a string", v)
+        if f.name in positive and not v > 0:
+            raise InputError(f"{where}: {v!r} must be > 0")
+        if f.name in bounds:
+            lo, hi = bounds[f.name]
+            if not lo <= v <= hi:
+                raise InputError(f"{where}: {v!r} must be in [{lo:g}, {hi:g}]")
+
+
 def extension_table(suite: Suite, section: str, cls) -> dict:
     """The keyword arguments of a backend's settings dataclass ``cls`` from the suite's extension
     section (``[mekf]``, ``[graph]``): unknown keys are an error, ``aids`` becomes a tuple."""
     table = dict(suite.extra.get(section, {}))
-    bad = set(table) - {f.name for f in dataclasses.fields(cls)}
+    names = [f.name for f in dataclasses.fields(cls)]
+    bad = sorted(set(table) - set(names))
     if bad:
-        raise InputError(f"suite [{section}]: unknown key(s) {', '.join(sorted(bad))}")
+        raise InputError(f"suite [{section}]: unknown key(s) {', '.join(bad)}{_did_you_mean(bad[0], names)}")
     if "aids" in table:
         table["aids"] = tuple(table["aids"])
     return table
@@ -487,9 +545,14 @@ def load_suite(path: str | os.PathLike) -> Suite:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
     except FileNotFoundError:
-        raise InputError(f"{path}: no such suite file") from None
+        what = "a symbolic link to nothing" if os.path.islink(path) else "no such suite file"
+        raise InputError(f"{path}: {what}") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:  # a directory, a symbolic-link loop, no permission
+        raise InputError(f"{path}: cannot be read ({exc.strerror or type(exc).__name__})") from None
     return suite_from_dict(data, source=str(path))
 
 

@@ -102,6 +102,10 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
         lines = path.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:
         raise InputError(f"{path}: missing file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:  # a directory, a symbolic-link loop, no permission
+        raise InputError(f"{path}: cannot be read ({exc.strerror or type(exc).__name__})") from None
     if not lines:
         raise InputError(f"{path}: empty file")
     header = lines[0].split(",")

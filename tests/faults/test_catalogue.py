@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import re
 import shutil
+import tomllib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 import pytest
+import tomli_w
 
 import vanav
 from vanav.cli import main
@@ -157,6 +159,52 @@ def _tune_on_no_seeds(tmp, mission):
     return ["sweep", "tune", "exp2", "--seeds", "0", "-o", str(tmp / "t"), "-q"]
 
 
+def _with_suite(section: str, key: str, value, run: str = "run"):
+    """A case: the mission with one suite key set (sections created as needed), then ``run``."""
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        data = tomllib.loads((m / "suite.toml").read_text())
+        table = data
+        for part in section.split("."):
+            table = table.setdefault(part, {})
+        table[key] = value
+        (m / "suite.toml").write_text(tomli_w.dumps(data))
+        if run == "info":
+            return ["info", str(m)]
+        backend = "fixed-lag" if section == "graph" else "mekf"
+        return ["run", str(m), "--backend", backend, "-o", str(tmp / "out")]
+    return build
+
+
+def _replace_file(name: str, how: str):
+    """A case: one of the mission's files replaced by a directory, a broken link or a link loop."""
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        f = m / name
+        f.unlink()
+        if how == "directory":
+            f.mkdir()
+        elif how == "dangling":
+            f.symlink_to(m / "nowhere.csv")
+        else:  # a loop
+            (m / "loop2").symlink_to(f)
+            f.symlink_to(m / "loop2")
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
+def _csv_cell(name: str, row: int, col: str, value: str, blank_lines_before: int = 0):
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        _edit_csv(m, name, row, col, value)
+        if blank_lines_before:
+            lines = (m / name).read_text().splitlines()
+            lines[1 + row:1 + row] = [""] * blank_lines_before
+            (m / name).write_text("\n".join(lines) + "\n")
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
 CASES = [
     Case("a bag written over a folder of mine", _bag_over_a_folder_of_mine, 2, r"r4: exists; vanav does not overwrite",
          _my_file_survives(Path("r4/notes.txt"))),
@@ -179,6 +227,36 @@ CASES = [
     Case("simulate --seed -1", _negative_seed, 2, r"--seed -1"),
     Case("sweep --workers -4", _negative_workers, 2, r"--workers -4"),
     Case("sweep tune --seeds 0", _tune_on_no_seeds, 2, r"--seeds 0"),
+    # settings: range- and type-checked where they are read, one line naming the key
+    Case("[mekf] max_imu_dt_s = 0 (never finished)", _with_suite("mekf", "max_imu_dt_s", 0.0), 2,
+         r"\[mekf\] max_imu_dt_s: 0.0 must be > 0"),
+    Case('[mekf] max_imu_dt_s = "fast" (a numba TypingError)', _with_suite("mekf", "max_imu_dt_s", "fast"), 2,
+         r"\[mekf\] max_imu_dt_s: expected a number, got 'fast'"),
+    Case("[graph] max_imu_dt_s = 0", _with_suite("graph", "max_imu_dt_s", 0.0), 2, r"\[graph\] max_imu_dt_s: 0.0 must be > 0"),
+    Case("[mekf] dr_accel_psd = -10", _with_suite("mekf", "dr_accel_psd", -10.0), 2, r"dr_accel_psd: -10.0 must be in"),
+    Case("[mekf] gravity_sigma = -1", _with_suite("mekf", "gravity_sigma", -1.0), 2, r"gravity_sigma: -1.0 must be > 0"),
+    Case("[mekf] dropout_after_s = -5", _with_suite("mekf", "dropout_after_s", -5.0), 2, r"dropout_after_s: -5.0 must be in"),
+    Case("[mekf] an unknown key", _with_suite("mekf", "dropout_after", 2.0), 2, r"unknown key\(s\) dropout_after \(did you mean dropout_after_s\?\)"),
+    Case("accel_noise_density = 1e308 (overflow)", _with_suite("imu", "accel_noise_density", 1e308), 2,
+         r"\[imu\] accel_noise_density: 1e\+308 must be in \[0, 10\]"),
+    Case("sigma_p_m = 1e200 (overflow)", _with_suite("initial_state", "sigma_p_m", 1e200), 2, r"sigma_p_m: 1e\+200 must be in"),
+    Case("an initial yaw of 1e300 deg", _with_suite("initial_state", "rpy_deg", [0.0, 0.0, 1e300]), 2,
+         r"rpy_deg: .* must be in \[-360, 360\] degrees"),
+    Case("sigma_cm_s, an unknown key, is warned about", _with_suite("dvl", "sigma_cm_s", 1.0, "info"), 0,
+         r"\[dvl\] sigma_cm_s: unknown key, kept but not used \(did you mean sigma_m_s\?\)"),
+    Case("rate_khz, an unknown key, is warned about", _with_suite("imu", "rate_khz", 0.25, "info"), 0,
+         r"\[imu\] rate_khz: unknown key, kept but not used \(did you mean rate_hz\?\)"),
+    Case('tag layout keys "2" and "02"', _with_suite("tags.layout", "02", [5.0, 0.0, 0.0]), 2,
+         r'tag id 2 appears twice \(as "2" and "02"\)'),
+    # files that exist but cannot be read: an error naming them, never a silently missing stream
+    Case("imu.csv is a directory", _replace_file("imu.csv", "directory"), 2, r"imu.csv: cannot be read \(Is a directory\)"),
+    Case("a dangling dvl.csv link", _replace_file("dvl.csv", "dangling"), 2, r"dvl.csv: a symbolic link to nothing"),
+    Case("a link loop on tag_pose.csv", _replace_file("tag_pose.csv", "loop"), 2, r"tag_pose.csv: cannot be read \(Too many levels"),
+    Case("a link loop on suite.toml", _replace_file("suite.toml", "loop"), 2, r"suite.toml: cannot be read \(Too many levels"),
+    # parsing
+    Case("abc after two blank lines", _csv_cell("imu.csv", 5, "az", "abc", blank_lines_before=2), 2,
+         r"imu.csv: line 9, column 'az': 'abc' is not a number"),
+    Case("0_1 is not a number", _csv_cell("imu.csv", 5, "ax", "0_1"), 2, r"imu.csv: line 7, column 'ax': '0_1' is not a number"),
 ]
 
 

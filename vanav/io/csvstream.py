@@ -19,15 +19,20 @@ from vanav.streams import StreamSpec, Table, Fault, validate_rows
 __all__ = ["read_stream", "write_stream"]
 
 
-def _parse_error_location(path: str, header: list[str], rows: list[list[str]], first_line: int) -> InputError:
-    for i, row in enumerate(rows):
+def _not_a_number(cell: str) -> bool:
+    """Python's float() also reads ``1_000`` (digit grouping), which no CSV writer means as a number."""
+    try:
+        float(cell)
+    except ValueError:
+        return True
+    return "_" in cell
+
+
+def _parse_error_location(path: str, header: list[str], rows: list[list[str]], line_no: list[int]) -> InputError:
+    for row, line in zip(rows, line_no):
         for j, cell in enumerate(row):
-            if cell.strip() == "":
-                continue
-            try:
-                float(cell)
-            except ValueError:
-                return InputError(f"{path}: line {first_line + i}, column '{header[j]}': {cell.strip()!r} is not a number")
+            if cell.strip() != "" and _not_a_number(cell.strip()):
+                return InputError(f"{path}: line {line}, column '{header[j]}': {cell.strip()!r} is not a number")
     return InputError(f"{path}: could not be parsed as numbers")
 
 
@@ -38,9 +43,12 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise InputError(f"{name}: missing file") from None
+        what = "a symbolic link to nothing" if os.path.islink(path) else "missing file"
+        raise InputError(f"{name}: {what}") from None
     except UnicodeDecodeError as exc:
         raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:  # a directory, a symbolic-link loop, no permission
+        raise InputError(f"{name}: cannot be read ({exc.strerror or type(exc).__name__})") from None
     lines = text.splitlines()
     if not lines or not lines[0].strip():
         raise InputError(f"{name}: empty file (expected a header line: {','.join(spec.required)})")
@@ -80,9 +88,11 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
     empty = raw == ""
     raw[empty] = "nan"
     try:
+        if np.any(np.char.find(raw, "_") >= 0):
+            raise ValueError("digit grouping")
         data = raw.astype(np.float64)
     except ValueError:
-        raise _parse_error_location(name, columns, [[r[j] for j in take] for r in rows], 2) from None
+        raise _parse_error_location(name, columns, [[r[j] for j in take] for r in rows], line_no) from None
     return validate_rows(spec, columns, data, np.asarray(line_no), name, fault_source=path.name, imu_limits=imu_limits)
 
 
