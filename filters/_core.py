@@ -647,11 +647,12 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
 
 @njit(cache=True, error_model="numpy")
 def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs,
-                ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, max_dt):
+                ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, max_dt, Qgap):
     """Replay every IMU sample through :func:`update_core` and :func:`predict_core` (the steps of
     :func:`step_core`); events sorted by IMU index ``ev_k``.
 
-    Intervals above ``max_dt`` (IMU gaps) are bridged in sub-steps holding the sample.
+    Intervals above ``max_dt`` (IMU gaps) are bridged in sub-steps holding the sample, with the
+    process noise ``Qgap`` (``Qc`` plus the motion the held sample does not measure).
     Records the posterior at each sample time. Returns the number of bridged gaps.
     """
     n = t.size
@@ -679,11 +680,12 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
         out_x[k] = x
         out_mode[k] = mode
         record(out_sig, out_ppa, k, x, P, vhold, mode)
-        predict_core(x, P, vhold, st, hs, Qc, cfg, ws3, wsf)
+        Qk = Qgap if nsub > 1 else Qc
+        predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         for s in range(1, nsub):
             prior_blocks(x, f[k], w[k], ws3)
             enter_dropout(st, t[k] + s * hs, cfg, False)
-            predict_core(x, P, vhold, st, hs, Qc, cfg, ws3, wsf)
+            predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         j = j1
     return gaps
 

@@ -67,11 +67,14 @@ class MekfConfig:
     use_front_end_cov: bool = True
     aids: tuple = ("dvl", "tags")
     max_imu_dt_s: float = 0.05
+    gap_accel_psd: float = 0.2
+    gap_gyro_psd: float = 0.003
     late_window_s: float = 0.2
 
     def __post_init__(self):
         check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "gravity_sigma": (0.0, 10.0),
-                                      "max_imu_dt_s": (0.0, 10.0), "late_window_s": (0.0, 3600.0)},
+                                      "max_imu_dt_s": (0.0, 10.0), "late_window_s": (0.0, 3600.0),
+                                      "gap_accel_psd": (0.0, 1e3), "gap_gyro_psd": (0.0, 10.0)},
                        positive=("gravity_sigma", "max_imu_dt_s"))
         if self.dead_reckoning not in _DR:
             raise InputError(f"[mekf] dead_reckoning: {self.dead_reckoning!r} is not one of {', '.join(_DR)}")
@@ -117,6 +120,16 @@ class MekfConfig:
     def mark_diagonal(cfg: np.ndarray, Q: np.ndarray) -> np.ndarray:
         cfg[core.C_Q_DIAG] = 1.0 if np.count_nonzero(Q - np.diag(np.diag(Q))) == 0 else 0.0
         return cfg
+
+    def gap_noise(self, Q: np.ndarray, is_psd: bool, h: float = 1.0) -> np.ndarray:
+        """The process noise of a step that bridges an IMU gap: ``Q`` plus the PSDs of the specific
+        force and rate the held sample does not measure (``gap_accel_psd``, ``gap_gyro_psd``), as
+        a PSD, or for a discrete ``Q`` (``is_psd`` False) per step of length ``h``."""
+        out = np.array(Q, dtype=float, copy=True)
+        k = 1.0 if is_psd else 1.0 / h
+        out[0:3, 0:3] += np.eye(3) * self.gap_accel_psd * k
+        out[6:9, 6:9] += np.eye(3) * self.gap_gyro_psd * k
+        return out
 
     def gate_threshold(self, sensor: str, dim: int) -> float:
         p = self.gates.get(sensor)
@@ -226,11 +239,12 @@ class Mekf:
             nsub = int(math.ceil(h / self.config.max_imu_dt_s))
             self.counts["imu_gap_bridged"] += 1
         hs = h / nsub
+        Q = self.Q if nsub == 1 else self.config.gap_noise(self.Q, self.cfg[core.C_Q_IS_PSD] == 1.0, hs)
         xp, Pp = self.posterior_x, self.posterior_P
-        core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, hs, self.Q, self.cfg,
+        core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, hs, Q, self.cfg,
                        *ev.args(), 0, len(aids), ev.nis, ev.status, xp, Pp, *self._ws)
         for s in range(1, nsub):
-            core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t + s * hs, f, w, hs, self.Q, self.cfg,
+            core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t + s * hs, f, w, hs, Q, self.cfg,
                            *ev.args(), 0, 0, ev.nis, ev.status, np.empty(16), np.empty((15, 15)), *self._ws)
         for i, aid in enumerate(aids):
             if ev.status[i] == core.EV_GATED:

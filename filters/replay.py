@@ -27,12 +27,13 @@ __all__ = ["run_mekf", "schedule_aids", "initial_state"]
 _PRIORITY = {"tag_position": 0, "tag_heading": 1, "gnss": 2, "position": 3, "gravity": 4, "dvl": 5}
 
 
-def schedule_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int = 0):
+def schedule_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int = 0, measurements=None):
     """``(items, counts)``: ``(imu index, aid)`` pairs for every usable measurement, at the first
     IMU sample at or after its time and from sample ``k0`` on, with the gravity aids stacked with
     them, in the order the filter stacks them; and the acceptance counts per stream. Feeding each
-    sample's aids to :meth:`Mekf.step` reproduces :func:`run_mekf`."""
-    meas, counts, _ = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient)
+    sample's aids to :meth:`Mekf.step` reproduces :func:`run_mekf`. ``measurements``: what
+    :func:`~vanav.measurements.collect_measurements` returned for ``cfg``, if already at hand."""
+    meas, counts, _ = measurements or collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient)
     ks = np.searchsorted(t_imu, np.array([tm for tm, _ in meas]) - 1e-9) if meas else np.zeros(0, dtype=np.int64)
     items = [(int(k), aid) for k, (_, aid) in zip(ks, meas) if k0 <= k < t_imu.size]
     if cfg.gravity_aid != "never":
@@ -54,7 +55,10 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     tags = tag_model(ds)
     k0, x0, init_source = initial_state(ds, tags, f_b)
     stats = MekfStats(backend="mekf", initialised_from=init_source, input_faults=[f.message() for f in ds.faults])
-    items, stats.streams = schedule_aids(ds, cfg, t_imu, k0)
+    measurements = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient)
+    t_imu, f_b, w_b, real = _instants_in_gaps(t_imu, f_b, w_b, [tm for tm, _ in measurements[0]], cfg.max_imu_dt_s)
+    k0 = int(np.searchsorted(t_imu, ds.imu.t[k0]))
+    items, stats.streams = schedule_aids(ds, cfg, t_imu, k0, measurements)
 
     ev = Events(len(items))
     ev_k = np.empty(len(items), dtype=np.int64)
@@ -77,7 +81,8 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     out_mode = np.empty(n, dtype=np.int64)
     out_ppa = np.empty((n, 6, 6))
     gaps = core.replay_core(t, f_b[k0:], w_b[k0:], x, P, P0, vhold, st, imu.Q_continuous(), cfgv, ev_k, *ev.args(),
-                            ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s)
+                            ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s,
+                            cfg.gap_noise(imu.Q_continuous(), True))
 
     nis: dict[str, NisSeries] = {}
     sensors = np.array(ev.sensor, dtype=object)
@@ -92,9 +97,32 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     stats.covariance_resets = int(st[core.S_N_RESETS])
     stats.covariance_repairs = int(st[core.S_N_REPAIRS])
     stats.imu_gaps_bridged = int(gaps)
-    stats.imu_samples = int(n)
+    keep = real[k0:]  # the rows of the IMU samples (not of the instants added inside gaps)
+    stats.imu_samples = int(keep.sum())
     stats.run_time_s = time.perf_counter() - wall0
     mode_names = np.array(MODE_NAMES, dtype=object)[out_mode]
     # label INS instants by what aided them most recently: tag/gnss/position or dvl
-    return Trajectory(t.copy(), out_x, out_sig, mode_labels(t, ev.sensor, t[ev_k], base=mode_names), "mekf", out_ppa,
-                      ds.t0_ns, stats, nis)
+    mode = mode_labels(t, ev.sensor, t[ev_k], base=mode_names)
+    return Trajectory(t[keep], out_x[keep], out_sig[keep], mode[keep], "mekf", out_ppa[keep], ds.t0_ns, stats, nis)
+
+
+def _instants_in_gaps(t: np.ndarray, f: np.ndarray, w: np.ndarray, t_meas, max_dt: float):
+    """``(t, f, w, real)`` with an instant added at each measurement time inside an IMU gap
+    (an interval longer than ``max_dt``, which the filter bridges holding the sample before it),
+    so that such a measurement is applied at its own time along the bridge, not stacked with
+    every other one of the gap at the sample after it; ``real`` marks the IMU's own samples."""
+    real = np.ones(t.size, dtype=bool)
+    gaps = np.flatnonzero(np.diff(t) > max_dt)
+    if gaps.size == 0 or len(t_meas) == 0:
+        return t, f, w, real
+    tm = np.unique(np.asarray(t_meas, dtype=float))
+    j = np.searchsorted(t, tm, side="right") - 1  # the sample at or before each measurement
+    inside = (j >= 0) & (j < t.size - 1) & np.isin(j, gaps) & (tm > t[np.clip(j, 0, None)] + 1e-9) \
+        & (tm < t[np.clip(j + 1, None, t.size - 1)] - 1e-9)
+    if not np.any(inside):
+        return t, f, w, real
+    t2 = np.concatenate([t, tm[inside]])
+    order = np.argsort(t2, kind="stable")
+    held = np.concatenate([np.arange(t.size), j[inside]])[order]  # zero-order hold of the sample before
+    return (np.ascontiguousarray(t2[order]), np.ascontiguousarray(f[held]), np.ascontiguousarray(w[held]),
+            np.concatenate([real, np.zeros(int(inside.sum()), dtype=bool)])[order])

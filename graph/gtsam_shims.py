@@ -21,11 +21,13 @@ __all__ = ["C", "imu_params", "to_pose", "to_bias", "state_vector", "states_from
 C = gtsam.symbol("c", 0)
 
 
-def imu_params(imu: ImuModel, g: float, integration_sigma: float, combined: bool):
-    """GTSAM preintegration parameters in NED with the suite's densities (continuous-time)."""
+def imu_params(imu: ImuModel, g: float, integration_sigma: float, combined: bool, extra_accel_psd: float = 0.0,
+               extra_gyro_psd: float = 0.0):
+    """GTSAM preintegration parameters in NED with the suite's densities (continuous-time), plus
+    ``extra_*_psd`` (the motion a held sample does not measure, for intervals that bridge a gap)."""
     p = (gtsam.PreintegrationCombinedParams if combined else gtsam.PreintegrationParams).MakeSharedD(g)
-    p.setAccelerometerCovariance(np.eye(3) * imu.accel_noise_density**2)
-    p.setGyroscopeCovariance(np.eye(3) * imu.gyro_noise_density**2)
+    p.setAccelerometerCovariance(np.eye(3) * (imu.accel_noise_density**2 + extra_accel_psd))
+    p.setGyroscopeCovariance(np.eye(3) * (imu.gyro_noise_density**2 + extra_gyro_psd))
     p.setIntegrationCovariance(np.eye(3) * integration_sigma**2)
     if combined:
         p.setBiasAccCovariance(np.eye(3) * max(imu.accel_random_walk, 1e-9) ** 2)

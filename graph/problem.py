@@ -92,6 +92,7 @@ class Problem:
     counts: dict[str, StreamCounts]  # acceptance per aiding stream
     initialised_from: str
     cal_sigma: np.ndarray | None = None  # prior 1-sigma of the DVL calibration, None: not estimated
+    gap_params: object = None  # the preintegration parameters of an interval that bridges an IMU gap
     _bias_steps: tuple | None = field(default=None, repr=False)
 
     @property
@@ -112,12 +113,13 @@ class Problem:
 
     def preintegrate(self, k: int, bias: gtsam.imuBias.ConstantBias):
         """The IMU from keyframe ``k`` to ``k+1`` (gaps longer than ``max_imu_dt_s`` in sub-steps)."""
-        pim = (gtsam.PreintegratedCombinedMeasurements if self.combined else gtsam.PreintegratedImuMeasurements)(
-            self.params, bias)
         i0, i1 = self.kf_i[k], self.kf_i[k + 1]
         t, f, w = self.t_imu, self.f_b, self.w_b
         dt = (t[i0 + 1:i1 + 1] - t[i0:i1]).tolist()
         mx = self.cfg.max_imu_dt_s
+        params = self.gap_params if self.gap_params is not None and max(dt, default=0.0) > mx else self.params
+        pim = (gtsam.PreintegratedCombinedMeasurements if self.combined else gtsam.PreintegratedImuMeasurements)(
+            params, bias)
         step = pim.integrateMeasurement
         for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
             if h <= mx:
@@ -226,10 +228,14 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     init = ds.suite.initial_state or InitialStateConfig()
     g = float(gravity(ds.suite.site.latitude_rad))
     params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk")
+    gap_params = None
+    if np.any(np.diff(t_imu) > cfg.max_imu_dt_s):
+        gap_params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk", cfg.gap_accel_psd,
+                                cfg.gap_gyro_psd)
     cal_sigma = None
     dv = ds.suite.dvl
     if (cfg.dvl_calibration == "auto" and dv is not None and np.any(meas.sensor == "dvl")
             and (dv.scale_sigma > 0 or dv.misalignment_sigma_deg > 0)):
         cal_sigma = np.array([max(dv.scale_sigma, 1e-9)] * 3 + [max(math.radians(dv.misalignment_sigma_deg), 1e-9)] * 3)
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
-                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma)
+                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, gap_params)

@@ -31,8 +31,10 @@ __all__ = ["initial_state", "prepare", "complete_suite", "collect_measurements",
 AID_STREAMS = ("dvl", "tags", "gnss", "position")
 
 #: the ``mode`` labels of a trajectory row: what aided the estimate within the last second (in
-#: this precedence), plain INS without any aid, or the MEKF's DVL dead reckoning in a dropout
-MODES = ("tag", "gnss", "position", "dvl", "ins", "dead-reckoning")
+#: this precedence), plain INS without any aid, the MEKF's DVL dead reckoning in a dropout; the
+#: first second after an IMU gap the estimate restarted over (``restart``), and a row whose
+#: estimate is not a number (``invalid``, never silently written as a valid row)
+MODES = ("tag", "gnss", "position", "dvl", "ins", "dead-reckoning", "restart", "invalid")
 _AIDED = MODES[:4]
 
 
@@ -59,6 +61,17 @@ def prepare(ds: Dataset) -> Dataset:
     if new:
         ds = dataclasses.replace(ds, faults=[*ds.faults, *new], **streams)
     return complete_suite(ds)
+
+
+def imu_segments(ds: Dataset) -> list[tuple[float, float]]:
+    """``(t_start, t_end)`` of the stretches of IMU data between gaps longer than ``[imu]
+    max_gap_s`` (``t_end`` exclusive: the first sample after the gap, or infinity): no estimator
+    bridges such a gap; :func:`vanav.run` restarts after it."""
+    t = ds.imu.t
+    cut = np.flatnonzero(np.diff(t) > ds.suite.imu.max_gap_s) + 1
+    starts = np.concatenate([[0], cut])
+    ends = [float(t[i]) for i in cut] + [math.inf]
+    return [(float(t[s]), e) for s, e in zip(starts, ends)]
 
 
 def complete_suite(ds: Dataset) -> Dataset:

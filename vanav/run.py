@@ -2,14 +2,26 @@
 
 This is where backends are composed: the batch smoother's default initial guess is the MEKF's
 trajectory, so ``run(ds, "batch")`` runs the MEKF first and passes it on (the backends
-themselves never import each other).
+themselves never import each other). It is also where an IMU gap longer than ``[imu] max_gap_s``
+is handled, the same for every backend: no estimator integrates across it; the estimate restarts
+after it (from the reference where there is one, else from the state before the gap with its
+uncertainty grown by what the gap allows), and the rows of the first second say ``restart``.
+Rows without a finite estimate are labelled ``invalid`` and counted, never passed off as valid.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import warnings
+
+import numpy as np
 
 from vanav.dataset import Dataset
-from vanav.errors import InputError
+from vanav.errors import DataWarning, InputError
+from vanav.geometry import quat_to_euler
+from vanav.measurements import imu_segments
+from vanav.suite import DvlConfig, InitialStateConfig
 from vanav.trajectory import Trajectory
 
 __all__ = ["run", "BACKENDS"]
@@ -26,6 +38,34 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     batch's ``run_time_s``)."""
     if backend not in BACKENDS:
         raise InputError(f"unknown backend {backend!r} (available: {', '.join(BACKENDS)})")
+    spans = imu_segments(ds)
+    if len(spans) == 1:
+        return _marked_invalid(_run_one(ds, backend, progress, options), ds.name)
+    parts: list[Trajectory] = []
+    for k, (t0, t1) in enumerate(spans):
+        seg = ds.between(t0, t1)
+        if len(seg.imu) < 2:
+            warnings.warn(f"{ds.name}: {len(seg.imu)} IMU sample(s) at t = {t0:.3f} s between gaps longer than "
+                          f"[imu] max_gap_s = {ds.suite.imu.max_gap_s:g} s: not estimated", DataWarning, stacklevel=2)
+            continue
+        why = ""
+        if parts:
+            gap = t0 - float(parts[-1].t[-1])
+            seg, source = _restarted(seg, parts[-1], gap)
+            why = f"t = {t0:.3f} s after an IMU gap of {gap:.3f} s (longer than [imu] max_gap_s = " \
+                  f"{ds.suite.imu.max_gap_s:g} s): restarted from {source}"
+            warnings.warn(f"{ds.name}: {why}", DataWarning, stacklevel=2)
+        tr = _run_one(seg, backend, progress, options)
+        if why:
+            tr.stats.restarts.insert(0, why)
+            _label_restart(tr)
+        parts.append(tr)
+    if not parts:
+        raise InputError(f"{ds.name}: no stretch of two or more IMU samples between gaps")
+    return _marked_invalid(Trajectory.concatenate(parts), ds.name)
+
+
+def _run_one(ds: Dataset, backend: str, progress: bool, options: dict) -> Trajectory:
     # the backends load on first use: each pulls in numba kernels, the graphs GTSAM
     if backend == "mekf":
         from vanav.filters import run_mekf
@@ -47,3 +87,48 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     traj.stats.timings_s["initial_guess"] += init.stats.run_time_s
     traj.stats.run_time_s += init.stats.run_time_s
     return traj
+
+
+def _restarted(seg: Dataset, before: Trajectory, gap: float) -> tuple[Dataset, str]:
+    """The stretch after a long gap, with what it starts from: the reference where there is one
+    (as any mission), else the last estimate before the gap with its 1-sigma grown by the largest
+    motion the gap allows (the DVL's speed limit for position and velocity, any heading)."""
+    if seg.truth is not None:
+        return seg, "the reference (truth)"
+    init = seg.suite.initial_state or InitialStateConfig()
+    x, sig = before.x[-1], before.sigma[-1]
+    v_max = (seg.suite.dvl or DvlConfig()).max_speed_m_s
+    rpy = np.degrees(quat_to_euler(x[9:13]))
+    sig_rpy = np.degrees(sig[6:9])
+    state = dataclasses.replace(
+        init, t_s=float(seg.imu.t[0]), p_n_m=tuple(map(float, x[0:3])), v_n_m_s=tuple(map(float, x[3:6])),
+        rpy_deg=tuple(map(float, rpy)), b_acc=tuple(map(float, x[6:9])), b_gyro=tuple(map(float, x[13:16])),
+        sigma_p_m=float(min(1e4, math.hypot(float(np.max(sig[0:3])), v_max * gap))),
+        sigma_v_m_s=float(min(100.0, max(float(np.max(sig[3:6])), v_max))),
+        sigma_rpy_deg=(float(min(180.0, sig_rpy[0] + 5.0)), float(min(180.0, sig_rpy[1] + 5.0)), 180.0))
+    return dataclasses.replace(seg, suite=seg.suite.replace(initial_state=state)), \
+        "the estimate before the gap, its uncertainty grown by the gap"
+
+
+def _label_restart(tr: Trajectory) -> None:
+    mode = np.asarray(tr.mode, dtype=object)
+    mode[tr.t - tr.t[0] <= 1.0] = "restart"
+    tr.mode = mode.astype(str)
+    for v in tr.variants.values():
+        _label_restart(v)
+
+
+def _marked_invalid(tr: Trajectory, name: str) -> Trajectory:
+    """Rows without a finite estimate (state or 1-sigma) labelled ``invalid`` and counted."""
+    bad = ~(np.all(np.isfinite(tr.x), axis=1) & np.all(np.isfinite(tr.sigma), axis=1))
+    if np.any(bad):
+        mode = np.asarray(tr.mode, dtype=object)
+        mode[bad] = "invalid"
+        tr.mode = mode.astype(str)
+        tr.stats.invalid_rows = int(bad.sum())
+        i = np.flatnonzero(bad)
+        warnings.warn(f"{name}: {tr.backend}: {bad.sum()} row(s) without a finite estimate, labelled invalid "
+                      f"(t = {tr.t[i[0]]:.3f} .. {tr.t[i[-1]]:.3f} s)", DataWarning, stacklevel=3)
+    for v in tr.variants.values():
+        _marked_invalid(v, name)
+    return tr

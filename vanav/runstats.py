@@ -59,6 +59,8 @@ class RunStats:
 
     ``streams``: acceptance counts per aiding stream (``dvl``, ``tags``, ``gnss``, ``position``);
     ``input_faults``: the rows the input lost before estimation (non-finite, impossible), as lines;
+    ``restarts``: the IMU gaps longer than ``[imu] max_gap_s`` that the estimate restarted after;
+    ``invalid_rows``: rows whose estimate is not a number (labelled ``invalid``);
     ``updates`` and ``gated``: measurements used and rejected by a chi-square gate, per sensor
     (``dvl``, ``tag_position``, ``tag_heading``, ``gravity``, ``gnss``, ``position``).
     """
@@ -72,6 +74,34 @@ class RunStats:
     updates: dict[str, int] = field(default_factory=dict)
     gated: dict[str, int] = field(default_factory=dict)
     input_faults: list[str] = field(default_factory=list)  # rows dropped from the input, one line per file and reason
+    restarts: list[str] = field(default_factory=list)  # IMU gaps the estimate restarted after, one line each
+    invalid_rows: int = 0  # rows whose estimate is not a number (mode "invalid")
+
+    def absorb(self, other: "RunStats") -> None:
+        """Add the counts of a later stretch of the same mission (a run restarted after an IMU gap)."""
+        self.imu_samples += other.imu_samples
+        self.imu_gaps_bridged += other.imu_gaps_bridged
+        self.run_time_s += other.run_time_s
+        self.invalid_rows += other.invalid_rows
+        for name, c in other.streams.items():
+            mine = self.streams.setdefault(name, StreamCounts(0, {}))
+            mine.total += c.total
+            for k, v in c.rejected.items():
+                mine.rejected[k] = mine.rejected.get(k, 0) + v
+        for table, more in ((self.updates, other.updates), (self.gated, other.gated)):
+            for k, v in more.items():
+                table[k] = table.get(k, 0) + v
+        self.restarts.extend(other.restarts)
+        for name in ("dead_reckoning_holds", "covariance_resets", "covariance_repairs", "keyframes", "robust_downweighted",
+                     "smoother_restarts", "too_late", "relinearized", "marginal_failures", "iterations", "qr_steps",
+                     "unevaluated_measurements"):
+            if hasattr(self, name) and hasattr(other, name):
+                setattr(self, name, getattr(self, name) + getattr(other, name))
+        if hasattr(self, "converged") and hasattr(other, "converged"):
+            self.converged = self.converged and other.converged
+        for name in ("restart_reasons", "solver_failures"):
+            if hasattr(self, name) and hasattr(other, name):
+                getattr(self, name).extend(getattr(other, name))
 
     def rejections(self) -> dict[str, dict[str, int]]:
         """Measurements not used, per stream: ``total`` and the count per acceptance rule, plus
@@ -89,6 +119,9 @@ class RunStats:
         lines = [f"{self.backend}: {self.imu_samples} IMU samples in {self.run_time_s:.2f} s "
                  f"({span / max(self.run_time_s, 1e-9):.0f}x real time), initialised from {self.initialised_from}"]
         lines.extend(f"  input: {f}" for f in self.input_faults)
+        lines.extend(f"  restart: {r}" for r in self.restarts)
+        if self.invalid_rows:
+            lines.append(f"  INVALID: {self.invalid_rows} rows without a finite estimate (mode invalid)")
         for sensor, c in self.streams.items():
             rej = ", ".join(f"{k} {v}" for k, v in c.rejected.items() if v)
             lines.append(f"  {sensor:8s} {c.total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))

@@ -128,6 +128,8 @@ class ImuConfig:
     accel_range_m_s2: float = field(default=8.0 * 9.80665, metadata=_meta(_positive))  # ADIS16490: +-8 g
     gyro_range_deg_s: float = field(default=100.0, metadata=_meta(_positive))  # ADIS16490: +-100 deg/s
     gap_factor: float = field(default=5.0, metadata=_meta(_within(1.0, 1e6)))  # gap = dt > gap_factor / rate_hz
+    # a gap longer than this is not bridged: the estimate restarts after it (vanav.run)
+    max_gap_s: float = field(default=1.0, metadata=_meta(_within(0.0, 86400.0, positive=True, unit="s")))
     extra: dict = field(default_factory=dict)
 
     def sensor_range(self) -> tuple[float, float]:

@@ -74,6 +74,34 @@ class Trajectory:
     def rpy(self) -> np.ndarray:
         return quat_to_euler(self.q)
 
+    @classmethod
+    def concatenate(cls, parts: list["Trajectory"]) -> "Trajectory":
+        """One trajectory of consecutive stretches of the same mission, in time order; the stats
+        of the first absorb the others', the NIS series and the variants join likewise."""
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        cov = None if any(p.cov_pa is None for p in parts) else np.concatenate([p.cov_pa for p in parts])
+        nis = {}
+        for name in sorted({k for p in parts for k in p.nis}):
+            series = [p.nis[name] for p in parts if name in p.nis]
+            nis[name] = NisSeries(np.concatenate([s.t for s in series]), np.concatenate([s.value for s in series]),
+                                  np.concatenate([s.accepted for s in series]), series[0].dim)
+        stats = first.stats
+        for p in parts[1:]:
+            if p.stats is not stats:
+                stats.absorb(p.stats)
+        variants = {}
+        for k in first.variants:
+            if all(k in p.variants for p in parts):
+                for p in parts[1:]:  # a variant shares its run's statistics: absorbed once, above
+                    if p.variants[k].stats is p.stats:
+                        p.variants[k].stats = stats
+                variants[k] = cls.concatenate([p.variants[k] for p in parts])
+        return cls(np.concatenate([p.t for p in parts]), np.concatenate([p.x for p in parts]),
+                   np.concatenate([p.sigma for p in parts]), np.concatenate([np.asarray(p.mode, dtype=object) for p in parts]).astype(str),
+                   first.backend, cov, first.t0_ns, stats, nis, variants)
+
     def every(self, stride: int) -> "Trajectory":
         sl = slice(0, None, stride)
         return Trajectory(self.t[sl], self.x[sl], self.sigma[sl], self.mode[sl], self.backend,

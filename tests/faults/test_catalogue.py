@@ -300,3 +300,55 @@ def test_save_over_an_existing_dataset_needs_overwrite_and_keeps_what_is_not_van
     with pytest.raises(InputError, match="holds 'notes.txt'"):
         ds.save(folder, overwrite=True)
     assert (folder / "notes.txt").read_text() == "mine\n"
+
+
+@pytest.fixture(scope="module")
+def exp2():
+    return vanav.simulate("exp2", seed=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["mekf", "fixed-lag", "batch"])
+def test_a_60_s_imu_gap_restarts_the_estimate_and_says_so(exp2, backend):
+    # the IMU rows from 40 s to 100 s deleted, the aids kept: the MEKF stacked 2321 aids into one
+    # update (heading error 24 deg, NEES 4.6e6), the fixed lag wrote NaN, the batch said "converged"
+    gapped = dataclasses.replace(exp2, imu=exp2.imu.mask((exp2.imu.t < 40.0) | (exp2.imu.t >= 100.0)))
+    with pytest.warns(DataWarning, match=r"t = 100.000 s after an IMU gap of 60.000 s .* restarted from the reference"):
+        tr = vanav.run(gapped, backend)
+    assert np.all(np.isfinite(tr.x)) and tr.stats.invalid_rows == 0
+    assert set(tr.mode[(tr.t >= 100.0) & (tr.t <= 101.0)]) == {"restart"} and len(tr.stats.restarts) == 1
+    r = vanav.evaluate(tr, exp2.truth)
+    assert r.metrics["pos_rmse_m"] < 0.05 and np.max(np.abs(r.e_psi)) < 0.5
+    assert r.metrics["nees_mean"] < 10.0  # 6 dof: about 6 when honest
+
+
+def test_a_restart_without_a_reference_grows_the_uncertainty_by_the_gap(exp2):
+    gapped = dataclasses.replace(exp2, imu=exp2.imu.mask((exp2.imu.t < 40.0) | (exp2.imu.t >= 100.0)), truth=None, rtk=None)
+    with pytest.warns(DataWarning, match="restarted from the estimate before the gap, its uncertainty grown by the gap"):
+        tr = vanav.run(gapped)
+    i = int(np.searchsorted(tr.t, 100.0))
+    assert np.all(tr.sigma[i, 0:2] > 3.75 * 60.0 * 0.9)  # the A50's speed limit times the gap
+    r = vanav.evaluate(tr, exp2.truth)
+    late = r.t > 110.0
+    assert np.sqrt(np.mean(r.e_p[late] ** 2)) < 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["mekf", "fixed-lag", "batch"])
+def test_a_bridged_gap_keeps_the_estimate_honest(exp2, backend):
+    # 0.8 s without IMU (shorter than [imu] max_gap_s): bridged holding the last sample, with the
+    # process noise of the motion it misses; NEES was 1953 for the MEKF without it
+    gapped = dataclasses.replace(exp2, imu=exp2.imu.mask((exp2.imu.t < 60.0) | (exp2.imu.t >= 60.8)))
+    base, tr = vanav.evaluate(vanav.run(exp2, backend), exp2.truth), vanav.evaluate(vanav.run(gapped, backend), exp2.truth)
+    assert tr.metrics["pos_rmse_m"] < 1.1 * base.metrics["pos_rmse_m"]
+    assert tr.metrics["nees_mean"] < 1.1 * base.metrics["nees_mean"]
+
+
+def test_one_imu_row_1e9_s_after_the_rest_is_left_out_not_estimated_for_ever(exp2):
+    ds = exp2.between(40.0, 50.0)
+    imu = np.vstack([ds.imu.data, ds.imu.data[-1:] + np.r_[1e9, np.zeros(6)]])
+    far = dataclasses.replace(ds, imu=Table(ds.imu.columns, imu))
+    for backend in ("mekf", "fixed-lag", "batch"):
+        with pytest.warns(DataWarning, match=r"1 IMU sample\(s\) at t = 100000004\d.\d+ s between gaps .* not estimated"):
+            tr = vanav.run(far, backend)
+        assert tr.t[-1] < 51.0 and np.all(np.isfinite(tr.x))
