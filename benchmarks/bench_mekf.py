@@ -23,12 +23,11 @@ import numpy as np
 import vanav
 from _timing import median_time
 from vanav.earth import gravity
-from vanav.filters import Mekf, MekfConfig, run_mekf
+from vanav.filters import Mekf, MekfConfig, initial_state, run_mekf, schedule_aids
 from vanav.filters import _core as core
-from vanav.filters.mekf import Events, initial_covariance
-from vanav.filters.replay import _collect_aids, initial_state
+from vanav.filters.mekf import initial_covariance
+from vanav.measurements import Events
 from vanav.models import ImuModel, TagBundleModel
-
 
 
 def main():
@@ -45,7 +44,7 @@ def main():
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     f_b, w_b = np.ascontiguousarray(f_b), np.ascontiguousarray(w_b)
     k0, x0, _ = initial_state(ds, TagBundleModel.from_config(ds.suite.tags, ds.suite.camera), f_b)
-    items, _ = _collect_aids(ds, cfg, ds.imu.t, k0, {})
+    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
     ev = Events(len(items))
     ev_k = np.array([k for k, _ in items], dtype=np.int64)
     for i, (_, aid) in enumerate(items):
@@ -58,9 +57,10 @@ def main():
 
     def replay():
         out_x, out_sig = np.empty((n, 16)), np.empty((n, 9))
-        out_mode, out_ppa = np.empty(n, dtype=np.int64), np.empty((n, 6, 6))
+        out_mode, out_ppa = np.empty(n, dtype=np.int64), np.empty((n, 21))
         core.replay_core(t, f_b, w_b, x0.copy(), P0.copy(), P0, np.zeros(3), np.zeros(core.N_ST), Q, cfgv, ev_k,
-                         *ev.args(), ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s)
+                         *ev.args(), ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s,
+                         cfg.gap_noise(Q, True))
 
     t_core = median_time(replay, args.repeat)
     t_run = median_time(lambda: vanav.run(ds), args.repeat)
@@ -94,7 +94,7 @@ def main():
     replay()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    outputs = n * (16 + 9 + 1 + 36) * 8
+    outputs = n * (16 + 9 + 1 + 21) * 8
     us = 1e6 / n
     print(f"vanav MEKF, compiled replay loop:   {t_core * us:6.2f} us/sample  ({ds.duration / t_core:7.0f}x real time)")
     print(f"vanav.run(ds, 'mekf'), end to end:  {t_run * us:6.2f} us/sample  ({ds.duration / t_run:7.0f}x real time)")

@@ -692,7 +692,8 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
 
 @njit(cache=True, error_model="numpy", inline="always")
 def record(out_sig, out_ppa, k, x, P, vhold, mode):
-    """1-sigma of position, NED velocity and attitude; the pos+att 6x6 covariance block."""
+    """1-sigma of position, NED velocity and attitude; the pos+att 6x6 covariance block's upper
+    triangle (21, row by row: :class:`vanav.trajectory.CovarianceStack`)."""
     for i in range(3):
         out_sig[k, i] = math.sqrt(max(P[i, i], 0.0))
         out_sig[k, 6 + i] = math.sqrt(max(P[9 + i, 9 + i], 0.0))
@@ -703,9 +704,9 @@ def record(out_sig, out_ppa, k, x, P, vhold, mode):
         Pv = velocity_cov_ned(P, x, vhold, mode)
         for i in range(3):
             out_sig[k, 3 + i] = math.sqrt(max(Pv[i, i], 0.0))
-    for a in range(3):
-        for b in range(3):
-            out_ppa[k, a, b] = P[a, b]
-            out_ppa[k, a, 3 + b] = P[a, 9 + b]
-            out_ppa[k, 3 + a, b] = P[9 + a, b]
-            out_ppa[k, 3 + a, 3 + b] = P[9 + a, 9 + b]
+    c = 0
+    for a in range(6):  # the upper triangle of [dp_n, dtheta]'s 6x6, row by row
+        ia = a if a < 3 else 6 + a
+        for b in range(a, 6):
+            out_ppa[k, c] = P[ia, b if b < 3 else 6 + b]
+            c += 1

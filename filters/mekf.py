@@ -35,6 +35,7 @@ from vanav.earth import gravity
 from vanav.errors import InputError
 from vanav.measurements import AID_STREAMS, MODES, Events
 from vanav.models import ImuModel, NavState
+from vanav.runstats import NisLog
 from vanav.stats import chi2_ppf
 from vanav.suite import InitialStateConfig, Suite, check_settings, extension_table
 
@@ -70,11 +71,14 @@ class MekfConfig:
     gap_accel_psd: float = 0.2
     gap_gyro_psd: float = 0.003
     late_window_s: float = 0.2
+    nis_window: int = 1000
+    record_nis: bool = False
 
     def __post_init__(self):
         check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "gravity_sigma": (0.0, 10.0),
                                       "max_imu_dt_s": (0.0, 10.0), "late_window_s": (0.0, 3600.0),
-                                      "gap_accel_psd": (0.0, 1e3), "gap_gyro_psd": (0.0, 10.0)},
+                                      "gap_accel_psd": (0.0, 1e3), "gap_gyro_psd": (0.0, 10.0),
+                                      "nis_window": (1, 10_000_000)},
                        positive=("gravity_sigma", "max_imu_dt_s"))
         if self.dead_reckoning not in _DR:
             raise InputError(f"[mekf] dead_reckoning: {self.dead_reckoning!r} is not one of {', '.join(_DR)}")
@@ -173,7 +177,7 @@ class Mekf:
         self._ws = core.workspace()
         self.counts = {"imu_nonfinite": 0, "imu_bad_interval": 0, "imu_gap_bridged": 0}
         self.rejected: dict[str, int] = {}
-        self.nis: list[tuple[float, str, float, bool]] = []
+        self.nis = NisLog(self.config.nis_window, self.config.record_nis)
         self._last_f = np.zeros(3)
         self._last_w = np.zeros(3)
         self._have_sample = False
@@ -250,5 +254,5 @@ class Mekf:
             if ev.status[i] == core.EV_GATED:
                 self.rejected[aid.name] = self.rejected.get(aid.name, 0) + 1
             if ev.status[i] in (core.EV_ACCEPTED, core.EV_GATED):
-                self.nis.append((self.t, aid.name, float(ev.nis[i]), ev.status[i] == core.EV_ACCEPTED))
+                self.nis.add(self.t, aid.name, float(ev.nis[i]), ev.status[i] == core.EV_ACCEPTED, aid.dim)
         self.t += h

@@ -33,14 +33,14 @@ class _Slot:
 
 def _snapshot(m: Mekf) -> tuple:
     return (m.x.copy(), m.P.copy(), m.vhold.copy(), m.st.copy(), m.t, m.posterior_x.copy(), m.posterior_P.copy(),
-            len(m.nis), dict(m.rejected), dict(m.counts))
+            m.nis.state(), dict(m.rejected), dict(m.counts))
 
 
 def _restore(m: Mekf, s: tuple) -> None:
     m.x[:], m.P[:], m.vhold[:], m.st[:] = s[0], s[1], s[2], s[3]
     m.t = s[4]
     m.posterior_x[:], m.posterior_P[:] = s[5], s[6]
-    del m.nis[s[7]:]
+    m.nis.restore(s[7])
     m.rejected, m.counts = dict(s[8]), dict(s[9])
 
 

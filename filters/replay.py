@@ -79,10 +79,11 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     out_x = np.empty((n, 16))
     out_sig = np.empty((n, 9))
     out_mode = np.empty(n, dtype=np.int64)
-    out_ppa = np.empty((n, 6, 6))
+    out_ppa = np.empty((n, 21))
     gaps = core.replay_core(t, f_b[k0:], w_b[k0:], x, P, P0, vhold, st, imu.Q_continuous(), cfgv, ev_k, *ev.args(),
                             ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s,
                             cfg.gap_noise(imu.Q_continuous(), True))
+    del f_b, w_b  # the replay's inputs, before the outputs' labels are made (memory on long missions)
 
     nis: dict[str, NisSeries] = {}
     sensors = np.array(ev.sensor, dtype=object)
@@ -101,9 +102,13 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     stats.imu_samples = int(keep.sum())
     stats.run_time_s = time.perf_counter() - wall0
     mode_names = np.array(MODE_NAMES, dtype=object)[out_mode]
+    del out_mode
     # label INS instants by what aided them most recently: tag/gnss/position or dvl
     mode = mode_labels(t, ev.sensor, t[ev_k], base=mode_names)
-    return Trajectory(t[keep], out_x[keep], out_sig[keep], mode[keep], "mekf", out_ppa[keep], ds.t0_ns, stats, nis)
+    if not np.all(keep):
+        t, out_x, out_sig, mode, out_ppa = t[keep], out_x[keep], out_sig[keep], mode[keep], out_ppa[keep]
+    # out_ppa: the packed rows of a CovarianceStack
+    return Trajectory(t, out_x, out_sig, mode, "mekf", out_ppa, ds.t0_ns, stats, nis)
 
 
 def _instants_in_gaps(t: np.ndarray, f: np.ndarray, w: np.ndarray, t_meas, max_dt: float):

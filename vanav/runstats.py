@@ -10,9 +10,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+from collections import deque
+
 import numpy as np
 
-__all__ = ["StreamCounts", "NisSeries", "DvlCalibration", "RunStats", "MekfStats", "SmootherStats", "FixedLagStats",
+from vanav.stats import chi2_ppf
+
+__all__ = ["StreamCounts", "NisSeries", "NisLog", "DvlCalibration", "RunStats", "MekfStats", "SmootherStats", "FixedLagStats",
            "BatchStats"]
 
 
@@ -35,6 +40,64 @@ class NisSeries:
     value: np.ndarray
     accepted: np.ndarray
     dim: int
+
+
+class NisLog:
+    """A streaming filter's normalised innovations, in bounded memory: running statistics per
+    sensor (count, mean, share inside the two-sided 95 % chi-square band, gated) over the whole
+    run, the newest ``window`` entries ``(t, sensor, nis, accepted)``, and every entry only when
+    ``keep_all`` (a filter on a vessel runs for days)."""
+
+    def __init__(self, window: int = 1000, keep_all: bool = False):
+        self.recent: deque = deque(maxlen=int(window))
+        self.all: list | None = [] if keep_all else None
+        self._stats: dict[str, list] = {}  # sensor -> [n, sum of nis, in band, gated]
+        self._n = 0
+
+    def add(self, t: float, sensor: str, nis: float, accepted: bool, dim: int) -> None:
+        entry = (t, sensor, nis, accepted)
+        self.recent.append(entry)
+        if self.all is not None:
+            self.all.append(entry)
+        s = self._stats.setdefault(sensor, [0, 0.0, 0, 0, int(dim)])
+        if accepted:
+            lo, hi = _band(int(dim))
+            s[0] += 1
+            s[1] += nis
+            s[2] += lo <= nis <= hi
+        else:
+            s[3] += 1
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def summary(self) -> dict[str, tuple[float, float, int, int]]:
+        """Per sensor: ``(mean NIS of the used measurements, share in the 95 % band, used, gated)``."""
+        return {k: (s[1] / s[0] if s[0] else math.nan, s[2] / s[0] if s[0] else math.nan, s[0], s[3])
+                for k, s in sorted(self._stats.items())}
+
+    def state(self) -> tuple:
+        """What :meth:`restore` needs to undo what was added since (a rollback of late aids)."""
+        return self._n, {k: list(v) for k, v in self._stats.items()}
+
+    def restore(self, state: tuple) -> None:
+        n, stats = state
+        drop = self._n - n
+        for _ in range(min(drop, len(self.recent))):
+            self.recent.pop()
+        if self.all is not None:
+            del self.all[n:]
+        self._n, self._stats = n, {k: list(v) for k, v in stats.items()}
+
+
+_BANDS: dict[int, tuple[float, float]] = {}
+
+
+def _band(dim: int) -> tuple[float, float]:
+    if dim not in _BANDS:
+        _BANDS[dim] = (chi2_ppf(0.025, dim), chi2_ppf(0.975, dim))
+    return _BANDS[dim]
 
 
 @dataclass

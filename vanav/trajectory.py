@@ -23,7 +23,10 @@ from vanav.geometry import quat_to_euler
 from vanav.io.atomic import atomic_write
 from vanav.runstats import NisSeries, RunStats
 
-__all__ = ["Trajectory", "CSV_COLUMNS", "load_trajectory", "write_tum"]
+__all__ = ["Trajectory", "CovarianceStack", "CSV_COLUMNS", "load_trajectory", "write_tum"]
+
+
+_CHUNK = 20_000  # rows formatted at a time when writing
 
 
 def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarray, t0_ns: int = 0) -> Path:
@@ -31,10 +34,12 @@ def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarr
     path = Path(path)
     t_abs = np.asarray(t) + t0_ns * 1e-9
     q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    rows = np.column_stack([t_abs, p, q[:, 1:4], q[:, 0]])
+    p = np.asarray(p, dtype=float)
     with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
-        fh.writelines(f"{r[0]:.9f} " + " ".join(repr(float(v)) for v in r[1:]) + "\n" for r in rows)
+        for a in range(0, t_abs.size, _CHUNK):
+            qa = q[a:a + _CHUNK] / np.linalg.norm(q[a:a + _CHUNK], axis=1, keepdims=True)
+            rows = np.column_stack([t_abs[a:a + _CHUNK], p[a:a + _CHUNK], qa[:, 1:4], qa[:, 0]])
+            fh.writelines(f"{r[0]:.9f} " + " ".join(repr(float(v)) for v in r[1:]) + "\n" for r in rows)
     return path
 
 CSV_COLUMNS = (
@@ -43,11 +48,49 @@ CSV_COLUMNS = (
 )
 
 
+class CovarianceStack:
+    """The symmetric 6x6 covariances of ``[dp_n, dtheta]`` of a trajectory's rows, kept as their
+    upper triangles (21 numbers a row, row by row: 58 % of the memory of full matrices). Indexing
+    gives full matrices: ``stack[k]`` is 6x6, ``stack[rows]`` is ``(len(rows), 6, 6)``."""
+
+    __slots__ = ("packed",)
+    _IU = np.triu_indices(6)
+
+    def __init__(self, packed: np.ndarray):
+        self.packed = np.asarray(packed, dtype=float).reshape(-1, 21)
+
+    @classmethod
+    def of(cls, cov) -> "CovarianceStack | None":
+        """A stack of ``cov``: full ``(n, 6, 6)`` matrices, packed ``(n, 21)`` rows or a stack."""
+        if cov is None or isinstance(cov, CovarianceStack):
+            return cov
+        cov = np.asarray(cov, dtype=float)
+        return cls(cov[:, cls._IU[0], cls._IU[1]] if cov.ndim == 3 else cov)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.packed.shape[0], 6, 6)
+
+    def __len__(self) -> int:
+        return self.packed.shape[0]
+
+    def __getitem__(self, idx) -> np.ndarray:
+        p = self.packed[idx]
+        out = np.zeros(p.shape[:-1] + (6, 6))
+        out[..., self._IU[0], self._IU[1]] = p
+        return out + np.swapaxes(np.triu(out, 1), -1, -2)
+
+    def rows(self, idx) -> "CovarianceStack":
+        """The stack of some rows (a slice, a mask or indices)."""
+        return CovarianceStack(self.packed[idx])
+
+
 @dataclass
 class Trajectory:
     """An estimate over time. ``x`` rows are ``[p, v, b_acc, q, b_gyro]`` (Algorithm 2 order),
     ``sigma`` rows the nine 1-sigma columns, ``mode`` one label per row, ``cov_pa`` (optional)
-    the 6x6 covariance of ``[dp_n, dtheta]`` per row for NEES; ``stats`` what the backend reports
+    the 6x6 covariance of ``[dp_n, dtheta]`` per row for NEES (a :class:`CovarianceStack`; full
+    ``(n, 6, 6)`` matrices given are packed); ``stats`` what the backend reports
     of its run, ``nis`` its normalised innovations per sensor."""
 
     t: np.ndarray
@@ -55,11 +98,14 @@ class Trajectory:
     sigma: np.ndarray
     mode: np.ndarray
     backend: str = ""
-    cov_pa: np.ndarray | None = None
+    cov_pa: CovarianceStack | None = None
     t0_ns: int = 0
     stats: RunStats = field(default_factory=RunStats)
     nis: dict[str, NisSeries] = field(default_factory=dict)  # per sensor
     variants: dict = field(default_factory=dict)  # other estimates of the same run, e.g. "smoothed"
+
+    def __post_init__(self):
+        self.cov_pa = CovarianceStack.of(self.cov_pa)
 
     p = property(lambda self: self.x[:, 0:3])
     v = property(lambda self: self.x[:, 3:6])
@@ -81,7 +127,7 @@ class Trajectory:
         if len(parts) == 1:
             return parts[0]
         first = parts[0]
-        cov = None if any(p.cov_pa is None for p in parts) else np.concatenate([p.cov_pa for p in parts])
+        cov = None if any(p.cov_pa is None for p in parts) else CovarianceStack(np.concatenate([p.cov_pa.packed for p in parts]))
         nis = {}
         for name in sorted({k for p in parts for k in p.nis}):
             series = [p.nis[name] for p in parts if name in p.nis]
@@ -105,18 +151,21 @@ class Trajectory:
     def every(self, stride: int) -> "Trajectory":
         sl = slice(0, None, stride)
         return Trajectory(self.t[sl], self.x[sl], self.sigma[sl], self.mode[sl], self.backend,
-                          None if self.cov_pa is None else self.cov_pa[sl], self.t0_ns, self.stats, self.nis)
+                          None if self.cov_pa is None else self.cov_pa.rows(sl), self.t0_ns, self.stats, self.nis)
 
     def save(self, folder: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``trajectory.csv`` and ``trajectory.tum`` into ``folder`` (atomically)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         csv_path, tum_path = folder / "trajectory.csv", folder / "trajectory.tum"
-        num = np.column_stack([self.t, self.p, self.v, self.q, self.rpy, self.b_acc, self.b_gyro, self.sigma])
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(",".join(CSV_COLUMNS) + "\n")
-            cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
-            fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode))
+            for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
+                sl = slice(a, a + _CHUNK)
+                num = np.column_stack([self.t[sl], self.p[sl], self.v[sl], self.q[sl], quat_to_euler(self.q[sl]),
+                                       self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]])
+                cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
+                fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode[sl]))
         write_tum(tum_path, self.t, self.p, self.q, self.t0_ns)
         return csv_path, tum_path
 

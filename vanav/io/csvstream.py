@@ -7,7 +7,9 @@ writes one atomically, with shortest round-trip float formatting.
 
 from __future__ import annotations
 
+import io
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -37,22 +39,41 @@ def _parse_error_location(path: str, header: list[str], rows: list[list[str]], l
 
 
 def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[float, float] | None = None) -> tuple[Table, list[Fault]]:
-    """Read and validate one CSV stream. Returns the table (only the spec's columns) and faults."""
+    """Read and validate one CSV stream. Returns the table (only the spec's columns) and faults.
+
+    A regular file (ASCII, one line a row, no empty cells or blank lines) is parsed straight into
+    an array, in memory about its own size again; anything else takes the line-by-line path,
+    which also finds the line and column of a malformed cell."""
     path = Path(path)
     name = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except FileNotFoundError:
         what = "a symbolic link to nothing" if os.path.islink(path) else "missing file"
         raise InputError(f"{name}: {what}") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
     except OSError as exc:  # a directory, a symbolic-link loop, no permission
         raise InputError(f"{name}: cannot be read ({exc.strerror or type(exc).__name__})") from None
-    lines = text.splitlines()
-    if not lines or not lines[0].strip():
+    end = raw.find(b"\n")
+    try:
+        first = (raw if end < 0 else raw[:end]).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    header, columns = _header(name, first, spec)
+    take = [header.index(c) for c in columns]
+    data = _fast_parse(raw, end, len(header), take)
+    if data is not None:
+        rows = np.arange(2, data.shape[0] + 2)
+        del raw
+    else:
+        data, rows = _parse_lines(name, raw, header, columns, take)
+    return validate_rows(spec, columns, data, rows, name, fault_source=path.name, imu_limits=imu_limits)
+
+
+def _header(name: str, first: str, spec: StreamSpec) -> tuple[list[str], list[str]]:
+    """The header's column names and the spec's columns read from the file, checked."""
+    if not first.strip():
         raise InputError(f"{name}: empty file (expected a header line: {','.join(spec.required)})")
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip() for h in first.split(",")]
     for col in spec.required:
         if col not in header:
             raise InputError(f"{name}: missing column '{col}' (header has: {','.join(header)})")
@@ -67,8 +88,36 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
             raise InputError(f"{name}: missing column '{missing}' (columns {group[0]}..{group[-1]} come together)")
         if present:
             columns.extend(group)
+    return header, columns
 
-    # Data rows: keep line numbers (1-based, header = line 1) for messages.
+
+_IRREGULAR = re.compile(rb"\n[ \t\r]*\n|\r|,,|,\n|\n,|_")
+
+
+def _fast_parse(raw: bytes, end: int, ncol: int, take: list[int]) -> np.ndarray | None:
+    """The data rows as an array when the file is regular (see :func:`read_stream`), else None."""
+    if end < 0 or not raw.isascii():
+        return None
+    if end + 1 >= len(raw) or _IRREGULAR.search(raw, end) is not None or raw.endswith(b","):
+        return None
+    n_rows = raw.count(b"\n", end + 1) + (0 if raw.endswith(b"\n") else 1)
+    if raw.count(b",", end + 1) != (ncol - 1) * n_rows:
+        return None
+    try:
+        data = np.loadtxt(io.BytesIO(raw), delimiter=",", skiprows=1, usecols=take, ndmin=2, dtype=np.float64)
+    except ValueError:
+        return None
+    return data if data.shape[0] == n_rows else None
+
+
+def _parse_lines(name: str, raw: bytes, header: list[str], columns: list[str], take: list[int]):
+    """``(data, line numbers)`` line by line: empty cells become NaN (dropped later as faults),
+    blank lines are skipped, and a malformed line or cell stops with its line and column."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    lines = text.splitlines()
     line_no: list[int] = []
     rows: list[list[str]] = []
     ncol = len(header)
@@ -82,18 +131,16 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
         line_no.append(k)
     if not rows:
         raise InputError(f"{name}: no data rows")
-    take = [header.index(c) for c in columns]
-    raw = np.array(rows, dtype=str)[:, take]
-    raw = np.char.strip(raw)
-    empty = raw == ""
-    raw[empty] = "nan"
+    cells = np.array(rows, dtype=str)[:, take]
+    cells = np.char.strip(cells)
+    cells[cells == ""] = "nan"
     try:
-        if np.any(np.char.find(raw, "_") >= 0):
+        if np.any(np.char.find(cells, "_") >= 0):
             raise ValueError("digit grouping")
-        data = raw.astype(np.float64)
+        data = cells.astype(np.float64)
     except ValueError:
         raise _parse_error_location(name, columns, [[r[j] for j in take] for r in rows], line_no) from None
-    return validate_rows(spec, columns, data, np.asarray(line_no), name, fault_source=path.name, imu_limits=imu_limits)
+    return data, np.asarray(line_no)
 
 
 def _fmt_column(values: np.ndarray, integer: bool) -> list[str]:
