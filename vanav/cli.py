@@ -7,6 +7,8 @@ Exit status: 0 success, 2 bad input (one line naming the file, row, column, topi
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -29,7 +31,7 @@ from vanav.suite import save_suite
 from vanav.sweep import MissionSpec, montecarlo, tune
 from vanav.trajectory import load_trajectory, write_tum
 
-EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _cmd_simulate(args) -> int:
@@ -339,23 +341,58 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was caused by, an interrupt (Ctrl-C inside an extension module's
+    import surfaces as an ImportError raised during the KeyboardInterrupt)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run one command; returns the exit status (0 success, 2 bad input, 1 internal, 130 interrupted)."""
+    debug = False
     try:
+        args = build_parser().parse_args(argv)
+        debug = args.debug
         return args.func(args)
     except InputError as exc:
         print(f"vanav: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt:
         print("vanav: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except Exception as exc:  # an internal failure: one line, the traceback on request
-        if args.debug:
+        if _interrupted(exc):
+            print("vanav: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        if debug:
             raise
         print(f"vanav: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", file=sys.stderr)
         return EXIT_INTERNAL
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+def entry() -> None:
+    """The ``vanav`` console script: :func:`main`, with SIGTERM handled as Ctrl-C. An interrupted
+    run ends the process at once after its one line: every output is written to a temporary file
+    and renamed only when complete (removed on the interrupt), so nothing is left to finalise, and
+    skipping the interpreter's teardown avoids crashes in native threads (GTSAM, numba, Dask)."""
+    signal.signal(signal.SIGTERM, _terminate)
+    rc = main()
+    if rc == EXIT_INTERRUPTED:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

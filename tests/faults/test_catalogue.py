@@ -352,3 +352,42 @@ def test_one_imu_row_1e9_s_after_the_rest_is_left_out_not_estimated_for_ever(exp
         with pytest.warns(DataWarning, match=r"1 IMU sample\(s\) at t = 100000004\d.\d+ s between gaps .* not estimated"):
             tr = vanav.run(far, backend)
         assert tr.t[-1] < 51.0 and np.all(np.isfinite(tr.x))
+
+
+@pytest.fixture(scope="module")
+def long_mission_dir(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("long") / "m"
+    vanav.simulate("exp1-s3", seed=0, with_tags=True).save(folder)
+    return folder
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay_s", [0.0, 0.3, 0.7])
+def test_ctrl_c_of_a_batch_run_is_one_line_exit_130_and_leaves_no_output(long_mission_dir, tmp_path, delay_s):
+    # SIGINT of `run --backend batch` was mostly clean, but once a traceback and rc -11, once
+    # "ImportError: initialization failed"
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    vanav_bin = Path(sys.executable).parent / "vanav"
+    m = _copy(long_mission_dir, tmp_path)
+    proc = subprocess.Popen([str(vanav_bin), "run", str(m), "--backend", "batch", "-o", str(tmp_path / "out")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    started = time.monotonic()
+    line = ""
+    while "running batch" not in line and time.monotonic() - started < 60.0:  # bounded: the run starts
+        line = proc.stderr.readline()
+        if not line and proc.poll() is not None:
+            break
+    time.sleep(delay_s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:  # finished before the signal came: nothing to check
+        pytest.skip("the run ended before the interrupt")
+    assert proc.returncode == 130, err
+    assert "vanav: interrupted" in err and "Traceback" not in err, err
+    assert not (tmp_path / "out" / "trajectory.csv").exists() or \
+        vanav.load_trajectory(tmp_path / "out").t.size > 0  # complete or absent, never half
+    assert not list((tmp_path / "out").glob("*.part")) if (tmp_path / "out").exists() else True
