@@ -123,8 +123,8 @@ RUN_OUTPUTS = ("trajectory.csv", "trajectory.tum", "truth.tum", "odometry", "odo
 
 
 def _cmd_run(args) -> int:
-    ds = _load_quiet(args.input, args.suite)
     claim_output_dir(args.output, RUN_OUTPUTS)
+    ds = _load_quiet(args.input, args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend, progress=sys.stderr.isatty())
     csv, tum = tr.save(args.output)
@@ -167,8 +167,8 @@ def _backends(text: str) -> tuple:
 
 
 def _cmd_compare(args) -> int:
-    ds = _load_quiet(args.input, args.suite)
     claim_output_dir(args.output)
+    ds = _load_quiet(args.input, args.suite)
     print(f"comparing {', '.join(_backends(args.backends))} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataWarning)

@@ -391,3 +391,18 @@ def test_ctrl_c_of_a_batch_run_is_one_line_exit_130_and_leaves_no_output(long_mi
     assert not (tmp_path / "out" / "trajectory.csv").exists() or \
         vanav.load_trajectory(tmp_path / "out").t.size > 0  # complete or absent, never half
     assert not list((tmp_path / "out").glob("*.part")) if (tmp_path / "out").exists() else True
+
+
+def test_an_unreachable_scheduler_is_one_line_not_a_wait(tmp_path, capsys, monkeypatch):
+    import socket
+
+    import vanav.sweep
+
+    with socket.socket() as s:  # a port on this machine that nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setattr(vanav.sweep, "SCHEDULER_TIMEOUT_S", 2.0)
+    rc = main(["sweep", "montecarlo", "exp2", "--runs", "2", "--t-end", "3", "--scheduler", f"tcp://127.0.0.1:{port}",
+               "-o", str(tmp_path / "mc"), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and re.search(rf"--scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered within 2 s", err), err
