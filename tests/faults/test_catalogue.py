@@ -205,6 +205,14 @@ def _csv_cell(name: str, row: int, col: str, value: str, blank_lines_before: int
     return build
 
 
+def _with_bom(name: str):
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        (m / name).write_bytes(b"\xef\xbb\xbf" + (m / name).read_bytes())
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
 CASES = [
     Case("a bag written over a folder of mine", _bag_over_a_folder_of_mine, 2, r"r4: exists; vanav does not overwrite",
          _my_file_survives(Path("r4/notes.txt"))),
@@ -257,6 +265,8 @@ CASES = [
     Case("abc after two blank lines", _csv_cell("imu.csv", 5, "az", "abc", blank_lines_before=2), 2,
          r"imu.csv: line 9, column 'az': 'abc' is not a number"),
     Case("0_1 is not a number", _csv_cell("imu.csv", 5, "ax", "0_1"), 2, r"imu.csv: line 7, column 'ax': '0_1' is not a number"),
+    Case("a UTF-8 byte-order mark (as spreadsheets write)", _with_bom("imu.csv"), 0,
+         r"imu.csv: skipped the UTF-8 byte-order mark at its start", _no_nan_rows),
 ]
 
 

@@ -7,14 +7,16 @@ writes one atomically, with shortest round-trip float formatting.
 
 from __future__ import annotations
 
+import codecs
 import io
 import os
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from vanav.errors import InputError
+from vanav.errors import DataWarning, InputError
 from vanav.io.atomic import atomic_write
 from vanav.streams import StreamSpec, Table, Fault, validate_rows
 
@@ -53,6 +55,9 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
         raise InputError(f"{name}: {what}") from None
     except OSError as exc:  # a directory, a symbolic-link loop, no permission
         raise InputError(f"{name}: cannot be read ({exc.strerror or type(exc).__name__})") from None
+    if raw.startswith(codecs.BOM_UTF8):  # spreadsheets write one; it is not part of the first column's name
+        raw = raw[len(codecs.BOM_UTF8):]
+        warnings.warn(f"{name}: skipped the UTF-8 byte-order mark at its start", DataWarning, stacklevel=3)
     end = raw.find(b"\n")
     try:
         first = (raw if end < 0 else raw[:end]).decode("utf-8")
