@@ -22,7 +22,7 @@ from vanav.errors import DataWarning, InputError
 from vanav.evaluate import evaluate
 from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import atomic_write
-from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir
+from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir, record_outputs, written_by_vanav
 from vanav.plots import mission_overview
 from vanav.run import BACKENDS, run
 from vanav.sim import list_scenarios, simulate
@@ -50,10 +50,15 @@ def _cmd_simulate(args) -> int:
 
         target = claim_bag(bag_path(args.output, args.format), args.force)
         suite_path = Path(str(target) + ".suite.toml")
-        if suite_path.exists() and not args.force:
-            raise InputError(f"{suite_path}: exists; vanav does not overwrite it (choose another path, or --force)")
-    ds = simulate(args.scenario, seed=args.seed)
+        if os.path.lexists(suite_path) and not (args.force and written_by_vanav(suite_path.parent, suite_path.name)):
+            raise InputError(f"{suite_path}: exists; vanav does not overwrite it (choose another path"
+                             f"{'' if args.force else ', or --force to replace what vanav wrote'})")
     t0, t1 = args.images_between if args.images_between else (0.0, None)
+    if args.images_between and not (0.0 <= t0 < t1 and np.isfinite(t1)):
+        raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: give 0 <= T0 < T1 seconds")
+    ds = simulate(args.scenario, seed=args.seed)
+    if args.images_between and t0 >= ds.duration:
+        raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: the mission ends at {ds.duration:g} s")
     if args.format == "dir":
         out = ds.save(args.output, overwrite=args.force)
     else:
@@ -64,6 +69,7 @@ def _cmd_simulate(args) -> int:
             frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
         out = write_bag(ds, target, args.format, images=frames, overwrite=args.force)
         save_suite(ds.suite, suite_path)
+        record_outputs(suite_path.parent, [suite_path.name])
         print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
     print(f"wrote {out}")
@@ -80,25 +86,29 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_detect(args) -> int:
     from vanav.vision.frontend import count_frames, detect_poses, image_source  # cv2 loads here
-    claim_output_dir(args.output)
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", DataWarning)
-        suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
-    for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
+    claim_output_dir(args.output, DETECT_OUTPUTS)
+    suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
     frames = image_source(args.input, args.topic or suite.topics.images, suite.dataset.t0_ns, suite.topics.imu)
     table, counts = detect_poses(frames, suite, progress=sys.stderr.isatty(), total=count_frames(args.input))
+    if len(table) == 0:
+        raise InputError(f"{args.input}: no frame gave a bundle pose ({counts}); nothing written")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     write_stream(out / "tag_pose.csv", table, STREAMS["tag_pose"])
+    record_outputs(out, DETECT_OUTPUTS)
     print(counts)
     print(f"wrote {out / 'tag_pose.csv'} ({len(table)} bundle poses with covariance)")
     return EXIT_OK
 
 
 def _cmd_info(args) -> int:
-    ds = _load_quiet(args.input, args.suite)
+    ds = load(args.input, suite=args.suite)
+    from vanav.filters import MekfConfig  # the backends' settings are checked too (numba, GTSAM load)
+    from vanav.graph import GraphConfig
+
+    MekfConfig.from_suite(ds.suite)
+    GraphConfig.from_suite(ds.suite)
     print(ds.summary())
     return EXIT_OK
 
@@ -118,13 +128,20 @@ def _run_summary(tr) -> str:
     return tr.stats.summary(tr.t, tr.mode)
 
 
-#: what ``vanav run`` writes into its output folder (each replaced only when vanav wrote it)
+#: what each command writes into its output folder (each replaced only when vanav wrote it)
 RUN_OUTPUTS = ("trajectory.csv", "trajectory.tum", "truth.tum", "odometry", "odometry.bag", "smoothed")
+DETECT_OUTPUTS = ("tag_pose.csv",)
+COMPARE_OUTPUTS = ("comparison.md", "comparison.csv", "report.md", "report.html", "errors.png", "track.png", "dvl.png",
+                   *BACKENDS)
+MONTECARLO_OUTPUTS = ("montecarlo.csv", "anees.png", "summary.md")
+TUNE_OUTPUTS = ("tune.csv", "best.suite.toml", "summary.md")
+DEMO_SCENARIOS = ("exp2", "exp2-dropout")
+DEMO_OUTPUTS = ("report.md", *DEMO_SCENARIOS, *(f"{n}-overview.png" for n in DEMO_SCENARIOS))
 
 
 def _cmd_run(args) -> int:
     claim_output_dir(args.output, RUN_OUTPUTS)
-    ds = _load_quiet(args.input, args.suite)
+    ds = load(args.input, suite=args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend, progress=sys.stderr.isatty())
     csv, tum = tr.save(args.output)
@@ -144,6 +161,7 @@ def _cmd_run(args) -> int:
         write_tum(Path(args.output) / "truth.tum", ds.truth.t, ds.truth[["n", "e", "d"]], ds.truth[["qw", "qx", "qy", "qz"]], ds.t0_ns)
 
         print(evaluate(tr, ds.truth))
+    record_outputs(args.output, RUN_OUTPUTS)
     print(f"wrote {csv} and {tum}")
     return EXIT_OK
 
@@ -153,7 +171,9 @@ def _cmd_eval(args) -> int:
     ref_path = Path(args.truth)
     if ref_path.is_dir():
         ref_path = ref_path / "truth.csv"
-    ref, _ = read_stream(ref_path, STREAMS["truth"])
+    ref, faults = read_stream(ref_path, STREAMS["truth"])
+    for fl in faults:
+        print(f"warning: {fl.message()}", file=sys.stderr)
     print(evaluate(tr, ref))
     return EXIT_OK
 
@@ -167,29 +187,29 @@ def _backends(text: str) -> tuple:
 
 
 def _cmd_compare(args) -> int:
-    claim_output_dir(args.output)
-    ds = _load_quiet(args.input, args.suite)
+    claim_output_dir(args.output, COMPARE_OUTPUTS)
+    ds = load(args.input, suite=args.suite)
     print(f"comparing {', '.join(_backends(args.backends))} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DataWarning)
-        cmp = compare(ds, _backends(args.backends), progress=sys.stderr.isatty())
+    cmp = compare(ds, _backends(args.backends), progress=sys.stderr.isatty())
     print(cmp)
     report = cmp.write(args.output)
+    record_outputs(args.output, COMPARE_OUTPUTS)
     print(f"wrote {report} (and report.html), comparison.md, comparison.csv, the figures and each backend's trajectory")
     return EXIT_OK
 
 
 def _cmd_sweep_montecarlo(args) -> int:
-    claim_output_dir(args.output)
+    claim_output_dir(args.output, MONTECARLO_OUTPUTS)
     res = montecarlo(args.scenario, args.runs, _backends(args.backends), args.first_seed, args.t_end,
                      "serial" if args.serial else args.scheduler, args.workers, progress=not args.quiet)
     print(res.markdown())
     print(f"wrote {res.write(args.output)}, montecarlo.csv and anees.png")
+    record_outputs(args.output, MONTECARLO_OUTPUTS)
     return EXIT_OK
 
 
 def _cmd_sweep_tune(args) -> int:
-    claim_output_dir(args.output)
+    claim_output_dir(args.output, TUNE_OUTPUTS)
     if args.seeds < 1 or args.first_seed < 0:
         raise InputError(f"vanav sweep tune: --seeds {args.seeds} --first-seed {args.first_seed}: "
                          "at least one seed, seeds are whole numbers >= 0")
@@ -207,13 +227,14 @@ def _cmd_sweep_tune(args) -> int:
                scheduler="serial" if args.serial else args.scheduler, workers=args.workers, progress=not args.quiet)
     print(res.markdown())
     print(f"wrote {res.write(args.output)}, tune.csv and summary.md")
+    record_outputs(args.output, TUNE_OUTPUTS)
     return EXIT_OK
 
 
 def _cmd_demo(args) -> int:
-    out = claim_output_dir(args.output)
+    out = claim_output_dir(args.output, DEMO_OUTPUTS)
     out.mkdir(parents=True, exist_ok=True)
-    scenarios = ["exp2", "exp2-dropout"]
+    scenarios = list(DEMO_SCENARIOS)
     lines = ["# vanav demo: the paper's experiment 2, simulated, through every backend", "",
              "Each mission is estimated by the MEKF (the real-time path), the fixed-lag smoother (iSAM2, its "
              "online output) and the full-batch smoother (started from the MEKF run). Errors against the "
@@ -250,6 +271,7 @@ def _cmd_demo(args) -> int:
         print(f"\n{cmp}")
     with atomic_write(out / "report.md", "w", encoding="utf-8") as fh:
         fh.write("\n".join(lines))
+    record_outputs(out, DEMO_OUTPUTS)
     print(f"\nwrote {out / 'report.md'} with figures, the simulated datasets and each backend's trajectory "
           f"(one page per mission: {out}/<mission>/comparison/report.html)")
     return EXIT_OK
@@ -341,6 +363,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _warning_line(seen: set):
+    """Warnings on stderr as ``warning: MESSAGE``, one line each, each message once."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message)
+        if text not in seen:
+            seen.add(text)
+            print(f"warning: {text}", file=sys.stderr)
+    return show
+
+
 def _interrupted(exc: BaseException) -> bool:
     """Whether ``exc`` is, or was caused by, an interrupt (Ctrl-C inside an extension module's
     import surfaces as an ImportError raised during the KeyboardInterrupt)."""
@@ -359,7 +391,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         debug = args.debug
-        return args.func(args)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", DataWarning)
+            warnings.showwarning = _warning_line(set())
+            return args.func(args)
     except InputError as exc:
         print(f"vanav: error: {exc}", file=sys.stderr)
         return EXIT_INPUT

@@ -22,7 +22,7 @@ import numpy as np
 from vanav.errors import DataWarning, InputError
 from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import default_mode
-from vanav.io.outputs import claim_dataset_dir
+from vanav.io.outputs import claim_dataset_dir, record_outputs
 from vanav.streams import STREAM_NAMES, STREAMS, Fault, Table
 from vanav.suite import Suite, default_suite, load_suite, save_suite
 
@@ -156,6 +156,7 @@ class Dataset:
             for n in STREAM_NAMES:  # streams this dataset lacks must not linger from an old one
                 if getattr(self, n) is None and (path / STREAMS[n].filename).exists():
                     (path / STREAMS[n].filename).unlink()
+        record_outputs(path.parent, [path.name])
         return path
 
     def _write_files(self, folder: Path) -> None:

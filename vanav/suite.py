@@ -543,6 +543,8 @@ def suite_from_dict(data: dict, source: str = "suite") -> Suite:
 def load_suite(path: str | os.PathLike) -> Suite:
     """Read ``suite.toml``; raises :class:`InputError` with a one-line message."""
     path = Path(path)
+    if path.exists() and not path.is_file() and not path.is_dir():
+        raise InputError(f"{path}: not a regular file (a pipe, device or socket cannot be read as a suite)")
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)

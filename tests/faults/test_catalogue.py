@@ -9,6 +9,7 @@ every new fault found; the catalogue only grows.
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import shutil
 import tomllib
@@ -24,6 +25,7 @@ import tomli_w
 import vanav
 from vanav.cli import main
 from vanav.errors import DataWarning, InputError
+from vanav.io.outputs import record_outputs
 from vanav.streams import Table
 
 
@@ -88,8 +90,40 @@ def _dataset_over_a_dataset(tmp, mission):
 
 def _forced_dataset_over_my_dataset(tmp, mission):
     m = _copy(mission, tmp)
+    record_outputs(tmp, ["m"])  # vanav wrote the dataset, then the user added a file to it
     (m / "notes.txt").write_text("mine\n")
     return ["simulate", "exp2", "-o", str(m), "--force"]
+
+
+def _forced_dataset_over_a_dataset_vanav_did_not_write(tmp, mission):
+    _copy(mission, tmp)  # the same files, but no manifest says vanav wrote them here
+    return ["simulate", "exp2", "-o", str(tmp / "m"), "--force"]
+
+
+def _forced_bag_over_my_recording(tmp, mission):
+    (tmp / "rec.bag").write_text("mine\n")
+    return ["simulate", "exp2", "-o", str(tmp / "rec.bag"), "--format", "bag1", "--force"]
+
+
+def _outputs_of_mine(command: str, names: tuple[str, ...]):
+    """A case: an output folder holding files of mine with the names ``command`` writes."""
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        (tmp / "out").mkdir()
+        for n in names:
+            (tmp / "out" / n).write_text("mine\n")
+        argv = {"run": ["run", str(m)], "compare": ["compare", str(m), "--backends", "mekf"],
+                "detect": ["detect", str(m)], "montecarlo": ["sweep", "montecarlo", "exp2", "--runs", "2", "--t-end", "3",
+                                                            "--serial", "-q"]}[command]
+        return argv + ["-o", str(tmp / "out")]
+    return build
+
+
+def _all_mine(names):
+    def check(tmp):
+        for n in names:
+            assert (tmp / "out" / n).read_text() == "mine\n", n
+    return check
 
 
 def _unchanged_imu(tmp):
@@ -186,6 +220,10 @@ def _replace_file(name: str, how: str):
             f.mkdir()
         elif how == "dangling":
             f.symlink_to(m / "nowhere.csv")
+        elif how == "fifo":
+            os.mkfifo(f)
+        elif how == "device":
+            f.symlink_to("/dev/zero")
         else:  # a loop
             (m / "loop2").symlink_to(f)
             f.symlink_to(m / "loop2")
@@ -221,6 +259,16 @@ CASES = [
     Case("simulate over an existing dataset", _dataset_over_a_dataset, 2, r"m: exists; .*--force", _unchanged_imu),
     Case("a forced dataset over a folder with a file of mine", _forced_dataset_over_my_dataset, 2,
          r"holds 'notes.txt', which vanav did not write", _my_file_survives(Path("m/notes.txt"))),
+    Case("a forced dataset over one vanav did not write", _forced_dataset_over_a_dataset_vanav_did_not_write, 2,
+         r"m: is not a dataset vanav wrote", _unchanged_imu),
+    Case("a forced bag over a recording of mine named .bag", _forced_bag_over_my_recording, 2,
+         r"rec.bag: is a bag vanav did not write", _my_file_survives(Path("rec.bag"))),
+    Case("run -o over my .tum files", _outputs_of_mine("run", ("truth.tum", "trajectory.tum")), 2,
+         r"\.tum: exists and is not a vanav output", _all_mine(("truth.tum", "trajectory.tum"))),
+    Case("compare -o over my report and trajectories", _outputs_of_mine("compare", ("report.md", "comparison.csv")), 2,
+         r"(report.md|comparison.csv): exists and is not a vanav output", _all_mine(("report.md", "comparison.csv"))),
+    Case("sweep -o over my summary", _outputs_of_mine("montecarlo", ("summary.md", "montecarlo.csv")), 2,
+         r"(summary.md|montecarlo.csv): exists and is not a vanav output", _all_mine(("summary.md", "montecarlo.csv"))),
     Case("run -o onto an existing file", _run_onto_a_file, 2, r"out: exists and is not a folder",
          _my_file_survives(Path("out"))),
     Case("run -o over a trajectory.csv vanav did not write", _run_over_my_trajectory, 2,
@@ -259,6 +307,9 @@ CASES = [
     # files that exist but cannot be read: an error naming them, never a silently missing stream
     Case("imu.csv is a directory", _replace_file("imu.csv", "directory"), 2, r"imu.csv: cannot be read \(Is a directory\)"),
     Case("a dangling dvl.csv link", _replace_file("dvl.csv", "dangling"), 2, r"dvl.csv: a symbolic link to nothing"),
+    Case("dvl.csv a named pipe (a read hung for ever)", _replace_file("dvl.csv", "fifo"), 2, r"dvl.csv: not a regular file"),
+    Case("gnss.csv a link to /dev/zero (24 GB and the OOM killer)", _replace_file("gnss.csv", "device"), 2,
+         r"gnss.csv: not a regular file"),
     Case("a link loop on tag_pose.csv", _replace_file("tag_pose.csv", "loop"), 2, r"tag_pose.csv: cannot be read \(Too many levels"),
     Case("a link loop on suite.toml", _replace_file("suite.toml", "loop"), 2, r"suite.toml: cannot be read \(Too many levels"),
     # parsing

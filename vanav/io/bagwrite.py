@@ -18,7 +18,7 @@ from rosbags.rosbag2 import Writer as Writer2
 from vanav.earth import ned_to_llh
 from vanav.errors import InputError
 from vanav.geometry import quat_to_euler, quat_to_rot
-from vanav.io.outputs import claim_bag
+from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
 
@@ -109,6 +109,7 @@ def _atomic_bag(path: str | os.PathLike, fmt: str, overwrite: bool = False):
             old = tmpdir / (path.name + ".old")
             os.replace(path, old)
         os.replace(tmp, path)
+        record_outputs(path.parent, [path.name])
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
 

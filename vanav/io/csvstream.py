@@ -18,6 +18,7 @@ import numpy as np
 
 from vanav.errors import DataWarning, InputError
 from vanav.io.atomic import atomic_write
+from vanav.io.outputs import regular_file
 from vanav.streams import StreamSpec, Table, Fault, validate_rows
 
 __all__ = ["read_stream", "write_stream"]
@@ -48,6 +49,7 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
     which also finds the line and column of a malformed cell."""
     path = Path(path)
     name = str(path)
+    regular_file(path, name)
     try:
         raw = path.read_bytes()
     except FileNotFoundError:

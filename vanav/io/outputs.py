@@ -1,27 +1,36 @@
 """Where vanav may write: checked before any work, so that nothing a user wrote is lost.
 
-vanav never deletes or overwrites what it did not write. A dataset directory or a bag is only
-replaced when the caller asks for it (``overwrite=True``, ``--force``) and the path holds a vanav
-output and nothing else; an output folder (``run -o``, ``compare -o``) may exist, but a file in it
-that vanav would replace must be one vanav wrote. Every refusal is an :class:`InputError` with one
-line naming the path, raised before the work starts.
+vanav never deletes or overwrites what it did not write. It knows what it wrote from a small
+manifest, ``.vanav-outputs``, in each folder it writes into (one name a line: the files and
+folders it created there). A dataset directory or a bag is replaced only when the caller asks for
+it (``overwrite=True``, ``--force``) and the manifest beside it names it; an output folder
+(``run -o``, ``compare -o``) may exist and hold anything, but a file in it that vanav would write
+must be absent or named in its manifest (a ``trajectory.csv`` vanav wrote before manifests existed
+is recognised by its header). Every refusal is an :class:`InputError` with one line naming the
+path, raised before the work starts.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from pathlib import Path
 
 from vanav.errors import InputError
+from vanav.io.atomic import atomic_write
 from vanav.streams import STREAMS
 from vanav.trajectory import CSV_COLUMNS
 
-__all__ = ["DATASET_ENTRIES", "claim_dataset_dir", "claim_bag", "claim_output_dir", "is_vanav_bag"]
+__all__ = ["DATASET_ENTRIES", "MANIFEST", "claim_dataset_dir", "claim_bag", "claim_output_dir", "record_outputs",
+           "written_by_vanav", "is_bag_layout", "regular_file"]
 
-#: what may stand in a vanav dataset directory: its streams, its suite, and the folders vanav
-#: writes beside them (rendered camera frames, the demo's comparison)
-DATASET_ENTRIES = frozenset({spec.filename for spec in STREAMS.values()} | {"suite.toml", "images", "comparison"})
+#: the manifest of what vanav wrote in a folder
+MANIFEST = ".vanav-outputs"
+
+#: what may stand in a vanav dataset directory: its streams, its suite, the folders vanav
+#: writes beside them (rendered camera frames, the demo's comparison) and a manifest
+DATASET_ENTRIES = frozenset({spec.filename for spec in STREAMS.values()} | {"suite.toml", "images", "comparison", MANIFEST})
 
 #: the files of a ROS2 bag folder as rosbags writes it (sqlite3 or MCAP storage)
 _BAG2_SUFFIXES = (".db3", ".mcap", ".db3-shm", ".db3-wal")
@@ -42,13 +51,15 @@ def claim_dataset_dir(path: str | os.PathLike, overwrite: bool = False, hint: st
         raise _refuse(path, "exists and is not a dataset directory", "")
     if not overwrite:
         raise _refuse(path, "exists", f", or {hint} to replace a vanav dataset")
+    if not written_by_vanav(path.parent, path.name):
+        raise _refuse(path, "is not a dataset vanav wrote", "")
     foreign = sorted(e.name for e in path.iterdir() if e.name not in DATASET_ENTRIES)
     if foreign:
         raise _refuse(path, f"holds {foreign[0]!r}, which vanav did not write", "")
     return path
 
 
-def is_vanav_bag(path: Path) -> bool:
+def is_bag_layout(path: Path) -> bool:
     """A ROS1 ``.bag`` / bare ``.mcap`` / ``.db3`` file, or a ROS2 bag folder holding only its
     ``metadata.yaml`` and storage files."""
     if path.is_file():
@@ -66,9 +77,11 @@ def claim_bag(path: str | os.PathLike, overwrite: bool = False, hint: str = "--f
         _check_parent(path)
         return path
     if not overwrite:
-        raise _refuse(path, "exists", f", or {hint} to replace a bag")
-    if not is_vanav_bag(path):
+        raise _refuse(path, "exists", f", or {hint} to replace a bag vanav wrote")
+    if not is_bag_layout(path):
         raise _refuse(path, "is not a bag (a ROS2 bag folder holds only metadata.yaml and its storage files)", "")
+    if not written_by_vanav(path.parent, path.name):
+        raise _refuse(path, "is a bag vanav did not write", "")
     return path
 
 
@@ -90,23 +103,53 @@ def claim_output_dir(path: str | os.PathLike, replaces: tuple[str, ...] = ()) ->
         raise InputError(f"{path}: cannot write there ({exc.strerror or type(exc).__name__})") from None
     for name in replaces:
         f = path / name
-        if os.path.lexists(f) and not _written_by_vanav(f):
+        if os.path.lexists(f) and not written_by_vanav(path, name):
             raise _refuse(f, "exists and is not a vanav output", "")
     return path
 
 
-def _written_by_vanav(f: Path) -> bool:
-    if f.name == "trajectory.csv":
+def _manifest(folder: Path) -> set[str]:
+    try:
+        return {ln.strip() for ln in (folder / MANIFEST).read_text(encoding="utf-8").splitlines() if ln.strip()}
+    except (OSError, UnicodeDecodeError):
+        return set()
+
+
+def written_by_vanav(folder: str | os.PathLike, name: str) -> bool:
+    """Whether ``folder / name`` is something vanav wrote: named in the folder's manifest, or a
+    ``trajectory.csv`` with vanav's header."""
+    folder = Path(folder)
+    if name in _manifest(folder):
+        return True
+    if name == "trajectory.csv":
         try:
-            with open(f, encoding="utf-8") as fh:
+            with open(folder / name, encoding="utf-8") as fh:
                 return fh.readline().strip() == ",".join(CSV_COLUMNS)
         except (OSError, UnicodeDecodeError):
             return False
-    if f.suffix == ".tum":
-        return f.is_file()
-    if f.is_dir() and not is_vanav_bag(f):  # e.g. smoothed/: a folder vanav fills with its own files
-        return all(_written_by_vanav(e) for e in f.iterdir())
-    return is_vanav_bag(f)
+    return False
+
+
+def record_outputs(folder: str | os.PathLike, names) -> None:
+    """Add ``names`` (files and folders vanav has just written in ``folder``) to its manifest."""
+    folder = Path(folder)
+    names = {str(n) for n in names if os.path.lexists(folder / str(n))}
+    old = _manifest(folder)
+    if not names or names <= old:
+        return
+    with atomic_write(folder / MANIFEST, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write("".join(f"{n}\n" for n in sorted(old | names)))
+
+
+def regular_file(path: Path, name: str) -> None:
+    """Stop with one line unless ``path`` is a regular file (a FIFO blocks a reader for ever, a
+    device such as /dev/zero never ends)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return  # the reader reports what is wrong
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):  # a directory: the reader says so
+        raise InputError(f"{name}: not a regular file (a pipe, device or socket cannot be read as data)")
 
 
 def _check_parent(path: Path) -> None:
