@@ -203,6 +203,10 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     """Keyframes, IMU, initial state and packed measurements of a dataset."""
     ds = prepare(ds)
     cfg = cfg or GraphConfig.from_suite(ds.suite)
+    for key in ("accel_noise_density", "gyro_noise_density"):
+        if not getattr(ds.suite.imu, key) > 0.0:
+            raise InputError(f"[imu] {key} = {getattr(ds.suite.imu, key):g}: the factor graphs need a white-noise density "
+                             "above 0 (a noiseless IMU makes the preintegrated covariance singular)")
     imu = ImuModel.from_config(ds.suite.imu)
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     k0, x0, source = initial_state(ds, tag_model(ds), f_b)

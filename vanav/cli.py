@@ -24,7 +24,7 @@ from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir, record_outputs, written_by_vanav
 from vanav.plots import mission_overview
-from vanav.run import BACKENDS, run
+from vanav.run import BACKENDS, check_backend_settings, run
 from vanav.sim import list_scenarios, simulate
 from vanav.streams import STREAMS
 from vanav.suite import save_suite
@@ -104,11 +104,7 @@ def _cmd_detect(args) -> int:
 
 def _cmd_info(args) -> int:
     ds = load(args.input, suite=args.suite)
-    from vanav.filters import MekfConfig  # the backends' settings are checked too (numba, GTSAM load)
-    from vanav.graph import GraphConfig
-
-    MekfConfig.from_suite(ds.suite)
-    GraphConfig.from_suite(ds.suite)
+    check_backend_settings(ds.suite)
     print(ds.summary())
     return EXIT_OK
 
@@ -144,24 +140,28 @@ def _cmd_run(args) -> int:
     ds = load(args.input, suite=args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend, progress=sys.stderr.isatty())
-    csv, tum = tr.save(args.output)
+    out = Path(args.output)
+    # everything else first, trajectory.csv (the file readers open) last: an interrupt leaves no
+    # folder that looks complete
     for name, variant in tr.variants.items():  # e.g. the fixed-lag smoother's smoothed trajectory
-        variant.save(Path(args.output) / name)
-        print(f"wrote {Path(args.output) / name / 'trajectory.csv'} ({variant.backend})")
-
+        variant.save(out / name)
+        print(f"wrote {out / name / 'trajectory.csv'} ({variant.backend})")
     if is_bag(args.input):
         from vanav.io.bag import write_odometry  # rosbags loads only for bags
 
         fmt = "bag1" if str(args.input).endswith(".bag") else "bag2"
-        odo = write_odometry({args.backend: tr}, Path(args.output) / "odometry", fmt, overwrite=True)
+        odo = write_odometry({args.backend: tr}, out / "odometry", fmt, overwrite=True)
         print(f"wrote {odo} (nav_msgs/Odometry on /vanav/{args.backend.replace('-', '_')}/odometry)")
+    if ds.truth is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_tum(out / "truth.tum", ds.truth.t, ds.truth[["n", "e", "d"]], ds.truth[["qw", "qx", "qy", "qz"]], ds.t0_ns)
+    csv, tum = tr.save(out)
+    record_outputs(out, RUN_OUTPUTS)
     print(_run_summary(tr))
     if ds.truth is not None:
-
-        write_tum(Path(args.output) / "truth.tum", ds.truth.t, ds.truth[["n", "e", "d"]], ds.truth[["qw", "qx", "qy", "qz"]], ds.t0_ns)
-
+        reference = "the RTK INS" if ds.truth is ds.rtk else "truth"
+        print(f"against {reference}:")
         print(evaluate(tr, ds.truth))
-    record_outputs(args.output, RUN_OUTPUTS)
     print(f"wrote {csv} and {tum}")
     return EXIT_OK
 
@@ -422,6 +422,8 @@ def entry() -> None:
     skipping the interpreter's teardown avoids crashes in native threads (GTSAM, numba, Dask)."""
     signal.signal(signal.SIGTERM, _terminate)
     rc = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the work is done: an interrupt now changes nothing
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if rc == EXIT_INTERRUPTED:
         sys.stdout.flush()
         sys.stderr.flush()

@@ -244,5 +244,5 @@ def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, pr
         res.row = _row(res, ds.duration)
         results[b] = res
     results = {b: results[b] for b in backends}
-    return Comparison(ds, results, "truth" if ds.truth is not None else "RTK INS")
+    return Comparison(ds, results, "truth" if ds.truth is not None and ds.truth is not ds.rtk else "RTK INS")
 

@@ -78,6 +78,9 @@ def complete_suite(ds: Dataset) -> Dataset:
     """A stream without its suite section would be ignored silently: use the section's defaults
     instead and say so."""
     changes = {}
+    if "imu" not in ds.suite.sections_given:
+        warnings.warn(f"{ds.name}: no [imu] section; using the paper's ADIS16490 noise densities and bias time "
+                      "constants (give [imu] for your IMU: the covariance depends on them)", DataWarning, stacklevel=3)
     if ds.dvl is not None and ds.suite.dvl is None:
         changes["dvl"] = DvlConfig()
         warnings.warn(f"{ds.name}: dvl data but no [dvl] section; using its defaults (lever arm 0, "

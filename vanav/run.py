@@ -24,7 +24,7 @@ from vanav.measurements import imu_segments
 from vanav.suite import DvlConfig, InitialStateConfig
 from vanav.trajectory import Trajectory
 
-__all__ = ["run", "BACKENDS"]
+__all__ = ["run", "check_backend_settings", "BACKENDS"]
 
 #: ``mekf`` (the real-time filter), ``fixed-lag`` (iSAM2 fixed-lag smoother, its online output),
 #: ``batch`` (the full-batch smoother, initialised from the MEKF)
@@ -63,6 +63,16 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     if not parts:
         raise InputError(f"{ds.name}: no stretch of two or more IMU samples between gaps")
     return _marked_invalid(Trajectory.concatenate(parts), ds.name)
+
+
+def check_backend_settings(suite) -> None:
+    """Build every backend's settings from the suite (``[mekf]``, ``[graph]``): an error names the
+    key, as a run would, without running (the backends load here: numba, GTSAM)."""
+    from vanav.filters import MekfConfig
+    from vanav.graph import GraphConfig
+
+    MekfConfig.from_suite(suite)
+    GraphConfig.from_suite(suite)
 
 
 def _run_one(ds: Dataset, backend: str, progress: bool, options: dict) -> Trajectory:

@@ -18,7 +18,7 @@ import numpy as np
 
 from vanav.errors import InputError
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TAG_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TAG_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
@@ -167,6 +167,13 @@ STREAMS: dict[str, StreamSpec] = {
     ),
 }
 
+#: the columns of ``trajectory.csv``, the one trajectory format every backend writes
+#: (:mod:`vanav.trajectory`; here so that the output checks can recognise one without reading it)
+TRAJECTORY_COLUMNS = (
+    "t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw",
+    "bax", "bay", "baz", "bgx", "bgy", "bgz", "sn", "se", "sd", "svn", "sve", "svd", "sroll", "spitch", "syaw", "mode",
+)
+
 #: the dataset's streams in their canonical order (``imu`` first, the only required one)
 STREAM_NAMES = tuple(STREAMS)
 
@@ -220,7 +227,7 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
         i = int(bad[0])
         what = "repeats" if dt[i] == 0 else "goes backwards from"
         raise InputError(
-            f"{source}: {row_word} {int(rows[i + 1])}, column 't': {data[i + 1, 0]!r} {what} the previous t = {data[i, 0]!r} "
+            f"{source}: {row_word} {int(rows[i + 1])}, column 't': {float(data[i + 1, 0])!r} {what} the previous t = {float(data[i, 0])!r} "
             "(timestamps must increase)"
         )
     return Table(columns, data), faults

@@ -122,8 +122,8 @@ class ImuConfig:
     gyro_noise_density: float = field(default=2.618e-5, metadata=_meta(_DENSITY))  # rad/s/sqrt(Hz)
     accel_random_walk: float = field(default=1.58e-6, metadata=_meta(_DENSITY))  # m/s^3/sqrt(Hz)
     gyro_random_walk: float = field(default=3.9e-7, metadata=_meta(_DENSITY))  # rad/s^2/sqrt(Hz)
-    t_acc_s: float = field(default=1000.0, metadata=_meta(_within(0.0, 1e9, positive=True, unit="s")))
-    t_gyro_s: float = field(default=1000.0, metadata=_meta(_within(0.0, 1e9, positive=True, unit="s")))
+    t_acc_s: float = field(default=1000.0, metadata=_meta(_within(1.0, 1e9, positive=True, unit="s")))
+    t_gyro_s: float = field(default=1000.0, metadata=_meta(_within(1.0, 1e9, positive=True, unit="s")))
     rate_hz: float = field(default=250.0, metadata=_meta(_within(0.0, 1e5, positive=True, unit="Hz")))
     accel_range_m_s2: float = field(default=8.0 * 9.80665, metadata=_meta(_positive))  # ADIS16490: +-8 g
     gyro_range_deg_s: float = field(default=100.0, metadata=_meta(_positive))  # ADIS16490: +-100 deg/s
@@ -156,6 +156,11 @@ class DvlConfig:
     scale_sigma: float = field(default=0.0, metadata=_meta(_within(0.0, 1.0)))
     misalignment_sigma_deg: float = field(default=0.0, metadata=_meta(_within(0.0, 180.0, unit="degrees")))
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.min_altitude_m < self.max_altitude_m:
+            raise InputError(f"[dvl] min_altitude_m = {self.min_altitude_m:g} is not below max_altitude_m = "
+                             f"{self.max_altitude_m:g}: every sample would be rejected")
 
     @property
     def R_dvl_to_body(self) -> np.ndarray:
@@ -356,6 +361,9 @@ class Suite:
     topics: TopicsConfig = field(default_factory=TopicsConfig)
     dataset: DatasetInfo = field(default_factory=DatasetInfo)
     extra: dict = field(default_factory=dict)  # unknown sections, kept for the round trip
+    #: the sections a suite file gave (the others are defaults); a suite made in Python gives all
+    sections_given: frozenset = field(default=frozenset({"site", "imu", "dvl", "camera", "tags", "position",
+                                                         "initial_state", "topics", "dataset"}), compare=False, repr=False)
 
     def replace(self, **changes) -> "Suite":
         return dataclasses.replace(self, **changes)
@@ -518,12 +526,17 @@ def check_settings(section: str, obj, bounds: dict[str, tuple[float, float]], po
 def extension_table(suite: Suite, section: str, cls) -> dict:
     """The keyword arguments of a backend's settings dataclass ``cls`` from the suite's extension
     section (``[mekf]``, ``[graph]``): unknown keys are an error, ``aids`` becomes a tuple."""
-    table = dict(suite.extra.get(section, {}))
+    raw = suite.extra.get(section, {})
+    if not isinstance(raw, dict):
+        raise _type_error(f"suite [{section}]", "a table ([" + section + "] with key = value lines)", raw)
+    table = dict(raw)
     names = [f.name for f in dataclasses.fields(cls)]
     bad = sorted(set(table) - set(names))
     if bad:
         raise InputError(f"suite [{section}]: unknown key(s) {', '.join(bad)}{_did_you_mean(bad[0], names)}")
     if "aids" in table:
+        if not isinstance(table["aids"], list):
+            raise _type_error(f"suite [{section}] aids", 'a list of stream names, e.g. ["dvl", "tags"]', table["aids"])
         table["aids"] = tuple(table["aids"])
     return table
 
@@ -537,7 +550,7 @@ def suite_from_dict(data: dict, source: str = "suite") -> Suite:
             kwargs[name] = _build_section(_SECTIONS[name], name, table, source)
         else:
             extra[name] = table
-    return Suite(**kwargs, extra=extra)
+    return Suite(**kwargs, extra=extra, sections_given=frozenset(kwargs))
 
 
 def load_suite(path: str | os.PathLike) -> Suite:

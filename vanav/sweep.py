@@ -53,6 +53,8 @@ def _client(scheduler: str | None, workers: int | None):
     if scheduler:
         try:
             return Client(scheduler, timeout=SCHEDULER_TIMEOUT_S), None
+        except ValueError as exc:
+            raise InputError(f"--scheduler {scheduler}: not a scheduler address ({exc}; e.g. tcp://host:8786)") from None
         except (OSError, TimeoutError) as exc:
             raise InputError(f"--scheduler {scheduler}: no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s "
                              f"({type(exc).__name__})") from None
@@ -252,6 +254,8 @@ def montecarlo(scenario: str, runs: int = 10, backends=BACKENDS, first_seed: int
         raise InputError("montecarlo: --runs must be at least 2")
     if first_seed < 0:
         raise InputError(f"montecarlo: --first-seed {first_seed}: seeds are whole numbers >= 0")
+    if t_end is not None and not t_end > 2.0:
+        raise InputError(f"montecarlo: --t-end {t_end}: a mission of more than 2 s is needed")
     bad = [b for b in backends if b not in BACKENDS]
     if bad:
         raise InputError(f"unknown backend(s) {', '.join(bad)} (available: {', '.join(BACKENDS)})")

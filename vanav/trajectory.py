@@ -21,6 +21,8 @@ import numpy as np
 from vanav.errors import InputError
 from vanav.geometry import quat_to_euler
 from vanav.io.atomic import atomic_write
+from vanav.io.outputs import claim_output_dir, record_outputs
+from vanav.streams import TRAJECTORY_COLUMNS as CSV_COLUMNS
 from vanav.runstats import NisSeries, RunStats
 
 __all__ = ["Trajectory", "CovarianceStack", "CSV_COLUMNS", "load_trajectory", "write_tum"]
@@ -42,10 +44,6 @@ def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarr
             fh.writelines(f"{r[0]:.9f} " + " ".join(repr(float(v)) for v in r[1:]) + "\n" for r in rows)
     return path
 
-CSV_COLUMNS = (
-    "t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw",
-    "bax", "bay", "baz", "bgx", "bgy", "bgz", "sn", "se", "sd", "svn", "sve", "svd", "sroll", "spitch", "syaw", "mode",
-)
 
 
 class CovarianceStack:
@@ -154,10 +152,15 @@ class Trajectory:
                           None if self.cov_pa is None else self.cov_pa.rows(sl), self.t0_ns, self.stats, self.nis)
 
     def save(self, folder: str | os.PathLike) -> tuple[Path, Path]:
-        """Write ``trajectory.csv`` and ``trajectory.tum`` into ``folder`` (atomically)."""
-        folder = Path(folder)
+        """Write ``trajectory.csv`` and ``trajectory.tum`` into ``folder`` (atomically; either
+        replaced only when vanav wrote it, see :mod:`vanav.io.outputs`)."""
+        folder = claim_output_dir(folder, ("trajectory.csv", "trajectory.tum"))
         folder.mkdir(parents=True, exist_ok=True)
         csv_path, tum_path = folder / "trajectory.csv", folder / "trajectory.tum"
+        # the TUM file has no mode column: rows without a finite estimate stay out of it; it is
+        # written first, the csv that readers open last, so an interrupted save looks incomplete
+        ok = np.asarray(self.mode) != "invalid"
+        write_tum(tum_path, self.t[ok], self.p[ok], self.q[ok], self.t0_ns)
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(",".join(CSV_COLUMNS) + "\n")
             for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
@@ -166,7 +169,7 @@ class Trajectory:
                                        self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]])
                 cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
                 fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode[sl]))
-        write_tum(tum_path, self.t, self.p, self.q, self.t0_ns)
+        record_outputs(folder, ("trajectory.csv", "trajectory.tum"))
         return csv_path, tum_path
 
 

@@ -251,6 +251,61 @@ def _with_bom(name: str):
     return build
 
 
+def _without_section(section: str):
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        data = tomllib.loads((m / "suite.toml").read_text())
+        data.pop(section)
+        (m / "suite.toml").write_text(tomli_w.dumps(data))
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
+def _suite_text(text: str):
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        (m / "suite.toml").write_text((m / "suite.toml").read_text() + text)
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
+def _misspelt_dvl_topic(tmp, mission):
+    from vanav.io.bag import write_bag
+
+    ds = vanav.load(mission)
+    bag = write_bag(ds, tmp / "m.bag", "bag1")
+    suite = ds.suite.replace(topics=dataclasses.replace(ds.suite.topics, dvl="/imu/dvl"))
+    vanav.save_suite(suite, tmp / "s.toml")
+    return ["run", str(bag), "--suite", str(tmp / "s.toml"), "-o", str(tmp / "out")]
+
+
+def _graph_with(section, key, value):
+    plain = _with_suite(section, key, value)
+
+    def build(tmp, mission):
+        argv = plain(tmp, mission)
+        return argv[:2] + ["--backend", "fixed-lag"] + argv[4:]
+    return build
+
+
+def _repeated_stamp(tmp, mission):
+    m = _copy(mission, tmp)
+    lines = (m / "dvl.csv").read_text().splitlines()
+    lines.insert(12, lines[11])
+    (m / "dvl.csv").write_text("\n".join(lines) + "\n")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
+def _images_between_backwards(tmp, mission):
+    return ["simulate", "exp2", "-o", str(tmp / "x"), "--images", "--images-between", "50", "40"]
+
+
+def _nothing_written(name: str):
+    def check(tmp):
+        assert not (tmp / name).exists()
+    return check
+
+
 CASES = [
     Case("a bag written over a folder of mine", _bag_over_a_folder_of_mine, 2, r"r4: exists; vanav does not overwrite",
          _my_file_survives(Path("r4/notes.txt"))),
@@ -304,6 +359,28 @@ CASES = [
          r"\[imu\] rate_khz: unknown key, kept but not used \(did you mean rate_hz\?\)"),
     Case('tag layout keys "2" and "02"', _with_suite("tags.layout", "02", [5.0, 0.0, 0.0]), 2,
          r'tag id 2 appears twice \(as "2" and "02"\)'),
+    Case("no [imu] section (NEES 27371 with exit 0, no word)", _without_section("imu"), 0,
+         r"no \[imu\] section; using the paper's ADIS16490 noise densities", _no_nan_rows),
+    Case("a misspelt DVL topic drops the sensor (4 m instead of 5 cm, no word)", _misspelt_dvl_topic, 0,
+         r"no topic /imu/dvl \(\[topics\] dvl\), but /dvl/data has its type .* left out \(set \[topics\] dvl\)"),
+    Case("gyro_noise_density = 0 for a factor graph (200 restarts)", _graph_with("imu", "gyro_noise_density", 0.0), 2,
+         r"\[imu\] gyro_noise_density = 0: the factor graphs need a white-noise density above 0"),
+    Case("t_acc_s = 1e-9 (4987 of 5000 rows invalid)", _with_suite("imu", "t_acc_s", 1e-9), 2,
+         r"\[imu\] t_acc_s: 1e-09 must be in \[1, 1e\+09\] s"),
+    Case("[[mekf]] as an array of tables (exit 1)", _suite_text("\n[[mekf]]\ndropout_after_s = 1.0\n"), 2,
+         r"suite \[mekf\]: expected a table"),
+    Case('[mekf] aids = "dvl" (read as d, v, l)', _with_suite("mekf", "aids", "dvl"), 2, r"aids: expected a list of stream names"),
+    Case("[dvl] max_altitude_m below min_altitude_m (every sample rejected)", _with_suite("dvl", "max_altitude_m", 0.01), 2,
+         r"min_altitude_m = 0.05 is not below max_altitude_m = 0.01"),
+    Case("a repeated stamp in dvl.csv names plain numbers", _repeated_stamp, 2,
+         r"dvl.csv: line 13, column 't': [0-9.]+ repeats the previous t = [0-9.]+ \(timestamps must increase\)"),
+    Case("--images-between 50 40 (exit 1 after writing)", _images_between_backwards, 2,
+         r"--images-between 50 40: give 0 <= T0 < T1 seconds", _nothing_written("x")),
+    Case("sweep --t-end nan (exit 1)", lambda tmp, m: ["sweep", "montecarlo", "exp2", "--runs", "2", "--t-end", "nan",
+                                                     "--serial", "-q", "-o", str(tmp / "mc")], 2, r"--t-end nan"),
+    Case("a malformed --scheduler (exit 1)", lambda tmp, m: ["sweep", "montecarlo", "exp2", "--runs", "2", "--t-end", "3",
+                                                           "--scheduler", "not a url", "-q", "-o", str(tmp / "mc")], 2,
+         r"--scheduler not a url: not a scheduler address"),
     # files that exist but cannot be read: an error naming them, never a silently missing stream
     Case("imu.csv is a directory", _replace_file("imu.csv", "directory"), 2, r"imu.csv: cannot be read \(Is a directory\)"),
     Case("a dangling dvl.csv link", _replace_file("dvl.csv", "dangling"), 2, r"dvl.csv: a symbolic link to nothing"),
@@ -467,3 +544,13 @@ def test_an_unreachable_scheduler_is_one_line_not_a_wait(tmp_path, capsys, monke
                "-o", str(tmp_path / "mc"), "-q"])
     err = capsys.readouterr().err
     assert rc == 2 and re.search(rf"--scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered within 2 s", err), err
+
+
+def test_saving_a_trajectory_over_a_file_of_mine_is_refused(tmp_path):
+    tr = vanav.run(vanav.simulate("exp2", seed=1).between(40.0, 42.0))
+    (tmp_path / "trajectory.csv").write_text("my precious notes\n")
+    with pytest.raises(InputError, match="trajectory.csv: exists and is not a vanav output"):
+        tr.save(tmp_path)
+    assert (tmp_path / "trajectory.csv").read_text() == "my precious notes\n"
+    tr.save(tmp_path / "fresh")
+    tr.save(tmp_path / "fresh")  # its own output, replaced

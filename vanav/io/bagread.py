@@ -289,6 +289,16 @@ def _check_topics(reader, topics, src: str) -> dict:
         want = expected.get(c.topic)
         if want is not None and c.msgtype != want:
             raise InputError(f"{src}: topic {c.topic} has type {c.msgtype}, vanav reads it as {want} (see [topics])")
+    # a sensor whose topic is not there is left out: say so, it may be a misspelt [topics] entry
+    present = {k: getattr(topics, k) for k in ("dvl", "tag_pose", "gnss")}
+    if not any(c.msgtype == TOPIC_TYPES["imu"] for c in reader.connections if c.topic != topics.imu):
+        for key, topic in present.items():
+            if topic not in by_topic:
+                others = [t for t, cs in by_topic.items() if cs[0].msgtype == TOPIC_TYPES[key]]
+                if others:
+                    warnings.warn(f"{src}: no topic {topic} ([topics] {key}), but {', '.join(sorted(others))} has its "
+                                  f"type {TOPIC_TYPES[key]}: the {key} stream is left out (set [topics] {key})",
+                                  DataWarning, stacklevel=4)
     return by_topic
 
 

@@ -19,8 +19,7 @@ from pathlib import Path
 
 from vanav.errors import InputError
 from vanav.io.atomic import atomic_write
-from vanav.streams import STREAMS
-from vanav.trajectory import CSV_COLUMNS
+from vanav.streams import STREAMS, TRAJECTORY_COLUMNS
 
 __all__ = ["DATASET_ENTRIES", "MANIFEST", "claim_dataset_dir", "claim_bag", "claim_output_dir", "record_outputs",
            "written_by_vanav", "is_bag_layout", "regular_file"]
@@ -124,7 +123,7 @@ def written_by_vanav(folder: str | os.PathLike, name: str) -> bool:
     if name == "trajectory.csv":
         try:
             with open(folder / name, encoding="utf-8") as fh:
-                return fh.readline().strip() == ",".join(CSV_COLUMNS)
+                return fh.readline().strip() == ",".join(TRAJECTORY_COLUMNS)
         except (OSError, UnicodeDecodeError):
             return False
     return False
