@@ -33,7 +33,7 @@ import numpy as np
 
 from vanav.earth import gravity
 from vanav.errors import InputError
-from vanav.measurements import AID_STREAMS, MODES, Events
+from vanav.measurements import AID_STREAMS, MODES, SENSORS, Events
 from vanav.models import ImuModel, NavState
 from vanav.runstats import NisLog
 from vanav.stats import chi2_ppf
@@ -87,6 +87,8 @@ class MekfConfig:
         if self.heading_gradient not in ("exact", "paper"):
             raise InputError(f"[mekf] heading_gradient: {self.heading_gradient!r} is not exact or paper")
         for k, p in self.gates.items():
+            if k not in SENSORS:
+                raise InputError(f"[mekf] gates.{k}: not a sensor (one of {', '.join(SENSORS)})")
             if p is not None and not (0.0 < float(p) < 1.0):
                 raise InputError(f"[mekf] gates.{k}: {p!r} is not a probability in (0, 1)")
         unknown = set(self.aids) - set(AID_STREAMS)

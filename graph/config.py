@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vanav.errors import InputError
-from vanav.measurements import AID_STREAMS
+from vanav.measurements import AID_STREAMS, SENSORS
 from vanav.suite import Suite, check_settings, extension_table
 
 __all__ = ["GraphConfig"]
@@ -77,6 +77,8 @@ class GraphConfig:
         if unknown:
             raise InputError(f"[graph] aids: unknown stream(s) {', '.join(sorted(unknown))}")
         for k, v in self.huber.items():
+            if k not in SENSORS:
+                raise InputError(f"[graph] huber.{k}: not a sensor (one of {', '.join(SENSORS)})")
             if v is not None and not (float(v) > 0.0):
                 raise InputError(f"[graph] huber.{k}: {v!r} must be > 0")
         if int(self.max_iterations) < 1:

@@ -232,6 +232,10 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
         gaps: list[Gap] = []
     else:
         streams, faults = _read_directory(path, the_suite)
+        t = streams["imu"].t
+        if t.size > 2 and float(np.median(np.diff(t))) > 1e4:
+            raise InputError(f"{path / 'imu.csv'}: column 't': samples {float(np.median(np.diff(t))):.3g} apart, and t "
+                             "is in seconds (nanosecond stamps? write them as seconds)")
         imu_cfg = the_suite.imu
         gaps = _find_gaps(streams["imu"].t, imu_cfg.rate_hz, imu_cfg.gap_factor)
         if gaps:

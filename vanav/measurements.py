@@ -24,7 +24,7 @@ from vanav.streams import STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
 __all__ = ["initial_state", "prepare", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
-           "AID_STREAMS", "MODES"]
+           "AID_STREAMS", "MODES", "SENSORS"]
 
 #: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``), each with
 #: its acceptance counts in the run statistics
@@ -36,6 +36,9 @@ AID_STREAMS = ("dvl", "tags", "gnss", "position")
 #: estimate is not a number (``invalid``, never silently written as a valid row)
 MODES = ("tag", "gnss", "position", "dvl", "ins", "dead-reckoning", "restart", "invalid")
 _AIDED = MODES[:4]
+
+#: the sensor names of the aids (chi-square gates, Huber thresholds and NIS are kept per sensor)
+SENSORS = ("dvl", "tag_position", "tag_heading", "gravity", "gnss", "position")
 
 
 def unit_quaternions(q) -> np.ndarray:

@@ -38,6 +38,9 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     batch's ``run_time_s``)."""
     if backend not in BACKENDS:
         raise InputError(f"unknown backend {backend!r} (available: {', '.join(BACKENDS)})")
+    if not isinstance(ds, Dataset):
+        raise InputError(f"vanav.run: expected a Dataset (vanav.load(path) or vanav.simulate(...) makes one), "
+                         f"got {type(ds).__name__}")
     spans = imu_segments(ds)
     if len(spans) == 1:
         return _marked_invalid(_run_one(ds, backend, progress, options), ds.name)

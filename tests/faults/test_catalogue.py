@@ -306,6 +306,17 @@ def _nothing_written(name: str):
     return check
 
 
+def _ns_stamps(tmp, mission):
+    m = _copy(mission, tmp)
+    lines = (m / "imu.csv").read_text().splitlines()
+    out = [lines[0]]
+    for ln in lines[1:]:
+        t, rest = ln.split(",", 1)
+        out.append(f"{1_700_000_000_000_000_000 + round(float(t) * 1e9)},{rest}")
+    (m / "imu.csv").write_text("\n".join(out) + "\n")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
 CASES = [
     Case("a bag written over a folder of mine", _bag_over_a_folder_of_mine, 2, r"r4: exists; vanav does not overwrite",
          _my_file_survives(Path("r4/notes.txt"))),
@@ -381,6 +392,9 @@ CASES = [
     Case("a malformed --scheduler (exit 1)", lambda tmp, m: ["sweep", "montecarlo", "exp2", "--runs", "2", "--t-end", "3",
                                                            "--scheduler", "not a url", "-q", "-o", str(tmp / "mc")], 2,
          r"--scheduler not a url: not a scheduler address"),
+    Case("a typo in [mekf] gates (dvll) silently ignored", _with_suite("mekf", "gates", {"dvll": 0.99}), 2,
+         r"\[mekf\] gates.dvll: not a sensor"),
+    Case("nanosecond stamps in imu.csv (read as 6e10 s at 0 Hz)", _ns_stamps, 2, r"imu.csv: column 't': samples 4e\+06 apart"),
     # files that exist but cannot be read: an error naming them, never a silently missing stream
     Case("imu.csv is a directory", _replace_file("imu.csv", "directory"), 2, r"imu.csv: cannot be read \(Is a directory\)"),
     Case("a dangling dvl.csv link", _replace_file("dvl.csv", "dangling"), 2, r"dvl.csv: a symbolic link to nothing"),
