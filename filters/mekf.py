@@ -237,9 +237,7 @@ class Mekf:
             self.counts["imu_bad_interval"] += 1
             return
         aids = list(aids)
-        ev = Events(len(aids))
-        for i, aid in enumerate(aids):
-            ev.put(i, aid, self.config.gate_threshold(aid.name, aid.dim))
+        ev = Events.pack(aids, [self.config.gate_threshold(a.name, a.dim) for a in aids])
         nsub = 1
         if h > self.config.max_imu_dt_s:
             nsub = int(math.ceil(h / self.config.max_imu_dt_s))

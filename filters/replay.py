@@ -60,11 +60,9 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     k0 = int(np.searchsorted(t_imu, ds.imu.t[k0]))
     items, stats.streams = schedule_aids(ds, cfg, t_imu, k0, measurements)
 
-    ev = Events(len(items))
-    ev_k = np.empty(len(items), dtype=np.int64)
-    for i, (k, aid) in enumerate(items):
-        ev.put(i, aid, cfg.gate_threshold(aid.name, aid.dim))
-        ev_k[i] = k - k0
+    aids = [aid for _, aid in items]
+    ev = Events.pack(aids, [cfg.gate_threshold(a.name, a.dim) for a in aids])
+    ev_k = np.array([k for k, _ in items], dtype=np.int64) - k0
 
     g = float(gravity(ds.suite.site.latitude_rad))
     P0 = initial_covariance(ds.suite.initial_state)

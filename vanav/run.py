@@ -45,7 +45,7 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     if len(spans) == 1:
         return _marked_invalid(_run_one(ds, backend, progress, options), ds.name)
     parts: list[Trajectory] = []
-    for k, (t0, t1) in enumerate(spans):
+    for t0, t1 in spans:
         seg = ds.between(t0, t1)
         if len(seg.imu) < 2:
             warnings.warn(f"{ds.name}: {len(seg.imu)} IMU sample(s) at t = {t0:.3f} s between gaps longer than "
@@ -132,16 +132,22 @@ def _label_restart(tr: Trajectory) -> None:
 
 
 def _marked_invalid(tr: Trajectory, name: str) -> Trajectory:
-    """Rows without a finite estimate (state or 1-sigma) labelled ``invalid`` and counted."""
+    """Rows without a finite estimate (state or 1-sigma) labelled ``invalid``; the trajectory's
+    own are counted in its statistics (a variant such as the smoothed one shares them, and is
+    only labelled)."""
+    tr.stats.invalid_rows = _label_invalid(tr, name)
+    for v in tr.variants.values():
+        _label_invalid(v, name)
+    return tr
+
+
+def _label_invalid(tr: Trajectory, name: str) -> int:
     bad = ~(np.all(np.isfinite(tr.x), axis=1) & np.all(np.isfinite(tr.sigma), axis=1))
     if np.any(bad):
         mode = np.asarray(tr.mode, dtype=object)
         mode[bad] = "invalid"
         tr.mode = mode.astype(str)
-        tr.stats.invalid_rows = int(bad.sum())
         i = np.flatnonzero(bad)
         warnings.warn(f"{name}: {tr.backend}: {bad.sum()} row(s) without a finite estimate, labelled invalid "
-                      f"(t = {tr.t[i[0]]:.3f} .. {tr.t[i[-1]]:.3f} s)", DataWarning, stacklevel=3)
-    for v in tr.variants.values():
-        _marked_invalid(v, name)
-    return tr
+                      f"(t = {tr.t[i[0]]:.3f} .. {tr.t[i[-1]]:.3f} s)", DataWarning, stacklevel=4)
+    return int(bad.sum())

@@ -86,8 +86,8 @@ def claim_bag(path: str | os.PathLike, overwrite: bool = False, hint: str = "--f
 
 def claim_output_dir(path: str | os.PathLike, replaces: tuple[str, ...] = ()) -> Path:
     """Check the output folder ``path`` before any work: it must be a folder vanav can write into
-    (or one it can create), and each of ``replaces`` already in it must be a file vanav wrote (a
-    ``trajectory.csv`` is recognised by its header, bags by their layout). Nothing is created."""
+    (or one it can create), and each of ``replaces`` already in it must be something vanav wrote
+    (:func:`written_by_vanav`). Nothing is created."""
     path = Path(path)
     if os.path.lexists(path) and not path.is_dir():
         raise InputError(f"{path}: exists and is not a folder (the output goes into a folder)")
