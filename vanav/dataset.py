@@ -22,6 +22,7 @@ import numpy as np
 from vanav.errors import DataWarning, InputError
 from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import default_mode
+from vanav.io.csvstream import StampClock
 from vanav.io.outputs import claim_dataset_dir, record_outputs
 from vanav.streams import STREAM_NAMES, STREAMS, Fault, Table
 from vanav.suite import Suite, default_suite, load_suite, save_suite
@@ -231,11 +232,12 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
             the_suite = the_suite.replace(dataset=dataclasses.replace(info, t0_ns=t0_ns, name=info.name or path.stem))
         gaps: list[Gap] = []
     else:
-        streams, faults = _read_directory(path, the_suite)
-        t = streams["imu"].t
-        if t.size > 2 and float(np.median(np.diff(t))) > 1e4:
-            raise InputError(f"{path / 'imu.csv'}: column 't': samples {float(np.median(np.diff(t))):.3g} apart, and t "
-                             "is in seconds (nanosecond stamps? write them as seconds)")
+        streams, faults, clock = _read_directory(path, the_suite)
+        for note in clock.notes:
+            warnings.warn(note, DataWarning, stacklevel=2)
+        if clock.nanoseconds and not the_suite.dataset.t0_ns:
+            info = the_suite.dataset
+            the_suite = the_suite.replace(dataset=dataclasses.replace(info, t0_ns=clock.t0_ns))
         imu_cfg = the_suite.imu
         gaps = _find_gaps(streams["imu"].t, imu_cfg.rate_hz, imu_cfg.gap_factor)
         if gaps:
@@ -251,16 +253,18 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
     return Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), **streams)
 
 
-def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fault]]:
-    """The CSV streams of a dataset directory that are present (``imu.csv`` required)."""
+def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fault], StampClock]:
+    """The CSV streams of a dataset directory that are present (``imu.csv`` required), on one
+    clock (seconds, or nanosecond stamps made seconds since ``t0_ns``)."""
     limits = suite.imu.sensor_range()
     streams: dict[str, Table] = {}
     faults: list[Fault] = []
+    clock = StampClock(t0_ns=suite.dataset.t0_ns)
     for n, spec in STREAMS.items():
         f = path / spec.filename
         if n != "imu" and not os.path.lexists(f):  # a broken link is there, and an error, not an absent stream
             continue
-        tab, fl = read_stream(f, spec, imu_limits=limits if n == "imu" else None)
+        tab, fl = read_stream(f, spec, imu_limits=limits if n == "imu" else None, clock=clock)
         streams[n] = tab
         faults.extend(fl)
-    return streams, faults
+    return streams, faults, clock

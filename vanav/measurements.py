@@ -84,6 +84,11 @@ def complete_suite(ds: Dataset) -> Dataset:
     if "imu" not in ds.suite.sections_given:
         warnings.warn(f"{ds.name}: no [imu] section; using the paper's ADIS16490 noise densities and bias time "
                       "constants (give [imu] for your IMU: the covariance depends on them)", DataWarning, stacklevel=3)
+    site_given = ds.suite.keys_given is None or "site.latitude_deg" in ds.suite.keys_given
+    if not site_given:
+        warnings.warn(f"{ds.name}: no [site] latitude_deg; gravity is computed for the paper's latitude "
+                      f"{ds.suite.site.latitude_deg:.4f} deg (Trondheim): give [site] latitude_deg for yours "
+                      "(about 1 cm/s^2 of gravity per 10 deg, a vertical drift)", DataWarning, stacklevel=3)
     if ds.dvl is not None and ds.suite.dvl is None:
         changes["dvl"] = DvlConfig()
         warnings.warn(f"{ds.name}: dvl data but no [dvl] section; using its defaults (lever arm 0, "

@@ -30,7 +30,7 @@ from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, euler_to_rot
 from vanav.io.atomic import atomic_write
 
-__all__ = [
+__all__ = ["describe_suite", 
     "SiteConfig",
     "ImuConfig",
     "DvlConfig",
@@ -364,6 +364,9 @@ class Suite:
     #: the sections a suite file gave (the others are defaults); a suite made in Python gives all
     sections_given: frozenset = field(default=frozenset({"site", "imu", "dvl", "camera", "tags", "position",
                                                          "initial_state", "topics", "dataset"}), compare=False, repr=False)
+    #: ``"section.key"`` of every value a suite file gave, and that file (for :func:`describe_suite`)
+    keys_given: frozenset | None = field(default=None, compare=False, repr=False)
+    source: str = field(default="", compare=False, repr=False)
 
     def replace(self, **changes) -> "Suite":
         return dataclasses.replace(self, **changes)
@@ -550,7 +553,41 @@ def suite_from_dict(data: dict, source: str = "suite") -> Suite:
             kwargs[name] = _build_section(_SECTIONS[name], name, table, source)
         else:
             extra[name] = table
-    return Suite(**kwargs, extra=extra, sections_given=frozenset(kwargs))
+    given = frozenset(f"{name}.{key}" for name, table in data.items() if name in _SECTIONS and isinstance(table, dict)
+                      for key in table)
+    return Suite(**kwargs, extra=extra, sections_given=frozenset(kwargs), keys_given=given, source=source)
+
+
+def describe_suite(suite: Suite) -> str:
+    """The effective suite, one ``[section] key = value`` line a value, each with where it came
+    from: the suite file, or ``default`` (a section or key the file left out). Unknown keys the
+    file gave are listed as not used."""
+    src = suite.source or "given in Python"
+    lines = [f"effective suite ({suite.source or 'built in Python'}):"]
+    width = 0
+    rows = []
+    for name, cls in _SECTIONS.items():
+        sec = getattr(suite, name)
+        if sec is None:
+            rows.append((f"[{name}]", "(absent: the streams it describes are not used)", ""))
+            continue
+        for f in dataclasses.fields(sec):
+            if f.name == "extra":
+                continue
+            v = getattr(sec, f.name)
+            if f.name == "layout" and isinstance(v, dict):
+                v = {int(k): list(xyz) for k, xyz in sorted(v.items())}
+            elif isinstance(v, tuple):
+                v = list(v)
+            given = suite.keys_given is None or f"{name}.{f.name}" in suite.keys_given
+            rows.append((f"[{name}] {f.name}", repr(v) if isinstance(v, str) else str(v), src if given else "default"))
+        for k, v in sec.extra.items():
+            rows.append((f"[{name}] {k}", str(v), f"{src}: unknown key, not used"))
+    for name in suite.extra:
+        rows.append((f"[{name}]", "(a section for a backend or an extension)", src))
+    width = max(len(r[0]) for r in rows)
+    lines += [f"  {a:{width}s} = {b}" + (f"   ({c})" if c else "") for a, b, c in rows]
+    return "\n".join(lines)
 
 
 def load_suite(path: str | os.PathLike) -> Suite:

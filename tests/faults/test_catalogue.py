@@ -306,14 +306,53 @@ def _nothing_written(name: str):
     return check
 
 
-def _ns_stamps(tmp, mission):
-    m = _copy(mission, tmp)
-    lines = (m / "imu.csv").read_text().splitlines()
-    out = [lines[0]]
+def _t0_ns(m: Path) -> int:
+    return tomllib.loads((m / "suite.toml").read_text())["dataset"]["t0_ns"]
+
+
+def _to_ns(m: Path, name: str, header_t: str = "t", drop_t0: bool = False) -> None:
+    """A stream's stamps as integer nanoseconds on the suite's clock (``t0_ns + t``)."""
+    t0 = _t0_ns(m)
+    lines = (m / name).read_text().splitlines()
+    out = [header_t + lines[0][1:]]
     for ln in lines[1:]:
         t, rest = ln.split(",", 1)
-        out.append(f"{1_700_000_000_000_000_000 + round(float(t) * 1e9)},{rest}")
-    (m / "imu.csv").write_text("\n".join(out) + "\n")
+        out.append(f"{t0 + round(float(t) * 1e9)},{rest}")
+    (m / name).write_text("\n".join(out) + "\n")
+
+
+def _every_stream_ns(m: Path, header_t: str) -> None:
+    for f in sorted(m.glob("*.csv")):
+        _to_ns(m, f.name, header_t)
+    # and without the suite's t0_ns: t = 0 at the first IMU stamp
+    toml = (m / "suite.toml").read_text()
+    (m / "suite.toml").write_text(re.sub(r"(?m)^t0_ns = .*$", "", toml))
+
+
+def _ns_stamps(tmp, mission):
+    m = _copy(mission, tmp)
+    _every_stream_ns(m, "t")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
+def _ns_column(tmp, mission):
+    m = _copy(mission, tmp)
+    _every_stream_ns(m, "t_ns")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
+def _same_run_on_the_epoch_clock(tmp):
+    """Nanosecond stamps give the run of the seconds file, on the original clock."""
+    tum = np.loadtxt(tmp / "out" / "trajectory.tum")
+    t0 = _t0_ns(tmp / "m") * 1e-9 if "t0_ns" in (tmp / "m" / "suite.toml").read_text() else None
+    assert t0 is None and 1.5e9 < tum[0, 0] < 1.8e9
+    csv = np.genfromtxt(tmp / "out" / "trajectory.csv", delimiter=",", names=True)
+    assert csv["t"][0] < 0.01 and csv["t"][-1] > 9.0
+
+
+def _ns_imu_seconds_dvl(tmp, mission):
+    m = _copy(mission, tmp)
+    _to_ns(m, "imu.csv")
     return ["run", str(m), "-o", str(tmp / "out")]
 
 
@@ -394,7 +433,12 @@ CASES = [
          r"--scheduler not a url: not a scheduler address"),
     Case("a typo in [mekf] gates (dvll) silently ignored", _with_suite("mekf", "gates", {"dvll": 0.99}), 2,
          r"\[mekf\] gates.dvll: not a sensor"),
-    Case("nanosecond stamps in imu.csv (read as 6e10 s at 0 Hz)", _ns_stamps, 2, r"imu.csv: column 't': samples 4e\+06 apart"),
+    Case("nanosecond stamps in a dataset's t columns (read as 6e10 s at 0 Hz)", _ns_stamps, 0,
+         r"imu.csv: read column 't' \(samples 4e\+06 apart: nanosecond stamps\) as nanoseconds", _same_run_on_the_epoch_clock),
+    Case("a t_ns column in every stream", _ns_column, 0, r"imu.csv: read column 't_ns' as nanoseconds",
+         _same_run_on_the_epoch_clock),
+    Case("nanoseconds in imu.csv, seconds in dvl.csv", _ns_imu_seconds_dvl, 2,
+         r"dvl.csv: column 't': .* on imu.csv's nanosecond clock"),
     # files that exist but cannot be read: an error naming them, never a silently missing stream
     Case("imu.csv is a directory", _replace_file("imu.csv", "directory"), 2, r"imu.csv: cannot be read \(Is a directory\)"),
     Case("a dangling dvl.csv link", _replace_file("dvl.csv", "dangling"), 2, r"dvl.csv: a symbolic link to nothing"),

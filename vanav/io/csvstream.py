@@ -12,6 +12,7 @@ import io
 import os
 import re
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,23 @@ from vanav.io.atomic import atomic_write
 from vanav.io.outputs import regular_file
 from vanav.streams import StreamSpec, Table, Fault, validate_rows
 
-__all__ = ["read_stream", "write_stream"]
+__all__ = ["read_stream", "write_stream", "StampClock"]
+
+#: median sample spacing [s] above which an IMU's ``t`` column is taken for nanoseconds
+NANOSECOND_SPACING = 1e4
+
+
+@dataclass
+class StampClock:
+    """The clock of one dataset's CSV streams. Times are seconds in the files, or integer
+    nanoseconds (a ``t_ns`` column, or a ``t`` column the IMU's sample spacing shows to be
+    nanoseconds); then ``t0_ns`` (the suite's ``[dataset] t0_ns``, else the first IMU stamp) is
+    subtracted and every stream of the dataset is read on that clock."""
+
+    t0_ns: int = 0
+    nanoseconds: bool = False
+    notes: list = field(default_factory=list)  # what was done, for the caller to report
+    span: tuple = (0.0, 0.0)  # the IMU's first and last time [s] on this clock
 
 
 def _not_a_number(cell: str) -> bool:
@@ -41,8 +58,12 @@ def _parse_error_location(path: str, header: list[str], rows: list[list[str]], l
     return InputError(f"{path}: could not be parsed as numbers")
 
 
-def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[float, float] | None = None) -> tuple[Table, list[Fault]]:
+def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[float, float] | None = None,
+                clock: StampClock | None = None) -> tuple[Table, list[Fault]]:
     """Read and validate one CSV stream. Returns the table (only the spec's columns) and faults.
+
+    ``clock`` (shared by the streams of one dataset, the IMU's read first) lets stamps be
+    nanoseconds (see :class:`StampClock`); without it ``t`` is seconds.
 
     A regular file (ASCII, one line a row, no empty cells or blank lines) is parsed straight into
     an array, in memory about its own size again; anything else takes the line-by-line path,
@@ -65,15 +86,72 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
         first = (raw if end < 0 else raw[:end]).decode("utf-8")
     except UnicodeDecodeError as exc:
         raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    ns_column = clock is not None and "t_ns" in [h.strip() for h in first.split(",")] \
+        and "t" not in [h.strip() for h in first.split(",")]
+    if ns_column:
+        first = ",".join("t" if h.strip() == "t_ns" else h for h in first.split(","))
     header, columns = _header(name, first, spec)
     take = [header.index(c) for c in columns]
     data = _fast_parse(raw, end, len(header), take)
     if data is not None:
         rows = np.arange(2, data.shape[0] + 2)
-        del raw
     else:
         data, rows = _parse_lines(name, raw, header, columns, take)
+    if clock is not None:
+        _to_clock(name, spec, raw, end, take[0], data, rows, ns_column, clock)
+    del raw
     return validate_rows(spec, columns, data, rows, name, fault_source=path.name, imu_limits=imu_limits)
+
+
+def _to_clock(name, spec, raw, end, tcol, data, rows, ns_column, clock: StampClock) -> None:
+    """Nanosecond stamps to seconds on the dataset's clock, in place (see :class:`StampClock`)."""
+    t = data[:, 0]
+    finite = t[np.isfinite(t)]
+    spacing = float(np.median(np.diff(finite))) if finite.size > 2 else 0.0
+    detected = spec.name == "imu" and not ns_column and spacing > NANOSECOND_SPACING
+    if spec.name == "imu":
+        clock.nanoseconds = ns_column or detected
+    elif ns_column and not clock.nanoseconds:
+        raise InputError(f"{name}: column 't_ns' holds nanoseconds, but imu.csv's 't' is seconds: write every "
+                         "stream of a dataset on one clock")
+    if not (ns_column or clock.nanoseconds):
+        return
+    # exact integers where the column is written as integers (a float64 holds epoch ns to ~256 ns)
+    exact = _integer_column(raw, end, tcol, rows)
+    if not clock.t0_ns:
+        first = exact[0] if exact is not None else int(round(float(finite[0]))) if finite.size else 0
+        clock.t0_ns = int(first)
+    if exact is not None:
+        data[:, 0] = (exact - clock.t0_ns).astype(np.float64) * 1e-9
+    else:
+        data[:, 0] = (t - float(clock.t0_ns)) * 1e-9
+    t = data[:, 0]
+    if spec.name == "imu":
+        clock.span = (float(np.nanmin(t)), float(np.nanmax(t)))
+    elif np.any(np.isfinite(t)) and (np.nanmax(t) < clock.span[0] - 60.0 or np.nanmin(t) > clock.span[1] + 60.0):
+        raise InputError(f"{name}: column '{'t_ns' if ns_column else 't'}': {np.nanmin(t):.6g}..{np.nanmax(t):.6g} s on "
+                         f"imu.csv's nanosecond clock, which spans {clock.span[0]:.6g}..{clock.span[1]:.6g} s: write every "
+                         "stream of a dataset on one clock")
+    how = "column 't_ns'" if ns_column else f"column 't' (samples {spacing:.3g} apart: nanosecond stamps)"
+    clock.notes.append(f"{name}: read {how} as nanoseconds; t = 0 at t0_ns = {clock.t0_ns}")
+
+
+def _integer_column(raw: bytes, end: int, tcol: int, rows: np.ndarray):
+    """The time column as int64 when every data row writes it as a plain integer, else None."""
+    try:
+        lines = raw[end + 1:].decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        return None
+    out = []
+    for k in np.asarray(rows).tolist():
+        cells = lines[k - 2].split(",") if k - 2 < len(lines) else []
+        if tcol >= len(cells):
+            return None
+        c = cells[tcol].strip()
+        if not c.lstrip("-").isdigit():
+            return None
+        out.append(int(c))
+    return np.asarray(out, dtype=np.int64)
 
 
 def _header(name: str, first: str, spec: StreamSpec) -> tuple[list[str], list[str]]:
