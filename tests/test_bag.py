@@ -159,7 +159,7 @@ def test_not_a_bag_truncated_bag_and_missing_topic_give_one_line_errors(tmp_path
     with pytest.raises(InputError) as err:
         vanav.load(good, suite=suite)
     msg = str(err.value)
-    assert "required topic /imu/data missing" in msg and "/adis_imu" in msg and "/dvl/data" in msg and "\n" not in msg
+    assert "required topic /imu/data ([topics] imu) missing" in msg and "/adis_imu" in msg and "/dvl/data" in msg and "\n" not in msg
 
 
 def test_odometry_bag_holds_pose_twist_and_covariance(tmp_path, mission):
@@ -218,7 +218,7 @@ def test_a_topic_of_the_wrong_type_is_named(tmp_path):
     with Writer(path, version=8) as w:
         c = w.add_connection("/adis_imu", "acme_msgs/msg/Sonar", typestore=store)
         w.write(c, 1, store.serialize_cdr(store.types["acme_msgs/msg/Sonar"](depth=3.0), "acme_msgs/msg/Sonar"))
-    with pytest.raises(InputError, match=r"topic /adis_imu has type acme_msgs/msg/Sonar, vanav reads it as sensor_msgs/msg/Imu"):
+    with pytest.raises(InputError, match=r"topic /adis_imu \(\[topics\] imu\) has type acme_msgs/msg/Sonar; vanav reads imu from sensor_msgs/msg/Imu"):
         vanav.load(path)
 
 

@@ -57,6 +57,7 @@ class Dataset:
     faults: list[Fault] = field(default_factory=list)
     imu_gaps: list[Gap] = field(default_factory=list)
     source: str = ""
+    recording: object = None  # a bag's BagInfo: its topics and what vanav read them as
 
     # -- access ----------------------------------------------------------------------------
     @property
@@ -203,7 +204,7 @@ def resolve_suite(path: str | os.PathLike, suite: Suite | str | os.PathLike | No
     looked = ", ".join(c.name for c in suite_candidates(path))
     warnings.warn(f"{path}: no suite.toml (looked for {looked}); assuming the paper's {what} "
                   "(vanav.suite.default_suite)", DataWarning, stacklevel=3)
-    return default_suite()
+    return dataclasses.replace(default_suite(), keys_given=frozenset(), source="")
 
 
 def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None) -> Dataset:
@@ -223,13 +224,15 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
     if not bag and not path.is_dir():
         raise InputError(f"{path}: not a dataset directory (expected a folder with imu.csv)")
     the_suite = resolve_suite(path, suite)
+    recording = None
     if bag:
         from vanav.io.bag import read_bag  # rosbags loads only for bags
 
-        streams, faults, t0_ns = read_bag(path, the_suite)
+        streams, faults, t0_ns, recording = read_bag(path, the_suite)
         info = the_suite.dataset
         if not info.t0_ns:
             the_suite = the_suite.replace(dataset=dataclasses.replace(info, t0_ns=t0_ns, name=info.name or path.stem))
+        the_suite = _imu_noise_from_messages(the_suite, recording, streams["imu"], path)
         gaps: list[Gap] = []
     else:
         streams, faults, clock = _read_directory(path, the_suite)
@@ -250,7 +253,24 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
             )
     for fl in faults:
         warnings.warn(fl.message(), DataWarning, stacklevel=2)
-    return Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), **streams)
+    return Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), recording=recording, **streams)
+
+
+def _imu_noise_from_messages(suite: Suite, recording, imu: Table, path: Path) -> Suite:
+    """Noise densities from the IMU messages' covariances where the suite gives none:
+    ``density = sigma / sqrt(rate)`` (a per-sample variance ``sigma^2`` at ``rate`` Hz)."""
+    given = suite.keys_given
+    if recording is None or recording.imu_variances is None or given is None \
+            or {"imu.accel_noise_density", "imu.gyro_noise_density"} & given:
+        return suite
+    dt = np.diff(imu.t)
+    rate = float(1.0 / np.median(dt)) if dt.size else suite.imu.rate_hz
+    va, vg = recording.imu_variances
+    acc, gyr = math.sqrt(va / rate), math.sqrt(vg / rate)
+    warnings.warn(f"{path}: [imu] gives no noise densities; took accel_noise_density = {acc:.3g} and "
+                  f"gyro_noise_density = {gyr:.3g} from the IMU messages' covariances at {rate:.0f} Hz",
+                  DataWarning, stacklevel=3)
+    return suite.replace(imu=dataclasses.replace(suite.imu, accel_noise_density=acc, gyro_noise_density=gyr))
 
 
 def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fault], StampClock]:

@@ -128,6 +128,7 @@ class ImuConfig:
     accel_range_m_s2: float = field(default=8.0 * 9.80665, metadata=_meta(_positive))  # ADIS16490: +-8 g
     gyro_range_deg_s: float = field(default=100.0, metadata=_meta(_positive))  # ADIS16490: +-100 deg/s
     gap_factor: float = field(default=5.0, metadata=_meta(_within(1.0, 1e6)))  # gap = dt > gap_factor / rate_hz
+    frame_id: str = ""  # the frame rotation_rpy_deg is for: IMU messages from another frame are refused
     # a gap longer than this is not bridged: the estimate restarts after it (vanav.run)
     max_gap_s: float = field(default=1.0, metadata=_meta(_within(0.0, 86400.0, positive=True, unit="s")))
     extra: dict = field(default_factory=dict)
@@ -299,7 +300,11 @@ class InitialStateConfig:
 class TopicsConfig:
     """``[topics]`` (vanav extension): where the bag reader finds each stream.
 
-    Defaults are the topics of the authors' recorded system. ``tag_pose_convention`` says
+    Defaults are the topics of the authors' recorded system; each may be of any type the bag
+    reader knows for its stream (``vanav.io.bagread.TOPIC_TYPES``). ``reference`` names an
+    Odometry or pose topic that is the evaluation reference; ``frames`` the axes of ROS poses:
+    ``"auto"`` (by frame name: ``*ned*`` / ``*frd*``, else REP-103/105 ENU and FLU), ``"ned"`` or
+    ``"enu"``. ``tag_pose_convention`` says
     what the bundle-pose topic holds: ``"camera_in_bundle"`` (``T_cam^tag``, as tag_pose.csv) or
     ``"bundle_in_camera"`` (``T_tag^cam``, as apriltag_ros publishes detections).
     """
@@ -314,6 +319,9 @@ class TopicsConfig:
     images: str = "/zed2i/zed_node/left/image_rect_gray"  # sensor_msgs/Image or CompressedImage (vanav detect)
     tag_pose_convention: str = field(default="camera_in_bundle", metadata=_meta(
         lambda v: None if v in ("camera_in_bundle", "bundle_in_camera") else "is not camera_in_bundle or bundle_in_camera"))
+    reference: str = ""  # nav_msgs/Odometry or a pose topic to evaluate against (instead of the RTK INS)
+    frames: str = field(default="auto", metadata=_meta(
+        lambda v: None if v in ("auto", "ned", "enu") else "is not auto, ned or enu"))
     extra: dict = field(default_factory=dict)
 
 

@@ -412,7 +412,7 @@ CASES = [
     Case("no [imu] section (NEES 27371 with exit 0, no word)", _without_section("imu"), 0,
          r"no \[imu\] section; using the paper's ADIS16490 noise densities", _no_nan_rows),
     Case("a misspelt DVL topic drops the sensor (4 m instead of 5 cm, no word)", _misspelt_dvl_topic, 0,
-         r"no topic /imu/dvl \(\[topics\] dvl\), but /dvl/data has its type .* left out \(set \[topics\] dvl\)"),
+         r"no topic /imu/dvl \(\[topics\] dvl\), but /dvl/data has a type vanav reads as dvl: .* left out \(set \[topics\] dvl = '/dvl/data'\)"),
     Case("gyro_noise_density = 0 for a factor graph (200 restarts)", _graph_with("imu", "gyro_noise_density", 0.0), 2,
          r"\[imu\] gyro_noise_density = 0: the factor graphs need a white-noise density above 0"),
     Case("t_acc_s = 1e-9 (4987 of 5000 rows invalid)", _with_suite("imu", "t_acc_s", 1e-9), 2,

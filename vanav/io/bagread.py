@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ from vanav.models.dvl import A50_BEAMS
 from vanav.streams import STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
 from vanav.suite import Suite
 
-__all__ = ["read_bag", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES"]
+__all__ = ["read_bag", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
 
 BEAM_TOLERANCE_M_S = 0.05  # reported velocity vs the beams' least-squares solution
 
@@ -58,11 +59,13 @@ def _in_order(stamps: np.ndarray, topic: str, faults: list, source: str) -> np.n
 
 
 def _raw_messages(reader, conns):
-    """The raw messages of ``conns`` in file order, from one pass over the bag (cached)."""
+    """The raw messages of ``conns`` in file order, from one pass over the bag (cached) that
+    reads only the topics vanav uses (``reader._vanav_wanted``; an image topic is never read)."""
     cache = getattr(reader, "_vanav_cache", None)
     if cache is None:
         cache = {}
-        for conn, _, raw in reader.messages():
+        wanted = getattr(reader, "_vanav_wanted", None)
+        for conn, _, raw in (reader.messages(connections=wanted) if wanted else reader.messages()):
             cache.setdefault(id(conn) if not hasattr(conn, "id") else conn.id, []).append((conn, raw))
         reader._vanav_cache = cache
     out = []
@@ -184,30 +187,64 @@ def _salvaged(path: Path, exc: Exception):
     return bag
 
 
-#: the message type vanav reads on each of the suite's ``[topics]``
-TOPIC_TYPES = {"imu": "sensor_msgs/msg/Imu", "dvl": "waterlinked_a50_ros_driver/msg/DVL",
-               "tag_pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
-               "tag_detections": "apriltag_ros/msg/AprilTagDetectionArray",
-               "rtk_nav": "sbg_driver/msg/SbgEkfNav", "rtk_euler": "sbg_driver/msg/SbgEkfEuler",
-               "gnss": "sensor_msgs/msg/NavSatFix"}
+#: the message types vanav reads on each of the suite's ``[topics]`` (the recorded system's first)
+TOPIC_TYPES: dict[str, tuple[str, ...]] = {
+    "imu": ("sensor_msgs/msg/Imu",),
+    "dvl": ("waterlinked_a50_ros_driver/msg/DVL", "dvl_msgs/msg/DVL", "marine_acoustic_msgs/msg/Dvl",
+            "geometry_msgs/msg/TwistWithCovarianceStamped",
+            "geometry_msgs/msg/TwistStamped"),
+    "tag_pose": ("geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseStamped"),
+    "tag_detections": ("apriltag_ros/msg/AprilTagDetectionArray",),
+    "rtk_nav": ("sbg_driver/msg/SbgEkfNav",),
+    "rtk_euler": ("sbg_driver/msg/SbgEkfEuler",),
+    "gnss": ("sensor_msgs/msg/NavSatFix",),
+    "reference": ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+}
 
 
-def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], list[Fault], int]:
+@dataclass
+class BagInfo:
+    """What a bag holds: ``topics`` rows ``(topic, type, messages, use)`` (``use`` the stream
+    vanav reads it as, or ``""``), and what the IMU messages say of themselves."""
+
+    topics: list = field(default_factory=list)
+    imu_frame_id: str = ""
+    imu_variances: tuple | None = None  # (accel, gyro) per-sample variances the messages report
+
+    def table(self) -> str:
+        if not self.topics:
+            return "  (no topics)"
+        w = max(len(t[0]) for t in self.topics)
+        wt = max(len(t[1]) for t in self.topics)
+        return "\n".join(f"  {t:{w}s}  {ty:{wt}s} {n:7d}  {('read as ' + use) if use else 'not used'}"
+                         for t, ty, n, use in self.topics)
+
+
+def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], list[Fault], int, BagInfo]:
     """Read a ROS1 ``.bag``, a ROS2 bag folder (sqlite3 or MCAP) or a bare ``.mcap`` / ``.db3``
-    with the topics of ``suite.topics``: ``(streams, faults, t0_ns)``, the streams on the clock
-    ``t0_ns`` (the suite's, else the first IMU stamp). :func:`vanav.load` makes the Dataset."""
+    with the topics of ``suite.topics``, each in any of its :data:`TOPIC_TYPES` (detected from
+    the bag): ``(streams, faults, t0_ns, info)``, the streams on the clock ``t0_ns`` (the suite's,
+    else the first IMU stamp). Topics not asked for are not read, whatever their type.
+    :func:`vanav.load` makes the Dataset."""
     path = Path(path)
     src = str(path)
     topics = suite.topics
     reader = _open(path)
     faults: list[Fault] = []
+    info = BagInfo()
     try:
-        by_topic = _check_topics(reader, topics, src)
+        by_topic, use = _check_topics(reader, topics, src)
+        info.topics = [(t, cs[0].msgtype, sum(getattr(c, "msgcount", 0) or 0 for c in cs), use.get(t, ""))
+                       for t, cs in sorted(by_topic.items())]
+        reader._vanav_wanted = [c for t in use for c in by_topic[t]]
 
         def get(topic):
             return _collect(reader, by_topic[topic], topic, faults, src) if topic in by_topic else (np.zeros(0, np.int64), [])
 
-        s_imu, imu = _read_imu(reader, by_topic, topics.imu, get, faults, src)
+        def kind(topic):
+            return by_topic[topic][0].msgtype if topic in by_topic else ""
+
+        s_imu, imu = _read_imu(reader, by_topic, topics.imu, get, faults, src, suite, info)
         t0 = suite.dataset.t0_ns if suite.dataset.t0_ns else int(s_imu[0])
 
         def secs(stamps):
@@ -216,8 +253,8 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         streams = {"imu": Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.column_stack([secs(s_imu), imu]))}
         s_dvl, m_dvl = get(topics.dvl)
         if m_dvl:
-            streams["dvl"] = Table(("t", "vx", "vy", "vz", "valid", "altitude", "fom"),
-                                   np.column_stack([secs(s_dvl), _dvl_rows(m_dvl, faults, f"{src}:{topics.dvl}")]))
+            cols, rows = _dvl_rows(m_dvl, kind(topics.dvl), faults, f"{src}:{topics.dvl}")
+            streams["dvl"] = Table(("t", *cols), np.column_stack([secs(s_dvl), rows]))
         s_tag, m_tag = get(topics.tag_pose)
         if m_tag:
             rows = np.asarray(_tag_rows(s_tag, m_tag, get, suite, src), dtype=float).reshape(len(m_tag), -1)
@@ -227,27 +264,33 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
             streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag), rows]))
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
-            streams["gnss"] = Table(("t", "lat_deg", "lon_deg", "alt_m", "sigma_m"), np.column_stack([
-                secs(s_gnss), [[m.latitude, m.longitude, m.altitude,
-                                math.sqrt(max(m.position_covariance[0], 0.0)) or float("nan")] for m in m_gnss]]))
-        rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
-        if rtk is not None:
-            streams["rtk"] = streams["truth"] = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-                                                      np.column_stack([secs(rtk[0]), rtk[1]]))
+            streams["gnss"] = _gnss_table(secs(s_gnss), m_gnss, faults, f"{src}:{topics.gnss}")
+        if topics.reference:
+            s_ref, m_ref = get(topics.reference)
+            if not m_ref:
+                raise InputError(f"{src}: [topics] reference = {topics.reference!r}: no such topic with messages "
+                                 f"(topics: {', '.join(sorted(by_topic))})")
+            streams["truth"] = _reference_table(secs(s_ref), m_ref, kind(topics.reference), topics.frames,
+                                                f"{src}:{topics.reference}")
+        else:
+            rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
+            if rtk is not None:
+                streams["rtk"] = streams["truth"] = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
+                                                          np.column_stack([secs(rtk[0]), rtk[1]]))
     except InputError:
         raise
     except Exception as exc:  # a truncated or corrupt bag: say so, with the topic counts read so far
         raise InputError(f"{src}: the bag ends early or is corrupt ({type(exc).__name__}: {exc})") from None
     finally:
         reader.close()
-    return _validated(streams, faults, suite, src), faults, t0
+    return _validated(streams, faults, suite, src), faults, t0, info
 
 
 def _validated(streams: dict[str, Table], faults: list[Fault], suite: Suite, src: str) -> dict[str, Table]:
     """Every stream through the stream model's row checks, exactly as a CSV file's (rows are
     numbered by message in their topic, duplicates already dropped)."""
     topic = {"imu": suite.topics.imu, "dvl": suite.topics.dvl, "tag_pose": suite.topics.tag_pose,
-             "gnss": suite.topics.gnss, "truth": suite.topics.rtk_nav, "rtk": suite.topics.rtk_nav}
+             "gnss": suite.topics.gnss, "truth": suite.topics.reference or suite.topics.rtk_nav, "rtk": suite.topics.rtk_nav}
     out = {}
     for name, tab in streams.items():
         if name == "truth" and "rtk" in out:  # one table, the RTK INS, serves as both
@@ -273,57 +316,100 @@ def _open(path: Path):
     return reader
 
 
-def _check_topics(reader, topics, src: str) -> dict:
-    """The bag's connections by topic, after checking that the IMU topic is there and that every
-    topic vanav reads has the type it reads it as."""
+def _check_topics(reader, topics, src: str) -> tuple[dict, dict]:
+    """``(connections by topic, {topic: stream it is read as})`` after checking that the IMU
+    topic is there and that every topic vanav reads has a type it reads it as; the other
+    topics are not looked at."""
     by_topic: dict = {}
     for c in reader.connections:
         by_topic.setdefault(c.topic, []).append(c)
+
+    def typed(kinds):
+        return sorted(t for t, cs in by_topic.items() if cs[0].msgtype in kinds)
+
     if topics.imu not in by_topic:
-        raise InputError(f"{src}: required topic {topics.imu} missing (topics in the bag: {', '.join(sorted(by_topic)) or 'none'})")
-    for c in reader.connections:
-        if c.msgtype not in reader.typestore.types:
-            raise InputError(f"{src}: topic {c.topic}: unknown message type {c.msgtype} and no definition in the bag")
-    expected = {getattr(topics, key): want for key, want in TOPIC_TYPES.items()}
-    for c in reader.connections:
-        want = expected.get(c.topic)
-        if want is not None and c.msgtype != want:
-            raise InputError(f"{src}: topic {c.topic} has type {c.msgtype}, vanav reads it as {want} (see [topics])")
+        alt = typed(TOPIC_TYPES["imu"])
+        hint = f"; {', '.join(alt)} has type sensor_msgs/msg/Imu: set [topics] imu = {alt[0]!r}" if alt else ""
+        raise InputError(f"{src}: required topic {topics.imu} ([topics] imu) missing (topics in the bag: "
+                         f"{', '.join(sorted(by_topic)) or 'none'}){hint}")
+    use = {}
+    for key, kinds in TOPIC_TYPES.items():
+        topic = getattr(topics, key)
+        if not topic or topic not in by_topic:
+            continue
+        for c in by_topic[topic]:
+            if c.msgtype not in kinds:
+                raise InputError(f"{src}: topic {topic} ([topics] {key}) has type {c.msgtype}; vanav reads {key} from "
+                                 f"{' or '.join(kinds)} (map another topic in [topics] {key})")
+            if c.msgtype not in reader.typestore.types:
+                raise InputError(f"{src}: topic {topic}: no definition of {c.msgtype} in the bag")
+        use[topic] = key
     # a sensor whose topic is not there is left out: say so, it may be a misspelt [topics] entry
-    present = {k: getattr(topics, k) for k in ("dvl", "tag_pose", "gnss")}
-    if not any(c.msgtype == TOPIC_TYPES["imu"] for c in reader.connections if c.topic != topics.imu):
-        for key, topic in present.items():
-            if topic not in by_topic:
-                others = [t for t, cs in by_topic.items() if cs[0].msgtype == TOPIC_TYPES[key]]
-                if others:
-                    warnings.warn(f"{src}: no topic {topic} ([topics] {key}), but {', '.join(sorted(others))} has its "
-                                  f"type {TOPIC_TYPES[key]}: the {key} stream is left out (set [topics] {key})",
-                                  DataWarning, stacklevel=4)
-    return by_topic
+    for key in ("dvl", "tag_pose", "gnss"):
+        topic = getattr(topics, key)
+        if topic not in by_topic:
+            others = [t for t in typed(TOPIC_TYPES[key]) if t not in use]
+            if others:
+                warnings.warn(f"{src}: no topic {topic} ([topics] {key}), but {', '.join(others)} has a type vanav "
+                              f"reads as {key}: the {key} stream is left out (set [topics] {key} = {others[0]!r})",
+                              DataWarning, stacklevel=4)
+    return by_topic, use
 
 
-def _read_imu(reader, by_topic, topic: str, get, faults: list, src: str):
-    """``(stamps, [f(3), w(3)] rows)`` of the IMU topic, decoded from the bytes where the layout allows."""
+def _read_imu(reader, by_topic, topic: str, get, faults: list, src: str, suite: Suite, info: BagInfo):
+    """``(stamps, [f(3), w(3)] rows)`` of the IMU topic, decoded from the bytes where the layout
+    allows; the messages' frame_id checked against ``[imu] frame_id`` and their covariances kept."""
     fast = _collect_fixed(reader, by_topic[topic], faults, src)
     if fast is not None:
         s_imu, f = fast
         acc, gyr = f["linear_acceleration"], f["angular_velocity"]
+        acc_cov, gyr_cov = f["linear_acceleration_covariance"], f["angular_velocity_covariance"]
+        raws = _raw_messages(reader, by_topic[topic][:1])
+        first = reader.deserialize(raws[0][1], raws[0][0].msgtype) if raws else None
     else:
         s_imu, m_imu = get(topic)
         acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in m_imu])
         gyr = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in m_imu])
+        acc_cov = np.array([np.asarray(m.linear_acceleration_covariance, float) for m in m_imu]).reshape(-1, 9)
+        gyr_cov = np.array([np.asarray(m.angular_velocity_covariance, float) for m in m_imu]).reshape(-1, 9)
+        first = m_imu[0] if m_imu else None
     if s_imu.size == 0:
         raise InputError(f"{src}: topic {topic}: no messages")
+    info.imu_frame_id = str(first.header.frame_id) if first is not None else ""
+    want = suite.imu.frame_id
+    if want and info.imu_frame_id != want:
+        raise InputError(f"{src}: topic {topic}: frame_id {info.imu_frame_id!r}, but [imu] frame_id is {want!r} (the frame "
+                         "[imu] rotation_rpy_deg is given for): set [imu] frame_id and rotation_rpy_deg for this IMU")
+    va, vg = np.median(acc_cov[:, [0, 4, 8]], axis=0), np.median(gyr_cov[:, [0, 4, 8]], axis=0)
+    if np.all(va > 0) and np.all(vg > 0) and np.all(np.isfinite(va)) and np.all(np.isfinite(vg)):
+        info.imu_variances = (float(np.mean(va)), float(np.mean(vg)))
     return s_imu, np.column_stack([acc, gyr])
 
 
-def _dvl_rows(msgs, faults: list, source: str) -> list:
-    """``[vx, vy, vz, valid, altitude, fom]`` per A50 report; valid only with all four beams
-    locked and the reported velocity consistent with the beams' least-squares solution."""
+def _dvl_rows(msgs, msgtype: str, faults: list, source: str) -> tuple[tuple[str, ...], list]:
+    """``(columns, rows)`` of the dvl stream from DVL messages of ``msgtype``: velocity in the
+    DVL's frame, ``valid`` only with bottom lock on all four beams (the A50 drivers' messages,
+    their velocity checked against the beams' least-squares solution where beams are reported),
+    and altitude and figure of merit where the type has them. A twist is valid when finite
+    (a covariance whose first element is -1 marks it invalid, the ROS convention)."""
+    if msgtype.startswith("geometry_msgs/"):
+        rows = []
+        for m in msgs:
+            tw = m.twist.twist if msgtype.endswith("WithCovarianceStamped") else m.twist
+            v = [tw.linear.x, tw.linear.y, tw.linear.z]
+            cov0 = float(m.twist.covariance[0]) if msgtype.endswith("WithCovarianceStamped") else 0.0
+            rows.append([*v, 1.0 if np.all(np.isfinite(v)) and cov0 != -1.0 else 0.0])
+        return ("vx", "vy", "vz", "valid"), rows
     rows = []
     inconsistent = []
     for i, m in enumerate(msgs):
         v = np.array([m.velocity.x, m.velocity.y, m.velocity.z])
+        if msgtype == "marine_acoustic_msgs/msg/Dvl":
+            valid = bool(m.beam_velocities_valid) and int(m.num_good_beams) == 4
+            cov = np.asarray(m.velocity_covar, dtype=float)
+            fom = math.sqrt(max(cov[0], cov[4], cov[8])) if np.all(cov[[0, 4, 8]] > 0) else 0.0
+            rows.append([*v, 1.0 if valid else 0.0, m.altitude if valid else -1.0, fom])
+            continue
         valid = bool(m.velocity_valid)
         beams = list(m.beams)
         if beams:
@@ -337,7 +423,82 @@ def _dvl_rows(msgs, faults: list, source: str) -> list:
         rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
     if inconsistent:
         faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent), "message"))
-    return rows
+    return ("vx", "vy", "vz", "valid", "altitude", "fom"), rows
+
+
+def _gnss_table(t: np.ndarray, msgs, faults: list, source: str) -> Table:
+    """``gnss`` rows of NavSatFix messages: fixes with ``status.status`` below 0 (no fix) are
+    dropped and counted; ``sigma_m`` from the position covariance where its type is known."""
+    keep = np.array([int(m.status.status) >= 0 for m in msgs], dtype=bool)
+    if not np.all(keep):
+        faults.append(Fault(source, "no fix (status -1)", tuple(np.flatnonzero(~keep).tolist()), "message"))
+    rows = []
+    for m in msgs:
+        cov = np.asarray(m.position_covariance, dtype=float)
+        known = int(m.position_covariance_type) > 0 and cov[0] > 0 and cov[4] > 0
+        rows.append([m.latitude, m.longitude, m.altitude, math.sqrt(0.5 * (cov[0] + cov[4])) if known else float("nan")])
+    rows = np.asarray(rows, dtype=float).reshape(-1, 4)[keep]
+    cols = ("t", "lat_deg", "lon_deg", "alt_m", "sigma_m")
+    if np.all(np.isnan(rows[:, 3])):
+        return Table(cols[:4], np.column_stack([t[keep], rows[:, :3]]))
+    return Table(cols, np.column_stack([t[keep], rows]))
+
+
+#: NED from ENU axes (x east, y north, z up), and FLU body axes from FRD
+_ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])
+
+
+def frame_convention(parent: str, child: str, setting: str = "auto") -> tuple[str, str]:
+    """``(world, body)`` axes of a ROS pose: ``("ned", "frd")`` or ``("enu", "flu")``. ``setting``
+    ``"ned"`` / ``"enu"`` says so for every topic; ``"auto"`` reads the frame names: a name holding
+    ``ned`` (``frd``) is NED (FRD), any other follows REP-103/105 (``map``, ``odom``: ENU;
+    ``base_link``: FLU)."""
+    if setting in ("ned", "enu"):
+        return (setting, "frd" if setting == "ned" else "flu")
+    world = "ned" if "ned" in parent.lower() else "enu"
+    body = "frd" if "frd" in child.lower() else ("flu" if child else ("frd" if world == "ned" else "flu"))
+    return world, body
+
+
+def ros_to_ned(p, q, world: str, body: str, v_body=None):
+    """Position, attitude (``q_b^n``, scalar first) and, given ``v_body``, the NED velocity of
+    ROS poses in ``world``/``body`` axes (see :func:`frame_convention`), as vanav's NED/FRD."""
+    p = np.asarray(p, dtype=float).reshape(-1, 3)
+    R = quat_to_rot(np.asarray(q, dtype=float).reshape(-1, 4))
+    if world == "enu":
+        p = p @ _ENU_TO_NED.T
+        R = _ENU_TO_NED @ R
+    if body == "flu":
+        R = R @ _FRD_TO_FLU
+    q_n = rot_to_quat(R)
+    if v_body is None:
+        return p, q_n, None
+    v = np.asarray(v_body, dtype=float).reshape(-1, 3)
+    if body == "flu":
+        v = v @ _FRD_TO_FLU.T
+    return p, q_n, np.einsum("nij,nj->ni", quat_to_rot(q_n), v)
+
+
+def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: str) -> Table:
+    """The ``truth`` stream (the evaluation reference) from Odometry or pose messages: NED
+    position and velocity, ``q_b^n``; a pose without a twist gets the velocity of its positions'
+    central differences."""
+    pose = [m.pose.pose if msgtype != "geometry_msgs/msg/PoseStamped" else m.pose for m in msgs]
+    p = [[x.position.x, x.position.y, x.position.z] for x in pose]
+    q = [[x.orientation.w, x.orientation.x, x.orientation.y, x.orientation.z] for x in pose]
+    q = np.asarray(q, dtype=float).reshape(-1, 4)
+    norm = np.linalg.norm(q, axis=1)
+    q = q / np.where(norm > 0, norm, 1.0)[:, None]
+    child = msgs[0].child_frame_id if msgtype == "nav_msgs/msg/Odometry" else ""
+    world, body = frame_convention(msgs[0].header.frame_id, child, setting)
+    if msgtype == "nav_msgs/msg/Odometry":
+        vb = [[m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z] for m in msgs]
+        p, q, v = ros_to_ned(p, q, world, body, vb)
+    else:
+        p, q, _ = ros_to_ned(p, q, world, body)
+        v = np.column_stack([np.gradient(p[:, i], t) for i in range(3)]) if len(t) > 1 else np.zeros((len(t), 3))
+    return Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"), np.column_stack([t, p, v, q]))
 
 
 def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:

@@ -20,6 +20,9 @@ CUSTOM_TYPES = (
     "sbg_driver/msg/SbgEkfEuler",
     "apriltag_ros/msg/AprilTagDetection",
     "apriltag_ros/msg/AprilTagDetectionArray",
+    "dvl_msgs/msg/DVLBeam",
+    "dvl_msgs/msg/DVL",
+    "marine_acoustic_msgs/msg/Dvl",
 )
 
 

@@ -1,0 +1,7 @@
+# One A50 transducer's report (dvl_msgs).
+int64 id
+float64 velocity
+float64 distance
+float64 rssi
+float64 nsd
+bool valid
