@@ -18,13 +18,18 @@ import numpy as np
 
 from vanav.errors import InputError
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TAG_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "TAG_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
 #: ``[dt_x, dt_y, dt_z, dphi_x, dphi_y, dphi_z]`` (translation in the tag frame; rotation as a
 #: right perturbation, camera frame), row by row: ``cov_x_x, cov_x_y, ..., cov_rz_rz``.
 TAG_COV_COLUMNS = tuple(f"cov_{_POSE6[i]}_{_POSE6[j]}" for i in range(6) for j in range(i, 6))
+
+_ERR6 = ("n", "e", "d", "rx", "ry", "rz")
+#: The 21 upper-triangle columns, after ``mode`` in ``trajectory.csv``, of the estimate's 6x6
+#: covariance of ``[dp_n (NED), dtheta (body)]`` (the NEES's), row by row: ``cov_n_n, ..., cov_rz_rz``.
+TRAJECTORY_COV_COLUMNS = tuple(f"cov_{_ERR6[i]}_{_ERR6[j]}" for i in range(6) for j in range(i, 6))
 
 
 class Table:

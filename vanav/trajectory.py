@@ -3,10 +3,11 @@
 ``trajectory.csv`` columns (the format every backend and outside tool relies on)::
 
     t,n,e,d,vn,ve,vd,qw,qx,qy,qz,roll,pitch,yaw,bax,bay,baz,bgx,bgy,bgz,
-    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode
+    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode[,cov_n_n,...,cov_rz_rz]
 
 (the 1-sigma columns: NED position and velocity, body-frame attitude error), ``mode`` the
-aiding of that instant. ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
+aiding of that instant, then (when the backend has it) the 21 upper-triangle entries of the 6x6
+covariance of ``[dp_n, dtheta]``, so that a saved trajectory is evaluated exactly as in the run. ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
 the dataset's original clock (``t0_ns``) so that evo can read it beside other tools' output.
 """
 
@@ -22,7 +23,7 @@ from vanav.errors import InputError
 from vanav.geometry import quat_to_euler
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_output_dir, record_outputs
-from vanav.streams import TRAJECTORY_COLUMNS as CSV_COLUMNS
+from vanav.streams import TRAJECTORY_COLUMNS as CSV_COLUMNS, TRAJECTORY_COV_COLUMNS as COV_COLUMNS
 from vanav.runstats import NisSeries, RunStats
 
 __all__ = ["Trajectory", "CovarianceStack", "CSV_COLUMNS", "load_trajectory", "write_tum"]
@@ -161,14 +162,20 @@ class Trajectory:
         # written first, the csv that readers open last, so an interrupted save looks incomplete
         ok = np.asarray(self.mode) != "invalid"
         write_tum(tum_path, self.t[ok], self.p[ok], self.q[ok], self.t0_ns)
+        cov = self.cov_pa
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(",".join(CSV_COLUMNS) + "\n")
+            fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ())) + "\n")
             for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
                 sl = slice(a, a + _CHUNK)
                 num = np.column_stack([self.t[sl], self.p[sl], self.v[sl], self.q[sl], quat_to_euler(self.q[sl]),
                                        self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]])
                 cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
-                fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode[sl]))
+                if cov is None:
+                    fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode[sl]))
+                    continue
+                # covariances to 10 significant digits (a NEES to ~1e-9 relative)
+                tail = [",".join(r) for r in np.char.mod("%.10g", cov.packed[sl])]
+                fh.writelines(",".join(row) + f",{m},{c}\n" for row, m, c in zip(zip(*cols), self.mode[sl], tail))
         record_outputs(folder, ("trajectory.csv", "trajectory.tum"))
         return csv_path, tum_path
 
@@ -214,4 +221,11 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
         k = int(np.flatnonzero(np.diff(num[:, 0]) <= 0)[0]) + 3
         raise InputError(f"{path}: line {k}, column 't': timestamps must increase")
     x = np.column_stack([num[:, 1:7], num[:, 14:17], num[:, 7:11], num[:, 17:20]])  # [p, v, b_acc, q, b_gyro]
-    return Trajectory(num[:, 0], x, num[:, 20:29], arr[:, -1].copy(), backend or path.parent.name)
+    cov = None
+    if all(c in header for c in COV_COLUMNS):
+        cells = np.array(rows, dtype=str)[:, [header.index(c) for c in COV_COLUMNS]]
+        try:
+            cov = cells.astype(float)
+        except ValueError:
+            raise InputError(f"{path}: a covariance column (cov_*) holds something that is not a number") from None
+    return Trajectory(num[:, 0], x, num[:, 20:29], arr[:, -1].copy(), backend or path.parent.name, cov_pa=cov)
