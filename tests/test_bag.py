@@ -162,24 +162,67 @@ def test_not_a_bag_truncated_bag_and_missing_topic_give_one_line_errors(tmp_path
     assert "required topic /imu/data ([topics] imu) missing" in msg and "/adis_imu" in msg and "/dvl/data" in msg and "\n" not in msg
 
 
-def test_odometry_bag_holds_pose_twist_and_covariance(tmp_path, mission):
+def _odometry(path):
     from rosbags.highlevel import AnyReader
 
-    tr = vanav.run(mission)
-    path = write_odometry({"mekf": tr}, tmp_path / "odo", "bag2")
     with AnyReader([path]) as r:
-        (conn,) = r.connections
-        assert conn.topic == "/vanav/mekf/odometry" and conn.msgtype == "nav_msgs/msg/Odometry"
-        msgs = [r.deserialize(raw, conn.msgtype) for _, _, raw in r.messages()]
-    assert len(msgs) == len(tr)
-    m = msgs[100]
-    assert m.header.frame_id == "ned" and m.child_frame_id == "base_link"
-    np.testing.assert_allclose([m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z], tr.p[100])
-    np.testing.assert_allclose(np.asarray(m.pose.covariance).reshape(6, 6), tr.cov_pa[100])
-    v_b = np.array([m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z])
-    from vanav.geometry import quat_to_rot
+        out = {}
+        for conn in r.connections:
+            out[conn.topic] = [r.deserialize(raw, conn.msgtype) for _, _, raw in r.messages(connections=[conn])]
+    return out
 
-    np.testing.assert_allclose(quat_to_rot(tr.q[100]) @ v_b, tr.v[100], atol=1e-12)
+
+@pytest.mark.parametrize("frames", ["ned", "ros"])
+def test_odometry_follows_ros_conventions(tmp_path, mission, frames):
+    from vanav.geometry import quat_to_euler, quat_to_rot
+    from vanav.io.bagwrite import body_rates
+
+    tr = vanav.run(mission)
+    rates = body_rates(mission, tr)
+    path = write_odometry({"mekf": tr}, tmp_path / "odo", "bag2", frames=frames, rates={"mekf": rates})
+    topics = _odometry(path)
+    msgs = topics["/vanav/mekf/odometry"]
+    assert len(msgs) == len(tr) == len(topics["/tf"])
+    k = 1000
+    m = msgs[k]
+    assert (m.header.frame_id, m.child_frame_id) == (("ned", "base_link_frd") if frames == "ned" else ("map", "base_link"))
+    pos = np.array([m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z])
+    o = m.pose.pose.orientation
+    q = np.array([o.w, o.x, o.y, o.z])
+    n, e, d = tr.p[k]
+    yaw = quat_to_euler(tr.q[k])[2]
+    if frames == "ned":
+        np.testing.assert_allclose(pos, tr.p[k])
+        np.testing.assert_allclose(quat_to_euler(q)[2], yaw, atol=1e-9)
+    else:  # REP-103/105: x east, y north, z up; heading counter-clockwise from east
+        np.testing.assert_allclose(pos, [e, n, -d])
+        assert abs(np.angle(np.exp(1j * (quat_to_euler(q)[2] - (np.pi / 2 - yaw))))) < 1e-9
+        # the body's x axis (forward) is the same physical direction in both conventions
+        fwd_enu = quat_to_rot(q)[:, 0]
+        fwd_ned = quat_to_rot(tr.q[k])[:, 0]
+        np.testing.assert_allclose(fwd_enu, [fwd_ned[1], fwd_ned[0], -fwd_ned[2]], atol=1e-12)
+    # orientation covariance about the parent's axes: the variance of a body-fixed direction u
+    # of the error is the same whichever axes it is written in
+    C = np.asarray(m.pose.covariance).reshape(6, 6)
+    C_body = tr.cov_pa[k][3:, 3:]
+    R = quat_to_rot(q)
+    for u in np.eye(3):
+        assert (R @ u) @ C[3:, 3:] @ (R @ u) == pytest.approx(u @ C_body @ u, rel=1e-9)
+    assert np.trace(C[:3, :3]) == pytest.approx(np.trace(tr.cov_pa[k][:3, :3]), rel=1e-12)
+    # twist in the child frame: linear velocity and the bias-corrected rate, with covariances
+    v_c = np.array([m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z])
+    w_c = np.array([m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z])
+    v_parent = tr.v[k] if frames == "ned" else np.array([tr.v[k][1], tr.v[k][0], -tr.v[k][2]])
+    np.testing.assert_allclose(R @ v_c, v_parent, atol=1e-9)
+    w_frd = mission.imu[["wx", "wy", "wz"]][np.searchsorted(mission.imu.t, tr.t[k] - 1e-9)] @ mission.suite.imu.R_imu_to_body.T \
+        - tr.b_gyro[k]
+    np.testing.assert_allclose(w_c, w_frd if frames == "ned" else w_frd * [1, -1, -1], atol=1e-12)
+    Ct = np.asarray(m.twist.covariance).reshape(6, 6)
+    assert np.all(np.diag(Ct)[3:] > 0) and np.diag(Ct)[3:] == pytest.approx(rates[1])
+    assert np.trace(Ct[:3, :3]) == pytest.approx(np.sum(tr.sigma[k, 3:6] ** 2), rel=1e-9)
+    tf = topics["/tf"][k].transforms[0]
+    assert (tf.header.frame_id, tf.child_frame_id) == (m.header.frame_id, m.child_frame_id)
+    np.testing.assert_allclose([tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z], pos)
 
 
 @pytest.mark.slow

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from vanav.compare import compare
 from vanav.dataset import load, resolve_suite
 from vanav.errors import DataWarning, InputError
-from vanav.evaluate import evaluate
+from vanav.evaluate import ALIGNMENTS, evaluate
 from vanav.io import is_bag, read_stream, write_stream
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir, record_outputs, written_by_vanav
@@ -27,9 +27,11 @@ from vanav.plots import mission_overview
 from vanav.run import BACKENDS, check_backend_settings, run
 from vanav.sim import list_scenarios, simulate
 from vanav.streams import STREAMS
-from vanav.suite import save_suite
+from vanav.measurements import check_imu_axes
+from vanav.streams import Table
+from vanav.suite import default_suite, describe_suite, load_suite, save_suite
 from vanav.sweep import MissionSpec, montecarlo, tune
-from vanav.trajectory import load_trajectory, write_tum
+from vanav.trajectory import Trajectory, load_trajectory, write_tum
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -66,7 +68,7 @@ def _cmd_simulate(args) -> int:
         if args.images:
             from vanav.sim.render import mission_frames  # cv2 loads only for images
 
-            frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
+            frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=_progress(args))
         out = write_bag(ds, target, args.format, images=frames, overwrite=args.force)
         save_suite(ds.suite, suite_path)
         record_outputs(suite_path.parent, [suite_path.name])
@@ -77,7 +79,7 @@ def _cmd_simulate(args) -> int:
         from vanav.sim.render import render_mission  # cv2 loads only for images
 
         folder = Path(args.output) / "images"
-        n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=sys.stderr.isatty())
+        n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=_progress(args))
         print(f"wrote {n} camera frames and index.csv to {folder} (vanav detect {folder} -o OUT)")
     elif args.images:
         print(f"the camera frames are on {ds.suite.topics.images} (sensor_msgs/Image, mono8) in {out}")
@@ -90,7 +92,7 @@ def _cmd_detect(args) -> int:
     claim_output_dir(args.output, DETECT_OUTPUTS)
     suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
     frames = image_source(args.input, args.topic or suite.topics.images, suite.dataset.t0_ns, suite.topics.imu)
-    table, counts = detect_poses(frames, suite, progress=sys.stderr.isatty(), total=count_frames(args.input))
+    table, counts = detect_poses(frames, suite, progress=_progress(args), total=count_frames(args.input))
     if len(table) == 0:
         raise InputError(f"{args.input}: no frame gave a bundle pose ({counts}); nothing written")
     out = Path(args.output)
@@ -106,6 +108,13 @@ def _cmd_info(args) -> int:
     ds = load(args.input, suite=args.suite)
     check_backend_settings(ds.suite)
     print(ds.summary())
+    if ds.recording is not None:
+        print(f"topics in {ds.source} (type, messages, use; map others to streams in [topics]):")
+        print(ds.recording.table())
+        if ds.recording.imu_frame_id:
+            print(f"IMU frame_id: {ds.recording.imu_frame_id!r}")
+    check_imu_axes(ds)
+    print(describe_suite(ds.suite))
     return EXIT_OK
 
 
@@ -125,9 +134,11 @@ def _run_summary(tr) -> str:
 
 
 #: what each command writes into its output folder (each replaced only when vanav wrote it)
-RUN_OUTPUTS = ("trajectory.csv", "trajectory.tum", "truth.tum", "odometry", "odometry.bag", "smoothed")
+RUN_OUTPUTS = ("trajectory.csv", "trajectory.tum", "truth.tum", "odometry", "odometry.bag", "odometry.mcap", "smoothed")
 DETECT_OUTPUTS = ("tag_pose.csv",)
+EVAL_OUTPUTS = ("eval.md", "eval.csv", "eval.png")
 COMPARE_OUTPUTS = ("comparison.md", "comparison.csv", "report.md", "report.html", "errors.png", "track.png", "dvl.png",
+                   "overview.png",
                    *BACKENDS)
 MONTECARLO_OUTPUTS = ("montecarlo.csv", "anees.png", "summary.md")
 TUNE_OUTPUTS = ("tune.csv", "best.suite.toml", "summary.md")
@@ -135,11 +146,23 @@ DEMO_SCENARIOS = ("exp2", "exp2-dropout")
 DEMO_OUTPUTS = ("report.md", *DEMO_SCENARIOS, *(f"{n}-overview.png" for n in DEMO_SCENARIOS))
 
 
+def _bag_format_of(path: Path) -> tuple[str, str]:
+    """The format of an input bag and the name of the Odometry bag written beside the run:
+    ROS1 in, ROS1 out; MCAP in, MCAP out; ROS2 sqlite3 in, sqlite3 out."""
+    if path.suffix.lower() == ".bag":
+        return "bag1", "odometry.bag"
+    if path.suffix.lower() == ".mcap":
+        return "mcap", "odometry.mcap"
+    if path.is_dir() and any(path.glob("*.mcap")):
+        return "mcap", "odometry"
+    return "bag2", "odometry"
+
+
 def _cmd_run(args) -> int:
     claim_output_dir(args.output, RUN_OUTPUTS)
     ds = load(args.input, suite=args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
-    tr = run(ds, backend=args.backend, progress=sys.stderr.isatty())
+    tr = run(ds, backend=args.backend, progress=_progress(args))
     out = Path(args.output)
     # everything else first, trajectory.csv (the file readers open) last: an interrupt leaves no
     # folder that looks complete
@@ -147,11 +170,13 @@ def _cmd_run(args) -> int:
         variant.save(out / name)
         print(f"wrote {out / name / 'trajectory.csv'} ({variant.backend})")
     if is_bag(args.input):
-        from vanav.io.bag import write_odometry  # rosbags loads only for bags
+        from vanav.io.bagwrite import ODOMETRY_FRAMES, body_rates, write_odometry  # rosbags loads only for bags
 
-        fmt = "bag1" if str(args.input).endswith(".bag") else "bag2"
-        odo = write_odometry({args.backend: tr}, out / "odometry", fmt, overwrite=True)
-        print(f"wrote {odo} (nav_msgs/Odometry on /vanav/{args.backend.replace('-', '_')}/odometry)")
+        fmt, name = _bag_format_of(Path(args.input))
+        odo = write_odometry({args.backend: tr}, out / name, fmt, frames=args.frames,
+                             rates={args.backend: body_rates(ds, tr)}, overwrite=True)
+        print(f"wrote {odo} (nav_msgs/Odometry on /vanav/{args.backend.replace('-', '_')}/odometry and /tf, "
+              f"frames {' / '.join(ODOMETRY_FRAMES[args.frames])})")
     if ds.truth is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_tum(out / "truth.tum", ds.truth.t, ds.truth[["n", "e", "d"]], ds.truth[["qw", "qx", "qy", "qz"]], ds.t0_ns)
@@ -167,14 +192,60 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_eval(args) -> int:
-    tr = load_trajectory(args.trajectory)
-    ref_path = Path(args.truth)
-    if ref_path.is_dir():
-        ref_path = ref_path / "truth.csv"
-    ref, faults = read_stream(ref_path, STREAMS["truth"])
-    for fl in faults:
-        print(f"warning: {fl.message()}", file=sys.stderr)
-    print(evaluate(tr, ref))
+    from vanav.references import as_trajectory, load_source, on_one_clock
+
+    out = claim_output_dir(args.output, EVAL_OUTPUTS) if args.output else None
+    suite = load_suite(args.suite) if args.suite else None
+    est, t0_est, est_name = load_source(args.trajectory, args.frames, suite)
+    est = as_trajectory(est, est_name)
+    ref, t0_ref, ref_name = load_source(args.reference, args.frames, suite)
+    if isinstance(ref, Trajectory):
+        ref = ref.as_table()
+    est, ref = on_one_clock(est, t0_est, ref, t0_ref)
+    if not args.max_diff > 0:
+        raise InputError(f"--max-diff {args.max_diff:g}: must be > 0 seconds")
+    rep = evaluate(est, ref, align=args.align, max_diff=args.max_diff, rpe_delta_m=args.rpe_delta)
+    print(f"{est_name} against {ref_name} ({len(rep.t)} associated samples within {args.max_diff:g} s):")
+    print(rep)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        from vanav.plots import error_figure
+
+        fig = error_figure({"estimate": (est, rep)}, out / "eval.png", title=f"{Path(est_name.split(' ')[0]).name} "
+                           f"against {Path(ref_name.split(' ')[0]).name}")
+        with atomic_write(out / "eval.csv", "w", encoding="utf-8", newline="\n") as fh:
+            fh.write("t,e_p,e_psi_deg,e_v,nees\n")
+            for row in zip(rep.t, rep.e_p, np.degrees(rep.e_psi), rep.e_v, rep.nees):
+                fh.write(",".join(repr(float(v)) for v in row) + "\n")
+        with atomic_write(out / "eval.md", "w", encoding="utf-8") as fh:
+            fh.write(f"# {est_name} against {ref_name}\n\n```\n{rep}\n```\n\n| metric | value |\n|---|---|\n")
+            fh.writelines(f"| {k} | {v} |\n" for k, v in rep.metrics.items())
+            fh.write(f"\n![errors]({fig.name})\n")
+        record_outputs(out, EVAL_OUTPUTS)
+        print(f"wrote {out / 'eval.md'}, eval.csv and {fig.name}")
+    return EXIT_OK
+
+
+def _cmd_suite_import(args) -> int:
+    from vanav.kalibr import import_kalibr
+
+    target = Path(args.output)
+    if os.path.lexists(target) and not (args.force and written_by_vanav(target.parent, target.name)):
+        raise InputError(f"{target}: exists; vanav does not overwrite it (choose another path"
+                         f"{'' if args.force else ', or --force to replace a suite vanav wrote'})")
+    base = load_suite(args.base) if args.base else default_suite()
+    suite, notes = import_kalibr(base, args.kalibr_imu, args.kalibr_camchain, args.camera)
+    for n in notes:
+        print(n)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    save_suite(suite, target)
+    record_outputs(target.parent, [target.name])
+    print(f"wrote {target} (check it with: vanav suite show {target})")
+    return EXIT_OK
+
+
+def _cmd_suite_show(args) -> int:
+    print(describe_suite(load_suite(args.suite_file)))
     return EXIT_OK
 
 
@@ -188,9 +259,19 @@ def _backends(text: str) -> tuple:
 
 def _cmd_compare(args) -> int:
     claim_output_dir(args.output, COMPARE_OUTPUTS)
+    backends = _backends(args.backends)
     ds = load(args.input, suite=args.suite)
-    print(f"comparing {', '.join(_backends(args.backends))} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
-    cmp = compare(ds, _backends(args.backends), progress=sys.stderr.isatty())
+    reference, ref_name = None, ""
+    if args.reference:
+        from vanav.references import load_source
+
+        ref, t0_ref, ref_name = load_source(args.reference, args.frames, ds.suite)
+        reference = ref.as_table() if isinstance(ref, Trajectory) else ref
+        if t0_ref is not None and ds.t0_ns:
+            reference = Table(reference.columns, np.column_stack([reference.t + (t0_ref - ds.t0_ns) * 1e-9,
+                                                                  reference.data[:, 1:]]))
+    print(f"comparing {', '.join(backends)} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
+    cmp = compare(ds, backends, progress=_progress(args), reference=reference, reference_name=ref_name)
     print(cmp)
     report = cmp.write(args.output)
     record_outputs(args.output, COMPARE_OUTPUTS)
@@ -201,7 +282,7 @@ def _cmd_compare(args) -> int:
 def _cmd_sweep_montecarlo(args) -> int:
     claim_output_dir(args.output, MONTECARLO_OUTPUTS)
     res = montecarlo(args.scenario, args.runs, _backends(args.backends), args.first_seed, args.t_end,
-                     "serial" if args.serial else args.scheduler, args.workers, progress=not args.quiet)
+                     "serial" if args.serial else args.scheduler, args.workers, progress=_progress(args))
     print(res.markdown())
     print(f"wrote {res.write(args.output)}, montecarlo.csv and anees.png")
     record_outputs(args.output, MONTECARLO_OUTPUTS)
@@ -224,7 +305,7 @@ def _cmd_sweep_tune(args) -> int:
         check = []
     params = tuple(p.strip() for p in args.params.split(",") if p.strip())
     res = tune(missions, check, params, rounds=args.rounds, backend=args.backend, suite_path=args.suite,
-               scheduler="serial" if args.serial else args.scheduler, workers=args.workers, progress=not args.quiet)
+               scheduler="serial" if args.serial else args.scheduler, workers=args.workers, progress=_progress(args))
     print(res.markdown())
     print(f"wrote {res.write(args.output)}, tune.csv and summary.md")
     record_outputs(args.output, TUNE_OUTPUTS)
@@ -242,7 +323,7 @@ def _cmd_demo(args) -> int:
              "(6 dof) with the share of time inside its 95 % band; NIS per sensor (post-fit for the smoothers); "
              "rejected measurements by the acceptance rules (Algorithm 1, DVL bottom lock).", ""]
     tables = []
-    with tqdm(total=1 + 2 * len(scenarios), desc="demo", unit="step", disable=args.quiet) as bar:
+    with tqdm(total=1 + 2 * len(scenarios), desc="demo", unit="step", disable=not _progress(args)) as bar:
         # compile (or load from the cache) the compiled cores first, so the speed columns are the backends'
         warm = simulate("exp2", seed=args.seed).between(40.0, 42.0)
         with warnings.catch_warnings():
@@ -277,90 +358,165 @@ def _cmd_demo(args) -> int:
     return EXIT_OK
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vanav", description="Visual-acoustic navigation for small USVs in harbors")
-    p.add_argument("--debug", action="store_true", help="show the traceback of internal errors")
-    sub = p.add_subparsers(dest="command", required=True)
+class _Help(argparse.HelpFormatter):
+    """Help that shows every option's default (where it has one that a flag does not say itself)."""
 
-    d = sub.add_parser("demo", help="simulate the paper's harbor experiment and write a report")
-    d.add_argument("-o", "--output", default="vanav-demo", help="output folder (default: ./vanav-demo)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _progress(args) -> bool:
+    """The one rule for progress bars: on a terminal, unless ``-q``; in a pipe only with ``--progress``."""
+    if getattr(args, "quiet", False):
+        return False
+    return bool(getattr(args, "progress", False)) or sys.stderr.isatty()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of internal errors")
+    long_run = argparse.ArgumentParser(add_help=False)
+    long_run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    long_run.add_argument("--progress", action="store_true",
+                          help="a progress bar even when stderr is not a terminal (default: only on a terminal)")
+    suite_opt = argparse.ArgumentParser(add_help=False)
+    suite_opt.add_argument("--suite", default=None,
+                           help="suite.toml to use instead of the input's own (default: suite.toml in a dataset, "
+                                "INPUT.suite.toml beside a bag, else the paper's suite with a warning)")
+
+    p = argparse.ArgumentParser(prog="vanav", description="Visual-acoustic navigation for small USVs in harbors: an "
+                                "INS aided by a DVL and AprilTag bundle poses (MEKF in real time, GTSAM smoothers)",
+                                formatter_class=_Help)
+    p.add_argument("--version", action="version", version=f"vanav {_version()}")
+    p.add_argument("--debug", action="store_true", help="show the traceback of internal errors")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def command(name, helptext, *parents):
+        return sub.add_parser(name, help=helptext, description=helptext, parents=[common, *parents], formatter_class=_Help)
+
+    d = command("demo", "simulate the paper's harbor experiment, run every backend, write a report", long_run)
+    d.add_argument("-o", "--output", default="vanav-demo", help="output folder")
+    d.add_argument("--seed", type=int, default=0, help="seed of the simulated missions")
     d.set_defaults(func=_cmd_demo)
 
-    s = sub.add_parser("simulate", help="write a simulated mission as a dataset directory")
+    s = command("simulate", "write a simulated mission (dataset directory or bag)", long_run)
     s.add_argument("scenario", nargs="?", help="scenario name (see --list)")
-    s.add_argument("-o", "--output", help="output dataset directory")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("-o", "--output", help="output dataset directory or bag")
+    s.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and events")
     s.add_argument("--format", choices=["dir", "bag1", "bag2", "mcap"], default="dir",
-                   help="dataset directory, ROS1 bag, ROS2 sqlite3 bag or ROS2 MCAP bag")
+                   help="dataset directory, ROS1 bag, ROS2 sqlite3 bag or ROS2 MCAP (-o m.mcap: the file itself)")
     s.add_argument("--list", action="store_true", help="list the scenarios")
     s.add_argument("--force", action="store_true",
                    help="replace OUT if it is a vanav dataset or bag (never anything else)")
     s.add_argument("--images", action="store_true", help="also render the left camera's frames (OUT/images)")
     s.add_argument("--images-between", nargs=2, type=float, metavar=("T0", "T1"),
-                   help="render only the frames between T0 and T1 seconds")
+                   help="render only the frames between T0 and T1 seconds (default: all)")
     s.set_defaults(func=_cmd_simulate)
 
-    dt = sub.add_parser("detect", help="camera images (folder or bag topic) -> tag_pose.csv with covariance")
+    dt = command("detect", "camera images (folder or bag topic) -> tag_pose.csv with covariance", long_run, suite_opt)
     dt.add_argument("input", help="image folder (index.csv or times in the file names) or ROS bag")
     dt.add_argument("-o", "--output", required=True, help="output folder for tag_pose.csv")
-    dt.add_argument("--suite", help="suite.toml with [camera] and [tags] (default: next to the input, else the paper's)")
     dt.add_argument("--topic", help="image topic in a bag (default: [topics] images)")
     dt.set_defaults(func=_cmd_detect)
 
-    r = sub.add_parser("run", help="estimate a mission with one backend; writes trajectory.csv and trajectory.tum")
+    r = command("run", "estimate a mission with one backend; writes trajectory.csv and trajectory.tum", long_run, suite_opt)
     r.add_argument("input", help="dataset directory or ROS bag (.bag, ROS2 folder, .mcap)")
-    r.add_argument("--backend", default="mekf", choices=list(BACKENDS))
-    r.add_argument("--suite", help="suite.toml to use instead of the dataset's")
+    r.add_argument("--backend", default="mekf", choices=list(BACKENDS),
+                   help="mekf: the real-time filter; fixed-lag: iSAM2 fixed-lag smoother (online and smoothed); "
+                        "batch: full-batch smoother (post-mission)")
     r.add_argument("-o", "--output", required=True, help="output folder")
+    r.add_argument("--frames", choices=["ned", "ros"], default="ned",
+                   help="axes of the Odometry bag written for a bag input: ned (ned / base_link_frd) or ros "
+                        "(REP-105 map ENU / REP-103 base_link FLU)")
     r.set_defaults(func=_cmd_run)
 
-    c = sub.add_parser("compare", help="one mission through several backends: table, figures and a report")
-    c.add_argument("input", help="dataset directory or ROS bag with truth.csv or an RTK INS")
+    c = command("compare", "one mission through several backends: table, figures and a report", long_run, suite_opt)
+    c.add_argument("input", help="dataset directory or ROS bag")
     c.add_argument("-o", "--output", required=True, help="output folder")
-    c.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated (default: {','.join(BACKENDS)})")
-    c.add_argument("--suite", help="suite.toml to use instead of the dataset's")
+    c.add_argument("--backends", default=",".join(BACKENDS), help="comma-separated backends")
+    c.add_argument("--reference", help="the reference to compare against, as vanav eval reads it (default: the "
+                                       "input's truth.csv or RTK INS)")
+    c.add_argument("--frames", choices=["auto", "ned", "enu"], default="auto", help="axes of a bag or TUM reference")
     c.set_defaults(func=_cmd_compare)
 
-    w = sub.add_parser("sweep", help="Monte Carlo and tuning sweeps on Dask (a local cluster by default)")
-    wsub = w.add_subparsers(dest="sweep", required=True)
+    w = command("sweep", "Monte Carlo and tuning sweeps on Dask (a local cluster by default)")
+    wsub = w.add_subparsers(dest="sweep", required=True, metavar="SWEEP")
     for name, helptext in (("montecarlo", "N seeds of a scenario through each backend: ANEES with its band, RMSE spread"),
                            ("tune", "the paper's tuning: a search over the diagonal of Rd (and Qd), best suite written")):
-        q = wsub.add_parser(name, help=helptext)
+        q = wsub.add_parser(name, help=helptext, description=helptext, parents=[common, long_run], formatter_class=_Help)
         if name == "montecarlo":
             q.add_argument("scenario", help="scenario name (vanav simulate --list)")
-            q.add_argument("--runs", type=int, default=10, help="number of seeds (default 10)")
-            q.add_argument("--backends", default=",".join(BACKENDS))
+            q.add_argument("--runs", type=int, default=10, help="number of seeds")
+            q.add_argument("--backends", default=",".join(BACKENDS), help="comma-separated backends")
             q.set_defaults(func=_cmd_sweep_montecarlo)
         else:
             q.add_argument("input", help="dataset directory or bag, or a scenario name (exp2, exp2:3 for one seed)")
-            q.add_argument("--seeds", type=int, default=2, help="seeds of a scenario to tune on (default 2)")
+            q.add_argument("--seeds", type=int, default=2, help="seeds of a scenario to tune on")
             q.add_argument("--check", nargs="*", help="missions for the consistency check (default: the next 3 seeds)")
             q.add_argument("--params", default="dvl,tag_pos,tag_yaw",
                            help="dvl, tag_pos, tag_yaw (Rd), accel_noise, gyro_noise (Qd); comma-separated")
-            q.add_argument("--rounds", type=int, default=2)
-            q.add_argument("--backend", default="mekf", choices=list(BACKENDS))
-            q.add_argument("--suite", help="suite.toml to use instead of the datasets'")
+            q.add_argument("--rounds", type=int, default=2, help="rounds of the coordinate search")
+            q.add_argument("--backend", default="mekf", choices=list(BACKENDS), help="the backend tuned")
+            q.add_argument("--suite", help="suite.toml to use instead of the datasets' (default: each dataset's own)")
             q.set_defaults(func=_cmd_sweep_tune)
         q.add_argument("-o", "--output", required=True, help="output folder")
-        q.add_argument("--first-seed", type=int, default=0)
-        q.add_argument("--t-end", type=float, default=None, help="cut each mission at this time [s]")
+        q.add_argument("--first-seed", type=int, default=0, help="the first seed")
+        q.add_argument("--t-end", type=float, default=None, help="cut each mission at this time [s] (default: whole)")
         q.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a local cluster)")
         q.add_argument("--workers", type=int, default=None, help="local cluster workers (default: one per core)")
         q.add_argument("--serial", action="store_true", help="run in this process, without Dask")
-        q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
-    e = sub.add_parser("eval", help="the metrics of one estimate against a reference")
-    e.add_argument("trajectory", help="trajectory.csv or the folder holding it")
-    e.add_argument("truth", help="truth.csv (t,n,e,d,vn,ve,vd,qw,qx,qy,qz) or a dataset directory")
+    e = command("eval", "the metrics of one estimate against a reference: e_p, e_psi, APE, RPE, drift, NEES")
+    e.add_argument("trajectory", help="the estimate: trajectory.csv (or its folder), a TUM file, or BAG:/TOPIC "
+                                      "(Odometry or pose)")
+    e.add_argument("reference", help="the reference: truth.csv or a dataset directory, trajectory.csv, a TUM file, or "
+                                     "BAG:/TOPIC (Odometry, pose or NavSatFix)")
+    e.add_argument("--align", choices=list(ALIGNMENTS), default="none",
+                   help="align the estimate to the reference first: yaw (translation + heading) or se3 (Umeyama)")
+    e.add_argument("--max-diff", type=float, default=0.01, help="largest time difference of an associated pair [s]")
+    e.add_argument("--rpe-delta", type=float, default=10.0, help="distance of the relative pose error [m]")
+    e.add_argument("--frames", choices=["auto", "ned", "enu"], default="auto",
+                   help="axes of bag and TUM poses: auto (bags by frame name, REP-103/105 otherwise; TUM as NED, "
+                        "as vanav writes it), ned or enu")
+    e.add_argument("--suite", help="suite.toml with [site] origin_* (for a NavSatFix reference)")
+    e.add_argument("-o", "--output", help="folder for eval.md, eval.csv and eval.png (default: print only)")
     e.set_defaults(func=_cmd_eval)
 
-    i = sub.add_parser("info", help="validate a dataset directory and summarise it")
-    i.add_argument("input")
-    i.add_argument("--suite", help="suite.toml to use instead of the dataset's")
+    i = command("info", "validate an input and summarise it: streams, bag topics, the effective suite", suite_opt)
+    i.add_argument("input", help="dataset directory or ROS bag")
     i.set_defaults(func=_cmd_info)
+
+    st = command("suite", "suite files: import Kalibr calibrations, show the effective suite")
+    ssub = st.add_subparsers(dest="suite_command", required=True, metavar="ACTION")
+    si = ssub.add_parser("import", help="Kalibr imu.yaml and camchain.yaml into a suite.toml", parents=[common],
+                         formatter_class=_Help, description="Kalibr imu.yaml and camchain.yaml into a suite.toml")
+    si.add_argument("--kalibr-imu", help="Kalibr imu.yaml (noise densities, random walks, update rate)")
+    si.add_argument("--kalibr-camchain", help="Kalibr camchain.yaml or camchain-imucam.yaml")
+    si.add_argument("--camera", default="cam0", help="the camera of the chain to import")
+    si.add_argument("--base", help="suite.toml to start from (default: the paper's suite)")
+    si.add_argument("-o", "--output", required=True, help="the suite.toml to write")
+    si.add_argument("--force", action="store_true", help="replace OUTPUT if vanav wrote it")
+    si.set_defaults(func=_cmd_suite_import)
+    ss = ssub.add_parser("show", help="every value of a suite with its source (file or default)", parents=[common],
+                         formatter_class=_Help, description="every value of a suite with its source (file or default)")
+    ss.add_argument("suite_file", help="suite.toml")
+    ss.set_defaults(func=_cmd_suite_show)
     return p
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("vanav")
+    except Exception:  # running from a checkout that is not installed
+        from vanav import __version__
+
+        return __version__
 
 
 def _warning_line(seen: set):

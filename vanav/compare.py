@@ -85,6 +85,7 @@ class Comparison:
     dataset: Dataset
     results: dict
     reference_name: str = "truth"
+    reference: object = None  # a reference given apart from the dataset (else its truth or RTK INS)
 
     @property
     def rows(self) -> list[dict]:
@@ -153,6 +154,8 @@ class Comparison:
         figs = []
         if figures:
             ref = self._reference()
+            figs.append(("The mission: track, tag poses, speed, tag distance and DVL bottom lock",
+                         plots.mission_overview(self.dataset, out / "overview.png")))
             runs = {n: (r.traj, r.report) for n, r in self.results.items() if r.report is not None}
             if runs:
                 figs.append(("Errors e_p (41), e_psi (42) with 3-sigma bounds, and NEES with its 95 % band",
@@ -166,6 +169,8 @@ class Comparison:
         return _write_report(self, out, md, figs, title)
 
     def _reference(self):
+        if self.reference is not None:
+            return self.reference
         return self.dataset.truth if self.dataset.truth is not None else self.dataset.rtk
 
 
@@ -206,19 +211,22 @@ def _html(title: str, desc: str, cmp: Comparison, figs: list) -> str:
     return "\n".join(parts)
 
 
-def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, progress: bool = False) -> Comparison:
+def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, progress: bool = False,
+            reference=None, reference_name: str = "") -> Comparison:
     """Run ``backends`` on a dataset (or a path to a dataset directory or bag) and evaluate them.
 
     ``configs`` maps a backend to its ``config=`` (a MekfConfig or GraphConfig). The batch is
-    initialised from the MEKF run when both are compared. Needs a reference: truth or RTK INS.
+    initialised from the MEKF run when both are compared. Needs a reference: ``reference`` (a
+    table of the ``truth`` stream's columns on the dataset's clock), else the dataset's truth or
+    RTK INS.
     """
     ds = data if isinstance(data, Dataset) else load(data, suite=suite)
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:
         raise InputError(f"unknown backend(s) {', '.join(unknown) or '(none given)'} (available: {', '.join(BACKENDS)})")
-    ref = ds.truth if ds.truth is not None else ds.rtk
+    ref = reference if reference is not None else ds.truth if ds.truth is not None else ds.rtk
     if ref is None:
-        raise InputError(f"{ds.name}: nothing to compare against (no truth.csv and no RTK INS)")
+        raise InputError(f"{ds.name}: nothing to compare against (no truth.csv and no RTK INS; give a reference)")
     configs = configs or {}
     results: dict[str, BackendResult] = {}
     order = sorted(backends, key=lambda b: 0 if b == "mekf" else 1)  # the MEKF first: it starts the batch
@@ -244,5 +252,6 @@ def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, pr
         res.row = _row(res, ds.duration)
         results[b] = res
     results = {b: results[b] for b in backends}
-    return Comparison(ds, results, "truth" if ds.truth is not None and ds.truth is not ds.rtk else "RTK INS")
+    name = reference_name or ("truth" if ds.truth is not None and ds.truth is not ds.rtk else "RTK INS")
+    return Comparison(ds, results, name, reference)
 

@@ -1,12 +1,20 @@
-"""Accuracy and consistency of one estimate against a reference (truth or RTK INS).
+"""Accuracy and consistency of one estimate against a reference (truth, an RTK INS, a bag topic).
 
-Errors are taken at the reference's times, each paired with the nearest estimate sample
-within 10 ms (as evo associates; linear interpolation of position and velocity on request):
+Errors are taken at the reference's times, each paired with the nearest estimate sample within
+``max_diff`` (10 ms; evo's nearest-time association, ``evo.core.sync``), after an optional
+alignment of the estimate to the reference (``"yaw"``: translation and heading, for estimates in
+a frame of their own; ``"se3"``: evo's Umeyama alignment):
 
-* horizontal position error ``e_p = sqrt(dn^2 + de^2)`` (eq. (41));
-* heading error ``e_psi = ssa(psi_hat - psi)`` (eq. (42));
-* NEES of ``[dp_n, dtheta]`` (6 dof; ``dtheta = Log(R_hat^T R)``) from the estimate's 6x6
-  covariance (or its 1-sigma columns when only those are known).
+* horizontal position error ``e_p = sqrt(dn^2 + de^2)`` (eq. (41)); the 3-D APE and the RPE of
+  the translation over ``rpe_delta_m`` metres travelled, both as ``evo.core.metrics`` computes them;
+* heading error ``e_psi = ssa(psi_hat - psi)`` (eq. (42)), where the reference has an attitude;
+* drift as a percentage of the distance travelled: over the whole run (final horizontal error
+  over the reference's horizontal path length) and the worst dead-reckoning stretch (growth of
+  ``e_p`` over a stretch with no absolute aid, per metre travelled in it);
+* NEES of ``[dp_n, dtheta]`` (6 dof; ``dtheta = Log(R_hat^T R)``; 3 dof of position when the
+  reference has no attitude) from the estimate's covariance alone: it measures the estimate's
+  honesty against a reference much better than itself (truth, an RTK INS); a reference's own
+  error adds to the NEES and is not modelled here.
 """
 
 from __future__ import annotations
@@ -16,17 +24,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vanav.errors import InputError
-from vanav.geometry import quat_conj, quat_log, quat_mul, quat_to_euler, ssa
+from vanav.geometry import quat_conj, quat_log, quat_mul, quat_to_euler, rot_to_quat, ssa
 from vanav.streams import Table
 from vanav.stats import chi2_ppf
 from vanav.trajectory import Trajectory
 
-__all__ = ["Report", "evaluate", "errors_at"]
+__all__ = ["Report", "evaluate", "errors_at", "ALIGNMENTS"]
+
+ALIGNMENTS = ("none", "yaw", "se3")
+#: aiding modes with an absolute fix: a dead-reckoning stretch is a run of rows with none of them
+_ABSOLUTE = ("tag", "gnss", "position", "restart")
 
 
 @dataclass
 class Report:
-    """Metrics of one estimate; arrays are over the reference times ``t``."""
+    """Metrics of one estimate; arrays are over the reference times ``t`` (NaN where the reference
+    has no attitude for ``e_psi``)."""
 
     t: np.ndarray
     e_p: np.ndarray
@@ -37,25 +50,71 @@ class Report:
 
     def __str__(self) -> str:
         m = self.metrics
-        return (f"horizontal position: RMSE {m['pos_rmse_m']:.3f} m, 95% {m['pos_p95_m']:.3f} m, max {m['pos_max_m']:.3f} m\n"
-                f"3-D position (APE): RMSE {m['ape_rmse_m']:.9f} m\n"
-                f"heading: RMSE {m['yaw_rmse_deg']:.3f} deg, max {m['yaw_max_deg']:.3f} deg; velocity RMSE {m['vel_rmse_m_s']:.3f} m/s\n"
-                f"mean NEES (pos+att, 6 dof) {m['nees_mean']:.2f}, {100 * m['nees_in_band']:.0f}% of time inside the 95% band")
+        lines = [f"horizontal position: RMSE {m['pos_rmse_m']:.3f} m, 95% {m['pos_p95_m']:.3f} m, max {m['pos_max_m']:.3f} m",
+                 f"3-D position (APE): RMSE {m['ape_rmse_m']:.9f} m"]
+        if np.isfinite(m.get("rpe_rmse_m", np.nan)):
+            lines.append(f"relative position (RPE over {m['rpe_delta_m']:g} m): RMSE {m['rpe_rmse_m']:.3f} m")
+        if np.isfinite(m["yaw_rmse_deg"]):
+            lines.append(f"heading: RMSE {m['yaw_rmse_deg']:.3f} deg, max {m['yaw_max_deg']:.3f} deg"
+                         + (f"; velocity RMSE {m['vel_rmse_m_s']:.3f} m/s" if np.isfinite(m["vel_rmse_m_s"]) else ""))
+        if m.get("distance_m", 0.0) > 0:
+            dr = (f"; worst dead-reckoning stretch {m['dr_drift_pct']:.2f} % of {m['dr_distance_m']:.0f} m"
+                  if np.isfinite(m.get("dr_drift_pct", np.nan)) else "")
+            lines.append(f"drift: {m['drift_pct']:.2f} % of the {m['distance_m']:.0f} m travelled (final error){dr}")
+        if np.isfinite(m["nees_mean"]):
+            lines.append(f"mean NEES (pos+att, {m['nees_dof']} dof) {m['nees_mean']:.2f}, "
+                         f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band")
+        else:
+            lines.append("NEES: the estimate has no covariance")
+        if m.get("align", "none") != "none":
+            lines.append(f"(after {m['align']} alignment of the estimate to the reference)")
+        return "\n".join(lines)
 
 
-def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_diff: float = 0.01):
-    """Position, velocity and attitude errors and the NEES at the reference times inside the estimate.
+def _associate(t_est: np.ndarray, t_ref: np.ndarray, max_diff: float):
+    """``(k, sel)``: for each reference time the nearest estimate index, and which pairs are within ``max_diff``."""
+    k = np.clip(np.searchsorted(t_est, t_ref, side="right"), 0, t_est.size - 1)
+    k_prev = np.clip(k - 1, 0, t_est.size - 1)
+    k = np.where(np.abs(t_est[k] - t_ref) < np.abs(t_ref - t_est[k_prev]), k, k_prev)
+    return k, np.abs(t_est[k] - t_ref) <= max_diff
+
+
+def _has(ref: Table, cols) -> bool:
+    return all(c in ref.columns for c in cols)
+
+
+def _align(p_est, q_est, p_ref, how: str):
+    """``(R, t)`` that maps the estimate's positions onto the reference's (``p' = R p + t``)."""
+    if how == "se3":
+        from evo.core import geometry as evo_geometry  # evo's Umeyama alignment
+
+        R, t, _ = evo_geometry.umeyama_alignment(p_est.T, p_ref.T, False)
+        return R, t
+    # yaw: rotation about the down axis and a translation (4 DoF), in closed form
+    a, b = p_est - p_est.mean(axis=0), p_ref - p_ref.mean(axis=0)
+    psi = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    c, s = np.cos(psi), np.sin(psi)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return R, p_ref.mean(axis=0) - R @ p_est.mean(axis=0)
+
+
+def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_diff: float = 0.01, align: str = "none"):
+    """Position, velocity and attitude errors and the NEES at the reference times inside the estimate:
+    ``(t, dp, dv, e_psi, nees, k)`` (``k`` the estimate's rows; ``dv`` / ``e_psi`` NaN where the
+    reference lacks velocity / attitude).
 
     ``association="nearest"`` pairs each reference time with the nearest estimate sample within
     ``max_diff`` seconds (what evo does, so that the APE agrees with ``evo_ape``);
     ``"interpolate"`` interpolates the estimate's position and velocity linearly.
     """
-    k = np.clip(np.searchsorted(traj.t, ref.t, side="right"), 0, len(traj) - 1)
-    k_prev = np.clip(k - 1, 0, len(traj) - 1)
-    k = np.where(np.abs(traj.t[k] - ref.t) < np.abs(ref.t - traj.t[k_prev]), k, k_prev)
-    sel = np.abs(traj.t[k] - ref.t) <= max_diff
+    if align not in ALIGNMENTS:
+        raise InputError(f"alignment {align!r}: one of {', '.join(ALIGNMENTS)}")
+    if len(traj) == 0 or len(ref) == 0:
+        raise InputError("the estimate or the reference is empty")
+    k, sel = _associate(traj.t, ref.t, max_diff)
     if not np.any(sel):
-        raise InputError("the reference does not overlap the estimate in time")
+        raise InputError(f"the reference does not overlap the estimate in time (estimate {traj.t[0]:.3f}..{traj.t[-1]:.3f} s, "
+                         f"reference {ref.t[0]:.3f}..{ref.t[-1]:.3f} s, pairs within {max_diff:g} s: none)")
     tr = ref.t[sel]
     k = k[sel]
     if association == "interpolate":
@@ -66,38 +125,108 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
     else:
         raise ValueError(f"association must be 'nearest' or 'interpolate', not {association!r}")
     q_hat = traj.q[k]
-    q_ref = ref[["qw", "qx", "qy", "qz"]][sel]
-    q_ref = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
-    dp = ref[["n", "e", "d"]][sel] - p
-    dv = ref[["vn", "ve", "vd"]][sel] - v
-    dth = quat_log(quat_mul(quat_conj(q_hat), q_ref))  # R = R_hat Exp(dtheta)
-    e_psi = ssa(quat_to_euler(q_hat)[:, 2] - quat_to_euler(q_ref)[:, 2])
-    e = np.column_stack([dp, dth])
+    p_ref = ref[["n", "e", "d"]][sel]
+    if align != "none":
+        if len(tr) < 3:
+            raise InputError(f"{align} alignment needs at least 3 paired samples, the reference gives {len(tr)}")
+        R, t_al = _align(p, q_hat, p_ref, align)
+        p, v = p @ R.T + t_al, v @ R.T
+        q_hat = quat_mul(np.broadcast_to(rot_to_quat(R), q_hat.shape), q_hat)
+    dp = p_ref - p
+    dv = ref[["vn", "ve", "vd"]][sel] - v if _has(ref, ("vn", "ve", "vd")) else np.full_like(dp, np.nan)
+    if _has(ref, ("qw", "qx", "qy", "qz")):
+        q_ref = ref[["qw", "qx", "qy", "qz"]][sel]
+        q_ref = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
+        dth = quat_log(quat_mul(quat_conj(q_hat), q_ref))  # R = R_hat Exp(dtheta)
+        e_psi = ssa(quat_to_euler(q_hat)[:, 2] - quat_to_euler(q_ref)[:, 2])
+        e, idx = np.column_stack([dp, dth]), np.arange(6)
+    else:
+        e_psi = np.full(len(tr), np.nan)
+        e, idx = dp, np.arange(3)
     if traj.cov_pa is not None:
-        C = traj.cov_pa[k]
+        C = traj.cov_pa[k][:, idx[:, None], idx[None, :]]
         nees = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[..., None])[..., 0])
     else:
-        s = traj.sigma[k][:, [0, 1, 2, 6, 7, 8]]
-        nees = np.sum((e / s) ** 2, axis=1)
-    return tr, dp, dv, e_psi, nees
+        s = traj.sigma[k][:, [0, 1, 2, 6, 7, 8]][:, idx]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nees = np.sum((e / s) ** 2, axis=1)
+    return tr, dp, dv, e_psi, nees, k
 
 
-def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str = "nearest") -> Report:
-    """The metrics of one estimate (RMSE, 95th percentile and max of e_p; heading; NEES)."""
-    tr, dp, dv, e_psi, nees = errors_at(traj, reference, association)
+def _evo_metrics(tr: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
+    """``(APE RMSE, RPE RMSE over delta_m metres)`` of the translation, computed by evo on the
+    associated pairs (NaN where the path is shorter than ``delta_m``)."""
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.core.units import Unit
+
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (tr.size, 1))
+    ref = PoseTrajectory3D(positions_xyz=p_ref, orientations_quat_wxyz=q, timestamps=tr)
+    est = PoseTrajectory3D(positions_xyz=p_est, orientations_quat_wxyz=q, timestamps=tr)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    rpe_rmse = float("nan")
+    if tr.size > 2 and ref.path_length > 2 * delta_m:
+        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta_m, delta_unit=Unit.meters, all_pairs=False)
+        try:
+            rpe.process_data((ref, est))
+            rpe_rmse = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+        except Exception:  # evo finds no pair of the distance (a path with long still stretches)
+            pass
+    return float(ape.get_statistic(metrics.StatisticsType.rmse)), rpe_rmse
+
+
+def _drift(tr, e_p, p_ref, mode) -> dict:
+    """Drift per distance travelled: whole run, and the worst stretch without an absolute aid."""
+    step = np.r_[0.0, np.hypot(np.diff(p_ref[:, 0]), np.diff(p_ref[:, 1]))]
+    dist = np.cumsum(step)
+    out = {"distance_m": float(dist[-1]),
+           "drift_pct": float(100.0 * e_p[-1] / dist[-1]) if dist[-1] > 1.0 else float("nan"),
+           "dr_drift_pct": float("nan"), "dr_distance_m": 0.0}
+    if mode is None:
+        return out
+    free = ~np.isin(np.asarray(mode, dtype=str), _ABSOLUTE)
+    edges = np.flatnonzero(np.diff(np.r_[0, free.astype(int), 0]))
+    worst = (float("nan"), 0.0)
+    for a, b in zip(edges[0::2], edges[1::2]):
+        d = dist[b - 1] - dist[a]
+        if d >= 10.0:  # stretches of at least 10 m
+            pct = 100.0 * (e_p[b - 1] - e_p[a]) / d
+            if not np.isfinite(worst[0]) or pct > worst[0]:
+                worst = (float(pct), float(d))
+    out["dr_drift_pct"], out["dr_distance_m"] = worst
+    return out
+
+
+def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str = "nearest", align: str = "none",
+             max_diff: float = 0.01, rpe_delta_m: float = 10.0) -> Report:
+    """The metrics of one estimate: RMSE, 95th percentile and max of e_p; APE and RPE (evo);
+    heading; drift per distance travelled; NEES (see the module's description)."""
+    tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align)
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)
-    lo, hi = chi2_ppf(0.025, dof), chi2_ppf(0.975, dof)
-    metrics = {
-        "pos_rmse_m": float(np.sqrt(np.mean(e_p**2))),
-        "ape_rmse_m": float(np.sqrt(np.mean(np.sum(dp**2, axis=1)))),  # 3-D, as evo_ape's translation APE
-        "pos_p95_m": float(np.percentile(e_p, 95)),
-        "pos_max_m": float(np.max(e_p)),
-        "yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(e_psi**2)))),
-        "yaw_max_deg": float(np.degrees(np.max(np.abs(e_psi)))),
-        "vel_rmse_m_s": float(np.sqrt(np.mean(e_v**2))),
-        "nees_mean": float(np.mean(nees)),
-        "nees_in_band": float(np.mean((nees >= lo) & (nees <= hi))),
-        "dnv_1m_95": bool(np.percentile(e_p, 95) <= 1.0),
-    }
+    nees_dof = dof if _has(reference, ("qw", "qx", "qy", "qz")) else 3
+    lo, hi = chi2_ppf(0.025, nees_dof), chi2_ppf(0.975, nees_dof)
+    _, sel = _associate(traj.t, reference.t, max_diff)
+    p_ref = reference[["n", "e", "d"]][sel]
+    ape, rpe = _evo_metrics(tr, p_ref - dp, p_ref, rpe_delta_m)
+    finite = np.isfinite(nees)
+    with np.errstate(invalid="ignore"):
+        metrics = {
+            "pos_rmse_m": float(np.sqrt(np.mean(e_p**2))),
+            "ape_rmse_m": ape,  # 3-D, evo_ape's translation APE
+            "rpe_rmse_m": rpe,
+            "rpe_delta_m": float(rpe_delta_m),
+            "pos_p95_m": float(np.percentile(e_p, 95)),
+            "pos_max_m": float(np.max(e_p)),
+            "yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(e_psi**2)))),
+            "yaw_max_deg": float(np.degrees(np.max(np.abs(e_psi)))),
+            "vel_rmse_m_s": float(np.sqrt(np.mean(e_v**2))),
+            "nees_mean": float(np.mean(nees)) if np.all(finite) else float("nan"),
+            "nees_dof": nees_dof,
+            "nees_in_band": float(np.mean((nees >= lo) & (nees <= hi))) if np.all(finite) else float("nan"),
+            "dnv_1m_95": bool(np.percentile(e_p, 95) <= 1.0),
+            "align": align,
+            **_drift(tr, e_p, p_ref, traj.mode[k] if len(traj.mode) == len(traj) else None),
+        }
     return Report(tr, e_p, e_psi, e_v, nees, metrics)

@@ -52,19 +52,24 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
         status = f", {int(acc.sum())}/{len(tp)} tag poses accepted"
     _track_axes(ax, f"{ds.name}: track{status}")
 
-    ax = axes[1]
+    ax = axes[1]  # speed on the left axis [m/s], distance on the right [m]: one unit per axis
+    ax2 = ax.twinx()
     if truth is not None:
         v = np.linalg.norm(truth[["vn", "ve"]], axis=1)
-        ax.plot(truth.t, v, "k-", lw=1, label="speed over ground [m/s]")
-        ax.plot(truth.t, np.hypot(truth["n"], truth["e"]) / 10.0, "r-", lw=1, label="distance to reference tag [10 m]")
+        ax.plot(truth.t, v, "k-", lw=1, label="speed over ground")
+        ax2.plot(truth.t, np.hypot(truth["n"], truth["e"]), "r-", lw=1, label="distance to the reference tag")
     if ds.dvl is not None:
         bad = ds.dvl["valid"] == 0
-        ax.plot(ds.dvl.t[bad], np.full(int(bad.sum()), -0.2), "|", color="tab:red", ms=8, label="DVL without bottom lock")
+        ax.plot(ds.dvl.t[bad], np.full(int(bad.sum()), -0.05), "|", color="tab:red", ms=8, label="DVL without bottom lock")
     if model is not None:
-        ax.axhline(model.d_thres / 10.0, color="r", ls=":", lw=1, label="d_thres")
+        ax2.axhline(model.d_thres, color="r", ls=":", lw=1, label="d_thres (Algorithm 1)")
     ax.set_xlabel("time [s]")
+    ax.set_ylabel("speed over ground [m/s]")
+    ax2.set_ylabel("distance to the reference tag [m]", color="r")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=8)
     ax.set_title("speed, tag distance and DVL bottom lock")
     return save_figure(fig, path)
 
@@ -108,18 +113,25 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
         color = f"C{i}"
         k = np.clip(np.searchsorted(tr.t, rep.t), 0, len(tr) - 1)
         s_h = np.hypot(tr.sigma[k, 0], tr.sigma[k, 1])
-        axes[0].plot(rep.t, rep.e_p, color=color, lw=1.2, label=f"{label}: e_p")
-        axes[0].plot(rep.t, 3 * s_h, color=color, lw=0.8, ls="--", label=f"{label}: 3 sigma")
+        axes[0].plot(rep.t, 100.0 * np.maximum(rep.e_p, 1e-3), color=color, lw=1.2, label=f"{label}: e_p")
+        if np.any(np.isfinite(s_h)):
+            axes[0].plot(rep.t, 300.0 * s_h, color=color, lw=0.8, ls="--", label=f"{label}: 3 sigma")
         axes[1].plot(rep.t, np.degrees(rep.e_psi), color=color, lw=1.2, label=f"{label}: e_psi")
-        axes[1].plot(rep.t, 3 * np.degrees(tr.sigma[k, 8]), color=color, lw=0.8, ls="--")
-        axes[1].plot(rep.t, -3 * np.degrees(tr.sigma[k, 8]), color=color, lw=0.8, ls="--")
+        if np.any(np.isfinite(tr.sigma[k, 8])):
+            axes[1].plot(rep.t, 3 * np.degrees(tr.sigma[k, 8]), color=color, lw=0.8, ls="--", label=f"{label}: +-3 sigma")
+            axes[1].plot(rep.t, -3 * np.degrees(tr.sigma[k, 8]), color=color, lw=0.8, ls="--")
         axes[2].semilogy(rep.t, np.maximum(rep.nees, 1e-3), color=color, lw=0.6, alpha=0.8, label=f"{label}: NEES")
         dr = tr.mode[k] == "dead-reckoning"
         if np.any(dr):
             axes[0].fill_between(rep.t, 0, 1, where=dr, transform=axes[0].get_xaxis_transform(), color=color, alpha=0.06)
-    axes[0].axhline(1.0, color="k", lw=0.8, ls=":", label="DNV 1 m")
-    axes[0].set_ylabel("horizontal error e_p [m]")
-    axes[0].set_yscale("symlog", linthresh=0.1)
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    axes[0].axhline(100.0, color="k", lw=0.8, ls=":", label="DNV 1 m")
+    axes[0].set_ylabel("horizontal error e_p [cm]")
+    axes[0].set_yscale("log")  # ticks at 1, 2, 5 of each decade: centimetres and metres both readable
+    axes[0].yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axes[0].yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    axes[0].set_ylim(bottom=max(0.1, axes[0].get_ylim()[0]))
     axes[1].set_ylabel("heading error e_psi [deg]")
     lo, hi = chi2_ppf(0.025, 6), chi2_ppf(0.975, 6)
     axes[2].axhline(lo, color="k", lw=0.8, ls=":")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +30,7 @@ from tqdm import tqdm
 
 from vanav.compare import compare
 from vanav.dataset import load
-from vanav.errors import InputError
+from vanav.errors import DataWarning, InputError
 from vanav.evaluate import evaluate
 from vanav.io.atomic import atomic_write
 from vanav.plots import pyplot, save_figure
@@ -60,8 +61,9 @@ def _client(scheduler: str | None, workers: int | None):
                              f"({type(exc).__name__})") from None
     if workers is not None and workers < 1:
         raise InputError(f"--workers {workers}: a local cluster needs at least one worker")
+    # the dashboard on a free port (":0"): no warning about a busy 8787, its address printed
     cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                           dashboard_address=None)
+                           dashboard_address="127.0.0.1:0")
     return Client(cluster), cluster
 
 
@@ -83,6 +85,9 @@ def run_tasks(fn, args: list[tuple], scheduler: str | None = None, workers: int 
         from dask.distributed import as_completed  # dask loads only for a cluster run
 
         client, cluster = _client(scheduler, workers)
+        link = getattr(client, "dashboard_link", None)
+        if link:
+            print(f"dask dashboard: {link}", file=sys.stderr)
         try:
             futures = [client.submit(fn, *a, pure=False) for a in args]
             index = {f.key: i for i, f in enumerate(futures)}
@@ -321,6 +326,7 @@ class TuneResult:
     check: dict = field(default_factory=dict)  # label -> metrics of the best on the check missions
     check_band: tuple = (math.nan, math.nan)
     suite: object = None
+    edges: dict = field(default_factory=dict)  # parameter -> "largest" / "smallest": its best is on the range's edge
 
     @property
     def consistent(self) -> bool:
@@ -332,7 +338,8 @@ class TuneResult:
     def markdown(self) -> str:
         lines = ["| parameter | start | best |", "|---|---|---|"]
         for p in self.params:
-            lines.append(f"| {p} ({TUNABLE[p][2]}) | {self.start[p]:.6g} | {self.best[p]:.6g} |")
+            edge = f" (the {self.edges[p]} value tried)" if p in self.edges else ""
+            lines.append(f"| {p} ({TUNABLE[p][2]}) | {self.start[p]:.6g} | {self.best[p]:.6g}{edge} |")
         lines += ["", f"Best mean RMSE e_p on the tuning missions: {self.best_rmse:.4f} m "
                       f"({len(self.history)} settings evaluated)."]
         if self.check:
@@ -402,6 +409,15 @@ def tune(missions: list, check: list | None = None, params=("dvl", "tag_pos", "t
                 best_r, cur = rs[i], cands[i]
     best_suite = _with_values(suite, cur)
     result = TuneResult(tuple(params), start, cur, best_r, history, suite=best_suite)
+    for p in params:  # an optimum at the largest or smallest value tried may lie beyond the range searched
+        tried = [v[p] for v, _, _ in history]
+        lo, hi = min(tried), max(tried)
+        if hi > lo and cur[p] in (lo, hi):
+            side = "largest" if cur[p] == hi else "smallest"
+            result.edges[p] = side
+            warnings.warn(f"tune: the best {p} ({cur[p]:.6g} {TUNABLE[p][2]}) is the {side} value tried "
+                          f"({lo:.6g}..{hi:.6g}): the optimum may lie beyond; tune again from best.suite.toml "
+                          "(--suite) or with more --rounds", DataWarning, stacklevel=2)
     if check:
         args = [(m, suite_path, cur, backend) for m in check]
         res = run_tasks(_tune_task, args, scheduler, workers, progress, desc="check")

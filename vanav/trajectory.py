@@ -119,6 +119,15 @@ class Trajectory:
     def rpy(self) -> np.ndarray:
         return quat_to_euler(self.q)
 
+    def as_table(self):
+        """The estimate as a table of the ``truth`` stream's columns (to serve as a reference);
+        rows without a finite estimate are left out."""
+        from vanav.streams import Table
+
+        ok = np.asarray(self.mode) != "invalid"
+        return Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
+                     np.column_stack([self.t, self.p, self.v, self.q])[ok])
+
     @classmethod
     def concatenate(cls, parts: list["Trajectory"]) -> "Trajectory":
         """One trajectory of consecutive stretches of the same mission, in time order; the stats

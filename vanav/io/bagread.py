@@ -26,7 +26,7 @@ from vanav.models.dvl import A50_BEAMS
 from vanav.streams import STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
 from vanav.suite import Suite
 
-__all__ = ["read_bag", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
+__all__ = ["read_bag", "read_poses", "POSE_TYPES", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
 
 BEAM_TOLERANCE_M_S = 0.05  # reported velocity vs the beams' least-squares solution
 
@@ -565,3 +565,41 @@ def _read_rtk(reader, by_topic, topics, faults, src):
     return nav[0], nav[1]["velocity"], nav[1]["position"], eul[0], eul[1]["angle"]
 
 
+
+
+#: the types a single topic may have to be read as poses (:func:`read_poses`)
+POSE_TYPES = TOPIC_TYPES["reference"] + ("sensor_msgs/msg/NavSatFix",)
+
+
+def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite: Suite | None = None) -> Table:
+    """One topic of a bag as a reference-like table on the epoch clock (``t`` in seconds since
+    1970): ``t,n,e,d,vn,ve,vd,qw,qx,qy,qz`` from Odometry or poses (axes by ``frames``, see
+    :func:`frame_convention`), ``t,n,e,d`` from NavSatFix (NED about ``[site] origin_*``)."""
+    path = Path(path)
+    src = str(path)
+    reader = _open(path)
+    faults: list[Fault] = []
+    try:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            have = sorted(f"{c.topic} ({c.msgtype})" for c in reader.connections if c.msgtype in POSE_TYPES)
+            raise InputError(f"{src}: no topic {topic} (pose topics in the bag: {', '.join(have) or 'none'})")
+        kind = conns[0].msgtype
+        if kind not in POSE_TYPES:
+            raise InputError(f"{src}: topic {topic} has type {kind}; vanav reads poses from {' or '.join(POSE_TYPES)}")
+        reader._vanav_wanted = conns
+        stamps, msgs = _collect(reader, conns, topic, faults, src)
+    finally:
+        reader.close()
+    if not msgs:
+        raise InputError(f"{src}: topic {topic}: no messages")
+    t = stamps / 1e9
+    if kind == "sensor_msgs/msg/NavSatFix":
+        if suite is None or suite.site.origin_lat_deg is None:
+            raise InputError(f"{src}: topic {topic} holds GNSS fixes: give a suite with [site] origin_lat_deg, "
+                             "origin_lon_deg and origin_alt_m (the NED origin) to compare with them")
+        g = _gnss_table(t, msgs, faults, f"{src}:{topic}")
+        mu0, l0, h0 = suite.site.origin_rad()
+        p = llh_to_ned(np.radians(g["lat_deg"]), np.radians(g["lon_deg"]), g["alt_m"], mu0, l0, h0)
+        return Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
+    return _reference_table(t, msgs, kind, frames, f"{src}:{topic}")

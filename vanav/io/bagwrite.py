@@ -17,7 +17,7 @@ from rosbags.rosbag2 import Writer as Writer2
 
 from vanav.earth import ned_to_llh
 from vanav.errors import InputError
-from vanav.geometry import quat_to_euler, quat_to_rot
+from vanav.geometry import quat_to_euler, quat_to_rot, rot_to_quat
 from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
@@ -101,10 +101,15 @@ def _atomic_bag(path: str | os.PathLike, fmt: str, overwrite: bool = False):
     path = claim_bag(bag_path(path, fmt), overwrite, hint="overwrite=True")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
-    tmp = tmpdir / path.name
+    bare = fmt == "mcap" and path.suffix.lower() == ".mcap"  # m.mcap: the MCAP file itself, no bag folder
+    tmp = tmpdir / (path.stem if bare else path.name)
     try:
         with _BagWriter(tmp, fmt) as w:
             yield w, path
+        if bare:
+            (inner,) = tmp.glob("*.mcap")
+            os.replace(inner, tmpdir / path.name)
+            tmp = tmpdir / path.name
         if path.exists():  # a bag, as claim_bag checked: moved aside, then removed once the new one is in place
             old = tmpdir / (path.name + ".old")
             os.replace(path, old)
@@ -280,31 +285,104 @@ def _write_images(bw, ds, images) -> None:
             encoding="mono8", is_bigendian=0, step=wd, data=img.ravel()), t_ns)
 
 
-def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2", frame_id: str = "ned",
-                   child_frame_id: str = "base_link", overwrite: bool = False) -> Path:
-    """Estimates as ``nav_msgs/Odometry`` (pose and twist with covariance), one topic per backend
-    (``/vanav/<backend>/odometry``). Pose in the NED frame; twist in the body frame, as ROS defines
-    Odometry's twist (in ``child_frame_id``)."""
-    with _atomic_bag(path, fmt, overwrite) as (w, path):
+#: the frames of Odometry outputs: vanav's own axes, or REP-105/REP-103 (``map`` ENU, ``base_link`` FLU)
+ODOMETRY_FRAMES = {"ned": ("ned", "base_link_frd"), "ros": ("map", "base_link")}
+_T_EN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED <-> ENU (its own inverse)
+_D_FLU = np.diag([1.0, -1.0, -1.0])  # FRD <-> FLU
+
+
+def body_rates(ds, tr) -> tuple[np.ndarray, float]:
+    """The bias-corrected angular rate in the body frame at the trajectory's times (the IMU's
+    rate rotated into the body, nearest sample, minus the estimated gyro bias) and its per-axis
+    variance (the gyro's white noise over one sample, ``gyro_noise_density^2 * rate``)."""
+    imu = ds.imu
+    w = imu[["wx", "wy", "wz"]] @ ds.suite.imu.R_imu_to_body.T
+    k = np.clip(np.searchsorted(imu.t, tr.t - 1e-9), 0, len(imu) - 1)
+    dt = np.diff(imu.t)
+    rate = 1.0 / float(np.median(dt)) if dt.size else ds.suite.imu.rate_hz
+    return w[k] - tr.b_gyro, ds.suite.imu.gyro_noise_density ** 2 * rate
+
+
+def odometry_messages(tr, frames: str = "ned", omega=None, omega_var: float = 0.0):
+    """Per row ``(p, q, v_child, w_child, pose_cov 6x6, twist_cov 6x6)`` of ``nav_msgs/Odometry`` in
+    the convention ``frames`` (:data:`ODOMETRY_FRAMES`): pose in the parent frame with the
+    orientation covariance about the parent's axes (as ROS defines it), twist in the child (body)
+    frame with its covariance in the child's axes."""
+    n = len(tr)
+    R = quat_to_rot(tr.q)
+    if tr.cov_pa is not None:
+        C = tr.cov_pa[np.arange(n)]
+    else:
+        C = np.zeros((n, 6, 6))
+        C[:, [0, 1, 2], [0, 1, 2]] = tr.sigma[:, 0:3] ** 2
+        C[:, [3, 4, 5], [3, 4, 5]] = tr.sigma[:, 6:9] ** 2
+    # dtheta is a body-frame error (R = R_hat Exp(dtheta)); about the parent's axes it is R dtheta
+    J = np.zeros((n, 6, 6))
+    J[:, 0:3, 0:3] = np.eye(3)
+    J[:, 3:6, 3:6] = R
+    Cpose = J @ C @ np.swapaxes(J, 1, 2)
+    Pv = np.zeros((n, 3, 3))
+    Pv[:, [0, 1, 2], [0, 1, 2]] = tr.sigma[:, 3:6] ** 2
+    Rt = np.swapaxes(R, 1, 2)
+    v_b = np.einsum("nij,nj->ni", Rt, tr.v)
+    Ctw = np.zeros((n, 6, 6))
+    Ctw[:, 0:3, 0:3] = Rt @ Pv @ R  # NED velocity covariance into the body axes
+    w_b = np.zeros((n, 3)) if omega is None else np.asarray(omega, dtype=float)
+    Ctw[:, [3, 4, 5], [3, 4, 5]] = omega_var if omega is not None else 0.0
+    p, Rn = tr.p.copy(), R
+    if frames == "ros":
+        T6 = np.zeros((6, 6))
+        T6[0:3, 0:3] = T6[3:6, 3:6] = _T_EN
+        D6 = np.zeros((6, 6))
+        D6[0:3, 0:3] = D6[3:6, 3:6] = _D_FLU
+        p = p @ _T_EN.T
+        Rn = _T_EN @ R @ _D_FLU
+        Cpose = T6 @ Cpose @ T6.T
+        v_b, w_b = v_b @ _D_FLU.T, w_b @ _D_FLU.T
+        Ctw = D6 @ Ctw @ D6.T
+    elif frames != "ned":
+        raise InputError(f"odometry frames {frames!r}: one of {', '.join(ODOMETRY_FRAMES)}")
+    return p, rot_to_quat(Rn), v_b, w_b, Cpose, Ctw
+
+
+def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2", frames: str = "ned",
+                   rates: dict | None = None, overwrite: bool = False) -> Path:
+    """Estimates as ``nav_msgs/Odometry``, one topic per backend (``/vanav/<backend>/odometry``),
+    with the same transform on ``/tf`` (``tf2_msgs/TFMessage``; child frame suffixed with the
+    backend when there are several). ``frames``: ``"ned"`` (``ned`` / ``base_link_frd``) or
+    ``"ros"`` (REP-105 ``map`` ENU / REP-103 ``base_link`` FLU); see :func:`odometry_messages`.
+    ``rates``: per backend ``(omega (n, 3), variance)`` from :func:`body_rates`; without it the
+    angular rate is unknown (covariance -1 on its diagonal, as ROS marks a field not provided)."""
+    parent, child = ODOMETRY_FRAMES.get(frames, (None, None))
+    if parent is None:
+        raise InputError(f"odometry frames {frames!r}: one of {', '.join(ODOMETRY_FRAMES)}")
+    with _atomic_bag(path, fmt, overwrite) as (bw, path):
+        w = _Queue(bw)
         Odom = w.T("nav_msgs/msg/Odometry")
         TwC = w.T("geometry_msgs/msg/TwistWithCovariance")
         Tw = w.T("geometry_msgs/msg/Twist")
+        TfS = w.T("geometry_msgs/msg/TransformStamped")
+        Tf = w.T("geometry_msgs/msg/Transform")
+        TfM = w.T("tf2_msgs/msg/TFMessage")
+        Quat = w.T("geometry_msgs/msg/Quaternion")
         for backend, tr in trajectories.items():
             topic = f"/vanav/{backend.replace('-', '_')}/odometry"
-            R = quat_to_rot(tr.q)
+            own_child = child if len(trajectories) == 1 else f"{child}_{backend.replace('-', '_')}"
+            omega, var = (rates or {}).get(backend, (None, 0.0))
+            p, q, v_b, w_b, Cp, Ct = odometry_messages(tr, frames, omega, var)
+            if omega is None:
+                Ct[:, [3, 4, 5], [3, 4, 5]] = -1.0
             for k in range(len(tr)):
+                if tr.mode[k] == "invalid":
+                    continue
                 t_ns = _ns(tr.t[k], tr.t0_ns)
-                cov = np.zeros((6, 6))
-                if tr.cov_pa is not None:
-                    cov = tr.cov_pa[k]
-                else:
-                    cov[np.arange(3), np.arange(3)] = tr.sigma[k, 0:3] ** 2
-                    cov[np.arange(3, 6), np.arange(3, 6)] = tr.sigma[k, 6:9] ** 2
-                v_b = R[k].T @ tr.v[k]
-                tcov = np.zeros((6, 6))
-                tcov[np.arange(3), np.arange(3)] = tr.sigma[k, 3:6] ** 2
-                twist = TwC(twist=Tw(linear=_vec3(w, v_b), angular=_vec3(w, [0.0, 0.0, 0.0])), covariance=tcov.reshape(36))
+                twist = TwC(twist=Tw(linear=_vec3(w, v_b[k]), angular=_vec3(w, w_b[k])), covariance=Ct[k].reshape(36))
                 w.write(topic, "nav_msgs/msg/Odometry", Odom(
-                    header=w.header(t_ns, frame_id, topic), child_frame_id=child_frame_id,
-                    pose=_pose_cov(w, tr.p[k], tr.q[k], cov), twist=twist), t_ns)
+                    header=w.header(t_ns, parent, topic), child_frame_id=own_child,
+                    pose=_pose_cov(w, p[k], q[k], Cp[k]), twist=twist), t_ns)
+                rot = Quat(x=float(q[k, 1]), y=float(q[k, 2]), z=float(q[k, 3]), w=float(q[k, 0]))
+                tf = TfS(header=w.header(t_ns, parent, "/tf"), child_frame_id=own_child,
+                         transform=Tf(translation=_vec3(w, p[k]), rotation=rot))
+                w.write("/tf", "tf2_msgs/msg/TFMessage", TfM(transforms=[tf]), t_ns)
+        w.flush()
     return path

@@ -35,5 +35,7 @@ def typestore(ros: int = 2):
         pkg, _, msg = name.split("/")
         text = (_MSG_DIR / pkg / "msg" / f"{msg}.msg").read_text()
         types.update(get_types_from_msg(text, name))
+    if "tf2_msgs/msg/TFMessage" not in store.types:  # the ROS1 store lacks it; /tf in Odometry outputs
+        types.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms\n", "tf2_msgs/msg/TFMessage"))
     store.register(types)
     return store
