@@ -80,3 +80,45 @@ def test_run_on_bad_input_exits_2(tmp_path, capsys):
     assert main(["run", str(tmp_path / "nothing"), "-o", str(tmp_path / "o")]) == 2
     assert "no such file or directory" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def _actions(parser, path=()):
+    """Every (command path, action) of the parser and its subcommands."""
+    import argparse
+
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                yield from _actions(sub, path + (name,))
+        else:
+            yield path, a
+
+
+def test_every_option_has_help_and_its_default_shows(capsys):
+    import argparse
+
+    from vanav.cli import build_parser
+
+    seen = 0
+    for path, a in _actions(build_parser()):
+        if isinstance(a, (argparse._HelpAction, argparse._VersionAction)):
+            continue
+        assert a.help, f"vanav {' '.join(path)} {a.option_strings or a.dest}: no help text"
+        seen += 1
+    assert seen > 60
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = capsys.readouterr().out
+    assert "mekf: the real-time filter" in out and "(default: mekf)" in out and "(default: ned)" in out
+    with pytest.raises(SystemExit):
+        main(["sweep", "tune", "--help"])
+    assert "(default: dvl,tag_pos,tag_yaw)" in capsys.readouterr().out
+
+
+def test_version_and_debug_anywhere(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.strip() == f"vanav {vanav.__version__}"
+    for argv in (["--debug", "info", str(tmp_path / "none")], ["info", str(tmp_path / "none"), "--debug"]):
+        assert main(argv) == 2  # bad input stays one line, --debug or not
+        assert "no such file or directory" in capsys.readouterr().err

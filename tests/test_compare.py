@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import math
+import re
+import warnings
 
 import numpy as np
 import pytest
@@ -144,9 +146,12 @@ def test_compare_needs_a_reference_and_known_backends():
 
 
 @pytest.mark.slow
-def test_a_dask_sweep_gives_the_serial_numbers():
+def test_a_dask_sweep_gives_the_serial_numbers(capfd):
     serial = montecarlo("exp2", 2, ("mekf", "batch"), t_end=50.0, scheduler="serial")
     dask = montecarlo("exp2", 2, ("mekf", "batch"), t_end=50.0, workers=2)
+    err = capfd.readouterr().err
+    assert re.search(r"dask dashboard: http://127\.0\.0\.1:\d+/status", err), err  # its address, on a free port
+    assert "already in use" not in err
     for b in ("mekf", "batch"):
         for m in ("pos_rmse_m", "nees_mean", "yaw_rmse_deg"):
             np.testing.assert_array_equal(serial.metric(b, m), dask.metric(b, m))
@@ -160,7 +165,13 @@ def test_a_dask_sweep_gives_the_serial_numbers():
 def test_tuning_lowers_the_rmse_and_writes_a_loadable_suite(tmp_path):
     missions = [MissionSpec("exp2", 0, t_end=60.0)]
     check = [MissionSpec("exp2", 1, t_end=60.0), MissionSpec("exp2", 2, t_end=60.0)]
-    res = tune(missions, check, params=("dvl",), scales=(0.5, 1.0, 4.0), rounds=1, scheduler="serial")
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        res = tune(missions, check, params=("dvl",), scales=(0.5, 1.0, 4.0), rounds=1, scheduler="serial")
+    tried = [v["dvl"] for v, _, _ in res.history]
+    on_edge = res.best["dvl"] in (min(tried), max(tried))
+    assert ("dvl" in res.edges) == on_edge
+    assert any("value tried" in str(w.message) and "optimum may lie beyond" in str(w.message) for w in rec) == on_edge
     start_rmse = next(r for v, r, n in res.history if v == res.start)
     assert res.best_rmse <= start_rmse and len(res.history) == 3
     assert set(res.check) == {"exp2:1", "exp2:2"}

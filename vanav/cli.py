@@ -7,6 +7,7 @@ Exit status: 0 success, 2 bad input (one line naming the file, row, column, topi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import sys
@@ -202,6 +203,10 @@ def _cmd_eval(args) -> int:
     if isinstance(ref, Trajectory):
         ref = ref.as_table()
     est, ref = on_one_clock(est, t0_est, ref, t0_ref)
+    if est.t.size and est.t[0] > 1e6:  # epoch seconds: report and plot from the estimate's start
+        shift = float(np.floor(est.t[0]))
+        est = dataclasses.replace(est, t=est.t - shift)
+        ref = Table(ref.columns, np.column_stack([ref.t - shift, ref.data[:, 1:]]))
     if not args.max_diff > 0:
         raise InputError(f"--max-diff {args.max_diff:g}: must be > 0 seconds")
     rep = evaluate(est, ref, align=args.align, max_diff=args.max_diff, rpe_delta_m=args.rpe_delta)

@@ -15,9 +15,9 @@ from typing import Sequence
 
 import numpy as np
 
-from vanav.dataset import Dataset
+from vanav.dataset import Dataset, check_imu_axes
 from vanav.errors import DataWarning, InputError
-from vanav.geometry import euler_to_quat, euler_to_rot, quat_to_rot, rot_to_euler
+from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel
 from vanav.runstats import StreamCounts
 from vanav.streams import STREAMS, validate_rows
@@ -65,64 +65,6 @@ def prepare(ds: Dataset) -> Dataset:
         ds = dataclasses.replace(ds, faults=[*ds.faults, *new], **streams)
     check_imu_axes(ds)
     return complete_suite(ds)
-
-
-#: a window of IMU data is still or slow when its mean angular rate and the spread of its
-#: specific-force norm are below these
-STILL_RATE_RAD_S, STILL_FORCE_SPREAD = 0.1, 0.5
-
-
-def _axis_rotations() -> list[np.ndarray]:
-    """The 24 rotations that map axes onto axes, the identity and roll 180 deg (FLU -> FRD) first."""
-    out = []
-    for rpy in [(0, 0, 0), (180, 0, 0)] + [(r, p, y) for r in (0, 90, 180, 270) for p in (0, 90, 180, 270)
-                                           for y in (0, 90, 180, 270)]:
-        R = euler_to_rot(*np.radians(rpy))
-        R = np.round(R)
-        if not any(np.array_equal(R, o) for o in out):
-            out.append(R)
-    return out
-
-
-def check_imu_axes(ds: Dataset) -> None:
-    """Stop with one line when the IMU's specific force, rotated into the body frame by ``[imu]
-    rotation_rpy_deg``, does not point up against gravity (``f_z ~ -g`` in FRD) over the first
-    still or slow second: a REP-103 IMU (FLU, ``+9.81`` on z at rest), gravity removed by the
-    driver, or units of g. The line suggests the rotation or unit that fits."""
-    imu = ds.imu
-    t = imu.t
-    if t.size < 10:
-        return
-    rate = 1.0 / float(np.median(np.diff(t)))
-    n = max(1, int(round(rate)))  # one second of samples
-    m = min(t.size // n, 60)
-    if m == 0:
-        return
-    R = ds.suite.imu.R_imu_to_body
-    f = (imu[["ax", "ay", "az"]][: m * n] @ R.T).reshape(m, n, 3)
-    w = (imu[["wx", "wy", "wz"]][: m * n] @ R.T).reshape(m, n, 3)
-    spread = np.std(np.linalg.norm(f, axis=2), axis=1)
-    still = (np.mean(np.linalg.norm(w, axis=2), axis=1) < STILL_RATE_RAD_S) & (spread < STILL_FORCE_SPREAD)
-    k = int(np.argmax(still)) if np.any(still) else int(np.argmin(spread))
-    fb = np.mean(f[k], axis=0)
-    g = float(np.linalg.norm(fb))
-    where = f"{ds.source or ds.name}: imu (t = {t[k * n]:.1f}..{t[min((k + 1) * n, t.size) - 1]:.1f} s)"
-    if g < 2.0:
-        unit = " (units of g? vanav reads m/s^2)" if 0.6 < g < 1.4 else " (the driver removed gravity? vanav needs the specific force, gravity included)"
-        raise InputError(f"{where}: the specific force averages {g:.2f} m/s^2 while still or slow, not about 9.8{unit}")
-    if g > 30.0:
-        raise InputError(f"{where}: the specific force averages {g:.4g} m/s^2 while still or slow, not about 9.8 "
-                         "(units of mg or raw counts? vanav reads m/s^2)")
-    if fb[2] < -0.7 * g:
-        return
-    best = min(_axis_rotations(), key=lambda A: float(np.linalg.norm(A @ fb - np.array([0.0, 0.0, -g]))))
-    rpy = np.degrees(rot_to_euler(best @ R))
-    fix = "[" + ", ".join(f"{v:g}" for v in np.round(rpy, 6) + 0.0) + "]"
-    flu = " (REP-103 FLU axes: the rotation FLU -> FRD)" if np.allclose(best, np.diag([1.0, -1.0, -1.0])) else ""
-    frame = f", frame_id {ds.recording.imu_frame_id!r}" if getattr(ds.recording, "imu_frame_id", "") else ""
-    raise InputError(f"{where}{frame}: specific force [{fb[0]:.2f}, {fb[1]:.2f}, {fb[2]:.2f}] m/s^2 in the body frame "
-                     f"while still or slow; vanav's body frame is FRD (z down, f_z about -9.8 at rest): "
-                     f"set [imu] rotation_rpy_deg = {fix}{flu}")
 
 
 def imu_segments(ds: Dataset) -> list[tuple[float, float]]:

@@ -113,7 +113,7 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
         color = f"C{i}"
         k = np.clip(np.searchsorted(tr.t, rep.t), 0, len(tr) - 1)
         s_h = np.hypot(tr.sigma[k, 0], tr.sigma[k, 1])
-        axes[0].plot(rep.t, 100.0 * np.maximum(rep.e_p, 1e-3), color=color, lw=1.2, label=f"{label}: e_p")
+        axes[0].plot(rep.t, 100.0 * np.maximum(rep.e_p, 1e-4), color=color, lw=1.2, label=f"{label}: e_p")
         if np.any(np.isfinite(s_h)):
             axes[0].plot(rep.t, 300.0 * s_h, color=color, lw=0.8, ls="--", label=f"{label}: 3 sigma")
         axes[1].plot(rep.t, np.degrees(rep.e_psi), color=color, lw=1.2, label=f"{label}: e_psi")
@@ -131,7 +131,11 @@ def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
     axes[0].set_yscale("log")  # ticks at 1, 2, 5 of each decade: centimetres and metres both readable
     axes[0].yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
     axes[0].yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
-    axes[0].set_ylim(bottom=max(0.1, axes[0].get_ylim()[0]))
+    lows = [np.nanpercentile(100.0 * rep.e_p, 1) for _, rep in runs.values() if np.any(np.isfinite(rep.e_p))]
+    if lows:  # from the decade below the errors' 1st percentile: the spikes down to zero do not squash the axis
+        axes[0].set_ylim(bottom=10.0 ** np.floor(np.log10(max(min(lows), 1e-3))))
+    if not any(np.any(np.isfinite(rep.nees)) for _, rep in runs.values()):
+        axes[2].text(0.5, 0.5, "no covariance: no NEES", transform=axes[2].transAxes, ha="center", va="center")
     axes[1].set_ylabel("heading error e_psi [deg]")
     lo, hi = chi2_ppf(0.025, 6), chi2_ppf(0.975, 6)
     axes[2].axhline(lo, color="k", lw=0.8, ls=":")

@@ -514,11 +514,12 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
     iu = np.triu_indices(6)
     rows = []
     for s, m in zip(stamps, msgs):
-        p = m.pose.pose.position
-        o = m.pose.pose.orientation
+        with_cov = hasattr(m.pose, "covariance")  # PoseWithCovarianceStamped; a PoseStamped has none
+        pose = m.pose.pose if with_cov else m.pose
+        p, o = pose.position, pose.orientation
         t_vec = np.array([p.x, p.y, p.z])
         q = np.array([o.w, o.x, o.y, o.z])
-        cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6)
+        cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6) if with_cov else np.zeros((6, 6))
         if topics.tag_pose_convention == "bundle_in_camera":
             R = quat_to_rot(q / np.linalg.norm(q))
             t_vec = -R.T @ t_vec
