@@ -147,6 +147,9 @@ def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:
     return np.diag((init or InitialStateConfig()).sigmas() ** 2)
 
 
+_NO_EVENTS = Events(0)  # a sample without aids (most of them): nothing to pack
+
+
 class Mekf:
     """The MEKF for streaming use: one :meth:`step` per IMU sample.
 
@@ -237,7 +240,7 @@ class Mekf:
             self.counts["imu_bad_interval"] += 1
             return
         aids = list(aids)
-        ev = Events.pack(aids, [self.config.gate_threshold(a.name, a.dim) for a in aids])
+        ev = Events.pack(aids, [self.config.gate_threshold(a.name, a.dim) for a in aids]) if aids else _NO_EVENTS
         nsub = 1
         if h > self.config.max_imu_dt_s:
             nsub = int(math.ceil(h / self.config.max_imu_dt_s))

@@ -17,9 +17,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vanav.filters.mekf import Mekf
-from vanav.models import Aid
+from vanav.models import Aid, GravityAid
 
 __all__ = ["RealtimeMekf"]
+
+#: the order aids of one instant are stacked in (as the replay stacks them)
+PRIORITY = {"tag_position": 0, "tag_heading": 1, "gnss": 2, "position": 3, "gravity": 4, "dvl": 5}
+#: an aid at ``t`` belongs to the first IMU sample at or after ``t - PLACE_TOL_S`` (as the replay places it)
+PLACE_TOL_S = 1e-9
 
 
 @dataclass
@@ -29,6 +34,7 @@ class _Slot:
     w: np.ndarray
     aids: list = field(default_factory=list)
     before: tuple | None = None  # filter snapshot before this sample was stepped
+    after: tuple | None = None  # (posterior x, posterior P) of this sample once stepped
 
 
 def _snapshot(m: Mekf) -> tuple:
@@ -48,10 +54,15 @@ class RealtimeMekf:
     """Feed a :class:`Mekf` with :meth:`add_imu` (body-frame samples) and :meth:`add_aid`.
 
     The filter's estimate is that of the last IMU sample processed (one sample behind the
-    newest, whose interval is not known yet).
+    newest, whose interval is not known yet); :meth:`current` gives the estimate at the newest
+    sample at once. Aids of one instant are stacked in the replay's order; with
+    ``stack_gravity`` the gravity reference is stacked with every absolute aid as the replay does
+    (``[mekf] gravity_aid``), so that the same inputs give the replay's estimate to rounding.
+    ``on_final(t, x, P)`` is called for each sample once no late aid can change it any more (it
+    left the late window), in time order; :meth:`flush` finalises the rest.
     """
 
-    def __init__(self, mekf: Mekf, late_window_s: float | None = None):
+    def __init__(self, mekf: Mekf, late_window_s: float | None = None, stack_gravity: bool = False, on_final=None):
         self.mekf = mekf
         self.late_window_s = mekf.config.late_window_s if late_window_s is None else float(late_window_s)
         self._done: deque[_Slot] = deque()  # stepped samples inside the window
@@ -59,6 +70,50 @@ class RealtimeMekf:
         self._early: list[tuple[float, Aid]] = []  # aids newer than the newest IMU sample
         self.dropped_late = 0
         self.rolled_back = 0
+        cfg = mekf.config
+        self._gravity = None
+        if stack_gravity and cfg.gravity_aid != "never":
+            self._gravity = (cfg.gravity_aid == "always", cfg.gravity_sigma ** 2)
+        self.on_final = on_final
+
+    def _place(self, slot: "_Slot", aid: Aid) -> None:
+        slot.aids.append(aid)
+        if self._gravity is not None and (aid.absolute or self._gravity[0]) \
+                and not any(a.name == "gravity" for a in slot.aids):
+            slot.aids.append(GravityAid(self._gravity[1]))
+
+    def _step(self, slot: "_Slot", t_next: float) -> None:
+        slot.aids.sort(key=lambda a: PRIORITY.get(a.name, 9))  # stable: time order within a sensor
+        slot.before = _snapshot(self.mekf)
+        self.mekf.t = slot.t
+        self.mekf.step(slot.f, slot.w, t_next - slot.t, slot.aids)
+        slot.after = (self.mekf.posterior_x.copy(), self.mekf.posterior_P.copy())
+        self._done.append(slot)
+
+    def _finalise(self, slot: "_Slot") -> None:
+        if self.on_final is not None and slot.after is not None:
+            self.on_final(slot.t, *slot.after)
+
+    def flush(self) -> None:
+        """Finalise every stepped sample still inside the late window (at the end of a run)."""
+        while self._done:
+            self._finalise(self._done.popleft())
+
+    def current(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(t, x, P)``: the estimate at the newest IMU sample, with the aids already known for
+        it (the prediction from the sample before, updated by a copy of the filter if it has any)."""
+        slot = self._pending
+        if slot is None:
+            return self.mekf.t, self.mekf.x.copy(), self.mekf.P.copy()
+        if not slot.aids:
+            return slot.t, self.mekf.x.copy(), self.mekf.P.copy()
+        snap = _snapshot(self.mekf)
+        aids = sorted(slot.aids, key=lambda a: PRIORITY.get(a.name, 9))
+        self.mekf.t = slot.t
+        self.mekf.step(slot.f, slot.w, 1e-6, aids)
+        out = (slot.t, self.mekf.posterior_x.copy(), self.mekf.posterior_P.copy())
+        _restore(self.mekf, snap)
+        return out
 
     def add_imu(self, t: float, f_b, w_b) -> None:
         """A new IMU sample at time ``t``; steps the previous one."""
@@ -67,25 +122,21 @@ class RealtimeMekf:
             if not t > self._pending.t:
                 self.mekf.counts["imu_bad_interval"] += 1
                 return
-            slot = self._pending
-            slot.before = _snapshot(self.mekf)
-            self.mekf.t = slot.t
-            self.mekf.step(slot.f, slot.w, t - slot.t, slot.aids)
-            self._done.append(slot)
+            self._step(self._pending, t)
             while self._done and self._done[0].t < t - self.late_window_s:
-                self._done.popleft()
+                self._finalise(self._done.popleft())
         self._pending = _Slot(t, np.asarray(f_b, dtype=float), np.asarray(w_b, dtype=float))
         keep = []
         for ta, aid in self._early:
             if ta <= t:
-                self._pending.aids.append(aid)
+                self._place(self._pending, aid)
             else:
                 keep.append((ta, aid))
         self._early = keep
 
     def add_aid(self, t: float, aid: Aid) -> bool:
         """An aid measured at time ``t``. Returns False if it came too late and was dropped."""
-        t = float(t)
+        t = float(t) - PLACE_TOL_S
         if self._pending is None or t > self._pending.t:
             self._early.append((t, aid))
             return True
@@ -94,7 +145,7 @@ class RealtimeMekf:
         if j == len(times):
             prev = times[-1] if times else -np.inf
             if t > prev:
-                self._pending.aids.append(aid)
+                self._place(self._pending, aid)
                 return True
             self.dropped_late += 1
             return False
@@ -104,15 +155,12 @@ class RealtimeMekf:
         # roll back to sample j and re-run the window with the aid in place
         slots = list(self._done)[j:]
         _restore(self.mekf, slots[0].before)
-        slots[0].aids.append(aid)
+        self._place(slots[0], aid)
         for _ in range(len(slots)):
             self._done.pop()
         nxt = [s.t for s in slots[1:]] + [self._pending.t]
         for slot, t_next in zip(slots, nxt):
-            slot.before = _snapshot(self.mekf)
-            self.mekf.t = slot.t
-            self.mekf.step(slot.f, slot.w, t_next - slot.t, slot.aids)
-            self._done.append(slot)
+            self._step(slot, t_next)
         self.rolled_back += 1
         return True
 

@@ -21,10 +21,10 @@ from vanav.trajectory import Trajectory
 
 from vanav.filters import _core as core
 from vanav.filters.mekf import MODE_NAMES, MekfConfig, initial_covariance
+from vanav.filters.realtime import PRIORITY
 
 __all__ = ["run_mekf", "schedule_aids", "initial_state"]
 
-_PRIORITY = {"tag_position": 0, "tag_heading": 1, "gnss": 2, "position": 3, "gravity": 4, "dvl": 5}
 
 
 def schedule_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int = 0, measurements=None):
@@ -39,7 +39,7 @@ def schedule_aids(ds: Dataset, cfg: MekfConfig, t_imu: np.ndarray, k0: int = 0, 
     if cfg.gravity_aid != "never":
         kk = sorted({k for k, a in items if (a.absolute or cfg.gravity_aid == "always")})
         items.extend((k, GravityAid(cfg.gravity_sigma**2)) for k in kk)
-    items.sort(key=lambda ka: (ka[0], _PRIORITY.get(ka[1].name, 9)))
+    items.sort(key=lambda ka: (ka[0], PRIORITY.get(ka[1].name, 9)))
     return items, counts
 
 

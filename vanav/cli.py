@@ -249,6 +249,40 @@ def _cmd_suite_import(args) -> int:
     return EXIT_OK
 
 
+def _cmd_live(args) -> int:
+    from vanav.live.app import LiveOptions, parse_source, run_live  # pymavlink loads only for live
+
+    if args.speed is not None and not (args.speed > 0 and np.isfinite(args.speed)):
+        raise InputError(f"--speed {args.speed:g}: must be > 0")
+    if args.duration is not None and not args.duration > 0:
+        raise InputError(f"--duration {args.duration:g}: must be > 0 seconds")
+    replay = None
+    if args.replay:
+        replay = load(args.replay, suite=args.suite)
+        suite = replay.suite
+    else:
+        if not args.suite:
+            raise InputError("vanav live: give --suite SUITE.toml (the vessel's sensors), or --replay DATASET_OR_BAG")
+        if not args.imu:
+            raise InputError("vanav live: give --imu mavlink:udpin:HOST:PORT")
+        parse_source(args.imu, "imu")
+        if args.dvl:
+            parse_source(args.dvl, "dvl")
+        suite = load_suite(args.suite)
+    if args.record:
+        from vanav.io.outputs import claim_bag
+
+        if not str(args.record).endswith(".mcap"):
+            raise InputError(f"--record {args.record}: the recording is an MCAP file (name it *.mcap)")
+        claim_bag(args.record)
+    opts = LiveOptions(suite=suite, imu=args.imu, dvl=args.dvl, record=args.record, mavlink_out=args.mavlink_out,
+                       duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet)
+    rt = run_live(opts)
+    if rt.rt is None:
+        print("vanav live: the filter did not start (no [initial_state] and no accepted tag pose)", file=sys.stderr)
+    return EXIT_OK
+
+
 def _cmd_suite_show(args) -> int:
     print(describe_suite(load_suite(args.suite_file)))
     return EXIT_OK
@@ -490,6 +524,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--suite", help="suite.toml with [site] origin_* (for a NavSatFix reference)")
     e.add_argument("-o", "--output", help="folder for eval.md, eval.csv and eval.png (default: print only)")
     e.set_defaults(func=_cmd_eval)
+
+    lv = command("live", "the navigation system on the vehicle: the sensors' protocols in, ODOMETRY out, a recording",
+                 suite_opt)
+    lv.add_argument("--imu", help="the IMU: mavlink:udpin:HOST:PORT (HIGHRES_IMU, SCALED_IMU or RAW_IMU)")
+    lv.add_argument("--dvl", help="the DVL: a50:HOST[:PORT] (Water Linked A50 TCP JSON, port 16171 by default)")
+    lv.add_argument("--record", help="record every input and the estimate to this MCAP file (vanav run replays it)")
+    lv.add_argument("--mavlink-out", help="send ODOMETRY to udpout:HOST:PORT (the autopilot's external navigation)")
+    lv.add_argument("--duration", type=float, help="stop after this many seconds (default: at SIGINT / SIGTERM)")
+    lv.add_argument("--replay", help="play this dataset or bag through simulated devices on 127.0.0.1 instead of "
+                                     "sensors")
+    lv.add_argument("--speed", type=float, default=None, help="replay speed (default: 1, real time)")
+    lv.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    lv.set_defaults(func=_cmd_live)
 
     i = command("info", "validate an input and summarise it: streams, bag topics, the effective suite", suite_opt)
     i.add_argument("input", help="dataset directory or ROS bag")

@@ -1,0 +1,212 @@
+"""vanav live: the sensors' own protocols on 127.0.0.1, the live MEKF against the offline replay,
+the recording, the ODOMETRY a navigation system receives, and the faults a boat sees.
+
+Every device here is a simulated one playing a simulated mission over loopback; every loop is
+bounded in time (the replays run a few times faster than real time)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+import vanav
+from vanav.live.a50 import A50Client, Counts, SimulatedA50, parse_report, report_json
+from vanav.live.app import LiveOptions, run_live
+from vanav.live.devices import ReplayClock, free_udp_port
+from vanav.live.mav import MavlinkImu, OdometryListener, SimulatedImu, imu_from_message
+
+pytestmark = pytest.mark.filterwarnings("ignore::vanav.DataWarning")
+
+
+@pytest.fixture(scope="module")
+def mission():
+    """12 s of exp2 with the approach to the tags: DVL throughout, tag poses from about 35 s."""
+    return vanav.simulate("exp2", seed=4).between(33.0, 45.0)
+
+
+# -- the A50 protocol ------------------------------------------------------------------------
+def test_a50_velocity_reports_are_parsed_and_bad_lines_counted():
+    c = Counts()
+    line = report_json(1_700_000_000_123_456, [0.5, -0.1, 0.02], True, 3.2)
+    rep = parse_report(line, c)
+    assert rep.t_us == 1_700_000_000_123_456 and rep.velocity_valid and rep.altitude == 3.2
+    np.testing.assert_array_equal(rep.v, [0.5, -0.1, 0.02])
+    assert len(rep.beams) == 4 and rep.covariance.shape == (3, 3)
+    obj = json.loads(line)
+    obj["new_field_of_a_newer_firmware"] = 1
+    assert parse_report(json.dumps(obj), c) is not None and c.unknown_fields == 1
+    for bad in ('{"type": "velocity", "vx": 0.1', "not json", "[1, 2]", json.dumps(dict(obj, vx="fast")),
+                json.dumps(dict(obj, time_of_validity=1.5))):
+        assert parse_report(bad, c) is None
+    assert c.malformed == 5
+    assert parse_report(json.dumps(dict(obj, vy=float("nan"))).replace("NaN", "NaN"), c) is None and c.nonfinite == 1
+    assert parse_report('{"type": "position_local", "x": 1.0}', c) is None and c.ignored == 1
+    assert c.reports == 2
+
+
+def test_the_a50_client_reconnects_after_a_drop_and_survives_garbage(mission):
+    d = mission.dvl
+    rows = np.column_stack([d.t, d[["vx", "vy", "vz"]], d["valid"], d["altitude"]])
+    clock = ReplayClock(rows[0, 0], speed=8.0)
+    drop_t = rows[len(rows) // 2, 0]
+    srv = SimulatedA50(rows, mission.t0_ns, clock, faults={"drop_at": [drop_t], "garbage_every": 7}).start()
+    got = []
+    cl = A50Client("127.0.0.1", srv.port, lambda r, a: got.append(r)).start()
+    try:
+        assert srv.done.wait(10.0)
+        time.sleep(0.3)
+    finally:
+        cl.stop()
+        srv.stop()
+    assert cl.counts.connects >= 2 and cl.counts.drops >= 1  # dropped and back
+    assert cl.counts.malformed >= len(got) // 7 - 1
+    t_us = np.array([r.t_us for r in got])
+    expect = (mission.t0_ns + np.round(rows[:, 0] * 1e9).astype(np.int64)) // 1000
+    assert set(t_us) <= set(expect) and len(got) >= len(rows) - 25  # what the drop cost, nothing else
+    i = np.searchsorted(expect, t_us)
+    np.testing.assert_allclose(np.array([r.v for r in got]), rows[i, 1:4], rtol=0, atol=1e-15)
+
+
+# -- MAVLink ---------------------------------------------------------------------------------
+def test_mavlink_imu_messages_in_si_units():
+    from pymavlink.dialects.v20 import common as m
+
+    hi = m.MAVLink_highres_imu_message(123, 0.1, 0.2, -9.8, 0.01, 0.02, 0.03, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    t, f, w = imu_from_message(hi)
+    assert t == 123 and np.allclose(f, [0.1, 0.2, -9.8], atol=1e-6) and np.allclose(w, [0.01, 0.02, 0.03], atol=1e-8)
+    sc = m.MAVLink_scaled_imu_message(5, 10, -20, -1000, 5, -6, 7, 0, 0, 0, 0)  # mG, mrad/s
+    t, f, w = imu_from_message(sc)
+    assert t == 5000 and np.allclose(f, [0.0980665, -0.196133, -9.80665]) and np.allclose(w, [0.005, -0.006, 0.007])
+    assert imu_from_message(m.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 3)) is None
+
+
+def test_imu_samples_over_mavlink_arrive_as_float32_of_the_mission(mission):
+    rows = mission.imu.data[:500]
+    port = free_udp_port()
+    got = []
+    src = MavlinkImu(f"udpin:127.0.0.1:{port}", lambda t, f, w, a: got.append((t, f, w))).start()
+    sim = SimulatedImu(rows, mission.t0_ns, ReplayClock(rows[0, 0], speed=5.0), port, faults={"garbage_every": 50})
+    try:
+        sim.start()
+        assert sim.done.wait(10.0)
+        time.sleep(0.3)
+    finally:
+        sim.stop()
+        src.stop()
+    assert len(got) == len(rows) and src.counts["bad"] >= 5
+    f = np.array([g[1] for g in got])
+    np.testing.assert_array_equal(f, rows[:, 1:4].astype(np.float32).astype(float))
+    t = np.array([g[0] for g in got])
+    np.testing.assert_array_equal(t, (mission.t0_ns + np.round(rows[:, 0] * 1e9).astype(np.int64)) // 1000)
+
+
+# -- the live system -------------------------------------------------------------------------
+def _live(mission, tmp_path, speed=3.0, faults=None, name="rec.mcap"):
+    listener = OdometryListener().start()
+    try:
+        rt = run_live(LiveOptions(suite=mission.suite, replay=mission, speed=speed, record=str(tmp_path / name),
+                                  mavlink_out=f"udpout:127.0.0.1:{listener.port}", status=False, faults=faults))
+        time.sleep(0.3)
+    finally:
+        listener.stop()
+    return rt, listener.messages
+
+
+@pytest.fixture(scope="module")
+def live_run(mission, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("live")
+    rt, odo = _live(mission, tmp)
+    return rt, odo, tmp / "rec.mcap"
+
+
+def test_live_estimate_is_the_offline_one_within_a_centimetre(mission, live_run):
+    rt, _, _ = live_run
+    tr = rt.trajectory()
+    off = vanav.run(mission)
+    t = tr.t + (tr.t0_ns - mission.t0_ns) * 1e-9  # the live clock starts at the first IMU sample
+    k = np.searchsorted(off.t, t - 1e-6)
+    assert np.max(np.abs(off.t[k] - t)) < 1e-6 and len(tr) >= len(off) - 2
+    # MAVLink carries float32 samples and microsecond stamps: the only difference from offline
+    assert np.max(np.linalg.norm(off.p[k] - tr.p, axis=1)) < 0.01
+    assert rt.rt.dropped_late == 0 and rt.health.sources["dvl"]["messages"] == len(mission.dvl)
+
+
+def test_the_recording_replays_to_the_live_trajectory(live_run):
+    rt, _, rec = live_run
+    assert rec.is_file() and not rec.with_name(rec.name + ".part").exists()
+    ds = vanav.load(rec)  # with the rec.mcap.suite.toml beside it
+    off = vanav.run(ds)
+    tr = rt.trajectory()
+    k = np.searchsorted(off.t, tr.t - 1e-9)
+    assert np.max(np.abs(off.t[k] - tr.t)) < 1e-9
+    np.testing.assert_allclose(off.x[k], tr.x, rtol=0, atol=1e-9)
+    assert ds.recording is not None and {t for t, *_ in ds.recording.topics} >= {
+        "/adis_imu", "/dvl/data", "/apriltag_bundle_pose", "/vanav/mekf/odometry", "/vanav/health"}
+
+
+def test_odometry_reaches_the_navigation_system(live_run):
+    rt, odo, _ = live_run
+    assert len(odo) > 100
+    tr = rt.trajectory()
+    t_us = (tr.t0_ns // 1000) + np.round(tr.t * 1e6).astype(np.int64)
+    hits = 0
+    for _, m in odo[::25]:
+        assert (m.frame_id, m.child_frame_id, m.estimator_type) == (1, 12, 3)
+        j = int(np.searchsorted(t_us, m.time_usec))
+        if j < len(t_us) and t_us[j] == m.time_usec:
+            hits += 1
+            # the estimate as it was at the sample's arrival: the final one moved by the late tag poses since
+            np.testing.assert_allclose([m.x, m.y, m.z], tr.p[j], atol=0.03)
+            assert abs(abs(np.dot(m.q, tr.q[j])) - 1.0) < 1e-5
+            assert m.pose_covariance[0] > 0 and m.velocity_covariance[0] > 0
+    assert hits > 3
+    rate = len(odo) / (tr.t[-1] - tr.t[0])
+    assert 40.0 < rate < 55.0  # [live] output_rate_hz = 50
+
+
+@pytest.mark.slow
+def test_faults_are_survived_counted_and_nothing_is_lost(mission, tmp_path):
+    d0 = float(mission.dvl.t[len(mission.dvl) // 2])
+    faults = {"dvl": {"drop_at": [d0], "garbage_every": 9}, "imu": {"garbage_every": 200, "gap": (40.0, 41.0)},
+              "camera": {"stall": (41.0, 43.0)}}
+    rt, odo, = _live(mission, tmp_path, speed=3.0, faults=faults)[:2], None
+    rt = rt[0]
+    c = rt.source_counts
+    assert c["dvl"]["drops"] >= 1 and c["dvl"]["connects"] >= 2 and c["dvl"]["malformed"] > 5
+    assert c["imu"]["bad"] > 5
+    tr = rt.trajectory()
+    assert np.all(np.isfinite(tr.x)) and tr.t[-1] > mission.duration - 0.5
+    gap = np.diff(tr.t).max()
+    assert 0.9 < gap < 1.1  # the 1 s IMU gap, bridged
+    off = vanav.run(mission)
+    t = tr.t + (tr.t0_ns - mission.t0_ns) * 1e-9
+    k = np.searchsorted(off.t, t - 1e-6)
+    assert np.max(np.linalg.norm(off.p[k] - tr.p, axis=1)) < 0.5  # the lost data costs accuracy, not the estimate
+    ds = vanav.load(tmp_path / "rec.mcap")  # the recording is complete and reads back
+    assert len(ds.imu) == len(tr) + 1
+
+
+def test_vanav_live_replay_from_the_command_line_stops_on_sigint(tmp_path):
+    mission = vanav.simulate("exp2", seed=4).between(33.0, 60.0)
+    mission.save(tmp_path / "m")
+    rec = tmp_path / "r.mcap"
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.Popen([sys.executable, "-m", "vanav.cli", "live", "--replay", str(tmp_path / "m"), "--speed", "2",
+                             "--record", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+    time.sleep(6.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "vanav live: replaying exp2" in err and "vanav live: health:" in err and f"wrote {rec}" in err
+    assert "vanav live: t " in err  # the status line
+    ds = vanav.load(rec)
+    assert 3.0 < ds.duration < 26.0  # stopped part-way, the recording closed and whole

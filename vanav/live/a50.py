@@ -1,0 +1,250 @@
+"""The Water Linked DVL A50's TCP JSON protocol: the client vanav reads it with, and a simulated
+A50 that speaks it (for tests and ``vanav live --replay``).
+
+The A50 serves newline-terminated JSON objects on TCP port 16171. A ``"type": "velocity"`` report
+holds ``vx, vy, vz`` [m/s] in the DVL's frame (x forward, y right, z down), ``fom`` [m/s],
+``covariance`` (3x3, (m/s)^2), ``altitude`` [m], ``velocity_valid``, ``status``,
+``time_of_validity`` and ``time_of_transmission`` (Unix microseconds) and ``transducers`` (per beam:
+``id, velocity, distance, rssi, nsd, beam_valid``). ``position_local`` (the A50's own dead
+reckoning) and ``response`` objects are not used. A malformed line, an unknown field or a
+non-finite number is counted, never fatal; a dropped connection is retried with backoff.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vanav.models.dvl import A50_BEAMS, _TILT
+
+__all__ = ["A50_PORT", "DvlReport", "parse_report", "A50Client", "SimulatedA50", "report_json"]
+
+A50_PORT = 16171
+_KNOWN = {"time", "vx", "vy", "vz", "fom", "covariance", "altitude", "transducers", "velocity_valid", "status",
+          "format", "type", "time_of_validity", "time_of_transmission"}
+_BEAM_KEYS = ("id", "velocity", "distance", "rssi", "nsd", "beam_valid")
+
+
+@dataclass
+class DvlReport:
+    """One velocity report: ``t_us`` its time of validity (Unix microseconds), the velocity, the
+    A50's own validity, altitude, figure of merit, covariance and beams ``(id, velocity, distance,
+    rssi, nsd, valid)``."""
+
+    t_us: int
+    v: np.ndarray
+    velocity_valid: bool
+    altitude: float
+    fom: float
+    covariance: np.ndarray | None
+    beams: list
+    status: int = 0
+    t_transmit_us: int = 0
+
+
+@dataclass
+class Counts:
+    """What a DVL connection saw: reports, malformed lines, unknown fields, ignored objects,
+    non-finite reports, connections and drops."""
+
+    reports: int = 0
+    malformed: int = 0
+    unknown_fields: int = 0
+    ignored: int = 0
+    nonfinite: int = 0
+    connects: int = 0
+    drops: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _finite(*values) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+
+
+def parse_report(line: bytes | str, counts: Counts) -> DvlReport | None:
+    """One line of the protocol: a :class:`DvlReport`, or None (counted) for anything else."""
+    try:
+        obj = json.loads(line)
+    except (ValueError, UnicodeDecodeError):
+        counts.malformed += 1
+        return None
+    if not isinstance(obj, dict):
+        counts.malformed += 1
+        return None
+    kind = obj.get("type")
+    if kind != "velocity":
+        counts.ignored += 1  # position_local, response, anything newer
+        return None
+    try:
+        v = [obj["vx"], obj["vy"], obj["vz"]]
+        t_us = obj["time_of_validity"]
+        valid = obj.get("velocity_valid", False)
+        altitude = obj.get("altitude", -1.0)
+        fom = obj.get("fom", 0.0)
+        if not isinstance(t_us, int) or isinstance(t_us, bool) or not isinstance(valid, bool) \
+                or not all(_number(x) for x in (*v, altitude, fom)):
+            raise TypeError
+        if not _finite(*v, altitude, fom):
+            counts.nonfinite += 1
+            return None
+        cov = obj.get("covariance")
+        cov = np.asarray(cov, dtype=float) if cov is not None else None
+        if cov is not None and (cov.shape != (3, 3) or not np.all(np.isfinite(cov))):
+            cov = None
+        beams = []
+        for b in obj.get("transducers", []):
+            if not isinstance(b, dict) or any(k not in b for k in _BEAM_KEYS) or not _finite(b["velocity"], b["distance"]):
+                raise TypeError
+            beams.append((int(b["id"]), float(b["velocity"]), float(b["distance"]), float(b["rssi"]), float(b["nsd"]),
+                          bool(b["beam_valid"])))
+    except (KeyError, TypeError, ValueError):
+        counts.malformed += 1
+        return None
+    counts.reports += 1
+    counts.unknown_fields += len(set(obj) - _KNOWN)
+    return DvlReport(int(t_us), np.array(v, dtype=float), valid, float(altitude), float(fom), cov, beams,
+                     int(obj.get("status", 0)) if _finite(obj.get("status", 0)) else 0,
+                     int(obj.get("time_of_transmission", 0)) if _finite(obj.get("time_of_transmission", 0)) else 0)
+
+
+class A50Client:
+    """Reads velocity reports from an A50 at ``host:port`` in a thread; ``on_report(report,
+    arrival_monotonic)`` for each. Reconnects with exponential backoff (0.1 s doubling to 2 s)
+    when the connection fails or drops; :meth:`stop` ends it."""
+
+    def __init__(self, host: str, port: int, on_report, timeout_s: float = 0.5):
+        self.host, self.port = host, int(port)
+        self.on_report = on_report
+        self.timeout_s = timeout_s
+        self.counts = Counts()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="a50-client", daemon=True)
+        self.connected = False
+
+    def start(self) -> "A50Client":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        backoff = 0.1
+        while not self._stop.is_set():
+            try:
+                with socket.create_connection((self.host, self.port), timeout=self.timeout_s) as sock:
+                    sock.settimeout(self.timeout_s)
+                    self.connected = True
+                    self.counts.connects += 1
+                    backoff = 0.1
+                    self._read(sock)
+            except OSError:
+                pass
+            if self.connected:
+                self.counts.drops += 1
+            self.connected = False
+            self._stop.wait(backoff)
+            backoff = min(2.0 * backoff, 2.0)
+
+    def _read(self, sock) -> None:
+        buf = b""
+        while not self._stop.is_set():
+            try:
+                data = sock.recv(65536)
+            except socket.timeout:
+                continue
+            if not data:
+                return  # the A50 closed the connection
+            buf += data
+            *lines, buf = buf.split(b"\n")
+            if len(buf) > 1 << 20:  # a line that never ends
+                self.counts.malformed += 1
+                buf = b""
+            now = time.monotonic()
+            for ln in lines:
+                if ln.strip():
+                    rep = parse_report(ln, self.counts)
+                    if rep is not None:
+                        self.on_report(rep, now)
+
+
+def report_json(t_us: int, v, valid: bool, altitude: float, fom: float = 0.002, cov=None) -> str:
+    """A velocity report as the A50 writes it, with the four beams the velocity implies."""
+    v = np.asarray(v, dtype=float)
+    beams = [{"id": k, "velocity": float(A50_BEAMS[k] @ v), "distance": float(max(altitude, 0.0) / math.cos(_TILT)),
+              "rssi": -40.0, "nsd": -90.0, "beam_valid": bool(valid)} for k in range(4)]
+    cov = np.eye(3) * fom * fom if cov is None else np.asarray(cov)
+    return json.dumps({"time": 100.0, "vx": float(v[0]), "vy": float(v[1]), "vz": float(v[2]), "fom": float(fom),
+                       "covariance": cov.tolist(), "altitude": float(altitude), "transducers": beams,
+                       "velocity_valid": bool(valid), "status": 0, "format": "json_v3.1", "type": "velocity",
+                       "time_of_validity": int(t_us), "time_of_transmission": int(t_us) + 1000})
+
+
+class SimulatedA50:
+    """A TCP server on 127.0.0.1 that plays a dataset's DVL rows as A50 velocity reports, each at
+    its time on ``clock`` (a :class:`vanav.live.devices.ReplayClock`), to one client at a time.
+    ``faults``: ``{"drop_at": [t, ...]}`` closes the connection at those times (the client must
+    reconnect), ``{"garbage_every": n}`` writes a malformed line after every n-th report."""
+
+    def __init__(self, rows: np.ndarray, t0_ns: int, clock, port: int = 0, faults: dict | None = None):
+        self.rows = rows
+        self.t0_ns = t0_ns
+        self.clock = clock
+        self.faults = faults or {}
+        self._srv = socket.create_server(("127.0.0.1", port))
+        self._srv.settimeout(0.2)
+        self.port = self._srv.getsockname()[1]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sim-a50", daemon=True)
+        self.sent = 0
+        self.done = threading.Event()
+
+    def start(self) -> "SimulatedA50":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._srv.close()
+
+    def _run(self) -> None:
+        i = 0
+        drops = sorted(self.faults.get("drop_at", []))
+        every = int(self.faults.get("garbage_every", 0))
+        while i < len(self.rows) and not self._stop.is_set():
+            try:
+                conn, _ = self._srv.accept()
+            except socket.timeout:
+                continue
+            with conn:
+                while i < len(self.rows) and not self._stop.is_set():
+                    row = self.rows[i]
+                    if drops and row[0] >= drops[0]:
+                        drops.pop(0)
+                        break  # the connection drops; the rows until the client is back are lost
+                    if not self.clock.sleep_until(row[0], self._stop):
+                        return
+                    t_us = (self.t0_ns + int(round(row[0] * 1e9))) // 1000
+                    alt = float(row[5]) if row.size > 5 else 1.0
+                    line = report_json(t_us, row[1:4], bool(row[4]), alt) + "\n"
+                    if every and (i + 1) % every == 0:
+                        line += '{"type": "velocity", "vx": 0.1, "vy": \n'
+                    try:
+                        conn.sendall(line.encode())
+                    except OSError:
+                        break
+                    self.sent += 1
+                    i += 1
+        self.done.set()

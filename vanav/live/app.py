@@ -1,0 +1,163 @@
+"""``vanav live``: wire the sources, the runtime and the sinks; run until a signal, the end of a
+replay or ``--duration``; close the recording; report the health."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vanav.errors import InputError
+from vanav.live.a50 import A50_PORT, A50Client
+from vanav.live.mav import MavlinkImu, OdometrySender
+from vanav.live.runtime import LiveRuntime
+
+__all__ = ["LiveOptions", "run_live", "parse_source"]
+
+
+@dataclass
+class LiveOptions:
+    suite: object = None  # a Suite
+    imu: str | None = None  # mavlink:udpin:HOST:PORT
+    dvl: str | None = None  # a50:HOST[:PORT]
+    record: str | None = None
+    mavlink_out: str | None = None
+    duration: float | None = None
+    replay: object = None  # a Dataset to play through simulated devices
+    speed: float = 1.0
+    status: bool = True
+    faults: dict | None = None  # replay: faults of the simulated devices (tests)
+
+
+def parse_source(text: str, kind: str) -> tuple:
+    """``mavlink:udpin:HOST:PORT`` -> ("mavlink", "udpin:HOST:PORT"); ``a50:HOST[:PORT]`` -> ("a50", HOST, PORT)."""
+    scheme, _, rest = text.partition(":")
+    if kind == "imu":
+        if scheme != "mavlink" or not rest.startswith(("udpin:", "udpout:", "tcp:")):
+            raise InputError(f"--imu {text}: give mavlink:udpin:HOST:PORT (the autopilot's MAVLink stream)")
+        return ("mavlink", rest)
+    if scheme != "a50" or not rest:
+        raise InputError(f"--dvl {text}: give a50:HOST[:PORT] (the A50's TCP JSON, port {A50_PORT} by default)")
+    host, _, port = rest.partition(":")
+    try:
+        return ("a50", host, int(port) if port else A50_PORT)
+    except ValueError:
+        raise InputError(f"--dvl {text}: the port is not a number") from None
+
+
+def _replay_suite(ds):
+    """A replayed mission starts where ``vanav run`` would: the suite's state, else the dataset's."""
+    from vanav.geometry import quat_to_euler
+    from vanav.measurements import initial_state, tag_model
+    from vanav.models import ImuModel
+    from vanav.suite import InitialStateConfig
+
+    suite = ds.suite
+    if suite.initial_state is not None and suite.initial_state.has_state:
+        return suite, "initial_state"
+    imu = ImuModel.from_config(suite.imu)
+    f_b, _ = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, source = initial_state(ds, tag_model(ds), f_b)
+    if source != "truth" or k0 != 0:
+        return suite, source
+    init = dataclasses.replace(suite.initial_state or InitialStateConfig(), p_n_m=tuple(map(float, x0[0:3])),
+                               v_n_m_s=tuple(map(float, x0[3:6])),
+                               rpy_deg=tuple(float(v) for v in np.degrees(quat_to_euler(x0[9:13]))),
+                               b_acc=(0.0, 0.0, 0.0), b_gyro=(0.0, 0.0, 0.0))
+    return suite.replace(initial_state=init), "truth"
+
+
+def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
+    """Run the live system; returns the runtime (its health, its final trajectory)."""
+    from vanav.live.devices import ReplayDevices, free_udp_port
+
+    suite = opts.suite
+    devices = None
+    if opts.replay is not None:
+        suite, source = _replay_suite(opts.replay)
+        port = free_udp_port()
+        opts = dataclasses.replace(opts, imu=f"mavlink:udpin:127.0.0.1:{port}")
+        print(f"vanav live: replaying {opts.replay.name} ({opts.replay.duration:.0f} s) at {opts.speed:g}x through "
+              f"simulated devices on 127.0.0.1 (IMU: MAVLink HIGHRES_IMU to UDP {port}; DVL: A50 TCP JSON), "
+              f"starting from {source}", file=out)
+    elif suite.initial_state is not None and suite.initial_state.has_state and suite.initial_state.t_s is not None:
+        print("vanav live: [initial_state] t_s is ignored on a live clock: the state is taken at the first IMU sample",
+              file=out)
+    if opts.imu is None:
+        raise InputError("vanav live: give --imu mavlink:udpin:HOST:PORT (or --replay DATASET)")
+    sink = OdometrySender(opts.mavlink_out) if opts.mavlink_out else None
+    status = (lambda line: print(line, file=out, flush=True)) if opts.status else None
+    rt = LiveRuntime(suite, sink=sink, record=opts.record, status=status,
+                     speed=opts.speed if opts.replay is not None else 1.0)
+    _, url = parse_source(opts.imu, "imu")
+    imu = MavlinkImu(url, rt.imu)
+    dvl = None
+    if opts.replay is not None:
+        devices = ReplayDevices(opts.replay, int(url.rsplit(":", 1)[1]), opts.speed, faults=opts.faults,
+                                on_pose=lambda row, arr, t0=opts.replay.t0_ns: rt.pose(t0 + int(round(row[0] * 1e9)), row[1:], arr))
+        if devices.a50 is not None:
+            dvl = A50Client("127.0.0.1", devices.a50_port, rt.dvl)
+    elif opts.dvl:
+        _, host, port = parse_source(opts.dvl, "dvl")
+        dvl = A50Client(host, port, rt.dvl)
+    stop = threading.Event()
+    old = {}
+
+    def on_signal(signum, frame):
+        stop.set()
+        rt.stop()
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    t_start = time.monotonic()
+    try:
+        imu.start()
+        if dvl is not None:
+            dvl.start()
+        if devices is not None:
+            devices.start()
+
+        def finished():
+            if devices is not None and devices.finished():
+                if not hasattr(finished, "at"):
+                    finished.at = time.monotonic()
+                return time.monotonic() - finished.at > 0.5  # the last datagrams in flight
+            return False
+
+        if opts.duration is not None:
+            timer = threading.Timer(opts.duration, rt.stop)
+            timer.daemon = True
+            timer.start()
+        rt.run(until=finished)
+    finally:
+        if devices is not None:
+            devices.stop()
+        imu.stop()
+        if dvl is not None:
+            dvl.stop()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        path = rt.close()
+        if sink is not None:
+            sink.close()
+    counts = [f"IMU {imu.counts['samples']} samples ({imu.counts['bad']} garbage, {imu.counts['other']} other)"]
+    if dvl is not None:
+        c = dvl.counts
+        counts.append(f"DVL {c.reports} reports ({c.malformed} malformed, {c.nonfinite} non-finite, {c.unknown_fields} "
+                      f"unknown fields, {c.drops} drops, {c.connects} connections)")
+    rt.source_counts = {"imu": dict(imu.counts), "dvl": dataclasses.asdict(dvl.counts) if dvl else {}}
+    print("vanav live: " + "; ".join(counts), file=out)
+    print("vanav live: health: " + rt.health.summary(), file=out)
+    if rt.rt is not None:
+        print(f"vanav live: {len(rt.final)} estimates; late aids applied by rollback {rt.rt.rolled_back}, dropped "
+              f"{rt.rt.dropped_late}; ODOMETRY sent {sink.sent if sink else 0}", file=out)
+    if path is not None:
+        print(f"vanav live: wrote {path} (vanav run {path} replays it)", file=out)
+    return rt

@@ -1,0 +1,543 @@
+"""The navigation system on the vehicle: sources in, the MEKF at every IMU sample, sinks out.
+
+Sources (threads) put what arrives on one queue; the loop here takes it in arrival order:
+
+* an IMU sample is the clock: the filter steps (:class:`~vanav.filters.RealtimeMekf`), and the
+  estimate *at that sample* (the prediction from the previous one, corrected by any aid already
+  known for it) is published at once -- ``ODOMETRY`` at ``[live] output_rate_hz``;
+* a DVL report or a bundle pose becomes an aid by the shared sensor models and acceptance
+  rules, exactly as offline (the same functions build them from the same rows), applied at its
+  own time (a late one by rollback, up to ``[mekf] late_window_s``);
+* a measurement whose clock disagrees with the IMU's by more than ``[live] max_clock_offset_s``
+  is counted and not fused.
+
+Every input is recorded as it arrived (``--record``: MCAP, on the suite's ``[topics]`` in the
+recorded system's types, the ones ``vanav run`` reads) with the MEKF's estimate of each sample
+once final (``/vanav/mekf/odometry``) and the health (``/vanav/health``, ``diagnostic_msgs``):
+``vanav run REC.mcap`` on the recording reproduces the live trajectory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import queue
+import shutil
+import struct
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vanav.dataset import Dataset
+from vanav.errors import InputError
+from vanav.geometry import quat_to_rot, rot_to_euler, euler_to_quat
+from vanav.io.rostypes import typestore
+from vanav.models import ImuModel, TagBundleModel
+from vanav.streams import Table
+from vanav.suite import InitialStateConfig, Suite, save_suite
+
+__all__ = ["LiveConfig", "LiveRuntime", "Health", "imu_cdr"]
+
+_PA = np.array([[0, 1, 2, 9, 10, 11]]).T  # the position and attitude rows of the error state
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """``[live]`` (vanav extension): rates, timeouts, clock tolerance of the live runtime."""
+
+    output_rate_hz: float = 50.0  # ODOMETRY rate (up to the IMU rate)
+    imu_timeout_s: float = 0.1  # a source silent for longer is stale (health)
+    dvl_timeout_s: float = 2.0
+    camera_timeout_s: float = 5.0
+    max_clock_offset_s: float = 0.5  # a measurement further from the IMU's clock is not fused
+    status_every_s: float = 1.0  # the terminal status line
+
+    @classmethod
+    def from_suite(cls, suite: Suite) -> "LiveConfig":
+        from vanav.suite import check_settings, extension_table
+
+        cfg = cls(**extension_table(suite, "live", cls))
+        check_settings("live", cfg, {"output_rate_hz": (0.1, 10000.0), "max_clock_offset_s": (0.001, 3600.0)},
+                       positive=("imu_timeout_s", "dvl_timeout_s", "camera_timeout_s", "status_every_s"))
+        return cfg
+
+
+@dataclass
+class Health:
+    """Per source: messages, last arrival, stale now, rejected, late, clock faults; the mode."""
+
+    sources: dict = field(default_factory=lambda: {k: {"messages": 0, "last": None, "stale": False, "rejected": 0,
+                                                        "late": 0, "clock": 0} for k in ("imu", "dvl", "camera")})
+    mode: str = "waiting"
+    latency_us: list = field(default_factory=list)
+
+    def summary(self) -> str:
+        parts = []
+        for k, s in self.sources.items():
+            parts.append(f"{k} {s['messages']} msgs" + (" STALE" if s["stale"] else "")
+                         + (f", {s['rejected']} rejected" if s["rejected"] else "") + (f", {s['late']} late" if s["late"] else "")
+                         + (f", {s['clock']} off-clock" if s["clock"] else ""))
+        lat = np.asarray(self.latency_us[-20000:])
+        if lat.size:
+            parts.append(f"latency IMU in -> estimate out p50 {np.percentile(lat, 50):.0f} us, p99 {np.percentile(lat, 99):.0f} us")
+        return "; ".join(parts)
+
+
+_IMU_TAIL = np.zeros(4 + 9 + 3 + 9 + 3 + 9)
+_IMU_TAIL[3] = 1.0  # orientation (x, y, z, w) = identity: not provided ...
+_IMU_TAIL[4] = -1.0  # ... as its covariance's first element -1 says (ROS)
+
+
+def imu_cdr(ns: int, frame: str, f, w) -> bytes:
+    """A ``sensor_msgs/msg/Imu`` serialised as ROS 2 CDR (little endian), straight from the
+    numbers: what the type store's serialiser gives, at a fraction of its cost (the IMU is
+    recorded at its full rate). Orientation not provided; covariances unknown (zero)."""
+    name = frame.encode() + b"\x00"
+    head = struct.pack("<4siII", b"\x00\x01\x00\x00", ns // 10**9, ns % 10**9, len(name)) + name
+    pad = (-(len(head) - 4)) % 8  # float64 fields align to 8 from after the encapsulation header
+    tail = _IMU_TAIL.copy()
+    tail[13:16] = w
+    tail[25:28] = f
+    return head + b"\x00" * pad + tail.tobytes()
+
+
+class _Recorder:
+    """Inputs and outputs into an MCAP file, chunk by chunk (a crash loses at most the open chunk).
+    Written as ``PATH.part/`` and moved to ``PATH`` when closed."""
+
+    def __init__(self, path: Path, suite: Suite):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        from vanav.io.outputs import claim_bag
+
+        self.path = claim_bag(path)
+        self.part = self.path.with_name(self.path.name + ".part")
+        if self.part.exists():
+            raise InputError(f"{self.part}: exists (an interrupted recording?); move it away first")
+        self.store = typestore(2)
+        self.T = self.store.types
+        self.w = Writer(self.part, version=8, storage_plugin=StoragePlugin.MCAP)
+        self.w.open()
+        self.conns: dict = {}
+        self.topics = suite.topics
+        self.lock = threading.Lock()
+
+    def header(self, ns: int, frame: str):
+        return self.T["std_msgs/msg/Header"](stamp=self.T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                             frame_id=frame)
+
+    def vec(self, v):
+        return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+    def write(self, topic: str, kind: str, msg, ns: int) -> None:
+        self.write_raw(topic, kind, self.store.serialize_cdr(msg, kind), ns)
+
+    def write_raw(self, topic: str, kind: str, data: bytes, ns: int) -> None:
+        with self.lock:
+            if topic not in self.conns:
+                self.conns[topic] = self.w.add_connection(topic, kind, typestore=self.store)
+            self.w.write(self.conns[topic], ns, data)
+
+    def close(self, suite: Suite) -> Path:
+        with self.lock:
+            self.w.close()
+        (inner,) = self.part.glob("*.mcap")
+        os.replace(inner, self.path)
+        shutil.rmtree(self.part, ignore_errors=True)
+        save_suite(suite, Path(str(self.path) + ".suite.toml"))
+        from vanav.io.outputs import record_outputs
+
+        record_outputs(self.path.parent, [self.path.name, self.path.name + ".suite.toml"])
+        return self.path
+
+
+class LiveRuntime:
+    """The live loop. Feed it with :meth:`imu`, :meth:`dvl` and :meth:`pose` (from any thread;
+    sources do), run :meth:`run` until :meth:`stop`. ``sink`` (an :class:`OdometrySender`) gets
+    the estimate; ``record`` is the MCAP path or None."""
+
+    def __init__(self, suite: Suite, sink=None, record: str | os.PathLike | None = None, status=None,
+                 mekf_config=None, speed: float = 1.0):
+        from vanav.filters import MekfConfig
+
+        self.suite = suite
+        self.cfg = LiveConfig.from_suite(suite)
+        self.mekf_cfg = mekf_config or MekfConfig.from_suite(suite)
+        self.imu_model = ImuModel.from_config(suite.imu)
+        self.tags = TagBundleModel.from_config(suite.tags, suite.camera) if suite.tags else None
+        self.q: queue.Queue = queue.Queue()
+        self.sink = sink
+        self.status = status  # a callable taking one status line, or None
+        self.recorder = _Recorder(Path(record), suite) if record else None
+        self.health = Health()
+        self.rt = None
+        self.t0_us: int | None = None
+        self._stop = threading.Event()
+        self._buffer: list = []  # IMU samples before the filter starts
+        self._poses: list = []
+        self.final: list = []  # (t, x, P-diagonal blocks) of each sample once final
+        self._final_cov: list = []
+        self.init_source = ""
+        self._next_out = -math.inf
+        self._next_rec = -math.inf
+        self._next_status = 0.0
+        self._last_imu = None  # (t_us, arrival)
+        self._x0_t = None
+        self.x0 = None
+        self._tag_seen_t = -math.inf
+        self.t_last = None
+        self.speed = float(speed)
+        self._imu_seen = None
+        self._arrived: dict = {}
+
+    # -- sources call these (any thread) -----------------------------------------------------
+    def imu(self, t_us: int, f, w, arrival: float) -> None:
+        self._imu_seen = (int(t_us), arrival)  # the IMU clock at an arrival time, for the clock check
+        self._arrived["imu"] = arrival
+        self.q.put(("imu", int(t_us), np.asarray(f, float), np.asarray(w, float), arrival))
+
+    def dvl(self, report, arrival: float) -> None:
+        self._arrived["dvl"] = arrival
+        self.q.put(("dvl", report, arrival, self._imu_clock(arrival)))
+
+    def pose(self, stamp_ns: int, row, arrival: float) -> None:
+        """A bundle pose ``[x, y, z, qw, qx, qy, qz, n_tags(, cov 21)]`` (``T_cam^tag``) exposed at ``stamp_ns``."""
+        self._arrived["camera"] = arrival
+        self.q.put(("pose", int(stamp_ns), np.asarray(row, float), arrival, self._imu_clock(arrival)))
+
+    def _imu_clock(self, arrival: float) -> int | None:
+        """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""
+        seen = self._imu_seen
+        if seen is None:
+            return None
+        return seen[0] + int((arrival - seen[1]) * self.speed * 1e6)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self, until=None) -> None:
+        """Process until :meth:`stop` (or ``until()`` is true and the queue is drained)."""
+        while True:
+            try:
+                item = self.q.get(timeout=0.02)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                getattr(self, "_on_" + item[0])(*item[1:])
+            now = time.monotonic()
+            self._check_health(now)
+            if now >= self._next_status:
+                self._next_status = now + self.cfg.status_every_s
+                line = self.status_line()
+                if self.status is not None:
+                    self.status(line)
+                if self.recorder is not None:
+                    self._write_health()
+            if self._stop.is_set() or (until is not None and item is None and until()):
+                break
+
+    def close(self) -> Path | None:
+        """Finalise the estimate, close the recording (moved into place), return its path."""
+        if self.rt is not None:
+            self.rt.flush()
+        if self.recorder is None:
+            return None
+        self._write_health()
+        suite = self.suite
+        if self.t0_us is not None:
+            suite = suite.replace(dataset=dataclasses.replace(suite.dataset, t0_ns=self.t0_us * 1000))
+            if self._x0_t is not None:
+                x0 = self.x0
+                init = suite.initial_state or InitialStateConfig()
+                init = dataclasses.replace(init, t_s=float(self._x0_t), p_n_m=tuple(map(float, x0[0:3])),
+                                           v_n_m_s=tuple(map(float, x0[3:6])),
+                                           rpy_deg=tuple(float(v) for v in np.degrees(rot_to_euler(quat_to_rot(x0[9:13])))),
+                                           b_acc=tuple(map(float, x0[6:9])), b_gyro=tuple(map(float, x0[13:16])))
+                suite = suite.replace(initial_state=init)
+        return self.recorder.close(suite)
+
+    # -- handlers ---------------------------------------------------------------------------
+    def _t(self, t_us: int) -> float:
+        return (t_us - self.t0_us) * 1e-6
+
+    def _on_imu(self, t_us, f, w, arrival) -> None:
+        h = self.health.sources["imu"]
+        h["messages"] += 1
+        h["last"] = arrival
+        if self.t0_us is None:
+            self.t0_us = t_us
+        t = self._t(t_us)
+        if self.t_last is not None and not t > self.t_last:
+            h["rejected"] += 1  # a repeated or backward stamp
+            return
+        self.t_last = t
+        self._last_imu = (t_us, arrival)
+        f_b, w_b = self.imu_model.to_body(f, w)
+        if self.rt is None:
+            self._buffer.append((t, f_b, w_b))
+            self._buffer = self._buffer[-2000:]
+            self._try_start()
+        else:  # the estimate first, the bookkeeping after
+            self.rt.add_imu(t, f_b, w_b)
+            if t >= self._next_out:
+                self._next_out = t + 1.0 / self.cfg.output_rate_hz - 1e-9
+                self._publish(t_us, w_b)
+                self.health.latency_us.append((time.monotonic() - arrival) * 1e6)
+                if len(self.health.latency_us) > 100_000:
+                    del self.health.latency_us[:50_000]
+        if self.recorder is not None:
+            self._record_imu(t_us, f, w)
+
+    def _try_start(self) -> None:
+        """Start the filter: from ``[initial_state]`` at the first IMU sample (its ``t_s`` means
+        nothing on a live clock), else at the first accepted bundle pose with roll and pitch from
+        the accelerometer, as offline."""
+        from vanav.filters import Mekf, RealtimeMekf
+
+        init = self.suite.initial_state
+        k0 = None
+        if init is not None and init.has_state:
+            k0, x0, self.init_source = 0, init.vector(), "initial_state"
+        elif self._poses and self.tags is not None:
+            t_pose, row = self._poses[0]
+            later = [i for i, s in enumerate(self._buffer) if s[0] >= t_pose - 1e-9]
+            if not later:
+                return  # the IMU sample at the pose's time has not arrived yet
+            k0 = later[0]
+            p, R = self.tags.body_pose(quat_to_rot(row[3:7] / np.linalg.norm(row[3:7])), row[0:3])
+            g = -self._buffer[k0][1] / np.linalg.norm(self._buffer[k0][1])
+            roll, pitch = math.atan2(g[1], g[2]), -math.asin(float(np.clip(g[0], -1, 1)))
+            q = euler_to_quat(roll, pitch, rot_to_euler(R)[2])
+            x0 = np.concatenate([p, np.zeros(6), q, np.zeros(3)])
+            self.init_source = "tag"
+        if k0 is None:
+            return
+        t_start = self._buffer[k0][0]
+        self.x0, self._x0_t = x0.copy(), t_start
+        m = Mekf.from_suite(self.suite, x0, config=self.mekf_cfg, t0=t_start)
+        self.rt = RealtimeMekf(m, stack_gravity=True, on_final=self._on_final)
+        for t, f_b, w_b in self._buffer[k0:]:
+            self.rt.add_imu(t, f_b, w_b)
+        for t_pose, row in self._poses:
+            self._apply_pose(t_pose, row)
+        self._buffer, self._poses = [], []
+
+    def _on_final(self, t, x, P) -> None:
+        self.final.append((t, x))
+        self._final_cov.append(P[_PA, _PA.T].copy())
+        if self.recorder is not None and t >= self._next_rec:  # recorded at the output rate
+            self._next_rec = t + 1.0 / self.cfg.output_rate_hz - 1e-9
+            self._record_odometry(t, x, P)
+
+    def _clock_ok(self, source: str, stamp_us: int, imu_now_us: int | None) -> bool:
+        """A measurement is fused only when its stamp agrees with the IMU's clock at its arrival."""
+        if imu_now_us is None:
+            return False
+        if abs(stamp_us - imu_now_us) > self.cfg.max_clock_offset_s * 1e6:
+            self.health.sources[source]["clock"] += 1
+            return False
+        return True
+
+    def _on_dvl(self, rep, arrival, imu_now_us) -> None:
+        from vanav.io.bagread import _dvl_rows
+
+        h = self.health.sources["dvl"]
+        h["messages"] += 1
+        h["last"] = arrival
+        msg = self._dvl_message(rep)
+        if self.recorder is not None:
+            self.recorder.write(self.suite.topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", msg, rep.t_us * 1000)
+        if self.t0_us is None or not self._clock_ok("dvl", rep.t_us, imu_now_us):
+            return
+        _, rows = _dvl_rows([msg], "waterlinked_a50_ros_driver/msg/DVL", [], "live")
+        t = (rep.t_us * 1000 - self.t0_us * 1000) / 1e9
+        tab = Table(("t", "vx", "vy", "vz", "valid", "altitude", "fom"), np.array([[t, *rows[0]]]))
+        self._aids(dvl=tab)
+
+    def _dvl_message(self, rep):
+        T = typestore(2).types
+        hdr = self._header(rep.t_us * 1000, "dvl")
+        beams = [T["waterlinked_a50_ros_driver/msg/DVLBeam"](id=b[0], velocity=b[1], distance=b[2], rssi=b[3], nsd=b[4],
+                                                              valid=b[5]) for b in rep.beams]
+        return T["waterlinked_a50_ros_driver/msg/DVL"](header=hdr, time=0.0, velocity=self._vec(rep.v), fom=rep.fom,
+                                                       altitude=rep.altitude, beams=beams, velocity_valid=rep.velocity_valid,
+                                                       status=rep.status, form="json_v3.1")
+
+    def _on_pose(self, stamp_ns, row, arrival, imu_now_us) -> None:
+        h = self.health.sources["camera"]
+        h["messages"] += 1
+        h["last"] = arrival
+        if self.recorder is not None:
+            self._record_pose(stamp_ns, row)
+        if self.t0_us is None or not self._clock_ok("camera", stamp_ns // 1000, imu_now_us):
+            return
+        t = (stamp_ns - self.t0_us * 1000) / 1e9
+        if self.rt is None:
+            if self.tags is not None and self.tags.reject_reason(row[0:3], int(row[7])) is None:
+                self._poses.append((t, row))
+                self._try_start()
+            return
+        self._apply_pose(t, row)
+
+    def _apply_pose(self, t, row) -> None:
+        cov = row[8:29] if row.size >= 29 and np.any(row[8:29]) else None
+        cols = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags")
+        if cov is not None:
+            from vanav.streams import TAG_COV_COLUMNS
+
+            tab = Table(cols + TAG_COV_COLUMNS, np.array([[t, *row[0:8], *cov]]))
+        else:
+            tab = Table(cols, np.array([[t, *row[0:8]]]))
+        self._aids(tag_pose=tab)
+
+    def _aids(self, **streams) -> None:
+        """The aids of one measurement, built by the offline code path from a one-row stream."""
+        from vanav.measurements import collect_measurements
+
+        ds = Dataset(suite=self.suite, imu=Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.zeros((1, 7))), **streams)
+        items, counts, _ = collect_measurements(ds, self.mekf_cfg.aids, self.mekf_cfg.use_front_end_cov,
+                                                self.mekf_cfg.heading_gradient)
+        src = "dvl" if "dvl" in streams else "camera"
+        for c in counts.values():
+            self.health.sources[src]["rejected"] += sum(c.rejected.values())
+        for tm, aid in items:
+            if self.rt is None or tm < self._x0_t - 1e-9:  # before the filter's first sample: not used (as offline)
+                continue
+            if not self.rt.add_aid(tm, aid):
+                self.health.sources[src]["late"] += 1
+            if aid.name.startswith("tag"):
+                self._tag_seen_t = tm
+
+    # -- outputs ----------------------------------------------------------------------------
+    def _publish(self, t_us: int, w_b) -> None:
+        if self.sink is None:
+            return
+        t, x, P = self.rt.current()
+        R = quat_to_rot(x[9:13])
+        idx = [0, 1, 2, 9, 10, 11]
+        C = P[np.ix_(idx, idx)].copy()
+        J = np.eye(6)
+        J[3:, 3:] = R  # the attitude error about the NED axes
+        Cp = J @ C @ J.T
+        Pv = R.T @ P[3:6, 3:6] @ R  # body velocity
+        Cv = np.zeros((6, 6))
+        Cv[:3, :3] = Pv
+        Cv[3:, 3:] = np.eye(3) * self.imu_model.gyro_noise_density ** 2 * self.suite.imu.rate_hz
+        self.sink.send(t_us, x[0:3], x[9:13], R.T @ x[3:6], np.asarray(w_b) - x[13:16], Cp, Cv, self.rt.mekf.n_resets)
+
+    def status_line(self) -> str:
+        src = self.health.sources
+        if self.rt is None:
+            return f"vanav live: waiting to start (imu {src['imu']['messages']}, dvl {src['dvl']['messages']}, " \
+                   f"camera {src['camera']['messages']} msgs)"
+        m = self.rt.mekf
+        tag = m.t - self._tag_seen_t <= 1.0
+        mode = "tag-aided" if tag else ("DVL dead reckoning" if m.mode == "dead-reckoning" else
+                                        "DVL-aided" if src["dvl"]["messages"] and not src["dvl"]["stale"] else "free INS")
+        self.health.mode = mode
+        s = np.sqrt(np.diag(m.P)[:2].sum())
+        stale = [k for k, v in src.items() if v["stale"]]
+        return (f"vanav live: t {m.t:8.2f} s  {mode:18s} N {m.p[0]:8.2f} E {m.p[1]:8.2f} m  +-{s:.3f} m  "
+                f"imu {src['imu']['messages']} dvl {src['dvl']['messages']} cam {src['camera']['messages']}"
+                + (f"  STALE: {', '.join(stale)}" if stale else "") + f"  late {self.rt.dropped_late}")
+
+    def _check_health(self, now: float) -> None:
+        """A source is stale when nothing arrived from it for longer than its timeout (in mission
+        time: a replay at ``speed`` shortens the wall-clock timeouts accordingly)."""
+        for k, timeout in (("imu", self.cfg.imu_timeout_s), ("dvl", self.cfg.dvl_timeout_s),
+                           ("camera", self.cfg.camera_timeout_s)):
+            s = self.health.sources[k]
+            last = self._arrived.get(k)
+            stale = last is not None and (now - last) * self.speed > timeout
+            if stale and not s["stale"]:
+                s["stale_events"] = s.get("stale_events", 0) + 1
+            s["stale"] = stale
+
+    # -- recording --------------------------------------------------------------------------
+    def _header(self, ns, frame):
+        T = typestore(2).types
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                        frame_id=frame)
+
+    def _vec(self, v):
+        return typestore(2).types["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+    def _record_imu(self, t_us, f, w) -> None:
+        self.recorder.write_raw(self.suite.topics.imu, "sensor_msgs/msg/Imu", imu_cdr(t_us * 1000, "imu", f, w), t_us * 1000)
+
+    def _record_pose(self, stamp_ns, row) -> None:
+        T = self.recorder.T
+        cov = np.zeros((6, 6))
+        if row.size >= 29:
+            iu = np.triu_indices(6)
+            cov[iu] = row[8:29]
+            cov = cov + np.triu(cov, 1).T
+        pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=row[0], y=row[1], z=row[2]),
+                                           orientation=T["geometry_msgs/msg/Quaternion"](w=row[3], x=row[4], y=row[5], z=row[6]))
+        msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+            header=self._header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov.reshape(36)))
+        self.recorder.write(self.suite.topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped", msg, stamp_ns)
+        Det = T["apriltag_ros/msg/AprilTagDetection"]
+        empty = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+            header=self._header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)))
+        dets = [Det(id=np.array([k], dtype=np.int32), size=np.array([0.0]), pose=empty) for k in range(int(row[7]))]
+        self.recorder.write(self.suite.topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
+                            T["apriltag_ros/msg/AprilTagDetectionArray"](header=self._header(stamp_ns, "camera"), detections=dets),
+                            stamp_ns)
+
+    def _record_odometry(self, t, x, P) -> None:
+        from vanav.io.bagwrite import odometry_messages  # noqa: F401  (the same conventions as vanav run)
+
+        T = self.recorder.T
+        ns = self.t0_us * 1000 + int(round(t * 1e9))
+        R = quat_to_rot(x[9:13])
+        idx = [0, 1, 2, 9, 10, 11]
+        J = np.eye(6)
+        J[3:, 3:] = R
+        Cp = J @ P[np.ix_(idx, idx)] @ J.T
+        Ct = np.zeros((6, 6))
+        Ct[:3, :3] = R.T @ P[3:6, 3:6] @ R
+        Ct[3:, 3:] = -np.eye(3)  # the rate is not part of the filter's state
+        pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x[0], y=x[1], z=x[2]),
+                                           orientation=T["geometry_msgs/msg/Quaternion"](w=x[9], x=x[10], y=x[11], z=x[12]))
+        tw = T["geometry_msgs/msg/Twist"](linear=self._vec(R.T @ x[3:6]), angular=self._vec([0.0, 0.0, 0.0]))
+        msg = T["nav_msgs/msg/Odometry"](header=self._header(ns, "ned"), child_frame_id="base_link_frd",
+                                         pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=Cp.reshape(36)),
+                                         twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=Ct.reshape(36)))
+        self.recorder.write("/vanav/mekf/odometry", "nav_msgs/msg/Odometry", msg, ns)
+
+    def _write_health(self) -> None:
+        if self.t0_us is None:
+            return
+        T = self.recorder.T
+        KV = T["diagnostic_msgs/msg/KeyValue"]
+        status = []
+        for k, s in self.health.sources.items():
+            values = [KV(key=n, value=str(v)) for n, v in s.items() if n != "last"]
+            status.append(T["diagnostic_msgs/msg/DiagnosticStatus"](level=1 if s["stale"] else 0, name=f"vanav/{k}",
+                                                                     message="stale" if s["stale"] else "ok",
+                                                                     hardware_id=k, values=values))
+        ns = self._last_imu[0] * 1000 if self._last_imu else self.t0_us * 1000
+        msg = T["diagnostic_msgs/msg/DiagnosticArray"](header=self._header(ns, ""), status=status)
+        self.recorder.write("/vanav/health", "diagnostic_msgs/msg/DiagnosticArray", msg, ns)
+
+    def trajectory(self):
+        """The live MEKF's final estimate of every sample, as a :class:`~vanav.trajectory.Trajectory`."""
+        from vanav.trajectory import Trajectory
+
+        if not self.final:
+            raise InputError("vanav live: the filter never started (no initial state: [initial_state] or a tag pose)")
+        t = np.array([f[0] for f in self.final])
+        x = np.array([f[1] for f in self.final])
+        C = np.array(self._final_cov)
+        sig = np.column_stack([np.sqrt(C[:, [0, 1, 2], [0, 1, 2]]), np.full((len(t), 3), np.nan),
+                               np.sqrt(C[:, [3, 4, 5], [3, 4, 5]])])
+        return Trajectory(t, x, sig, np.full(len(t), "live").astype(str), "mekf", C,
+                          (self.t0_us or 0) * 1000)
