@@ -210,3 +210,122 @@ def test_vanav_live_replay_from_the_command_line_stops_on_sigint(tmp_path):
     assert "vanav live: t " in err  # the status line
     ds = vanav.load(rec)
     assert 3.0 < ds.duration < 26.0  # stopped part-way, the recording closed and whole
+
+
+# -- the operator's view and the camera ------------------------------------------------------
+class _WsClient:
+    """A minimal WebSocket client (RFC 6455), enough to speak to the Foxglove server."""
+
+    def __init__(self, host, port, timeout=5.0):
+        import base64
+        import socket
+
+        self.s = socket.create_connection((host, port), timeout=timeout)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.s.sendall((f"GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                        "Sec-WebSocket-Protocol: foxglove.sdk.v1, foxglove.websocket.v1\r\n\r\n").encode())
+        buf = b""
+        while b"\r\n\r\n" not in buf:
+            buf += self.s.recv(4096)
+        head, self.rest = buf.split(b"\r\n\r\n", 1)
+        self.status = head.split(b"\r\n")[0].decode()
+
+    def _read(self, n):
+        while len(self.rest) < n:
+            d = self.s.recv(65536)
+            if not d:
+                raise EOFError
+            self.rest += d
+        out, self.rest = self.rest[:n], self.rest[n:]
+        return out
+
+    def recv(self):
+        import struct
+
+        b0, b1 = self._read(2)
+        n = b1 & 0x7F
+        if n == 126:
+            n = struct.unpack(">H", self._read(2))[0]
+        elif n == 127:
+            n = struct.unpack(">Q", self._read(8))[0]
+        return b0 & 0x0F, self._read(n)
+
+    def send_text(self, text):
+        import struct
+
+        data, mask = text.encode(), os.urandom(4)
+        n = len(data)
+        head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n))
+        self.s.sendall(head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+
+
+def test_the_live_view_serves_foxglove_the_estimate(mission):
+    import socket
+    import threading
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ds = mission.between(33.0, 38.0)
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("rt", run_live(LiveOptions(
+        suite=ds.suite, replay=ds, speed=2.0, status=False, foxglove=f"127.0.0.1:{port}"))))
+    th.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while True:
+            try:
+                c = _WsClient("127.0.0.1", port)
+                break
+            except OSError:
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+        assert c.status.startswith("HTTP/1.1 101")
+        channels, got = {}, 0
+        while got < 5 and time.monotonic() < deadline:
+            op, data = c.recv()
+            if op == 1:
+                m = json.loads(data)
+                if m.get("op") == "advertise":
+                    channels.update({ch["topic"]: ch for ch in m["channels"]})
+                    if "/vanav/mekf/pose" in channels and got == 0:
+                        c.send_text(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": 7, "channelId": channels["/vanav/mekf/pose"]["id"]}]}))
+            elif op == 2 and data[0] == 1:  # message data of our subscription
+                assert int.from_bytes(data[1:5], "little") == 7
+                got += 1
+    finally:
+        th.join(timeout=30)
+    assert got == 5
+    assert channels["/vanav/mekf/pose"]["schemaName"] == "foxglove.PoseInFrame"
+    assert {"/vanav/mekf/track", "/vanav/mekf/uncertainty", "/vanav/health", "/vanav/tags"} <= set(channels)
+
+
+def test_the_camera_worker_gives_what_vanav_detect_gives(tmp_path):
+    import shutil
+
+    from vanav.live.camera import CameraWorker
+    from vanav.sim.render import render_mission
+    from vanav.vision.frontend import detect_poses, image_source
+
+    ds = vanav.simulate("exp2", seed=0)
+    render_mission("exp2", ds.suite, tmp_path / "src", 60.0, 60.4, seed=0)
+    rows = [ln.split(",") for ln in (tmp_path / "src" / "index.csv").read_text().splitlines()[1:]]
+    watch = tmp_path / "watch"
+    watch.mkdir()
+    got = []
+    w = CameraWorker(str(watch), ds.suite, lambda s, r, a: got.append((s, r))).start()
+    try:
+        for t, f in rows:  # frames appear one by one, named by their epoch nanoseconds, as a driver writes them
+            shutil.copy(tmp_path / "src" / f, watch / f"frame_{ds.t0_ns + int(round(float(t) * 1e9))}.png")
+            time.sleep(0.05)
+        deadline = time.monotonic() + 30.0
+        while len(got) < len(rows) and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        w.stop()
+    ref, _ = detect_poses(image_source(tmp_path / "src"), ds.suite)
+    assert len(got) == len(ref) == len(rows) > 3
+    np.testing.assert_array_equal(np.array([r for _, r in got]), ref.data[:, 1:])
+    np.testing.assert_allclose([(s - ds.t0_ns) * 1e-9 for s, _ in got], ref.t, atol=1e-6)

@@ -276,7 +276,8 @@ def _cmd_live(args) -> int:
             raise InputError(f"--record {args.record}: the recording is an MCAP file (name it *.mcap)")
         claim_bag(args.record)
     opts = LiveOptions(suite=suite, imu=args.imu, dvl=args.dvl, record=args.record, mavlink_out=args.mavlink_out,
-                       duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet)
+                       duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet,
+                       foxglove=None if args.foxglove == "off" else args.foxglove, camera=args.camera)
     rt = run_live(opts)
     if rt.rt is None:
         print("vanav live: the filter did not start (no [initial_state] and no accepted tag pose)", file=sys.stderr)
@@ -529,8 +530,11 @@ def build_parser() -> argparse.ArgumentParser:
                  suite_opt)
     lv.add_argument("--imu", help="the IMU: mavlink:udpin:HOST:PORT (HIGHRES_IMU, SCALED_IMU or RAW_IMU)")
     lv.add_argument("--dvl", help="the DVL: a50:HOST[:PORT] (Water Linked A50 TCP JSON, port 16171 by default)")
+    lv.add_argument("--camera", help="the camera: an OpenCV VideoCapture source (device index, file, RTSP URL, "
+                                     "GStreamer pipeline) or a folder frames are written into")
     lv.add_argument("--record", help="record every input and the estimate to this MCAP file (vanav run replays it)")
     lv.add_argument("--mavlink-out", help="send ODOMETRY to udpout:HOST:PORT (the autopilot's external navigation)")
+    lv.add_argument("--foxglove", default="127.0.0.1:8765", help="HOST:PORT of the Foxglove live view ('off': none)")
     lv.add_argument("--duration", type=float, help="stop after this many seconds (default: at SIGINT / SIGTERM)")
     lv.add_argument("--replay", help="play this dataset or bag through simulated devices on 127.0.0.1 instead of "
                                      "sensors")

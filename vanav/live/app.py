@@ -32,6 +32,8 @@ class LiveOptions:
     replay: object = None  # a Dataset to play through simulated devices
     speed: float = 1.0
     status: bool = True
+    foxglove: str | None = None  # HOST:PORT of the live view
+    camera: str | None = None  # a VideoCapture source or a folder frames are written into
     faults: dict | None = None  # replay: faults of the simulated devices (tests)
 
 
@@ -93,8 +95,22 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         raise InputError("vanav live: give --imu mavlink:udpin:HOST:PORT (or --replay DATASET)")
     sink = OdometrySender(opts.mavlink_out) if opts.mavlink_out else None
     status = (lambda line: print(line, file=out, flush=True)) if opts.status else None
+    view = None
+    if opts.foxglove:
+        from vanav.live.view import LiveView
+        from vanav.models import TagBundleModel
+
+        host, _, port = opts.foxglove.rpartition(":")
+        try:
+            port = int(port)
+        except ValueError:
+            raise InputError(f"--foxglove {opts.foxglove}: give HOST:PORT (e.g. 127.0.0.1:8765)") from None
+        view = LiveView(host or "127.0.0.1", port, tags=TagBundleModel.from_config(suite.tags, suite.camera)
+                        if suite.tags else None)
+        print(f"vanav live: live view at {view.address} (open it in Foxglove: Open connection -> Foxglove WebSocket)",
+              file=out)
     rt = LiveRuntime(suite, sink=sink, record=opts.record, status=status,
-                     speed=opts.speed if opts.replay is not None else 1.0)
+                     speed=opts.speed if opts.replay is not None else 1.0, view=view)
     _, url = parse_source(opts.imu, "imu")
     imu = MavlinkImu(url, rt.imu)
     dvl = None
@@ -106,6 +122,13 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     elif opts.dvl:
         _, host, port = parse_source(opts.dvl, "dvl")
         dvl = A50Client(host, port, rt.dvl)
+    camera = None
+    if opts.camera and opts.replay is None:
+        from vanav.live.camera import CameraWorker
+
+        if suite.camera is None or suite.tags is None:
+            raise InputError("--camera: the suite needs [camera] (intrinsics) and [tags] (the bundle)")
+        camera = CameraWorker(opts.camera, suite, rt.pose)
     stop = threading.Event()
     old = {}
 
@@ -121,6 +144,8 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         imu.start()
         if dvl is not None:
             dvl.start()
+        if camera is not None:
+            camera.start()
         if devices is not None:
             devices.start()
 
@@ -142,17 +167,25 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         imu.stop()
         if dvl is not None:
             dvl.stop()
+        if camera is not None:
+            camera.stop()
         for sig, h in old.items():
             signal.signal(sig, h)
         path = rt.close()
         if sink is not None:
             sink.close()
+        if view is not None:
+            view.close()
     counts = [f"IMU {imu.counts['samples']} samples ({imu.counts['bad']} garbage, {imu.counts['other']} other)"]
     if dvl is not None:
         c = dvl.counts
         counts.append(f"DVL {c.reports} reports ({c.malformed} malformed, {c.nonfinite} non-finite, {c.unknown_fields} "
                       f"unknown fields, {c.drops} drops, {c.connects} connections)")
-    rt.source_counts = {"imu": dict(imu.counts), "dvl": dataclasses.asdict(dvl.counts) if dvl else {}}
+    if camera is not None:
+        counts.append(f"camera {camera.counts['frames']} frames, {camera.counts['poses']} bundle poses"
+                      + (f" ({camera.error})" if camera.error else ""))
+    rt.source_counts = {"imu": dict(imu.counts), "dvl": dataclasses.asdict(dvl.counts) if dvl else {},
+                        "camera": dict(camera.counts) if camera else {}}
     print("vanav live: " + "; ".join(counts), file=out)
     print("vanav live: health: " + rt.health.summary(), file=out)
     if rt.rt is not None:

@@ -163,7 +163,7 @@ class LiveRuntime:
     the estimate; ``record`` is the MCAP path or None."""
 
     def __init__(self, suite: Suite, sink=None, record: str | os.PathLike | None = None, status=None,
-                 mekf_config=None, speed: float = 1.0):
+                 mekf_config=None, speed: float = 1.0, view=None):
         from vanav.filters import MekfConfig
 
         self.suite = suite
@@ -173,6 +173,7 @@ class LiveRuntime:
         self.tags = TagBundleModel.from_config(suite.tags, suite.camera) if suite.tags else None
         self.q: queue.Queue = queue.Queue()
         self.sink = sink
+        self.view = view  # a LiveView (Foxglove) or None
         self.status = status  # a callable taking one status line, or None
         self.recorder = _Recorder(Path(record), suite) if record else None
         self.health = Health()
@@ -206,10 +207,16 @@ class LiveRuntime:
         self._arrived["dvl"] = arrival
         self.q.put(("dvl", report, arrival, self._imu_clock(arrival)))
 
-    def pose(self, stamp_ns: int, row, arrival: float) -> None:
-        """A bundle pose ``[x, y, z, qw, qx, qy, qz, n_tags(, cov 21)]`` (``T_cam^tag``) exposed at ``stamp_ns``."""
+    def pose(self, stamp_ns: int | None, row, arrival: float) -> None:
+        """A bundle pose ``[x, y, z, qw, qx, qy, qz, n_tags(, cov 21)]`` (``T_cam^tag``) exposed at
+        ``stamp_ns``; None: at its arrival, on the IMU's clock (a camera without timestamps)."""
         self._arrived["camera"] = arrival
-        self.q.put(("pose", int(stamp_ns), np.asarray(row, float), arrival, self._imu_clock(arrival)))
+        imu_now = self._imu_clock(arrival)
+        if stamp_ns is None:
+            if imu_now is None:
+                return  # no IMU yet to put the frame on its clock
+            stamp_ns = imu_now * 1000
+        self.q.put(("pose", int(stamp_ns), np.asarray(row, float), arrival, imu_now))
 
     def _imu_clock(self, arrival: float) -> int | None:
         """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""
@@ -417,9 +424,13 @@ class LiveRuntime:
 
     # -- outputs ----------------------------------------------------------------------------
     def _publish(self, t_us: int, w_b) -> None:
-        if self.sink is None:
+        if self.sink is None and self.view is None:
             return
         t, x, P = self.rt.current()
+        if self.view is not None:
+            self.view.publish(t, t_us * 1000, x, P, self._health_json())
+        if self.sink is None:
+            return
         R = quat_to_rot(x[9:13])
         idx = [0, 1, 2, 9, 10, 11]
         C = P[np.ix_(idx, idx)].copy()
@@ -431,6 +442,10 @@ class LiveRuntime:
         Cv[:3, :3] = Pv
         Cv[3:, 3:] = np.eye(3) * self.imu_model.gyro_noise_density ** 2 * self.suite.imu.rate_hz
         self.sink.send(t_us, x[0:3], x[9:13], R.T @ x[3:6], np.asarray(w_b) - x[13:16], Cp, Cv, self.rt.mekf.n_resets)
+
+    def _health_json(self) -> dict:
+        return {"mode": self.health.mode, **{k: {n: v for n, v in s.items() if n != "last"}
+                                              for k, s in self.health.sources.items()}}
 
     def status_line(self) -> str:
         src = self.health.sources
