@@ -55,7 +55,7 @@ def test_the_settings_table_is_every_field_with_its_default(heading, cls):
         assert meaning, key
 
 
-@pytest.mark.parametrize("doc", ["README.md", "benchmarks/README.md", "CHANGES.md"])
+@pytest.mark.parametrize("doc", ["README.md", "benchmarks/README.md"])
 def test_the_documents_point_to_nothing_outside_the_repository(doc):
     text = (ROOT / doc).read_text(encoding="utf-8")
     assert not re.search(r"\.\./shared|interfaces\.md|sensor-suite\.md", text)

@@ -83,7 +83,7 @@ def write_foreign_bag(ds, path: Path) -> Path:
         h, ns = header(row[0], "dvl_link")
         cov = np.zeros(36)
         cov[0] = -1.0 if row[4] == 0 else 1e-4  # -1: the driver's mark of an invalid velocity
-        tw = T["geometry_msgs/msg/Twist"](linear=vec(row[1:4]), angular=vec([0, 0, 0]))
+        tw = T["geometry_msgs/msg/Twist"](linear=vec(_FLU @ row[1:4]), angular=vec([0, 0, 0]))  # REP-103 axes
         msgs.append((ns, TOPICS["dvl"], "geometry_msgs/msg/TwistWithCovarianceStamped",
                      T["geometry_msgs/msg/TwistWithCovarianceStamped"](
                          header=h, twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=cov))))
@@ -200,7 +200,7 @@ def test_an_imu_in_rep103_axes_stops_with_the_rotation_to_set(foreign, tmp_path,
     assert main(["run", str(bag), "--suite", str(suite), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]  # the one error line, after the warnings
     assert err.startswith("vanav: error:") and "frame_id 'imu_link'" in err
-    assert "set [imu] rotation_rpy_deg = [180, 0, 0] (REP-103 FLU axes: the rotation FLU -> FRD)" in err
+    assert "set [imu] rotation_rpy_deg = [180, 0, 0] (a roll of 180 deg: REP-103 FLU axes" in err
     assert not (tmp_path / "out" / "trajectory.csv").exists()
 
 

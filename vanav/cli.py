@@ -106,7 +106,17 @@ def _cmd_detect(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    ds = load(args.input, suite=args.suite)
+    try:
+        ds = load(args.input, suite=args.suite)
+    except InputError:
+        if is_bag(args.input) and Path(args.input).exists():  # what the bag holds helps to write [topics]
+            from vanav.io.bagread import list_topics
+
+            try:
+                print(f"topics in {args.input} (type, messages):\n{list_topics(args.input).table()}")
+            except Exception:
+                pass
+        raise
     check_backend_settings(ds.suite)
     print(ds.summary())
     if ds.recording is not None:
@@ -170,6 +180,9 @@ def _cmd_run(args) -> int:
     for name, variant in tr.variants.items():  # e.g. the fixed-lag smoother's smoothed trajectory
         variant.save(out / name)
         print(f"wrote {out / name / 'trajectory.csv'} ({variant.backend})")
+    if args.frames != "ned" and not is_bag(args.input):
+        print(f"warning: --frames {args.frames}: applies to the Odometry bag written for a bag input; "
+              f"{args.input} is a dataset directory", file=sys.stderr)
     if is_bag(args.input):
         from vanav.io.bagwrite import ODOMETRY_FRAMES, body_rates, write_odometry  # rosbags loads only for bags
 
@@ -195,6 +208,10 @@ def _cmd_run(args) -> int:
 def _cmd_eval(args) -> int:
     from vanav.references import as_trajectory, load_source, on_one_clock
 
+    if not (args.max_diff > 0 and np.isfinite(args.max_diff)):
+        raise InputError(f"--max-diff {args.max_diff:g}: must be > 0 seconds")
+    if not (args.rpe_delta > 0 and np.isfinite(args.rpe_delta)):
+        raise InputError(f"--rpe-delta {args.rpe_delta:g}: must be > 0 metres")
     out = claim_output_dir(args.output, EVAL_OUTPUTS) if args.output else None
     suite = load_suite(args.suite) if args.suite else None
     est, t0_est, est_name = load_source(args.trajectory, args.frames, suite)
@@ -207,9 +224,11 @@ def _cmd_eval(args) -> int:
         shift = float(np.floor(est.t[0]))
         est = dataclasses.replace(est, t=est.t - shift)
         ref = Table(ref.columns, np.column_stack([ref.t - shift, ref.data[:, 1:]]))
-    if not args.max_diff > 0:
-        raise InputError(f"--max-diff {args.max_diff:g}: must be > 0 seconds")
     rep = evaluate(est, ref, align=args.align, max_diff=args.max_diff, rpe_delta_m=args.rpe_delta)
+    if "(TUM)" in est_name or "(TUM)" in ref_name:
+        rep.metrics["velocity_from"] = "differences"
+    if len(rep.t) < 10:
+        print(f"warning: only {len(rep.t)} associated samples: the statistics say little", file=sys.stderr)
     print(f"{est_name} against {ref_name} ({len(rep.t)} associated samples within {args.max_diff:g} s):")
     print(rep)
     if out is not None:
@@ -613,6 +632,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vanav: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader of our output went away (| head): nothing more to say
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except OSError:
+            pass
+        return EXIT_OK
     except Exception as exc:  # an internal failure: one line, the traceback on request
         if _interrupted(exc):
             print("vanav: interrupted", file=sys.stderr)

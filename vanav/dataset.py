@@ -28,7 +28,7 @@ from vanav.io.outputs import claim_dataset_dir, record_outputs
 from vanav.streams import STREAM_NAMES, STREAMS, Fault, Table
 from vanav.suite import Suite, default_suite, load_suite, save_suite
 
-__all__ = ["Dataset", "load", "check_imu_axes", "resolve_suite", "suite_candidates", "STREAM_NAMES"]
+__all__ = ["Dataset", "load", "check_imu_axes", "check_tag_convention", "resolve_suite", "suite_candidates", "STREAM_NAMES"]
 
 
 @dataclass(frozen=True)
@@ -237,6 +237,12 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
         gaps: list[Gap] = []
     else:
         streams, faults, clock = _read_directory(path, the_suite)
+        dt = np.diff(streams["imu"].t)
+        rate = 1.0 / float(np.median(dt)) if dt.size > 2 else float("nan")
+        if np.isfinite(rate) and not 1.0 / 30.0 < rate / the_suite.imu.rate_hz < 30.0:
+            unit = "nanoseconds" if clock.nanoseconds else "seconds"
+            raise InputError(f"{path / 'imu.csv'}: its stamps, read as {unit}, put the IMU at {rate:.4g} Hz, but [imu] "
+                             f"rate_hz is {the_suite.imu.rate_hz:g} (stamps in another unit? t is seconds, t_ns nanoseconds)")
         for note in clock.notes:
             warnings.warn(note, DataWarning, stacklevel=2)
         if clock.nanoseconds and not the_suite.dataset.t0_ns:
@@ -256,7 +262,23 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
         warnings.warn(fl.message(), DataWarning, stacklevel=2)
     ds = Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), recording=recording, **streams)
     check_imu_axes(ds)  # before any work: a wrong IMU frame runs to kilometres of error
+    check_tag_convention(ds)
     return ds
+
+
+def check_tag_convention(ds: Dataset) -> None:
+    """Stop with one line when the bundle poses put the camera behind the tag wall (``z > 0`` in
+    the bundle frame, whose z points into the wall) in most rows: they are then ``T_tag^cam``,
+    the bundle in the camera frame (as apriltag_ros publishes), read as ``T_cam^tag``."""
+    tp = ds.tag_pose
+    if tp is None or len(tp) < 5:
+        return
+    behind = float(np.mean(tp["z"] > 0))
+    if behind > 0.8:
+        hint = ("set [topics] tag_pose_convention = \"bundle_in_camera\" if the topic holds the bundle in the camera frame"
+                if ds.recording is not None else "tag_pose.csv holds T_cam^tag, the camera in the bundle frame")
+        raise InputError(f"{ds.source or ds.name}: tag_pose: the camera is behind the tag wall (z > 0 in the bundle "
+                         f"frame) in {100 * behind:.0f}% of the bundle poses: {hint}")
 
 
 #: a window of IMU data is still or slow when its mean angular rate and the spread of its
@@ -310,7 +332,11 @@ def check_imu_axes(ds: Dataset) -> None:
     best = min(_axis_rotations(), key=lambda A: float(np.linalg.norm(A @ fb - np.array([0.0, 0.0, -g]))))
     rpy = np.degrees(rot_to_euler(best @ R))
     fix = "[" + ", ".join(f"{v:g}" for v in np.round(rpy, 6) + 0.0) + "]"
-    flu = " (REP-103 FLU axes: the rotation FLU -> FRD)" if np.allclose(best, np.diag([1.0, -1.0, -1.0])) else ""
+    flu = ""
+    if np.allclose(best, np.diag([1.0, -1.0, -1.0])):
+        keep = " and keeps the yaw you gave" if np.any(np.asarray(ds.suite.imu.rotation_rpy_deg) != 0) else ""
+        flu = (f" (a roll of 180 deg: REP-103 FLU axes, or an IMU upside down{keep}; gravity shows roll and pitch only, "
+               "an FLU IMU aligned with the body is [180, 0, 0])")
     frame = f", frame_id {ds.recording.imu_frame_id!r}" if getattr(ds.recording, "imu_frame_id", "") else ""
     raise InputError(f"{where}{frame}: specific force [{fb[0]:.2f}, {fb[1]:.2f}, {fb[2]:.2f}] m/s^2 in the body frame "
                      f"while still or slow; vanav's body frame is FRD (z down, f_z about -9.8 at rest): "
@@ -331,7 +357,9 @@ def _imu_noise_from_messages(suite: Suite, recording, imu: Table, path: Path) ->
     warnings.warn(f"{path}: [imu] gives no noise densities; took accel_noise_density = {acc:.3g} and "
                   f"gyro_noise_density = {gyr:.3g} from the IMU messages' covariances at {rate:.0f} Hz",
                   DataWarning, stacklevel=3)
-    return suite.replace(imu=dataclasses.replace(suite.imu, accel_noise_density=acc, gyro_noise_density=gyr))
+    said = dict(suite.value_sources, **{f"imu.{k}_noise_density": "the IMU messages' covariances" for k in ("accel", "gyro")})
+    return suite.replace(imu=dataclasses.replace(suite.imu, accel_noise_density=acc, gyro_noise_density=gyr),
+                         value_sources=said)
 
 
 def _read_directory(path: Path, suite: Suite) -> tuple[dict[str, Table], list[Fault], StampClock]:

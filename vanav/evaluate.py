@@ -51,23 +51,32 @@ class Report:
     def __str__(self) -> str:
         m = self.metrics
         lines = [f"horizontal position: RMSE {m['pos_rmse_m']:.3f} m, 95% {m['pos_p95_m']:.3f} m, max {m['pos_max_m']:.3f} m",
-                 f"3-D position (APE): RMSE {m['ape_rmse_m']:.9f} m"]
+                 f"3-D position (APE): RMSE {m['ape_rmse_m']:.3f} m"]
         if np.isfinite(m.get("rpe_rmse_m", np.nan)):
             lines.append(f"relative position (RPE over {m['rpe_delta_m']:g} m): RMSE {m['rpe_rmse_m']:.3f} m")
+        elif "rpe_delta_m" in m:
+            lines.append(f"relative position (RPE over {m['rpe_delta_m']:g} m): none (the path is shorter than twice that)")
         if np.isfinite(m["yaw_rmse_deg"]):
             lines.append(f"heading: RMSE {m['yaw_rmse_deg']:.3f} deg, max {m['yaw_max_deg']:.3f} deg"
                          + (f"; velocity RMSE {m['vel_rmse_m_s']:.3f} m/s" if np.isfinite(m["vel_rmse_m_s"]) else ""))
         if m.get("distance_m", 0.0) > 0:
             dr = (f"; worst dead-reckoning stretch {m['dr_drift_pct']:.2f} % of {m['dr_distance_m']:.0f} m"
                   if np.isfinite(m.get("dr_drift_pct", np.nan)) else "")
-            lines.append(f"drift: {m['drift_pct']:.2f} % of the {m['distance_m']:.0f} m travelled (final error){dr}")
+            along = " (along the estimate: the reference has positions only)" if m.get("distance_of") == "estimate" else ""
+            lines.append(f"drift: {m['drift_pct']:.2f} % of the {m['distance_m']:.0f} m travelled{along} (final error){dr}")
+        what = "pos+att" if m["nees_dof"] == 6 else "position"
         if np.isfinite(m["nees_mean"]):
-            lines.append(f"mean NEES (pos+att, {m['nees_dof']} dof) {m['nees_mean']:.2f}, "
-                         f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band")
+            skipped = f"; {m['nees_skipped']} samples without a usable covariance left out" if m.get("nees_skipped") else ""
+            lines.append(f"mean NEES ({what}, {m['nees_dof']} dof) {m['nees_mean']:.2f}, "
+                         f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band{skipped}")
+            if m.get("align", "none") != "none":
+                lines.append("  (the NEES after an alignment: the alignment's own error is not in the covariance)")
         else:
             lines.append("NEES: the estimate has no covariance")
         if m.get("align", "none") != "none":
             lines.append(f"(after {m['align']} alignment of the estimate to the reference)")
+        if m.get("velocity_from") == "differences":
+            lines.append("(velocities of poses without a twist: their positions' central differences)")
         return "\n".join(lines)
 
 
@@ -88,7 +97,11 @@ def _align(p_est, q_est, p_ref, how: str):
     if how == "se3":
         from evo.core import geometry as evo_geometry  # evo's Umeyama alignment
 
-        R, t, _ = evo_geometry.umeyama_alignment(p_est.T, p_ref.T, False)
+        try:
+            R, t, _ = evo_geometry.umeyama_alignment(p_est.T, p_ref.T, False)
+        except evo_geometry.GeometryException as exc:
+            raise InputError(f"se3 alignment: the paired positions do not determine a rotation ({exc}): they must "
+                             "not lie on one point or one line") from None
         return R, t
     # yaw: rotation about the down axis and a translation (4 DoF), in closed form
     a, b = p_est - p_est.mean(axis=0), p_ref - p_ref.mean(axis=0)
@@ -110,7 +123,12 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
     if align not in ALIGNMENTS:
         raise InputError(f"alignment {align!r}: one of {', '.join(ALIGNMENTS)}")
     if len(traj) == 0 or len(ref) == 0:
-        raise InputError("the estimate or the reference is empty")
+        raise InputError(f"the {'estimate' if len(traj) == 0 else 'reference'} is empty")
+    ok = np.all(np.isfinite(traj.x[:, [0, 1, 2, 9, 10, 11, 12]]), axis=1)  # rows without an estimate ("invalid")
+    if not np.all(ok):
+        traj = _rows(traj, ok)
+        if len(traj) == 0:
+            raise InputError("the estimate has no row with a finite pose")
     k, sel = _associate(traj.t, ref.t, max_diff)
     if not np.any(sel):
         raise InputError(f"the reference does not overlap the estimate in time (estimate {traj.t[0]:.3f}..{traj.t[-1]:.3f} s, "
@@ -145,12 +163,24 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         e, idx = dp, np.arange(3)
     if traj.cov_pa is not None:
         C = traj.cov_pa[k][:, idx[:, None], idx[None, :]]
-        nees = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[..., None])[..., 0])
+        nees = np.full(len(tr), np.nan)
+        with np.errstate(invalid="ignore"):
+            pd = np.all(np.isfinite(C), axis=(1, 2)) & np.all(np.linalg.eigvalsh(np.nan_to_num(C))[:, :1] > 0, axis=1)
+        if np.any(pd):  # a covariance that is not positive definite gives no NEES for its row
+            nees[pd] = np.einsum("ni,ni->n", e[pd], np.linalg.solve(C[pd], e[pd][..., None])[..., 0])
     else:
         s = traj.sigma[k][:, [0, 1, 2, 6, 7, 8]][:, idx]
         with np.errstate(invalid="ignore", divide="ignore"):
             nees = np.sum((e / s) ** 2, axis=1)
+            nees[~np.isfinite(nees)] = np.nan
     return tr, dp, dv, e_psi, nees, k
+
+
+def _rows(traj: Trajectory, mask) -> Trajectory:
+    import dataclasses
+
+    return dataclasses.replace(traj, t=traj.t[mask], x=traj.x[mask], sigma=traj.sigma[mask], mode=np.asarray(traj.mode)[mask],
+                               cov_pa=None if traj.cov_pa is None else traj.cov_pa.rows(mask), variants={})
 
 
 def _evo_metrics(tr: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
@@ -202,6 +232,13 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
              max_diff: float = 0.01, rpe_delta_m: float = 10.0) -> Report:
     """The metrics of one estimate: RMSE, 95th percentile and max of e_p; APE and RPE (evo);
     heading; drift per distance travelled; NEES (see the module's description)."""
+    if not (np.isfinite(rpe_delta_m) and rpe_delta_m > 0):
+        raise InputError(f"RPE distance {rpe_delta_m!r}: must be a positive number of metres")
+    if not (np.isfinite(max_diff) and max_diff > 0):
+        raise InputError(f"association window {max_diff!r}: must be a positive number of seconds")
+    ok = np.all(np.isfinite(traj.x[:, [0, 1, 2, 9, 10, 11, 12]]), axis=1)
+    if not np.all(ok) and np.any(ok):
+        traj = _rows(traj, ok)
     tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align)
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)
@@ -211,6 +248,13 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
     p_ref = reference[["n", "e", "d"]][sel]
     ape, rpe = _evo_metrics(tr, p_ref - dp, p_ref, rpe_delta_m)
     finite = np.isfinite(nees)
+    if finite.sum() < 0.5 * finite.size:  # mostly without a covariance: none
+        finite[:] = False
+    modes = np.asarray(traj.mode)[k] if len(traj.mode) == len(traj) else None
+    if modes is not None and not np.any(modes != ""):
+        modes = None  # an estimate from a TUM file or a bag topic: no aiding modes, no dead-reckoning stretches
+    has_att = _has(reference, ("qw", "qx", "qy", "qz"))
+    path = p_ref if has_att else p_ref - dp  # a positions-only reference (GNSS) is noisy: the estimate's path
     with np.errstate(invalid="ignore"):
         metrics = {
             "pos_rmse_m": float(np.sqrt(np.mean(e_p**2))),
@@ -222,11 +266,14 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
             "yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(e_psi**2)))),
             "yaw_max_deg": float(np.degrees(np.max(np.abs(e_psi)))),
             "vel_rmse_m_s": float(np.sqrt(np.mean(e_v**2))),
-            "nees_mean": float(np.mean(nees)) if np.all(finite) else float("nan"),
+            "nees_mean": float(np.mean(nees[finite])) if np.any(finite) else float("nan"),
             "nees_dof": nees_dof,
-            "nees_in_band": float(np.mean((nees >= lo) & (nees <= hi))) if np.all(finite) else float("nan"),
+            "nees_in_band": float(np.mean((nees[finite] >= lo) & (nees[finite] <= hi))) if np.any(finite) else float("nan"),
+            "nees_skipped": int(np.sum(~finite)) if np.any(finite) else 0,
             "dnv_1m_95": bool(np.percentile(e_p, 95) <= 1.0),
             "align": align,
-            **_drift(tr, e_p, p_ref, traj.mode[k] if len(traj.mode) == len(traj) else None),
+            "samples": int(tr.size),
+            "distance_of": "reference" if has_att else "estimate",
+            **_drift(tr, e_p, path, modes),
         }
     return Report(tr, e_p, e_psi, e_v, nees, metrics)

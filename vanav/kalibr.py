@@ -48,6 +48,11 @@ def _yaml(path: str | os.PathLike) -> dict:
 
 
 def _number(path, key, value, positive=True) -> float:
+    if isinstance(value, str):  # YAML 1.1 reads 2e-3 (no dot) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or (positive and value <= 0):
         raise InputError(f"{path}: {key}: {value!r} is not a {'positive ' if positive else ''}number")
     return float(value)
@@ -61,6 +66,8 @@ def _imu(path, suite: Suite, notes: list) -> Suite:
     if missing:
         raise InputError(f"{path}: missing key {missing[0]} (a Kalibr imu.yaml has {', '.join(_IMU_KEYS)} and update_rate)")
     changes = {ours: _number(path, theirs, data[theirs]) for theirs, ours in _IMU_KEYS.items()}
+    if "T_i_b" in data or "time_offset" in data:
+        notes.append(f"{path}: T_i_b / time_offset are not used (one IMU, the clock of the filter)")
     if "update_rate" in data:
         changes["rate_hz"] = _number(path, "update_rate", data["update_rate"])
     suite = suite.replace(imu=dataclasses.replace(suite.imu, **changes))
@@ -76,8 +83,12 @@ def _matrix(path, key, value) -> np.ndarray:
         T = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise InputError(f"{path}: {key}: not a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4):
         raise InputError(f"{path}: {key}: not a 4x4 matrix (shape {T.shape})")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{path}: {key}: holds a value that is not finite")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise InputError(f"{path}: {key}: its last row is {T[3].tolist()}, a rigid transform's is [0, 0, 0, 1]")
     R = T[:3, :3]
     if np.linalg.norm(R @ R.T - np.eye(3)) > 1e-3 or np.linalg.det(R) < 0:
         raise InputError(f"{path}: {key}: its 3x3 block is not a rotation")
@@ -93,6 +104,8 @@ def _camera(path, suite: Suite, cam: str, notes: list) -> Suite:
         raise InputError(f"{path}: no camera {cam!r} (cameras: {', '.join(k for k in data if k.startswith('cam')) or 'none'})")
     c = data[cam]
     where = f"{path}: {cam}"
+    if not isinstance(c, dict):
+        raise InputError(f"{where}: not a camera entry (expected camera_model, intrinsics, ... under it)")
     model = c.get("camera_model", "pinhole")
     if model != "pinhole":
         raise InputError(f"{where}: camera_model {model!r}; vanav's camera is a pinhole (recalibrate with pinhole-radtan)")
@@ -102,13 +115,15 @@ def _camera(path, suite: Suite, cam: str, notes: list) -> Suite:
     intr = c.get("intrinsics")
     if not isinstance(intr, list) or len(intr) != 4:
         raise InputError(f"{where}: intrinsics: expected [fu, fv, pu, pv], got {intr!r}")
-    fx, fy, cx, cy = (_number(where, "intrinsics", v, positive=False) for v in intr)
+    fx, fy = (_number(where, "intrinsics (fu, fv)", v) for v in intr[:2])
+    cx, cy = (_number(where, "intrinsics (pu, pv)", v, positive=False) for v in intr[2:])
     coeffs = c.get("distortion_coeffs", [0.0, 0.0, 0.0, 0.0]) if dist_model == "radtan" else [0.0] * 4
     if not isinstance(coeffs, list) or len(coeffs) != 4:
         raise InputError(f"{where}: distortion_coeffs: expected [k1, k2, r1, r2], got {coeffs!r}")
     k1, k2, p1, p2 = (_number(where, "distortion_coeffs", v, positive=False) for v in coeffs)
     res = c.get("resolution")
-    if not (isinstance(res, list) and len(res) == 2 and all(isinstance(v, int) and v > 0 for v in res)):
+    if not (isinstance(res, list) and len(res) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                                                             for v in res)):
         raise InputError(f"{where}: resolution: expected [width, height] in pixels, got {res!r}")
     cfg = suite.camera or CameraConfig()
     changes = dict(fx=fx, fy=fy, cx=cx, cy=cy, distortion=(k1, k2, p1, p2, 0.0), image_size=(res[0], res[1]))
@@ -119,6 +134,11 @@ def _camera(path, suite: Suite, cam: str, notes: list) -> Suite:
         rpy = np.degrees(rot_to_euler(R_mount))
         changes["t_b_cam_m"] = tuple(float(v) for v in T[:3, 3])
         changes["rotation_rpy_deg"] = tuple(float(v) for v in np.round(rpy, 9) + 0.0)
+        notes.append(f"{where}: [camera] extrinsics through the base suite's [imu] rotation_rpy_deg = "
+                     f"{list(suite.imu.rotation_rpy_deg)} (the IMU at the body origin): import again, with --base, "
+                     "after changing it")
+    if "T_i_b" in c or "T_cn_cnm1" in c:
+        notes.append(f"{where}: T_cn_cnm1 / T_i_b are not used (one camera, one IMU)")
     else:
         notes.append(f"{where}: no T_cam_imu (a camchain from kalibr_calibrate_cameras): [camera] extrinsics kept")
     suite = suite.replace(camera=dataclasses.replace(cfg, **changes))
@@ -143,4 +163,11 @@ def import_kalibr(base: Suite, imu_yaml=None, camchain_yaml=None, camera: str = 
         suite = _imu(imu_yaml, suite, notes)
     if camchain_yaml is not None:
         suite = _camera(camchain_yaml, suite, camera, notes)
+    from vanav.suite import suite_from_dict
+
+    try:  # what is written must read back: every key through the suite's own checks
+        suite_from_dict(suite.to_dict(), "the imported suite")
+    except InputError as exc:
+        files = " and ".join(str(f) for f in (imu_yaml, camchain_yaml) if f is not None)
+        raise InputError(f"{files}: gives a suite vanav cannot use ({exc})") from None
     return suite, notes

@@ -17,18 +17,21 @@ and bags are; a trajectory.csv by the trajectory.tum beside it; truth.csv by its
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from vanav.errors import InputError
 from vanav.io import is_bag, read_stream
-from vanav.streams import STREAMS, TRAJECTORY_COLUMNS, Table
+from vanav.errors import DataWarning
+from vanav.streams import STREAMS, TRAJECTORY_COLUMNS, StreamSpec, Table, validate_rows
 from vanav.trajectory import Trajectory, load_trajectory
 
 __all__ = ["load_source", "as_trajectory", "on_one_clock"]
 
 _REF_COLUMNS = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz")
+_TUM_SPEC = StreamSpec("tum", "", ("t", "n", "e", "d", "qw", "qx", "qy", "qz"), quaternion=("qw", "qx", "qy", "qz"))
 
 
 def _split_topic(spec: str) -> tuple[Path, str | None]:
@@ -41,35 +44,59 @@ def _split_topic(spec: str) -> tuple[Path, str | None]:
 
 
 def _tum(path: Path, frames: str) -> Table:
-    try:
-        data = np.loadtxt(path, comments="#", ndmin=2)
-    except (ValueError, OSError) as exc:
-        raise InputError(f"{path}: not a TUM file of 't x y z qx qy qz qw' rows ({exc})") from None
-    if data.shape[1] != 8 or data.shape[0] == 0:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy's own words about an empty file: ours below
+        try:
+            data = np.loadtxt(path, comments="#", ndmin=2)
+        except (ValueError, OSError) as exc:
+            raise InputError(f"{path}: not a TUM file of 't x y z qx qy qz qw' rows ({exc})") from None
+    if data.size == 0:
+        raise InputError(f"{path}: empty (a TUM file has rows of t x y z qx qy qz qw)")
+    if data.shape[1] != 8:
         raise InputError(f"{path}: not a TUM file ({data.shape[1]} columns; TUM has t x y z qx qy qz qw)")
     t, p, q = data[:, 0], data[:, 1:4], np.column_stack([data[:, 7], data[:, 4:7]])
+    if t.size > 2 and np.median(np.diff(t)) > 1e4:  # nanosecond stamps, as some tools write them
+        warnings.warn(f"{path}: times {np.median(np.diff(t)):.3g} apart: read as nanoseconds", DataWarning, stacklevel=3)
+        t = t * 1e-9
     if np.any(np.diff(t) <= 0):
         raise InputError(f"{path}: line {int(np.flatnonzero(np.diff(t) <= 0)[0]) + 2}: timestamps must increase")
     if frames == "enu":
         from vanav.io.bagread import ros_to_ned
 
         p, q, _ = ros_to_ned(p, q, "enu", "flu")
-    v = np.column_stack([np.gradient(p[:, i], t) for i in range(3)]) if t.size > 1 else np.zeros((t.size, 3))
+    data = np.column_stack([t, p, q])
+    tab, faults = validate_rows(_TUM_SPEC, ("t", "n", "e", "d", "qw", "qx", "qy", "qz"), data, np.arange(1, t.size + 1),
+                                str(path), row_word="line")
+    for f in faults:
+        warnings.warn(f.message(), DataWarning, stacklevel=3)
+    t, p = tab.t, tab[["n", "e", "d"]]
+    q = tab[["qw", "qx", "qy", "qz"]]
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    if t.size < 2:  # no velocity from one pose
+        return Table(("t", "n", "e", "d", "qw", "qx", "qy", "qz"), np.column_stack([t, p, q]))
+    v = np.column_stack([np.gradient(p[:, i], t) for i in range(3)])  # velocity: the poses' central differences
     return Table(_REF_COLUMNS, np.column_stack([t, p, v, q]))
 
 
 def _trajectory_t0(folder: Path, tr: Trajectory) -> int | None:
-    """The epoch time of a trajectory.csv's ``t = 0``, from the trajectory.tum vanav wrote beside it."""
+    """The epoch time of a trajectory.csv's ``t = 0``, from the trajectory.tum vanav wrote beside it
+    (said in a warning when that file cannot give it: the trajectory's clock is then its own)."""
     tum = folder / "trajectory.tum"
     if not tum.is_file():
         return None
-    with open(tum, encoding="utf-8") as fh:
-        first = fh.readline().split()
-    if not first:
+    try:
+        with open(tum, encoding="utf-8") as fh:
+            first = fh.readline().split()
+        t_abs = float(first[0])
+        if len(first) != 8 or not np.isfinite(t_abs):
+            raise ValueError
+    except (ValueError, IndexError, OSError, UnicodeDecodeError):
+        warnings.warn(f"{tum}: not a TUM file: the clock of {folder / 'trajectory.csv'} is taken as the reference's",
+                      DataWarning, stacklevel=3)
         return None
     ok = np.flatnonzero(np.asarray(tr.mode) != "invalid")
     t_first = float(tr.t[ok[0]]) if ok.size else float(tr.t[0])
-    return int(round((float(first[0]) - t_first) * 1e9))
+    return int(round((t_abs - t_first) * 1e9))
 
 
 def load_source(spec: str, frames: str = "auto", suite=None) -> tuple[Trajectory | Table, int | None, str]:
@@ -96,7 +123,9 @@ def load_source(spec: str, frames: str = "auto", suite=None) -> tuple[Trajectory
         header = [h.strip() for h in fh.readline().split(",")]
     if all(c in header for c in TRAJECTORY_COLUMNS):
         tr = load_trajectory(path)
-        return tr, _trajectory_t0(path.parent, tr), f"{path} ({'with' if tr.cov_pa is not None else 'without'} covariance)"
+        t0 = _trajectory_t0(path.parent, tr)
+        clock = ", on the clock of the trajectory.tum beside it" if t0 is not None else ""
+        return tr, t0, f"{path} ({'with' if tr.cov_pa is not None else 'without'} covariance{clock})"
     tab, faults = read_stream(path, STREAMS["truth"])
     for fl in faults:
         import warnings
@@ -114,15 +143,25 @@ def load_source(spec: str, frames: str = "auto", suite=None) -> tuple[Trajectory
 
 def as_trajectory(obj, name: str = "") -> Trajectory:
     """An estimate from any source: a trajectory as it is, a reference table as a trajectory
-    without covariance (NaN 1-sigma; zero biases)."""
+    (NaN velocity where it has none; zero biases; its pose covariance where it carries the
+    ``cov_*`` columns, else NaN 1-sigma)."""
     if isinstance(obj, Trajectory):
         return obj
     if not all(c in obj.columns for c in ("qw", "qx", "qy", "qz")):
         raise InputError(f"{name}: has no attitude; an estimate needs poses (the reference may be positions only)")
     n = len(obj)
-    x = np.column_stack([obj[["n", "e", "d"]], obj[["vn", "ve", "vd"]], np.zeros((n, 3)), obj[["qw", "qx", "qy", "qz"]],
-                         np.zeros((n, 3))])
-    return Trajectory(obj.t.copy(), x, np.full((n, 9), np.nan), np.full(n, "", dtype=object).astype(str), name)
+    v = obj[["vn", "ve", "vd"]] if "vn" in obj.columns else np.full((n, 3), np.nan)
+    x = np.column_stack([obj[["n", "e", "d"]], v, np.zeros((n, 3)), obj[["qw", "qx", "qy", "qz"]], np.zeros((n, 3))])
+    sigma = np.full((n, 9), np.nan)
+    cov = None
+    from vanav.streams import TRAJECTORY_COV_COLUMNS
+
+    if all(c in obj.columns for c in TRAJECTORY_COV_COLUMNS):
+        cov = obj[list(TRAJECTORY_COV_COLUMNS)]
+        iu = np.triu_indices(6)
+        d = [k for k, (i, j) in enumerate(zip(*iu)) if i == j]
+        sigma[:, [0, 1, 2, 6, 7, 8]] = np.sqrt(np.maximum(cov[:, d], 0.0))
+    return Trajectory(obj.t.copy(), x, sigma, np.full(n, "", dtype=object).astype(str), name, cov_pa=cov)
 
 
 def on_one_clock(est: Trajectory, t0_est: int | None, ref: Table, t0_ref: int | None) -> tuple[Trajectory, Table]:

@@ -224,7 +224,8 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
         tab = Table(columns, data)
         drop(np.any(np.abs(tab[["wx", "wy", "wz"]]) > gyr_lim, axis=1), f"angular rate beyond the sensor range {gyr_lim:g} rad/s")
     if data.shape[0] == 0:
-        raise InputError(f"{source}: no usable data rows (all {n_rows} were dropped: {faults[0].reason})")
+        why = f"all {n_rows} were dropped: {faults[0].reason}" if faults else "none given"
+        raise InputError(f"{source}: no usable data rows ({why})")
 
     dt = np.diff(data[:, 0])
     bad = np.flatnonzero(dt <= 0.0)

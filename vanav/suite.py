@@ -375,6 +375,8 @@ class Suite:
     #: ``"section.key"`` of every value a suite file gave, and that file (for :func:`describe_suite`)
     keys_given: frozenset | None = field(default=None, compare=False, repr=False)
     source: str = field(default="", compare=False, repr=False)
+    #: ``"section.key"`` -> where a value came from other than the file (e.g. a bag's messages)
+    value_sources: dict = field(default_factory=dict, compare=False, repr=False)
 
     def replace(self, **changes) -> "Suite":
         return dataclasses.replace(self, **changes)
@@ -588,7 +590,8 @@ def describe_suite(suite: Suite) -> str:
             elif isinstance(v, tuple):
                 v = list(v)
             given = suite.keys_given is None or f"{name}.{f.name}" in suite.keys_given
-            rows.append((f"[{name}] {f.name}", repr(v) if isinstance(v, str) else str(v), src if given else "default"))
+            origin = suite.value_sources.get(f"{name}.{f.name}") or (src if given else "default")
+            rows.append((f"[{name}] {f.name}", repr(v) if isinstance(v, str) else str(v), origin))
         for k, v in sec.extra.items():
             rows.append((f"[{name}] {k}", str(v), f"{src}: unknown key, not used"))
     for name in suite.extra:

@@ -14,16 +14,17 @@ the dataset's original clock (``t0_ns``) so that evo can read it beside other to
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from vanav.errors import InputError
+from vanav.errors import DataWarning, InputError
 from vanav.geometry import quat_to_euler
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_output_dir, record_outputs
-from vanav.streams import TRAJECTORY_COLUMNS as CSV_COLUMNS, TRAJECTORY_COV_COLUMNS as COV_COLUMNS
+from vanav.streams import QUAT_NORM_TOL, TRAJECTORY_COLUMNS as CSV_COLUMNS, TRAJECTORY_COV_COLUMNS as COV_COLUMNS
 from vanav.runstats import NisSeries, RunStats
 
 __all__ = ["Trajectory", "CovarianceStack", "CSV_COLUMNS", "load_trajectory", "write_tum"]
@@ -224,17 +225,32 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
                 try:
                     float(c)
                 except ValueError:
-                    raise InputError(f"{path}: line {k}, column '{CSV_COLUMNS[j]}': {c!r} is not a number") from None
+                    raise InputError(f"{path}: line {k}, column '{CSV_COLUMNS[j]}': {str(c)!r} is not a number") from None
         raise
     if np.any(np.diff(num[:, 0]) <= 0):
         k = int(np.flatnonzero(np.diff(num[:, 0]) <= 0)[0]) + 3
         raise InputError(f"{path}: line {k}, column 't': timestamps must increase")
     x = np.column_stack([num[:, 1:7], num[:, 14:17], num[:, 7:11], num[:, 17:20]])  # [p, v, b_acc, q, b_gyro]
     cov = None
-    if all(c in header for c in COV_COLUMNS):
+    present = [c for c in COV_COLUMNS if c in header]
+    if len(present) == len(COV_COLUMNS):
         cells = np.array(rows, dtype=str)[:, [header.index(c) for c in COV_COLUMNS]]
         try:
             cov = cells.astype(float)
         except ValueError:
             raise InputError(f"{path}: a covariance column (cov_*) holds something that is not a number") from None
-    return Trajectory(num[:, 0], x, num[:, 20:29], arr[:, -1].copy(), backend or path.parent.name, cov_pa=cov)
+    elif present:
+        missing = next(c for c in COV_COLUMNS if c not in header)
+        warnings.warn(f"{path}: column '{missing}' missing of the covariance columns cov_n_n..cov_rz_rz: the covariance "
+                      "is not read (NEES from the 1-sigma columns)", DataWarning, stacklevel=2)
+    mode = arr[:, -1].copy()
+    qn = np.linalg.norm(x[:, 9:13], axis=1)
+    bad = (mode != "invalid") & ~(np.abs(qn - 1.0) <= QUAT_NORM_TOL)
+    if np.any(bad):  # not a rotation: the row holds no estimate
+        lines = (np.flatnonzero(bad) + 2).tolist()
+        warnings.warn(f"{path}: {len(lines)} row(s) with a quaternion norm off 1 by more than {QUAT_NORM_TOL} (line "
+                      f"{', '.join(map(str, lines[:5]))}{'...' if len(lines) > 5 else ''}): marked invalid", DataWarning,
+                      stacklevel=2)
+        mode[bad] = "invalid"
+        x[bad] = np.nan
+    return Trajectory(num[:, 0], x, num[:, 20:29], mode, backend or path.parent.name, cov_pa=cov)

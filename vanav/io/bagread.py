@@ -23,10 +23,10 @@ from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_quat
 from vanav.io.rostypes import typestore
 from vanav.io.salvage import salvage
 from vanav.models.dvl import A50_BEAMS
-from vanav.streams import STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
+from vanav.streams import QUAT_NORM_TOL, STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
 from vanav.suite import Suite
 
-__all__ = ["read_bag", "read_poses", "POSE_TYPES", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
+__all__ = ["read_bag", "read_poses", "list_topics", "POSE_TYPES", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
 
 BEAM_TOLERANCE_M_S = 0.05  # reported velocity vs the beams' least-squares solution
 
@@ -253,7 +253,7 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         streams = {"imu": Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.column_stack([secs(s_imu), imu]))}
         s_dvl, m_dvl = get(topics.dvl)
         if m_dvl:
-            cols, rows = _dvl_rows(m_dvl, kind(topics.dvl), faults, f"{src}:{topics.dvl}")
+            cols, rows = _dvl_rows(m_dvl, kind(topics.dvl), faults, f"{src}:{topics.dvl}", topics.frames)
             streams["dvl"] = Table(("t", *cols), np.column_stack([secs(s_dvl), rows]))
         s_tag, m_tag = get(topics.tag_pose)
         if m_tag:
@@ -264,7 +264,12 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
             streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag), rows]))
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
-            streams["gnss"] = _gnss_table(secs(s_gnss), m_gnss, faults, f"{src}:{topics.gnss}")
+            g = _gnss_table(secs(s_gnss), m_gnss, faults, f"{src}:{topics.gnss}")
+            if len(g):
+                streams["gnss"] = g
+            else:
+                warnings.warn(f"{src}:{topics.gnss}: no fix in any of its {len(m_gnss)} messages (status -1): the gnss "
+                              "stream is left out", DataWarning, stacklevel=2)
         if topics.reference:
             s_ref, m_ref = get(topics.reference)
             if not m_ref:
@@ -386,19 +391,27 @@ def _read_imu(reader, by_topic, topic: str, get, faults: list, src: str, suite: 
     return s_imu, np.column_stack([acc, gyr])
 
 
-def _dvl_rows(msgs, msgtype: str, faults: list, source: str) -> tuple[tuple[str, ...], list]:
+def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto") -> tuple[tuple[str, ...], list]:
     """``(columns, rows)`` of the dvl stream from DVL messages of ``msgtype``: velocity in the
     DVL's frame, ``valid`` only with bottom lock on all four beams (the A50 drivers' messages,
     their velocity checked against the beams' least-squares solution where beams are reported),
     and altitude and figure of merit where the type has them. A twist is valid when finite
-    (a covariance whose first element is -1 marks it invalid, the ROS convention)."""
+    (a covariance whose first element is -1 marks it invalid, the ROS convention); its axes are
+    REP-103's (FLU, made FRD here) unless its frame name holds ``frd`` (or ``[topics] frames =
+    "ned"``); then ``[dvl] rotation_rpy_deg`` takes it into the body frame."""
     if msgtype.startswith("geometry_msgs/"):
         rows = []
+        _, axes = frame_convention("", msgs[0].header.frame_id or "dvl", frames)
+        flip = np.array([1.0, -1.0, -1.0]) if axes == "flu" else np.ones(3)
         for m in msgs:
             tw = m.twist.twist if msgtype.endswith("WithCovarianceStamped") else m.twist
-            v = [tw.linear.x, tw.linear.y, tw.linear.z]
+            v = (np.array([tw.linear.x, tw.linear.y, tw.linear.z]) * flip).tolist()
             cov0 = float(m.twist.covariance[0]) if msgtype.endswith("WithCovarianceStamped") else 0.0
             rows.append([*v, 1.0 if np.all(np.isfinite(v)) and cov0 != -1.0 else 0.0])
+        marked = sum(1 for r in rows if r[3] == 0.0)
+        if marked:
+            warnings.warn(f"{source}: {marked} of {len(rows)} twists marked invalid (covariance[0] = -1, the ROS mark of a "
+                          "velocity not measured): not used", DataWarning, stacklevel=4)
         return ("vx", "vy", "vz", "valid"), rows
     rows = []
     inconsistent = []
@@ -465,7 +478,10 @@ def ros_to_ned(p, q, world: str, body: str, v_body=None):
     """Position, attitude (``q_b^n``, scalar first) and, given ``v_body``, the NED velocity of
     ROS poses in ``world``/``body`` axes (see :func:`frame_convention`), as vanav's NED/FRD."""
     p = np.asarray(p, dtype=float).reshape(-1, 3)
-    R = quat_to_rot(np.asarray(q, dtype=float).reshape(-1, 4))
+    q = np.asarray(q, dtype=float).reshape(-1, 4)
+    bad = ~(np.abs(np.linalg.norm(q, axis=1) - 1.0) <= QUAT_NORM_TOL)
+    q = np.where(bad[:, None], np.nan, q)  # not a rotation: the row becomes NaN, dropped by the row checks
+    R = quat_to_rot(q)
     if world == "enu":
         p = p @ _ENU_TO_NED.T
         R = _ENU_TO_NED @ R
@@ -489,7 +505,8 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
     q = [[x.orientation.w, x.orientation.x, x.orientation.y, x.orientation.z] for x in pose]
     q = np.asarray(q, dtype=float).reshape(-1, 4)
     norm = np.linalg.norm(q, axis=1)
-    q = q / np.where(norm > 0, norm, 1.0)[:, None]
+    near = np.abs(norm - 1.0) <= QUAT_NORM_TOL  # a float32 driver's rounding: made exact; the others the row checks drop
+    q[near] = q[near] / norm[near, None]
     child = msgs[0].child_frame_id if msgtype == "nav_msgs/msg/Odometry" else ""
     world, body = frame_convention(msgs[0].header.frame_id, child, setting)
     if msgtype == "nav_msgs/msg/Odometry":
@@ -497,8 +514,23 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
         p, q, v = ros_to_ned(p, q, world, body, vb)
     else:
         p, q, _ = ros_to_ned(p, q, world, body)
-        v = np.column_stack([np.gradient(p[:, i], t) for i in range(3)]) if len(t) > 1 else np.zeros((len(t), 3))
-    return Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"), np.column_stack([t, p, v, q]))
+        v = np.column_stack([np.gradient(p[:, i], t) for i in range(3)]) if len(t) > 1 else np.full((len(t), 3), np.nan)
+    cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz")
+    data = np.column_stack([t, p, v, q])
+    if msgtype != "geometry_msgs/msg/PoseStamped":  # the pose covariance, as vanav's [dp_n, dtheta] (body)
+        C = np.array([np.asarray(m.pose.covariance, dtype=float).reshape(6, 6) for m in msgs])
+        if np.any(C) and np.all(np.isfinite(C)):
+            W = _ENU_TO_NED if world == "enu" else np.eye(3)
+            Rt = np.swapaxes(quat_to_rot(np.nan_to_num(q)), 1, 2)
+            J = np.zeros((len(t), 6, 6))
+            J[:, 0:3, 0:3] = W
+            J[:, 3:6, 3:6] = Rt @ W  # about the parent's axes -> about the body's
+            C = J @ C @ np.swapaxes(J, 1, 2)
+            iu = np.triu_indices(6)
+            from vanav.streams import TRAJECTORY_COV_COLUMNS
+
+            cols, data = cols + TRAJECTORY_COV_COLUMNS, np.column_stack([data, C[:, iu[0], iu[1]]])
+    return Table(cols, data)
 
 
 def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
@@ -568,6 +600,20 @@ def _read_rtk(reader, by_topic, topics, faults, src):
 
 
 
+def list_topics(path: str | os.PathLike) -> BagInfo:
+    """The bag's topics with their types and message counts (what ``vanav info`` lists)."""
+    path = Path(path)
+    reader = _open(path)
+    try:
+        by_topic: dict = {}
+        for c in reader.connections:
+            by_topic.setdefault(c.topic, []).append(c)
+        return BagInfo([(t, cs[0].msgtype, sum(getattr(c, "msgcount", 0) or 0 for c in cs), "")
+                        for t, cs in sorted(by_topic.items())])
+    finally:
+        reader.close()
+
+
 #: the types a single topic may have to be read as poses (:func:`read_poses`)
 POSE_TYPES = TOPIC_TYPES["reference"] + ("sensor_msgs/msg/NavSatFix",)
 
@@ -600,7 +646,16 @@ def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite:
             raise InputError(f"{src}: topic {topic} holds GNSS fixes: give a suite with [site] origin_lat_deg, "
                              "origin_lon_deg and origin_alt_m (the NED origin) to compare with them")
         g = _gnss_table(t, msgs, faults, f"{src}:{topic}")
+        if len(g) == 0:
+            raise InputError(f"{src}: topic {topic}: no fix in any of its {len(msgs)} messages (status -1)")
         mu0, l0, h0 = suite.site.origin_rad()
         p = llh_to_ned(np.radians(g["lat_deg"]), np.radians(g["lon_deg"]), g["alt_m"], mu0, l0, h0)
-        return Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
-    return _reference_table(t, msgs, kind, frames, f"{src}:{topic}")
+        tab = Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
+        spec = STREAMS["position"]
+    else:
+        tab = _reference_table(t, msgs, kind, frames, f"{src}:{topic}")
+        spec = STREAMS["truth"]
+    out, fl = validate_rows(spec, tab.columns, tab.data, np.arange(len(tab)), f"{src}:{topic}", row_word="message")
+    for f in faults + fl:
+        warnings.warn(f.message(), DataWarning, stacklevel=2)
+    return out

@@ -86,8 +86,11 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
         first = (raw if end < 0 else raw[:end]).decode("utf-8")
     except UnicodeDecodeError as exc:
         raise InputError(f"{name}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
-    ns_column = clock is not None and "t_ns" in [h.strip() for h in first.split(",")] \
-        and "t" not in [h.strip() for h in first.split(",")]
+    names = [h.strip() for h in first.split(",")]
+    ns_column = clock is not None and "t_ns" in names and "t" not in names
+    if "t_ns" in names and "t" in names:
+        warnings.warn(f"{name}: both 't' and 't_ns': the times are read from 't' (seconds); 't_ns' is ignored",
+                      DataWarning, stacklevel=3)
     if ns_column:
         first = ",".join("t" if h.strip() == "t_ns" else h for h in first.split(","))
     header, columns = _header(name, first, spec)
@@ -117,10 +120,25 @@ def _to_clock(name, spec, raw, end, tcol, data, rows, ns_column, clock: StampClo
     if not (ns_column or clock.nanoseconds):
         return
     # exact integers where the column is written as integers (a float64 holds epoch ns to ~256 ns)
-    exact = _integer_column(raw, end, tcol, rows)
+    try:
+        exact = _integer_column(raw, end, tcol, rows)
+    except OverflowError:
+        raise InputError(f"{name}: column '{'t_ns' if ns_column else 't'}': a stamp beyond int64 nanoseconds") from None
+    label = "t_ns" if ns_column else "t"
+    stamps = exact if exact is not None else t
+    step = np.diff(stamps)
+    back = np.flatnonzero(~(step > 0)) if stamps.size > 1 else np.zeros(0, int)
+    if back.size and np.all(np.isfinite(stamps[back[0]:back[0] + 2])):
+        i = int(back[0])
+        what = "repeats" if step[i] == 0 else "goes backwards from"
+        raise InputError(f"{name}: line {int(rows[i + 1])}, column '{label}': {stamps[i + 1]!r} {what} the previous "
+                         f"{stamps[i]!r} (timestamps must increase)")
+    first = exact[0] if exact is not None else int(round(float(finite[0]))) if finite.size else 0
     if not clock.t0_ns:
-        first = exact[0] if exact is not None else int(round(float(finite[0]))) if finite.size else 0
         clock.t0_ns = int(first)
+    elif spec.name == "imu" and abs(int(first) - clock.t0_ns) > 10**15:  # 11.6 days apart: not one clock
+        raise InputError(f"{name}: column '{'t_ns' if ns_column else 't'}' starts at {int(first)} ns, far from [dataset] "
+                         f"t0_ns = {clock.t0_ns} of the suite: stamps since the epoch, or remove t0_ns from the suite")
     if exact is not None:
         data[:, 0] = (exact - clock.t0_ns).astype(np.float64) * 1e-9
     else:
