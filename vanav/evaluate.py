@@ -71,6 +71,8 @@ class Report:
                          f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band{skipped}")
             if m.get("align", "none") != "none":
                 lines.append("  (the NEES after an alignment: the alignment's own error is not in the covariance)")
+        elif m.get("has_covariance"):
+            lines.append("NEES: none: the estimate's covariances are not positive definite")
         else:
             lines.append("NEES: the estimate has no covariance")
         if m.get("align", "none") != "none":
@@ -273,6 +275,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
             "dnv_1m_95": bool(np.percentile(e_p, 95) <= 1.0),
             "align": align,
             "samples": int(tr.size),
+            "has_covariance": traj.cov_pa is not None or bool(np.any(np.isfinite(traj.sigma))),
             "distance_of": "reference" if has_att else "estimate",
             **_drift(tr, e_p, path, modes),
         }

@@ -356,7 +356,150 @@ def _ns_imu_seconds_dvl(tmp, mission):
     return ["run", str(m), "-o", str(tmp / "out")]
 
 
+# -- foreign inputs and evaluation (found by a newcomer's walk and a hostile sweep) ------------------
+def _truth_tum(mission: Path, tmp: Path, edit=None) -> Path:
+    """The mission's truth as a TUM file (NED), one row edited by ``edit(rows)``."""
+    tab = np.genfromtxt(mission / "truth.csv", delimiter=",", names=True)
+    t_abs = tab["t"] + _t0_ns(mission) * 1e-9  # TUM files are on the epoch clock
+    rows = np.column_stack([t_abs, tab["n"], tab["e"], tab["d"], tab["qx"], tab["qy"], tab["qz"], tab["qw"]])
+    if edit is not None:
+        rows = edit(rows)
+    path = tmp / "est.tum"
+    np.savetxt(path, rows)
+    return path
+
+
+def _rpe_negative(tmp, mission):
+    return ["eval", str(_truth_tum(mission, tmp)), str(mission), "--rpe-delta", "-5"]
+
+
+def _tum_nan_row(tmp, mission):
+    def edit(r):
+        r[100, 1:4] = np.nan
+        return r
+    return ["eval", str(_truth_tum(mission, tmp, edit)), str(mission)]
+
+
+def _tum_degenerate_se3(tmp, mission):
+    def edit(r):
+        r = r[:3].copy()
+        r[:, 1:4] = [1.0, 2.0, 3.0]
+        return r
+    return ["eval", str(_truth_tum(mission, tmp, edit)), str(mission), "--align", "se3"]
+
+
+def _empty_tum(tmp, mission):
+    (tmp / "e.tum").write_text("")
+    return ["eval", str(tmp / "e.tum"), str(mission)]
+
+
+def _garbage_sibling_tum(tmp, mission):
+    est = tmp / "est"
+    vanav.run(vanav.load(mission)).save(est)
+    (est / "trajectory.tum").write_text("garbage here\n")
+    return ["eval", str(est), str(mission)]
+
+
+def _nonunit_quaternion_in_trajectory(tmp, mission):
+    est = tmp / "est"
+    vanav.run(vanav.load(mission)).save(est)
+    f = est / "trajectory.csv"
+    lines = f.read_text().splitlines()
+    header = lines[0].split(",")
+    for k in (5, 6):
+        cells = lines[k].split(",")
+        cells[header.index("qw")] = "0.5"
+        lines[k] = ",".join(cells)
+    f.write_text("\n".join(lines) + "\n")
+    return ["eval", str(est), str(mission)]
+
+
+def _camchain_entry_not_a_mapping(tmp, mission):
+    (tmp / "c.yaml").write_text("cam0: null\n")
+    return ["suite", "import", "--kalibr-camchain", str(tmp / "c.yaml"), "-o", str(tmp / "s.toml")]
+
+
+def _camchain_zero_focal_length(tmp, mission):
+    (tmp / "c.yaml").write_text("cam0:\n  camera_model: pinhole\n  intrinsics: [0, 460, 362, 246]\n"
+                                "  distortion_model: radtan\n  distortion_coeffs: [0, 0, 0, 0]\n  resolution: [752, 480]\n")
+    return ["suite", "import", "--kalibr-camchain", str(tmp / "c.yaml"), "-o", str(tmp / "s.toml")]
+
+
+def _t_ns_beyond_int64(tmp, mission):
+    m = _copy(mission, tmp)
+    _every_stream_ns(m, "t_ns")
+    _edit_csv(m, "imu.csv", 3, "t_ns", "99999999999999999999999")
+    return ["info", str(m)]
+
+
+def _t_ns_in_microseconds(tmp, mission):
+    m = _copy(mission, tmp)
+    t0 = _t0_ns(m)
+    for f in sorted(m.glob("*.csv")):
+        lines = f.read_text().splitlines()
+        out = ["t_ns" + lines[0][1:]] + [f"{(t0 + round(float(r.split(',', 1)[0]) * 1e9)) // 1000},{r.split(',', 1)[1]}"
+                                         for r in lines[1:]]
+        f.write_text("\n".join(out) + "\n")
+    return ["info", str(m)]
+
+
+def _milliseconds_in_t(tmp, mission):
+    m = _copy(mission, tmp)
+    f = m / "imu.csv"
+    lines = f.read_text().splitlines()
+    f.write_text("\n".join([lines[0]] + [f"{float(r.split(',', 1)[0]) * 1e3!r},{r.split(',', 1)[1]}" for r in lines[1:]])
+                 + "\n")
+    return ["info", str(m)]
+
+
+def _t_ns_repeats(tmp, mission):
+    m = _copy(mission, tmp)
+    _every_stream_ns(m, "t_ns")
+    lines = (m / "imu.csv").read_text().splitlines()
+    lines[6] = lines[5].split(",", 1)[0] + "," + lines[6].split(",", 1)[1]
+    (m / "imu.csv").write_text("\n".join(lines) + "\n")
+    return ["info", str(m)]
+
+
+def _tag_poses_in_the_other_convention(tmp, mission):
+    m = _copy(mission, tmp)
+    f = m / "tag_pose.csv"
+    lines = f.read_text().splitlines()
+    header = lines[0].split(",")
+    j = header.index("z")
+    out = [lines[0]]
+    for r in lines[1:]:
+        cells = r.split(",")
+        cells[j] = repr(-float(cells[j]))
+        out.append(",".join(cells))
+    f.write_text("\n".join(out) + "\n")
+    return ["run", str(m), "-o", str(tmp / "out")]
+
+
 CASES = [
+    Case("eval: a negative RPE distance", _rpe_negative, 2, r"--rpe-delta -5: must be > 0 metres"),
+    Case("eval: a NaN row in a TUM file (was RMSE nan, exit 0)", _tum_nan_row, 0,
+         r"est.tum: dropped 1 row\(s\) with NaN/Inf or empty values \(line 101\)"),
+    Case("eval: SE(3) alignment of positions on one point (was an internal error)", _tum_degenerate_se3, 2,
+         r"se3 alignment: the paired positions do not determine a rotation"),
+    Case("eval: an empty TUM file (was two lines)", _empty_tum, 2, r"e.tum: empty"),
+    Case("eval: garbage in the trajectory.tum beside a trajectory.csv (was an internal error)", _garbage_sibling_tum, 0,
+         r"trajectory.tum: not a TUM file: the clock of .*trajectory.csv is taken as the reference's"),
+    Case("eval: non-unit quaternions in a trajectory.csv (were used as they are)", _nonunit_quaternion_in_trajectory, 0,
+         r"2 row\(s\) with a quaternion norm off 1 by more than 0.01 \(line 6, 7\): marked invalid"),
+    Case("suite import: a camchain entry that is not a mapping (was an internal error)", _camchain_entry_not_a_mapping,
+         2, r"c.yaml: cam0: not a camera entry"),
+    Case("suite import: a zero focal length (wrote a suite vanav rejects)", _camchain_zero_focal_length, 2,
+         r"cam0: intrinsics \(fu, fv\): 0 is not a positive number"),
+    Case("t_ns beyond int64 (was an internal error)", _t_ns_beyond_int64, 2, r"imu.csv: column 't_ns': a stamp beyond int64"),
+    Case("t_ns that are microseconds (was 0.1 s of IMU at 246724 Hz, exit 0)", _t_ns_in_microseconds, 2,
+         r"imu.csv: column 't_ns' starts at \d+ ns, far from \[dataset\] t0_ns"),
+    Case("milliseconds in a t column", _milliseconds_in_t, 2,
+         r"imu.csv: its stamps, read as seconds, put the IMU at 0.25 Hz, but \[imu\] rate_hz is 250"),
+    Case("a repeated t_ns names the column and the stamp", _t_ns_repeats, 2,
+         r"imu.csv: line 7, column 't_ns': \d+ repeats the previous \d+ \(timestamps must increase\)"),
+    Case("tag poses of the other convention (was 18 m of error, exit 0)", _tag_poses_in_the_other_convention, 2,
+         r"tag_pose: the camera is behind the tag wall \(z > 0 in the bundle frame\) in 100% of the bundle poses"),
     Case("a bag written over a folder of mine", _bag_over_a_folder_of_mine, 2, r"r4: exists; vanav does not overwrite",
          _my_file_survives(Path("r4/notes.txt"))),
     Case("a forced bag over a folder that is not a bag", _forced_bag_over_a_folder_of_mine, 2, r"r4: is not a bag",

@@ -131,8 +131,11 @@ def _to_clock(name, spec, raw, end, tcol, data, rows, ns_column, clock: StampClo
     if back.size and np.all(np.isfinite(stamps[back[0]:back[0] + 2])):
         i = int(back[0])
         what = "repeats" if step[i] == 0 else "goes backwards from"
-        raise InputError(f"{name}: line {int(rows[i + 1])}, column '{label}': {stamps[i + 1]!r} {what} the previous "
-                         f"{stamps[i]!r} (timestamps must increase)")
+        def show(v):
+            return str(int(v)) if float(v).is_integer() and abs(v) < 2**63 else repr(float(v))
+
+        raise InputError(f"{name}: line {int(rows[i + 1])}, column '{label}': {show(stamps[i + 1])} {what} the previous "
+                         f"{show(stamps[i])} (timestamps must increase)")
     first = exact[0] if exact is not None else int(round(float(finite[0]))) if finite.size else 0
     if not clock.t0_ns:
         clock.t0_ns = int(first)
