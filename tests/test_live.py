@@ -329,3 +329,28 @@ def test_the_camera_worker_gives_what_vanav_detect_gives(tmp_path):
     assert len(got) == len(ref) == len(rows) > 3
     np.testing.assert_array_equal(np.array([r for _, r in got]), ref.data[:, 1:])
     np.testing.assert_allclose([(s - ds.t0_ns) * 1e-9 for s, _ in got], ref.t, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_recording_killed_mid_write_reads_back_to_its_last_chunk(tmp_path):
+    mission = vanav.simulate("exp2", seed=4).between(33.0, 80.0)
+    mission.save(tmp_path / "m")
+    rec = tmp_path / "r.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "vanav.cli", "live", "--replay", str(tmp_path / "m"), "--speed", "3",
+                             "--record", str(rec), "--foxglove", "off", "-q"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    part = tmp_path / "r.mcap.part"
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # until at least one chunk (1 MiB) is on disk
+        files = list(part.glob("*.mcap")) if part.exists() else []
+        if files and files[0].stat().st_size > 1_200_000:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert not rec.exists()  # nothing that looks complete
+    with pytest.warns(vanav.DataWarning, match="truncated or damaged bag"):
+        ds = vanav.load(next(part.glob("*.mcap")), suite=mission.suite)
+    assert ds.duration > 2.0 and len(ds.imu) > 500
+    np.testing.assert_allclose(ds.imu[["ax", "ay", "az"]][:100],
+                               mission.imu[["ax", "ay", "az"]][:100].astype(np.float32).astype(float), atol=0)

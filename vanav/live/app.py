@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import sys
 import threading
@@ -61,18 +62,19 @@ def _replay_suite(ds):
     from vanav.suite import InitialStateConfig
 
     suite = ds.suite
-    if suite.initial_state is not None and suite.initial_state.has_state:
-        return suite, "initial_state"
     imu = ImuModel.from_config(suite.imu)
     f_b, _ = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     k0, x0, source = initial_state(ds, tag_model(ds), f_b)
-    if source != "truth" or k0 != 0:
-        return suite, source
+    start_us = (ds.t0_ns + int(round(ds.imu.t[k0] * 1e9))) // 1000
+    if source == "initial_state":
+        return suite, source, start_us
+    if source != "truth":
+        return suite, source, None
     init = dataclasses.replace(suite.initial_state or InitialStateConfig(), p_n_m=tuple(map(float, x0[0:3])),
                                v_n_m_s=tuple(map(float, x0[3:6])),
                                rpy_deg=tuple(float(v) for v in np.degrees(quat_to_euler(x0[9:13]))),
                                b_acc=(0.0, 0.0, 0.0), b_gyro=(0.0, 0.0, 0.0))
-    return suite.replace(initial_state=init), "truth"
+    return suite.replace(initial_state=init), "truth", start_us
 
 
 def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
@@ -81,8 +83,9 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
 
     suite = opts.suite
     devices = None
+    start_us = None
     if opts.replay is not None:
-        suite, source = _replay_suite(opts.replay)
+        suite, source, start_us = _replay_suite(opts.replay)
         port = free_udp_port()
         opts = dataclasses.replace(opts, imu=f"mavlink:udpin:127.0.0.1:{port}")
         print(f"vanav live: replaying {opts.replay.name} ({opts.replay.duration:.0f} s) at {opts.speed:g}x through "
@@ -110,7 +113,7 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         print(f"vanav live: live view at {view.address} (open it in Foxglove: Open connection -> Foxglove WebSocket)",
               file=out)
     rt = LiveRuntime(suite, sink=sink, record=opts.record, status=status,
-                     speed=opts.speed if opts.replay is not None else 1.0, view=view)
+                     speed=opts.speed if opts.replay is not None else 1.0, view=view, start_us=start_us)
     _, url = parse_source(opts.imu, "imu")
     imu = MavlinkImu(url, rt.imu)
     dvl = None

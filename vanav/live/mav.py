@@ -109,9 +109,11 @@ class MavlinkImu:
             self.on_sample(s[0], s[1], s[2], time.monotonic())
 
 
+_IU = np.triu_indices(6)
+
+
 def _upper(C: np.ndarray) -> list[float]:
-    iu = np.triu_indices(6)
-    return [float(v) for v in C[iu]]
+    return np.asarray(C, dtype=float)[_IU].tolist()
 
 
 class OdometrySender:
@@ -124,9 +126,10 @@ class OdometrySender:
         self.sent = 0
 
     def send(self, t_us: int, p, q, v_b, w_b, pose_cov: np.ndarray, vel_cov: np.ndarray, reset_counter: int) -> None:
-        self.conn.mav.odometry_send(int(t_us), MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, float(p[0]), float(p[1]),
-                                    float(p[2]), [float(x) for x in q], float(v_b[0]), float(v_b[1]), float(v_b[2]),
-                                    float(w_b[0]), float(w_b[1]), float(w_b[2]), _upper(pose_cov), _upper(vel_cov),
+        p, v_b, w_b = np.asarray(p, float).tolist(), np.asarray(v_b, float).tolist(), np.asarray(w_b, float).tolist()
+        self.conn.mav.odometry_send(int(t_us), MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
+                                    np.asarray(q, float).tolist(), v_b[0], v_b[1], v_b[2], w_b[0], w_b[1], w_b[2],
+                                    _upper(pose_cov), _upper(vel_cov),
                                     int(reset_counter) % 256, MAV_ESTIMATOR_TYPE_VIO, 100)
         self.sent += 1
 

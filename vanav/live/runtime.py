@@ -1,6 +1,7 @@
 """The navigation system on the vehicle: sources in, the MEKF at every IMU sample, sinks out.
 
-Sources (threads) put what arrives on one queue; the loop here takes it in arrival order:
+Sources (threads) hand over what arrives, processed at once in their thread under one lock (no
+hand-over between threads stands between an IMU sample and its estimate):
 
 * an IMU sample is the clock: the filter steps (:class:`~vanav.filters.RealtimeMekf`), and the
   estimate *at that sample* (the prediction from the previous one, corrected by any aid already
@@ -23,7 +24,6 @@ import dataclasses
 import json
 import math
 import os
-import queue
 import shutil
 import struct
 import sys
@@ -163,7 +163,7 @@ class LiveRuntime:
     the estimate; ``record`` is the MCAP path or None."""
 
     def __init__(self, suite: Suite, sink=None, record: str | os.PathLike | None = None, status=None,
-                 mekf_config=None, speed: float = 1.0, view=None):
+                 mekf_config=None, speed: float = 1.0, view=None, start_us: int | None = None):
         from vanav.filters import MekfConfig
 
         self.suite = suite
@@ -171,7 +171,8 @@ class LiveRuntime:
         self.mekf_cfg = mekf_config or MekfConfig.from_suite(suite)
         self.imu_model = ImuModel.from_config(suite.imu)
         self.tags = TagBundleModel.from_config(suite.tags, suite.camera) if suite.tags else None
-        self.q: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._closing = False
         self.sink = sink
         self.view = view  # a LiveView (Foxglove) or None
         self.status = status  # a callable taking one status line, or None
@@ -194,6 +195,7 @@ class LiveRuntime:
         self._tag_seen_t = -math.inf
         self.t_last = None
         self.speed = float(speed)
+        self.start_us = start_us  # a replay: the IMU stamp [us] the initial state holds at (offline's first sample)
         self._imu_seen = None
         self._arrived: dict = {}
 
@@ -201,11 +203,16 @@ class LiveRuntime:
     def imu(self, t_us: int, f, w, arrival: float) -> None:
         self._imu_seen = (int(t_us), arrival)  # the IMU clock at an arrival time, for the clock check
         self._arrived["imu"] = arrival
-        self.q.put(("imu", int(t_us), np.asarray(f, float), np.asarray(w, float), arrival))
+        with self._lock:  # processed in the source's thread: no hand-over between threads before the estimate
+            if not self._closing:
+                self._on_imu(int(t_us), np.asarray(f, float), np.asarray(w, float), arrival)
 
     def dvl(self, report, arrival: float) -> None:
         self._arrived["dvl"] = arrival
-        self.q.put(("dvl", report, arrival, self._imu_clock(arrival)))
+        imu_now = self._imu_clock(arrival)
+        with self._lock:
+            if not self._closing:
+                self._on_dvl(report, arrival, imu_now)
 
     def pose(self, stamp_ns: int | None, row, arrival: float) -> None:
         """A bundle pose ``[x, y, z, qw, qx, qy, qz, n_tags(, cov 21)]`` (``T_cam^tag``) exposed at
@@ -216,7 +223,9 @@ class LiveRuntime:
             if imu_now is None:
                 return  # no IMU yet to put the frame on its clock
             stamp_ns = imu_now * 1000
-        self.q.put(("pose", int(stamp_ns), np.asarray(row, float), arrival, imu_now))
+        with self._lock:
+            if not self._closing:
+                self._on_pose(int(stamp_ns), np.asarray(row, float), arrival, imu_now)
 
     def _imu_clock(self, arrival: float) -> int | None:
         """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""
@@ -230,28 +239,26 @@ class LiveRuntime:
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self, until=None) -> None:
-        """Process until :meth:`stop` (or ``until()`` is true and the queue is drained)."""
-        while True:
-            try:
-                item = self.q.get(timeout=0.02)
-            except queue.Empty:
-                item = None
-            if item is not None:
-                getattr(self, "_on_" + item[0])(*item[1:])
+        """The housekeeping loop (health, status line, health records) until :meth:`stop` or
+        ``until()``; the sources' threads do the estimation as their data arrive."""
+        while not self._stop.wait(0.02):
             now = time.monotonic()
-            self._check_health(now)
-            if now >= self._next_status:
-                self._next_status = now + self.cfg.status_every_s
-                line = self.status_line()
-                if self.status is not None:
-                    self.status(line)
-                if self.recorder is not None:
-                    self._write_health()
-            if self._stop.is_set() or (until is not None and item is None and until()):
+            with self._lock:
+                self._check_health(now)
+                if now >= self._next_status:
+                    self._next_status = now + self.cfg.status_every_s
+                    line = self.status_line()
+                    if self.status is not None:
+                        self.status(line)
+                    if self.recorder is not None:
+                        self._write_health()
+            if until is not None and until():
                 break
 
     def close(self) -> Path | None:
         """Finalise the estimate, close the recording (moved into place), return its path."""
+        with self._lock:
+            self._closing = True
         if self.rt is not None:
             self.rt.flush()
         if self.recorder is None:
@@ -311,7 +318,14 @@ class LiveRuntime:
         init = self.suite.initial_state
         k0 = None
         if init is not None and init.has_state:
-            k0, x0, self.init_source = 0, init.vector(), "initial_state"
+            k0 = 0
+            if self.start_us is not None:  # a replay starts where the offline run starts
+                t_start = self._t(self.start_us)
+                later = [i for i, smp in enumerate(self._buffer) if smp[0] >= t_start - 1e-9]
+                if not later:
+                    return
+                k0 = later[0]
+            x0, self.init_source = init.vector(), "initial_state"
         elif self._poses and self.tags is not None:
             t_pose, row = self._poses[0]
             later = [i for i, s in enumerate(self._buffer) if s[0] >= t_pose - 1e-9]
