@@ -277,7 +277,10 @@ def _cmd_live(args) -> int:
         raise InputError(f"--duration {args.duration:g}: must be > 0 seconds")
     replay = None
     if args.replay:
-        replay = load(args.replay, suite=args.suite)
+        if not os.path.exists(args.replay) and args.replay in dict(list_scenarios()):
+            replay = simulate(args.replay, seed=0)  # a scenario's mission, simulated here
+        else:
+            replay = load(args.replay, suite=args.suite)
         suite = replay.suite
     else:
         if not args.suite:
@@ -555,8 +558,8 @@ def build_parser() -> argparse.ArgumentParser:
     lv.add_argument("--mavlink-out", help="send ODOMETRY to udpout:HOST:PORT (the autopilot's external navigation)")
     lv.add_argument("--foxglove", default="127.0.0.1:8765", help="HOST:PORT of the Foxglove live view ('off': none)")
     lv.add_argument("--duration", type=float, help="stop after this many seconds (default: at SIGINT / SIGTERM)")
-    lv.add_argument("--replay", help="play this dataset or bag through simulated devices on 127.0.0.1 instead of "
-                                     "sensors")
+    lv.add_argument("--replay", help="play this dataset, bag or scenario (vanav simulate --list) through simulated "
+                                     "devices on 127.0.0.1 instead of sensors")
     lv.add_argument("--speed", type=float, default=None, help="replay speed (default: 1, real time)")
     lv.add_argument("-q", "--quiet", action="store_true", help="no status line")
     lv.set_defaults(func=_cmd_live)

@@ -72,6 +72,14 @@ class MavlinkImu:
 
     def __init__(self, url: str, on_sample):
         self.conn = connection(url)
+        import socket as _socket
+
+        port = getattr(self.conn, "port", None)
+        if port is not None:
+            try:  # room for a few seconds of a 1 kHz IMU should the reader ever pause
+                port.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 4 << 20)
+            except OSError:
+                pass
         self.on_sample = on_sample
         self.counts = {"samples": 0, "other": 0, "bad": 0, "nonfinite": 0}
         self._stop = threading.Event()

@@ -170,6 +170,7 @@ class LiveRuntime:
         self.cfg = LiveConfig.from_suite(suite)
         self.mekf_cfg = mekf_config or MekfConfig.from_suite(suite)
         self.imu_model = ImuModel.from_config(suite.imu)
+        self._warm_up()
         self.tags = TagBundleModel.from_config(suite.tags, suite.camera) if suite.tags else None
         self._lock = threading.Lock()
         self._closing = False
@@ -198,6 +199,22 @@ class LiveRuntime:
         self.start_us = start_us  # a replay: the IMU stamp [us] the initial state holds at (offline's first sample)
         self._imu_seen = None
         self._arrived: dict = {}
+
+    def _warm_up(self) -> None:
+        """Load the filter's compiled kernels now, not at the first sample (a second's stall there
+        would overflow the sockets' buffers)."""
+        from vanav.filters import Mekf, RealtimeMekf
+        from vanav.models import PositionAid
+
+        x0 = np.zeros(16)
+        x0[9] = 1.0
+        rt = RealtimeMekf(Mekf.from_suite(self.suite, x0, config=self.mekf_cfg), stack_gravity=True)
+        f = np.array([0.0, 0.0, -9.81])
+        for k in range(3):
+            rt.add_imu(0.004 * k, f, np.zeros(3))
+        rt.add_aid(0.008, PositionAid(np.zeros(3), 1.0))
+        rt.current()
+        rt.add_imu(0.012, f, np.zeros(3))
 
     # -- sources call these (any thread) -----------------------------------------------------
     def imu(self, t_us: int, f, w, arrival: float) -> None:
