@@ -76,11 +76,14 @@ def test_evo_ape_agrees_with_vanav_eval_and_evo_traj_reads_the_odometry(tmp_path
     save_suite(mission.suite, tmp_path / "suite.toml")
     assert main(["run", str(bag), "--suite", str(tmp_path / "suite.toml"), "-o", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
-    ours = float(re.search(r"3-D position \(APE\): RMSE ([0-9.]+) m", out).group(1))
+    printed = float(re.search(r"3-D position \(APE\): RMSE ([0-9.]+) m", out).group(1))
     r = subprocess.run([str(BIN / "evo_ape"), "tum", str(tmp_path / "out" / "truth.tum"), str(tmp_path / "out" / "trajectory.tum")],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert _rmse_of(r.stdout) == pytest.approx(ours, abs=1e-6)
+    # evo's command line on vanav's TUM files, against vanav's evaluation of the run it printed
+    ours = vanav.evaluate(vanav.load_trajectory(tmp_path / "out"), vanav.load(bag, suite=tmp_path / "suite.toml").truth)
+    assert _rmse_of(r.stdout) == pytest.approx(ours.metrics["ape_rmse_m"], abs=1e-6)
+    assert printed == pytest.approx(ours.metrics["ape_rmse_m"], abs=5e-5)
     odo = tmp_path / "out" / "odometry"
     r = subprocess.run([str(BIN / "evo_traj"), "bag2", str(odo), "/vanav/mekf/odometry"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr + r.stdout

@@ -51,7 +51,7 @@ class Report:
     def __str__(self) -> str:
         m = self.metrics
         lines = [f"horizontal position: RMSE {m['pos_rmse_m']:.3f} m, 95% {m['pos_p95_m']:.3f} m, max {m['pos_max_m']:.3f} m",
-                 f"3-D position (APE): RMSE {m['ape_rmse_m']:.3f} m"]
+                 f"3-D position (APE): RMSE {m['ape_rmse_m']:.4f} m"]
         if np.isfinite(m.get("rpe_rmse_m", np.nan)):
             lines.append(f"relative position (RPE over {m['rpe_delta_m']:g} m): RMSE {m['rpe_rmse_m']:.3f} m")
         elif "rpe_delta_m" in m:

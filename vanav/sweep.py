@@ -140,8 +140,16 @@ class MissionSpec:
         return [cls(name, int(seed), t_end=t_end)] if seed else [cls(name, int(s), t_end=t_end) for s in seeds]
 
 
-def _warnings_off():
-    warnings.simplefilter("ignore")
+def _quiet(fn):
+    """A task's warnings stay inside it (a serial run shares the caller's filters: not changed)."""
+    import functools
+
+    @functools.wraps(fn)
+    def task(*args):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return fn(*args)
+    return task
 
 
 # -- Monte Carlo -----------------------------------------------------------------------------------
@@ -149,9 +157,9 @@ METRICS = ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg"
            "nees_in_band")
 
 
+@_quiet
 def _mc_task(spec: MissionSpec, backends: tuple, grid: np.ndarray) -> dict:
     """One seed through every backend: metrics, run times and the NEES on ``grid``."""
-    _warnings_off()
     ds = spec.load()
     cmp = compare(ds, backends)
     out = {}
@@ -303,8 +311,8 @@ def _with_values(suite, values: dict):
     return suite.replace(extra=extra, **changes)
 
 
+@_quiet
 def _tune_task(spec: MissionSpec, suite_path: str | None, values: dict, backend: str) -> dict:
-    _warnings_off()
     base = load_suite(suite_path) if suite_path else None
     ds = spec.load(base)
     ds = dataclasses.replace(ds, suite=_with_values(ds.suite, values))
