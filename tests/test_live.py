@@ -176,11 +176,13 @@ def test_odometry_reaches_the_navigation_system(live_run):
 @pytest.mark.slow
 def test_faults_are_survived_counted_and_nothing_is_lost(mission, tmp_path):
     d0 = float(mission.dvl.t[len(mission.dvl) // 2])
-    faults = {"dvl": {"drop_at": [d0], "garbage_every": 9}, "imu": {"garbage_every": 200, "gap": (40.0, 41.0)},
-              "camera": {"stall": (41.0, 43.0)}}
-    rt, odo, = _live(mission, tmp_path, speed=3.0, faults=faults)[:2], None
-    rt = rt[0]
+    faults = {"dvl": {"drop_at": [d0], "garbage_every": 9, "clock_jump": (43.5, 2.0)},
+              "imu": {"garbage_every": 200, "gap": (40.0, 41.0)}, "camera": {"stall": (38.0, 44.5)}}
+    rt, _ = _live(mission, tmp_path, speed=3.0, faults=faults)
     c = rt.source_counts
+    h = rt.health.sources
+    assert h["dvl"]["clock"] >= 10  # the DVL's clock jumped 2 s: counted, not fused
+    assert h["camera"].get("stale_events", 0) >= 1  # the camera stalled 6.5 s, longer than its 5-s timeout: stale
     assert c["dvl"]["drops"] >= 1 and c["dvl"]["connects"] >= 2 and c["dvl"]["malformed"] > 5
     assert c["imu"]["bad"] > 5
     tr = rt.trajectory()

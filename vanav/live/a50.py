@@ -195,7 +195,8 @@ class SimulatedA50:
     """A TCP server on 127.0.0.1 that plays a dataset's DVL rows as A50 velocity reports, each at
     its time on ``clock`` (a :class:`vanav.live.devices.ReplayClock`), to one client at a time.
     ``faults``: ``{"drop_at": [t, ...]}`` closes the connection at those times (the client must
-    reconnect), ``{"garbage_every": n}`` writes a malformed line after every n-th report."""
+    reconnect), ``{"garbage_every": n}`` writes a malformed line after every n-th report,
+    ``{"clock_jump": (t, dt)}`` stamps the reports from ``t`` on ``dt`` seconds off."""
 
     def __init__(self, rows: np.ndarray, t0_ns: int, clock, port: int = 0, faults: dict | None = None):
         self.rows = rows
@@ -237,6 +238,9 @@ class SimulatedA50:
                     if not self.clock.sleep_until(row[0], self._stop):
                         return
                     t_us = (self.t0_ns + int(round(row[0] * 1e9))) // 1000
+                    jump = self.faults.get("clock_jump")
+                    if jump and row[0] >= jump[0]:
+                        t_us += int(round(jump[1] * 1e6))
                     alt = float(row[5]) if row.size > 5 else 1.0
                     line = report_json(t_us, row[1:4], bool(row[4]), alt) + "\n"
                     if every and (i + 1) % every == 0:
