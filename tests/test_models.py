@@ -253,3 +253,23 @@ def test_imu_range_check():
     m = ImuModel.from_config(default_suite().imu)
     ok = m.in_range(np.array([[0, 0, -9.8], [0, 0, -90.0]]), np.array([[0, 0, 0.1], [0, 0, 0.1]]))
     assert ok.tolist() == [True, False]
+
+
+def test_a_dvl_sample_s_own_covariance_is_its_noise_unless_the_suite_fixes_it():
+    import dataclasses
+
+    import vanav
+    from vanav.measurements import collect_measurements
+    from vanav.streams import DVL_COV_COLUMNS, Table
+
+    ds = vanav.simulate("exp2", seed=1).between(60.0, 61.0)
+    d = ds.dvl
+    C = np.array([[4e-4, 1e-5, 0.0], [1e-5, 9e-4, 2e-5], [0.0, 2e-5, 2.5e-3]])
+    iu = np.triu_indices(3)
+    tab = Table(d.columns + DVL_COV_COLUMNS, np.column_stack([d.data, np.tile(C[iu], (len(d), 1))]))
+    with_cov = dataclasses.replace(ds, dvl=tab)
+    items, _, _ = collect_measurements(with_cov, ("dvl",))
+    assert items and all(np.array_equal(a.R, C) for _, a in items)
+    fixed = dataclasses.replace(with_cov, suite=ds.suite.replace(dvl=dataclasses.replace(ds.suite.dvl, covariance="fixed")))
+    items, _, _ = collect_measurements(fixed, ("dvl",))
+    assert all(np.allclose(a.R, np.eye(3) * ds.suite.dvl.sigma_m_s ** 2) for _, a in items)

@@ -20,7 +20,7 @@ from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel
 from vanav.runstats import StreamCounts
-from vanav.streams import STREAMS, validate_rows
+from vanav.streams import DVL_COV_COLUMNS, STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
 __all__ = ["initial_state", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
@@ -170,12 +170,18 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), np.nan)
         vel = tab[["vx", "vy", "vz"]]
         counts = StreamCounts(len(tab), {"no_bottom_lock": 0, "over_speed": 0, "altitude": 0})
+        cov = None
+        if suite.dvl.covariance == "report" and "cov_vx_vx" in tab:  # the sample's own covariance
+            iu = np.triu_indices(3)
+            cov = np.zeros((len(tab), 3, 3))
+            cov[:, iu[0], iu[1]] = tab[list(DVL_COV_COLUMNS)]
+            cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
         for i, tm in enumerate(tab.t):
             why = dvl.reject_reason(vel[i], bool(tab["valid"][i]), alt[i])
             if why:
                 counts.rejected[why] += 1
             elif inside(tm):
-                items.append((float(tm), dvl.aid(vel[i])))
+                items.append((float(tm), dvl.aid(vel[i], None if cov is None else cov[i])))
         stats["dvl"] = counts
     tags = tag_model(ds)
     if "tags" in aids and ds.tag_pose is not None and tags is not None:

@@ -18,13 +18,16 @@ import numpy as np
 
 from vanav.errors import InputError
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "TAG_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "TAG_COV_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
 #: ``[dt_x, dt_y, dt_z, dphi_x, dphi_y, dphi_z]`` (translation in the tag frame; rotation as a
 #: right perturbation, camera frame), row by row: ``cov_x_x, cov_x_y, ..., cov_rz_rz``.
 TAG_COV_COLUMNS = tuple(f"cov_{_POSE6[i]}_{_POSE6[j]}" for i in range(6) for j in range(i, 6))
+_V3 = ("vx", "vy", "vz")
+#: The 6 upper-triangle columns of a DVL sample's own 3x3 velocity covariance [(m/s)^2], as the A50 reports it.
+DVL_COV_COLUMNS = tuple(f"cov_{_V3[i]}_{_V3[j]}" for i in range(3) for j in range(i, 3))
 
 _ERR6 = ("n", "e", "d", "rx", "ry", "rz")
 #: The 21 upper-triangle columns, after ``mode`` in ``trajectory.csv``, of the estimate's 6x6
@@ -131,13 +134,16 @@ def _not_positive_definite(tab: Table, upper: tuple[str, ...]) -> np.ndarray:
 STREAMS: dict[str, StreamSpec] = {
     "imu": StreamSpec("imu", "imu.csv", ("t", "ax", "ay", "az", "wx", "wy", "wz")),
     "dvl": StreamSpec(
-        "dvl", "dvl.csv", ("t", "vx", "vy", "vz", "valid"), optional=(("altitude",), ("fom",)), integer=("valid",),
+        "dvl", "dvl.csv", ("t", "vx", "vy", "vz", "valid"), optional=(("altitude",), ("fom",), DVL_COV_COLUMNS),
+        integer=("valid",),
         checks=(
             ("'valid' not 0 or 1", lambda tb: (tb["valid"] != 0) & (tb["valid"] != 1)),
             ("a speed above 100 m/s (not a DVL reading)", lambda tb: _vec_norm(tb, ("vx", "vy", "vz")) > 100.0),
             # An A50 without bottom lock reports altitude -1; a locked sample must have one >= 0.
             ("a negative altitude while bottom-locked",
              lambda tb: (tb["altitude"] < 0) & (tb["valid"] == 1) if "altitude" in tb else np.zeros(len(tb), bool)),
+            ("a covariance that is not positive definite",
+             lambda tb: _not_positive_definite(tb, DVL_COV_COLUMNS) & (tb["valid"] == 1)),
         ),
     ),
     "tag_pose": StreamSpec(

@@ -156,6 +156,9 @@ class DvlConfig:
     # misalignment; the factor graphs estimate both when they are given (0 = perfectly calibrated)
     scale_sigma: float = field(default=0.0, metadata=_meta(_within(0.0, 1.0)))
     misalignment_sigma_deg: float = field(default=0.0, metadata=_meta(_within(0.0, 180.0, unit="degrees")))
+    # "report": a sample's own covariance (the A50 reports one) where the stream carries it; "fixed": sigma_m_s
+    covariance: str = field(default="report", metadata=_meta(
+        lambda v: None if v in ("report", "fixed") else "is not report or fixed"))
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):

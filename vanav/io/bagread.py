@@ -399,6 +399,7 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
     (a covariance whose first element is -1 marks it invalid, the ROS convention); its axes are
     REP-103's (FLU, made FRD here) unless its frame name holds ``frd`` (or ``[topics] frames =
     "ned"``); then ``[dvl] rotation_rpy_deg`` takes it into the body frame."""
+    covs = []  # each sample's 3x3 covariance where the type carries one
     if msgtype.startswith("geometry_msgs/"):
         rows = []
         _, axes = frame_convention("", msgs[0].header.frame_id or "dvl", frames)
@@ -408,11 +409,14 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
             v = (np.array([tw.linear.x, tw.linear.y, tw.linear.z]) * flip).tolist()
             cov0 = float(m.twist.covariance[0]) if msgtype.endswith("WithCovarianceStamped") else 0.0
             rows.append([*v, 1.0 if np.all(np.isfinite(v)) and cov0 != -1.0 else 0.0])
+            if msgtype.endswith("WithCovarianceStamped"):
+                C = np.asarray(m.twist.covariance, dtype=float).reshape(6, 6)[:3, :3]
+                covs.append(flip[:, None] * C * flip[None, :])
         marked = sum(1 for r in rows if r[3] == 0.0)
         if marked:
             warnings.warn(f"{source}: {marked} of {len(rows)} twists marked invalid (covariance[0] = -1, the ROS mark of a "
                           "velocity not measured): not used", DataWarning, stacklevel=4)
-        return ("vx", "vy", "vz", "valid"), rows
+        return _with_covariance(("vx", "vy", "vz", "valid"), rows, covs)
     rows = []
     inconsistent = []
     for i, m in enumerate(msgs):
@@ -422,7 +426,11 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
             cov = np.asarray(m.velocity_covar, dtype=float)
             fom = math.sqrt(max(cov[0], cov[4], cov[8])) if np.all(cov[[0, 4, 8]] > 0) else 0.0
             rows.append([*v, 1.0 if valid else 0.0, m.altitude if valid else -1.0, fom])
+            covs.append(cov.reshape(3, 3))
             continue
+        if msgtype == "dvl_msgs/msg/DVL":
+            c = np.asarray(m.covariance, dtype=float)
+            covs.append(c.reshape(3, 3) if c.size == 9 else None)
         valid = bool(m.velocity_valid)
         beams = list(m.beams)
         if beams:
@@ -436,7 +444,21 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
         rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
     if inconsistent:
         faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent), "message"))
-    return ("vx", "vy", "vz", "valid", "altitude", "fom"), rows
+    return _with_covariance(("vx", "vy", "vz", "valid", "altitude", "fom"), rows, covs)
+
+
+def _with_covariance(cols: tuple, rows: list, covs: list) -> tuple[tuple, list]:
+    """The rows with each sample's covariance (upper triangle) when every sample has a usable one:
+    finite, not all zero, no -1 ("not known") in front; else without (the suite's sigma applies)."""
+    if not covs or len(covs) != len(rows):
+        return cols, rows
+    usable = [c is not None and np.all(np.isfinite(c)) and np.any(c) and c[0, 0] != -1.0 for c in covs]
+    if not all(usable):
+        return cols, rows
+    from vanav.streams import DVL_COV_COLUMNS
+
+    iu = np.triu_indices(3)
+    return cols + DVL_COV_COLUMNS, [list(r) + [float(v) for v in np.asarray(c)[iu]] for r, c in zip(rows, covs)]
 
 
 def _gnss_table(t: np.ndarray, msgs, faults: list, source: str) -> Table:

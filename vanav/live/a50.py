@@ -198,8 +198,10 @@ class SimulatedA50:
     reconnect), ``{"garbage_every": n}`` writes a malformed line after every n-th report,
     ``{"clock_jump": (t, dt)}`` stamps the reports from ``t`` on ``dt`` seconds off."""
 
-    def __init__(self, rows: np.ndarray, t0_ns: int, clock, port: int = 0, faults: dict | None = None):
+    def __init__(self, rows: np.ndarray, t0_ns: int, clock, port: int = 0, faults: dict | None = None,
+                 sigma_m_s: float = 0.01):
         self.rows = rows
+        self.sigma = float(sigma_m_s)  # the covariance it reports: the mission's DVL noise
         self.t0_ns = t0_ns
         self.clock = clock
         self.faults = faults or {}
@@ -242,7 +244,7 @@ class SimulatedA50:
                     if jump and row[0] >= jump[0]:
                         t_us += int(round(jump[1] * 1e6))
                     alt = float(row[5]) if row.size > 5 else 1.0
-                    line = report_json(t_us, row[1:4], bool(row[4]), alt) + "\n"
+                    line = report_json(t_us, row[1:4], bool(row[4]), alt, fom=self.sigma) + "\n"
                     if every and (i + 1) % every == 0:
                         line += '{"type": "velocity", "vx": 0.1, "vy": \n'
                     try:

@@ -97,7 +97,9 @@ class ReplayDevices:
             d = ds.dvl
             alt = d["altitude"] if "altitude" in d else np.ones(len(d))
             rows = np.column_stack([d.t, d[["vx", "vy", "vz"]], d["valid"], alt])
-            self.a50 = SimulatedA50(rows[rows[:, 0] <= self.t_last], ds.t0_ns, self.clock, faults=faults.get("dvl"))
+            sigma = ds.suite.dvl.sigma_m_s if ds.suite.dvl is not None else 0.01
+            self.a50 = SimulatedA50(rows[rows[:, 0] <= self.t_last], ds.t0_ns, self.clock, faults=faults.get("dvl"),
+                                    sigma_m_s=sigma)
         self.camera = None
         if ds.tag_pose is not None and on_pose is not None:
             tp = ds.tag_pose.data

@@ -391,22 +391,24 @@ class LiveRuntime:
         h["last"] = arrival
         msg = self._dvl_message(rep)
         if self.recorder is not None:
-            self.recorder.write(self.suite.topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", msg, rep.t_us * 1000)
+            self.recorder.write(self.suite.topics.dvl, "dvl_msgs/msg/DVL", msg, rep.t_us * 1000)
         if self.t0_us is None or not self._clock_ok("dvl", rep.t_us, imu_now_us):
             return
-        _, rows = _dvl_rows([msg], "waterlinked_a50_ros_driver/msg/DVL", [], "live")
+        cols, rows = _dvl_rows([msg], "dvl_msgs/msg/DVL", [], "live")
         t = (rep.t_us * 1000 - self.t0_us * 1000) / 1e9
-        tab = Table(("t", "vx", "vy", "vz", "valid", "altitude", "fom"), np.array([[t, *rows[0]]]))
-        self._aids(dvl=tab)
+        self._aids(dvl=Table(("t", *cols), np.array([[t, *rows[0]]])))
 
     def _dvl_message(self, rep):
+        """The report as the A50's ROS 2 driver publishes it (``dvl_msgs/DVL``, with its covariance)."""
         T = typestore(2).types
         hdr = self._header(rep.t_us * 1000, "dvl")
-        beams = [T["waterlinked_a50_ros_driver/msg/DVLBeam"](id=b[0], velocity=b[1], distance=b[2], rssi=b[3], nsd=b[4],
-                                                              valid=b[5]) for b in rep.beams]
-        return T["waterlinked_a50_ros_driver/msg/DVL"](header=hdr, time=0.0, velocity=self._vec(rep.v), fom=rep.fom,
-                                                       altitude=rep.altitude, beams=beams, velocity_valid=rep.velocity_valid,
-                                                       status=rep.status, form="json_v3.1")
+        beams = [T["dvl_msgs/msg/DVLBeam"](id=b[0], velocity=b[1], distance=b[2], rssi=b[3], nsd=b[4], valid=b[5])
+                 for b in rep.beams]
+        cov = rep.covariance.reshape(9) if rep.covariance is not None else np.zeros(0)
+        return T["dvl_msgs/msg/DVL"](header=hdr, time=0.0, velocity=self._vec(rep.v), fom=rep.fom,
+                                     covariance=np.asarray(cov, dtype=float), altitude=rep.altitude, beams=beams,
+                                     velocity_valid=rep.velocity_valid, status=rep.status,
+                                     time_of_validity=rep.t_us, time_of_transmission=rep.t_transmit_us, form="json_v3.1")
 
     def _on_pose(self, stamp_ns, row, arrival, imu_now_us) -> None:
         h = self.health.sources["camera"]
