@@ -21,7 +21,7 @@ from vanav.compare import compare
 from vanav.dataset import load, resolve_suite
 from vanav.errors import DataWarning, InputError
 from vanav.evaluate import ALIGNMENTS, evaluate
-from vanav.io import is_bag, read_stream, write_stream
+from vanav.io import is_bag, write_stream
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir, record_outputs, written_by_vanav
 from vanav.plots import mission_overview
@@ -32,7 +32,7 @@ from vanav.measurements import check_imu_axes
 from vanav.streams import Table
 from vanav.suite import default_suite, describe_suite, load_suite, save_suite
 from vanav.sweep import MissionSpec, montecarlo, tune
-from vanav.trajectory import Trajectory, load_trajectory, write_tum
+from vanav.trajectory import Trajectory, write_tum
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 

@@ -128,10 +128,6 @@ def load_source(spec: str, frames: str = "auto", suite=None) -> tuple[Trajectory
         return tr, t0, f"{path} ({'with' if tr.cov_pa is not None else 'without'} covariance{clock})"
     tab, faults = read_stream(path, STREAMS["truth"])
     for fl in faults:
-        import warnings
-
-        from vanav.errors import DataWarning
-
         warnings.warn(fl.message(), DataWarning, stacklevel=2)
     t0 = None
     if (path.parent / "suite.toml").exists():

@@ -455,6 +455,14 @@ def _with_covariance(cols: tuple, rows: list, covs: list) -> tuple[tuple, list]:
     usable = [c is not None and np.all(np.isfinite(c)) and np.any(c) and c[0, 0] != -1.0 for c in covs]
     if not all(usable):
         return cols, rows
+    valid = [r[3] == 1.0 for r in rows]
+    with np.errstate(invalid="ignore"):
+        pd = [np.linalg.eigvalsh(0.5 * (c + c.T))[0] > 0 for c in covs]
+    if not all(p for p, v in zip(pd, valid) if v):
+        n = sum(1 for p, v in zip(pd, valid) if v and not p)
+        warnings.warn(f"DVL covariances not positive definite in {n} of {sum(valid)} valid samples (e.g. only the "
+                      "first element filled): not used, [dvl] sigma_m_s applies", DataWarning, stacklevel=4)
+        return cols, rows
     from vanav.streams import DVL_COV_COLUMNS
 
     iu = np.triu_indices(3)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vanav.live.worker import Worker
 from vanav.models.dvl import A50_BEAMS, _TILT
 
 __all__ = ["A50_PORT", "DvlReport", "parse_report", "A50Client", "SimulatedA50", "report_json"]
@@ -117,7 +118,7 @@ def parse_report(line: bytes | str, counts: Counts) -> DvlReport | None:
                      int(obj.get("time_of_transmission", 0)) if _finite(obj.get("time_of_transmission", 0)) else 0)
 
 
-class A50Client:
+class A50Client(Worker):
     """Reads velocity reports from an A50 at ``host:port`` in a thread; ``on_report(report,
     arrival_monotonic)`` for each. Reconnects with exponential backoff (0.1 s doubling to 2 s)
     when the connection fails or drops; :meth:`stop` ends it."""
@@ -127,17 +128,8 @@ class A50Client:
         self.on_report = on_report
         self.timeout_s = timeout_s
         self.counts = Counts()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="a50-client", daemon=True)
+        super().__init__("a50-client")
         self.connected = False
-
-    def start(self) -> "A50Client":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
         backoff = 0.1
@@ -191,7 +183,7 @@ def report_json(t_us: int, v, valid: bool, altitude: float, fom: float = 0.002, 
                        "time_of_validity": int(t_us), "time_of_transmission": int(t_us) + 1000})
 
 
-class SimulatedA50:
+class SimulatedA50(Worker):
     """A TCP server on 127.0.0.1 that plays a dataset's DVL rows as A50 velocity reports, each at
     its time on ``clock`` (a :class:`vanav.live.devices.ReplayClock`), to one client at a time.
     ``faults``: ``{"drop_at": [t, ...]}`` closes the connection at those times (the client must
@@ -208,18 +200,11 @@ class SimulatedA50:
         self._srv = socket.create_server(("127.0.0.1", port))
         self._srv.settimeout(0.2)
         self.port = self._srv.getsockname()[1]
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-a50", daemon=True)
+        super().__init__("sim-a50")
         self.sent = 0
         self.done = threading.Event()
 
-    def start(self) -> "SimulatedA50":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
+    def _close(self) -> None:
         self._srv.close()
 
     def _run(self) -> None:

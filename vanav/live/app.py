@@ -4,8 +4,6 @@ replay or ``--duration``; close the recording; report the health."""
 from __future__ import annotations
 
 import dataclasses
-import math
-import os
 import signal
 import sys
 import threading
@@ -142,7 +140,6 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
-    t_start = time.monotonic()
     try:
         imu.start()
         if dvl is not None:

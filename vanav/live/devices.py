@@ -15,6 +15,7 @@ import numpy as np
 from vanav.dataset import Dataset
 from vanav.live.a50 import SimulatedA50
 from vanav.live.mav import SimulatedImu
+from vanav.live.worker import Worker
 
 __all__ = ["ReplayClock", "free_udp_port", "ReplayDevices"]
 
@@ -46,25 +47,16 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-class _PoseFeeder:
+class _PoseFeeder(Worker):
     """The camera worker's output for a replay: each bundle pose row handed to ``on_pose(row,
     arrival)`` ``latency_s`` after its exposure time."""
 
     def __init__(self, rows: np.ndarray, clock: ReplayClock, on_pose, latency_s: float, faults: dict | None = None):
         self.rows, self.clock, self.on_pose, self.latency_s = rows, clock, on_pose, latency_s
         self.faults = faults or {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-camera", daemon=True)
+        super().__init__("sim-camera")
         self.sent = 0
         self.done = threading.Event()
-
-    def start(self):
-        self._thread.start()
-        return self
-
-    def stop(self):
-        self._stop.set()
-        self._thread.join(timeout=2.0)
 
     def _run(self):
         stall = self.faults.get("stall")

@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from vanav.errors import InputError  # noqa: E402
+from vanav.live.worker import Worker  # noqa: E402
 
 __all__ = ["ImuSample", "imu_from_message", "MavlinkImu", "OdometrySender", "SimulatedImu", "OdometryListener",
            "connection"]
@@ -65,7 +66,7 @@ def imu_from_message(msg, boot_offset_us: int = 0):
     return None
 
 
-class MavlinkImu:
+class MavlinkImu(Worker):
     """Reads IMU messages from ``url`` (e.g. ``udpin:127.0.0.1:14550``) in a thread;
     ``on_sample(t_us, f, w, arrival_monotonic)`` for each. Bytes that are not MAVLink, and
     messages of other types, are counted."""
@@ -82,16 +83,9 @@ class MavlinkImu:
                 pass
         self.on_sample = on_sample
         self.counts = {"samples": 0, "other": 0, "bad": 0, "nonfinite": 0}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="mavlink-imu", daemon=True)
+        super().__init__("mavlink-imu")
 
-    def start(self) -> "MavlinkImu":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
+    def _close(self) -> None:
         self.conn.close()
 
     def _run(self) -> None:
@@ -145,7 +139,7 @@ class OdometrySender:
         self.conn.close()
 
 
-class SimulatedImu:
+class SimulatedImu(Worker):
     """Plays a dataset's IMU rows as ``HIGHRES_IMU`` to ``udpout:127.0.0.1:PORT``, each at its time
     on ``clock``; ``faults``: ``{"gap": (t0, t1)}`` sends nothing in between, ``{"garbage_every":
     n}`` sends a datagram of junk after every n-th sample."""
@@ -154,18 +148,11 @@ class SimulatedImu:
         self.rows, self.t0_ns, self.clock = rows, t0_ns, clock
         self.conn = connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
         self.faults = faults or {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-imu", daemon=True)
+        super().__init__("sim-imu")
         self.sent = 0
         self.done = threading.Event()
 
-    def start(self) -> "SimulatedImu":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
+    def _close(self) -> None:
         self.conn.close()
 
     def _run(self) -> None:
@@ -185,7 +172,7 @@ class SimulatedImu:
         self.done.set()
 
 
-class OdometryListener:
+class OdometryListener(Worker):
     """Receives ``ODOMETRY`` on ``udpin:127.0.0.1:PORT`` (a port of its own choosing) in a thread:
     what the vehicle's navigation system would get (tests and ``--replay``)."""
 
@@ -200,16 +187,9 @@ class OdometryListener:
         self.port = port
         self.conn = connection(f"udpin:127.0.0.1:{port}")
         self.messages: list = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="odometry-listener", daemon=True)
+        super().__init__("odometry-listener")
 
-    def start(self) -> "OdometryListener":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
+    def _close(self) -> None:
         self.conn.close()
 
     def _run(self) -> None:

@@ -21,12 +21,10 @@ once final (``/vanav/mekf/odometry``) and the health (``/vanav/health``, ``diagn
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import shutil
 import struct
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -541,8 +539,6 @@ class LiveRuntime:
                             stamp_ns)
 
     def _record_odometry(self, t, x, P) -> None:
-        from vanav.io.bagwrite import odometry_messages  # noqa: F401  (the same conventions as vanav run)
-
         T = self.recorder.T
         ns = self.t0_us * 1000 + int(round(t * 1e9))
         R = quat_to_rot(x[9:13])
