@@ -160,7 +160,8 @@ def latency_under_camera_load(seconds: float) -> dict:
     c0 = {"main": cpu_s(os.getpid()), "camera": cpu_s(camera.proc.pid), "devices": cpu_s(dev.pid)}
     w0 = time.monotonic()
     rt = run_live(LiveOptions(suite=ds.suite, imu=f"mavlink:udpin:127.0.0.1:{imu_port}", dvl=f"a50:127.0.0.1:{a50_port}",
-                              mavlink_out=f"udpout:127.0.0.1:{odo_port}", duration=seconds + 2.0, status=False))
+                              mavlink_out=f"udpout:127.0.0.1:{odo_port}", duration=seconds + 2.0, status=False,
+                              keep_trajectory=True))
     wall = time.monotonic() - w0
     c1 = {"main": cpu_s(os.getpid()), "camera": cpu_s(camera.proc.pid), "devices": cpu_s(dev.pid)}
     received = q.get(timeout=30)
@@ -177,23 +178,23 @@ def latency_under_camera_load(seconds: float) -> dict:
 
 
 def long_replay(speed: float, seconds: float) -> dict:
+    """A replay recorded to MCAP, nothing kept in memory: RSS at start and end; the accuracy from
+    the recorded estimate (``/vanav/mekf/odometry`` at the output rate) against the truth."""
+    from vanav.io.bagread import read_poses
     from vanav.live.app import LiveOptions, run_live
 
-    ds = vanav.simulate("exp2-long", seed=0) if "exp2-long" in dict(vanav.sim.list_scenarios()) else None
-    if ds is None:
-        ds = vanav.simulate("exp2", seed=0)
-    ds = ds.between(0.0, seconds)
+    ds = vanav.simulate("exp2", seed=0).between(0.0, seconds)
+    tmp = Path(tempfile.mkdtemp())
     r0 = rss_mb()
-    rt = run_live(LiveOptions(suite=ds.suite, replay=ds, speed=speed, status=False))
+    rt = run_live(LiveOptions(suite=ds.suite, replay=ds, speed=speed, status=False, record=str(tmp / "r.mcap")))
     r1 = rss_mb()
-    tr = rt.trajectory()
-    t = tr.t + (tr.t0_ns - ds.t0_ns) * 1e-9
+    est = read_poses(tmp / "r.mcap", "/vanav/mekf/odometry")
+    t = est.t - ds.t0_ns * 1e-9
     truth = ds.truth
-    n = np.interp(t, truth.t, truth["n"])
-    e = np.interp(t, truth.t, truth["e"])
-    err = np.hypot(tr.p[:, 0] - n, tr.p[:, 1] - e)
+    err = np.hypot(est["n"] - np.interp(t, truth.t, truth["n"]), est["e"] - np.interp(t, truth.t, truth["e"]))
+    shutil.rmtree(tmp, ignore_errors=True)
     return {"rss_start_mb": r0, "rss_end_mb": r1, "late_dropped": rt.rt.dropped_late, "rolled_back": rt.rt.rolled_back,
-            "max_error_m": float(err.max()), "samples": len(tr), "imu_sent": len(ds.imu)}
+            "max_error_m": float(err.max()), "samples": rt.n_final, "imu_sent": len(ds.imu)}
 
 
 def main() -> None:

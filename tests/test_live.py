@@ -114,7 +114,8 @@ def _live(mission, tmp_path, speed=3.0, faults=None, name="rec.mcap"):
     listener = OdometryListener().start()
     try:
         rt = run_live(LiveOptions(suite=mission.suite, replay=mission, speed=speed, record=str(tmp_path / name),
-                                  mavlink_out=f"udpout:127.0.0.1:{listener.port}", status=False, faults=faults))
+                                  mavlink_out=f"udpout:127.0.0.1:{listener.port}", status=False, faults=faults,
+                                  keep_trajectory=True))
         time.sleep(0.3)
     finally:
         listener.stop()

@@ -33,6 +33,7 @@ class LiveOptions:
     status: bool = True
     foxglove: str | None = None  # HOST:PORT of the live view
     camera: str | None = None  # a VideoCapture source or a folder frames are written into
+    keep_trajectory: bool = False  # keep every sample's final estimate in memory (tests, comparisons)
     faults: dict | None = None  # replay: faults of the simulated devices (tests)
 
 
@@ -111,7 +112,8 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         print(f"vanav live: live view at {view.address} (open it in Foxglove: Open connection -> Foxglove WebSocket)",
               file=out)
     rt = LiveRuntime(suite, sink=sink, record=opts.record, status=status,
-                     speed=opts.speed if opts.replay is not None else 1.0, view=view, start_us=start_us)
+                     speed=opts.speed if opts.replay is not None else 1.0, view=view, start_us=start_us,
+                     keep_trajectory=opts.keep_trajectory)
     _, url = parse_source(opts.imu, "imu")
     imu = MavlinkImu(url, rt.imu)
     dvl = None
@@ -189,7 +191,7 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     print("vanav live: " + "; ".join(counts), file=out)
     print("vanav live: health: " + rt.health.summary(), file=out)
     if rt.rt is not None:
-        print(f"vanav live: {len(rt.final)} estimates; late aids applied by rollback {rt.rt.rolled_back}, dropped "
+        print(f"vanav live: {rt.n_final} estimates; late aids applied by rollback {rt.rt.rolled_back}, dropped "
               f"{rt.rt.dropped_late}; ODOMETRY sent {sink.sent if sink else 0}", file=out)
     if path is not None:
         print(f"vanav live: wrote {path} (vanav run {path} replays it)", file=out)

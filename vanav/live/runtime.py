@@ -161,7 +161,8 @@ class LiveRuntime:
     the estimate; ``record`` is the MCAP path or None."""
 
     def __init__(self, suite: Suite, sink=None, record: str | os.PathLike | None = None, status=None,
-                 mekf_config=None, speed: float = 1.0, view=None, start_us: int | None = None):
+                 mekf_config=None, speed: float = 1.0, view=None, start_us: int | None = None,
+                 keep_trajectory: bool = False):
         from vanav.filters import MekfConfig
 
         self.suite = suite
@@ -182,8 +183,12 @@ class LiveRuntime:
         self._stop = threading.Event()
         self._buffer: list = []  # IMU samples before the filter starts
         self._poses: list = []
-        self.final: list = []  # (t, x, P-diagonal blocks) of each sample once final
+        # each sample's final estimate, kept in memory only when asked (a mission of hours would not
+        # fit; the recording holds the estimate at the output rate)
+        self.keep_trajectory = keep_trajectory
+        self.final: list = []
         self._final_cov: list = []
+        self.n_final = 0
         self.init_source = ""
         self._next_out = -math.inf
         self._next_rec = -math.inf
@@ -366,8 +371,10 @@ class LiveRuntime:
         self._buffer, self._poses = [], []
 
     def _on_final(self, t, x, P) -> None:
-        self.final.append((t, x))
-        self._final_cov.append(P[_PA, _PA.T].copy())
+        self.n_final += 1
+        if self.keep_trajectory:
+            self.final.append((t, x))
+            self._final_cov.append(P[_PA, _PA.T].copy())
         if self.recorder is not None and t >= self._next_rec:  # recorded at the output rate
             self._next_rec = t + 1.0 / self.cfg.output_rate_hz - 1e-9
             self._record_odometry(t, x, P)
@@ -577,7 +584,8 @@ class LiveRuntime:
         from vanav.trajectory import Trajectory
 
         if not self.final:
-            raise InputError("vanav live: the filter never started (no initial state: [initial_state] or a tag pose)")
+            raise InputError("vanav live: no trajectory kept (keep_trajectory=True), or the filter never started "
+                             "(no initial state: [initial_state] or a tag pose)")
         t = np.array([f[0] for f in self.final])
         x = np.array([f[1] for f in self.final])
         C = np.array(self._final_cov)
