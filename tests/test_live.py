@@ -178,7 +178,7 @@ def test_odometry_reaches_the_navigation_system(live_run):
 def test_faults_are_survived_counted_and_nothing_is_lost(mission, tmp_path):
     d0 = float(mission.dvl.t[len(mission.dvl) // 2])
     faults = {"dvl": {"drop_at": [d0], "garbage_every": 9, "clock_jump": (43.5, 2.0)},
-              "imu": {"garbage_every": 200, "gap": (40.0, 41.0)}, "camera": {"stall": (38.0, 44.5)}}
+              "imu": {"garbage_every": 200, "gap": (40.0, 40.9)}, "camera": {"stall": (38.0, 44.5)}}
     rt, _ = _live(mission, tmp_path, speed=3.0, faults=faults)
     c = rt.source_counts
     h = rt.health.sources
@@ -189,7 +189,7 @@ def test_faults_are_survived_counted_and_nothing_is_lost(mission, tmp_path):
     tr = rt.trajectory()
     assert np.all(np.isfinite(tr.x)) and tr.t[-1] > mission.duration - 0.5
     gap = np.diff(tr.t).max()
-    assert 0.9 < gap < 1.1  # the 1 s IMU gap, bridged
+    assert 0.85 < gap < 0.95 and rt.gaps == 0  # the 0.9-s IMU gap, bridged (up to [imu] max_gap_s)
     off = vanav.run(mission)
     t = tr.t + (tr.t0_ns - mission.t0_ns) * 1e-9
     k = np.searchsorted(off.t, t - 1e-6)
@@ -357,3 +357,27 @@ def test_a_recording_killed_mid_write_reads_back_to_its_last_chunk(tmp_path):
     assert ds.duration > 2.0 and len(ds.imu) > 500
     np.testing.assert_allclose(ds.imu[["ax", "ay", "az"]][:100],
                                mission.imu[["ax", "ay", "az"]][:100].astype(np.float32).astype(float), atol=0)
+
+
+def test_hostile_inputs_are_counted_and_never_hang_or_kill_a_source(mission):
+    from vanav.live.app import _replay_suite
+    from vanav.live.runtime import LiveRuntime
+
+    suite, _, start = _replay_suite(mission)
+    rt = LiveRuntime(suite, start_us=start)
+    rows = mission.imu.data[:600]
+    t_us = (mission.t0_ns + np.round(rows[:, 0] * 1e9).astype(np.int64)) // 1000
+    t_us[300:] += 10**15  # a clock jump of 31 years: restarted after, not bridged in sub-steps
+    rows = rows.copy()
+    rows[100, 1] = 1e30  # beyond the sensor's range: dropped, as offline
+    t0 = time.monotonic()
+    for tu, row in zip(t_us, rows):
+        rt.imu(int(tu), row[1:4], row[4:7], time.monotonic())
+    assert time.monotonic() - t0 < 5.0
+    assert rt.gaps == 1 and rt.health.sources["imu"]["rejected"] == 1 and rt.rt is not None
+    assert np.all(np.isfinite(rt.rt.mekf.x))
+    c = Counts()
+    for bad in ("[" * 100000 + "]" * 100000, json.dumps(json.loads(report_json(10**30, [0, 0, 0], True, 1.0))),
+                report_json(-5, [0, 0, 0], True, 1.0)):
+        assert parse_report(bad, c) is None
+    assert c.malformed == 3

@@ -273,8 +273,8 @@ def _cmd_live(args) -> int:
 
     if args.speed is not None and not (args.speed > 0 and np.isfinite(args.speed)):
         raise InputError(f"--speed {args.speed:g}: must be > 0")
-    if args.duration is not None and not args.duration > 0:
-        raise InputError(f"--duration {args.duration:g}: must be > 0 seconds")
+    if args.duration is not None and not 0 < args.duration <= 1e7:
+        raise InputError(f"--duration {args.duration:g}: must be > 0 seconds (and finite)")
     replay = None
     if args.replay:
         if not os.path.exists(args.replay) and args.replay in dict(list_scenarios()):
@@ -300,9 +300,15 @@ def _cmd_live(args) -> int:
     opts = LiveOptions(suite=suite, imu=args.imu, dvl=args.dvl, record=args.record, mavlink_out=args.mavlink_out,
                        duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet,
                        foxglove=None if args.foxglove == "off" else args.foxglove, camera=args.camera)
+    if args.camera and not replay:
+        from vanav.live.camera import check_source
+
+        check_source(args.camera)
     rt = run_live(opts)
-    if rt.rt is None:
-        print("vanav live: the filter did not start (no [initial_state] and no accepted tag pose)", file=sys.stderr)
+    if rt.rt is None and rt.n_final == 0:
+        why = ("no IMU sample arrived" if rt.t0_us is None else
+               "no [initial_state] and no accepted tag pose")
+        print(f"vanav live: the filter did not start ({why})", file=sys.stderr)
     return EXIT_OK
 
 

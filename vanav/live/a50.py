@@ -64,6 +64,11 @@ class Counts:
     extra: dict = field(default_factory=dict)
 
 
+def _int64(v) -> int:
+    """An integer field that fits int64, else 0 (a diagnostic field, not worth a report)."""
+    return int(v) if isinstance(v, int) and not isinstance(v, bool) and -2**63 < v < 2**63 else 0
+
+
 def _number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -76,7 +81,7 @@ def parse_report(line: bytes | str, counts: Counts) -> DvlReport | None:
     """One line of the protocol: a :class:`DvlReport`, or None (counted) for anything else."""
     try:
         obj = json.loads(line)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         counts.malformed += 1
         return None
     if not isinstance(obj, dict):
@@ -92,19 +97,23 @@ def parse_report(line: bytes | str, counts: Counts) -> DvlReport | None:
         valid = obj.get("velocity_valid", False)
         altitude = obj.get("altitude", -1.0)
         fom = obj.get("fom", 0.0)
-        if not isinstance(t_us, int) or isinstance(t_us, bool) or not isinstance(valid, bool) \
+        if not isinstance(t_us, int) or isinstance(t_us, bool) or not 0 < t_us < 2**62 or not isinstance(valid, bool) \
                 or not all(_number(x) for x in (*v, altitude, fom)):
             raise TypeError
         if not _finite(*v, altitude, fom):
             counts.nonfinite += 1
             return None
         cov = obj.get("covariance")
+        if cov is not None and not (isinstance(cov, list) and len(cov) == 3 and
+                                    all(isinstance(r, list) and len(r) == 3 and all(_number(x) for x in r) for r in cov)):
+            cov = None  # not a 3x3 of numbers: the report's covariance is not used
         cov = np.asarray(cov, dtype=float) if cov is not None else None
-        if cov is not None and (cov.shape != (3, 3) or not np.all(np.isfinite(cov))):
+        if cov is not None and not np.all(np.isfinite(cov)):
             cov = None
         beams = []
         for b in obj.get("transducers", []):
-            if not isinstance(b, dict) or any(k not in b for k in _BEAM_KEYS) or not _finite(b["velocity"], b["distance"]):
+            if not isinstance(b, dict) or any(k not in b for k in _BEAM_KEYS) or not _finite(b["velocity"], b["distance"]) \
+                    or not (isinstance(b["id"], int) and 0 <= b["id"] < 256):
                 raise TypeError
             beams.append((int(b["id"]), float(b["velocity"]), float(b["distance"]), float(b["rssi"]), float(b["nsd"]),
                           bool(b["beam_valid"])))
@@ -114,8 +123,7 @@ def parse_report(line: bytes | str, counts: Counts) -> DvlReport | None:
     counts.reports += 1
     counts.unknown_fields += len(set(obj) - _KNOWN)
     return DvlReport(int(t_us), np.array(v, dtype=float), valid, float(altitude), float(fom), cov, beams,
-                     int(obj.get("status", 0)) if _finite(obj.get("status", 0)) else 0,
-                     int(obj.get("time_of_transmission", 0)) if _finite(obj.get("time_of_transmission", 0)) else 0)
+                     _int64(obj.get("status", 0)), _int64(obj.get("time_of_transmission", 0)))
 
 
 class A50Client(Worker):
@@ -130,6 +138,7 @@ class A50Client(Worker):
         self.counts = Counts()
         super().__init__("a50-client")
         self.connected = False
+        self._skipping = False
 
     def _run(self) -> None:
         backoff = 0.1
@@ -160,15 +169,23 @@ class A50Client(Worker):
                 return  # the A50 closed the connection
             buf += data
             *lines, buf = buf.split(b"\n")
-            if len(buf) > 1 << 20:  # a line that never ends
-                self.counts.malformed += 1
+            if len(buf) > 1 << 20:  # a line that never ends: one malformed line, skipped to its end
+                if not self._skipping:
+                    self.counts.malformed += 1
+                self._skipping = True
                 buf = b""
+            elif lines and self._skipping:
+                self._skipping = False
+                lines = lines[1:]  # the rest of the overlong line
             now = time.monotonic()
             for ln in lines:
                 if ln.strip():
                     rep = parse_report(ln, self.counts)
                     if rep is not None:
-                        self.on_report(rep, now)
+                        try:
+                            self.on_report(rep, now)
+                        except Exception:  # noqa: BLE001 - a report the runtime cannot use: counted, never fatal
+                            self.counts.malformed += 1
 
 
 def report_json(t_us: int, v, valid: bool, altitude: float, fom: float = 0.002, cov=None) -> str:

@@ -48,9 +48,12 @@ def parse_source(text: str, kind: str) -> tuple:
         raise InputError(f"--dvl {text}: give a50:HOST[:PORT] (the A50's TCP JSON, port {A50_PORT} by default)")
     host, _, port = rest.partition(":")
     try:
-        return ("a50", host, int(port) if port else A50_PORT)
+        port = int(port) if port else A50_PORT
     except ValueError:
         raise InputError(f"--dvl {text}: the port is not a number") from None
+    if not host or not 0 < port < 65536:
+        raise InputError(f"--dvl {text}: give a50:HOST[:PORT] with a port from 1 to 65535")
+    return ("a50", host, port)
 
 
 def _replay_suite(ds):
@@ -178,7 +181,9 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
             sink.close()
         if view is not None:
             view.close()
-    counts = [f"IMU {imu.counts['samples']} samples ({imu.counts['bad']} garbage, {imu.counts['other']} other)"]
+    counts = [f"IMU {imu.counts['samples']} samples ({imu.counts['bad']} garbage, {imu.counts['other']} other, "
+              f"{imu.counts['nonfinite']} non-finite, {rt.health.sources['imu']['rejected']} out of order or range, "
+              f"{rt.gaps} gaps restarted after)"]
     if dvl is not None:
         c = dvl.counts
         counts.append(f"DVL {c.reports} reports ({c.malformed} malformed, {c.nonfinite} non-finite, {c.unknown_fields} "
@@ -194,5 +199,11 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         print(f"vanav live: {rt.n_final} estimates; late aids applied by rollback {rt.rt.rolled_back}, dropped "
               f"{rt.rt.dropped_late}; ODOMETRY sent {sink.sent if sink else 0}", file=out)
     if path is not None:
-        print(f"vanav live: wrote {path} (vanav run {path} replays it)", file=out)
+        if rt.t0_us is None:
+            print(f"vanav live: wrote {path}, which holds no IMU sample (none arrived): nothing to replay", file=out)
+        else:
+            print(f"vanav live: wrote {path} (vanav run {path} replays it)", file=out)
+    if rt.sink_errors:
+        print(f"vanav live: {rt.sink_errors} estimates not sent as ODOMETRY (not representable in its float32 fields)",
+              file=out)
     return rt

@@ -20,9 +20,27 @@ import numpy as np
 from vanav.errors import InputError
 from vanav.suite import Suite, suite_from_dict
 
-__all__ = ["CameraWorker"]
+__all__ = ["CameraWorker", "check_source"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".bmp", ".tif", ".tiff")
+
+
+def check_source(source: str) -> None:
+    """Stop with one line when ``source`` cannot give frames: a folder that is not there, a file
+    that is not there, a device index or stream OpenCV cannot open (checked by opening it once)."""
+    import cv2
+
+    path = Path(source)
+    if path.is_dir():
+        return
+    if not source.isdigit() and "://" not in source and "!" not in source and not path.exists():
+        raise InputError(f"--camera {source}: no such file or folder (or a device index, an RTSP URL, a GStreamer "
+                         "pipeline)")
+    cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
+    ok = cap.isOpened()
+    cap.release()
+    if not ok:
+        raise InputError(f"--camera {source}: OpenCV cannot open it")
 
 
 def _frames(source: str, stop):

@@ -43,6 +43,9 @@ def connection(url: str, source_system: int = 1, **kw):
     kind = url.split(":", 1)[0]
     if kind not in ("udpin", "udpout", "udp", "tcp", "tcpin"):
         raise InputError(f"{url}: a MAVLink address is udpin:HOST:PORT or udpout:HOST:PORT")
+    port = url.rsplit(":", 1)[-1]
+    if not (port.isdigit() and 0 < int(port) < 65536) or url.count(":") < 2:
+        raise InputError(f"{url}: the port must be a number from 1 to 65535 (udpin:HOST:PORT)")
     try:
         return mavutil.mavlink_connection(url, dialect="common", source_system=source_system, **kw)
     except (OSError, ValueError) as exc:
@@ -108,7 +111,10 @@ class MavlinkImu(Worker):
                 self.counts["nonfinite"] += 1
                 continue
             self.counts["samples"] += 1
-            self.on_sample(s[0], s[1], s[2], time.monotonic())
+            try:
+                self.on_sample(s[0], s[1], s[2], time.monotonic())
+            except Exception:  # noqa: BLE001 - a sample the runtime cannot use: counted, never fatal
+                self.counts["errors"] = self.counts.get("errors", 0) + 1
 
 
 _IU = np.triu_indices(6)

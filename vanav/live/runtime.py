@@ -169,6 +169,9 @@ class LiveRuntime:
         self.cfg = LiveConfig.from_suite(suite)
         self.mekf_cfg = mekf_config or MekfConfig.from_suite(suite)
         self.imu_model = ImuModel.from_config(suite.imu)
+        self._range = suite.imu.sensor_range()
+        self.gaps = 0  # IMU gaps longer than [imu] max_gap_s: the filter restarted after each
+        self.sink_errors = 0
         self._warm_up()
         self.tags = TagBundleModel.from_config(suite.tags, suite.camera) if suite.tags else None
         self._lock = threading.Lock()
@@ -176,7 +179,12 @@ class LiveRuntime:
         self.sink = sink
         self.view = view  # a LiveView (Foxglove) or None
         self.status = status  # a callable taking one status line, or None
-        self.recorder = _Recorder(Path(record), suite) if record else None
+        self.recorder = None
+        if record:
+            try:
+                self.recorder = _Recorder(Path(record), suite)
+            except OSError as exc:
+                raise InputError(f"--record {record}: cannot write there ({exc.strerror or type(exc).__name__})") from None
         self.health = Health()
         self.rt = None
         self.t0_us: int | None = None
@@ -196,6 +204,7 @@ class LiveRuntime:
         self._last_imu = None  # (t_us, arrival)
         self._x0_t = None
         self.x0 = None
+        self._restart_state = None
         self._tag_seen_t = -math.inf
         self.t_last = None
         self.speed = float(speed)
@@ -311,6 +320,12 @@ class LiveRuntime:
         if self.t_last is not None and not t > self.t_last:
             h["rejected"] += 1  # a repeated or backward stamp
             return
+        acc_lim, gyr_lim = self._range
+        if not (np.all(np.abs(f) <= acc_lim) and np.all(np.abs(w) <= gyr_lim)):
+            h["rejected"] += 1  # beyond the sensor's range: dropped, as offline
+            return
+        if self.t_last is not None and t - self.t_last > self.suite.imu.max_gap_s:
+            self._restart_after_gap(t - self.t_last)
         self.t_last = t
         self._last_imu = (t_us, arrival)
         f_b, w_b = self.imu_model.to_body(f, w)
@@ -329,6 +344,20 @@ class LiveRuntime:
         if self.recorder is not None:
             self._record_imu(t_us, f, w)
 
+    def _restart_after_gap(self, gap_s: float) -> None:
+        """No estimator bridges a gap longer than ``[imu] max_gap_s`` (a clock jump looks like one):
+        the filter restarts at the next sample from its last estimate, its covariance grown by the
+        initial one (as offline, ``restart``)."""
+        self.gaps += 1
+        self.health.sources["imu"]["gaps"] = self.gaps
+        if self.rt is None:
+            self._buffer = []
+            return
+        self.rt.flush()
+        m = self.rt.mekf
+        self.rt = None
+        self._restart_state = (m.posterior_x.copy(), m.posterior_P + m.P0)
+
     def _try_start(self) -> None:
         """Start the filter: from ``[initial_state]`` at the first IMU sample (its ``t_s`` means
         nothing on a live clock), else at the first accepted bundle pose with roll and pitch from
@@ -337,6 +366,15 @@ class LiveRuntime:
 
         init = self.suite.initial_state
         k0 = None
+        if self._restart_state is not None:  # after a long gap: from the estimate before it
+            x0, P0 = self._restart_state
+            self._restart_state = None
+            m = Mekf.from_suite(self.suite, x0, P0=P0, config=self.mekf_cfg, t0=self._buffer[0][0])
+            self.rt = RealtimeMekf(m, stack_gravity=True, on_final=self._on_final)
+            for t, f_b, w_b in self._buffer:
+                self.rt.add_imu(t, f_b, w_b)
+            self._buffer, self._poses = [], []
+            return
         if init is not None and init.has_state:
             k0 = 0
             if self.start_us is not None:  # a replay starts where the offline run starts
@@ -479,7 +517,11 @@ class LiveRuntime:
         Cv = np.zeros((6, 6))
         Cv[:3, :3] = Pv
         Cv[3:, 3:] = np.eye(3) * self.imu_model.gyro_noise_density ** 2 * self.suite.imu.rate_hz
-        self.sink.send(t_us, x[0:3], x[9:13], R.T @ x[3:6], np.asarray(w_b) - x[13:16], Cp, Cv, self.rt.mekf.n_resets)
+        try:
+            self.sink.send(t_us, x[0:3], x[9:13], R.T @ x[3:6], np.asarray(w_b) - x[13:16], Cp, Cv,
+                           self.rt.mekf.n_resets + self.gaps)
+        except (OverflowError, OSError, ValueError, struct.error):  # not representable in ODOMETRY's floats
+            self.sink_errors += 1
 
     def _health_json(self) -> dict:
         return {"mode": self.health.mode, **{k: {n: v for n, v in s.items() if n != "last"}
