@@ -352,6 +352,8 @@ def test_a_recording_killed_mid_write_reads_back_to_its_last_chunk(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
     assert not rec.exists()  # nothing that looks complete
+    with pytest.raises(vanav.InputError, match=r"an interrupted vanav live recording; read what it holds with: vanav run"):
+        vanav.load(part)
     with pytest.warns(vanav.DataWarning, match="truncated or damaged bag"):
         ds = vanav.load(next(part.glob("*.mcap")), suite=mission.suite)
     assert ds.duration > 2.0 and len(ds.imu) > 500
@@ -381,3 +383,14 @@ def test_hostile_inputs_are_counted_and_never_hang_or_kill_a_source(mission):
                 report_json(-5, [0, 0, 0], True, 1.0)):
         assert parse_report(bad, c) is None
     assert c.malformed == 3
+
+
+def test_a_dvl_that_never_answers_is_stale(mission):
+    from vanav.live.app import _replay_suite
+    from vanav.live.runtime import LiveRuntime
+
+    suite, _, _ = _replay_suite(mission)
+    rt = LiveRuntime(suite)
+    rt.expect("dvl")
+    rt._check_health(time.monotonic() + 2.5)  # past the DVL's 2-s timeout with nothing from it
+    assert rt.health.sources["dvl"]["stale"] and not rt.health.sources["camera"]["stale"]

@@ -221,6 +221,10 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
+    if path.is_dir() and path.name.endswith(".mcap.part") and any(path.glob("*.mcap")):
+        inner = next(path.glob("*.mcap"))
+        raise InputError(f"{path}: an interrupted vanav live recording; read what it holds with: vanav run {inner} "
+                         "--suite SUITE.toml (the suite of the live run)")
     bag = is_bag(path)
     if not bag and not path.is_dir():
         raise InputError(f"{path}: not a dataset directory (expected a folder with imu.csv)")

@@ -147,8 +147,10 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
             old[sig] = signal.signal(sig, on_signal)
     try:
         imu.start()
+        rt.expect("imu")
         if dvl is not None:
             dvl.start()
+            rt.expect("dvl")
         if camera is not None:
             camera.start()
         if devices is not None:

@@ -211,6 +211,7 @@ class LiveRuntime:
         self.start_us = start_us  # a replay: the IMU stamp [us] the initial state holds at (offline's first sample)
         self._imu_seen = None
         self._arrived: dict = {}
+        self._expected: dict = {}  # source -> when it was expected (it is stale if nothing comes)
 
     def _warm_up(self) -> None:
         """Load the filter's compiled kernels now, not at the first sample (a second's stall there
@@ -262,6 +263,10 @@ class LiveRuntime:
         if seen is None:
             return None
         return seen[0] + int((arrival - seen[1]) * self.speed * 1e6)
+
+    def expect(self, source: str) -> None:
+        """``source`` ("imu", "dvl", "camera") is configured: silent past its timeout, it is stale."""
+        self._expected[source] = time.monotonic()
 
     def stop(self) -> None:
         self._stop.set()
@@ -549,7 +554,7 @@ class LiveRuntime:
         for k, timeout in (("imu", self.cfg.imu_timeout_s), ("dvl", self.cfg.dvl_timeout_s),
                            ("camera", self.cfg.camera_timeout_s)):
             s = self.health.sources[k]
-            last = self._arrived.get(k)
+            last = self._arrived.get(k, self._expected.get(k))  # a source expected but silent from the start
             stale = last is not None and (now - last) * self.speed > timeout
             if stale and not s["stale"]:
                 s["stale_events"] = s.get("stale_events", 0) + 1
