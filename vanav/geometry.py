@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "NED_ENU",
+    "FRD_FLU",
     "skew",
     "quat_mul",
     "quat_conj",
@@ -45,6 +47,10 @@ __all__ = [
     "rot_z",
     "ssa",
 ]
+
+#: NED <-> ENU axes (x east, y north, z up) and FRD <-> FLU body axes (ROS's REP-103/105): each its own inverse
+NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+FRD_FLU = np.diag([1.0, -1.0, -1.0])
 
 
 def skew(v: np.ndarray) -> np.ndarray:

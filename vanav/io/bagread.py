@@ -19,7 +19,7 @@ from rosbags.highlevel import AnyReader
 
 from vanav.earth import llh_to_ned
 from vanav.errors import DataWarning, InputError
-from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_quat
+from vanav.geometry import FRD_FLU, NED_ENU, euler_to_quat, quat_to_rot, rot_to_quat
 from vanav.io.rostypes import typestore
 from vanav.io.salvage import salvage
 from vanav.models.dvl import A50_BEAMS
@@ -487,9 +487,6 @@ def _gnss_table(t: np.ndarray, msgs, faults: list, source: str) -> Table:
     return Table(cols, np.column_stack([t[keep], rows]))
 
 
-#: NED from ENU axes (x east, y north, z up), and FLU body axes from FRD
-_ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-_FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])
 
 
 def frame_convention(parent: str, child: str, setting: str = "auto") -> tuple[str, str]:
@@ -513,16 +510,16 @@ def ros_to_ned(p, q, world: str, body: str, v_body=None):
     q = np.where(bad[:, None], np.nan, q)  # not a rotation: the row becomes NaN, dropped by the row checks
     R = quat_to_rot(q)
     if world == "enu":
-        p = p @ _ENU_TO_NED.T
-        R = _ENU_TO_NED @ R
+        p = p @ NED_ENU.T
+        R = NED_ENU @ R
     if body == "flu":
-        R = R @ _FRD_TO_FLU
+        R = R @ FRD_FLU
     q_n = rot_to_quat(R)
     if v_body is None:
         return p, q_n, None
     v = np.asarray(v_body, dtype=float).reshape(-1, 3)
     if body == "flu":
-        v = v @ _FRD_TO_FLU.T
+        v = v @ FRD_FLU.T
     return p, q_n, np.einsum("nij,nj->ni", quat_to_rot(q_n), v)
 
 
@@ -550,7 +547,7 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
     if msgtype != "geometry_msgs/msg/PoseStamped":  # the pose covariance, as vanav's [dp_n, dtheta] (body)
         C = np.array([np.asarray(m.pose.covariance, dtype=float).reshape(6, 6) for m in msgs])
         if np.any(C) and np.all(np.isfinite(C)):
-            W = _ENU_TO_NED if world == "enu" else np.eye(3)
+            W = NED_ENU if world == "enu" else np.eye(3)
             Rt = np.swapaxes(quat_to_rot(np.nan_to_num(q)), 1, 2)
             J = np.zeros((len(t), 6, 6))
             J[:, 0:3, 0:3] = W

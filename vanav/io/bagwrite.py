@@ -17,7 +17,7 @@ from rosbags.rosbag2 import Writer as Writer2
 
 from vanav.earth import ned_to_llh
 from vanav.errors import InputError
-from vanav.geometry import quat_to_euler, quat_to_rot, rot_to_quat
+from vanav.geometry import FRD_FLU, NED_ENU, quat_to_euler, quat_to_rot, rot_to_quat
 from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
@@ -287,8 +287,20 @@ def _write_images(bw, ds, images) -> None:
 
 #: the frames of Odometry outputs: vanav's own axes, or REP-105/REP-103 (``map`` ENU, ``base_link`` FLU)
 ODOMETRY_FRAMES = {"ned": ("ned", "base_link_frd"), "ros": ("map", "base_link")}
-_T_EN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED <-> ENU (its own inverse)
-_D_FLU = np.diag([1.0, -1.0, -1.0])  # FRD <-> FLU
+
+
+def ros_covariances(R: np.ndarray, C_pa: np.ndarray, P_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(pose 6x6, twist 6x6)`` covariances of ``nav_msgs/Odometry`` from vanav's (stacks,
+    ``(n, ...)``): ``C_pa`` of ``[dp_n, dtheta]`` (``dtheta`` a body-frame error, ``R = R_hat
+    Exp(dtheta)``: about the parent's axes it is ``R dtheta``) and ``P_v`` of the NED velocity (into
+    the body's axes for the twist); the twist's rate block left zero."""
+    n = R.shape[0]
+    J = np.zeros((n, 6, 6))
+    J[:, 0:3, 0:3] = np.eye(3)
+    J[:, 3:6, 3:6] = R
+    Ctw = np.zeros((n, 6, 6))
+    Ctw[:, 0:3, 0:3] = np.swapaxes(R, 1, 2) @ P_v @ R
+    return J @ C_pa @ np.swapaxes(J, 1, 2), Ctw
 
 
 def body_rates(ds, tr) -> tuple[np.ndarray, float]:
@@ -316,29 +328,22 @@ def odometry_messages(tr, frames: str = "ned", omega=None, omega_var: float = 0.
         C = np.zeros((n, 6, 6))
         C[:, [0, 1, 2], [0, 1, 2]] = tr.sigma[:, 0:3] ** 2
         C[:, [3, 4, 5], [3, 4, 5]] = tr.sigma[:, 6:9] ** 2
-    # dtheta is a body-frame error (R = R_hat Exp(dtheta)); about the parent's axes it is R dtheta
-    J = np.zeros((n, 6, 6))
-    J[:, 0:3, 0:3] = np.eye(3)
-    J[:, 3:6, 3:6] = R
-    Cpose = J @ C @ np.swapaxes(J, 1, 2)
     Pv = np.zeros((n, 3, 3))
     Pv[:, [0, 1, 2], [0, 1, 2]] = tr.sigma[:, 3:6] ** 2
-    Rt = np.swapaxes(R, 1, 2)
-    v_b = np.einsum("nij,nj->ni", Rt, tr.v)
-    Ctw = np.zeros((n, 6, 6))
-    Ctw[:, 0:3, 0:3] = Rt @ Pv @ R  # NED velocity covariance into the body axes
+    Cpose, Ctw = ros_covariances(R, C, Pv)
+    v_b = np.einsum("nji,nj->ni", R, tr.v)  # R^T v
     w_b = np.zeros((n, 3)) if omega is None else np.asarray(omega, dtype=float)
     Ctw[:, [3, 4, 5], [3, 4, 5]] = omega_var if omega is not None else 0.0
     p, Rn = tr.p.copy(), R
     if frames == "ros":
         T6 = np.zeros((6, 6))
-        T6[0:3, 0:3] = T6[3:6, 3:6] = _T_EN
+        T6[0:3, 0:3] = T6[3:6, 3:6] = NED_ENU
         D6 = np.zeros((6, 6))
-        D6[0:3, 0:3] = D6[3:6, 3:6] = _D_FLU
-        p = p @ _T_EN.T
-        Rn = _T_EN @ R @ _D_FLU
+        D6[0:3, 0:3] = D6[3:6, 3:6] = FRD_FLU
+        p = p @ NED_ENU.T
+        Rn = NED_ENU @ R @ FRD_FLU
         Cpose = T6 @ Cpose @ T6.T
-        v_b, w_b = v_b @ _D_FLU.T, w_b @ _D_FLU.T
+        v_b, w_b = v_b @ FRD_FLU.T, w_b @ FRD_FLU.T
         Ctw = D6 @ Ctw @ D6.T
     elif frames != "ned":
         raise InputError(f"odometry frames {frames!r}: one of {', '.join(ODOMETRY_FRAMES)}")

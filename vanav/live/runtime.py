@@ -35,6 +35,7 @@ import numpy as np
 from vanav.dataset import Dataset
 from vanav.errors import InputError
 from vanav.geometry import quat_to_rot, rot_to_euler, euler_to_quat
+from vanav.io.bagwrite import ros_covariances
 from vanav.io.rostypes import typestore
 from vanav.models import ImuModel, TagBundleModel
 from vanav.streams import Table
@@ -43,6 +44,12 @@ from vanav.suite import InitialStateConfig, Suite, save_suite
 __all__ = ["LiveConfig", "LiveRuntime", "Health", "imu_cdr"]
 
 _PA = np.array([[0, 1, 2, 9, 10, 11]]).T  # the position and attitude rows of the error state
+
+
+def _ros_covariances(R: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Odometry covariances of one filter state (see :func:`vanav.io.bagwrite.ros_covariances`)."""
+    Cp, Ct = ros_covariances(R[None], P[_PA, _PA.T][None], P[None, 3:6, 3:6])
+    return Cp[0], Ct[0]
 
 
 @dataclass(frozen=True)
@@ -70,7 +77,7 @@ class LiveConfig:
 class Health:
     """Per source: messages, last arrival, stale now, rejected, late, clock faults; the mode."""
 
-    sources: dict = field(default_factory=lambda: {k: {"messages": 0, "last": None, "stale": False, "rejected": 0,
+    sources: dict = field(default_factory=lambda: {k: {"messages": 0, "stale": False, "rejected": 0,
                                                         "late": 0, "clock": 0} for k in ("imu", "dvl", "camera")})
     mode: str = "waiting"
     latency_us: list = field(default_factory=list)
@@ -105,6 +112,20 @@ def imu_cdr(ns: int, frame: str, f, w) -> bytes:
     return head + b"\x00" * pad + tail.tobytes()
 
 
+def _types():
+    return typestore(2).types
+
+
+def _header(ns: int, frame: str):
+    T = _types()
+    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                    frame_id=frame)
+
+
+def _vec(v):
+    return _types()["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
 class _Recorder:
     """Inputs and outputs into an MCAP file, chunk by chunk (a crash loses at most the open chunk).
     Written as ``PATH.part/`` and moved to ``PATH`` when closed."""
@@ -125,13 +146,6 @@ class _Recorder:
         self.conns: dict = {}
         self.topics = suite.topics
         self.lock = threading.Lock()
-
-    def header(self, ns: int, frame: str):
-        return self.T["std_msgs/msg/Header"](stamp=self.T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
-                                             frame_id=frame)
-
-    def vec(self, v):
-        return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
     def write(self, topic: str, kind: str, msg, ns: int) -> None:
         self.write_raw(topic, kind, self.store.serialize_cdr(msg, kind), ns)
@@ -318,7 +332,6 @@ class LiveRuntime:
     def _on_imu(self, t_us, f, w, arrival) -> None:
         h = self.health.sources["imu"]
         h["messages"] += 1
-        h["last"] = arrival
         if self.t0_us is None:
             self.t0_us = t_us
         t = self._t(t_us)
@@ -436,7 +449,6 @@ class LiveRuntime:
 
         h = self.health.sources["dvl"]
         h["messages"] += 1
-        h["last"] = arrival
         msg = self._dvl_message(rep)
         if self.recorder is not None:
             self.recorder.write(self.suite.topics.dvl, "dvl_msgs/msg/DVL", msg, rep.t_us * 1000)
@@ -449,11 +461,11 @@ class LiveRuntime:
     def _dvl_message(self, rep):
         """The report as the A50's ROS 2 driver publishes it (``dvl_msgs/DVL``, with its covariance)."""
         T = typestore(2).types
-        hdr = self._header(rep.t_us * 1000, "dvl")
+        hdr = _header(rep.t_us * 1000, "dvl")
         beams = [T["dvl_msgs/msg/DVLBeam"](id=b[0], velocity=b[1], distance=b[2], rssi=b[3], nsd=b[4], valid=b[5])
                  for b in rep.beams]
         cov = rep.covariance.reshape(9) if rep.covariance is not None else np.zeros(0)
-        return T["dvl_msgs/msg/DVL"](header=hdr, time=0.0, velocity=self._vec(rep.v), fom=rep.fom,
+        return T["dvl_msgs/msg/DVL"](header=hdr, time=0.0, velocity=_vec(rep.v), fom=rep.fom,
                                      covariance=np.asarray(cov, dtype=float), altitude=rep.altitude, beams=beams,
                                      velocity_valid=rep.velocity_valid, status=rep.status,
                                      time_of_validity=rep.t_us, time_of_transmission=rep.t_transmit_us, form="json_v3.1")
@@ -461,7 +473,6 @@ class LiveRuntime:
     def _on_pose(self, stamp_ns, row, arrival, imu_now_us) -> None:
         h = self.health.sources["camera"]
         h["messages"] += 1
-        h["last"] = arrival
         if self.recorder is not None:
             self._record_pose(stamp_ns, row)
         if self.t0_us is None or not self._clock_ok("camera", stamp_ns // 1000, imu_now_us):
@@ -513,14 +524,7 @@ class LiveRuntime:
         if self.sink is None:
             return
         R = quat_to_rot(x[9:13])
-        idx = [0, 1, 2, 9, 10, 11]
-        C = P[np.ix_(idx, idx)].copy()
-        J = np.eye(6)
-        J[3:, 3:] = R  # the attitude error about the NED axes
-        Cp = J @ C @ J.T
-        Pv = R.T @ P[3:6, 3:6] @ R  # body velocity
-        Cv = np.zeros((6, 6))
-        Cv[:3, :3] = Pv
+        Cp, Cv = _ros_covariances(R, P)
         Cv[3:, 3:] = np.eye(3) * self.imu_model.gyro_noise_density ** 2 * self.suite.imu.rate_hz
         try:
             self.sink.send(t_us, x[0:3], x[9:13], R.T @ x[3:6], np.asarray(w_b) - x[13:16], Cp, Cv,
@@ -529,7 +533,7 @@ class LiveRuntime:
             self.sink_errors += 1
 
     def _health_json(self) -> dict:
-        return {"mode": self.health.mode, **{k: {n: v for n, v in s.items() if n != "last"}
+        return {"mode": self.health.mode, **{k: dict(s)
                                               for k, s in self.health.sources.items()}}
 
     def status_line(self) -> str:
@@ -561,14 +565,6 @@ class LiveRuntime:
             s["stale"] = stale
 
     # -- recording --------------------------------------------------------------------------
-    def _header(self, ns, frame):
-        T = typestore(2).types
-        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
-                                        frame_id=frame)
-
-    def _vec(self, v):
-        return typestore(2).types["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
-
     def _record_imu(self, t_us, f, w) -> None:
         self.recorder.write_raw(self.suite.topics.imu, "sensor_msgs/msg/Imu", imu_cdr(t_us * 1000, "imu", f, w), t_us * 1000)
 
@@ -582,31 +578,26 @@ class LiveRuntime:
         pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=row[0], y=row[1], z=row[2]),
                                            orientation=T["geometry_msgs/msg/Quaternion"](w=row[3], x=row[4], y=row[5], z=row[6]))
         msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-            header=self._header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov.reshape(36)))
+            header=_header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov.reshape(36)))
         self.recorder.write(self.suite.topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped", msg, stamp_ns)
         Det = T["apriltag_ros/msg/AprilTagDetection"]
         empty = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-            header=self._header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)))
+            header=_header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)))
         dets = [Det(id=np.array([k], dtype=np.int32), size=np.array([0.0]), pose=empty) for k in range(int(row[7]))]
         self.recorder.write(self.suite.topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
-                            T["apriltag_ros/msg/AprilTagDetectionArray"](header=self._header(stamp_ns, "camera"), detections=dets),
+                            T["apriltag_ros/msg/AprilTagDetectionArray"](header=_header(stamp_ns, "camera"), detections=dets),
                             stamp_ns)
 
     def _record_odometry(self, t, x, P) -> None:
         T = self.recorder.T
         ns = self.t0_us * 1000 + int(round(t * 1e9))
         R = quat_to_rot(x[9:13])
-        idx = [0, 1, 2, 9, 10, 11]
-        J = np.eye(6)
-        J[3:, 3:] = R
-        Cp = J @ P[np.ix_(idx, idx)] @ J.T
-        Ct = np.zeros((6, 6))
-        Ct[:3, :3] = R.T @ P[3:6, 3:6] @ R
+        Cp, Ct = _ros_covariances(R, P)
         Ct[3:, 3:] = -np.eye(3)  # the rate is not part of the filter's state
         pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x[0], y=x[1], z=x[2]),
                                            orientation=T["geometry_msgs/msg/Quaternion"](w=x[9], x=x[10], y=x[11], z=x[12]))
-        tw = T["geometry_msgs/msg/Twist"](linear=self._vec(R.T @ x[3:6]), angular=self._vec([0.0, 0.0, 0.0]))
-        msg = T["nav_msgs/msg/Odometry"](header=self._header(ns, "ned"), child_frame_id="base_link_frd",
+        tw = T["geometry_msgs/msg/Twist"](linear=_vec(R.T @ x[3:6]), angular=_vec([0.0, 0.0, 0.0]))
+        msg = T["nav_msgs/msg/Odometry"](header=_header(ns, "ned"), child_frame_id="base_link_frd",
                                          pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=Cp.reshape(36)),
                                          twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=Ct.reshape(36)))
         self.recorder.write("/vanav/mekf/odometry", "nav_msgs/msg/Odometry", msg, ns)
@@ -618,12 +609,12 @@ class LiveRuntime:
         KV = T["diagnostic_msgs/msg/KeyValue"]
         status = []
         for k, s in self.health.sources.items():
-            values = [KV(key=n, value=str(v)) for n, v in s.items() if n != "last"]
+            values = [KV(key=n, value=str(v)) for n, v in s.items()]
             status.append(T["diagnostic_msgs/msg/DiagnosticStatus"](level=1 if s["stale"] else 0, name=f"vanav/{k}",
                                                                      message="stale" if s["stale"] else "ok",
                                                                      hardware_id=k, values=values))
         ns = self._last_imu[0] * 1000 if self._last_imu else self.t0_us * 1000
-        msg = T["diagnostic_msgs/msg/DiagnosticArray"](header=self._header(ns, ""), status=status)
+        msg = T["diagnostic_msgs/msg/DiagnosticArray"](header=_header(ns, ""), status=status)
         self.recorder.write("/vanav/health", "diagnostic_msgs/msg/DiagnosticArray", msg, ns)
 
     def trajectory(self):
