@@ -126,11 +126,12 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         raise InputError(f"alignment {align!r}: one of {', '.join(ALIGNMENTS)}")
     if len(traj) == 0 or len(ref) == 0:
         raise InputError(f"the {'estimate' if len(traj) == 0 else 'reference'} is empty")
-    ok = np.all(np.isfinite(traj.x[:, [0, 1, 2, 9, 10, 11, 12]]), axis=1)  # rows without an estimate ("invalid")
-    if not np.all(ok):
-        traj = _rows(traj, ok)
-        if len(traj) == 0:
+    full = traj
+    rows = np.flatnonzero(np.all(np.isfinite(traj.x[:, [0, 1, 2, 9, 10, 11, 12]]), axis=1))  # not the "invalid" rows
+    if rows.size < len(traj):
+        if rows.size == 0:
             raise InputError("the estimate has no row with a finite pose")
+        traj = traj.rows(rows)
     k, sel = _associate(traj.t, ref.t, max_diff)
     if not np.any(sel):
         raise InputError(f"the reference does not overlap the estimate in time (estimate {traj.t[0]:.3f}..{traj.t[-1]:.3f} s, "
@@ -175,14 +176,7 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         with np.errstate(invalid="ignore", divide="ignore"):
             nees = np.sum((e / s) ** 2, axis=1)
             nees[~np.isfinite(nees)] = np.nan
-    return tr, dp, dv, e_psi, nees, k
-
-
-def _rows(traj: Trajectory, mask) -> Trajectory:
-    import dataclasses
-
-    return dataclasses.replace(traj, t=traj.t[mask], x=traj.x[mask], sigma=traj.sigma[mask], mode=np.asarray(traj.mode)[mask],
-                               cov_pa=None if traj.cov_pa is None else traj.cov_pa.rows(mask), variants={})
+    return tr, dp, dv, e_psi, nees, (rows[k] if traj is not full else k)
 
 
 def _evo_metrics(tr: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
@@ -238,9 +232,6 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
         raise InputError(f"RPE distance {rpe_delta_m!r}: must be a positive number of metres")
     if not (np.isfinite(max_diff) and max_diff > 0):
         raise InputError(f"association window {max_diff!r}: must be a positive number of seconds")
-    ok = np.all(np.isfinite(traj.x[:, [0, 1, 2, 9, 10, 11, 12]]), axis=1)
-    if not np.all(ok) and np.any(ok):
-        traj = _rows(traj, ok)
     tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align)
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)

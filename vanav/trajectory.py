@@ -157,10 +157,13 @@ class Trajectory:
                    np.concatenate([p.sigma for p in parts]), np.concatenate([np.asarray(p.mode, dtype=object) for p in parts]).astype(str),
                    first.backend, cov, first.t0_ns, stats, nis, variants)
 
+    def rows(self, idx) -> "Trajectory":
+        """The trajectory of some rows (a slice, a mask or indices), with the same statistics."""
+        return Trajectory(self.t[idx], self.x[idx], self.sigma[idx], np.asarray(self.mode)[idx], self.backend,
+                          None if self.cov_pa is None else self.cov_pa.rows(idx), self.t0_ns, self.stats, self.nis)
+
     def every(self, stride: int) -> "Trajectory":
-        sl = slice(0, None, stride)
-        return Trajectory(self.t[sl], self.x[sl], self.sigma[sl], self.mode[sl], self.backend,
-                          None if self.cov_pa is None else self.cov_pa.rows(sl), self.t0_ns, self.stats, self.nis)
+        return self.rows(slice(0, None, stride))
 
     def save(self, folder: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``trajectory.csv`` and ``trajectory.tum`` into ``folder`` (atomically; either
