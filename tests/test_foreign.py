@@ -427,3 +427,15 @@ def test_an_mcap_path_is_the_mcap_file(tmp_path):
     path = write_bag(ds, tmp_path / "m.mcap", "mcap")
     assert path == tmp_path / "m.mcap" and path.is_file()
     np.testing.assert_allclose(vanav.load(path, suite=ds.suite).imu.data, ds.imu.data, atol=1e-9)
+
+
+def test_rows_without_an_estimate_are_left_out_of_the_evaluation():
+    ref = _line()
+    tr = _estimate(ref, offset=np.array([0.1, 0.0, 0.0]))
+    tr.sigma[:] = 0.1
+    tr.x[100:110] = np.nan  # "invalid" rows, as a run writes them
+    tr.mode[:] = "dvl"
+    tr.mode[100:110] = "invalid"
+    m = vanav.evaluate(tr, ref).metrics
+    assert m["samples"] == len(ref) - 10 and m["pos_rmse_m"] == pytest.approx(0.1)
+    assert m["nees_mean"] == pytest.approx(1.0)  # one sigma on one position axis, the rest exact

@@ -237,8 +237,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
     e_v = np.linalg.norm(dv, axis=1)
     nees_dof = dof if _has(reference, ("qw", "qx", "qy", "qz")) else 3
     lo, hi = chi2_ppf(0.025, nees_dof), chi2_ppf(0.975, nees_dof)
-    _, sel = _associate(traj.t, reference.t, max_diff)
-    p_ref = reference[["n", "e", "d"]][sel]
+    p_ref = reference[["n", "e", "d"]][np.searchsorted(reference.t, tr)]  # tr: the reference's own times
     ape, rpe = _evo_metrics(tr, p_ref - dp, p_ref, rpe_delta_m)
     finite = np.isfinite(nees)
     if finite.sum() < 0.5 * finite.size:  # mostly without a covariance: none
