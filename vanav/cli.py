@@ -29,10 +29,9 @@ from vanav.run import BACKENDS, check_backend_settings, run
 from vanav.sim import list_scenarios, simulate
 from vanav.streams import STREAMS
 from vanav.measurements import check_imu_axes
-from vanav.streams import Table
 from vanav.suite import default_suite, describe_suite, load_suite, save_suite
 from vanav.sweep import MissionSpec, montecarlo, tune
-from vanav.trajectory import Trajectory, write_tum
+from vanav.trajectory import write_tum
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -206,7 +205,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_eval(args) -> int:
-    from vanav.references import as_trajectory, load_source, on_one_clock
+    from vanav.references import as_reference, as_trajectory, load_source, on_clock, shifted
 
     if not (args.max_diff > 0 and np.isfinite(args.max_diff)):
         raise InputError(f"--max-diff {args.max_diff:g}: must be > 0 seconds")
@@ -217,13 +216,11 @@ def _cmd_eval(args) -> int:
     est, t0_est, est_name = load_source(args.trajectory, args.frames, suite)
     est = as_trajectory(est, est_name)
     ref, t0_ref, ref_name = load_source(args.reference, args.frames, suite)
-    if isinstance(ref, Trajectory):
-        ref = ref.as_table()
-    est, ref = on_one_clock(est, t0_est, ref, t0_ref)
+    ref = on_clock(as_reference(ref), t0_ref, t0_est)
     if est.t.size and est.t[0] > 1e6:  # epoch seconds: report and plot from the estimate's start
         shift = float(np.floor(est.t[0]))
         est = dataclasses.replace(est, t=est.t - shift)
-        ref = Table(ref.columns, np.column_stack([ref.t - shift, ref.data[:, 1:]]))
+        ref = shifted(ref, -shift)
     rep = evaluate(est, ref, align=args.align, max_diff=args.max_diff, rpe_delta_m=args.rpe_delta)
     if "(TUM)" in est_name or "(TUM)" in ref_name:
         rep.metrics["velocity_from"] = "differences"
@@ -331,13 +328,10 @@ def _cmd_compare(args) -> int:
     ds = load(args.input, suite=args.suite)
     reference, ref_name = None, ""
     if args.reference:
-        from vanav.references import load_source
+        from vanav.references import as_reference, load_source, on_clock
 
         ref, t0_ref, ref_name = load_source(args.reference, args.frames, ds.suite)
-        reference = ref.as_table() if isinstance(ref, Trajectory) else ref
-        if t0_ref is not None and ds.t0_ns:
-            reference = Table(reference.columns, np.column_stack([reference.t + (t0_ref - ds.t0_ns) * 1e-9,
-                                                                  reference.data[:, 1:]]))
+        reference = on_clock(as_reference(ref), t0_ref, ds.t0_ns or None)
     print(f"comparing {', '.join(backends)} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     cmp = compare(ds, backends, progress=_progress(args), reference=reference, reference_name=ref_name)
     print(cmp)

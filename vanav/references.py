@@ -28,7 +28,7 @@ from vanav.errors import DataWarning
 from vanav.streams import STREAMS, TRAJECTORY_COLUMNS, StreamSpec, Table, validate_rows
 from vanav.trajectory import Trajectory, load_trajectory
 
-__all__ = ["load_source", "as_trajectory", "on_one_clock"]
+__all__ = ["load_source", "as_trajectory", "as_reference", "on_clock", "shifted"]
 
 _REF_COLUMNS = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz")
 _TUM_SPEC = StreamSpec("tum", "", ("t", "n", "e", "d", "qw", "qx", "qy", "qz"), quaternion=("qw", "qx", "qy", "qz"))
@@ -160,14 +160,21 @@ def as_trajectory(obj, name: str = "") -> Trajectory:
     return Trajectory(obj.t.copy(), x, sigma, np.full(n, "", dtype=object).astype(str), name, cov_pa=cov)
 
 
-def on_one_clock(est: Trajectory, t0_est: int | None, ref: Table, t0_ref: int | None) -> tuple[Trajectory, Table]:
-    """The estimate and the reference on the estimate's clock (the reference shifted by the
-    difference of their ``t0_ns`` when both are known)."""
-    if t0_est is None or t0_ref is None:
-        return est, ref
-    shift = (t0_ref - t0_est) * 1e-9
-    if shift == 0.0:
-        return est, ref
-    data = ref.data.copy()
-    data[:, 0] = data[:, 0] + shift
-    return est, Table(ref.columns, data)
+def as_reference(obj) -> Table:
+    """A reference from any source: a table as it is, a trajectory as its table."""
+    return obj.as_table() if isinstance(obj, Trajectory) else obj
+
+
+def shifted(tab: Table, dt: float) -> Table:
+    """``tab`` with its times moved by ``dt`` seconds."""
+    data = tab.data.copy()
+    data[:, 0] += dt
+    return Table(tab.columns, data)
+
+
+def on_clock(tab: Table, t0_from: int | None, t0_to: int | None) -> Table:
+    """A table whose ``t = 0`` is at ``t0_from`` put on the clock whose ``t = 0`` is ``t0_to``
+    (unchanged when either is unknown: both are then taken to share one clock)."""
+    if t0_from is None or t0_to is None or t0_from == t0_to:
+        return tab
+    return shifted(tab, (t0_from - t0_to) * 1e-9)
