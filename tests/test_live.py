@@ -394,3 +394,27 @@ def test_a_dvl_that_never_answers_is_stale(mission):
     rt.expect("dvl")
     rt._check_health(time.monotonic() + 2.5)  # past the DVL's 2-s timeout with nothing from it
     assert rt.health.sources["dvl"]["stale"] and not rt.health.sources["camera"]["stale"]
+
+
+def test_live_starts_from_the_first_accepted_tag_pose_as_offline():
+    import dataclasses
+
+    from vanav.live.runtime import LiveRuntime
+    from vanav.measurements import initial_state, tag_model
+    from vanav.models import ImuModel
+
+    ds = vanav.simulate("exp2", seed=4).between(60.0, 63.0)
+    init = dataclasses.replace(ds.suite.initial_state, t_s=None, p_n_m=None, v_n_m_s=None, rpy_deg=None, b_acc=None,
+                               b_gyro=None)
+    suite = ds.suite.replace(initial_state=init)
+    rt = LiveRuntime(suite)
+    tp, j = ds.tag_pose.data, 0
+    for row in ds.imu.data:  # each pose handed over before the IMU sample after it, as it would arrive
+        while j < len(tp) and tp[j, 0] <= row[0]:
+            rt.pose(ds.t0_ns + int(round(tp[j, 0] * 1e9)), tp[j, 1:], 0.0)
+            j += 1
+        rt.imu((ds.t0_ns + int(round(row[0] * 1e9))) // 1000, row[1:4], row[4:7], 0.0)
+    f_b, _ = ImuModel.from_config(suite.imu).to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, source = initial_state(dataclasses.replace(ds, truth=None, suite=suite), tag_model(ds), f_b)
+    assert rt.init_source == source == "tag"
+    np.testing.assert_array_equal(rt.x0, x0)

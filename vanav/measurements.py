@@ -23,7 +23,7 @@ from vanav.runstats import StreamCounts
 from vanav.streams import DVL_COV_COLUMNS, STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
-__all__ = ["initial_state", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
+__all__ = ["initial_state", "state_from_tag_pose", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
            "AID_STREAMS", "MODES", "SENSORS"]
 
 #: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``), each with
@@ -105,6 +105,16 @@ def tag_model(ds: Dataset) -> TagBundleModel | None:
     return TagBundleModel.from_config(ds.suite.tags, ds.suite.camera) if ds.suite.tags else None
 
 
+def state_from_tag_pose(tags: TagBundleModel, t_cam_tag, q_cam_tag, f_b) -> np.ndarray:
+    """The INS state at an accepted bundle pose: position and heading from the pose, roll and pitch
+    from the specific force ``f_b`` of that instant (gravity's direction), zero velocity and biases."""
+    p, R = tags.body_pose(quat_to_rot(unit_quaternions(np.asarray(q_cam_tag, dtype=float))), t_cam_tag)
+    g = -np.asarray(f_b) / np.linalg.norm(f_b)  # gravity's direction in the body frame
+    roll, pitch = math.atan2(g[1], g[2]), -math.asin(np.clip(g[0], -1, 1))
+    q = euler_to_quat(roll, pitch, rot_to_euler(R)[2])
+    return np.concatenate([p, np.zeros(6), q, np.zeros(3)])
+
+
 def initial_state(ds: Dataset, tags: TagBundleModel | None, f_b: np.ndarray) -> tuple[int, np.ndarray, str]:
     """``(k0, x0, source)``: the IMU index to start at and the state there.
 
@@ -138,12 +148,7 @@ def initial_state(ds: Dataset, tags: TagBundleModel | None, f_b: np.ndarray) -> 
                 k0 = int(np.searchsorted(t, row[0] - 1e-9))
                 if k0 >= t.size:
                     break
-                p, R = tags.body_pose(quat_to_rot(unit_quaternions(row[4:8])), row[1:4])
-                yaw = rot_to_euler(R)[2]
-                g = -f_b[k0] / np.linalg.norm(f_b[k0])  # gravity direction in the body frame
-                roll, pitch = math.atan2(g[1], g[2]), -math.asin(np.clip(g[0], -1, 1))
-                q = euler_to_quat(roll, pitch, yaw)
-                return k0, np.concatenate([p, np.zeros(6), q, np.zeros(3)]), "tag"
+                return k0, state_from_tag_pose(tags, row[1:4], row[4:8], f_b[k0]), "tag"
     raise InputError(f"{ds.name}: no initial state (give [initial_state] in suite.toml, truth.csv or accepted tag poses)")
 
 

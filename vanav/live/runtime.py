@@ -34,7 +34,7 @@ import numpy as np
 
 from vanav.dataset import Dataset
 from vanav.errors import InputError
-from vanav.geometry import quat_to_rot, rot_to_euler, euler_to_quat
+from vanav.geometry import quat_to_rot, rot_to_euler
 from vanav.io.bagwrite import ros_covariances
 from vanav.io.rostypes import typestore
 from vanav.models import ImuModel, TagBundleModel
@@ -381,6 +381,7 @@ class LiveRuntime:
         nothing on a live clock), else at the first accepted bundle pose with roll and pitch from
         the accelerometer, as offline."""
         from vanav.filters import Mekf, RealtimeMekf
+        from vanav.measurements import state_from_tag_pose
 
         init = self.suite.initial_state
         k0 = None
@@ -408,11 +409,7 @@ class LiveRuntime:
             if not later:
                 return  # the IMU sample at the pose's time has not arrived yet
             k0 = later[0]
-            p, R = self.tags.body_pose(quat_to_rot(row[3:7] / np.linalg.norm(row[3:7])), row[0:3])
-            g = -self._buffer[k0][1] / np.linalg.norm(self._buffer[k0][1])
-            roll, pitch = math.atan2(g[1], g[2]), -math.asin(float(np.clip(g[0], -1, 1)))
-            q = euler_to_quat(roll, pitch, rot_to_euler(R)[2])
-            x0 = np.concatenate([p, np.zeros(6), q, np.zeros(3)])
+            x0 = state_from_tag_pose(self.tags, row[0:3], row[3:7], self._buffer[k0][1])  # as offline
             self.init_source = "tag"
         if k0 is None:
             return
