@@ -234,8 +234,7 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
     info = BagInfo()
     try:
         by_topic, use = _check_topics(reader, topics, src)
-        info.topics = [(t, cs[0].msgtype, sum(getattr(c, "msgcount", 0) or 0 for c in cs), use.get(t, ""))
-                       for t, cs in sorted(by_topic.items())]
+        info.topics = _topic_rows(by_topic, use)
         reader._vanav_wanted = [c for t in use for c in by_topic[t]]
 
         def get(topic):
@@ -321,13 +320,24 @@ def _open(path: Path):
     return reader
 
 
+def _by_topic(reader) -> dict:
+    by_topic: dict = {}
+    for c in reader.connections:
+        by_topic.setdefault(c.topic, []).append(c)
+    return by_topic
+
+
+def _topic_rows(by_topic: dict, use: dict) -> list:
+    """``BagInfo.topics``: ``(topic, type, messages, stream read as)`` per topic."""
+    return [(t, cs[0].msgtype, sum(getattr(c, "msgcount", 0) or 0 for c in cs), use.get(t, ""))
+            for t, cs in sorted(by_topic.items())]
+
+
 def _check_topics(reader, topics, src: str) -> tuple[dict, dict]:
     """``(connections by topic, {topic: stream it is read as})`` after checking that the IMU
     topic is there and that every topic vanav reads has a type it reads it as; the other
     topics are not looked at."""
-    by_topic: dict = {}
-    for c in reader.connections:
-        by_topic.setdefault(c.topic, []).append(c)
+    by_topic = _by_topic(reader)
 
     def typed(kinds):
         return sorted(t for t, cs in by_topic.items() if cs[0].msgtype in kinds)
@@ -632,11 +642,7 @@ def list_topics(path: str | os.PathLike) -> BagInfo:
     path = Path(path)
     reader = _open(path)
     try:
-        by_topic: dict = {}
-        for c in reader.connections:
-            by_topic.setdefault(c.topic, []).append(c)
-        return BagInfo([(t, cs[0].msgtype, sum(getattr(c, "msgcount", 0) or 0 for c in cs), "")
-                        for t, cs in sorted(by_topic.items())])
+        return BagInfo(_topic_rows(_by_topic(reader), {}))
     finally:
         reader.close()
 
