@@ -40,7 +40,7 @@ from vanav.graph.config import GraphConfig
 from vanav.graph.gtsam_shims import (C, insert_bias, insert_keyframe, insert_state, insert_vector, state_vector, to_bias,
                                      to_pose)
 from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
-from vanav.graph.problem import Problem, build_problem, priors
+from vanav.graph.problem import Problem, bias_step, build_problem, linearize_interval, motion_factors, preintegrate, priors
 
 __all__ = ["run_fixed_lag", "FixedLagRun"]
 
@@ -68,36 +68,72 @@ def default_smoother(cfg: GraphConfig, lag: float) -> gtsam.IncrementalFixedLagS
 
 
 class FixedLagRun:
-    """One pass of the fixed-lag smoother over a :class:`Problem` (see the module doc)."""
+    """The fixed-lag smoother stepped one keyframe interval at a time (see the module doc).
 
-    def __init__(self, prob: Problem, smoother_factory=None):
+    ``prob`` provides the mission's constants (``cfg``, preintegration parameters, ``g``, the IMU
+    model, ``x0``/``sig0``, ``cal_sigma``, ``new_stats``) and, offline, its intervals
+    (:meth:`Problem.interval`). :meth:`run` steps every interval of a :class:`Problem` and keeps
+    each keyframe's online and smoothed estimates in arrays; :class:`vanav.graph.OnlineFixedLag`
+    drives the same steps with intervals built as the samples arrive. Only the keyframes in the
+    window are held (``_kf``, ``_iv``); each result leaves through :meth:`on_online`,
+    :meth:`on_smoothed` and :meth:`on_residuals`, which this class stores and a subclass may
+    override (an online run publishes them and keeps nothing).
+    """
+
+    def __init__(self, prob, smoother_factory=None, t0: float | None = None, stats=None):
         self.prob = prob
         self.factory = smoother_factory or self._default_smoother
         self.lag = self._smoother_lag()
         self.smoother = self.factory(self.lag)
-        K = prob.K
-        self.xk = np.full((K, 16), np.nan)
-        self.cov_X = np.full((K, 6, 6), np.nan)
-        self.cov_V = np.full((K, 3, 3), np.nan)
-        self.xs = np.full((K, 16), np.nan)  # smoothed: the last estimate before leaving the window
-        self.cov_Xs = np.full((K, 6, 6), np.nan)
-        self.cov_Vs = np.full((K, 3, 3), np.nan)
-        self.e2 = np.full(len(prob.meas), np.nan)
-        self.dim = np.zeros(len(prob.meas), dtype=np.int64)
+        self.t0 = float(prob.kf_t[0]) if t0 is None else float(t0)
         self.cal = None if prob.cal_sigma is None else np.zeros(6)
         self.cal_cov = None
-        self.stats = prob.new_stats(FixedLagStats, "fixed-lag")
+        self.stats = stats if stats is not None else prob.new_stats(FixedLagStats, "fixed-lag")
         self.stats.lag_s = prob.cfg.lag_s
-        # measurement groups per anchor keyframe (measurements are in time order)
-        a = prob.meas.anchor
-        self.m_start = np.searchsorted(a, np.arange(K), side="left")
-        self.m_end = np.searchsorted(a, np.arange(K), side="right")
         self.lin_at: dict[int, tuple[list[int], np.ndarray]] = {}  # anchor -> (factor slots, lin state)
-        self.is_dvl = np.asarray(prob.meas.sensor == "dvl", dtype=bool)
         self._unit: dict[int, object] = {}
+        # the window: keyframe -> [t, online state, cov_X, cov_V, covariance due]; interval -> Interval
+        self._kf: dict[int, list] = {}
+        self._iv: dict = {}
+        self.next_smooth = 0  # the first keyframe whose smoothed value is not recorded yet
+        self._prev_cov = (None, None)  # the newest keyframe's online marginals (None: not computed)
+        cfg = prob.cfg
+        self._next_check = self.t0 + cfg.relinearize_every_s
+        self._next_cov = self.t0 + cfg.covariance_every_s
+        self._grid_n = 0  # the next point of the smoothed covariances' grid (t0 + n covariance_every_s)
+        self._cur = None
+        self._objs = None  # cur's Pose3, velocity and bias when they came from the smoother
+        if isinstance(prob, Problem):  # offline: every keyframe's results in arrays
+            K = prob.K
+            self.xk = np.full((K, 16), np.nan)
+            self.cov_X = np.full((K, 6, 6), np.nan)
+            self.cov_V = np.full((K, 3, 3), np.nan)
+            self.xs = np.full((K, 16), np.nan)  # smoothed: the last estimate before leaving the window
+            self.cov_Xs = np.full((K, 6, 6), np.nan)
+            self.cov_Vs = np.full((K, 3, 3), np.nan)
+            self.e2 = np.full(len(prob.meas), np.nan)
+            self.dim = np.zeros(len(prob.meas), dtype=np.int64)
 
     def _default_smoother(self, lag: float):
         return default_smoother(self.prob.cfg, lag)
+
+    # -- what leaves (stored here; an online run overrides) -----------------------------------
+    def on_online(self, k: int, t: float, x: np.ndarray, cX, cV) -> None:
+        """Keyframe ``k``'s estimate right after the update that made it (marginals or None)."""
+        self.xk[k] = x
+        if cX is not None:
+            self.cov_X[k], self.cov_V[k] = cX, cV
+
+    def on_smoothed(self, k: int, t: float, x: np.ndarray, cX, cV) -> None:
+        """Keyframe ``k``'s last estimate before it leaves the window (marginals or None)."""
+        self.xs[k] = x
+        if cX is not None:
+            self.cov_Xs[k], self.cov_Vs[k] = cX, cV
+
+    def on_residuals(self, iv, e2: np.ndarray, dim: np.ndarray) -> None:
+        """The squared whitened residuals of an interval's measurements (at their latest linearisation)."""
+        self.e2[iv.first:iv.first + e2.size] = e2
+        self.dim[iv.first:iv.first + e2.size] = dim
 
     # -- helpers -------------------------------------------------------------------------------
     def _block(self) -> float:
@@ -120,8 +156,18 @@ class FixedLagRun:
         ``marginalize_every_s`` (at most ``lag_s``), so that old keys leave the window a block at a
         time (the window spans ``lag_s`` to ``lag_s + marginalize_every_s``)."""
         blk = self._block()
-        t0 = self.prob.kf_t[0]
+        t0 = self.t0
         return t0 + math.floor((t - t0) / blk + 1e-9) * blk if blk > 0 else t
+
+    def _cov_due(self, t: float) -> bool:
+        """Whether the keyframe at ``t`` (the next after the last asked) is the first at or after a
+        point of the grid ``t0 + n covariance_every_s``: its smoothed marginals are computed."""
+        step = self.prob.cfg.covariance_every_s
+        due = False
+        while self.t0 + self._grid_n * step - 1e-9 <= t:
+            due = True
+            self._grid_n += 1
+        return due
 
     def _estimate(self, k: int, est: gtsam.Values | None = None) -> np.ndarray:
         # for reading many keys: one copy of the window's estimate instead of three binding calls a key
@@ -156,24 +202,21 @@ class FixedLagRun:
             self.stats.marginal_failures += 1
             return None, None
 
-    def _meas_factors(self, k: int, xk_row: np.ndarray, lp: gtsam.Values | None = None):
-        """Linearised factors of the measurements anchored at keyframe ``k`` (at state ``xk_row``;
-        ``lp``: a Values holding it, and the calibration, for the containers): the rows of
-        :func:`vanav.graph.batch.measurement_factors` (``split``), built here without its
+    def _meas_factors(self, iv, xk_row: np.ndarray, lp: gtsam.Values | None = None):
+        """Linearised factors of the measurements of interval ``iv`` (anchored at its keyframe, at
+        state ``xk_row``; ``lp``: a Values holding it, and the calibration, for the containers): the
+        rows of :func:`vanav.graph.batch.measurement_factors` (``split``), built here without its
         vectorised bookkeeping, which costs more than it saves on the one to three measurements of
         a keyframe."""
-        i0, i1 = self.m_start[k], self.m_end[k]
-        if i1 <= i0:
+        if not len(iv.meas):
             return []
-        prob = self.prob
-        sub = prob.meas.subset(slice(i0, i1))
-        A, b, e2, wt, dim = prob.linearize(xk_row[None, :], sub, cal=self.cal, first_kf=k)
-        self.e2[i0:i1] = e2
-        self.dim[i0:i1] = dim
+        k = iv.k
+        A, b, e2, wt, dim = linearize_interval(self.prob, iv, xk_row, cal=self.cal)
+        self.on_residuals(iv, e2, dim)
         if lp is None:
             lp = _lin_values(k, xk_row, self.cal)
         dims = dim.tolist()
-        dvl = self.is_dvl[i0:i1].tolist()
+        dvl = (iv.meas.sensor == "dvl").tolist()
         parts = ((False, B(k), slice(9, 15)), (True, C, slice(15, 21))) if self.cal is not None else \
             ((None, B(k), slice(9, 15)),)
         out = []
@@ -194,37 +237,43 @@ class FixedLagRun:
                 gtsam.JacobianFactor(X(k), a[:, 0:6], V(k), a[:, 6:9], third, a[:, cols], r, unit), lp))
         return out
 
-    def _first_update(self):
+    def start(self, x0: np.ndarray | None = None, sig0: np.ndarray | None = None) -> None:
+        """The priors on keyframe 0 (at ``t0``; the problem's initial state by default)."""
         prob = self.prob
-        g = priors(prob.x0, prob.sig0)
-        vals = _lin_values(0, prob.x0, self.cal)
-        t0 = self._stamp(prob.kf_t[0])
+        x0 = prob.x0 if x0 is None else np.asarray(x0, dtype=float)
+        sig0 = prob.sig0 if sig0 is None else np.asarray(sig0, dtype=float)
+        g = priors(x0, sig0)
+        vals = _lin_values(0, x0, self.cal)
+        t0 = self._stamp(self.t0)
         ts = {X(0): t0, V(0): t0, B(0): t0}
         if self.cal is not None:
             g.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
             ts[C] = t0
         self.smoother.update(g, vals, ts)
-        self.xk[0] = prob.x0
-        self.cov_X[0], self.cov_V[0] = self.marginals(0)
+        cX, cV = self.marginals(0)
+        self._kf[0] = [self.t0, x0.copy(), cX, cV, self._cov_due(self.t0)]
+        self._prev_cov = (cX, cV)
+        self._cur = x0.copy()
+        self.on_online(0, self.t0, x0.copy(), cX, cV)
 
-    def _restart(self, k1: int, x_pred: np.ndarray, reason: str):
-        """A fresh smoother at keyframe ``k1`` with priors from the last good marginals."""
+    def _restart(self, k1: int, t1: float, x_pred: np.ndarray, reason: str):
+        """A fresh smoother at keyframe ``k1`` (at ``t1``) with priors from the last good marginals."""
         self.stats.smoother_restarts += 1
-        self.stats.restart_reasons.append(f"t={self.prob.kf_t[k1]:.2f}: {reason}")
+        self.stats.restart_reasons.append(f"t={t1:.2f}: {reason}")
         self._record_smoothed(range(self.next_smooth, k1))  # what the old window still knows
         self.next_smooth = max(self.next_smooth, k1)
         self.smoother = self.factory(self.lag)
         self.lin_at.clear()
-        k_prev = k1 - 1
-        cX = self.cov_X[k_prev] if np.all(np.isfinite(self.cov_X[k_prev])) else np.diag(np.r_[np.radians([1, 1, 5]), 1, 1, 1] ** 2)
-        cV = self.cov_V[k_prev] if np.all(np.isfinite(self.cov_V[k_prev])) else np.eye(3)
+        cX, cV = self._prev_cov
+        cX = cX if cX is not None and np.all(np.isfinite(cX)) else np.diag(np.r_[np.radians([1, 1, 5]), 1, 1, 1] ** 2)
+        cV = cV if cV is not None and np.all(np.isfinite(cV)) else np.eye(3)
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.PriorFactorPose3(X(k1), to_pose(x_pred), gtsam.noiseModel.Gaussian.Covariance(_INFLATE * cX)))
         g.add(gtsam.PriorFactorVector(V(k1), np.asarray(x_pred[3:6], float),
                                       gtsam.noiseModel.Gaussian.Covariance(_INFLATE * cV + 1e-6 * np.eye(3))))
         sb = np.concatenate([self.prob.sig0[6:9], self.prob.sig0[12:15]])
         g.add(gtsam.PriorFactorConstantBias(B(k1), to_bias(x_pred), gtsam.noiseModel.Diagonal.Sigmas(sb)))
-        t = self._stamp(self.prob.kf_t[k1])
+        t = self._stamp(t1)
         ts = {X(k1): t, V(k1): t, B(k1): t}
         if self.cal is not None:
             cc = self.cal_cov if self.cal_cov is not None else np.diag(self.prob.cal_sigma**2)
@@ -235,7 +284,7 @@ class FixedLagRun:
     def _relinearize_window(self, k_now: int):
         """Replace measurement factors whose keyframe moved away from their linearisation point."""
         cfg = self.prob.cfg
-        t_old = self.prob.kf_t[k_now] - cfg.lag_s + 2.0 / cfg.keyframe_hz
+        t_old = self._kf[k_now][0] - cfg.lag_s + 2.0 / cfg.keyframe_hz
         redo_remove, redo_add, redo_k = [], gtsam.NonlinearFactorGraph(), []
         est = self.smoother.calculateEstimate()  # one copy of the window instead of a call per key
         # the window's attitudes and velocities at once (Values keeps its keys sorted)
@@ -244,9 +293,10 @@ class FixedLagRun:
         R_now = gtsam.utilities.extractPose3(est)[:, 0:9].reshape(-1, 3, 3)
         v_now = gtsam.utilities.extractVectors(est, "v")
         ks = np.fromiter(self.lin_at.keys(), dtype=np.int64, count=len(self.lin_at))
+        t_ks = np.array([self._kf[k][0] if k in self._kf else -math.inf for k in ks.tolist()])
         if in_win.size:
             row = np.searchsorted(in_win, ks).clip(0, in_win.size - 1)
-            keep = (in_win[row] == ks) & (self.prob.kf_t[ks] >= t_old)
+            keep = (in_win[row] == ks) & (t_ks >= t_old)
         else:
             row, keep = np.zeros(ks.size, dtype=np.int64), np.zeros(ks.size, dtype=bool)
         for k in ks[~keep].tolist():  # leaving or left the window
@@ -261,7 +311,7 @@ class FixedLagRun:
             for k in ks[moved].tolist():
                 x = self._estimate(k, est)
                 redo_remove.extend(self.lin_at[k][0])
-                for f in self._meas_factors(k, x):
+                for f in self._meas_factors(self._iv[k], x):
                     redo_add.add(f)
                 redo_k.append((k, x))
         if redo_remove:
@@ -269,100 +319,111 @@ class FixedLagRun:
             new_slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())
             pos = 0
             for k, x in redo_k:
-                n = self._n_meas_factors(k)
+                n = self._n_meas_factors(self._iv[k])
                 self.lin_at[k] = (new_slots[pos:pos + n], x)
                 pos += n
             self.stats.relinearized += len(redo_k)
 
-    def _n_meas_factors(self, k: int) -> int:
-        i0, i1 = self.m_start[k], self.m_end[k]
-        if i1 <= i0:
+    def _n_meas_factors(self, iv) -> int:
+        if not len(iv.meas):
             return 0
         if self.prob.cal_sigma is None:
             return 1
-        s = self.prob.meas.sensor[i0:i1]
+        s = iv.meas.sensor
         return int(np.any(s == "dvl")) + int(np.any(s != "dvl"))
 
-    # -- the run ------------------------------------------------------------------------------
-    def run(self, progress: bool = False):
+    # -- one step -------------------------------------------------------------------------------
+    def step(self, iv) -> np.ndarray:
+        """Add interval ``iv`` (keyframe ``k = iv.k``, the newest, to ``k+1``): its IMU and
+        measurement factors, one smoother update; returns keyframe ``k+1``'s online estimate."""
         prob, cfg = self.prob, self.prob.cfg
-        K = prob.K
-        self._first_update()
-        cur = prob.x0.copy()
-        self.next_smooth = 0  # the first keyframe whose smoothed value is not recorded yet
-        next_check = prob.kf_t[0] + cfg.relinearize_every_s
-        next_cov = prob.kf_t[0] + cfg.covariance_every_s
-        # the keyframes whose smoothed covariance is computed (on the same schedule)
-        grid = np.arange(prob.kf_t[0], prob.kf_t[-1] + 1e-9, cfg.covariance_every_s)
-        self.cov_due = np.zeros(K, dtype=bool)
-        self.cov_due[np.unique(np.searchsorted(prob.kf_t, grid - 1e-9).clip(0, K - 1))] = True
-        self.cov_due[[0, K - 1]] = True
-        rng = range(K - 1)
-        if progress:
-            rng = tqdm(rng, desc="fixed-lag", unit="kf", leave=False)
-        kf_t = prob.kf_t.tolist()
-        objs = None  # cur's Pose3, velocity and bias when they came from the smoother
-        for k in rng:
-            k1 = k + 1
-            pose, vel, bias = objs if objs is not None else (to_pose(cur), np.asarray(cur[3:6], float), to_bias(cur))
-            # one linearisation point for this step's containers: X, V, B of k (and the
-            # calibration) for the measurements, B(k), B(k+1) for the bias factor
-            lp = gtsam.Values()
-            insert_keyframe(lp, k, pose, vel, bias)
-            insert_bias(lp, B(k1), bias)
-            if self.cal is not None:
-                insert_vector(lp, C, self.cal)
-            motion, pim = prob.motion_factors(k, bias, bias, lin_point=lp)
-            ns = pim.predict(gtsam.NavState(pose, vel), bias)
-            new = gtsam.NonlinearFactorGraph()
-            for f in motion:
-                new.add(f)
-            meas = self._meas_factors(k, cur, lp)
-            for f in meas:
-                new.add(f)
-            vals = gtsam.Values()
-            p1, v1 = ns.pose(), ns.velocity()
-            insert_keyframe(vals, k1, p1, v1, bias)
-            t1 = kf_t[k1]
-            ts1 = self._stamp(t1)
-            ts = {X(k1): ts1, V(k1): ts1, B(k1): ts1}
-            if self.cal is not None:
-                ts[C] = ts1  # the calibration never leaves the window
-            self._record_leaving(ts1, k)
+        k = iv.k
+        k1 = k + 1
+        cur, objs = self._cur, self._objs
+        self._iv[k] = iv
+        pose, vel, bias = objs if objs is not None else (to_pose(cur), np.asarray(cur[3:6], float), to_bias(cur))
+        # one linearisation point for this step's containers: X, V, B of k (and the
+        # calibration) for the measurements, B(k), B(k+1) for the bias factor
+        lp = gtsam.Values()
+        insert_keyframe(lp, k, pose, vel, bias)
+        insert_bias(lp, B(k1), bias)
+        if self.cal is not None:
+            insert_vector(lp, C, self.cal)
+        pim = preintegrate(prob, iv.t, iv.f[:-1], iv.w[:-1], bias)
+        motion, pim = motion_factors(prob, k, pim, bias, bias, None if prob.combined else bias_step(prob.imu, iv.t1 - iv.t0),
+                                     lin_point=lp)
+        ns = pim.predict(gtsam.NavState(pose, vel), bias)
+        new = gtsam.NonlinearFactorGraph()
+        for f in motion:
+            new.add(f)
+        meas = self._meas_factors(iv, cur, lp)
+        for f in meas:
+            new.add(f)
+        vals = gtsam.Values()
+        p1, v1 = ns.pose(), ns.velocity()
+        insert_keyframe(vals, k1, p1, v1, bias)
+        t1 = iv.t1
+        ts1 = self._stamp(t1)
+        ts = {X(k1): ts1, V(k1): ts1, B(k1): ts1}
+        if self.cal is not None:
+            ts[C] = ts1  # the calibration never leaves the window
+        self._record_leaving(ts1, k)
+        try:
+            self.smoother.update(new, vals, ts)
+            if meas:
+                slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())[len(motion):]
+                self.lin_at[k] = (slots, cur.copy())
+        except RuntimeError as exc:
+            self._restart(k1, t1, state_vector(p1, v1, bias), str(exc).strip().splitlines()[0][:120])
+            self.stats.too_late += len(iv.meas)
+        try:
+            cur, objs = self.newest(k1)
+        except (RuntimeError, IndexError) as exc:
+            cur, objs = state_vector(p1, v1, bias), None
+            self._restart(k1, t1, cur, str(exc).strip().splitlines()[0][:120])
+        cX = cV = None
+        if t1 >= self._next_cov or getattr(self, "_final", False):
+            self._next_cov = t1 + cfg.covariance_every_s
+            cX, cV = self.marginals(k1)
+        self._prev_cov = (cX, cV)
+        self._kf[k1] = [t1, cur, cX, cV, self._cov_due(t1)]
+        self.on_online(k1, t1, cur, cX, cV)
+        if cfg.relinearize_every_s > 0 and t1 >= self._next_check:
+            self._next_check = t1 + cfg.relinearize_every_s
             try:
-                self.smoother.update(new, vals, ts)
-                if meas:
-                    slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())[len(motion):]
-                    self.lin_at[k] = (slots, cur.copy())
+                self._relinearize_window(k1)
             except RuntimeError as exc:
-                self._restart(k1, state_vector(p1, v1, bias), str(exc).strip().splitlines()[0][:120])
-                self.stats.too_late += int(self.m_end[k] - self.m_start[k])
-            try:
-                cur, objs = self.newest(k1)
-            except (RuntimeError, IndexError) as exc:
-                cur, objs = state_vector(p1, v1, bias), None
-                self._restart(k1, cur, str(exc).strip().splitlines()[0][:120])
-            self.xk[k1] = cur
-            with_cov = k1 == K - 1 or prob.kf_t[k1] >= next_cov
-            if with_cov:
-                next_cov = prob.kf_t[k1] + cfg.covariance_every_s
-                cX, cV = self.marginals(k1)
-                if cX is not None:
-                    self.cov_X[k1], self.cov_V[k1] = cX, cV
-            if cfg.relinearize_every_s > 0 and t1 >= next_check:
-                next_check = t1 + cfg.relinearize_every_s
-                try:
-                    self._relinearize_window(k1)
-                except RuntimeError as exc:
-                    self._restart(k1, cur, "relinearisation: " + str(exc).strip().splitlines()[0][:100])
-                    objs = None
-        self._record_smoothed(range(self.next_smooth, K))  # what is left in the window at the end
-        self.next_smooth = K
+                self._restart(k1, t1, cur, "relinearisation: " + str(exc).strip().splitlines()[0][:100])
+                objs = None
+        self._cur, self._objs = cur, objs
+        return cur
+
+    def finish(self) -> None:
+        """Record what is left in the window (the end of a run), and the DVL calibration's marginal."""
+        k_last = max(self._kf) if self._kf else -1
+        if k_last >= 0:
+            self._kf[k_last][4] = True
+        self._record_smoothed(range(self.next_smooth, k_last + 1))
+        self.next_smooth = k_last + 1
         if self.cal is not None:
             try:
                 self.cal_cov = self.smoother.marginalCovariance(C)
             except RuntimeError:
                 self.cal_cov = None
+
+    # -- the run ------------------------------------------------------------------------------
+    def run(self, progress: bool = False):
+        """Every interval of the :class:`Problem`, in order."""
+        prob = self.prob
+        K = prob.K
+        self.start()
+        rng = range(K - 1)
+        if progress:
+            rng = tqdm(rng, desc="fixed-lag", unit="kf", leave=False)
+        for k in rng:
+            self._final = k == K - 2  # the last keyframe's marginals are computed
+            self.step(prob.interval(k))
+        self.finish()
         return self
 
     def _record_leaving(self, ts_new: float, k_last: int):
@@ -370,16 +431,16 @@ class FixedLagRun:
         stamped ``ts_new``) will marginalise: their last estimate in the window."""
         cut = ts_new - self.lag  # the smoother's own test (keys stamped before it leave)
         j1 = self.next_smooth
-        while j1 <= k_last and self._stamp(self.prob.kf_t[j1]) < cut:
+        while j1 <= k_last and self._stamp(self._kf[j1][0]) < cut:
             j1 += 1
         if j1 > self.next_smooth:
             self._record_smoothed(range(self.next_smooth, j1))
             self.next_smooth = j1
 
     def _record_smoothed(self, keys):
-        """The smoothed value (estimate and, where ``cov_due``, marginals) of keyframes ``keys``,
-        all at once: a block of keys near each other shares the Bayes tree's cached shortcuts,
-        so after the first marginal the others cost little."""
+        """The smoothed value (estimate and, where due, marginals) of keyframes ``keys``, all at
+        once: a block of keys near each other shares the Bayes tree's cached shortcuts, so after
+        the first marginal the others cost little. They leave the window's bookkeeping."""
         keys = list(keys)
         if not keys:
             return
@@ -388,16 +449,17 @@ class FixedLagRun:
         except RuntimeError:
             est = gtsam.Values()
         for j in keys:
+            t, x_on, cX_on, cV_on, due = self._kf.pop(j)
+            self._iv.pop(j, None)
             try:
-                self.xs[j] = self._estimate(j, est)
+                x = self._estimate(j, est)
             except (RuntimeError, IndexError):  # lost in a restart: keep the online value
-                self.xs[j] = self.xk[j]
-                self.cov_Xs[j], self.cov_Vs[j] = self.cov_X[j], self.cov_V[j]
+                self.on_smoothed(j, t, x_on, cX_on, cV_on)
                 continue
-            if self.cov_due[j]:
+            cX = cV = None
+            if due:
                 cX, cV = self.marginals(j)
-                if cX is not None:
-                    self.cov_Xs[j], self.cov_Vs[j] = cX, cV
+            self.on_smoothed(j, t, x, cX, cV)
 
 
 def _fill(t: np.ndarray, cov: np.ndarray, causal: bool = False) -> np.ndarray:

@@ -32,7 +32,7 @@ from vanav.graph import _kernels as kern
 from vanav.graph.config import GraphConfig
 from vanav.graph.gtsam_shims import imu_params, insert_bias, to_bias, to_pose
 
-__all__ = ["Measurements", "Problem", "build_problem", "priors"]
+__all__ = ["Interval", "Measurements", "Problem", "build_problem", "priors"]
 
 
 def priors(x0: np.ndarray, sig: np.ndarray):
@@ -114,60 +114,31 @@ class Problem:
     def preintegrate(self, k: int, bias: gtsam.imuBias.ConstantBias):
         """The IMU from keyframe ``k`` to ``k+1`` (gaps longer than ``max_imu_dt_s`` in sub-steps)."""
         i0, i1 = self.kf_i[k], self.kf_i[k + 1]
-        t, f, w = self.t_imu, self.f_b, self.w_b
-        dt = (t[i0 + 1:i1 + 1] - t[i0:i1]).tolist()
-        mx = self.cfg.max_imu_dt_s
-        params = self.gap_params if self.gap_params is not None and max(dt, default=0.0) > mx else self.params
-        pim = (gtsam.PreintegratedCombinedMeasurements if self.combined else gtsam.PreintegratedImuMeasurements)(
-            params, bias)
-        step = pim.integrateMeasurement
-        for fj, wj, h in zip(f[i0:i1], w[i0:i1], dt):
-            if h <= mx:
-                step(fj, wj, h)
-            else:
-                n = int(math.ceil(h / mx))
-                for _ in range(n):
-                    step(fj, wj, h / n)
-        return pim
+        return preintegrate(self, self.t_imu[i0:i1 + 1], self.f_b[i0:i1], self.w_b[i0:i1], bias)
+
+    def interval(self, k: int) -> "Interval":
+        """What the fixed-lag smoother needs of keyframe ``k``'s interval (to ``k+1``)."""
+        i0, i1 = int(self.kf_i[k]), int(self.kf_i[k + 1])
+        m0, m1 = np.searchsorted(self.meas.anchor, [k, k + 1], side="left")
+        return Interval(k, float(self.kf_t[k]), float(self.kf_t[k + 1]), self.t_imu[i0:i1 + 1], self.f_b[i0:i1 + 1],
+                        self.w_b[i0:i1 + 1], self.meas.subset(slice(m0, m1)), int(m0))
 
     def bias_steps(self) -> tuple[np.ndarray, np.ndarray]:
         """``(phi, sd)`` of every keyframe interval's Gauss-Markov bias step (K-1 x 6, ``[acc, gyro]``):
         ``b(k+1) = phi b(k) + w``, ``w ~ N(0, sd^2)`` -- the shared IMU model's exact discretisation
         of eqs. (15), (17)."""
         if self._bias_steps is None:
-            phi = np.empty((self.K - 1, 6))
-            sd = np.empty((self.K - 1, 6))
-            for k, dt in enumerate(np.diff(self.kf_t)):
-                pa, sa = gauss_markov_step(self.imu.t_acc_s, self.imu.accel_random_walk, float(dt))
-                pg, sg = gauss_markov_step(self.imu.t_gyro_s, self.imu.gyro_random_walk, float(dt))
-                phi[k] = (pa, pa, pa, pg, pg, pg)
-                sd[k] = (sa, sa, sa, sg, sg, sg)
-            self._bias_steps = (phi, np.maximum(sd, 1e-12))
+            steps = [bias_step(self.imu, float(dt)) for dt in np.diff(self.kf_t)]
+            self._bias_steps = (np.array([s[0] for s in steps]).reshape(-1, 6),
+                                np.array([s[1] for s in steps]).reshape(-1, 6))
         return self._bias_steps
 
     def motion_factors(self, k: int, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias,
                        with_bias_factor: bool = True, lin_point: gtsam.Values | None = None):
         """``(factors, pim)``: the IMU factor from keyframe ``k`` to ``k+1`` and, for Gauss-Markov
-        biases, the bias factor (a linear function of the two biases, so its linear container is
-        exact at any linearisation point). ``lin_point``: a Values already holding ``B(k) = bias_k``
-        and ``B(k+1) = bias_k1`` (and maybe more) for the bias factor's container, instead of a new one."""
-        pim = self.preintegrate(k, bias_k)
-        if self.combined:
-            return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)], pim
-        out = [gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)]
-        if not with_bias_factor:
-            return out, pim
-        phi, sd = (a[k] for a in self.bias_steps())
-        b0, b1 = bias_k.vector(), bias_k1.vector()
-        jf = gtsam.JacobianFactor(B(k), -np.diag(phi / sd), B(k + 1), np.diag(1.0 / sd), -(b1 - phi * b0) / sd,
-                                  gtsam.noiseModel.Unit.Create(6))
-        lp = lin_point
-        if lp is None:
-            lp = gtsam.Values()
-            insert_bias(lp, B(k), bias_k)
-            insert_bias(lp, B(k + 1), bias_k1)
-        out.append(gtsam.LinearContainerFactor(jf, lp))
-        return out, pim
+        biases, the bias factor (see :func:`motion_factors`)."""
+        step = None if self.combined or not with_bias_factor else tuple(a[k] for a in self.bias_steps())
+        return motion_factors(self, k, self.preintegrate(k, bias_k), bias_k, bias_k1, step, lin_point)
 
     def linearize(self, xk: np.ndarray, meas: Measurements | None = None, want_jac: bool = True, cal=None,
                   first_kf: int = 0):
@@ -187,6 +158,93 @@ class Problem:
                        np.zeros(6) if cal is None else np.asarray(cal, dtype=float), self.cal_sigma is not None,
                        want_jac, A, b, e2, wt, dim)
         return A, b, e2, wt, dim
+
+
+@dataclass
+class Interval:
+    """One keyframe interval as the fixed-lag smoother consumes it: keyframe ``k`` at ``t0`` to
+    ``k+1`` at ``t1``, the IMU samples from the one of ``k`` to the one of ``k+1`` (inclusive,
+    body frame, as :class:`Problem` holds them), the measurements anchored at ``k`` (their
+    ``anchor`` ignored) and the index of the first of them in the mission's numbering."""
+
+    k: int
+    t0: float
+    t1: float
+    t: np.ndarray
+    f: np.ndarray
+    w: np.ndarray
+    meas: Measurements
+    first: int = 0
+
+
+def preintegrate(prob, t: np.ndarray, f: np.ndarray, w: np.ndarray, bias: gtsam.imuBias.ConstantBias):
+    """The samples ``f[j], w[j]`` held from ``t[j]`` to ``t[j+1]``, preintegrated with ``prob``'s
+    parameters (``params``, ``gap_params``, ``combined``, ``cfg.max_imu_dt_s``); an interval longer
+    than ``max_imu_dt_s`` in equal sub-steps, and with the gap parameters."""
+    dt = (t[1:] - t[:-1]).tolist()
+    mx = prob.cfg.max_imu_dt_s
+    params = prob.gap_params if prob.gap_params is not None and max(dt, default=0.0) > mx else prob.params
+    pim = (gtsam.PreintegratedCombinedMeasurements if prob.combined else gtsam.PreintegratedImuMeasurements)(
+        params, bias)
+    step = pim.integrateMeasurement
+    for fj, wj, h in zip(f, w, dt):
+        if h <= mx:
+            step(fj, wj, h)
+        else:
+            n = int(math.ceil(h / mx))
+            for _ in range(n):
+                step(fj, wj, h / n)
+    return pim
+
+
+def bias_step(imu: ImuModel, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(phi, sd)`` (6, ``[acc, gyro]``) of the Gauss-Markov bias step over ``dt``:
+    ``b(k+1) = phi b(k) + w``, ``w ~ N(0, sd^2)``."""
+    pa, sa = gauss_markov_step(imu.t_acc_s, imu.accel_random_walk, dt)
+    pg, sg = gauss_markov_step(imu.t_gyro_s, imu.gyro_random_walk, dt)
+    return np.array([pa, pa, pa, pg, pg, pg]), np.maximum(np.array([sa, sa, sa, sg, sg, sg]), 1e-12)
+
+
+def motion_factors(prob, k: int, pim, bias_k: gtsam.imuBias.ConstantBias, bias_k1: gtsam.imuBias.ConstantBias,
+                   step: tuple | None, lin_point: gtsam.Values | None = None):
+    """``(factors, pim)``: the IMU factor of ``pim`` from keyframe ``k`` to ``k+1`` and, with a
+    Gauss-Markov bias ``step`` ``(phi, sd)`` (None: no bias factor), the bias factor -- a linear
+    function of the two biases, so its linear container is exact at any linearisation point.
+    ``lin_point``: a Values already holding ``B(k) = bias_k`` and ``B(k+1) = bias_k1`` (and maybe
+    more) for the bias factor's container, instead of a new one."""
+    if prob.combined:
+        return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)], pim
+    out = [gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)]
+    if step is None:
+        return out, pim
+    phi, sd = step
+    b0, b1 = bias_k.vector(), bias_k1.vector()
+    jf = gtsam.JacobianFactor(B(k), -np.diag(phi / sd), B(k + 1), np.diag(1.0 / sd), -(b1 - phi * b0) / sd,
+                              gtsam.noiseModel.Unit.Create(6))
+    lp = lin_point
+    if lp is None:
+        lp = gtsam.Values()
+        insert_bias(lp, B(k), bias_k)
+        insert_bias(lp, B(k + 1), bias_k1)
+    out.append(gtsam.LinearContainerFactor(jf, lp))
+    return out, pim
+
+
+def linearize_interval(prob, iv: Interval, x: np.ndarray, cal=None, want_jac: bool = True):
+    """``(A, b, e2, wt, dim)`` of an interval's measurements at keyframe state ``x`` (see
+    :meth:`Problem.linearize`), from the interval's own IMU samples."""
+    m = iv.meas
+    n = len(m)
+    A = np.zeros((n, 3, kern.N_COLS))
+    b = np.zeros((n, 3))
+    e2 = np.zeros(n)
+    wt = np.zeros(n)
+    dim = np.zeros(n, dtype=np.int64)
+    kern.linearize(x[None, :], np.array([iv.t0, iv.t1]), np.array([0, iv.t.size - 1], dtype=np.int64), iv.t, iv.f, iv.w,
+                   prob.g, prob.cfg.max_imu_dt_s, np.zeros(n, dtype=np.int64), m.t, m.typ, m.z, m.R, m.lever, m.Rd,
+                   m.flag, m.huber, np.zeros(6) if cal is None else np.asarray(cal, dtype=float),
+                   prob.cal_sigma is not None, want_jac, A, b, e2, wt, dim)
+    return A, b, e2, wt, dim
 
 
 def _midpoints(a: np.ndarray) -> np.ndarray:
