@@ -418,3 +418,37 @@ def test_live_starts_from_the_first_accepted_tag_pose_as_offline():
     k0, x0, source = initial_state(dataclasses.replace(ds, truth=None, suite=suite), tag_model(ds), f_b)
     assert rt.init_source == source == "tag"
     np.testing.assert_array_equal(rt.x0, x0)
+
+
+def test_the_fixed_lag_smoother_runs_alongside_as_offline(mission, tmp_path):
+    """``--backends mekf,fixed-lag``: the smoother in its own process, fed what the MEKF is fed; its
+    keyframes recorded beside the MEKF's, where the offline smoother puts them (MAVLink's float32
+    samples the only difference), none skipped at this speed."""
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    rec = tmp_path / "fl.mcap"
+    rt = run_live(LiveOptions(suite=mission.suite, replay=mission, speed=3.0, record=str(rec), status=False,
+                              backends=("mekf", "fixed-lag"), keep_trajectory=True))
+    h = rt.alongside.health
+    assert rt.alongside.error is None and h["keyframes_skipped"] == 0 and h["starts"] == 1
+    rows = []
+    with AnyReader([Path(rec)]) as r:
+        conns = [c for c in r.connections if c.topic == "/vanav/fixed_lag/odometry"]
+        for c, _, raw in r.messages(connections=conns):
+            m = r.deserialize(raw, c.msgtype)
+            p = m.pose.pose.position
+            rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, p.x, p.y, p.z, m.pose.covariance[0]))
+    a = np.array(rows, dtype=float)
+    off = vanav.run(mission, backend="fixed-lag")
+    t = (a[:, 0] - mission.t0_ns) * 1e-9
+    k = np.searchsorted(off.t, t - 1e-6)
+    assert len(a) >= 10 * mission.duration - 25 and np.max(np.abs(off.t[k] - t)) < 1e-5
+    assert np.max(np.linalg.norm(off.p[k] - a[:, 1:4], axis=1)) < 0.01
+    assert np.all(a[:, 4] > 0)
+    # the MEKF unaffected: its estimate is the offline one, as without the smoother
+    tr = rt.trajectory()
+    offm = vanav.run(mission)
+    j = np.searchsorted(offm.t, tr.t + (tr.t0_ns - mission.t0_ns) * 1e-9 - 1e-6)
+    assert np.max(np.linalg.norm(offm.p[j] - tr.p, axis=1)) < 0.01

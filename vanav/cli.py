@@ -294,9 +294,14 @@ def _cmd_live(args) -> int:
         if not str(args.record).endswith(".mcap"):
             raise InputError(f"--record {args.record}: the recording is an MCAP file (name it *.mcap)")
         claim_bag(args.record)
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    if "mekf" not in backends or not set(backends) <= {"mekf", "fixed-lag"}:
+        raise InputError(f"--backends {args.backends}: give mekf (the navigation output) or mekf,fixed-lag (the "
+                         "fixed-lag smoother alongside as the comparator)")
     opts = LiveOptions(suite=suite, imu=args.imu, dvl=args.dvl, record=args.record, mavlink_out=args.mavlink_out,
                        duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet,
-                       foxglove=None if args.foxglove == "off" else args.foxglove, camera=args.camera)
+                       foxglove=None if args.foxglove == "off" else args.foxglove, camera=args.camera,
+                       backends=backends)
     if args.camera and not replay:
         from vanav.live.camera import check_source
 
@@ -557,6 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     lv.add_argument("--record", help="record every input and the estimate to this MCAP file (vanav run replays it)")
     lv.add_argument("--mavlink-out", help="send ODOMETRY to udpout:HOST:PORT (the autopilot's external navigation)")
     lv.add_argument("--foxglove", default="127.0.0.1:8765", help="HOST:PORT of the Foxglove live view ('off': none)")
+    lv.add_argument("--backends", default="mekf", help="mekf, or mekf,fixed-lag: the fixed-lag smoother alongside "
+                                                       "in its own process, recorded and shown beside the MEKF")
     lv.add_argument("--duration", type=float, help="stop after this many seconds (default: at SIGINT / SIGTERM)")
     lv.add_argument("--replay", help="play this dataset, bag or scenario (vanav simulate --list) through simulated "
                                      "devices on 127.0.0.1 instead of sensors")

@@ -254,10 +254,12 @@ class FixedLagStats(SmootherStats):
     too_late: int = 0
     relinearized: int = 0
     marginal_failures: int = 0
+    keyframes_skipped: int = 0  # online: grid points that made no keyframe while the smoother was behind
 
     def _details(self) -> str:
+        skipped = f", keyframes skipped {self.keyframes_skipped}" if self.keyframes_skipped else ""
         return (f", lag {self.lag_s:g} s, smoother restarts {self.smoother_restarts}, relinearised {self.relinearized}, "
-                f"too late {self.too_late}")
+                f"too late {self.too_late}{skipped}")
 
     def _more_lines(self) -> list[str]:
         return [f"    restart: {reason}" for reason in self.restart_reasons[:3]]

@@ -35,6 +35,7 @@ class LiveOptions:
     camera: str | None = None  # a VideoCapture source or a folder frames are written into
     keep_trajectory: bool = False  # keep every sample's final estimate in memory (tests, comparisons)
     faults: dict | None = None  # replay: faults of the simulated devices (tests)
+    backends: tuple = ("mekf",)  # ("mekf", "fixed-lag"): the fixed-lag smoother alongside, in its own process
 
 
 def parse_source(text: str, kind: str) -> tuple:
@@ -116,7 +117,15 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
               file=out)
     rt = LiveRuntime(suite, sink=sink, record=opts.record, status=status,
                      speed=opts.speed if opts.replay is not None else 1.0, view=view, start_us=start_us,
-                     keep_trajectory=opts.keep_trajectory)
+                     keep_trajectory=opts.keep_trajectory, alongside="fixed-lag" in opts.backends)
+    if rt.alongside is not None:  # loaded before the first sample, so that it does not start behind
+        if not rt.alongside.wait_ready():
+            print(f"vanav live: the fixed-lag smoother did not start ({rt.alongside.error or 'no answer'}); "
+                  "the MEKF runs alone", file=out)
+            rt.alongside.stop(timeout=1.0)
+            rt.alongside = None
+        elif opts.status:
+            print("vanav live: the fixed-lag smoother runs alongside (its own process)", file=out)
     _, url = parse_source(opts.imu, "imu")
     imu = MavlinkImu(url, rt.imu)
     dvl = None
@@ -200,6 +209,8 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     if rt.rt is not None:
         print(f"vanav live: {rt.n_final} estimates; late aids applied by rollback {rt.rt.rolled_back}, dropped "
               f"{rt.rt.dropped_late}; ODOMETRY sent {sink.sent if sink else 0}", file=out)
+    if rt.alongside is not None:
+        print("vanav live: " + rt.alongside.summary(), file=out)
     if path is not None:
         if rt.t0_us is None:
             print(f"vanav live: wrote {path}, which holds no IMU sample (none arrived): nothing to replay", file=out)

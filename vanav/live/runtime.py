@@ -176,7 +176,7 @@ class LiveRuntime:
 
     def __init__(self, suite: Suite, sink=None, record: str | os.PathLike | None = None, status=None,
                  mekf_config=None, speed: float = 1.0, view=None, start_us: int | None = None,
-                 keep_trajectory: bool = False):
+                 keep_trajectory: bool = False, alongside: bool = False):
         from vanav.filters import MekfConfig
 
         self.suite = suite
@@ -226,6 +226,14 @@ class LiveRuntime:
         self._imu_seen = None
         self._arrived: dict = {}
         self._expected: dict = {}  # source -> when it was expected (it is stale if nothing comes)
+        # the fixed-lag smoother alongside (its own process), fed what the MEKF is fed
+        self.alongside = None
+        self._fl_P = None
+        if alongside:
+            from vanav.live.smoother import SmootherProcess
+
+            self._graph_aids = self._graph_settings()
+            self.alongside = SmootherProcess(suite, self._on_keyframe).start()  # loading while the sources connect
 
     def _warm_up(self) -> None:
         """Load the filter's compiled kernels now, not at the first sample (a second's stall there
@@ -309,6 +317,8 @@ class LiveRuntime:
             self._closing = True
         if self.rt is not None:
             self.rt.flush()
+        if self.alongside is not None:
+            self.alongside.stop()  # its last keyframes recorded before the recording closes
         if self.recorder is None:
             return None
         self._write_health()
@@ -352,7 +362,7 @@ class LiveRuntime:
             self._buffer = self._buffer[-2000:]
             self._try_start()
         else:  # the estimate first, the bookkeeping after
-            self.rt.add_imu(t, f_b, w_b)
+            self._add_imu(t, f_b, w_b)
             if t >= self._next_out:
                 self._next_out = t + 1.0 / self.cfg.output_rate_hz - 1e-9
                 self._publish(t_us, w_b)
@@ -390,8 +400,9 @@ class LiveRuntime:
             self._restart_state = None
             m = Mekf.from_suite(self.suite, x0, P0=P0, config=self.mekf_cfg, t0=self._buffer[0][0])
             self.rt = RealtimeMekf(m, stack_gravity=True, on_final=self._on_final)
+            self._begin_alongside(self._buffer[0][0], x0, np.sqrt(np.diag(P0)), "restart")
             for t, f_b, w_b in self._buffer:
-                self.rt.add_imu(t, f_b, w_b)
+                self._add_imu(t, f_b, w_b)
             self._buffer, self._poses = [], []
             return
         if init is not None and init.has_state:
@@ -417,11 +428,45 @@ class LiveRuntime:
         self.x0, self._x0_t = x0.copy(), t_start
         m = Mekf.from_suite(self.suite, x0, config=self.mekf_cfg, t0=t_start)
         self.rt = RealtimeMekf(m, stack_gravity=True, on_final=self._on_final)
+        self._begin_alongside(t_start, x0, (self.suite.initial_state or InitialStateConfig()).sigmas(), self.init_source)
         for t, f_b, w_b in self._buffer[k0:]:
-            self.rt.add_imu(t, f_b, w_b)
+            self._add_imu(t, f_b, w_b)
         for t_pose, row in self._poses:
             self._apply_pose(t_pose, row)
         self._buffer, self._poses = [], []
+
+    def _add_imu(self, t, f_b, w_b) -> None:
+        self.rt.add_imu(t, f_b, w_b)
+        if self.alongside is not None:
+            self.alongside.imu(t, f_b, w_b)
+
+    def _begin_alongside(self, t, x0, sig0, source) -> None:
+        if self.alongside is not None:
+            self.alongside.begin(t, x0, sig0, source)
+
+    def _graph_settings(self):
+        """None when the smoother takes the MEKF's aids, else the ``[graph]`` settings its own are built with."""
+        from vanav.graph import GraphConfig
+
+        g = GraphConfig.from_suite(self.suite)
+        mine = (tuple(g.aids), g.use_front_end_cov, g.heading_gradient)
+        m = self.mekf_cfg
+        return None if mine == (tuple(m.aids), m.use_front_end_cov, m.heading_gradient) else mine
+
+    def _on_keyframe(self, t, x, P) -> None:
+        """A keyframe estimate of the fixed-lag smoother (from its pump thread): recorded beside
+        the MEKF's (``/vanav/fixed_lag/odometry``, its covariance held from the last keyframe with
+        marginals) and shown in the live view."""
+        if P is not None:
+            self._fl_P = P
+        with self._lock:
+            if self.t0_us is None:
+                return
+            ns = self.t0_us * 1000 + int(round(t * 1e9))
+            if self.recorder is not None and self._fl_P is not None:
+                self._record_odometry(t, x, self._fl_P, "/vanav/fixed_lag/odometry")
+            if self.view is not None:
+                self.view.publish_backend("fixed_lag", ns, x)
 
     def _on_final(self, t, x, P) -> None:
         self.n_final += 1
@@ -503,11 +548,17 @@ class LiveRuntime:
         src = "dvl" if "dvl" in streams else "camera"
         for c in counts.values():
             self.health.sources[src]["rejected"] += sum(c.rejected.values())
+        if self.alongside is not None and self._graph_aids is not None and self.rt is not None:
+            for tm, aid in collect_measurements(ds, *self._graph_aids)[0]:
+                if tm >= self._x0_t - 1e-9:
+                    self.alongside.aid(tm, aid)
         for tm, aid in items:
             if self.rt is None or tm < self._x0_t - 1e-9:  # before the filter's first sample: not used (as offline)
                 continue
             if not self.rt.add_aid(tm, aid):
                 self.health.sources[src]["late"] += 1
+            if self.alongside is not None and self._graph_aids is None:
+                self.alongside.aid(tm, aid)
             if aid.name.startswith("tag"):
                 self._tag_seen_t = tm
 
@@ -530,8 +581,10 @@ class LiveRuntime:
             self.sink_errors += 1
 
     def _health_json(self) -> dict:
-        return {"mode": self.health.mode, **{k: dict(s)
-                                              for k, s in self.health.sources.items()}}
+        out = {"mode": self.health.mode, **{k: dict(s) for k, s in self.health.sources.items()}}
+        if self.alongside is not None:
+            out["fixed-lag"] = dict(self.alongside.health)
+        return out
 
     def status_line(self) -> str:
         src = self.health.sources
@@ -547,7 +600,14 @@ class LiveRuntime:
         stale = [k for k, v in src.items() if v["stale"]]
         return (f"vanav live: t {m.t:8.2f} s  {mode:18s} N {m.p[0]:8.2f} E {m.p[1]:8.2f} m  +-{s:.3f} m  "
                 f"imu {src['imu']['messages']} dvl {src['dvl']['messages']} cam {src['camera']['messages']}"
-                + (f"  STALE: {', '.join(stale)}" if stale else "") + f"  late {self.rt.dropped_late}")
+                + (f"  STALE: {', '.join(stale)}" if stale else "") + f"  late {self.rt.dropped_late}"
+                + (self._fl_status() if self.alongside is not None else ""))
+
+    def _fl_status(self) -> str:
+        h = self.alongside.health
+        behind = h.get("behind_s", 0.0)
+        return f"  FL kf {h['keyframes']}" + (f" BEHIND {behind:.1f} s" if behind > 1.0 else "") + \
+            (f" skipped {h['keyframes_skipped']}" if h["keyframes_skipped"] else "")
 
     def _check_health(self, now: float) -> None:
         """A source is stale when nothing arrived from it for longer than its timeout (in mission
@@ -585,7 +645,7 @@ class LiveRuntime:
                             T["apriltag_ros/msg/AprilTagDetectionArray"](header=_header(stamp_ns, "camera"), detections=dets),
                             stamp_ns)
 
-    def _record_odometry(self, t, x, P) -> None:
+    def _record_odometry(self, t, x, P, topic: str = "/vanav/mekf/odometry") -> None:
         T = self.recorder.T
         ns = self.t0_us * 1000 + int(round(t * 1e9))
         R = quat_to_rot(x[9:13])
@@ -597,7 +657,7 @@ class LiveRuntime:
         msg = T["nav_msgs/msg/Odometry"](header=_header(ns, "ned"), child_frame_id="base_link_frd",
                                          pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=Cp.reshape(36)),
                                          twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=Ct.reshape(36)))
-        self.recorder.write("/vanav/mekf/odometry", "nav_msgs/msg/Odometry", msg, ns)
+        self.recorder.write(topic, "nav_msgs/msg/Odometry", msg, ns)
 
     def _write_health(self) -> None:
         if self.t0_us is None:

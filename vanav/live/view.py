@@ -7,6 +7,8 @@ show it in ENU):
 * ``/vanav/mekf/pose`` (``PoseInFrame``) and ``/vanav/mekf/track`` (``PosesInFrame``, the last
   ``track_s`` seconds), ``/vanav/mekf/uncertainty`` (``SceneUpdate``: the 3-sigma horizontal
   position ellipsoid), ``/vanav/tags`` (``SceneUpdate``: the bundle's tags in NED);
+* ``/vanav/fixed_lag/pose`` and ``/vanav/fixed_lag/track``: the fixed-lag smoother's keyframes,
+  when it runs alongside (``--backends mekf,fixed-lag``);
 * ``/vanav/health`` (JSON: per-source messages, stale, rejected, late, clock faults, the mode).
 """
 
@@ -41,6 +43,7 @@ class LiveView:
         self.address = f"ws://{host}:{self.port}"
         self.rate_hz = rate_hz
         self.track: list = []
+        self._tracks: dict = {}  # other backends' tracks
         self.track_n = max(2, int(track_s * rate_hz))
         self._next = -math.inf
         self._tags = tags
@@ -99,6 +102,17 @@ class LiveView:
                                                                         cubes=cubes)]), log_time=ns)
             self._tags_sent = True
         self.published += 1
+
+    def publish_backend(self, name: str, ns: int, x: np.ndarray) -> None:
+        """Another backend's estimate (``/vanav/NAME/pose`` and its track), as it comes."""
+        M, fg = self.M, self.fg
+        ts = self._ts(ns)
+        pose = self._pose(x[0:3], x[9:13])
+        fg.log(f"/vanav/{name}/pose", M.PoseInFrame(timestamp=ts, frame_id="ned", pose=pose), log_time=ns)
+        track = self._tracks.setdefault(name, [])
+        track.append(pose)
+        del track[:-self.track_n]
+        fg.log(f"/vanav/{name}/track", M.PosesInFrame(timestamp=ts, frame_id="ned", poses=list(track)), log_time=ns)
 
     def close(self) -> None:
         self.server.stop()
