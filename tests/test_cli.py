@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -122,3 +124,16 @@ def test_version_and_debug_anywhere(tmp_path, capsys):
     for argv in (["--debug", "info", str(tmp_path / "none")], ["info", str(tmp_path / "none"), "--debug"]):
         assert main(argv) == 2  # bad input stays one line, --debug or not
         assert "no such file or directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sig,after_s", [(signal.SIGINT, 0.05), (signal.SIGTERM, 0.05), (signal.SIGINT, 0.6),
+                                         (signal.SIGTERM, 0.6)])
+def test_a_signal_while_the_command_loads_ends_in_one_line(tmp_path, sig, after_s):
+    """The handlers are in place before numpy, GTSAM and numba load (``import vanav`` loads
+    nothing): an interrupt in the first second is the same one line and exit 130 as later."""
+    proc = subprocess.Popen([sys.executable, "-m", "vanav", "demo", "-q", "-o", str(tmp_path / "d")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(after_s)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err == "vanav: interrupted\n", err

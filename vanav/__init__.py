@@ -10,16 +10,53 @@ frame, Hamilton scalar-first quaternions ``q_b^n``, ZYX Euler angles, SI units a
 >>> ds = vanav.simulate("exp2", seed=0)      # or vanav.load("mission_dir")
 """
 
-from vanav.dataset import Dataset, load
-from vanav.errors import DataWarning, InputError, VanavError
-from vanav.compare import compare
-from vanav.evaluate import evaluate
-from vanav.run import run
-from vanav.sim import simulate
-from vanav.trajectory import Trajectory, load_trajectory
-from vanav.suite import Suite, default_suite, load_suite, save_suite
+import importlib
+import sys
+import types
 
 __version__ = "0.1.0"
 
-__all__ = ["Dataset", "load", "simulate", "run", "evaluate", "compare", "Trajectory", "load_trajectory", "Suite", "default_suite", "load_suite", "save_suite",
-           "InputError", "VanavError", "DataWarning", "__version__"]
+# the public names, each loaded from its module at first use: ``import vanav`` itself costs nothing,
+# so the ``vanav`` command has its signal handlers in place before numpy, GTSAM or numba load
+_EXPORTS = {
+    "Dataset": "vanav.dataset", "load": "vanav.dataset",
+    "DataWarning": "vanav.errors", "InputError": "vanav.errors", "VanavError": "vanav.errors",
+    "compare": "vanav.compare", "evaluate": "vanav.evaluate", "run": "vanav.run", "simulate": "vanav.sim",
+    "Trajectory": "vanav.trajectory", "load_trajectory": "vanav.trajectory",
+    "Suite": "vanav.suite", "default_suite": "vanav.suite", "load_suite": "vanav.suite", "save_suite": "vanav.suite",
+}
+
+__all__ = ["Dataset", "load", "simulate", "run", "evaluate", "compare", "Trajectory", "load_trajectory", "Suite",
+           "default_suite", "load_suite", "save_suite", "InputError", "VanavError", "DataWarning", "__version__"]
+
+
+def __getattr__(name: str):
+    mod = _EXPORTS.get(name)
+    if mod is not None:
+        value = getattr(importlib.import_module(mod), name)
+    else:
+        try:  # a submodule: vanav.geometry, vanav.models, ...
+            value = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module 'vanav' has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
+
+
+class _Package(types.ModuleType):
+    """``vanav.run``, ``vanav.evaluate`` and ``vanav.compare`` are the functions: their modules share
+    their names, and loading a submodule would otherwise make the package's name the module."""
+
+    def __setattr__(self, name, value):
+        if isinstance(value, types.ModuleType) and _EXPORTS.get(name) == value.__name__:
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

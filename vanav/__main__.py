@@ -1,0 +1,5 @@
+"""``python -m vanav``: the ``vanav`` command."""
+
+from vanav._entry import entry
+
+entry()
