@@ -119,6 +119,26 @@ def _devices(folder: str, imu_port: int, odo_port: int, speed: float, out) -> No
         dev.stop()
 
 
+def wake_floor(seconds: float) -> dict:
+    """The baseline: one 245-byte datagram (an ``ODOMETRY``'s size) sent by a thread woken every 4 ms,
+    timed from the wake to the send's return -- what this machine charges any process for the least
+    a sample's estimate needs, under the same load as the live run."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    data = bytes(245)
+    out = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        time.sleep(0.004)
+        t0 = time.perf_counter()
+        sock.sendto(data, ("127.0.0.1", 9))
+        out.append(time.perf_counter() - t0)
+    sock.close()
+    us = np.asarray(out) * 1e6
+    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99))}
+
+
 def latency_under_camera_load(seconds: float) -> dict:
     import multiprocessing as mp
 
@@ -151,6 +171,7 @@ def latency_under_camera_load(seconds: float) -> dict:
     time.sleep(3.0)  # the worker process is up
     th = threading.Thread(target=writer, daemon=True)
     th.start()
+    floor = wake_floor(5.0)  # the machine's own cost of the least a sample's ODOMETRY needs, in the same minutes
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     imu_port, odo_port = free_udp_port(), free_udp_port()
@@ -174,7 +195,7 @@ def latency_under_camera_load(seconds: float) -> dict:
     return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)), "n": int(lat.size),
             "camera_frames": camera.counts["frames"], "camera_read_to_applied_ms_p95":
                 float(np.percentile(np.asarray(applied) * 1e3, 95)) if applied else float("nan"),
-            "cpu": {k: (c1[k] - c0[k]) / wall for k in c0}, "odometry": received}
+            "cpu": {k: (c1[k] - c0[k]) / wall for k in c0}, "odometry": received, "floor": floor}
 
 
 def long_replay(speed: float, seconds: float) -> dict:
@@ -203,23 +224,40 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=4.0)
     ap.add_argument("--long", type=float, default=150.0)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--parts", default="cost,latency,long", help="which of cost, latency, long to run")
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     warnings.simplefilter("ignore")
-    ds = vanav.simulate("exp2", seed=0)
-    cost = loop_cost(ds, args.repeat)
-    base = cost["Mekf.step (baseline)"]
-    print(f"cost per IMU sample (median of {args.repeat} runs of 3000 samples):")
-    for k, v in cost.items():
-        print(f"  {k:28s} {v:7.1f} us  ({v / base:.2f}x the baseline)")
-    lat = latency_under_camera_load(args.seconds)
-    print(f"latency IMU sample in -> ODOMETRY out, {lat['n']} samples at 250 Hz over {args.seconds:g} s, "
+    if "cost" in parts:
+        ds = vanav.simulate("exp2", seed=0)
+        cost = loop_cost(ds, args.repeat)
+        base = cost["Mekf.step (baseline)"]
+        print(f"cost per IMU sample (median of {args.repeat} runs of 3000 samples):")
+        for k, v in cost.items():
+            print(f"  {k:28s} {v:7.1f} us  ({v / base:.2f}x the baseline)")
+    if "latency" in parts:
+        latency_part(args.seconds)
+    if "long" in parts:
+        long_part(args.speed, args.long)
+
+
+def latency_part(seconds: float) -> None:
+    lat = latency_under_camera_load(seconds)
+    print(f"latency IMU sample in -> ODOMETRY out, {lat['n']} samples at 250 Hz over {seconds:g} s, "
           f"camera worker on {lat['camera_frames']} 2208x1242 frames at 15 Hz:")
     print(f"  p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us; camera frame read -> pose handed over p95 "
           f"{lat['camera_read_to_applied_ms_p95']:.0f} ms; CPU (of one core): live process {100 * lat['cpu']['main']:.0f} %, "
           f"camera worker {100 * lat['cpu']['camera']:.0f} %, simulated devices {100 * lat['cpu']['devices']:.0f} %; "
           f"ODOMETRY received {lat['odometry']}")
-    lr = long_replay(args.speed, args.long)
-    print(f"replay of {args.long:g} s at {args.speed:g}x: RSS {lr['rss_start_mb']:.0f} -> {lr['rss_end_mb']:.0f} MB, "
+    fl = lat["floor"]
+    print(f"  baseline, a bare 245-byte datagram sent on waking every 4 ms (same load): p50 {fl['p50_us']:.0f} us, "
+          f"p99 {fl['p99_us']:.0f} us; latency / baseline: p50 {lat['p50_us'] / fl['p50_us']:.1f}x, "
+          f"p99 {lat['p99_us'] / fl['p99_us']:.1f}x")
+
+
+def long_part(speed: float, seconds: float) -> None:
+    lr = long_replay(speed, seconds)
+    print(f"replay of {seconds:g} s at {speed:g}x: RSS {lr['rss_start_mb']:.0f} -> {lr['rss_end_mb']:.0f} MB, "
           f"{lr['samples']} estimates of {lr['imu_sent']} IMU samples, late aids dropped {lr['late_dropped']} "
           f"(rolled back {lr['rolled_back']}), largest horizontal error {lr['max_error_m']:.3f} m")
 

@@ -148,6 +148,7 @@ def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:
 
 
 _NO_EVENTS = Events(0)  # a sample without aids (most of them): nothing to pack
+_NO_ARGS = _NO_EVENTS.args()
 
 
 class Mekf:
@@ -228,7 +229,15 @@ class Mekf:
         """
         f = np.asarray(f_imu, dtype=float)
         w = np.asarray(w_imu, dtype=float)
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(w))):
+        finite = np.isfinite(f).all() and np.isfinite(w).all()
+        if not aids and finite and 0.0 < h <= self.config.max_imu_dt_s:  # most samples: the prediction alone
+            self._last_f, self._last_w, self._have_sample = f, w, True
+            core.step_core(self.x, self.P, self.P0, self.vhold, self.st, self.t, f, w, h, self.Q, self.cfg,
+                           *_NO_ARGS, 0, 0, _NO_EVENTS.nis, _NO_EVENTS.status, self.posterior_x, self.posterior_P,
+                           *self._ws)
+            self.t += h
+            return
+        if not finite:
             self.counts["imu_nonfinite"] += 1
             if not self._have_sample:
                 self.t += h if math.isfinite(h) and h > 0 else 0.0

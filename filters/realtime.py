@@ -82,12 +82,15 @@ class RealtimeMekf:
                 and not any(a.name == "gravity" for a in slot.aids):
             slot.aids.append(GravityAid(self._gravity[1]))
 
-    def _step(self, slot: "_Slot", t_next: float) -> None:
-        slot.aids.sort(key=lambda a: PRIORITY.get(a.name, 9))  # stable: time order within a sensor
-        slot.before = _snapshot(self.mekf)
+    def _step(self, slot: "_Slot", t_next: float, fresh: bool = False) -> None:
+        if slot.aids:
+            slot.aids.sort(key=lambda a: PRIORITY.get(a.name, 9))  # stable: time order within a sensor
+        if fresh or slot.before is None:  # (settle() took it already, off the time-critical path)
+            slot.before = _snapshot(self.mekf)
         self.mekf.t = slot.t
         self.mekf.step(slot.f, slot.w, t_next - slot.t, slot.aids)
-        slot.after = (self.mekf.posterior_x.copy(), self.mekf.posterior_P.copy())
+        # the posterior kept: at once in a rollback, else by settle() (nothing changes it before)
+        slot.after = (self.mekf.posterior_x.copy(), self.mekf.posterior_P.copy()) if fresh else None
         self._done.append(slot)
 
     def _finalise(self, slot: "_Slot") -> None:
@@ -99,13 +102,17 @@ class RealtimeMekf:
         while self._done:
             self._finalise(self._done.popleft())
 
-    def current(self) -> tuple[float, np.ndarray, np.ndarray]:
+    def current(self, copy: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
         """``(t, x, P)``: the estimate at the newest IMU sample, with the aids already known for
-        it (the prediction from the sample before, updated by a copy of the filter if it has any)."""
+        it (the prediction from the sample before, updated by a copy of the filter if it has any).
+        ``copy=False``: ``x`` and ``P`` may be the filter's own arrays, valid until the next call
+        that changes it (for a caller that only reads them at once)."""
         slot = self._pending
         if slot is None:
             return self.mekf.t, self.mekf.x.copy(), self.mekf.P.copy()
         if not slot.aids:
+            if not copy:
+                return slot.t, self.mekf.x, self.mekf.P
             return slot.t, self.mekf.x.copy(), self.mekf.P.copy()
         snap = _snapshot(self.mekf)
         aids = sorted(slot.aids, key=lambda a: PRIORITY.get(a.name, 9))
@@ -117,14 +124,19 @@ class RealtimeMekf:
 
     def add_imu(self, t: float, f_b, w_b) -> None:
         """A new IMU sample at time ``t``; steps the previous one."""
+        if self.advance(t, f_b, w_b):
+            self.settle()
+
+    def advance(self, t: float, f_b, w_b) -> bool:
+        """The time-critical half of :meth:`add_imu`: the previous sample stepped to ``t``, so that
+        :meth:`current` gives sample ``t``'s estimate; :meth:`settle` must follow (before the next
+        sample or aid) with the bookkeeping. False: ``t`` is not after the previous sample (counted)."""
         t = float(t)
         if self._pending is not None:
             if not t > self._pending.t:
                 self.mekf.counts["imu_bad_interval"] += 1
-                return
+                return False
             self._step(self._pending, t)
-            while self._done and self._done[0].t < t - self.late_window_s:
-                self._finalise(self._done.popleft())
         self._pending = _Slot(t, np.asarray(f_b, dtype=float), np.asarray(w_b, dtype=float))
         keep = []
         for ta, aid in self._early:
@@ -133,6 +145,18 @@ class RealtimeMekf:
             else:
                 keep.append((ta, aid))
         self._early = keep
+        return True
+
+    def settle(self) -> None:
+        """The rest of :meth:`add_imu`: samples that left the late window finalised, the filter's
+        state kept for a rollback to the newest sample."""
+        t = self._pending.t
+        done = self._done
+        if done and done[-1].after is None:
+            done[-1].after = (self.mekf.posterior_x.copy(), self.mekf.posterior_P.copy())
+        while self._done and self._done[0].t < t - self.late_window_s:
+            self._finalise(self._done.popleft())
+        self._pending.before = _snapshot(self.mekf)
 
     def add_aid(self, t: float, aid: Aid) -> bool:
         """An aid measured at time ``t``. Returns False if it came too late and was dropped."""
@@ -160,7 +184,8 @@ class RealtimeMekf:
             self._done.pop()
         nxt = [s.t for s in slots[1:]] + [self._pending.t]
         for slot, t_next in zip(slots, nxt):
-            self._step(slot, t_next)
+            self._step(slot, t_next, fresh=True)
+        self._pending.before = None  # the filter moved: taken again when the sample is stepped
         self.rolled_back += 1
         return True
 

@@ -89,6 +89,42 @@ def test_mavlink_imu_messages_in_si_units():
     assert imu_from_message(m.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 3)) is None
 
 
+def test_odometry_frames_are_pymavlinks_byte_for_byte():
+    """vanav packs ODOMETRY itself (one compiled call: the live path's least work); pymavlink's
+    packing of the same fields -- covariances as vanav.io.bagwrite rotates them for ROS -- is the
+    reference, over random states, a zero covariance (payload truncation) and every reset count."""
+    from pymavlink.dialects.v20 import common as m
+
+    from vanav.geometry import quat_to_rot
+    from vanav.io.bagwrite import ros_covariances
+    from vanav.live.mav import OdometrySender
+
+    rng = np.random.default_rng(3)
+    sender = OdometrySender("udpout:127.0.0.1:9")  # never sent: frames only
+    iu = np.triu_indices(6)
+    pa = [0, 1, 2, 9, 10, 11]
+    for k in range(40):
+        x = rng.normal(size=16)
+        x[9:13] /= np.linalg.norm(x[9:13])
+        A = rng.normal(size=(15, 15))
+        P = A @ A.T if k % 10 else np.zeros((15, 15))
+        w = rng.normal(size=3)
+        ref_mav = m.MAVLink(None, srcSystem=1, srcComponent=197)
+        ref_mav.seq = sender.seq
+        got = bytes(sender.frame(10**12 + k, x, P, w, 0.02, 250 + k))
+        R = quat_to_rot(x[9:13])
+        Cp, Ct = ros_covariances(R[None], P[np.ix_(pa, pa)][None], P[None, 3:6, 3:6])
+        Ct = Ct[0]
+        Ct[3:, 3:] = 0.02 * np.eye(3)
+        ref = m.MAVLink_odometry_message(10**12 + k, 1, 12, *x[0:3], x[9:13].tolist(), *(R.T @ x[3:6]), *(w - x[13:16]),
+                                         Cp[0][iu].tolist(), Ct[iu].tolist(), (250 + k) % 256, 3, 100).pack(ref_mav)
+        assert got == bytes(ref), k
+    x[0] = 1e39  # beyond float32: an error the runtime counts, not a frame
+    with pytest.raises(ValueError, match="float32"):
+        sender.frame(0, x, P, w, 0.02, 0)
+    sender.close()
+
+
 def test_imu_samples_over_mavlink_arrive_as_float32_of_the_mission(mission):
     rows = mission.imu.data[:500]
     port = free_udp_port()

@@ -19,6 +19,8 @@ from vanav.live.runtime import LiveRuntime
 
 __all__ = ["LiveOptions", "run_live", "parse_source"]
 
+SWITCH_INTERVAL_S = 1e-4  # the interpreter's thread switch interval while live (Python's default: 5 ms)
+
 
 @dataclass
 class LiveOptions:
@@ -154,6 +156,10 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
+    # a thread woken by an IMU sample waits for the interpreter at most this long while another
+    # (a DVL report, a camera pose, the housekeeping) holds it: the default 5 ms would be its p99
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         imu.start()
         rt.expect("imu")
@@ -187,6 +193,7 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
             camera.stop()
         for sig, h in old.items():
             signal.signal(sig, h)
+        sys.setswitchinterval(switch)
         path = rt.close()
         if sink is not None:
             sink.close()

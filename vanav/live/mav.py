@@ -19,12 +19,14 @@ covariance reset), ``estimator_type`` ``MAV_ESTIMATOR_TYPE_VIO``.
 from __future__ import annotations
 
 import os
+import socket
 import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")  # ODOMETRY needs MAVLink 2
 
 import numpy as np  # noqa: E402
+from numba import njit  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from vanav.errors import InputError  # noqa: E402
@@ -117,32 +119,159 @@ class MavlinkImu(Worker):
                 self.counts["errors"] = self.counts.get("errors", 0) + 1
 
 
-_IU = np.triu_indices(6)
+_ODOMETRY_ID, _ODOMETRY_CRC_EXTRA = 331, 91  # the common dialect's ODOMETRY and its CRC seed
+_PAYLOAD = 233  # bytes: time_usec, 55 floats, frame_id, child_frame_id, reset_counter, estimator_type, quality
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
-def _upper(C: np.ndarray) -> list[float]:
-    return np.asarray(C, dtype=float)[_IU].tolist()
+@njit(cache=True)
+def odometry_fields(x, P, w_b, rate_var, out):
+    """The 55 float fields of ``ODOMETRY`` (``p_n``; ``q`` w-x-y-z; body velocity ``R' v_n``;
+    body rates ``w_b - b_gyro``; pose covariance ``[dp_n, R dtheta]`` and velocity covariance
+    ``[R' P_v R, rate_var I]`` upper triangles, row-major) from the 16-state ``x``, its 15x15 error
+    covariance ``P`` and the bias-uncorrected body rate ``w_b``, into ``out``."""
+    qw, qx, qy, qz = x[9], x[10], x[11], x[12]
+    R = np.empty((3, 3))
+    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    R[0, 1] = 2 * (qx * qy - qw * qz)
+    R[0, 2] = 2 * (qx * qz + qw * qy)
+    R[1, 0] = 2 * (qx * qy + qw * qz)
+    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    R[1, 2] = 2 * (qy * qz - qw * qx)
+    R[2, 0] = 2 * (qx * qz - qw * qy)
+    R[2, 1] = 2 * (qy * qz + qw * qx)
+    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    for i in range(3):
+        out[i] = x[i]
+    for i in range(4):
+        out[3 + i] = x[9 + i]
+    for i in range(3):
+        out[7 + i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5]
+        out[10 + i] = w_b[i] - x[13 + i]
+    # pose: J C J' with C of [dp, dtheta] (rows 0:3, 9:12 of P) and J = diag(I, R)
+    idx = (0, 1, 2, 9, 10, 11)
+    C = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            C[i, j] = P[idx[i], idx[j]]
+    J = np.zeros((6, 6))
+    for i in range(3):
+        J[i, i] = 1.0
+        for j in range(3):
+            J[3 + i, 3 + j] = R[i, j]
+    JC = J @ C
+    Cp = JC @ J.T
+    Pv = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Pv[i, j] = P[3 + i, 3 + j]
+    Cv = R.T @ Pv @ R
+    k = 13
+    for i in range(6):
+        for j in range(i, 6):
+            out[k] = Cp[i, j]
+            k += 1
+    for i in range(6):
+        for j in range(i, 6):
+            out[k] = Cv[i, j] if i < 3 and j < 3 else (rate_var if i == j else 0.0)
+            k += 1
+
+
+@njit(cache=True)
+def _x25(buf, n, extra):
+    """MAVLink's CRC-16/MCRF4XX of ``buf[1:n]`` (the frame after its STX) and the message's CRC seed."""
+    crc = 0xFFFF
+    for k in range(1, n + 1):
+        b = buf[k] if k < n else extra
+        tmp = (b ^ (crc & 0xFF)) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+@njit(cache=True)
+def odometry_frame(x, P, w_b, rate_var, t_us, reset_counter, seq, sysid, compid, fields, pay, pay_t, pay_f, frame):
+    """One MAVLink 2 ``ODOMETRY`` frame of the state into ``frame`` (its length returned; -1: a
+    field not representable as float32). ``pay`` is the payload buffer, ``pay_t`` / ``pay_f`` its
+    uint64 and float32 views (the wire order: fields by size, extensions last). Trailing zero bytes
+    of the payload are dropped, as MAVLink 2 sends it."""
+    odometry_fields(x, P, w_b, rate_var, fields)
+    for i in range(55):
+        v = fields[i]
+        if abs(v) > 3.4028234663852886e38 and v == v and abs(v) != np.inf:
+            return -1
+        pay_f[i] = v
+    pay_t[0] = t_us
+    pay[228] = 1  # MAV_FRAME_LOCAL_NED
+    pay[229] = 12  # MAV_FRAME_BODY_FRD
+    pay[230] = reset_counter % 256
+    pay[231] = 3  # MAV_ESTIMATOR_TYPE_VIO
+    pay[232] = 100  # quality (int8), percent
+    n = 233
+    while n > 1 and pay[n - 1] == 0:
+        n -= 1
+    frame[0] = 0xFD
+    frame[1] = n
+    frame[2] = 0
+    frame[3] = 0
+    frame[4] = seq
+    frame[5] = sysid
+    frame[6] = compid
+    frame[7] = 331 & 0xFF
+    frame[8] = (331 >> 8) & 0xFF
+    frame[9] = 331 >> 16
+    for i in range(n):
+        frame[10 + i] = pay[i]
+    crc = _x25(frame, 10 + n, 91)
+    frame[10 + n] = crc & 0xFF
+    frame[11 + n] = crc >> 8
+    return 12 + n
 
 
 class OdometrySender:
-    """``ODOMETRY`` to ``url`` (``udpout:HOST:PORT``), one per :meth:`send`."""
+    """``ODOMETRY`` (MAVLink 2, common dialect) to ``url`` (``udpout:HOST:PORT``), one per
+    :meth:`send_state`: the fields and the frame made by one compiled call (byte for byte what
+    pymavlink packs: a test holds them equal), sent from a socket of its own -- the least work
+    between an IMU sample's estimate and its ``ODOMETRY`` on the wire."""
 
-    def __init__(self, url: str):
-        if not url.startswith("udpout:"):
-            raise InputError(f"--mavlink-out {url}: give udpout:HOST:PORT")
-        self.conn = connection(url, source_system=1, source_component=197)  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+    def __init__(self, url: str, source_system: int = 1, source_component: int = 197):  # VISUAL_INERTIAL_ODOMETRY
+        kind, _, rest = url.partition(":")
+        host, _, port = rest.rpartition(":")
+        if kind != "udpout" or not host or not (port.isdigit() and 0 < int(port) < 65536):
+            raise InputError(f"--mavlink-out {url}: give udpout:HOST:PORT (a port from 1 to 65535)")
+        try:
+            self.addr = socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)[0][4]
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        except OSError as exc:
+            raise InputError(f"--mavlink-out {url}: cannot open ({exc.strerror or exc})") from None
+        self.sysid, self.compid = int(source_system), int(source_component)
+        self.seq = 0
         self.sent = 0
+        self._fields = np.empty(55)
+        self._pay = np.zeros(_PAYLOAD, dtype=np.uint8)
+        self._pay_t = self._pay[0:8].view(np.uint64)
+        self._pay_f = self._pay[8:228].view(np.float32)
+        self._frame = np.zeros(12 + _PAYLOAD, dtype=np.uint8)
+        self._view = memoryview(self._frame)
 
-    def send(self, t_us: int, p, q, v_b, w_b, pose_cov: np.ndarray, vel_cov: np.ndarray, reset_counter: int) -> None:
-        p, v_b, w_b = np.asarray(p, float).tolist(), np.asarray(v_b, float).tolist(), np.asarray(w_b, float).tolist()
-        self.conn.mav.odometry_send(int(t_us), MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
-                                    np.asarray(q, float).tolist(), v_b[0], v_b[1], v_b[2], w_b[0], w_b[1], w_b[2],
-                                    _upper(pose_cov), _upper(vel_cov),
-                                    int(reset_counter) % 256, MAV_ESTIMATOR_TYPE_VIO, 100)
+    def frame(self, t_us: int, x, P, w_b, rate_var: float, reset_counter: int) -> bytes:
+        """The frame :meth:`send_state` sends (raises ValueError for a field beyond float32)."""
+        n = odometry_frame(np.asarray(x, dtype=float), np.asarray(P, dtype=float), np.asarray(w_b, dtype=float),
+                           float(rate_var), int(t_us), int(reset_counter), self.seq, self.sysid, self.compid,
+                           self._fields, self._pay, self._pay_t, self._pay_f, self._frame)
+        if n < 0:
+            raise ValueError("ODOMETRY: a field is beyond float32's range")
+        self.seq = (self.seq + 1) & 0xFF
+        return self._view[:n]
+
+    def send_state(self, t_us: int, x, P, w_b, rate_var: float, reset_counter: int) -> None:
+        """The estimate ``x``, ``P`` (16-state, 15x15) at ``t_us`` with the bias-uncorrected body
+        rate ``w_b`` and the rate's variance."""
+        self.sock.sendto(self.frame(t_us, x, P, w_b, rate_var, reset_counter), self.addr)
         self.sent += 1
 
     def close(self) -> None:
-        self.conn.close()
+        self.sock.close()
 
 
 class SimulatedImu(Worker):

@@ -146,18 +146,22 @@ class _Recorder:
         self.conns: dict = {}
         self.topics = suite.topics
         self.lock = threading.Lock()
+        self.closed = False
 
     def write(self, topic: str, kind: str, msg, ns: int) -> None:
         self.write_raw(topic, kind, self.store.serialize_cdr(msg, kind), ns)
 
     def write_raw(self, topic: str, kind: str, data: bytes, ns: int) -> None:
         with self.lock:
+            if self.closed:  # a source's last message after the recording closed: not recorded
+                return
             if topic not in self.conns:
                 self.conns[topic] = self.w.add_connection(topic, kind, typestore=self.store)
             self.w.write(self.conns[topic], ns, data)
 
     def close(self, suite: Suite) -> Path:
         with self.lock:
+            self.closed = True
             self.w.close()
         (inner,) = self.part.glob("*.mcap")
         os.replace(inner, self.path)
@@ -184,6 +188,7 @@ class LiveRuntime:
         self.mekf_cfg = mekf_config or MekfConfig.from_suite(suite)
         self.imu_model = ImuModel.from_config(suite.imu)
         self._range = suite.imu.sensor_range()
+        self._rate_var = self.imu_model.gyro_noise_density ** 2 * suite.imu.rate_hz  # ODOMETRY's rate variance
         self.gaps = 0  # IMU gaps longer than [imu] max_gap_s: the filter restarted after each
         self.sink_errors = 0
         self._warm_up()
@@ -250,6 +255,11 @@ class LiveRuntime:
         rt.add_aid(0.008, PositionAid(np.zeros(3), 1.0))
         rt.current()
         rt.add_imu(0.012, f, np.zeros(3))
+        from vanav.live.mav import OdometrySender
+
+        sender = OdometrySender("udpout:127.0.0.1:9")
+        sender.frame(0, x0, np.eye(15), np.zeros(3), 1.0, 0)  # compiled, not sent
+        sender.close()
 
     # -- sources call these (any thread) -----------------------------------------------------
     def imu(self, t_us: int, f, w, arrival: float) -> None:
@@ -260,11 +270,21 @@ class LiveRuntime:
                 self._on_imu(int(t_us), np.asarray(f, float), np.asarray(w, float), arrival)
 
     def dvl(self, report, arrival: float) -> None:
+        """An A50 velocity report. Its message, its recording and its aids are made here, in the
+        source's thread and outside the filter's lock (they need nothing of the filter), so that an
+        IMU sample arriving meanwhile is not kept waiting; only their use is under the lock."""
         self._arrived["dvl"] = arrival
         imu_now = self._imu_clock(arrival)
+        msg = self._dvl_message(report)
+        if self.recorder is not None and not self._closing:
+            self.recorder.write(self.suite.topics.dvl, "dvl_msgs/msg/DVL", msg, report.t_us * 1000)
+        t0_us = self.t0_us
+        built = self._dvl_aids(msg, report, t0_us) if t0_us is not None else None
         with self._lock:
             if not self._closing:
-                self._on_dvl(report, arrival, imu_now)
+                if built is None and self.t0_us is not None:  # the first IMU sample came meanwhile
+                    built = self._dvl_aids(msg, report, self.t0_us)
+                self._on_dvl(report, built, imu_now)
 
     def pose(self, stamp_ns: int | None, row, arrival: float) -> None:
         """A bundle pose ``[x, y, z, qw, qx, qy, qz, n_tags(, cov 21)]`` (``T_cam^tag``) exposed at
@@ -275,9 +295,15 @@ class LiveRuntime:
             if imu_now is None:
                 return  # no IMU yet to put the frame on its clock
             stamp_ns = imu_now * 1000
+        row = np.asarray(row, float)
+        stamp_ns = int(stamp_ns)
+        if self.recorder is not None and not self._closing:
+            self._record_pose(stamp_ns, row)
+        t0_us, started = self.t0_us, self.rt is not None
+        built = self._pose_aids(stamp_ns, row, t0_us) if t0_us is not None and started else None
         with self._lock:
             if not self._closing:
-                self._on_pose(int(stamp_ns), np.asarray(row, float), arrival, imu_now)
+                self._on_pose(stamp_ns, row, built, imu_now)
 
     def _imu_clock(self, arrival: float) -> int | None:
         """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""
@@ -349,7 +375,8 @@ class LiveRuntime:
             h["rejected"] += 1  # a repeated or backward stamp
             return
         acc_lim, gyr_lim = self._range
-        if not (np.all(np.abs(f) <= acc_lim) and np.all(np.abs(w) <= gyr_lim)):
+        if not (-acc_lim <= f[0] <= acc_lim and -acc_lim <= f[1] <= acc_lim and -acc_lim <= f[2] <= acc_lim
+                and -gyr_lim <= w[0] <= gyr_lim and -gyr_lim <= w[1] <= gyr_lim and -gyr_lim <= w[2] <= gyr_lim):
             h["rejected"] += 1  # beyond the sensor's range: dropped, as offline
             return
         if self.t_last is not None and t - self.t_last > self.suite.imu.max_gap_s:
@@ -362,13 +389,17 @@ class LiveRuntime:
             self._buffer = self._buffer[-2000:]
             self._try_start()
         else:  # the estimate first, the bookkeeping after
-            self._add_imu(t, f_b, w_b)
-            if t >= self._next_out:
-                self._next_out = t + 1.0 / self.cfg.output_rate_hz - 1e-9
-                self._publish(t_us, w_b)
-                self.health.latency_us.append((time.monotonic() - arrival) * 1e6)
-                if len(self.health.latency_us) > 100_000:
-                    del self.health.latency_us[:50_000]
+            rt = self.rt
+            if rt.advance(t, f_b, w_b):
+                if t >= self._next_out:
+                    self._next_out = t + 1.0 / self.cfg.output_rate_hz - 1e-9
+                    self._publish(t_us, w_b)
+                    self.health.latency_us.append((time.monotonic() - arrival) * 1e6)
+                    if len(self.health.latency_us) > 100_000:
+                        del self.health.latency_us[:50_000]
+                rt.settle()
+            if self.alongside is not None:
+                self.alongside.imu(t, f_b, w_b)
         if self.recorder is not None:
             self._record_imu(t_us, f, w)
 
@@ -486,19 +517,19 @@ class LiveRuntime:
             return False
         return True
 
-    def _on_dvl(self, rep, arrival, imu_now_us) -> None:
-        from vanav.io.bagread import _dvl_rows
-
-        h = self.health.sources["dvl"]
-        h["messages"] += 1
-        msg = self._dvl_message(rep)
-        if self.recorder is not None:
-            self.recorder.write(self.suite.topics.dvl, "dvl_msgs/msg/DVL", msg, rep.t_us * 1000)
+    def _on_dvl(self, rep, built, imu_now_us) -> None:
+        self.health.sources["dvl"]["messages"] += 1
         if self.t0_us is None or not self._clock_ok("dvl", rep.t_us, imu_now_us):
             return
+        self._use_aids(built, "dvl")
+
+    def _dvl_aids(self, msg, rep, t0_us: int):
+        """The report's aids, built by the offline code path from the message as recorded."""
+        from vanav.io.bagread import _dvl_rows
+
         cols, rows = _dvl_rows([msg], "dvl_msgs/msg/DVL", [], "live")
-        t = (rep.t_us * 1000 - self.t0_us * 1000) / 1e9
-        self._aids(dvl=Table(("t", *cols), np.array([[t, *rows[0]]])))
+        t = (rep.t_us * 1000 - t0_us * 1000) / 1e9
+        return self._build_aids(dvl=Table(("t", *cols), np.array([[t, *rows[0]]])))
 
     def _dvl_message(self, rep):
         """The report as the A50's ROS 2 driver publishes it (``dvl_msgs/DVL``, with its covariance)."""
@@ -512,11 +543,9 @@ class LiveRuntime:
                                      velocity_valid=rep.velocity_valid, status=rep.status,
                                      time_of_validity=rep.t_us, time_of_transmission=rep.t_transmit_us, form="json_v3.1")
 
-    def _on_pose(self, stamp_ns, row, arrival, imu_now_us) -> None:
+    def _on_pose(self, stamp_ns, row, built, imu_now_us) -> None:
         h = self.health.sources["camera"]
         h["messages"] += 1
-        if self.recorder is not None:
-            self._record_pose(stamp_ns, row)
         if self.t0_us is None or not self._clock_ok("camera", stamp_ns // 1000, imu_now_us):
             return
         t = (stamp_ns - self.t0_us * 1000) / 1e9
@@ -525,9 +554,16 @@ class LiveRuntime:
                 self._poses.append((t, row))
                 self._try_start()
             return
-        self._apply_pose(t, row)
+        self._use_aids(built if built is not None else self._pose_aids(stamp_ns, row, self.t0_us), "camera")
 
     def _apply_pose(self, t, row) -> None:
+        self._use_aids(self._pose_table_aids(t, row), "camera")
+
+    def _pose_aids(self, stamp_ns: int, row, t0_us: int):
+        return self._pose_table_aids((stamp_ns - t0_us * 1000) / 1e9, row)
+
+    def _pose_table_aids(self, t, row):
+        """The bundle pose's aids, built by the offline code path from a one-row ``tag_pose``."""
         cov = row[8:29] if row.size >= 29 and np.any(row[8:29]) else None
         cols = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags")
         if cov is not None:
@@ -536,20 +572,28 @@ class LiveRuntime:
             tab = Table(cols + TAG_COV_COLUMNS, np.array([[t, *row[0:8], *cov]]))
         else:
             tab = Table(cols, np.array([[t, *row[0:8]]]))
-        self._aids(tag_pose=tab)
+        return self._build_aids(tag_pose=tab)
 
-    def _aids(self, **streams) -> None:
-        """The aids of one measurement, built by the offline code path from a one-row stream."""
+    def _build_aids(self, **streams):
+        """``(items, rejected, graph items)`` of one measurement, built by the offline code path
+        from a one-row stream (pure: it touches nothing of the runtime)."""
         from vanav.measurements import collect_measurements
 
         ds = Dataset(suite=self.suite, imu=Table(("t", "ax", "ay", "az", "wx", "wy", "wz"), np.zeros((1, 7))), **streams)
         items, counts, _ = collect_measurements(ds, self.mekf_cfg.aids, self.mekf_cfg.use_front_end_cov,
                                                 self.mekf_cfg.heading_gradient)
-        src = "dvl" if "dvl" in streams else "camera"
-        for c in counts.values():
-            self.health.sources[src]["rejected"] += sum(c.rejected.values())
-        if self.alongside is not None and self._graph_aids is not None and self.rt is not None:
-            for tm, aid in collect_measurements(ds, *self._graph_aids)[0]:
+        rejected = sum(sum(c.rejected.values()) for c in counts.values())
+        graph = None
+        if self.alongside is not None and self._graph_aids is not None:
+            graph = collect_measurements(ds, *self._graph_aids)[0]
+        return items, rejected, graph
+
+    def _use_aids(self, built, src: str) -> None:
+        """Apply the built aids (under the lock): the MEKF's, the smoother's alongside, the counts."""
+        items, rejected, graph = built
+        self.health.sources[src]["rejected"] += rejected
+        if graph is not None and self.rt is not None:
+            for tm, aid in graph:
                 if tm >= self._x0_t - 1e-9:
                     self.alongside.aid(tm, aid)
         for tm, aid in items:
@@ -566,17 +610,13 @@ class LiveRuntime:
     def _publish(self, t_us: int, w_b) -> None:
         if self.sink is None and self.view is None:
             return
-        t, x, P = self.rt.current()
+        t, x, P = self.rt.current(copy=False)  # read at once, before the filter moves
         if self.view is not None:
             self.view.publish(t, t_us * 1000, x, P, self._health_json())
         if self.sink is None:
             return
-        R = quat_to_rot(x[9:13])
-        Cp, Cv = _ros_covariances(R, P)
-        Cv[3:, 3:] = np.eye(3) * self.imu_model.gyro_noise_density ** 2 * self.suite.imu.rate_hz
         try:
-            self.sink.send(t_us, x[0:3], x[9:13], R.T @ x[3:6], np.asarray(w_b) - x[13:16], Cp, Cv,
-                           self.rt.mekf.n_resets + self.gaps)
+            self.sink.send_state(t_us, x, P, w_b, self._rate_var, self.rt.mekf.n_resets + self.gaps)
         except (OverflowError, OSError, ValueError, struct.error):  # not representable in ODOMETRY's floats
             self.sink_errors += 1
 
