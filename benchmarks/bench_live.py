@@ -10,10 +10,13 @@ and a long replay's memory.
    (``[live] output_rate_hz`` = 250, so every sample is measured), while the camera worker detects
    2208x1242 frames written into its folder at 15 Hz: latency p50 / p99, the camera's frame read ->
    pose handed over, and each process's CPU share.
-3. A replay at ``--speed`` for ``--long`` mission seconds: resident memory at start and end, late
-   and dropped aids, whether the estimate stayed within 1 m of the truth.
+3. A replay at ``--speed`` for ``--long`` mission seconds of ``--long-scenario`` (``station-2h``:
+   two hours): resident memory at start, a tenth in and at the end, the speed actually played
+   (the devices wait rather than outrun the estimator), the recording's message counts, late and
+   dropped aids, the recorded estimate's error against the truth.
 
-    python benchmarks/bench_live.py [--seconds 30] [--speed 4] [--long 600]
+    python benchmarks/bench_live.py [--seconds 30] [--speed 4] [--long 600] [--long-scenario station-2h]
+        [--parts cost,latency,long]
 """
 
 from __future__ import annotations
@@ -198,31 +201,56 @@ def latency_under_camera_load(seconds: float) -> dict:
             "cpu": {k: (c1[k] - c0[k]) / wall for k in c0}, "odometry": received, "floor": floor}
 
 
-def long_replay(speed: float, seconds: float) -> dict:
-    """A replay recorded to MCAP, nothing kept in memory: RSS at start and end; the accuracy from
-    the recorded estimate (``/vanav/mekf/odometry`` at the output rate) against the truth."""
+def long_replay(speed: float, seconds: float, scenario: str = "exp2") -> dict:
+    """A replay recorded to MCAP, nothing kept in memory: RSS at start and end (sampled every
+    second while it runs); the accuracy from the recorded estimate (``/vanav/mekf/odometry`` at the
+    output rate) against the truth; the recording's message counts against what was sent."""
+    from rosbags.highlevel import AnyReader
+
     from vanav.io.bagread import read_poses
     from vanav.live.app import LiveOptions, run_live
 
-    ds = vanav.simulate("exp2", seed=0).between(0.0, seconds)
+    ds = vanav.simulate(scenario, seed=0)
+    if seconds < ds.duration:
+        ds = ds.between(0.0, seconds)
     tmp = Path(tempfile.mkdtemp())
     r0 = rss_mb()
+    trace = []
+    done = threading.Event()
+
+    def sample():
+        while not done.wait(1.0):
+            trace.append(rss_mb())
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    w0 = time.monotonic()
     rt = run_live(LiveOptions(suite=ds.suite, replay=ds, speed=speed, status=False, record=str(tmp / "r.mcap")))
+    wall = time.monotonic() - w0
+    done.set()
     r1 = rss_mb()
     est = read_poses(tmp / "r.mcap", "/vanav/mekf/odometry")
+    with AnyReader([tmp / "r.mcap"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
     t = est.t - ds.t0_ns * 1e-9
     truth = ds.truth
     err = np.hypot(est["n"] - np.interp(t, truth.t, truth["n"]), est["e"] - np.interp(t, truth.t, truth["e"]))
     shutil.rmtree(tmp, ignore_errors=True)
-    return {"rss_start_mb": r0, "rss_end_mb": r1, "late_dropped": rt.rt.dropped_late, "rolled_back": rt.rt.rolled_back,
-            "max_error_m": float(err.max()), "samples": rt.n_final, "imu_sent": len(ds.imu)}
+    n = len(trace)
+    return {"rss_start_mb": r0, "rss_end_mb": r1, "rss_10pct_mb": trace[n // 10] if n else r0,
+            "rss_max_mb": max(trace, default=r1), "late_dropped": rt.rt.dropped_late, "rolled_back": rt.rt.rolled_back,
+            "max_error_m": float(err.max()), "p95_error_m": float(np.percentile(err, 95)), "samples": rt.n_final,
+            "imu_sent": len(ds.imu), "imu_recorded": counts.get(ds.suite.topics.imu, 0),
+            "dvl_sent": len(ds.dvl), "dvl_recorded": counts.get(ds.suite.topics.dvl, 0),
+            "speed": getattr(rt, "replay_speed", speed), "wall_s": wall, "mission_s": ds.duration}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--speed", type=float, default=4.0)
-    ap.add_argument("--long", type=float, default=150.0)
+    ap.add_argument("--long", type=float, default=150.0, help="mission seconds of the long replay")
+    ap.add_argument("--long-scenario", default="exp2", help="its scenario (station-2h: two hours)")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--parts", default="cost,latency,long", help="which of cost, latency, long to run")
     args = ap.parse_args()
@@ -238,7 +266,7 @@ def main() -> None:
     if "latency" in parts:
         latency_part(args.seconds)
     if "long" in parts:
-        long_part(args.speed, args.long)
+        long_part(args.speed, args.long, args.long_scenario)
 
 
 def latency_part(seconds: float) -> None:
@@ -255,11 +283,14 @@ def latency_part(seconds: float) -> None:
           f"p99 {lat['p99_us'] / fl['p99_us']:.1f}x")
 
 
-def long_part(speed: float, seconds: float) -> None:
-    lr = long_replay(speed, seconds)
-    print(f"replay of {seconds:g} s at {speed:g}x: RSS {lr['rss_start_mb']:.0f} -> {lr['rss_end_mb']:.0f} MB, "
-          f"{lr['samples']} estimates of {lr['imu_sent']} IMU samples, late aids dropped {lr['late_dropped']} "
-          f"(rolled back {lr['rolled_back']}), largest horizontal error {lr['max_error_m']:.3f} m")
+def long_part(speed: float, seconds: float, scenario: str = "exp2") -> None:
+    lr = long_replay(speed, seconds, scenario)
+    print(f"replay of {lr['mission_s']:g} s of {scenario} at {speed:g}x asked, {lr['speed']:.1f}x played "
+          f"({lr['wall_s']:.0f} s wall): RSS {lr['rss_start_mb']:.0f} MB at start, {lr['rss_10pct_mb']:.0f} MB a tenth in, "
+          f"{lr['rss_end_mb']:.0f} MB at the end (max {lr['rss_max_mb']:.0f}); {lr['samples']} estimates of "
+          f"{lr['imu_sent']} IMU samples; recorded {lr['imu_recorded']} of {lr['imu_sent']} IMU, {lr['dvl_recorded']} of "
+          f"{lr['dvl_sent']} DVL; late aids dropped {lr['late_dropped']} (rolled back {lr['rolled_back']}); "
+          f"horizontal error p95 {lr['p95_error_m']:.3f} m, max {lr['max_error_m']:.3f} m")
 
 
 if __name__ == "__main__":

@@ -160,34 +160,51 @@ class RealtimeMekf:
 
     def add_aid(self, t: float, aid: Aid) -> bool:
         """An aid measured at time ``t``. Returns False if it came too late and was dropped."""
-        t = float(t) - PLACE_TOL_S
-        if self._pending is None or t > self._pending.t:
-            self._early.append((t, aid))
-            return True
-        times = [s.t for s in self._done]
-        j = bisect.bisect_left(times, t)  # first stepped sample at or after t
-        if j == len(times):
-            prev = times[-1] if times else -np.inf
-            if t > prev:
-                self._place(self._pending, aid)
-                return True
-            self.dropped_late += 1
-            return False
-        if j == 0 and (not times or t <= times[0] - self._interval_guess()):
-            self.dropped_late += 1
-            return False
-        # roll back to sample j and re-run the window with the aid in place
-        slots = list(self._done)[j:]
-        _restore(self.mekf, slots[0].before)
-        self._place(slots[0], aid)
-        for _ in range(len(slots)):
-            self._done.pop()
-        nxt = [s.t for s in slots[1:]] + [self._pending.t]
-        for slot, t_next in zip(slots, nxt):
-            self._step(slot, t_next, fresh=True)
-        self._pending.before = None  # the filter moved: taken again when the sample is stepped
-        self.rolled_back += 1
-        return True
+        return self.add_aids([(t, aid)])[0]
+
+    def add_aids(self, items) -> list[bool]:
+        """Aids ``(t, aid)`` that arrived together (a tag pose's position and heading): each placed
+        at its sample, the filter rolled back once, to the earliest stepped sample that got one.
+        One bool per aid: False for one too late, dropped."""
+        out = []
+        first = None  # the earliest stepped sample that got an aid
+        times = None
+        for t, aid in items:
+            t = float(t) - PLACE_TOL_S
+            if self._pending is None or t > self._pending.t:
+                self._early.append((t, aid))
+                out.append(True)
+                continue
+            if times is None:
+                times = [s.t for s in self._done]
+            j = bisect.bisect_left(times, t)  # first stepped sample at or after t
+            if j == len(times):
+                prev = times[-1] if times else -np.inf
+                if t > prev:
+                    self._place(self._pending, aid)
+                    out.append(True)
+                    continue
+                self.dropped_late += 1
+                out.append(False)
+                continue
+            if j == 0 and (not times or t <= times[0] - self._interval_guess()):
+                self.dropped_late += 1
+                out.append(False)
+                continue
+            self._place(self._done[j], aid)
+            first = j if first is None else min(first, j)
+            out.append(True)
+        if first is not None:  # roll back to that sample and re-run the window with the aids in place
+            slots = list(self._done)[first:]
+            _restore(self.mekf, slots[0].before)
+            for _ in range(len(slots)):
+                self._done.pop()
+            nxt = [s.t for s in slots[1:]] + [self._pending.t]
+            for slot, t_next in zip(slots, nxt):
+                self._step(slot, t_next, fresh=True)
+            self._pending.before = None  # the filter moved: taken again when the sample is stepped
+            self.rolled_back += 1
+        return out
 
     def _interval_guess(self) -> float:
         if len(self._done) >= 2:

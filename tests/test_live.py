@@ -125,6 +125,45 @@ def test_odometry_frames_are_pymavlinks_byte_for_byte():
     sender.close()
 
 
+def test_recorded_messages_are_the_type_stores_byte_for_byte():
+    """The recording serialises the IMU and the estimate itself (they come at the IMU and output
+    rates); rosbags' type store serialising the same messages is the reference: frame names of
+    every length (CDR's alignment), random states."""
+    from vanav.geometry import quat_to_rot
+    from vanav.io.rostypes import typestore
+    from vanav.live.runtime import _header, _ros_covariances, _vec, imu_cdr, odometry_cdr
+
+    st = typestore(2)
+    T = st.types
+    rng = np.random.default_rng(5)
+    for k in range(12):
+        ns = 1_700_000_000_123_456_789 + 7919 * k
+        frame, child = "n" * (k + 1), "c" * (2 * k + 1)
+        x = rng.normal(size=16)
+        x[9:13] /= np.linalg.norm(x[9:13])
+        A = rng.normal(size=(15, 15))
+        P = A @ A.T
+        R = quat_to_rot(x[9:13])
+        Cp, Ct = _ros_covariances(R, P)
+        Ct[3:, 3:] = -np.eye(3)  # the rate: not estimated
+        pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x[0], y=x[1], z=x[2]),
+                                           orientation=T["geometry_msgs/msg/Quaternion"](w=x[9], x=x[10], y=x[11], z=x[12]))
+        twist = T["geometry_msgs/msg/Twist"](linear=_vec(R.T @ x[3:6]), angular=_vec([0.0, 0.0, 0.0]))
+        odo = T["nav_msgs/msg/Odometry"](
+            header=_header(ns, frame), child_frame_id=child,
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=Cp.reshape(36)),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=Ct.reshape(36)))
+        assert odometry_cdr(ns, frame, child, x, P) == bytes(st.serialize_cdr(odo, "nav_msgs/msg/Odometry")), k
+        f, w = rng.normal(size=3), rng.normal(size=3)
+        cov = np.zeros(9)
+        imu = T["sensor_msgs/msg/Imu"](header=_header(ns, frame),
+                                       orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                                       orientation_covariance=np.r_[-1.0, np.zeros(8)], angular_velocity=_vec(w),
+                                       angular_velocity_covariance=cov, linear_acceleration=_vec(f),
+                                       linear_acceleration_covariance=cov)
+        assert imu_cdr(ns, frame, f, w) == bytes(st.serialize_cdr(imu, "sensor_msgs/msg/Imu")), k
+
+
 def test_imu_samples_over_mavlink_arrive_as_float32_of_the_mission(mission):
     rows = mission.imu.data[:500]
     port = free_udp_port()

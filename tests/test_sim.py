@@ -198,6 +198,34 @@ def test_gnss_and_rtk_are_near_truth(sim):
 
 
 def test_every_scenario_is_listed_and_simulates():
-    assert list(SCENARIOS) == ["exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout"]
+    assert list(SCENARIOS) == ["exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout", "station-2h"]
     with pytest.raises(vanav.InputError, match="unknown scenario 'exp3'"):
         vanav.simulate("exp3")
+
+
+def test_long_schedules_are_the_same_function_summed_faster():
+    """A two-hour schedule (hundreds of steps) is evaluated step by step only where each ramps;
+    against the plain sum over every step it agrees to rounding, derivatives included."""
+    from vanav.sim.trajectory import SmoothSteps, _smoothstep
+
+    steps = tuple((60.0 * k + 20.0, 6.0 + k % 3, 0.25 * (-1) ** k) for k in range(80))
+    sched = SmoothSteps(0.3, steps)
+    t = np.linspace(-5.0, 5000.0, 100_001)
+    got = sched.eval(t)
+    x, dx, ddx = np.full_like(t, 0.3), np.zeros_like(t), np.zeros_like(t)
+    for t_k, T, d in steps:
+        s, ds, dds = _smoothstep((t - t_k) / T)
+        x, dx, ddx = x + d * s, dx + d * ds / T, ddx + d * dds / (T * T)
+    for a, b in zip(got, (x, dx, ddx)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_the_two_hour_station_keeps_its_station():
+    """station-2h: 8 m off the quay facing the tags for two hours, creeping in and out each minute."""
+    from vanav.sim.scenarios import scenario_trajectory
+
+    traj = scenario_trajectory("station-2h")
+    s = traj.sample(np.arange(0.0, 7200.0, 7.0))
+    dist = np.linalg.norm(s.p[:, :2], axis=1)  # from the bundle at the NED origin
+    assert 5.0 < dist.min() and dist.max() < 11.0
+    assert np.max(np.abs(np.linalg.norm(s.v[:, :2], axis=1))) < 0.4

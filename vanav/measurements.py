@@ -152,6 +152,9 @@ def initial_state(ds: Dataset, tags: TagBundleModel | None, f_b: np.ndarray) -> 
     raise InputError(f"{ds.name}: no initial state (give [initial_state] in suite.toml, truth.csv or accepted tag poses)")
 
 
+_IU3, _IU6 = np.triu_indices(3), np.triu_indices(6)
+
+
 def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: bool = True,
                          heading_gradient: str = "exact", t_min: float = -math.inf, t_max: float = math.inf):
     """``(items, counts, tags)``: ``(t, aid)`` for every accepted measurement with ``t_min <= t <= t_max``
@@ -177,7 +180,7 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         counts = StreamCounts(len(tab), {"no_bottom_lock": 0, "over_speed": 0, "altitude": 0})
         cov = None
         if suite.dvl.covariance == "report" and "cov_vx_vx" in tab:  # the sample's own covariance
-            iu = np.triu_indices(3)
+            iu = _IU3
             cov = np.zeros((len(tab), 3, 3))
             cov[:, iu[0], iu[1]] = tab[list(DVL_COV_COLUMNS)]
             cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
@@ -188,11 +191,11 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
             elif inside(tm):
                 items.append((float(tm), dvl.aid(vel[i], None if cov is None else cov[i])))
         stats["dvl"] = counts
-    tags = tag_model(ds)
-    if "tags" in aids and ds.tag_pose is not None and tags is not None:
+    tags = tag_model(ds) if "tags" in aids and ds.tag_pose is not None else None
+    if tags is not None:
         tp = ds.tag_pose
         has_cov = "cov_x_x" in tp
-        iu = np.triu_indices(6)
+        iu = _IU6
         counts = StreamCounts(len(tp), {"too_few_tags": 0, "too_far": 0})
         use = []
         for i, row in enumerate(tp.data):

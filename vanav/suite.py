@@ -78,9 +78,20 @@ _DENSITY = _within(0.0, 10.0)  # IMU noise densities and random walks: 10 is bey
 _ANGLES = _within(-360.0, 360.0, unit="degrees")
 
 
+_ROTATIONS: dict = {}
+
+
 def _rpy_to_rot(rpy_deg) -> np.ndarray:
-    """The rotation of a ``rotation_rpy_deg`` key (ZYX, degrees): sensor frame -> body frame."""
-    return euler_to_rot(*np.radians(rpy_deg))
+    """The rotation of a ``rotation_rpy_deg`` key (ZYX, degrees): sensor frame -> body frame
+    (read-only: one array per angle triple, as the live path asks for it with every measurement)."""
+    key = tuple(float(a) for a in rpy_deg)
+    R = _ROTATIONS.get(key)
+    if R is None:
+        R = euler_to_rot(*np.radians(key))
+        R.setflags(write=False)
+        if len(_ROTATIONS) < 1024:
+            _ROTATIONS[key] = R
+    return R
 
 
 def _meta(check=None, length: int | None = None) -> dict:

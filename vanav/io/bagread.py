@@ -28,6 +28,8 @@ from vanav.suite import Suite
 
 __all__ = ["read_bag", "read_poses", "list_topics", "POSE_TYPES", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
 
+_IU3, _IU6 = np.triu_indices(3), np.triu_indices(6)  # upper-triangle indices of the covariances
+
 BEAM_TOLERANCE_M_S = 0.05  # reported velocity vs the beams' least-squares solution
 
 
@@ -475,7 +477,7 @@ def _with_covariance(cols: tuple, rows: list, covs: list) -> tuple[tuple, list]:
         return cols, rows
     from vanav.streams import DVL_COV_COLUMNS
 
-    iu = np.triu_indices(3)
+    iu = _IU3
     return cols + DVL_COV_COLUMNS, [list(r) + [float(v) for v in np.asarray(c)[iu]] for r, c in zip(rows, covs)]
 
 
@@ -563,7 +565,7 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
             J[:, 0:3, 0:3] = W
             J[:, 3:6, 3:6] = Rt @ W  # about the parent's axes -> about the body's
             C = J @ C @ np.swapaxes(J, 1, 2)
-            iu = np.triu_indices(6)
+            iu = _IU6
             from vanav.streams import TRAJECTORY_COV_COLUMNS
 
             cols, data = cols + TRAJECTORY_COV_COLUMNS, np.column_stack([data, C[:, iu[0], iu[1]]])
@@ -580,7 +582,7 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
     if not det_count:
         warnings.warn(f"{src}: no {topics.tag_detections}; assuming {n_default} tags in every bundle pose",
                       DataWarning, stacklevel=4)
-    iu = np.triu_indices(6)
+    iu = _IU6
     rows = []
     for s, m in zip(stamps, msgs):
         with_cov = hasattr(m.pose, "covariance")  # PoseWithCovarianceStamped; a PoseStamped has none

@@ -19,7 +19,6 @@ from vanav.live.runtime import LiveRuntime
 
 __all__ = ["LiveOptions", "run_live", "parse_source"]
 
-SWITCH_INTERVAL_S = 1e-4  # the interpreter's thread switch interval while live (Python's default: 5 ms)
 
 
 @dataclass
@@ -134,6 +133,7 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     if opts.replay is not None:
         devices = ReplayDevices(opts.replay, int(url.rsplit(":", 1)[1]), opts.speed, faults=opts.faults,
                                 on_pose=lambda row, arr, t0=opts.replay.t0_ns: rt.pose(t0 + int(round(row[0] * 1e9)), row[1:], arr))
+        rt.progress = (devices.progress, opts.replay.t0_ns)  # the devices never run ahead of the runtime
         if devices.a50 is not None:
             dvl = A50Client("127.0.0.1", devices.a50_port, rt.dvl)
     elif opts.dvl:
@@ -156,10 +156,6 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
-    # a thread woken by an IMU sample waits for the interpreter at most this long while another
-    # (a DVL report, a camera pose, the housekeeping) holds it: the default 5 ms would be its p99
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         imu.start()
         rt.expect("imu")
@@ -193,7 +189,6 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
             camera.stop()
         for sig, h in old.items():
             signal.signal(sig, h)
-        sys.setswitchinterval(switch)
         path = rt.close()
         if sink is not None:
             sink.close()
@@ -213,6 +208,13 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
                         "camera": dict(camera.counts) if camera else {}}
     print("vanav live: " + "; ".join(counts), file=out)
     print("vanav live: health: " + rt.health.summary(), file=out)
+    if devices is not None and opts.replay is not None:
+        played = opts.replay.duration
+        wall = played / opts.speed + devices.waited_s
+        rt.replay_speed = played / wall if wall > 0 else float("nan")
+        if devices.waited_s > 0.05 * played / opts.speed:
+            print(f"vanav live: replayed at {rt.replay_speed:.1f}x of the {opts.speed:g}x asked: the devices waited "
+                  f"{devices.waited_s:.1f} s for the estimator (they never lead it by more than 1 s of mission)", file=out)
     if rt.rt is not None:
         print(f"vanav live: {rt.n_final} estimates; late aids applied by rollback {rt.rt.rolled_back}, dropped "
               f"{rt.rt.dropped_late}; ODOMETRY sent {sink.sent if sink else 0}", file=out)

@@ -2,10 +2,17 @@
 faster) over the sensors' own protocols on 127.0.0.1: the IMU as MAVLink ``HIGHRES_IMU``, the DVL
 as an A50 TCP JSON server, and the camera's bundle poses as the vision worker delivers them
 (with their exposure time, ``latency_s`` after it). ``vanav live --replay`` and the tests use them.
+
+:class:`ReplayDevices` runs them in a process of their own, as the vehicle's hardware is outside
+the navigation process: nothing of the playing competes for the live process's interpreter, and
+the poses come back through a queue as the camera worker's do.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import queue
+import signal
 import socket
 import threading
 import time
@@ -17,22 +24,49 @@ from vanav.live.a50 import SimulatedA50
 from vanav.live.mav import SimulatedImu
 from vanav.live.worker import Worker
 
-__all__ = ["ReplayClock", "free_udp_port", "ReplayDevices"]
+__all__ = ["ReplayClock", "free_udp_port", "LocalDevices", "ReplayDevices"]
 
 
 class ReplayClock:
-    """Mission time ``t`` happens at wall time ``start + (t - t_first) / speed`` (monotonic clock)."""
+    """Mission time ``t`` happens at wall time ``start + (t - t_first) / speed`` (monotonic clock).
 
-    def __init__(self, t_first: float, speed: float = 1.0, lead_s: float = 0.3):
+    ``progress`` (a shared double, or None): the mission time the consumer has processed. The
+    clock then never runs more than ``max_ahead_s`` of mission time ahead of it: it waits, and its
+    start moves on by the wait, so that a consumer that cannot keep up with ``speed`` sets the pace
+    instead of losing data (``waited_s`` totals it)."""
+
+    def __init__(self, t_first: float, speed: float = 1.0, lead_s: float = 0.3, progress=None,
+                 max_ahead_s: float = 1.0):
         self.t_first = float(t_first)
         self.speed = float(speed)
         self.start = time.monotonic() + lead_s
+        self.progress = progress
+        self.max_ahead_s = float(max_ahead_s)
+        self.waited_s = 0.0
+        self._lock = threading.Lock()
 
     def wall(self, t: float) -> float:
         return self.start + (t - self.t_first) / self.speed
 
+    def _hold(self, t: float, stop) -> None:
+        """Wait while ``t`` is more than ``max_ahead_s`` ahead of the consumer's progress."""
+        p = self.progress
+        if p is None or p.value < -1e299 or t - p.value <= self.max_ahead_s:  # (-1e300: nothing processed yet)
+            return
+        with self._lock:  # one device waits and moves the start; the others then find it moved
+            t0 = time.monotonic()
+            while t - p.value > self.max_ahead_s and not (stop is not None and stop.is_set()):
+                time.sleep(0.001)
+                if time.monotonic() - t0 > 5.0:  # the consumer stopped: play on
+                    break
+            dt = time.monotonic() - t0
+            if dt > 0.0:
+                self.start += dt
+                self.waited_s += dt
+
     def sleep_until(self, t: float, stop: threading.Event | None = None) -> bool:
         """Wait for mission time ``t``; False if ``stop`` was set meanwhile."""
+        self._hold(t, stop)
         dt = self.wall(t) - time.monotonic()
         if dt > 0:
             if stop is not None:
@@ -70,10 +104,11 @@ class _PoseFeeder(Worker):
         self.done.set()
 
 
-class ReplayDevices:
-    """The mission's IMU, DVL and camera as simulated devices. ``imu_port``: where the IMU
-    datagrams go (the runtime's ``udpin`` port); :attr:`a50_port`: the A50 server's port.
-    ``faults`` per device: ``{"imu": {...}, "dvl": {...}, "camera": {...}}`` (see each device)."""
+class LocalDevices:
+    """The mission's IMU, DVL and camera as simulated devices, in this process (threads).
+    ``imu_port``: where the IMU datagrams go (the runtime's ``udpin`` port); :attr:`a50_port`: the
+    A50 server's port. ``faults`` per device: ``{"imu": {...}, "dvl": {...}, "camera": {...}}``
+    (see each device)."""
 
     def __init__(self, ds: Dataset, imu_port: int, speed: float = 1.0, on_pose=None, camera_latency_s: float = 0.06,
                  faults: dict | None = None, t_end: float | None = None):
@@ -102,7 +137,7 @@ class ReplayDevices:
     def a50_port(self) -> int | None:
         return None if self.a50 is None else self.a50.port
 
-    def start(self) -> "ReplayDevices":
+    def start(self) -> "LocalDevices":
         for dev in (self.a50, self.camera, self.imu):
             if dev is not None:
                 dev.start()
@@ -115,3 +150,105 @@ class ReplayDevices:
         for dev in (self.imu, self.a50, self.camera):
             if dev is not None:
                 dev.stop()
+
+
+def _serve(ds, imu_port, speed, camera_latency_s, faults, t_end, with_camera, ctl, poses, go, done, stop,
+           progress=None, waited=None) -> None:
+    """The devices' process: report the A50's port, play on ``go``, set ``done`` when the IMU has
+    played everything, serve until ``stop``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime stops it (a terminal's ^C reaches the whole group)
+    try:
+        on_pose = (lambda row, arrival: poses.put((row, arrival))) if with_camera else None
+        dev = LocalDevices(ds, imu_port, speed, on_pose, camera_latency_s, faults, t_end)
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, one line
+        ctl.put(("error", f"replay devices: {type(exc).__name__}: {exc}"))
+        return
+    ctl.put(("ready", dev.a50_port, dev.camera is not None))
+    while not go.wait(0.1):
+        if stop.is_set():
+            return
+    dev.clock = ReplayClock(dev.t_first, speed, progress=progress)
+    for d in (dev.imu, dev.a50, dev.camera):
+        if d is not None:
+            d.clock = dev.clock
+    dev.start()
+    while not stop.wait(0.05):
+        if waited is not None:
+            waited.value = dev.clock.waited_s
+        if dev.finished() and not done.is_set():
+            done.set()
+    dev.stop()
+
+
+class ReplayDevices:
+    """:class:`LocalDevices` in a process of their own (the arguments are the same): the IMU and
+    the A50 on their sockets, the camera's poses handed to ``on_pose(row, arrival)`` by a thread
+    of this process as they come back.
+
+    Set :attr:`progress` ``.value`` to the mission time processed (the dataset's clock) and the
+    devices never lead it by more than a second of mission time: a replay faster than the runtime can
+    follow slows down instead of dropping data; :attr:`waited_s` says by how much."""
+
+    def __init__(self, ds: Dataset, imu_port: int, speed: float = 1.0, on_pose=None, camera_latency_s: float = 0.06,
+                 faults: dict | None = None, t_end: float | None = None):
+        from vanav.errors import InputError
+
+        ctx = mp.get_context("spawn")  # no fork of a process with threads
+        self._go, self._stop, self._done = ctx.Event(), ctx.Event(), ctx.Event()
+        ctl = ctx.Queue()
+        self._poses = ctx.Queue()
+        self.progress = ctx.Value("d", -1e300, lock=False)  # the consumer's processed mission time
+        self._waited = ctx.Value("d", 0.0, lock=False)
+        self.proc = ctx.Process(target=_serve, args=(ds, imu_port, speed, camera_latency_s, faults, t_end,
+                                                     on_pose is not None, ctl, self._poses, self._go, self._done,
+                                                     self._stop, self.progress, self._waited),
+                                name="vanav-replay-devices", daemon=True)
+        self.proc.start()
+        try:
+            msg = ctl.get(timeout=120.0)
+        except queue.Empty:
+            self.proc.terminate()
+            raise InputError("replay: the simulated devices did not start") from None
+        if msg[0] == "error":
+            raise InputError(msg[1])
+        self._a50_port, self.has_camera = msg[1], msg[2]
+        self.on_pose = on_pose
+        self._pump = threading.Thread(target=self._pump_poses, name="replay-camera-pump", daemon=True)
+
+    @property
+    def a50_port(self) -> int | None:
+        return self._a50_port
+
+    @property
+    def a50(self):  # truthy when the mission has a DVL (as LocalDevices.a50)
+        return self._a50_port
+
+    def start(self) -> "ReplayDevices":
+        if self.has_camera:
+            self._pump.start()
+        self._go.set()
+        return self
+
+    def _pump_poses(self) -> None:
+        while not self._stop.is_set():
+            try:
+                row, arrival = self._poses.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.on_pose(row, arrival)
+
+    def finished(self) -> bool:
+        return self._done.is_set()
+
+    @property
+    def waited_s(self) -> float:
+        """Wall time the devices waited for the runtime (0: it kept up with the speed asked)."""
+        return float(self._waited.value)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.proc.join(timeout=5.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+        if self._pump.is_alive():
+            self._pump.join(timeout=1.0)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import socket
+import struct
 import threading
 import time
 
@@ -71,52 +72,125 @@ def imu_from_message(msg, boot_offset_us: int = 0):
     return None
 
 
+_HIGHRES = struct.Struct("<Q13fHB")  # HIGHRES_IMU's payload in wire order (63 bytes)
+_HIGHRES_ID, _HIGHRES_CRC_EXTRA = 105, 93
+_MAV2_HEADER = struct.Struct("<BBBBBBBHB")  # STX, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
+
+
+def highres_imu_frame(seq: int, sysid: int, compid: int, t_us: int, f, w, fields_updated: int = 0b111111) -> bytes:
+    """One MAVLink 2 ``HIGHRES_IMU`` frame (``f`` m/s^2, ``w`` rad/s, FRD; the rest zero), its
+    payload's trailing zeros dropped as MAVLink 2 sends it."""
+    payload = _HIGHRES.pack(int(t_us), *f, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, fields_updated, 0).rstrip(b"\0") or b"\0"
+    head = _MAV2_HEADER.pack(0xFD, len(payload), 0, 0, seq & 0xFF, sysid, compid, _HIGHRES_ID, 0)
+    frame = head + payload
+    crc = _x25(np.frombuffer(frame + b"\0\0", dtype=np.uint8), len(frame), _HIGHRES_CRC_EXTRA)
+    return frame + struct.pack("<H", crc)
+
+
+def parse_highres_imu(data: bytes):
+    """``(t_us, f, w)`` when ``data`` is exactly one unsigned MAVLink 2 ``HIGHRES_IMU`` frame with
+    a good checksum (what an IMU bridge sends, one per datagram), else None (for pymavlink's
+    parser: MAVLink 1, signed frames, several frames, other messages, garbage)."""
+    n = len(data)
+    if n < 12 or data[0] != 0xFD or data[2] != 0 or n != 12 + data[1] or data[1] > 63:
+        return None
+    if data[7] != _HIGHRES_ID or data[8] != 0 or data[9] != 0:
+        return None
+    buf = np.frombuffer(data, dtype=np.uint8)
+    if _x25(buf, n - 2, _HIGHRES_CRC_EXTRA) != data[n - 2] | (data[n - 1] << 8):
+        return None
+    v = _HIGHRES.unpack(data[10:n - 2].ljust(63, b"\0"))
+    return v[0], np.array(v[1:4]), np.array(v[4:7])
+
+
 class MavlinkImu(Worker):
     """Reads IMU messages from ``url`` (e.g. ``udpin:127.0.0.1:14550``) in a thread;
     ``on_sample(t_us, f, w, arrival_monotonic)`` for each. Bytes that are not MAVLink, and
-    messages of other types, are counted."""
+    messages of other types, are counted.
+
+    On ``udpin`` the datagrams are read from a socket of its own: one ``HIGHRES_IMU`` per datagram
+    is decoded at once (:func:`parse_highres_imu`, checksum checked), anything else goes through
+    pymavlink's parser; other connections (``udpout``, ``tcp``) are pymavlink's throughout."""
 
     def __init__(self, url: str, on_sample):
-        self.conn = connection(url)
-        import socket as _socket
+        self.sock = None
+        self.conn = None
+        kind, _, rest = url.partition(":")
+        if kind == "udpin":
+            from pymavlink.dialects.v20 import common as dialect
 
-        port = getattr(self.conn, "port", None)
-        if port is not None:
+            connection(url).close()  # the address checked as for any MAVLink connection
+            host, _, port = rest.rpartition(":")
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:  # room for a few seconds of a 1 kHz IMU should the reader ever pause
-                port.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 4 << 20)
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
             except OSError:
                 pass
+            try:
+                self.sock.bind((host or "0.0.0.0", int(port)))
+            except OSError as exc:
+                self.sock.close()
+                raise InputError(f"{url}: cannot listen there ({exc.strerror or exc})") from None
+            self.sock.settimeout(0.1)
+            self.mav = dialect.MAVLink(None)
+            self.mav.robust_parsing = True
+        else:
+            self.conn = connection(url)
         self.on_sample = on_sample
         self.counts = {"samples": 0, "other": 0, "bad": 0, "nonfinite": 0}
+        parse_highres_imu(highres_imu_frame(0, 1, 1, 0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))  # compiled before samples come
         super().__init__("mavlink-imu")
 
     def _close(self) -> None:
-        self.conn.close()
+        if self.sock is not None:
+            self.sock.close()
+        if self.conn is not None:
+            self.conn.close()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
+    def _messages(self):
+        """The next datagram's samples and messages: ``[(sample or None, message or None)]``."""
+        if self.conn is not None:
             try:
                 msg = self.conn.recv_match(blocking=True, timeout=0.1)
             except Exception:  # a datagram pymavlink cannot parse
                 self.counts["bad"] += 1
-                continue
-            if msg is None:
-                continue
-            if msg.get_type() == "BAD_DATA":
-                self.counts["bad"] += 1
-                continue
-            s = imu_from_message(msg)
-            if s is None:
-                self.counts["other"] += 1
-                continue
-            if not (np.all(np.isfinite(s[1])) and np.all(np.isfinite(s[2]))):
-                self.counts["nonfinite"] += 1
-                continue
-            self.counts["samples"] += 1
-            try:
-                self.on_sample(s[0], s[1], s[2], time.monotonic())
-            except Exception:  # noqa: BLE001 - a sample the runtime cannot use: counted, never fatal
-                self.counts["errors"] = self.counts.get("errors", 0) + 1
+                return []
+            return [] if msg is None else [(None, msg)]
+        try:
+            data = self.sock.recv(65536)
+        except (socket.timeout, BlockingIOError):
+            return []
+        except OSError:
+            return []
+        s = parse_highres_imu(data)
+        if s is not None:
+            return [(s, None)]
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - whatever pymavlink raises on junk: counted
+            self.counts["bad"] += 1
+            return []
+        return [(None, m) for m in msgs]
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for s, msg in self._messages():
+                if s is None:
+                    if msg.get_type() == "BAD_DATA":
+                        self.counts["bad"] += 1
+                        continue
+                    s = imu_from_message(msg)
+                    if s is None:
+                        self.counts["other"] += 1
+                        continue
+                if not (np.isfinite(s[1]).all() and np.isfinite(s[2]).all()):
+                    self.counts["nonfinite"] += 1
+                    continue
+                self.counts["samples"] += 1
+                try:
+                    self.on_sample(s[0], s[1], s[2], time.monotonic())
+                except Exception:  # noqa: BLE001 - a sample the runtime cannot use: counted, never fatal
+                    self.counts["errors"] = self.counts.get("errors", 0) + 1
 
 
 _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA = 331, 91  # the common dialect's ODOMETRY and its CRC seed
@@ -275,35 +349,41 @@ class OdometrySender:
 
 
 class SimulatedImu(Worker):
-    """Plays a dataset's IMU rows as ``HIGHRES_IMU`` to ``udpout:127.0.0.1:PORT``, each at its time
-    on ``clock``; ``faults``: ``{"gap": (t0, t1)}`` sends nothing in between, ``{"garbage_every":
-    n}`` sends a datagram of junk after every n-th sample."""
+    """Plays a dataset's IMU rows as ``HIGHRES_IMU`` (MAVLink 2, one frame per datagram, as an IMU
+    bridge sends them) to 127.0.0.1:PORT, each at its time on ``clock``; ``faults``: ``{"gap": (t0,
+    t1)}`` sends nothing in between, ``{"garbage_every": n}`` sends a datagram of junk after every
+    n-th sample."""
 
     def __init__(self, rows: np.ndarray, t0_ns: int, clock, port: int, faults: dict | None = None):
         self.rows, self.t0_ns, self.clock = rows, t0_ns, clock
-        self.conn = connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.addr = ("127.0.0.1", int(port))
         self.faults = faults or {}
+        highres_imu_frame(0, 1, 1, 0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0))  # compiled before the clock starts
         super().__init__("sim-imu")
         self.sent = 0
         self.done = threading.Event()
 
     def _close(self) -> None:
-        self.conn.close()
+        self.sock.close()
 
     def _run(self) -> None:
         gap = self.faults.get("gap")
         every = int(self.faults.get("garbage_every", 0))
-        for i, row in enumerate(self.rows):
+        rows = self.rows
+        t_us = (self.t0_ns + np.round(rows[:, 0] * 1e9).astype(np.int64)) // 1000
+        for i, row in enumerate(rows):
             if self._stop.is_set() or not self.clock.sleep_until(row[0], self._stop):
                 break
             if gap and gap[0] <= row[0] < gap[1]:
                 continue
-            t_us = (self.t0_ns + int(round(row[0] * 1e9))) // 1000
-            self.conn.mav.highres_imu_send(t_us, *(float(v) for v in row[1:7]), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                                           0b111111)
+            try:
+                self.sock.sendto(highres_imu_frame(i, 1, 1, int(t_us[i]), row[1:4].tolist(), row[4:7].tolist()), self.addr)
+                if every and (i + 1) % every == 0:
+                    self.sock.sendto(b"\xfe\x09garbage-not-mavlink", self.addr)
+            except OSError:  # the receiver's socket not there (yet or any more): as on a wire
+                pass
             self.sent += 1
-            if every and (i + 1) % every == 0:
-                self.conn.write(b"\xfe\x09garbage-not-mavlink")
         self.done.set()
 
 

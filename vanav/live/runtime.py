@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 import os
 import shutil
 import struct
@@ -31,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from vanav.dataset import Dataset
 from vanav.errors import InputError
@@ -41,9 +43,10 @@ from vanav.models import ImuModel, TagBundleModel
 from vanav.streams import Table
 from vanav.suite import InitialStateConfig, Suite, save_suite
 
-__all__ = ["LiveConfig", "LiveRuntime", "Health", "imu_cdr"]
+__all__ = ["LiveConfig", "LiveRuntime", "Health", "imu_cdr", "odometry_cdr"]
 
-_PA = np.array([[0, 1, 2, 9, 10, 11]]).T  # the position and attitude rows of the error state
+_PA = np.array([[0, 1, 2, 9, 10, 11]]).T
+REPLAY_MAX_LATE_S = 4.0  # the widest late window of a fast replay [s of mission time]  # the position and attitude rows of the error state
 
 
 def _ros_covariances(R: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,6 +113,76 @@ def imu_cdr(ns: int, frame: str, f, w) -> bytes:
     tail[13:16] = w
     tail[25:28] = f
     return head + b"\x00" * pad + tail.tobytes()
+
+
+@njit(cache=True)
+def _odometry_values(x, P, out):
+    """The 85 float64 of a ``nav_msgs/Odometry`` after its header, from the 16-state ``x`` and its
+    15x15 ``P``: position, orientation (x, y, z, w), the pose covariance about the parent's axes
+    (``[dp_n, R dtheta]``), body velocity ``R' v_n``, zero rate, the twist covariance (velocity in
+    the body's axes; the rate unknown: -1 on its diagonal), as :func:`_ros_covariances` gives them."""
+    qw, qx, qy, qz = x[9], x[10], x[11], x[12]
+    R = np.empty((3, 3))
+    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    R[0, 1] = 2 * (qx * qy - qw * qz)
+    R[0, 2] = 2 * (qx * qz + qw * qy)
+    R[1, 0] = 2 * (qx * qy + qw * qz)
+    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    R[1, 2] = 2 * (qy * qz - qw * qx)
+    R[2, 0] = 2 * (qx * qz - qw * qy)
+    R[2, 1] = 2 * (qy * qz + qw * qx)
+    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    out[0:3] = x[0:3]
+    out[3], out[4], out[5], out[6] = qx, qy, qz, qw
+    idx = (0, 1, 2, 9, 10, 11)
+    C = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            C[i, j] = P[idx[i], idx[j]]
+    J = np.zeros((6, 6))
+    for i in range(3):
+        J[i, i] = 1.0
+        for j in range(3):
+            J[3 + i, 3 + j] = R[i, j]
+    Cp = (J @ C) @ J.T
+    for i in range(6):
+        for j in range(6):
+            out[7 + 6 * i + j] = Cp[i, j]
+    for i in range(3):
+        out[43 + i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5]
+        out[46 + i] = 0.0
+    Pv = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Pv[i, j] = P[3 + i, 3 + j]
+    Cv = R.T @ Pv @ R
+    for i in range(6):
+        for j in range(6):
+            if i < 3 and j < 3:
+                out[49 + 6 * i + j] = Cv[i, j]
+            elif i >= 3 and j >= 3:
+                out[49 + 6 * i + j] = -1.0 if i == j else -0.0  # -I (as numpy writes it, signed zeros)
+            else:
+                out[49 + 6 * i + j] = 0.0
+
+
+def _cdr_string(s: bytes, offset: int) -> bytes:
+    """A CDR string at ``offset`` (from after the encapsulation header): 4-aligned length, bytes, NUL."""
+    pad = (-offset) % 4
+    return b"\x00" * pad + struct.pack("<I", len(s) + 1) + s + b"\x00"
+
+
+def odometry_cdr(ns: int, frame: str, child: str, x, P, out: np.ndarray | None = None) -> bytes:
+    """A ``nav_msgs/msg/Odometry`` of the state serialised as ROS 2 CDR straight from the numbers
+    (what the type store's serialiser gives -- a test holds them equal -- at a fraction of its
+    cost: the estimate is recorded at the output rate)."""
+    vals = np.empty(85) if out is None else out
+    _odometry_values(np.asarray(x, dtype=float), np.asarray(P, dtype=float), vals)
+    body = struct.pack("<iI", ns // 10**9, ns % 10**9)
+    body += _cdr_string(frame.encode(), len(body))
+    body += _cdr_string(child.encode(), len(body))
+    body += b"\x00" * ((-len(body)) % 8)
+    return b"\x00\x01\x00\x00" + body + vals.tobytes()
 
 
 def _types():
@@ -189,6 +262,7 @@ class LiveRuntime:
         self.imu_model = ImuModel.from_config(suite.imu)
         self._range = suite.imu.sensor_range()
         self._rate_var = self.imu_model.gyro_noise_density ** 2 * suite.imu.rate_hz  # ODOMETRY's rate variance
+        self._odo = np.empty(85)  # the recorded Odometry's numbers
         self.gaps = 0  # IMU gaps longer than [imu] max_gap_s: the filter restarted after each
         self.sink_errors = 0
         self._warm_up()
@@ -227,10 +301,20 @@ class LiveRuntime:
         self._tag_seen_t = -math.inf
         self.t_last = None
         self.speed = float(speed)
+        # a replay at ``speed`` keeps the live tolerances in wall time: what a sensor's delivery
+        # costs (a TCP read, the camera worker's queue) is the same, but mission time runs faster.
+        # The late window widens with it up to REPLAY_MAX_LATE_S of mission time (a rollback re-runs
+        # every sample of it, under the lock the IMU waits for)
+        self._scale = max(1.0, self.speed)
+        base = self.mekf_cfg.late_window_s
+        self._late_window_s = max(base, min(base * self._scale, REPLAY_MAX_LATE_S))
         self.start_us = start_us  # a replay: the IMU stamp [us] the initial state holds at (offline's first sample)
         self._imu_seen = None
         self._arrived: dict = {}
         self._expected: dict = {}  # source -> when it was expected (it is stale if nothing comes)
+        self.progress = None  # a replay: (shared double, t0_ns) -- the dataset time of the newest IMU sample processed
+        self._inbox: deque = deque()  # measurements waiting for the lock (see _take_inbox)
+        self._batch: list = []  # their aids, applied together
         # the fixed-lag smoother alongside (its own process), fed what the MEKF is fed
         self.alongside = None
         self._fl_P = None
@@ -238,7 +322,8 @@ class LiveRuntime:
             from vanav.live.smoother import SmootherProcess
 
             self._graph_aids = self._graph_settings()
-            self.alongside = SmootherProcess(suite, self._on_keyframe).start()  # loading while the sources connect
+            self.alongside = SmootherProcess(suite, self._on_keyframe, hold_s=0.3 * self._scale,
+                                             max_behind_s=1.0 * self._scale).start()  # loading while the sources connect
 
     def _warm_up(self) -> None:
         """Load the filter's compiled kernels now, not at the first sample (a second's stall there
@@ -257,6 +342,7 @@ class LiveRuntime:
         rt.add_imu(0.012, f, np.zeros(3))
         from vanav.live.mav import OdometrySender
 
+        odometry_cdr(0, "ned", "base_link_frd", x0, np.eye(15))
         sender = OdometrySender("udpout:127.0.0.1:9")
         sender.frame(0, x0, np.eye(15), np.zeros(3), 1.0, 0)  # compiled, not sent
         sender.close()
@@ -268,6 +354,8 @@ class LiveRuntime:
         with self._lock:  # processed in the source's thread: no hand-over between threads before the estimate
             if not self._closing:
                 self._on_imu(int(t_us), np.asarray(f, float), np.asarray(w, float), arrival)
+        if self.progress is not None:  # a replay's devices pace themselves by it
+            self.progress[0].value = (int(t_us) * 1000 - self.progress[1]) * 1e-9
 
     def dvl(self, report, arrival: float) -> None:
         """An A50 velocity report. Its message, its recording and its aids are made here, in the
@@ -280,11 +368,8 @@ class LiveRuntime:
             self.recorder.write(self.suite.topics.dvl, "dvl_msgs/msg/DVL", msg, report.t_us * 1000)
         t0_us = self.t0_us
         built = self._dvl_aids(msg, report, t0_us) if t0_us is not None else None
-        with self._lock:
-            if not self._closing:
-                if built is None and self.t0_us is not None:  # the first IMU sample came meanwhile
-                    built = self._dvl_aids(msg, report, self.t0_us)
-                self._on_dvl(report, built, imu_now)
+        self._inbox.append(("dvl", report, msg, built, imu_now))
+        self._take_inbox()
 
     def pose(self, stamp_ns: int | None, row, arrival: float) -> None:
         """A bundle pose ``[x, y, z, qw, qx, qy, qz, n_tags(, cov 21)]`` (``T_cam^tag``) exposed at
@@ -301,9 +386,37 @@ class LiveRuntime:
             self._record_pose(stamp_ns, row)
         t0_us, started = self.t0_us, self.rt is not None
         built = self._pose_aids(stamp_ns, row, t0_us) if t0_us is not None and started else None
-        with self._lock:
+        self._inbox.append(("pose", stamp_ns, row, built, imu_now))
+        self._take_inbox()
+
+    def _take_inbox(self) -> None:
+        """Use the waiting measurements now if the filter is free; else the IMU thread uses them
+        right after its sample's estimate has left (and the housekeeping loop, should the IMU
+        stop). A source never waits for the IMU loop, and what queued up meanwhile costs one
+        rollback, not one each: when the loop is busiest, late aids come in bunches and the work
+        per aid falls instead of growing."""
+        if not self._lock.acquire(blocking=False):
+            return
+        try:
             if not self._closing:
-                self._on_pose(stamp_ns, row, built, imu_now)
+                self._drain_inbox()
+        finally:
+            self._lock.release()
+
+    def _drain_inbox(self) -> None:
+        """(Under the lock.) Every waiting measurement checked and its aids applied, in one go."""
+        inbox = self._inbox
+        if inbox:
+            while inbox:
+                item = inbox.popleft()
+                if item[0] == "dvl":
+                    _, report, msg, built, imu_now = item
+                    if built is None and self.t0_us is not None:  # the first IMU sample came meanwhile
+                        built = self._dvl_aids(msg, report, self.t0_us)
+                    self._on_dvl(report, built, imu_now)
+                else:
+                    self._on_pose(*item[1:])
+            self._apply_batch()
 
     def _imu_clock(self, arrival: float) -> int | None:
         """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""
@@ -326,6 +439,8 @@ class LiveRuntime:
         while not self._stop.wait(0.02):
             now = time.monotonic()
             with self._lock:
+                if not self._closing:
+                    self._drain_inbox()  # should the IMU have stopped
                 self._check_health(now)
                 if now >= self._next_status:
                     self._next_status = now + self.cfg.status_every_s
@@ -340,6 +455,7 @@ class LiveRuntime:
     def close(self) -> Path | None:
         """Finalise the estimate, close the recording (moved into place), return its path."""
         with self._lock:
+            self._drain_inbox()
             self._closing = True
         if self.rt is not None:
             self.rt.flush()
@@ -400,6 +516,8 @@ class LiveRuntime:
                 rt.settle()
             if self.alongside is not None:
                 self.alongside.imu(t, f_b, w_b)
+        if self._inbox:  # the measurements that came meanwhile, after this sample's estimate left
+            self._drain_inbox()
         if self.recorder is not None:
             self._record_imu(t_us, f, w)
 
@@ -430,7 +548,7 @@ class LiveRuntime:
             x0, P0 = self._restart_state
             self._restart_state = None
             m = Mekf.from_suite(self.suite, x0, P0=P0, config=self.mekf_cfg, t0=self._buffer[0][0])
-            self.rt = RealtimeMekf(m, stack_gravity=True, on_final=self._on_final)
+            self.rt = RealtimeMekf(m, self._late_window_s, stack_gravity=True, on_final=self._on_final)
             self._begin_alongside(self._buffer[0][0], x0, np.sqrt(np.diag(P0)), "restart")
             for t, f_b, w_b in self._buffer:
                 self._add_imu(t, f_b, w_b)
@@ -458,12 +576,13 @@ class LiveRuntime:
         t_start = self._buffer[k0][0]
         self.x0, self._x0_t = x0.copy(), t_start
         m = Mekf.from_suite(self.suite, x0, config=self.mekf_cfg, t0=t_start)
-        self.rt = RealtimeMekf(m, stack_gravity=True, on_final=self._on_final)
+        self.rt = RealtimeMekf(m, self._late_window_s, stack_gravity=True, on_final=self._on_final)
         self._begin_alongside(t_start, x0, (self.suite.initial_state or InitialStateConfig()).sigmas(), self.init_source)
         for t, f_b, w_b in self._buffer[k0:]:
             self._add_imu(t, f_b, w_b)
         for t_pose, row in self._poses:
             self._apply_pose(t_pose, row)
+        self._apply_batch()
         self._buffer, self._poses = [], []
 
     def _add_imu(self, t, f_b, w_b) -> None:
@@ -512,7 +631,7 @@ class LiveRuntime:
         """A measurement is fused only when its stamp agrees with the IMU's clock at its arrival."""
         if imu_now_us is None:
             return False
-        if abs(stamp_us - imu_now_us) > self.cfg.max_clock_offset_s * 1e6:
+        if abs(stamp_us - imu_now_us) > self.cfg.max_clock_offset_s * self._scale * 1e6:
             self.health.sources[source]["clock"] += 1
             return False
         return True
@@ -589,17 +708,26 @@ class LiveRuntime:
         return items, rejected, graph
 
     def _use_aids(self, built, src: str) -> None:
-        """Apply the built aids (under the lock): the MEKF's, the smoother's alongside, the counts."""
+        """Count the built aids and keep them for :meth:`_apply_batch` (under the lock)."""
         items, rejected, graph = built
         self.health.sources[src]["rejected"] += rejected
         if graph is not None and self.rt is not None:
             for tm, aid in graph:
                 if tm >= self._x0_t - 1e-9:
                     self.alongside.aid(tm, aid)
-        for tm, aid in items:
-            if self.rt is None or tm < self._x0_t - 1e-9:  # before the filter's first sample: not used (as offline)
-                continue
-            if not self.rt.add_aid(tm, aid):
+        if self.rt is None:
+            return
+        # before the filter's first sample: not used (as offline)
+        self._batch.extend((tm, aid, src) for tm, aid in items if tm >= self._x0_t - 1e-9)
+
+    def _apply_batch(self) -> None:
+        """The kept aids into the MEKF, one rollback for all; the smoother's alongside; the counts."""
+        batch, self._batch = self._batch, []
+        if not batch or self.rt is None:
+            return
+        oks = self.rt.add_aids([(tm, aid) for tm, aid, _ in batch])
+        for (tm, aid, src), ok in zip(batch, oks):
+            if not ok:
                 self.health.sources[src]["late"] += 1
             if self.alongside is not None and self._graph_aids is None:
                 self.alongside.aid(tm, aid)
@@ -686,18 +814,9 @@ class LiveRuntime:
                             stamp_ns)
 
     def _record_odometry(self, t, x, P, topic: str = "/vanav/mekf/odometry") -> None:
-        T = self.recorder.T
         ns = self.t0_us * 1000 + int(round(t * 1e9))
-        R = quat_to_rot(x[9:13])
-        Cp, Ct = _ros_covariances(R, P)
-        Ct[3:, 3:] = -np.eye(3)  # the rate is not part of the filter's state
-        pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x[0], y=x[1], z=x[2]),
-                                           orientation=T["geometry_msgs/msg/Quaternion"](w=x[9], x=x[10], y=x[11], z=x[12]))
-        tw = T["geometry_msgs/msg/Twist"](linear=_vec(R.T @ x[3:6]), angular=_vec([0.0, 0.0, 0.0]))
-        msg = T["nav_msgs/msg/Odometry"](header=_header(ns, "ned"), child_frame_id="base_link_frd",
-                                         pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=Cp.reshape(36)),
-                                         twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=Ct.reshape(36)))
-        self.recorder.write(topic, "nav_msgs/msg/Odometry", msg, ns)
+        self.recorder.write_raw(topic, "nav_msgs/msg/Odometry", odometry_cdr(ns, "ned", "base_link_frd", x, P, self._odo),
+                                ns)
 
     def _write_health(self) -> None:
         if self.t0_us is None:

@@ -118,7 +118,18 @@ def _manoeuvre_s2() -> HarborTrajectory:
     return HarborTrajectory(surge, heading, (n0, e0, 0.0), 180.0, **_waves(2))
 
 
-MANOEUVRES = {"exp1-s1": _manoeuvre_s1, "exp1-s2": _manoeuvre_s2, "exp1-s3": _manoeuvre_s3}
+def _station_2h() -> HarborTrajectory:
+    """Two hours holding station 8 m off the dockside, facing the tags, in waves: every minute a
+    short creep towards the quay and back (so that the DVL's velocity is not always zero)."""
+    n0, e0 = _dock_point(-8.0, 1.0)
+    steps = []
+    for k in range(120):
+        t = 60.0 * k + 20.0
+        steps += [(t, 6.0, 0.25), (t + 10.0, 6.0, -0.5), (t + 20.0, 6.0, 0.25)]  # 0.25 m/s in, out, stop
+    return HarborTrajectory(SmoothSteps(0.0, tuple(steps)), SmoothSteps(FACING), (n0, e0, 0.0), 7200.0, **_waves(4))
+
+
+MANOEUVRES = {"exp1-s1": _manoeuvre_s1, "exp1-s2": _manoeuvre_s2, "exp1-s3": _manoeuvre_s3, "station-2h": _station_2h}
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
@@ -133,6 +144,8 @@ SCENARIOS: dict[str, Scenario] = {
                  "exp1-s3", 150.0, True, ((150.0, 180.0, 0.6),), 0.01),
         Scenario("exp2-dropout", "Experiment 2 with a tag dropout from 110 s to the end",
                  "exp1-s3", 150.0, True, ((150.0, 180.0, 0.6),), 0.01, ((110.0, 150.0),)),
+        Scenario("station-2h", "2 h holding station 8 m off the tags in waves, a short creep every minute "
+                 "(long live replays, memory)", "station-2h", 7200.0, True, (), 0.01),
     )
 }
 
@@ -151,7 +164,7 @@ def simulation_suite() -> Suite:
 
 
 def scenario_trajectory(scenario: str, suite: Suite | None = None) -> HarborTrajectory:
-    """The truth manoeuvre of a scenario (the full base manoeuvre, 180 s)."""
+    """The truth manoeuvre of a scenario (the full base manoeuvre: 180 s, two hours for ``station-2h``)."""
     sc = get_scenario(scenario)
     suite = suite or simulation_suite()
     traj = MANOEUVRES[sc.base]()

@@ -49,6 +49,8 @@ class SmoothSteps:
 
     def eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
+        if len(self.steps) > 32 and t.ndim == 1 and t.size > 1 and np.all(t[1:] >= t[:-1]):
+            return self._eval_many(t)
         x = np.full_like(t, self.x0)
         dx = np.zeros_like(t)
         ddx = np.zeros_like(t)
@@ -57,6 +59,28 @@ class SmoothSteps:
             x += d * s
             dx += d * ds / T
             ddx += d * dds / (T * T)
+        return x, dx, ddx
+
+    def _eval_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`eval` of a long schedule (a mission of hours) on sorted times: each step is
+        evaluated only where it ramps; the steps already complete add their deltas through a
+        cumulative sum (the same function, summed in another order: the short schedules of the
+        paper's scenarios keep the plain sum, so that their samples stay bit for bit)."""
+        st = np.array(self.steps, dtype=float).reshape(-1, 3)
+        ends = st[:, 0] + st[:, 1]
+        order = np.argsort(ends, kind="stable")
+        done = np.concatenate([[0.0], np.cumsum(st[order, 2])])
+        x = self.x0 + done[np.searchsorted(ends[order], t, side="right")]
+        dx = np.zeros_like(t)
+        ddx = np.zeros_like(t)
+        for (t_k, T, d), i0, i1 in zip(self.steps, np.searchsorted(t, st[:, 0], side="right"),
+                                        np.searchsorted(t, ends, side="left")):
+            if i1 <= i0:
+                continue
+            s, ds, dds = _smoothstep((t[i0:i1] - t_k) / T)
+            x[i0:i1] += d * s
+            dx[i0:i1] += d * ds / T
+            ddx[i0:i1] += d * dds / (T * T)
         return x, dx, ddx
 
 
