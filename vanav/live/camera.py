@@ -78,12 +78,24 @@ def _frames(source: str, stop):
     cap.release()
 
 
+class _StopOrOrphaned:
+    """Set when the runtime sets it, or has died without doing so (a kill, an ``os._exit``)."""
+
+    def __init__(self, event):
+        self.event = event
+        self.parent = mp.parent_process()
+
+    def is_set(self) -> bool:
+        return self.event.is_set() or (self.parent is not None and not self.parent.is_alive())
+
+
 def _work(source: str, suite_dict: dict, out, stop) -> None:
     """The worker process: detect and estimate the bundle pose of every frame, put
     ``(stamp_ns or None, row, arrival_monotonic, counts)`` on ``out``."""
     from vanav.vision.frontend import detect_poses
 
     suite = suite_from_dict(suite_dict, "live suite")
+    stop = _StopOrOrphaned(stop)
     try:
         for stamp_ns, img, name in _frames(source, stop):
             arrival = time.monotonic()

@@ -164,8 +164,13 @@ def _serve(ds, imu_port, speed, camera_latency_s, faults, t_end, with_camera, ct
         ctl.put(("error", f"replay devices: {type(exc).__name__}: {exc}"))
         return
     ctl.put(("ready", dev.a50_port, dev.camera is not None))
+    parent = mp.parent_process()
+
+    def orphaned() -> bool:  # the runtime died without stopping us (a kill, an os._exit)
+        return parent is not None and not parent.is_alive()
+
     while not go.wait(0.1):
-        if stop.is_set():
+        if stop.is_set() or orphaned():
             return
     dev.clock = ReplayClock(dev.t_first, speed, progress=progress)
     for d in (dev.imu, dev.a50, dev.camera):
@@ -173,6 +178,8 @@ def _serve(ds, imu_port, speed, camera_latency_s, faults, t_end, with_camera, ct
             d.clock = dev.clock
     dev.start()
     while not stop.wait(0.05):
+        if orphaned():
+            break
         if waited is not None:
             waited.value = dev.clock.waited_s
         if dev.finished() and not done.is_set():

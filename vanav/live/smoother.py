@@ -84,10 +84,13 @@ def _work(suite_dict: dict, inq, outq, hold_s: float, max_behind_s: float) -> No
     last_health = 0.0
     t_done = -np.inf
     try:
+        parent = mp.parent_process()
         while True:
             try:
                 batch = [inq.get(timeout=0.5)]
             except queue.Empty:
+                if parent is not None and not parent.is_alive():
+                    return  # the runtime died without saying so: nothing to serve
                 continue
             while True:  # everything that waits: the newest time in it tells how far behind we are
                 try:
