@@ -527,3 +527,32 @@ def test_the_fixed_lag_smoother_runs_alongside_as_offline(mission, tmp_path):
     offm = vanav.run(mission)
     j = np.searchsorted(offm.t, tr.t + (tr.t0_ns - mission.t0_ns) * 1e-9 - 1e-6)
     assert np.max(np.linalg.norm(offm.p[j] - tr.p, axis=1)) < 0.01
+
+
+@pytest.mark.slow
+def test_a_killed_runtime_leaves_no_worker_behind(tmp_path):
+    """SIGKILL (no handler runs, no atexit): the replay devices and the smoother alongside see their
+    parent gone and end by themselves."""
+    proc = subprocess.Popen([sys.executable, "-m", "vanav", "live", "--replay", "exp2", "--backends", "mekf,fixed-lag",
+                             "--foxglove", "off", "-q", "--duration", "60"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    kids = []
+    deadline = time.monotonic() + 60.0
+    while len(kids) < 2 and time.monotonic() < deadline:  # the devices and the smoother are up
+        time.sleep(0.5)
+        kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    assert len(kids) >= 2
+    proc.kill()
+    proc.wait(timeout=10)
+
+    def alive(pid):
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10.0
+    while any(alive(k) for k in kids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(k) for k in kids)
