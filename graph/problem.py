@@ -147,17 +147,8 @@ class Problem:
         keyframe tangents, 15:21 the calibration)."""
         m = self.meas if meas is None else meas
         anchor = m.anchor - first_kf if first_kf else m.anchor
-        n = len(m)
-        A = np.zeros((n, 3, kern.N_COLS))
-        b = np.zeros((n, 3))
-        e2 = np.zeros(n)
-        wt = np.zeros(n)
-        dim = np.zeros(n, dtype=np.int64)
-        kern.linearize(xk, self.kf_t[first_kf:], self.kf_i[first_kf:], self.t_imu, self.f_b, self.w_b, self.g,
-                       self.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd, m.flag, m.huber,
-                       np.zeros(6) if cal is None else np.asarray(cal, dtype=float), self.cal_sigma is not None,
-                       want_jac, A, b, e2, wt, dim)
-        return A, b, e2, wt, dim
+        return _linearize(self, xk, self.kf_t[first_kf:], self.kf_i[first_kf:], self.t_imu, self.f_b, self.w_b, anchor,
+                          m, cal, want_jac)
 
 
 @dataclass
@@ -233,15 +224,20 @@ def motion_factors(prob, k: int, pim, bias_k: gtsam.imuBias.ConstantBias, bias_k
 def linearize_interval(prob, iv: Interval, x: np.ndarray, cal=None, want_jac: bool = True):
     """``(A, b, e2, wt, dim)`` of an interval's measurements at keyframe state ``x`` (see
     :meth:`Problem.linearize`), from the interval's own IMU samples."""
-    m = iv.meas
+    return _linearize(prob, x[None, :], np.array([iv.t0, iv.t1]), np.array([0, iv.t.size - 1], dtype=np.int64), iv.t,
+                      iv.f, iv.w, np.zeros(len(iv.meas), dtype=np.int64), iv.meas, cal, want_jac)
+
+
+def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want_jac: bool):
+    """The compiled linearisation of measurements ``m`` anchored at keyframes ``anchor`` (rows of
+    ``xk``, ``kf_t``, ``kf_i``) with the IMU samples ``t, f, w``, into fresh arrays."""
     n = len(m)
     A = np.zeros((n, 3, kern.N_COLS))
     b = np.zeros((n, 3))
     e2 = np.zeros(n)
     wt = np.zeros(n)
     dim = np.zeros(n, dtype=np.int64)
-    kern.linearize(x[None, :], np.array([iv.t0, iv.t1]), np.array([0, iv.t.size - 1], dtype=np.int64), iv.t, iv.f, iv.w,
-                   prob.g, prob.cfg.max_imu_dt_s, np.zeros(n, dtype=np.int64), m.t, m.typ, m.z, m.R, m.lever, m.Rd,
+    kern.linearize(xk, kf_t, kf_i, t, f, w, prob.g, prob.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd,
                    m.flag, m.huber, np.zeros(6) if cal is None else np.asarray(cal, dtype=float),
                    prob.cal_sigma is not None, want_jac, A, b, e2, wt, dim)
     return A, b, e2, wt, dim

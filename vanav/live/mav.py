@@ -31,6 +31,7 @@ from numba import njit  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from vanav.errors import InputError  # noqa: E402
+from vanav.live._kernels import odometry_covariances  # noqa: E402
 from vanav.live.worker import Worker  # noqa: E402
 
 __all__ = ["ImuSample", "imu_from_message", "MavlinkImu", "OdometrySender", "SimulatedImu", "OdometryListener",
@@ -204,17 +205,10 @@ def odometry_fields(x, P, w_b, rate_var, out):
     body rates ``w_b - b_gyro``; pose covariance ``[dp_n, R dtheta]`` and velocity covariance
     ``[R' P_v R, rate_var I]`` upper triangles, row-major) from the 16-state ``x``, its 15x15 error
     covariance ``P`` and the bias-uncorrected body rate ``w_b``, into ``out``."""
-    qw, qx, qy, qz = x[9], x[10], x[11], x[12]
     R = np.empty((3, 3))
-    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-    R[0, 1] = 2 * (qx * qy - qw * qz)
-    R[0, 2] = 2 * (qx * qz + qw * qy)
-    R[1, 0] = 2 * (qx * qy + qw * qz)
-    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-    R[1, 2] = 2 * (qy * qz - qw * qx)
-    R[2, 0] = 2 * (qx * qz - qw * qy)
-    R[2, 1] = 2 * (qy * qz + qw * qx)
-    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    Cp = np.empty((6, 6))
+    Cv = np.empty((3, 3))
+    odometry_covariances(x, P, R, Cp, Cv)
     for i in range(3):
         out[i] = x[i]
     for i in range(4):
@@ -222,24 +216,6 @@ def odometry_fields(x, P, w_b, rate_var, out):
     for i in range(3):
         out[7 + i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5]
         out[10 + i] = w_b[i] - x[13 + i]
-    # pose: J C J' with C of [dp, dtheta] (rows 0:3, 9:12 of P) and J = diag(I, R)
-    idx = (0, 1, 2, 9, 10, 11)
-    C = np.empty((6, 6))
-    for i in range(6):
-        for j in range(6):
-            C[i, j] = P[idx[i], idx[j]]
-    J = np.zeros((6, 6))
-    for i in range(3):
-        J[i, i] = 1.0
-        for j in range(3):
-            J[3 + i, 3 + j] = R[i, j]
-    JC = J @ C
-    Cp = JC @ J.T
-    Pv = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            Pv[i, j] = P[3 + i, 3 + j]
-    Cv = R.T @ Pv @ R
     k = 13
     for i in range(6):
         for j in range(i, 6):

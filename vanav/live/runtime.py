@@ -39,6 +39,7 @@ from vanav.errors import InputError
 from vanav.geometry import quat_to_rot, rot_to_euler
 from vanav.io.bagwrite import ros_covariances
 from vanav.io.rostypes import typestore
+from vanav.live._kernels import odometry_covariances
 from vanav.models import ImuModel, TagBundleModel
 from vanav.streams import Table
 from vanav.suite import InitialStateConfig, Suite, save_suite
@@ -121,41 +122,18 @@ def _odometry_values(x, P, out):
     15x15 ``P``: position, orientation (x, y, z, w), the pose covariance about the parent's axes
     (``[dp_n, R dtheta]``), body velocity ``R' v_n``, zero rate, the twist covariance (velocity in
     the body's axes; the rate unknown: -1 on its diagonal), as :func:`_ros_covariances` gives them."""
-    qw, qx, qy, qz = x[9], x[10], x[11], x[12]
     R = np.empty((3, 3))
-    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-    R[0, 1] = 2 * (qx * qy - qw * qz)
-    R[0, 2] = 2 * (qx * qz + qw * qy)
-    R[1, 0] = 2 * (qx * qy + qw * qz)
-    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-    R[1, 2] = 2 * (qy * qz - qw * qx)
-    R[2, 0] = 2 * (qx * qz - qw * qy)
-    R[2, 1] = 2 * (qy * qz + qw * qx)
-    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    Cp = np.empty((6, 6))
+    Cv = np.empty((3, 3))
+    odometry_covariances(x, P, R, Cp, Cv)
     out[0:3] = x[0:3]
-    out[3], out[4], out[5], out[6] = qx, qy, qz, qw
-    idx = (0, 1, 2, 9, 10, 11)
-    C = np.empty((6, 6))
-    for i in range(6):
-        for j in range(6):
-            C[i, j] = P[idx[i], idx[j]]
-    J = np.zeros((6, 6))
-    for i in range(3):
-        J[i, i] = 1.0
-        for j in range(3):
-            J[3 + i, 3 + j] = R[i, j]
-    Cp = (J @ C) @ J.T
+    out[3], out[4], out[5], out[6] = x[10], x[11], x[12], x[9]
     for i in range(6):
         for j in range(6):
             out[7 + 6 * i + j] = Cp[i, j]
     for i in range(3):
         out[43 + i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5]
         out[46 + i] = 0.0
-    Pv = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            Pv[i, j] = P[3 + i, 3 + j]
-    Cv = R.T @ Pv @ R
     for i in range(6):
         for j in range(6):
             if i < 3 and j < 3:
