@@ -411,7 +411,8 @@ def test_the_camera_worker_gives_what_vanav_detect_gives(tmp_path):
 
 @pytest.mark.slow
 def test_a_recording_killed_mid_write_reads_back_to_its_last_chunk(tmp_path):
-    mission = vanav.simulate("exp2", seed=4).between(33.0, 80.0)
+    # long enough that the kill, once a chunk is on disk, comes well before the recording closes
+    mission = vanav.simulate("exp2", seed=4).between(0.0, 150.0)
     mission.save(tmp_path / "m")
     rec = tmp_path / "r.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "vanav.cli", "live", "--replay", str(tmp_path / "m"), "--speed", "3",
@@ -424,6 +425,7 @@ def test_a_recording_killed_mid_write_reads_back_to_its_last_chunk(tmp_path):
         if files and files[0].stat().st_size > 1_200_000:
             break
         time.sleep(0.2)
+    assert proc.poll() is None  # still recording
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
     assert not rec.exists()  # nothing that looks complete
