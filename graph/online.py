@@ -15,6 +15,9 @@ as on the vehicle:
   estimate as it leaves the window;
 * :meth:`OnlineFixedLag.finish` -- the rest, at the end.
 
+Inputs it cannot use are counted in ``skipped`` (non-finite or out-of-order samples, non-finite
+aid times, aids after the last sample), never fed to the smoother.
+
 Keyframes fall on the IMU samples at ``t0 + n / keyframe_hz`` (the first sample at or after each),
 as offline. The interval from a keyframe to the next is added to the smoother once the IMU clock
 has passed the next keyframe by ``hold_s``, so that aids arriving up to ``hold_s`` after their
@@ -152,6 +155,8 @@ class OnlineFixedLag:
         self.huber = {}
         self.stats = FixedLagStats(backend="fixed-lag")
         self.nis: dict[str, list] = {}  # sensor -> [count, sum of e^2, dimension]
+        # inputs not used, by reason (a non-finite sample would poison every later keyframe)
+        self.skipped = {"imu_nonfinite": 0, "imu_out_of_order": 0, "aid_nonfinite": 0, "aid_after_end": 0}
         self.run: _Run | None = None
         self._newest: KeyframeEstimate | None = None
         self._t_newest_known = -math.inf
@@ -161,10 +166,18 @@ class OnlineFixedLag:
     def start(self, t: float, x0, sig0=None, source: str = "initial_state") -> None:
         """The initial state ``x0`` (16) with 1-sigma ``sig0`` (15, the suite's ``[initial_state]``
         sigmas by default) at ``t``, the time of the first IMU sample to come."""
-        x0 = np.asarray(x0, dtype=float)
+        x0 = np.array(x0, dtype=float)
         if x0.shape != (16,) or not np.all(np.isfinite(x0)):
             raise InputError("fixed-lag: the initial state must be 16 finite numbers")
+        qn = float(np.linalg.norm(x0[9:13]))
+        if abs(qn - 1.0) > 1e-3:
+            raise InputError(f"fixed-lag: the initial attitude quaternion has norm {qn:g}, not 1")
+        x0[9:13] /= qn
+        if not math.isfinite(float(t)):
+            raise InputError(f"fixed-lag: the initial state's time {t!r} is not a finite number")
         sig0 = self.consts.sig0 if sig0 is None else np.asarray(sig0, dtype=float)
+        if sig0.shape != (15,) or not np.all(np.isfinite(sig0)) or not np.all(sig0 > 0):
+            raise InputError("fixed-lag: the initial 1-sigma must be 15 finite numbers above 0 (error-state order)")
         self.consts.x0 = x0
         self.consts.sig0 = sig0
         self.stats.initialised_from = source
@@ -178,6 +191,7 @@ class OnlineFixedLag:
         self._kf_at: list[int] = []  # buffer indices of the keyframes not committed yet (after the newest)
         self._aids: list = []  # (t, aid) not used yet, in arrival order
         self.run = _Run(self, self.consts, self.t0, self.stats, self._factory)
+        self.finished = False
 
     def behind(self, t_newest: float) -> None:
         """The newest time the caller knows of (its queue's newest sample): if the samples being
@@ -188,9 +202,16 @@ class OnlineFixedLag:
         """A body-frame IMU sample at ``t`` (after the previous one)."""
         if self.run is None:
             raise RuntimeError("OnlineFixedLag.start() first")
+        if self.finished:
+            raise RuntimeError("OnlineFixedLag: finished (start() again for a new run)")
         t = float(t)
+        f_b, w_b = np.asarray(f_b, dtype=float), np.asarray(w_b, dtype=float)
+        if not (math.isfinite(t) and np.isfinite(f_b).all() and np.isfinite(w_b).all()):
+            self.skipped["imu_nonfinite"] += 1  # never into the preintegration: it would poison every later keyframe
+            return
         if self._t and not t > self._t[-1]:
-            return  # a repeated or backward stamp: the caller's (counted there)
+            self.skipped["imu_out_of_order"] += 1
+            return
         if not self._t:
             if abs(t - self.t0) > 1e-6:
                 raise InputError(f"fixed-lag: the first IMU sample (t={t:.6f}) is not at the initial state's time "
@@ -227,8 +248,13 @@ class OnlineFixedLag:
         not one of ``[graph] aids``."""
         if self.run is None:
             raise RuntimeError("OnlineFixedLag.start() first")
+        if self.finished:
+            raise RuntimeError("OnlineFixedLag: finished (start() again for a new run)")
         t = float(t)
-        if _STREAM.get(aid.name) not in self.cfg.aids or t < self.t0 - 1e-9:
+        if not math.isfinite(t):
+            self.skipped["aid_nonfinite"] += 1
+            return False
+        if _STREAM.get(getattr(aid, "name", None)) not in self.cfg.aids or t < self.t0 - 1e-9:
             return False
         if self._kf_t is not None and t + 1e-12 < self._kf_t and self._k > 0:
             self.stats.too_late += 1
@@ -238,14 +264,17 @@ class OnlineFixedLag:
 
     def finish(self) -> None:
         """The rest: the newest sample made a keyframe, every interval added, the window recorded."""
-        if self.run is None or self._kf_t is None:
+        if self.run is None or self._kf_t is None or self.finished:
             return
         last = len(self._t) - 1
         if last > 0 and (not self._kf_at or self._kf_at[-1] != last):
             self._kf_at.append(last)
         while self._kf_at:
             self._commit_one(final=len(self._kf_at) == 1)
+        self.skipped["aid_after_end"] += len(self._aids)  # measured after the last IMU sample
+        self._aids = []
         self.run.finish()
+        self.finished = True
         self._update_stats()
 
     # -- what comes out -----------------------------------------------------------------------

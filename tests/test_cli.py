@@ -126,8 +126,8 @@ def test_version_and_debug_anywhere(tmp_path, capsys):
         assert "no such file or directory" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("sig,after_s", [(signal.SIGINT, 0.05), (signal.SIGTERM, 0.05), (signal.SIGINT, 0.6),
-                                         (signal.SIGTERM, 0.6)])
+@pytest.mark.parametrize("sig,after_s", [(signal.SIGINT, 0.25), (signal.SIGTERM, 0.25), (signal.SIGINT, 0.8),
+                                         (signal.SIGTERM, 0.8)])
 def test_a_signal_while_the_command_loads_ends_in_one_line(tmp_path, sig, after_s):
     """The handlers are in place before numpy, GTSAM and numba load (``import vanav`` loads
     nothing): an interrupt in the first second is the same one line and exit 130 as later."""

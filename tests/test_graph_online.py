@@ -122,3 +122,46 @@ def test_bad_use_is_one_clear_error(mission):
         on.start(0.0, np.full(16, np.nan))
     with pytest.raises(InputError, match="hold_s"):
         OnlineFixedLag(ds.suite, prob.cfg, hold_s=-1.0)
+    bad_q = prob.x0.copy()
+    bad_q[9] = 2.0
+    for args, why in (((0.0, bad_q), "norm"), ((np.nan, prob.x0), "finite"), ((0.0, prob.x0, np.ones(3)), "15 finite"),
+                      ((0.0, prob.x0, np.full(15, np.nan)), "15 finite")):
+        with pytest.raises(InputError, match=why):
+            OnlineFixedLag(ds.suite, prob.cfg).start(*args)
+
+
+def test_samples_it_cannot_use_are_counted_and_never_poison_it(mission):
+    """A NaN or Inf sample, a repeated stamp, an aid at a non-finite time or after the end: counted
+    in ``skipped``, and the estimate is the one without them."""
+    ds, prob = mission
+    clean = OnlineFixedLag(ds.suite, prob.cfg)
+    _feed(ds, prob, clean)
+    dirty = OnlineFixedLag(ds.suite, prob.cfg)
+    orig = dirty.add_imu
+    n = {"k": 0}
+
+    def add_imu(t, f, w):  # every 100th sample preceded by a poisoned copy of it and followed by a repeat
+        n["k"] += 1
+        if n["k"] % 100 == 50:
+            orig(t, np.array([np.nan, 0.0, 0.0]), w)
+            orig(t, f, np.array([np.inf, 0.0, 0.0]))
+        orig(t, f, w)
+        if n["k"] % 100 == 50:
+            orig(t, f, w)
+
+    dirty.add_imu = add_imu
+    _feed(ds, prob, dirty)
+    assert dirty.skipped["imu_nonfinite"] == 2 * (n["k"] // 100 + (n["k"] % 100 >= 50))
+    assert dirty.skipped["imu_out_of_order"] == dirty.skipped["imu_nonfinite"] // 2
+    np.testing.assert_array_equal(dirty.estimate().x, clean.estimate().x)
+    with pytest.raises(RuntimeError, match="finished"):
+        dirty.add_imu(prob.t_imu[-1] + 1.0, np.zeros(3), np.zeros(3))
+    from vanav.models import DvlModel
+
+    late = OnlineFixedLag(ds.suite, prob.cfg)
+    late.start(prob.t_imu[0], prob.x0)
+    late.add_imu(prob.t_imu[0], np.array([0.0, 0.0, -9.8]), np.zeros(3))
+    aid = DvlModel.from_config(ds.suite.dvl).aid(np.zeros(3))
+    assert not late.add_aid(np.nan, aid) and late.add_aid(prob.t_imu[0] + 1e6, aid)
+    late.finish()
+    assert late.skipped["aid_nonfinite"] == 1 and late.skipped["aid_after_end"] == 1

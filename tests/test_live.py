@@ -280,7 +280,7 @@ def test_vanav_live_replay_from_the_command_line_stops_on_sigint(tmp_path):
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     proc = subprocess.Popen([sys.executable, "-m", "vanav.cli", "live", "--replay", str(tmp_path / "m"), "--speed", "2",
                              "--record", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
-    time.sleep(6.0)
+    time.sleep(9.0)  # the devices' and the filter's start included
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
@@ -558,3 +558,34 @@ def test_a_killed_runtime_leaves_no_worker_behind(tmp_path):
     while any(alive(k) for k in kids) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(alive(k) for k in kids)
+
+
+@pytest.mark.parametrize("argv,why", [
+    (["--speed", "1e-300"], "from 0.01 to 1000"), (["--speed", "inf"], "from 0.01 to 1000"),
+    (["--backends", "mekf,,"], "--backends"), (["--backends", "mekf,fixed-lag,fixed-lag"], "--backends"),
+    (["--backends", "fixed-lag"], "--backends"),
+])
+def test_live_options_out_of_range_are_one_line_before_any_work(argv, why, capsys):
+    from vanav.cli import main
+
+    assert main(["live", "--replay", "exp2", "--foxglove", "off", "-q", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and why in err[0] and "replaying" not in err[0]
+
+
+def test_a_signal_to_the_whole_process_group_stops_live_cleanly(tmp_path):
+    """systemd's stop, ``timeout`` and ``kill -TERM -PGID`` signal every process of the group: the
+    workers ignore it (the runtime stops them), the runtime closes the recording and exits 0. A
+    worker killed by it used to leave the runtime blocked for ever in an event's set()."""
+    rec = tmp_path / "g.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "vanav", "live", "--replay", "exp2", "--speed", "2", "--foxglove",
+                             "off", "-q", "--backends", "mekf,fixed-lag", "--record", str(rec)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 60.0
+    while not rec.with_name(rec.name + ".part").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert rec.is_file() and "health" in err and "Traceback" not in err

@@ -268,8 +268,8 @@ def _cmd_suite_import(args) -> int:
 def _cmd_live(args) -> int:
     from vanav.live.app import LiveOptions, parse_source, run_live  # pymavlink loads only for live
 
-    if args.speed is not None and not (args.speed > 0 and np.isfinite(args.speed)):
-        raise InputError(f"--speed {args.speed:g}: must be > 0")
+    if args.speed is not None and not (0.01 <= args.speed <= 1000.0):
+        raise InputError(f"--speed {args.speed:g}: must be a number from 0.01 to 1000 (times real time)")
     if args.duration is not None and not 0 < args.duration <= 1e7:
         raise InputError(f"--duration {args.duration:g}: must be > 0 seconds (and finite)")
     replay = None
@@ -293,11 +293,18 @@ def _cmd_live(args) -> int:
 
         if not str(args.record).endswith(".mcap"):
             raise InputError(f"--record {args.record}: the recording is an MCAP file (name it *.mcap)")
+        if os.path.lexists(args.record) or os.path.lexists(str(args.record) + ".part"):
+            raise InputError(f"--record {args.record}: exists (or its .part); give another name (vanav live never "
+                             "replaces a recording)")
         claim_bag(args.record)
-    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
-    if "mekf" not in backends or not set(backends) <= {"mekf", "fixed-lag"}:
+    backends = tuple(b.strip() for b in args.backends.split(","))
+    if backends not in (("mekf",), ("mekf", "fixed-lag")):
         raise InputError(f"--backends {args.backends}: give mekf (the navigation output) or mekf,fixed-lag (the "
                          "fixed-lag smoother alongside as the comparator)")
+    if "fixed-lag" in backends:  # its settings checked before any work
+        from vanav.graph import GraphConfig
+
+        GraphConfig.from_suite(suite)
     opts = LiveOptions(suite=suite, imu=args.imu, dvl=args.dvl, record=args.record, mavlink_out=args.mavlink_out,
                        duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet,
                        foxglove=None if args.foxglove == "off" else args.foxglove, camera=args.camera,

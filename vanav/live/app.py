@@ -82,7 +82,29 @@ def _replay_suite(ds):
 
 
 def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
-    """Run the live system; returns the runtime (its health, its final trajectory)."""
+    """Run the live system; returns the runtime (its health, its final trajectory). SIGINT and
+    SIGTERM stop it cleanly from its first line on: one during the start (workers loading) ends
+    the run as soon as it is up, with the recording closed and the summary printed."""
+    stop = threading.Event()
+    held: dict = {}
+    old = {}
+
+    def on_signal(signum, frame):
+        stop.set()
+        if "rt" in held:
+            held["rt"].stop()
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    try:
+        return _run_live(opts, out, stop, held)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _run_live(opts: LiveOptions, out, stop: threading.Event, held: dict) -> LiveRuntime:
     from vanav.live.devices import ReplayDevices, free_udp_port
 
     suite = opts.suite
@@ -119,10 +141,14 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     rt = LiveRuntime(suite, sink=sink, record=opts.record, status=status,
                      speed=opts.speed if opts.replay is not None else 1.0, view=view, start_us=start_us,
                      keep_trajectory=opts.keep_trajectory, alongside="fixed-lag" in opts.backends)
+    held["rt"] = rt
+    if stop.is_set():  # a signal while it was made
+        rt.stop()
     if rt.alongside is not None:  # loaded before the first sample, so that it does not start behind
-        if not rt.alongside.wait_ready():
-            print(f"vanav live: the fixed-lag smoother did not start ({rt.alongside.error or 'no answer'}); "
-                  "the MEKF runs alone", file=out)
+        if not rt.alongside.wait_ready(abort=stop.is_set):
+            if not stop.is_set():
+                print(f"vanav live: the fixed-lag smoother did not start ({rt.alongside.error or 'no answer'}); "
+                      "the MEKF runs alone", file=out)
             rt.alongside.stop(timeout=1.0)
             rt.alongside = None
         elif opts.status:
@@ -146,16 +172,6 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
         if suite.camera is None or suite.tags is None:
             raise InputError("--camera: the suite needs [camera] (intrinsics) and [tags] (the bundle)")
         camera = CameraWorker(opts.camera, suite, rt.pose)
-    stop = threading.Event()
-    old = {}
-
-    def on_signal(signum, frame):
-        stop.set()
-        rt.stop()
-
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, on_signal)
     try:
         imu.start()
         rt.expect("imu")
@@ -187,8 +203,6 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
             dvl.stop()
         if camera is not None:
             camera.stop()
-        for sig, h in old.items():
-            signal.signal(sig, h)
         path = rt.close()
         if sink is not None:
             sink.close()
@@ -209,10 +223,10 @@ def run_live(opts: LiveOptions, out=sys.stderr) -> LiveRuntime:
     print("vanav live: " + "; ".join(counts), file=out)
     print("vanav live: health: " + rt.health.summary(), file=out)
     if devices is not None and opts.replay is not None:
-        played = opts.replay.duration
+        played = rt.progress[0].value - float(opts.replay.imu.t[0])  # the mission time played (--duration may end it early)
         wall = played / opts.speed + devices.waited_s
         rt.replay_speed = played / wall if wall > 0 else float("nan")
-        if devices.waited_s > 0.05 * played / opts.speed:
+        if played > 0 and devices.waited_s > 0.05 * played / opts.speed:
             print(f"vanav live: replayed at {rt.replay_speed:.1f}x of the {opts.speed:g}x asked: the devices waited "
                   f"{devices.waited_s:.1f} s for the estimator (they never lead it by more than 1 s of mission)", file=out)
     if rt.rt is not None:

@@ -94,6 +94,9 @@ def _work(source: str, suite_dict: dict, out, stop) -> None:
     ``(stamp_ns or None, row, arrival_monotonic, counts)`` on ``out``."""
     from vanav.vision.frontend import detect_poses
 
+    from vanav.live.worker import ignore_stop_signals
+
+    ignore_stop_signals()
     suite = suite_from_dict(suite_dict, "live suite")
     stop = _StopOrOrphaned(stop)
     try:
@@ -127,7 +130,9 @@ class CameraWorker:
         self.ended = threading.Event()
 
     def start(self) -> "CameraWorker":
-        self.proc.start()
+        from vanav.live.worker import start_shielded
+
+        start_shielded(self.proc)
         self._thread.start()
         return self
 

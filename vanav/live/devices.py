@@ -22,7 +22,7 @@ import numpy as np
 from vanav.dataset import Dataset
 from vanav.live.a50 import SimulatedA50
 from vanav.live.mav import SimulatedImu
-from vanav.live.worker import Worker
+from vanav.live.worker import Worker, ignore_stop_signals, start_shielded
 
 __all__ = ["ReplayClock", "free_udp_port", "LocalDevices", "ReplayDevices"]
 
@@ -49,20 +49,23 @@ class ReplayClock:
         return self.start + (t - self.t_first) / self.speed
 
     def _hold(self, t: float, stop) -> None:
-        """Wait while ``t`` is more than ``max_ahead_s`` ahead of the consumer's progress."""
+        """Wait while ``t`` is more than ``max_ahead_s`` ahead of the consumer's progress, then
+        move the start on so that ``t`` is now. Each device waits on its own (the IMU, whose
+        samples are the progress, must never wait for a device that runs ahead of it); the start
+        only ever moves forward, so devices waiting together move it once."""
         p = self.progress
         if p is None or p.value < -1e299 or t - p.value <= self.max_ahead_s:  # (-1e300: nothing processed yet)
             return
-        with self._lock:  # one device waits and moves the start; the others then find it moved
-            t0 = time.monotonic()
-            while t - p.value > self.max_ahead_s and not (stop is not None and stop.is_set()):
-                time.sleep(0.001)
-                if time.monotonic() - t0 > 5.0:  # the consumer stopped: play on
-                    break
-            dt = time.monotonic() - t0
-            if dt > 0.0:
-                self.start += dt
-                self.waited_s += dt
+        t0 = time.monotonic()
+        while t - p.value > self.max_ahead_s and not (stop is not None and stop.is_set()):
+            time.sleep(0.001)
+            if time.monotonic() - t0 > 5.0:  # the consumer stopped: play on
+                break
+        with self._lock:
+            start = time.monotonic() - (t - self.t_first) / self.speed
+            if start > self.start:
+                self.waited_s += start - self.start
+                self.start = start
 
     def sleep_until(self, t: float, stop: threading.Event | None = None) -> bool:
         """Wait for mission time ``t``; False if ``stop`` was set meanwhile."""
@@ -156,7 +159,7 @@ def _serve(ds, imu_port, speed, camera_latency_s, faults, t_end, with_camera, ct
            progress=None, waited=None) -> None:
     """The devices' process: report the A50's port, play on ``go``, set ``done`` when the IMU has
     played everything, serve until ``stop``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime stops it (a terminal's ^C reaches the whole group)
+    ignore_stop_signals()
     try:
         on_pose = (lambda row, arrival: poses.put((row, arrival))) if with_camera else None
         dev = LocalDevices(ds, imu_port, speed, on_pose, camera_latency_s, faults, t_end)
@@ -210,7 +213,7 @@ class ReplayDevices:
                                                      on_pose is not None, ctl, self._poses, self._go, self._done,
                                                      self._stop, self.progress, self._waited),
                                 name="vanav-replay-devices", daemon=True)
-        self.proc.start()
+        start_shielded(self.proc)
         try:
             msg = ctl.get(timeout=120.0)
         except queue.Empty:

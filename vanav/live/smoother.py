@@ -53,9 +53,9 @@ def _warm_up(suite) -> None:
 def _work(suite_dict: dict, inq, outq, hold_s: float, max_behind_s: float) -> None:
     """The process: feed an :class:`OnlineFixedLag` from ``inq``, put ``("kf", t, x, P)``,
     ``("health", dict)``, ``("error", line)`` and at the end ``("final", dict)`` on ``outq``."""
-    import signal
+    from vanav.live.worker import ignore_stop_signals
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime stops it (a terminal's ^C reaches the whole group)
+    ignore_stop_signals()
     from vanav.errors import InputError
     from vanav.graph import OnlineFixedLag
 
@@ -156,7 +156,9 @@ class SmootherProcess:
         self.ready = threading.Event()
 
     def start(self) -> "SmootherProcess":
-        self.proc.start()
+        from vanav.live.worker import start_shielded
+
+        start_shielded(self.proc)
         self._thread.start()
         return self
 
@@ -201,11 +203,12 @@ class SmootherProcess:
             except queue.Empty:
                 pass
 
-    def wait_ready(self, timeout: float = 120.0) -> bool:
-        """Wait until the process has loaded and warmed up (False: it did not within ``timeout``)."""
+    def wait_ready(self, timeout: float = 120.0, abort=None) -> bool:
+        """Wait until the process has loaded and warmed up (False: it did not within ``timeout``,
+        or ``abort()`` became true -- a signal to stop)."""
         deadline = time.monotonic() + timeout
         while not self.ready.wait(0.1):
-            if time.monotonic() > deadline or not self.proc.is_alive():
+            if time.monotonic() > deadline or not self.proc.is_alive() or (abort is not None and abort()):
                 return False
         return True
 

@@ -5,7 +5,31 @@ from __future__ import annotations
 
 import threading
 
-__all__ = ["Worker"]
+__all__ = ["Worker", "ignore_stop_signals", "start_shielded"]
+
+
+def start_shielded(proc) -> None:
+    """Start a worker process with SIGINT and SIGTERM blocked, a mask it inherits: it is shielded
+    from a signal to the whole process group from its first instruction -- before it could ignore
+    them itself, while it loads -- and this process receives the signal once unblocked."""
+    import signal
+
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        proc.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def ignore_stop_signals() -> None:
+    """For a worker process: SIGINT and SIGTERM ignored. The runtime stops its workers itself; a
+    signal to the whole process group (a terminal's Ctrl-C, systemd's stop, ``timeout``) would
+    otherwise kill one while it waits on a shared event, and the runtime's ``set()`` of that event
+    would then block for ever. A worker whose runtime died ends by itself (it watches its parent)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 class Worker:
