@@ -301,10 +301,6 @@ def _cmd_live(args) -> int:
     if backends not in (("mekf",), ("mekf", "fixed-lag")):
         raise InputError(f"--backends {args.backends}: give mekf (the navigation output) or mekf,fixed-lag (the "
                          "fixed-lag smoother alongside as the comparator)")
-    if "fixed-lag" in backends:  # its settings checked before any work
-        from vanav.graph import GraphConfig
-
-        GraphConfig.from_suite(suite)
     opts = LiveOptions(suite=suite, imu=args.imu, dvl=args.dvl, record=args.record, mavlink_out=args.mavlink_out,
                        duration=args.duration, replay=replay, speed=args.speed or 1.0, status=not args.quiet,
                        foxglove=None if args.foxglove == "off" else args.foxglove, camera=args.camera,

@@ -108,6 +108,10 @@ def _run_live(opts: LiveOptions, out, stop: threading.Event, held: dict) -> Live
     from vanav.live.devices import ReplayDevices, free_udp_port
 
     suite = opts.suite
+    if "fixed-lag" in opts.backends:  # its [graph] settings checked before any work
+        from vanav.graph import GraphConfig
+
+        GraphConfig.from_suite(suite)
     devices = None
     start_us = None
     if opts.replay is not None:
