@@ -586,6 +586,11 @@ def test_a_signal_to_the_whole_process_group_stops_live_cleanly(tmp_path):
         time.sleep(0.2)
     time.sleep(2.0)
     os.killpg(proc.pid, signal.SIGTERM)
-    _, err = proc.communicate(timeout=30)
+    try:
+        _, err = proc.communicate(timeout=30)
+    finally:  # a hung run must not outlive the test
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
     assert proc.returncode == 0, err
     assert rec.is_file() and "health" in err and "Traceback" not in err
