@@ -242,7 +242,7 @@ def long_replay(speed: float, seconds: float, scenario: str = "exp2") -> dict:
             "max_error_m": float(err.max()), "p95_error_m": float(np.percentile(err, 95)), "samples": rt.n_final,
             "imu_sent": len(ds.imu), "imu_recorded": counts.get(ds.suite.topics.imu, 0),
             "dvl_sent": len(ds.dvl), "dvl_recorded": counts.get(ds.suite.topics.dvl, 0),
-            "speed": getattr(rt, "replay_speed", speed), "wall_s": wall, "mission_s": ds.duration}
+            "speed": rt.replay_speed or speed, "wall_s": wall, "mission_s": ds.duration}
 
 
 def main() -> None:

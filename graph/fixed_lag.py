@@ -333,9 +333,10 @@ class FixedLagRun:
         return int(np.any(s == "dvl")) + int(np.any(s != "dvl"))
 
     # -- one step -------------------------------------------------------------------------------
-    def step(self, iv) -> np.ndarray:
+    def step(self, iv, last: bool = False) -> np.ndarray:
         """Add interval ``iv`` (keyframe ``k = iv.k``, the newest, to ``k+1``): its IMU and
-        measurement factors, one smoother update; returns keyframe ``k+1``'s online estimate."""
+        measurement factors, one smoother update; returns keyframe ``k+1``'s online estimate
+        (``last``: the mission's last keyframe, whose marginals are always computed)."""
         prob, cfg = self.prob, self.prob.cfg
         k = iv.k
         k1 = k + 1
@@ -382,7 +383,7 @@ class FixedLagRun:
             cur, objs = state_vector(p1, v1, bias), None
             self._restart(k1, t1, cur, str(exc).strip().splitlines()[0][:120])
         cX = cV = None
-        if t1 >= self._next_cov or getattr(self, "_final", False):
+        if t1 >= self._next_cov or last:
             self._next_cov = t1 + cfg.covariance_every_s
             cX, cV = self.marginals(k1)
         self._prev_cov = (cX, cV)
@@ -421,8 +422,7 @@ class FixedLagRun:
         if progress:
             rng = tqdm(rng, desc="fixed-lag", unit="kf", leave=False)
         for k in rng:
-            self._final = k == K - 2  # the last keyframe's marginals are computed
-            self.step(prob.interval(k))
+            self.step(prob.interval(k), last=k == K - 2)
         self.finish()
         return self
 

@@ -51,7 +51,7 @@ from vanav.graph.config import GraphConfig
 from vanav.graph.fixed_lag import FixedLagRun
 from vanav.graph.gtsam_shims import imu_params
 from vanav.graph.outputs import covariance_to_error_state
-from vanav.graph.problem import Interval, Measurements
+from vanav.graph.problem import Interval, Measurements, _midpoints, check_imu_densities, dvl_calibration_sigma
 
 __all__ = ["KeyframeEstimate", "OnlineFixedLag"]
 
@@ -86,10 +86,7 @@ class _Constants:
     """What :class:`FixedLagRun` needs of a mission, without the mission (built from the suite)."""
 
     def __init__(self, suite: Suite, cfg: GraphConfig):
-        for key in ("accel_noise_density", "gyro_noise_density"):
-            if not getattr(suite.imu, key) > 0.0:
-                raise InputError(f"[imu] {key} = {getattr(suite.imu, key):g}: the factor graphs need a white-noise "
-                                 "density above 0 (a noiseless IMU makes the preintegrated covariance singular)")
+        check_imu_densities(suite)
         self.cfg = cfg
         self.imu = ImuModel.from_config(suite.imu)
         self.g = float(gravity(suite.site.latitude_rad))
@@ -100,12 +97,7 @@ class _Constants:
         init = suite.initial_state or InitialStateConfig()
         self.sig0 = init.sigmas()
         self.x0 = None
-        self.cal_sigma = None
-        dv = suite.dvl
-        if cfg.dvl_calibration == "auto" and dv is not None and "dvl" in cfg.aids and (
-                dv.scale_sigma > 0 or dv.misalignment_sigma_deg > 0):
-            self.cal_sigma = np.array([max(dv.scale_sigma, 1e-9)] * 3
-                                      + [max(math.radians(dv.misalignment_sigma_deg), 1e-9)] * 3)
+        self.cal_sigma = dvl_calibration_sigma(suite, cfg) if "dvl" in cfg.aids else None
 
 
 class _Run(FixedLagRun):
@@ -306,16 +298,9 @@ class OnlineFixedLag:
     def _commit_one(self, final: bool) -> None:
         j = self._kf_at.pop(0)
         t = np.asarray(self._t[:j + 1])
-        # each sample held as the mean of it and the next (offline's midpoints), the mission's last raw
-        f = np.asarray(self._f[:j + 2])
-        w = np.asarray(self._w[:j + 2])
-        if f.shape[0] > j + 1:
-            f = 0.5 * (f[:j + 1] + f[1:j + 2])
-            w = 0.5 * (w[:j + 1] + w[1:j + 2])
-        else:
-            f, w = f.copy(), w.copy()
-            f[:-1] = 0.5 * (f[:-1] + f[1:])
-            w[:-1] = 0.5 * (w[:-1] + w[1:])
+        # each sample held as the mean of it and the next, as offline (the mission's last sample raw)
+        f = _midpoints(np.asarray(self._f[:j + 2]))[:j + 1]
+        w = _midpoints(np.asarray(self._w[:j + 2]))[:j + 1]
         t0, t1 = float(t[0]), float(t[-1])
         mine, rest = [], []
         for ta, aid in self._aids:
@@ -327,8 +312,7 @@ class OnlineFixedLag:
         iv = Interval(self._k, t0, t1, np.ascontiguousarray(t), np.ascontiguousarray(f), np.ascontiguousarray(w),
                       meas, self._n_meas)
         self._n_meas += len(meas)
-        self.run._final = final
-        self.run.step(iv)
+        self.run.step(iv, last=final)
         # the buffer from the new keyframe on
         del self._t[:j], self._f[:j], self._w[:j]
         self._kf_at = [i - j for i in self._kf_at]

@@ -243,6 +243,23 @@ def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want
     return A, b, e2, wt, dim
 
 
+def check_imu_densities(suite) -> None:
+    """The factor graphs need white-noise densities above 0: one line naming the key otherwise."""
+    for key in ("accel_noise_density", "gyro_noise_density"):
+        if not getattr(suite.imu, key) > 0.0:
+            raise InputError(f"[imu] {key} = {getattr(suite.imu, key):g}: the factor graphs need a white-noise density "
+                             "above 0 (a noiseless IMU makes the preintegrated covariance singular)")
+
+
+def dvl_calibration_sigma(suite, cfg: GraphConfig) -> np.ndarray | None:
+    """The prior 1-sigma of the DVL calibration (scale x3, misalignment x3 [rad]) when the graphs
+    estimate it (``[graph] dvl_calibration = "auto"`` and the suite gives a sigma), else None."""
+    dv = suite.dvl
+    if cfg.dvl_calibration != "auto" or dv is None or not (dv.scale_sigma > 0 or dv.misalignment_sigma_deg > 0):
+        return None
+    return np.array([max(dv.scale_sigma, 1e-9)] * 3 + [max(math.radians(dv.misalignment_sigma_deg), 1e-9)] * 3)
+
+
 def _midpoints(a: np.ndarray) -> np.ndarray:
     """Each sample replaced by the mean of it and the next: the value at the middle of the
     interval it is held over. Holding the sample itself (zero-order hold) lags the motion by half
@@ -257,10 +274,7 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     """Keyframes, IMU, initial state and packed measurements of a dataset."""
     ds = prepare(ds)
     cfg = cfg or GraphConfig.from_suite(ds.suite)
-    for key in ("accel_noise_density", "gyro_noise_density"):
-        if not getattr(ds.suite.imu, key) > 0.0:
-            raise InputError(f"[imu] {key} = {getattr(ds.suite.imu, key):g}: the factor graphs need a white-noise density "
-                             "above 0 (a noiseless IMU makes the preintegrated covariance singular)")
+    check_imu_densities(ds.suite)
     imu = ImuModel.from_config(ds.suite.imu)
     f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
     k0, x0, source = initial_state(ds, tag_model(ds), f_b)
@@ -290,10 +304,6 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     if np.any(np.diff(t_imu) > cfg.max_imu_dt_s):
         gap_params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk", cfg.gap_accel_psd,
                                 cfg.gap_gyro_psd)
-    cal_sigma = None
-    dv = ds.suite.dvl
-    if (cfg.dvl_calibration == "auto" and dv is not None and np.any(meas.sensor == "dvl")
-            and (dv.scale_sigma > 0 or dv.misalignment_sigma_deg > 0)):
-        cal_sigma = np.array([max(dv.scale_sigma, 1e-9)] * 3 + [max(math.radians(dv.misalignment_sigma_deg), 1e-9)] * 3)
+    cal_sigma = dvl_calibration_sigma(ds.suite, cfg) if np.any(meas.sensor == "dvl") else None
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
                    init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, gap_params)

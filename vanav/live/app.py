@@ -20,7 +20,6 @@ from vanav.live.runtime import LiveRuntime
 __all__ = ["LiveOptions", "run_live", "parse_source"]
 
 
-
 @dataclass
 class LiveOptions:
     suite: object = None  # a Suite

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from vanav.errors import InputError
+from vanav.live.worker import orphaned
 from vanav.suite import Suite, suite_from_dict
 
 __all__ = ["CameraWorker", "check_source"]
@@ -83,10 +84,9 @@ class _StopOrOrphaned:
 
     def __init__(self, event):
         self.event = event
-        self.parent = mp.parent_process()
 
     def is_set(self) -> bool:
-        return self.event.is_set() or (self.parent is not None and not self.parent.is_alive())
+        return self.event.is_set() or orphaned()
 
 
 def _work(source: str, suite_dict: dict, out, stop) -> None:
@@ -108,8 +108,6 @@ def _work(source: str, suite_dict: dict, out, stop) -> None:
             out.put((stamp_ns, row, arrival, counts.frames, counts.unreadable))
     except InputError as exc:
         out.put(("error", str(exc)))
-    except KeyboardInterrupt:
-        pass
     out.put(("end", None))
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
-import signal
 import socket
 import threading
 import time
@@ -22,7 +21,7 @@ import numpy as np
 from vanav.dataset import Dataset
 from vanav.live.a50 import SimulatedA50
 from vanav.live.mav import SimulatedImu
-from vanav.live.worker import Worker, ignore_stop_signals, start_shielded
+from vanav.live.worker import Worker, ignore_stop_signals, orphaned, start_shielded
 
 __all__ = ["ReplayClock", "free_udp_port", "LocalDevices", "ReplayDevices"]
 
@@ -120,7 +119,8 @@ class LocalDevices:
         if t_end is not None:
             imu = imu[imu[:, 0] <= t_end]
         self.t_first, self.t_last = float(imu[0, 0]), float(imu[-1, 0])
-        self.clock = ReplayClock(self.t_first, speed)
+        self.speed = float(speed)
+        self.clock = ReplayClock(self.t_first, speed)  # replaced by start()'s
         self.imu = SimulatedImu(imu, ds.t0_ns, self.clock, imu_port, faults.get("imu"))
         self.a50 = None
         if ds.dvl is not None:
@@ -140,9 +140,12 @@ class LocalDevices:
     def a50_port(self) -> int | None:
         return None if self.a50 is None else self.a50.port
 
-    def start(self) -> "LocalDevices":
+    def start(self, progress=None) -> "LocalDevices":
+        """Play from now on (``progress``: see :class:`ReplayClock`)."""
+        self.clock = ReplayClock(self.t_first, self.speed, progress=progress)
         for dev in (self.a50, self.camera, self.imu):
             if dev is not None:
+                dev.clock = self.clock
                 dev.start()
         return self
 
@@ -167,19 +170,10 @@ def _serve(ds, imu_port, speed, camera_latency_s, faults, t_end, with_camera, ct
         ctl.put(("error", f"replay devices: {type(exc).__name__}: {exc}"))
         return
     ctl.put(("ready", dev.a50_port, dev.camera is not None))
-    parent = mp.parent_process()
-
-    def orphaned() -> bool:  # the runtime died without stopping us (a kill, an os._exit)
-        return parent is not None and not parent.is_alive()
-
     while not go.wait(0.1):
         if stop.is_set() or orphaned():
             return
-    dev.clock = ReplayClock(dev.t_first, speed, progress=progress)
-    for d in (dev.imu, dev.a50, dev.camera):
-        if d is not None:
-            d.clock = dev.clock
-    dev.start()
+    dev.start(progress)
     while not stop.wait(0.05):
         if orphaned():
             break

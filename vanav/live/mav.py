@@ -84,7 +84,7 @@ def highres_imu_frame(seq: int, sysid: int, compid: int, t_us: int, f, w, fields
     payload = _HIGHRES.pack(int(t_us), *f, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, fields_updated, 0).rstrip(b"\0") or b"\0"
     head = _MAV2_HEADER.pack(0xFD, len(payload), 0, 0, seq & 0xFF, sysid, compid, _HIGHRES_ID, 0)
     frame = head + payload
-    crc = _x25(np.frombuffer(frame + b"\0\0", dtype=np.uint8), len(frame), _HIGHRES_CRC_EXTRA)
+    crc = _x25(np.frombuffer(frame, dtype=np.uint8), len(frame), _HIGHRES_CRC_EXTRA)
     return frame + struct.pack("<H", crc)
 
 
@@ -248,14 +248,14 @@ def odometry_frame(x, P, w_b, rate_var, t_us, reset_counter, seq, sysid, compid,
     odometry_fields(x, P, w_b, rate_var, fields)
     for i in range(55):
         v = fields[i]
-        if abs(v) > 3.4028234663852886e38 and v == v and abs(v) != np.inf:
+        if abs(v) > _F32_MAX and v == v and abs(v) != np.inf:
             return -1
         pay_f[i] = v
     pay_t[0] = t_us
-    pay[228] = 1  # MAV_FRAME_LOCAL_NED
-    pay[229] = 12  # MAV_FRAME_BODY_FRD
+    pay[228] = MAV_FRAME_LOCAL_NED
+    pay[229] = MAV_FRAME_BODY_FRD
     pay[230] = reset_counter % 256
-    pay[231] = 3  # MAV_ESTIMATOR_TYPE_VIO
+    pay[231] = MAV_ESTIMATOR_TYPE_VIO
     pay[232] = 100  # quality (int8), percent
     n = 233
     while n > 1 and pay[n - 1] == 0:
@@ -267,12 +267,12 @@ def odometry_frame(x, P, w_b, rate_var, t_us, reset_counter, seq, sysid, compid,
     frame[4] = seq
     frame[5] = sysid
     frame[6] = compid
-    frame[7] = 331 & 0xFF
-    frame[8] = (331 >> 8) & 0xFF
-    frame[9] = 331 >> 16
+    frame[7] = _ODOMETRY_ID & 0xFF
+    frame[8] = (_ODOMETRY_ID >> 8) & 0xFF
+    frame[9] = _ODOMETRY_ID >> 16
     for i in range(n):
         frame[10 + i] = pay[i]
-    crc = _x25(frame, 10 + n, 91)
+    crc = _x25(frame, 10 + n, _ODOMETRY_CRC_EXTRA)
     frame[10 + n] = crc & 0xFF
     frame[11 + n] = crc >> 8
     return 12 + n

@@ -46,8 +46,8 @@ from vanav.suite import InitialStateConfig, Suite, save_suite
 
 __all__ = ["LiveConfig", "LiveRuntime", "Health", "imu_cdr", "odometry_cdr"]
 
-_PA = np.array([[0, 1, 2, 9, 10, 11]]).T
-REPLAY_MAX_LATE_S = 4.0  # the widest late window of a fast replay [s of mission time]  # the position and attitude rows of the error state
+_PA = np.array([[0, 1, 2, 9, 10, 11]]).T  # the position and attitude rows of the error state
+REPLAY_MAX_LATE_S = 4.0  # the widest late window of a fast replay [s of mission time]
 
 
 def _ros_covariances(R: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -290,6 +290,7 @@ class LiveRuntime:
         self._imu_seen = None
         self._arrived: dict = {}
         self._expected: dict = {}  # source -> when it was expected (it is stale if nothing comes)
+        self.replay_speed: float | None = None  # a replay: the speed it actually played at (set at its end)
         self.progress = None  # a replay: (shared double, t0_ns) -- the dataset time of the newest IMU sample processed
         self._inbox: deque = deque()  # measurements waiting for the lock (see _take_inbox)
         self._batch: list = []  # their aids, applied together
@@ -384,17 +385,18 @@ class LiveRuntime:
     def _drain_inbox(self) -> None:
         """(Under the lock.) Every waiting measurement checked and its aids applied, in one go."""
         inbox = self._inbox
-        if inbox:
-            while inbox:
-                item = inbox.popleft()
-                if item[0] == "dvl":
-                    _, report, msg, built, imu_now = item
-                    if built is None and self.t0_us is not None:  # the first IMU sample came meanwhile
-                        built = self._dvl_aids(msg, report, self.t0_us)
-                    self._on_dvl(report, built, imu_now)
-                else:
-                    self._on_pose(*item[1:])
-            self._apply_batch()
+        if not inbox:
+            return
+        while inbox:
+            item = inbox.popleft()
+            if item[0] == "dvl":
+                _, report, msg, built, imu_now = item
+                if built is None and self.t0_us is not None:  # the first IMU sample came meanwhile
+                    built = self._dvl_aids(msg, report, self.t0_us)
+                self._on_dvl(report, built, imu_now)
+            else:
+                self._on_pose(*item[1:])
+        self._apply_batch()
 
     def _imu_clock(self, arrival: float) -> int | None:
         """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""

@@ -53,7 +53,7 @@ def _warm_up(suite) -> None:
 def _work(suite_dict: dict, inq, outq, hold_s: float, max_behind_s: float) -> None:
     """The process: feed an :class:`OnlineFixedLag` from ``inq``, put ``("kf", t, x, P)``,
     ``("health", dict)``, ``("error", line)`` and at the end ``("final", dict)`` on ``outq``."""
-    from vanav.live.worker import ignore_stop_signals
+    from vanav.live.worker import ignore_stop_signals, orphaned
 
     ignore_stop_signals()
     from vanav.errors import InputError
@@ -84,12 +84,11 @@ def _work(suite_dict: dict, inq, outq, hold_s: float, max_behind_s: float) -> No
     last_health = 0.0
     t_done = -np.inf
     try:
-        parent = mp.parent_process()
         while True:
             try:
                 batch = [inq.get(timeout=0.5)]
             except queue.Empty:
-                if parent is not None and not parent.is_alive():
+                if orphaned():
                     return  # the runtime died without saying so: nothing to serve
                 continue
             while True:  # everything that waits: the newest time in it tells how far behind we are
@@ -127,8 +126,6 @@ def _work(suite_dict: dict, inq, outq, hold_s: float, max_behind_s: float) -> No
                 outq.put(("health", {**h, "starts": starts}))
     except (InputError, RuntimeError) as exc:
         outq.put(("error", str(exc).strip().splitlines()[0][:200]))
-    except KeyboardInterrupt:
-        pass
     outq.put(("final", {**done, "starts": starts}))
 
 

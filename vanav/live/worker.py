@@ -5,7 +5,16 @@ from __future__ import annotations
 
 import threading
 
-__all__ = ["Worker", "ignore_stop_signals", "start_shielded"]
+__all__ = ["Worker", "ignore_stop_signals", "orphaned", "start_shielded"]
+
+
+def orphaned() -> bool:
+    """For a worker process: whether the runtime that started it has died without stopping it (a
+    kill, an ``os._exit``); the worker then ends by itself."""
+    import multiprocessing as mp
+
+    parent = mp.parent_process()
+    return parent is not None and not parent.is_alive()
 
 
 def start_shielded(proc) -> None:
