@@ -476,8 +476,40 @@ def _tag_poses_in_the_other_convention(tmp, mission):
     return ["run", str(m), "-o", str(tmp / "out")]
 
 
+def _live(*extra):
+    def build(tmp, mission):
+        return ["live", "--replay", str(mission), "--foxglove", "off", "-q", *extra]
+    return build
+
+
+def _live_record_exists(tmp, mission):
+    (tmp / "r.mcap").write_bytes(b"not mine")
+    return _live("--record", str(tmp / "r.mcap"))(tmp, mission)
+
+
+def _live_record_exists_after(tmp):
+    assert (tmp / "r.mcap").read_bytes() == b"not mine"  # nothing replaced
+
+
+def _live_bad_graph(tmp, mission):
+    import shutil
+
+    shutil.copytree(mission, tmp / "m")
+    with open(tmp / "m" / "suite.toml", "a", encoding="utf-8") as fh:
+        fh.write("\n[graph]\nkeyframe_hz = 0\n")
+    return ["live", "--replay", str(tmp / "m"), "--foxglove", "off", "-q", "--backends", "mekf,fixed-lag"]
+
+
 CASES = [
     Case("eval: a negative RPE distance", _rpe_negative, 2, r"--rpe-delta -5: must be > 0 metres"),
+    Case("live: a speed of 1e-300 (was thread tracebacks)", _live("--speed", "1e-300"), 2,
+         r"--speed 1e-300: must be a number from 0.01 to 1000"),
+    Case("live: a backend list with an empty or repeated entry (was accepted)", _live("--backends", "mekf,,"), 2,
+         r"--backends mekf,,: give mekf"),
+    Case("live: a fixed-lag smoother with a bad [graph] setting, before any work", _live_bad_graph, 2,
+         r"\[graph\] keyframe_hz: 0 is not in \[0.1, 1000\]"),
+    Case("live: --record onto an existing file (pointed to a --force live lacks)", _live_record_exists, 2,
+         r"r.mcap: exists \(or its .part\); give another name", after=_live_record_exists_after),
     Case("eval: a NaN row in a TUM file (was RMSE nan, exit 0)", _tum_nan_row, 0,
          r"est.tum: dropped 1 row\(s\) with NaN/Inf or empty values \(line 101\)"),
     Case("eval: SE(3) alignment of positions on one point (was an internal error)", _tum_degenerate_se3, 2,
