@@ -146,9 +146,16 @@ def test_recorded_messages_are_the_type_stores_byte_for_byte():
         R = quat_to_rot(x[9:13])
         Cp, Ct = _ros_covariances(R, P)
         Ct[3:, 3:] = -np.eye(3)  # the rate: not estimated
+        vals = np.empty(85)
+        odometry_cdr(ns, frame, child, x, P, out=vals)
+        # the compiled covariances are the numpy ones to rounding (summation order: a BLAS's own) ...
+        np.testing.assert_allclose(vals[7:43], Cp.reshape(36), rtol=1e-12, atol=1e-12 * np.abs(Cp).max())
+        np.testing.assert_allclose(vals[49:85], Ct.reshape(36), rtol=1e-12, atol=1e-12 * np.abs(Ct).max())
+        Cp, Ct = vals[7:43].reshape(6, 6), vals[49:85].reshape(6, 6)  # ... and serialised as rosbags does
         pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x[0], y=x[1], z=x[2]),
                                            orientation=T["geometry_msgs/msg/Quaternion"](w=x[9], x=x[10], y=x[11], z=x[12]))
-        twist = T["geometry_msgs/msg/Twist"](linear=_vec(R.T @ x[3:6]), angular=_vec([0.0, 0.0, 0.0]))
+        np.testing.assert_allclose(vals[43:46], R.T @ x[3:6], rtol=1e-12, atol=1e-12 * np.abs(x[3:6]).max())
+        twist = T["geometry_msgs/msg/Twist"](linear=_vec(vals[43:46]), angular=_vec([0.0, 0.0, 0.0]))
         odo = T["nav_msgs/msg/Odometry"](
             header=_header(ns, frame), child_frame_id=child,
             pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=Cp.reshape(36)),
