@@ -91,6 +91,62 @@ def test_evo_ape_agrees_with_vanav_eval_and_evo_traj_reads_the_odometry(tmp_path
     assert n == len(mission.imu)
 
 
+def _batch_se(x: np.ndarray, batches: int = 10) -> float:
+    """Standard error of the mean of a serially correlated series (batch means)."""
+    x = x[np.isfinite(x)]
+    m = x.size // batches
+    return float(np.std(x[: m * batches].reshape(batches, m).mean(axis=1), ddof=1) / np.sqrt(batches))
+
+
+def test_the_rtk_ins_reports_its_accuracy_and_the_nees_adds_it(tmp_path, mission):
+    """The RTK INS read from the bag carries the accuracies its messages report, and evaluation adds
+    them: the exact truth (a near-zero covariance) against it has the chi-square NEES of the
+    reference's own noise (6 dof: mean 6, 95 % in the band), through the Euler-angle mapping."""
+    from vanav.evaluate import reference_covariance
+    from vanav.trajectory import Trajectory
+
+    back = vanav.load(write_bag(mission, tmp_path / "m", "mcap"), suite=mission.suite)
+    ref = back.truth
+    assert ref is back.rtk
+    np.testing.assert_allclose(ref[["sn", "se", "sd", "sroll", "spitch", "syaw"]],
+                               mission.rtk[["sn", "se", "sd", "sroll", "spitch", "syaw"]], rtol=1e-12)
+    tr = mission.truth
+    n = len(tr)
+    x = np.column_stack([tr[["n", "e", "d", "vn", "ve", "vd"]], np.zeros((n, 3)), tr[["qw", "qx", "qy", "qz"]], np.zeros((n, 3))])
+    exact = Trajectory(tr.t.copy(), x, np.full((n, 9), 1e-6), np.full(n, "tag"), "truth", cov_pa=np.tile(np.eye(6) * 1e-12, (n, 1, 1)))
+    r = vanav.evaluate(exact, ref)
+    assert r.metrics["samples"] > 900
+    assert r.metrics["nees_mean"] == pytest.approx(6.0, abs=4 * np.sqrt(12.0 / r.metrics["samples"]))
+    assert r.metrics["nees_in_band"] == pytest.approx(0.95, abs=0.02)
+    assert "heading 0.200 deg" in r.metrics["reference_cov"]
+    # the mapping of Euler-angle accuracies to body axes: at roll 0 and pitch 0 it is the identity
+    flat = vanav.streams.Table(("t", "n", "e", "d", "qw", "qx", "qy", "qz", "sroll", "spitch", "syaw"),
+                               [[0.0, 0, 0, 0, np.cos(0.5), 0, 0, np.sin(0.5), 0.01, 0.02, 0.03]])
+    np.testing.assert_allclose(np.diag(reference_covariance(flat)[0])[3:], [1e-4, 4e-4, 9e-4], rtol=1e-12)
+    # taken as exact, the reference's noise makes the perfect estimate look hundreds of times too confident
+    assert vanav.evaluate(exact, ref, reference_cov=False).metrics["nees_mean"] > 1e6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_one_mission_from_its_directory_and_from_its_bag_is_equally_consistent(tmp_path, seed):
+    """The same run of exp2 judged against the exact truth (its directory) and against the RTK INS
+    of its bag, with the reported covariance added, gives the same mean NEES within the sampling
+    noise (batch means of both series); with the noisy reference taken as exact it was hundreds of
+    times off. (Where the estimate itself is inconsistent the two views differ by construction:
+    the reference's own, consistent noise dilutes the estimate's share of the NEES.)"""
+    ds = vanav.simulate("exp2", seed=seed)
+    back = vanav.load(write_bag(ds, tmp_path / "m", "mcap"), suite=ds.suite)
+    tr = vanav.run(back)
+    a, b = vanav.evaluate(tr, ds.truth), vanav.evaluate(tr, back.truth)
+    assert a.metrics["reference_cov"] == "" and b.metrics["reference_cov"]
+    se = np.hypot(_batch_se(a.nees), _batch_se(b.nees))
+    assert abs(a.metrics["nees_mean"] - b.metrics["nees_mean"]) < 3 * se, (a.metrics["nees_mean"], b.metrics["nees_mean"], se)
+    assert min(a.metrics["nees_in_band"], b.metrics["nees_in_band"]) > 0.9
+    assert vanav.evaluate(tr, back.truth, reference_cov=False).metrics["nees_mean"] > 100 * a.metrics["nees_mean"]
+    # the noisy reference's path is not lengthened by its noise: the drift's distance is the truth's
+    assert b.metrics["distance_m"] == pytest.approx(a.metrics["distance_m"], rel=0.03)
+
 def test_a_bag_written_by_another_tool_reads_through_the_topic_map(tmp_path):
     # A third party's recording: the standard rosbags writer, its own copy of the DVL type, other topics.
     from rosbags.rosbag2 import Writer

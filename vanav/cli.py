@@ -221,7 +221,8 @@ def _cmd_eval(args) -> int:
         shift = float(np.floor(est.t[0]))
         est = dataclasses.replace(est, t=est.t - shift)
         ref = shifted(ref, -shift)
-    rep = evaluate(est, ref, align=args.align, max_diff=args.max_diff, rpe_delta_m=args.rpe_delta)
+    rep = evaluate(est, ref, align=args.align, max_diff=args.max_diff, rpe_delta_m=args.rpe_delta,
+                   reference_cov=not args.exact_reference)
     if "(TUM)" in est_name or "(TUM)" in ref_name:
         rep.metrics["velocity_from"] = "differences"
     if len(rep.t) < 10:
@@ -552,6 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--frames", choices=["auto", "ned", "enu"], default="auto",
                    help="axes of bag and TUM poses: auto (bags by frame name, REP-103/105 otherwise; TUM as NED, "
                         "as vanav writes it), ned or enu")
+    e.add_argument("--exact-reference", action="store_true",
+                   help="take the reference as exact: leave its reported covariance (an RTK INS's accuracies, an "
+                        "Odometry's pose covariance) out of the NEES")
     e.add_argument("--suite", help="suite.toml with [site] origin_* (for a NavSatFix reference)")
     e.add_argument("-o", "--output", help="folder for eval.md, eval.csv and eval.png (default: print only)")
     e.set_defaults(func=_cmd_eval)

@@ -253,5 +253,9 @@ def compare(data, backends=BACKENDS, suite=None, configs: dict | None = None, pr
         results[b] = res
     results = {b: results[b] for b in backends}
     name = reference_name or ("truth" if ds.truth is not None and ds.truth is not ds.rtk else "RTK INS")
+    added = next((r.report.metrics["reference_cov"] for r in results.values() if r.report is not None
+                  and r.report.metrics.get("reference_cov")), "")
+    if added:  # say which reference, and that its own error is in the NEES
+        name += f" (its reported covariance added to the NEES: {added})"
     return Comparison(ds, results, name, reference)
 

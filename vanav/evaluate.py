@@ -12,9 +12,15 @@ a frame of their own; ``"se3"``: evo's Umeyama alignment):
   over the reference's horizontal path length) and the worst dead-reckoning stretch (growth of
   ``e_p`` over a stretch with no absolute aid, per metre travelled in it);
 * NEES of ``[dp_n, dtheta]`` (6 dof; ``dtheta = Log(R_hat^T R)``; 3 dof of position when the
-  reference has no attitude) from the estimate's covariance alone: it measures the estimate's
-  honesty against a reference much better than itself (truth, an RTK INS); a reference's own
-  error adds to the NEES and is not modelled here.
+  reference has no attitude) with the covariance of the difference: the estimate's plus the
+  reference's own, where the reference reports one (:func:`reference_covariance`: an RTK INS's
+  reported accuracies, an Odometry reference's pose covariance, a NavSatFix's position
+  covariance). The exact truth of a simulation reports none and adds nothing; a reference
+  with reported accuracies that are all zero is taken as exact. ``reference_cov=False`` leaves
+  the reference's covariance out (the NEES of a reference taken as exact).
+
+Against a reference with reported accuracies, the path length behind the drift figures is taken
+along its positions one second apart, so that its noise does not lengthen the path.
 """
 
 from __future__ import annotations
@@ -25,11 +31,11 @@ import numpy as np
 
 from vanav.errors import InputError
 from vanav.geometry import quat_conj, quat_log, quat_mul, quat_to_euler, rot_to_quat, ssa
-from vanav.streams import Table
+from vanav.streams import REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS, Table
 from vanav.stats import chi2_ppf
 from vanav.trajectory import Trajectory
 
-__all__ = ["Report", "evaluate", "errors_at", "ALIGNMENTS"]
+__all__ = ["Report", "evaluate", "errors_at", "reference_covariance", "ALIGNMENTS"]
 
 ALIGNMENTS = ("none", "yaw", "se3")
 #: aiding modes with an absolute fix: a dead-reckoning stretch is a run of rows with none of them
@@ -69,6 +75,8 @@ class Report:
             skipped = f"; {m['nees_skipped']} samples without a usable covariance left out" if m.get("nees_skipped") else ""
             lines.append(f"mean NEES ({what}, {m['nees_dof']} dof) {m['nees_mean']:.2f}, "
                          f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band{skipped}")
+            if m.get("reference_cov"):
+                lines.append(f"  (the NEES with the reference's reported covariance added: {m['reference_cov']})")
             if m.get("align", "none") != "none":
                 lines.append("  (the NEES after an alignment: the alignment's own error is not in the covariance)")
         elif m.get("has_covariance"):
@@ -80,6 +88,57 @@ class Report:
         if m.get("velocity_from") == "differences":
             lines.append("(velocities of poses without a twist: their positions' central differences)")
         return "\n".join(lines)
+
+
+def reference_covariance(ref: Table, rows=slice(None)) -> np.ndarray | None:
+    """The reference's own 6x6 covariance of ``[dp_n, dtheta]`` (``dtheta`` about the body axes)
+    at some of its rows, from what it reports; None when it reports nothing (or only zeros).
+
+    A full pose covariance (``cov_n_n..cov_rz_rz``: an Odometry reference) is taken as it is.
+    Else the 1-sigma columns: ``sn, se, sd`` on the position's diagonal, and ``sroll, spitch,
+    syaw`` -- the accuracies of the Euler angles, as an INS reports them -- mapped to the body
+    axes by ``dtheta = T(phi, theta)^-1 dTheta`` (``T`` the Euler-angle rate matrix of eq. (11)),
+    whose inverse is ``[[1, 0, -s_theta], [0, c_phi, s_phi c_theta], [0, -s_phi, c_phi c_theta]]``.
+    A position-only reference with ``sigma_m`` (a GNSS file) gives it to all three axes."""
+    n = len(ref.t[rows])
+    if all(c in ref for c in TRAJECTORY_COV_COLUMNS):
+        packed = ref[list(TRAJECTORY_COV_COLUMNS)][rows]
+        iu = np.triu_indices(6)
+        C = np.zeros((n, 6, 6))
+        C[:, iu[0], iu[1]] = packed
+        C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+        return C if np.any(C) else None
+    pos, _, att = REFERENCE_SIGMA_COLUMNS
+    C = np.zeros((n, 6, 6))
+    if all(c in ref for c in pos):
+        s = ref[list(pos)][rows]
+        C[:, [0, 1, 2], [0, 1, 2]] = s**2
+    elif "sigma_m" in ref:
+        C[:, [0, 1, 2], [0, 1, 2]] = ref["sigma_m"][rows, None] ** 2
+    if all(c in ref for c in att) and all(c in ref for c in ("qw", "qx", "qy", "qz")):
+        s = ref[list(att)][rows]
+        q = ref[["qw", "qx", "qy", "qz"]][rows]
+        eul = quat_to_euler(q / np.linalg.norm(q, axis=1, keepdims=True))
+        sf, cf, st, ct = np.sin(eul[:, 0]), np.cos(eul[:, 0]), np.sin(eul[:, 1]), np.cos(eul[:, 1])
+        Ti = np.zeros((n, 3, 3))
+        Ti[:, 0, 0], Ti[:, 0, 2] = 1.0, -st
+        Ti[:, 1, 1], Ti[:, 1, 2] = cf, sf * ct
+        Ti[:, 2, 1], Ti[:, 2, 2] = -sf, cf * ct
+        C[:, 3:, 3:] = np.einsum("nij,nj,nkj->nik", Ti, s**2, Ti)
+    return C if np.any(C) else None
+
+
+def _describe_reference_cov(C: np.ndarray | None, has_att: bool) -> str:
+    """Words for the report: what the reference's covariance was (medians of its 1-sigma)."""
+    if C is None:
+        return ""
+    d = np.sqrt(np.maximum(np.diagonal(C, axis1=1, axis2=2), 0.0))
+    h = np.median(np.hypot(d[:, 0], d[:, 1]) / np.sqrt(2.0))
+    words = f"position {100 * h:.1f} cm horizontal, {100 * np.median(d[:, 2]):.1f} cm vertical"
+    if has_att:
+        words += (f", roll/pitch {np.degrees(np.median(d[:, 3:5])):.3f} deg, "
+                  f"heading {np.degrees(np.median(d[:, 5])):.3f} deg")
+    return words + " (1-sigma, medians)"
 
 
 def _associate(t_est: np.ndarray, t_ref: np.ndarray, max_diff: float):
@@ -113,10 +172,12 @@ def _align(p_est, q_est, p_ref, how: str):
     return R, p_ref.mean(axis=0) - R @ p_est.mean(axis=0)
 
 
-def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_diff: float = 0.01, align: str = "none"):
+def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_diff: float = 0.01, align: str = "none",
+              reference_cov: bool = True, _ref_cov_out: list | None = None):
     """Position, velocity and attitude errors and the NEES at the reference times inside the estimate:
     ``(t, dp, dv, e_psi, nees, k)`` (``k`` the estimate's rows; ``dv`` / ``e_psi`` NaN where the
-    reference lacks velocity / attitude).
+    reference lacks velocity / attitude). The NEES's covariance is the estimate's plus the
+    reference's own (:func:`reference_covariance`) unless ``reference_cov`` is False.
 
     ``association="nearest"`` pairs each reference time with the nearest estimate sample within
     ``max_diff`` seconds (what evo does, so that the APE agrees with ``evo_ape``);
@@ -164,8 +225,17 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
     else:
         e_psi = np.full(len(tr), np.nan)
         e, idx = dp, np.arange(3)
-    if traj.cov_pa is not None:
-        C = traj.cov_pa[k][:, idx[:, None], idx[None, :]]
+    C_ref = reference_covariance(ref, sel) if reference_cov else None
+    if _ref_cov_out is not None:
+        _ref_cov_out.append(C_ref)
+    if C_ref is not None and traj.cov_pa is None:  # sigmas only: their diagonal, plus the reference's
+        s = traj.sigma[k][:, [0, 1, 2, 6, 7, 8]]
+        C_est = np.zeros((len(tr), 6, 6))
+        C_est[:, np.arange(6), np.arange(6)] = s**2
+    else:
+        C_est = traj.cov_pa[k] if traj.cov_pa is not None else None
+    if C_est is not None:
+        C = (C_est if C_ref is None else C_est + C_ref)[:, idx[:, None], idx[None, :]]
         nees = np.full(len(tr), np.nan)
         with np.errstate(invalid="ignore"):
             pd = np.all(np.isfinite(C), axis=(1, 2)) & np.all(np.linalg.eigvalsh(np.nan_to_num(C))[:, :1] > 0, axis=1)
@@ -202,10 +272,20 @@ def _evo_metrics(tr: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, delta_m: 
     return float(ape.get_statistic(metrics.StatisticsType.rmse)), rpe_rmse
 
 
-def _drift(tr, e_p, p_ref, mode) -> dict:
-    """Drift per distance travelled: whole run, and the worst stretch without an absolute aid."""
-    step = np.r_[0.0, np.hypot(np.diff(p_ref[:, 0]), np.diff(p_ref[:, 1]))]
-    dist = np.cumsum(step)
+def _path_length(t: np.ndarray, p: np.ndarray, step_s: float = 0.0) -> np.ndarray:
+    """The horizontal distance travelled up to each sample; with ``step_s`` > 0 along the positions
+    at least that far apart in time (interpolated between them), so that white noise on the
+    positions of a noisy reference does not add to the length."""
+    if step_s <= 0.0 or t.size < 3:
+        return np.cumsum(np.r_[0.0, np.hypot(np.diff(p[:, 0]), np.diff(p[:, 1]))])
+    keep = np.unique(np.r_[0, np.searchsorted(t, np.arange(t[0], t[-1], step_s)), t.size - 1])
+    d = np.cumsum(np.r_[0.0, np.hypot(np.diff(p[keep, 0]), np.diff(p[keep, 1]))])
+    return np.interp(t, t[keep], d)
+
+
+def _drift(e_p, dist, mode) -> dict:
+    """Drift per distance travelled (``dist``: the distance up to each sample): whole run, and the
+    worst stretch without an absolute aid."""
     out = {"distance_m": float(dist[-1]),
            "drift_pct": float(100.0 * e_p[-1] / dist[-1]) if dist[-1] > 1.0 else float("nan"),
            "dr_drift_pct": float("nan"), "dr_distance_m": 0.0}
@@ -225,14 +305,18 @@ def _drift(tr, e_p, p_ref, mode) -> dict:
 
 
 def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str = "nearest", align: str = "none",
-             max_diff: float = 0.01, rpe_delta_m: float = 10.0) -> Report:
+             max_diff: float = 0.01, rpe_delta_m: float = 10.0, reference_cov: bool = True) -> Report:
     """The metrics of one estimate: RMSE, 95th percentile and max of e_p; APE and RPE (evo);
-    heading; drift per distance travelled; NEES (see the module's description)."""
+    heading; drift per distance travelled; NEES, with the reference's own covariance added
+    unless ``reference_cov`` is False (see the module's description). ``metrics["reference_cov"]``
+    says what the reference's covariance was ("" when none was added)."""
     if not (np.isfinite(rpe_delta_m) and rpe_delta_m > 0):
         raise InputError(f"RPE distance {rpe_delta_m!r}: must be a positive number of metres")
     if not (np.isfinite(max_diff) and max_diff > 0):
         raise InputError(f"association window {max_diff!r}: must be a positive number of seconds")
-    tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align)
+    got: list = []
+    tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align, reference_cov, got)
+    C_ref = got[0]
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)
     nees_dof = dof if _has(reference, ("qw", "qx", "qy", "qz")) else 3
@@ -247,6 +331,8 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
         modes = None  # an estimate from a TUM file or a bag topic: no aiding modes, no dead-reckoning stretches
     has_att = _has(reference, ("qw", "qx", "qy", "qz"))
     path = p_ref if has_att else p_ref - dp  # a positions-only reference (GNSS) is noisy: the estimate's path
+    noisy = has_att and (C_ref is not None or (not reference_cov and reference_covariance(reference) is not None))
+    dist = _path_length(tr, path, 1.0 if noisy else 0.0)  # a noisy reference: along its positions 1 s apart
     with np.errstate(invalid="ignore"):
         metrics = {
             "pos_rmse_m": float(np.sqrt(np.mean(e_p**2))),
@@ -267,6 +353,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
             "samples": int(tr.size),
             "has_covariance": traj.cov_pa is not None or bool(np.any(np.isfinite(traj.sigma))),
             "distance_of": "reference" if has_att else "estimate",
-            **_drift(tr, e_p, path, modes),
+            "reference_cov": _describe_reference_cov(C_ref, has_att),
+            **_drift(e_p, dist, modes),
         }
     return Report(tr, e_p, e_psi, e_v, nees, metrics)

@@ -18,7 +18,7 @@ import numpy as np
 
 from vanav.errors import InputError
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "TAG_COV_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "REFERENCE_SIGMA_COLUMNS", "TAG_COV_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
@@ -33,6 +33,11 @@ _ERR6 = ("n", "e", "d", "rx", "ry", "rz")
 #: The 21 upper-triangle columns, after ``mode`` in ``trajectory.csv``, of the estimate's 6x6
 #: covariance of ``[dp_n (NED), dtheta (body)]`` (the NEES's), row by row: ``cov_n_n, ..., cov_rz_rz``.
 TRAJECTORY_COV_COLUMNS = tuple(f"cov_{_ERR6[i]}_{_ERR6[j]}" for i in range(6) for j in range(i, 6))
+
+#: A reference's own reported 1-sigma accuracy (optional in ``truth.csv`` and ``rtk.csv``, and what an
+#: RTK INS's messages carry): NED position [m], NED velocity [m/s], roll / pitch / yaw angles [rad].
+#: Evaluation adds it to the estimate's covariance (:mod:`vanav.evaluate`).
+REFERENCE_SIGMA_COLUMNS = (("sn", "se", "sd"), ("svn", "sve", "svd"), ("sroll", "spitch", "syaw"))
 
 
 class Table:
@@ -131,6 +136,14 @@ def _not_positive_definite(tab: Table, upper: tuple[str, ...]) -> np.ndarray:
         return ~(np.linalg.eigvalsh(C)[:, 0] > 0.0)
 
 
+def _negative_sigma(tb: Table) -> np.ndarray:
+    cols = [c for group in REFERENCE_SIGMA_COLUMNS for c in group if c in tb]
+    return np.any(tb[cols] < 0.0, axis=1) if cols else np.zeros(len(tb), dtype=bool)
+
+
+#: a reference's covariance may be singular (a 2-D odometry's zeros): it is added to the estimate's, not inverted
+_REFERENCE_CHECKS = (("a reported accuracy (sn..syaw) below 0", _negative_sigma),)
+
 STREAMS: dict[str, StreamSpec] = {
     "imu": StreamSpec("imu", "imu.csv", ("t", "ax", "ay", "az", "wx", "wy", "wz")),
     "dvl": StreamSpec(
@@ -169,12 +182,14 @@ STREAMS: dict[str, StreamSpec] = {
     ),
     "truth": StreamSpec(
         "truth", "truth.csv", ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-        optional=(("bax", "bay", "baz", "bgx", "bgy", "bgz"),), quaternion=("qw", "qx", "qy", "qz"),
+        optional=(("bax", "bay", "baz", "bgx", "bgy", "bgz"), *REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS),
+        quaternion=("qw", "qx", "qy", "qz"), checks=_REFERENCE_CHECKS,
     ),
-    # vanav extension: the RTK INS reference as a receiver reports it (noisy), beside the exact truth.
+    # vanav extension: the RTK INS reference as a receiver reports it (noisy, with its reported
+    # accuracy), beside the exact truth.
     "rtk": StreamSpec(
         "rtk", "rtk.csv", ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-        quaternion=("qw", "qx", "qy", "qz"),
+        optional=REFERENCE_SIGMA_COLUMNS, quaternion=("qw", "qx", "qy", "qz"), checks=_REFERENCE_CHECKS,
     ),
 }
 

@@ -560,6 +560,8 @@ CASES = [
          r"tag_pose.csv: dropped 1 row\(s\) with a quaternion norm off 1 .*\(line 7\)", _no_nan_rows),
     Case("a covariance in tag_pose.csv that is not positive definite", _not_positive_definite_tag_covariance, 0,
          r"tag_pose.csv: dropped 1 row\(s\) with a covariance that is not positive definite \(line 9\)", _no_nan_rows),
+    Case("a negative reported accuracy in rtk.csv", _csv_cell("rtk.csv", 3, "syaw", "-0.01"), 0,
+         r"rtk.csv: dropped 1 row\(s\) with a reported accuracy \(sn..syaw\) below 0 \(line 5\)"),
     Case("simulate --seed -1", _negative_seed, 2, r"--seed -1"),
     Case("sweep --workers -4", _negative_workers, 2, r"--workers -4"),
     Case("sweep tune --seeds 0", _tune_on_no_seeds, 2, r"--seeds 0"),

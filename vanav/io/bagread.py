@@ -23,7 +23,7 @@ from vanav.geometry import FRD_FLU, NED_ENU, euler_to_quat, quat_to_rot, rot_to_
 from vanav.io.rostypes import typestore
 from vanav.io.salvage import salvage
 from vanav.models.dvl import A50_BEAMS
-from vanav.streams import QUAT_NORM_TOL, STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
+from vanav.streams import QUAT_NORM_TOL, REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
 from vanav.suite import Suite
 
 __all__ = ["read_bag", "read_poses", "list_topics", "POSE_TYPES", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
@@ -281,8 +281,8 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         else:
             rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
             if rtk is not None:
-                streams["rtk"] = streams["truth"] = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-                                                          np.column_stack([secs(rtk[0]), rtk[1]]))
+                cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz") + sum(REFERENCE_SIGMA_COLUMNS, ())
+                streams["rtk"] = streams["truth"] = Table(cols, np.column_stack([secs(rtk[0]), rtk[1]]))
     except InputError:
         raise
     except Exception as exc:  # a truncated or corrupt bag: say so, with the topic counts read so far
@@ -600,12 +600,13 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
 
 
 def _rtk_rows(reader, by_topic, topics, faults: list, src: str, suite: Suite):
-    """``(stamps, [n, e, d, vn, ve, vd, qw, qx, qy, qz] rows)`` of the RTK INS, each navigation
-    solution paired with the attitude within 20 ms; None without both topics."""
+    """``(stamps, [n, e, d, vn, ve, vd, qw, qx, qy, qz, sn, se, sd, svn, sve, svd, sroll, spitch,
+    syaw] rows)`` of the RTK INS, each navigation solution paired with the attitude within 20 ms,
+    with the 1-sigma accuracies it reports; None without both topics."""
     nav = _read_rtk(reader, by_topic, topics, faults, src)
     if nav is None:
         return None
-    s_nav, vel, llh, s_eul, ang = nav
+    s_nav, nav_f, s_eul, eul_f = nav
     mu0, l0, h0 = suite.site.origin_rad()
     j = np.clip(np.searchsorted(s_eul, s_nav), 0, len(s_eul) - 1)
     jm = np.clip(j - 1, 0, len(s_eul) - 1)
@@ -613,28 +614,36 @@ def _rtk_rows(reader, by_topic, topics, faults: list, src: str, suite: Suite):
     ok = np.abs(s_eul[j] - s_nav) <= 20_000_000  # an attitude within 20 ms
     if not np.any(ok):
         return None
-    p = llh_to_ned(np.radians(llh[ok, 0]), np.radians(llh[ok, 1]), llh[ok, 2], mu0, l0, h0)
-    a = ang[j[ok]]
+    llh = nav_f["position"][ok]
+    p = llh_to_ned(np.radians(llh[:, 0]), np.radians(llh[:, 1]), llh[:, 2], mu0, l0, h0)
+    a = eul_f["angle"][j[ok]]
     q = euler_to_quat(a[:, 0], a[:, 1], a[:, 2])
-    return s_nav[ok], np.column_stack([p, vel[ok], q])
+    # position_accuracy is (latitude, longitude, altitude) in metres: north, east, down
+    acc = [nav_f["position_accuracy"][ok], nav_f["velocity_accuracy"][ok], eul_f["accuracy"][j[ok]]]
+    return s_nav[ok], np.column_stack([p, nav_f["velocity"][ok], q, *acc])
 
 
 def _read_rtk(reader, by_topic, topics, faults, src):
-    """``(nav stamps, NED velocity, lat/lon/alt, euler stamps, roll/pitch/yaw)`` or None."""
+    """``(nav stamps, nav fields, euler stamps, euler fields)`` or None; the fields by name
+    (``velocity``, ``position`` (lat, lon, alt), ``velocity_accuracy``, ``position_accuracy``;
+    ``angle``, ``accuracy``)."""
     if topics.rtk_nav not in by_topic or topics.rtk_euler not in by_topic:
         return None
     nav = _collect_fixed(reader, by_topic[topics.rtk_nav], faults, src)
     eul = _collect_fixed(reader, by_topic[topics.rtk_euler], faults, src)
+
+    def vec(msgs, name):
+        return np.array([[getattr(m, name).x, getattr(m, name).y, getattr(m, name).z] for m in msgs]).reshape(-1, 3)
+
     if nav is None:
         s, msgs = _collect(reader, by_topic[topics.rtk_nav], topics.rtk_nav, faults, src)
-        nav = (s, {"velocity": np.array([[m.velocity.x, m.velocity.y, m.velocity.z] for m in msgs]).reshape(-1, 3),
-                   "position": np.array([[m.position.x, m.position.y, m.position.z] for m in msgs]).reshape(-1, 3)})
+        nav = (s, {k: vec(msgs, k) for k in ("velocity", "position", "velocity_accuracy", "position_accuracy")})
     if eul is None:
         s, msgs = _collect(reader, by_topic[topics.rtk_euler], topics.rtk_euler, faults, src)
-        eul = (s, {"angle": np.array([[m.angle.x, m.angle.y, m.angle.z] for m in msgs]).reshape(-1, 3)})
+        eul = (s, {k: vec(msgs, k) for k in ("angle", "accuracy")})
     if nav[0].size == 0 or eul[0].size == 0:
         return None
-    return nav[0], nav[1]["velocity"], nav[1]["position"], eul[0], eul[1]["angle"]
+    return nav[0], nav[1], eul[0], eul[1]
 
 
 
@@ -686,6 +695,12 @@ def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite:
         mu0, l0, h0 = suite.site.origin_rad()
         p = llh_to_ned(np.radians(g["lat_deg"]), np.radians(g["lon_deg"]), g["alt_m"], mu0, l0, h0)
         tab = Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
+        # the receiver's reported accuracy (ENU covariance diagonal -> NED 1-sigma), where it gives one
+        fixed = [m for m in msgs if int(m.status.status) >= 0]
+        var = np.array([np.asarray(m.position_covariance, dtype=float)[[4, 0, 8]] for m in fixed]).reshape(-1, 3)
+        known = np.array([int(m.position_covariance_type) > 0 for m in fixed], dtype=bool)
+        if var.shape[0] == len(tab) and np.all(known) and np.all(var > 0):
+            tab = Table(tab.columns + ("sn", "se", "sd"), np.column_stack([tab.data, np.sqrt(var)]))
         spec = STREAMS["position"]
     else:
         tab = _reference_table(t, msgs, kind, frames, f"{src}:{topic}")

@@ -21,6 +21,7 @@ from vanav.geometry import FRD_FLU, NED_ENU, quat_to_euler, quat_to_rot, rot_to_
 from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
+from vanav.streams import REFERENCE_SIGMA_COLUMNS
 
 __all__ = ["write_bag", "write_odometry", "bag_path", "BAG_FORMATS"]
 
@@ -260,16 +261,20 @@ def _write_rtk(w, ds, ref) -> None:
     mu0, l0, h0 = ds.suite.site.origin_rad()
     llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
     eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
+    n = len(ref)
+    # the accuracies the INS reports: the reference's own sn..syaw, else a survey-grade RTK INS's
+    acc_p, acc_v, acc_a = (ref[list(g)] if g[0] in ref else np.broadcast_to(d, (n, 3)) for g, d in
+                           zip(REFERENCE_SIGMA_COLUMNS, ([0.04, 0.04, 0.1], [0.03] * 3, np.radians([0.05, 0.05, 0.2]))))
     for i, row in enumerate(ref.data):
         t_ns = _ns(row[0], t0)
         us = np.uint32((t_ns // 1000) % (2**32))
         w.write(topics.rtk_nav, "sbg_driver/msg/SbgEkfNav", Nav(
             header=w.header(t_ns, "sbg", topics.rtk_nav), time_stamp=us, velocity=_vec3(w, row[4:7]),
-            velocity_accuracy=_vec3(w, [0.03] * 3), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
-            undulation=np.float32(0.0), position_accuracy=_vec3(w, [0.04, 0.04, 0.1]), status=Stat(solution_mode=4, **flags)), t_ns)
+            velocity_accuracy=_vec3(w, acc_v[i]), position=_vec3(w, [math.degrees(llh[i, 0]), math.degrees(llh[i, 1]), llh[i, 2]]),
+            undulation=np.float32(0.0), position_accuracy=_vec3(w, acc_p[i]), status=Stat(solution_mode=4, **flags)), t_ns)
         w.write(topics.rtk_euler, "sbg_driver/msg/SbgEkfEuler", Eul(
             header=w.header(t_ns, "sbg", topics.rtk_euler), time_stamp=us, angle=_vec3(w, eul[i]),
-            accuracy=_vec3(w, np.radians([0.05, 0.05, 0.2])), status=Stat(solution_mode=4, **flags)), t_ns)
+            accuracy=_vec3(w, acc_a[i]), status=Stat(solution_mode=4, **flags)), t_ns)
 
 
 def _write_images(bw, ds, images) -> None:

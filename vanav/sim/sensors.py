@@ -25,7 +25,7 @@ import numpy as np
 
 from vanav.earth import ned_to_llh
 from vanav.geometry import euler_to_rot, quat_to_euler, rot_to_quat, so3_exp
-from vanav.streams import TAG_COV_COLUMNS, Table
+from vanav.streams import REFERENCE_SIGMA_COLUMNS, TAG_COV_COLUMNS, Table
 from vanav.models import DvlModel, ImuModel, TagBundleModel, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory
@@ -225,14 +225,17 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
 
 
 def simulate_rtk(traj, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
-    """The RTK INS reference as recorded: 50 Hz, centimetre position noise, 0.2 deg heading."""
+    """The RTK INS reference as recorded: 50 Hz, centimetre position noise, 0.2 deg heading, with
+    the 1-sigma accuracies it reports (``sn..syaw``: its noise is exactly that)."""
     t = np.arange(0.0, duration, 1.0 / st.rtk_rate_hz)
     s = traj.sample(t)
     p = s.p + rng.normal(0.0, 1.0, s.p.shape) * np.array([st.rtk_sigma_h_m, st.rtk_sigma_h_m, st.rtk_sigma_v_m])
     v = s.v + rng.normal(0.0, st.rtk_sigma_vel_m_s, s.v.shape)
     eul = s.euler + rng.normal(0.0, 1.0, s.euler.shape) * np.asarray(st.rtk_sigma_att_rad)
     q = rot_to_quat(euler_to_rot(eul[:, 0], eul[:, 1], eul[:, 2]))
-    return Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"), np.column_stack([t, p, v, q]))
+    sig = np.r_[st.rtk_sigma_h_m, st.rtk_sigma_h_m, st.rtk_sigma_v_m, [st.rtk_sigma_vel_m_s] * 3, st.rtk_sigma_att_rad]
+    cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz") + sum(REFERENCE_SIGMA_COLUMNS, ())
+    return Table(cols, np.column_stack([t, p, v, q, np.broadcast_to(sig, (t.size, 9))]))  # with its reported accuracy
 
 
 def simulate_gnss(traj, suite: Suite, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
