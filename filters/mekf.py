@@ -62,7 +62,7 @@ class MekfConfig:
     reset_on_recovery: bool | None = None
     dr_accel_psd: float = 0.01
     gates: dict = field(default_factory=dict)
-    gravity_aid: str = "with-absolute"
+    gravity_aid: str = "never"  # the paper's "with-absolute" adds nothing at its sigma (benchmarks/README.md)
     gravity_sigma: float = 0.05
     heading_gradient: str = "exact"
     use_front_end_cov: bool = True
@@ -97,8 +97,10 @@ class MekfConfig:
 
     @classmethod
     def paper(cls, **changes) -> "MekfConfig":
-        """The paper's filter: frozen dead-reckoning covariance with reset, eq. (27), no gates."""
-        base = dict(dead_reckoning="freeze", reset_on_recovery=True, heading_gradient="paper", use_front_end_cov=False)
+        """The paper's filter: frozen dead-reckoning covariance with reset, eq. (27), the gravity
+        reference stacked with the absolute aids, no gates."""
+        base = dict(dead_reckoning="freeze", reset_on_recovery=True, heading_gradient="paper", use_front_end_cov=False,
+                    gravity_aid="with-absolute")
         base.update(changes)
         return cls(**base)
 

@@ -382,3 +382,29 @@ def test_a_non_finite_measurement_is_rejected_and_counted_not_fused():
     assert np.all(np.isfinite(m.x)) and np.all(np.isfinite(m.P))
     assert m.rejected == {bad.name: 1}
     assert m.posterior_P[3, 3] < P_before[3, 3]  # the finite DVL sample was still used
+
+
+def test_the_gravity_reference_is_off_by_default_because_at_its_sigma_it_adds_nothing():
+    """Why ``[mekf] gravity_aid`` defaults to "never" (the paper stacks it with every absolute aid):
+    on exp2 with a 4-deg initial tilt error, the DVL's velocity alone brings roll and pitch back,
+    and the paper's gravity reference changes neither the position nor the attitude; its NIS is
+    about 0.01 against 3 -- its 1-sigma, wide enough for an accelerating vehicle, is over ten times
+    what the residual shows on a boat -- so it claims information it does not deliver."""
+    import dataclasses
+
+    ds = vanav.simulate("exp2", seed=0)
+    ini = ds.suite.initial_state
+    tilted = dataclasses.replace(ini, rpy_deg=(ini.rpy_deg[0] + 4.0, ini.rpy_deg[1] - 4.0, ini.rpy_deg[2]),
+                                 sigma_rpy_deg=(5.0, 5.0, ini.sigma_rpy_deg[2]))
+    ds = dataclasses.replace(ds, suite=ds.suite.replace(initial_state=tilted))
+    assert MekfConfig().gravity_aid == "never" and MekfConfig.paper().gravity_aid == "with-absolute"
+    off, on = vanav.run(ds), vanav.run(ds, config=MekfConfig(gravity_aid="with-absolute"))
+    assert "gravity" not in off.nis and 0.0 < on.nis["gravity"].value.mean() < 0.05
+    k = np.searchsorted(off.t, ds.truth.t[ds.truth.t > 10.0])
+    q_true = ds.truth[["qw", "qx", "qy", "qz"]][ds.truth.t > 10.0]
+    for tr in (off, on):  # roll and pitch recovered by the DVL within 10 s, with or without it
+        e = np.degrees(np.abs(g.quat_to_euler(tr.q[k])[:, :2] - g.quat_to_euler(q_true)[:, :2]))
+        assert np.percentile(e, 95) < 0.3
+    a, b = vanav.evaluate(off, ds.truth).metrics, vanav.evaluate(on, ds.truth).metrics
+    assert abs(a["pos_rmse_m"] - b["pos_rmse_m"]) < 1e-3 and abs(a["yaw_rmse_deg"] - b["yaw_rmse_deg"]) < 1e-3
+    assert np.max(np.abs(off.q[k] - on.q[k])) < 1e-3
