@@ -5,6 +5,11 @@ several seeds: RMSE, 95th percentile and maximum of the horizontal error, headin
 maximum, mean NEES (position + attitude, 6 dof). Writes e_p / e_psi / NEES figures of seed 0.
 
     python benchmarks/bench_scenarios.py [--seeds 5] [-o bench-out]
+    python benchmarks/bench_scenarios.py --dead-reckoning --seeds 10
+
+``--dead-reckoning``: the nearest-neighbour DVL hold (Algorithm 2) against the paper's proposed
+constant-acceleration model (``[mekf] dead_reckoning``), same seeds: RMSE, drift, mean NEES and
+its share in band.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import vanav
+from vanav.filters import MekfConfig
 from vanav.plots import error_figure
 
 SCENARIOS = ("exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout")
@@ -24,7 +30,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("-o", "--output", default="bench-out")
+    ap.add_argument("--dead-reckoning", action="store_true", help="compare the DVL hold and constant acceleration")
     args = ap.parse_args()
+    if args.dead_reckoning:
+        return dead_reckoning(args.seeds)
     out = Path(args.output)
     keys = ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg", "nees_mean")
     print(f"MEKF on the simulated scenarios, mean over {args.seeds} seeds (min..max)")
@@ -43,6 +52,23 @@ def main():
         cells = [f"{m:.3f} ({lo:.2f}..{hi:.2f})" for m, lo, hi in zip(a.mean(0), a.min(0), a.max(0))]
         print(f"| {name} | " + " | ".join(cells) + " |")
     print(f"figures in {out}/")
+
+
+def dead_reckoning(seeds: int) -> None:
+    keys = ("pos_rmse_m", "pos_max_m", "drift_pct", "nees_mean", "nees_in_band")
+    print(f"MEKF dead reckoning: DVL hold vs constant acceleration, mean over {seeds} seeds (same seeds)")
+    print("| scenario | dead_reckoning | RMSE e_p [m] | max e_p [m] | drift [%] | mean NEES | NEES in band |")
+    print("|---|---|---|---|---|---|---|")
+    for name in ("exp1-s1", "exp1-s2", "exp1-s3", "exp2-dropout"):
+        rows = {dr: [] for dr in ("propagate", "constant-acceleration")}
+        for seed in range(seeds):
+            ds = vanav.simulate(name, seed=seed)
+            for dr, acc in rows.items():
+                m = vanav.evaluate(vanav.run(ds, config=MekfConfig(dead_reckoning=dr)), ds.truth).metrics
+                acc.append([m[k] for k in keys])
+        for dr, acc in rows.items():
+            a = np.mean(acc, axis=0)
+            print(f"| {name} | {dr} | {a[0]:.3f} | {a[1]:.3f} | {a[2]:.2f} | {a[3]:.2f} | {100 * a[4]:.0f}% |", flush=True)
 
 
 if __name__ == "__main__":

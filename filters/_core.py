@@ -15,6 +15,13 @@ Modes (``st[0]``): 0 = INS (accelerometer-driven, eqs. (29)-(33), covariance pro
 1 = DVL dead reckoning (Algorithm 2 lines 24-26: position from the held DVL body velocity
 rotated by the gyro-driven attitude). In dead reckoning the velocity slot of the error state
 holds the error of the held body velocity ``dvb`` (see ``_dr_predict``).
+
+The held velocity (``vhold``, :data:`N_HOLD` numbers): the body velocity in use ``[0:3]``; with
+the constant-acceleration model (``DR_CONST_ACCEL``, the paper's proposal) also the body
+acceleration ``[3:6]`` -- the differences of consecutive pings, exponentially smoothed
+(:data:`CA_SMOOTHING`: one ping's difference alone is too noisy to extrapolate) -- the last
+ping's velocity ``[6:9]`` and the variance of that acceleration per axis ``[9:12]``; the
+velocity is extrapolated up to :data:`CA_HORIZON_S` after a ping, then held.
 """
 
 from __future__ import annotations
@@ -32,10 +39,16 @@ from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, 
 C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG = range(9)
 N_CFG = 9
 # st indices
-S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS = range(6)
-N_ST = 6
-# dead-reckoning covariance modes
-DR_OFF, DR_PROPAGATE, DR_FREEZE = 0, 1, 2
+S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU = range(7)
+N_ST = 7
+N_HOLD = 12
+# dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
+# propagated with the constant-acceleration velocity
+DR_OFF, DR_PROPAGATE, DR_FREEZE, DR_CONST_ACCEL = 0, 1, 2, 3
+#: constant acceleration: pings further apart give no acceleration; extrapolation ends this long after a ping
+CA_MAX_PING_GAP_S = 1.0
+CA_HORIZON_S = 1.0
+CA_SMOOTHING = 0.2  # weight of the newest ping difference: a time constant of about five pings
 # event status
 EV_UNUSED, EV_ACCEPTED, EV_GATED, EV_HOLD = 0, 1, 2, 3
 
@@ -266,7 +279,7 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf):
+def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
     ``p <- p + h R(q) v_hold``, ``v <- R(q) v_hold``, ``q`` by the gyro. Error model
@@ -277,9 +290,14 @@ def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf):
 
     So A: (p,v) = R, (p,th) = -R S(v_hold), (th,th) = -S(w), (th,bg) = -I and the bias decays;
     A^2: (p,th) = R S(v_hold) S(w), (p,bg) = R S(v_hold), (th,th) = S(w)^2, (th,bg) = S(w) + I/Tg.
+
+    Constant acceleration: ``v_hold <- v_hold + h a`` while ``tau`` (the time since the ping) is
+    within :data:`CA_HORIZON_S`, and the velocity slot grows by ``var(a) ((tau + h)^2 - tau^2)``:
+    the extrapolation's error ``da tau`` (``var(a)``: two pings' noise over their spacing squared,
+    times the smoothing's ``alpha / (2 - alpha)``).
     """
     R, Sw, Sw2 = blk[INS_R], blk[INS_SW], blk[INS_SW2]
-    if cfg[C_DR_MODE] == DR_PROPAGATE:
+    if cfg[C_DR_MODE] == DR_PROPAGATE or cfg[C_DR_MODE] == DR_CONST_ACCEL:
         G = ws3[W3_G:W3_G + W3_NG]
         RSv = ws3[W3_TMP]
         for i in range(3):  # R S(v_hold), column by column
@@ -302,6 +320,12 @@ def _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
     for i in range(3):
         x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
+    if cfg[C_DR_MODE] == DR_CONST_ACCEL and st[S_TAU] + h <= CA_HORIZON_S:
+        tau = st[S_TAU]
+        for i in range(3):
+            vhold[i] += h * vhold[3 + i]
+            P[3 + i, 3 + i] += vhold[9 + i] * ((tau + h) ** 2 - tau * tau)
+    st[S_TAU] += h
     w = fw[1]
     quat_retract_into(x, w[0] * h, w[1] * h, w[2] * h)
     Rn = ws3[W3_TMP]
@@ -315,7 +339,7 @@ def _dr_to_ins(P, R, vhold):
     """Map the velocity slot from ``dvb`` to the NED error ``dv_n = R dvb - R S(v_hold) dtheta``."""
     T = np.eye(15)
     T[3:6, 3:6] = R
-    T[3:6, 9:12] = -R @ skew(vhold)
+    T[3:6, 9:12] = -R @ skew(vhold[0:3])
     P[:, :] = (T @ P) @ np.ascontiguousarray(T.T)
 
 
@@ -349,7 +373,7 @@ def velocity_cov_ned(P, x, vhold, mode):
         return P[3:6, 3:6].copy()
     # dv_n = R dvb - R S(v_hold) dtheta: T = [R, -R S(v_hold)] on the (dvb, dtheta) columns
     R = quat_to_rot(x[9:13])
-    RS = mm3(R, skew(vhold))
+    RS = mm3(R, skew(vhold[0:3]))
     T = np.empty((3, 6))
     for i in range(3):
         for j in range(3):
@@ -507,7 +531,7 @@ def predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf):
         if st[S_MODE] == 0.0:
             _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf)
         else:
-            _dr_predict(x, P, blk, fw, vhold, h, Qc, q_scale, cfg, ws3, wsf)
+            _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -559,9 +583,20 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
     # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l
     for j in range(j0, j1):
         if ev_typ[j] == AID_DVL:
-            vhold[:] = dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j])
+            v_new = dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j])
+            if cfg[C_DR_MODE] == DR_CONST_ACCEL:  # the acceleration: smoothed differences of the pings
+                dtp = t - st[S_HOLD_T]
+                ok = st[S_HAVE_DVL] == 1.0 and 0.0 < dtp <= CA_MAX_PING_GAP_S
+                Rb = _rotate_cov(ev_Rd[j], ev_R[j])
+                for i in range(3):
+                    a_new = (v_new[i] - vhold[6 + i]) / dtp if ok else 0.0
+                    vhold[3 + i] = vhold[3 + i] + CA_SMOOTHING * (a_new - vhold[3 + i]) if ok else 0.0
+                    vhold[9 + i] = CA_SMOOTHING / (2.0 - CA_SMOOTHING) * 2.0 * Rb[i, i] / (dtp * dtp) if ok else 0.0
+                    vhold[6 + i] = v_new[i]
+            vhold[0:3] = v_new
             st[S_HAVE_DVL] = 1.0
             st[S_HOLD_T] = t
+            st[S_TAU] = 0.0
     if enter_dropout(st, t, cfg, any_abs):
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
@@ -641,7 +676,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
                 ev_status[j] = EV_HOLD
-                if cfg[C_DR_MODE] == DR_PROPAGATE:
+                if cfg[C_DR_MODE] == DR_PROPAGATE or cfg[C_DR_MODE] == DR_CONST_ACCEL:
                     _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
 
 

@@ -46,7 +46,8 @@ __all__ = ["Mekf", "MekfConfig", "MODE_NAMES"]
 #: the compiled core's mode codes (``S_MODE``) as the trajectory's labels of :data:`vanav.measurements.MODES`
 MODE_NAMES = ("ins", "dead-reckoning")
 assert set(MODE_NAMES) <= set(MODES)
-_DR = {"off": core.DR_OFF, "propagate": core.DR_PROPAGATE, "freeze": core.DR_FREEZE}
+_DR = {"off": core.DR_OFF, "propagate": core.DR_PROPAGATE, "freeze": core.DR_FREEZE,
+       "constant-acceleration": core.DR_CONST_ACCEL}
 
 
 @dataclass(frozen=True)
@@ -177,7 +178,7 @@ class Mekf:
         self.g = float(gravity(latitude_rad))
         self.cfg = MekfConfig.mark_diagonal(self.config.cfg_array(t_acc_s, t_gyro_s, self.g, Q_psd is not None), self.Q)
         self.t = float(t0)
-        self.vhold = np.zeros(3)
+        self.vhold = np.zeros(core.N_HOLD)
         self.st = np.zeros(core.N_ST)
         self.st[core.S_LAST_ABS] = self.t
         self.posterior_x = self.x.copy()

@@ -68,7 +68,7 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     P0 = initial_covariance(ds.suite.initial_state)
     x = x0.astype(float).copy()
     P = P0.copy()
-    vhold = np.zeros(3)
+    vhold = np.zeros(core.N_HOLD)
     st = np.zeros(core.N_ST)
     t = t_imu[k0:]
     st[core.S_LAST_ABS] = t[0]

@@ -408,3 +408,30 @@ def test_the_gravity_reference_is_off_by_default_because_at_its_sigma_it_adds_no
     a, b = vanav.evaluate(off, ds.truth).metrics, vanav.evaluate(on, ds.truth).metrics
     assert abs(a["pos_rmse_m"] - b["pos_rmse_m"]) < 1e-3 and abs(a["yaw_rmse_deg"] - b["yaw_rmse_deg"]) < 1e-3
     assert np.max(np.abs(off.q[k] - on.q[k])) < 1e-3
+
+
+@pytest.mark.parametrize("dr", ["propagate", "constant-acceleration"])
+def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_ping(dr):
+    """A level vehicle accelerating at 0.2 m/s^2 along north for 20 s, exact IMU and 5-Hz DVL,
+    no absolute aid: the nearest-neighbour hold (Algorithm 2) falls behind by ``a dt^2 / 2``
+    each ping interval -- 0.004 m, 0.38 m after 95 intervals -- while the paper's proposed
+    constant-acceleration model extrapolates the last two pings and follows the truth."""
+    a, v0, rate, dt_ping = 0.2, 0.5, 250.0, 0.2
+    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig(dead_reckoning=dr))
+    h = 1.0 / rate
+    n = int(20.0 * rate)
+    every = int(round(dt_ping * rate))
+    for k in range(n):
+        t = k * h
+        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if k % every == 0 else []
+        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
+    t_end = n * h
+    err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+    assert m.mode == "dead-reckoning"
+    if dr == "propagate":
+        lag = 0.5 * a * dt_ping**2 * (t_end - 1.0) / dt_ping  # from the entry into dead reckoning at 1 s
+        assert err == pytest.approx(lag, rel=0.1)
+    else:
+        assert abs(err) < 0.02
+    assert abs(m.p[1]) < 1e-9 and m.P[0, 0] > 0.0
