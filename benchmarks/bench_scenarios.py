@@ -10,6 +10,14 @@ maximum, mean NEES (position + attitude, 6 dof). Writes e_p / e_psi / NEES figur
 ``--dead-reckoning``: the nearest-neighbour DVL hold (Algorithm 2) against the paper's proposed
 constant-acceleration model (``[mekf] dead_reckoning``), same seeds: RMSE, drift, mean NEES and
 its share in band.
+
+``--dvl-only``: DVL-only missions (exp1-s3) started with a 0.02 rad/s gyro-bias sigma, with the
+simulator's gyro biases (1e-4 rad/s) and with large ones (5e-3 rad/s): roll/pitch error and the
+NEES of attitude and gyro bias (3 dof each) under the dead-reckoning rules -- dead reckoning
+once the biases are known (``dr_max_gyro_bias_sigma``, the default), at once (the former rule),
+and never (``dead_reckoning = "off"``: the DVL always fused).
+
+    python benchmarks/bench_scenarios.py --dvl-only --seeds 5
 """
 
 from __future__ import annotations
@@ -31,9 +39,12 @@ def main():
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("-o", "--output", default="bench-out")
     ap.add_argument("--dead-reckoning", action="store_true", help="compare the DVL hold and constant acceleration")
+    ap.add_argument("--dvl-only", action="store_true", help="attitude and bias on DVL-only missions, per rule")
     args = ap.parse_args()
     if args.dead_reckoning:
         return dead_reckoning(args.seeds)
+    if args.dvl_only:
+        return dvl_only(args.seeds)
     out = Path(args.output)
     keys = ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg", "nees_mean")
     print(f"MEKF on the simulated scenarios, mean over {args.seeds} seeds (min..max)")
@@ -69,6 +80,61 @@ def dead_reckoning(seeds: int) -> None:
         for dr, acc in rows.items():
             a = np.mean(acc, axis=0)
             print(f"| {name} | {dr} | {a[0]:.3f} | {a[1]:.3f} | {a[2]:.2f} | {a[3]:.2f} | {100 * a[4]:.0f}% |", flush=True)
+
+
+def _stream(ds, cfg, every: int = 250):
+    """The streaming MEKF (its full covariance, biases included): ``(t, x, P, mode)`` every ``every`` samples."""
+    from vanav.filters import Mekf, initial_state, schedule_aids
+    from vanav.models import ImuModel
+
+    imu = ImuModel.from_config(ds.suite.imu)
+    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, _ = initial_state(ds, None, f_b)
+    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
+    by_k: dict = {}
+    for k, aid in items:
+        by_k.setdefault(k, []).append(aid)
+    m = Mekf.from_suite(ds.suite, x0, config=cfg, t0=ds.imu.t[k0])
+    t, out = ds.imu.t, []
+    for k in range(k0, t.size - 1):
+        m.step(f_b[k], w_b[k], t[k + 1] - t[k], by_k.get(k, []))
+        if k % every == 0:
+            out.append((t[k], m.posterior_x.copy(), m.posterior_P.copy(), m.mode))
+    return out
+
+
+def dvl_only(seeds: int) -> None:
+    import dataclasses
+
+    from vanav import geometry as g
+    from vanav.sim import SensorSettings
+
+    rules = {"bias known (default)": MekfConfig(), "at once (former)": MekfConfig(dr_max_gyro_bias_sigma=10.0),
+             "never (off)": MekfConfig(dead_reckoning="off")}
+    print(f"DVL-only exp1-s3, gyro-bias sigma 0.02 rad/s at the start, mean over {seeds} seeds")
+    print("| true gyro biases | dead reckoning | max roll/pitch error [deg] | attitude NEES (3) | gyro-bias NEES (3) | time dead reckoning |")
+    print("|---|---|---|---|---|---|")
+    for b0 in (1e-4, 5e-3):
+        rows = {r: [] for r in rules}
+        for seed in range(seeds):
+            ds = vanav.simulate("exp1-s3", seed=seed, settings=SensorSettings(gyro_bias0_sigma=b0))
+            ini = ds.suite.initial_state
+            ds = dataclasses.replace(ds, suite=ds.suite.replace(initial_state=dataclasses.replace(ini, sigma_b_gyro=0.02)))
+            tr = ds.truth
+            for rule, cfg in rules.items():
+                res = _stream(ds, cfg)
+                i = np.clip(np.searchsorted(tr.t, [r[0] for r in res]), 0, len(tr) - 1)
+                X, P = np.array([r[1] for r in res]), np.array([r[2] for r in res])
+                q = tr[["qw", "qx", "qy", "qz"]][i]
+                rp = np.degrees(np.abs(g.quat_to_euler(X[:, 9:13]) - g.quat_to_euler(q)))[:, :2].max()
+                dth = g.quat_log(g.quat_mul(g.quat_conj(X[:, 9:13]), q))
+                eb = tr[["bgx", "bgy", "bgz"]][i] - X[:, 13:16]
+                na = np.einsum("ni,ni->n", dth, np.linalg.solve(P[:, 9:12, 9:12], dth[..., None])[..., 0]).mean()
+                nb = np.einsum("ni,ni->n", eb, np.linalg.solve(P[:, 12:15, 12:15], eb[..., None])[..., 0]).mean()
+                rows[rule].append((rp, na, nb, np.mean([r[3] == "dead-reckoning" for r in res])))
+        for rule, v in rows.items():
+            a = np.mean(v, axis=0)
+            print(f"| {b0:g} rad/s | {rule} | {a[0]:.2f} | {a[1]:.1f} | {a[2]:.1f} | {100 * a[3]:.0f}% |", flush=True)
 
 
 if __name__ == "__main__":

@@ -36,11 +36,12 @@ from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, 
                                   quat_retract_into, quat_to_rot, quat_to_rot_into, skew)
 
 # cfg indices
-C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG = range(9)
-N_CFG = 9
+C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG, \
+    C_DVL_SCALE_VAR, C_DVL_MIS_VAR, C_DR_MAX_BG_VAR, C_BIAS_DECAY = range(13)
+N_CFG = 13
 # st indices
-S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU = range(7)
-N_ST = 7
+S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU, S_SINCE_ABS = range(8)
+N_ST = 8
 N_HOLD = 12
 # dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
 # propagated with the constant-acceleration velocity
@@ -276,6 +277,35 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
     _propagate_cov(P, G, _decay(h, t_acc), _decay(h, t_gyro), wsf, PATTERN_INS)
     _noise(P, R, Qc, q_scale, h, True, cfg[C_Q_DIAG] == 1.0)
     ins_mechanise_into(x, R, fw[0], fw[1], h, cfg[C_G])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _dvl_calibration_noise(P, R, vb, st, h, cfg):
+    """The position's share of the DVL's unestimated calibration (``[dvl] scale_sigma``,
+    ``misalignment_sigma_deg``): a constant error of the body velocity, ``db = diag(s) v_b +
+    dphi x v_b``, integrates to a position error ``T db`` over the time ``T`` without an absolute
+    aid. Its variance ``T^2 R C_b R'`` (``C_b = s^2 diag(v_b^2) + m^2 (|v_b|^2 I - v_b v_b')``) is
+    added as it grows: ``2 T h R C_b R'`` a step (a consider term: its correlation with the other
+    states is not carried)."""
+    if st[S_HAVE_DVL] != 1.0 or (cfg[C_DVL_SCALE_VAR] == 0.0 and cfg[C_DVL_MIS_VAR] == 0.0):
+        return
+    T = st[S_SINCE_ABS]
+    if T > 0.0:
+        sv, mv = cfg[C_DVL_SCALE_VAR], cfg[C_DVL_MIS_VAR]
+        n2 = vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2]
+        Cb = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                Cb[i, j] = (sv * vb[i] * vb[i] + mv * n2 if i == j else 0.0) - mv * vb[i] * vb[j]
+        k = 2.0 * T * h
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for a in range(3):
+                    for b in range(3):
+                        acc += R[i, a] * Cb[a, b] * R[j, b]
+                P[i, j] += k * acc
+    st[S_SINCE_ABS] = T + h
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -528,10 +558,22 @@ def predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf):
         blk = ws3[0:INS_NBLK]
         fw = ws3[W3_FW]
         q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
+        R = blk[INS_R]
         if st[S_MODE] == 0.0:
+            vb = np.empty(3)
+            for i in range(3):
+                vb[i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5]
+            _dvl_calibration_noise(P, R, vb, st, h, cfg)
             _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf)
         else:
+            if cfg[C_DR_MODE] != DR_FREEZE:  # the paper's dead reckoning freezes the covariance
+                _dvl_calibration_noise(P, R, vhold[0:3], st, h, cfg)
             _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf)
+        if cfg[C_BIAS_DECAY] == 1.0:  # the estimates follow the biases' model, as their errors do
+            da, dg = _decay(h, cfg[C_T_ACC]), _decay(h, cfg[C_T_GYRO])
+            for i in range(3):
+                x[6 + i] *= da
+                x[13 + i] *= dg
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -548,13 +590,21 @@ def prior_blocks(x, f, w, ws3):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def enter_dropout(st, t, cfg, any_abs):
-    """Enter dead reckoning when no absolute aid came for too long and a DVL exists (the mode
-    follows sensor availability, never sample counts). True when it starts at this step."""
+def enter_dropout(st, t, cfg, any_abs, P, x, vhold):
+    """Enter dead reckoning when no absolute aid came for too long, a DVL exists and the gyro
+    biases are known well enough to hold the attitude by the gyro alone (their largest variance
+    within ``C_DR_MAX_BG_VAR``); leave it for the DVL-aided INS (the DVL fused in the error
+    state, so that attitude and biases stay observable) when that variance has grown past four
+    times the limit. The mode follows sensor availability and the covariance, never sample
+    counts. True when dead reckoning starts at this step."""
+    bg = max(P[12, 12], max(P[13, 13], P[14, 14]))
     if (st[S_MODE] == 0.0 and cfg[C_DR_MODE] != DR_OFF and st[S_HAVE_DVL] == 1.0 and not any_abs
-            and t - st[S_LAST_ABS] > cfg[C_DROPOUT_AFTER]):
+            and t - st[S_LAST_ABS] > cfg[C_DROPOUT_AFTER] and bg <= cfg[C_DR_MAX_BG_VAR]):
         st[S_MODE] = 1.0
         return True
+    if st[S_MODE] == 1.0 and cfg[C_DR_MODE] != DR_FREEZE and bg > 4.0 * cfg[C_DR_MAX_BG_VAR]:
+        _dr_to_ins(P, quat_to_rot(x[9:13]), vhold)
+        st[S_MODE] = 0.0
     return False
 
 
@@ -597,7 +647,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             st[S_HAVE_DVL] = 1.0
             st[S_HOLD_T] = t
             st[S_TAU] = 0.0
-    if enter_dropout(st, t, cfg, any_abs):
+    if enter_dropout(st, t, cfg, any_abs, P, x, vhold):
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
                 _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
@@ -642,6 +692,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             keep[o:o + d] = True
             if ev_abs[j]:
                 st[S_LAST_ABS] = t
+                st[S_SINCE_ABS] = 0.0
         m = int(np.sum(keep))
         if m > 0:
             if m == ma:
@@ -710,7 +761,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
                         ev_abs, ev_gate, j, j1, ev_nis, ev_status, ws15, ws3, wsf)
         else:  # what update_core does without aids (its long argument list costs per call)
             prior_blocks(x, f[k], w[k], ws3)
-            enter_dropout(st, t[k], cfg, False)
+            enter_dropout(st, t[k], cfg, False, P, x, vhold)
         mode = int(st[S_MODE])
         out_x[k] = x
         out_mode[k] = mode
@@ -719,7 +770,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
         predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         for s in range(1, nsub):
             prior_blocks(x, f[k], w[k], ws3)
-            enter_dropout(st, t[k] + s * hs, cfg, False)
+            enter_dropout(st, t[k] + s * hs, cfg, False, P, x, vhold)
             predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         j = j1
     return gaps

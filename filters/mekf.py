@@ -35,6 +35,7 @@ from vanav.earth import gravity
 from vanav.errors import InputError
 from vanav.measurements import AID_STREAMS, MODES, SENSORS, Events
 from vanav.models import ImuModel, NavState
+from vanav.models.dvl import calibration_sigmas as dvl_calibration_sigmas
 from vanav.runstats import NisLog
 from vanav.stats import chi2_ppf
 from vanav.suite import InitialStateConfig, Suite, check_settings, extension_table
@@ -62,6 +63,8 @@ class MekfConfig:
     dead_reckoning: str = "propagate"
     reset_on_recovery: bool | None = None
     dr_accel_psd: float = 0.01
+    dr_max_gyro_bias_sigma: float = 0.001
+    bias_decay: bool = True
     gates: dict = field(default_factory=dict)
     gravity_aid: str = "never"  # the paper's "with-absolute" adds nothing at its sigma (benchmarks/README.md)
     gravity_sigma: float = 0.05
@@ -76,11 +79,11 @@ class MekfConfig:
     record_nis: bool = False
 
     def __post_init__(self):
-        check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "gravity_sigma": (0.0, 10.0),
+        check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "dr_max_gyro_bias_sigma": (0.0, 10.0), "gravity_sigma": (0.0, 10.0),
                                       "max_imu_dt_s": (0.0, 10.0), "late_window_s": (0.0, 3600.0),
                                       "gap_accel_psd": (0.0, 1e3), "gap_gyro_psd": (0.0, 10.0),
                                       "nis_window": (1, 10_000_000)},
-                       positive=("gravity_sigma", "max_imu_dt_s"))
+                       positive=("gravity_sigma", "max_imu_dt_s", "dr_max_gyro_bias_sigma"))
         if self.dead_reckoning not in _DR:
             raise InputError(f"[mekf] dead_reckoning: {self.dead_reckoning!r} is not one of {', '.join(_DR)}")
         if self.gravity_aid not in ("with-absolute", "always", "never"):
@@ -99,9 +102,10 @@ class MekfConfig:
     @classmethod
     def paper(cls, **changes) -> "MekfConfig":
         """The paper's filter: frozen dead-reckoning covariance with reset, eq. (27), the gravity
-        reference stacked with the absolute aids, no gates."""
+        reference stacked with the absolute aids, bias estimates held between updates (as MSS
+        holds them), no gates."""
         base = dict(dead_reckoning="freeze", reset_on_recovery=True, heading_gradient="paper", use_front_end_cov=False,
-                    gravity_aid="with-absolute")
+                    gravity_aid="with-absolute", bias_decay=False)
         base.update(changes)
         return cls(**base)
 
@@ -113,12 +117,19 @@ class MekfConfig:
     def resets(self) -> bool:
         return self.dead_reckoning == "freeze" if self.reset_on_recovery is None else bool(self.reset_on_recovery)
 
-    def cfg_array(self, t_acc_s: float, t_gyro_s: float, g: float, q_is_psd: bool) -> np.ndarray:
+    def cfg_array(self, t_acc_s: float, t_gyro_s: float, g: float, q_is_psd: bool,
+                  dvl_calibration: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """The compiled core's settings; ``dvl_calibration``: the DVL's unestimated scale and
+        misalignment 1-sigma (``[dvl] scale_sigma``, ``misalignment_sigma_deg`` in radians)."""
         cfg = np.zeros(core.N_CFG)
+        cfg[core.C_DVL_SCALE_VAR] = float(dvl_calibration[0]) ** 2
+        cfg[core.C_DVL_MIS_VAR] = float(dvl_calibration[1]) ** 2
         cfg[core.C_DROPOUT_AFTER] = self.dropout_after_s
         cfg[core.C_DR_MODE] = _DR[self.dead_reckoning]
         cfg[core.C_RESET] = 1.0 if self.resets else 0.0
         cfg[core.C_DR_ACCEL_PSD] = self.dr_accel_psd
+        cfg[core.C_DR_MAX_BG_VAR] = self.dr_max_gyro_bias_sigma ** 2
+        cfg[core.C_BIAS_DECAY] = 1.0 if self.bias_decay else 0.0
         cfg[core.C_Q_IS_PSD] = 1.0 if q_is_psd else 0.0
         cfg[core.C_T_ACC] = t_acc_s
         cfg[core.C_T_GYRO] = t_gyro_s
@@ -166,7 +177,7 @@ class Mekf:
 
     def __init__(self, x0, P0, Qd=None, t_acc_s: float = 1000.0, t_gyro_s: float = 1000.0,
                  latitude_rad: float = math.radians(63.4396), config: MekfConfig | None = None,
-                 Q_psd=None, t0: float = 0.0):
+                 Q_psd=None, t0: float = 0.0, dvl_calibration: tuple[float, float] = (0.0, 0.0)):
         if (Qd is None) == (Q_psd is None):
             raise ValueError("Mekf: give exactly one of Qd (discrete) or Q_psd (continuous)")
         self.x = np.array(x0, dtype=float).reshape(16)
@@ -176,7 +187,8 @@ class Mekf:
         self.Q = np.array(Qd if Qd is not None else Q_psd, dtype=float).reshape(12, 12)
         self.config = config or MekfConfig()
         self.g = float(gravity(latitude_rad))
-        self.cfg = MekfConfig.mark_diagonal(self.config.cfg_array(t_acc_s, t_gyro_s, self.g, Q_psd is not None), self.Q)
+        self.cfg = MekfConfig.mark_diagonal(self.config.cfg_array(t_acc_s, t_gyro_s, self.g, Q_psd is not None,
+                                                                  dvl_calibration), self.Q)
         self.t = float(t0)
         self.vhold = np.zeros(core.N_HOLD)
         self.st = np.zeros(core.N_ST)
@@ -197,7 +209,8 @@ class Mekf:
         imu = ImuModel.from_config(suite.imu)
         P0 = initial_covariance(suite.initial_state) if P0 is None else P0
         return cls(x0, P0, t_acc_s=imu.t_acc_s, t_gyro_s=imu.t_gyro_s, latitude_rad=suite.site.latitude_rad,
-                   config=config or MekfConfig.from_suite(suite), Q_psd=imu.Q_continuous(), t0=t0)
+                   config=config or MekfConfig.from_suite(suite), Q_psd=imu.Q_continuous(), t0=t0,
+                   dvl_calibration=dvl_calibration_sigmas(suite))
 
     # -- state ---------------------------------------------------------------------------
     p = property(lambda self: self.x[0:3])

@@ -16,6 +16,7 @@ from vanav.dataset import Dataset
 from vanav.earth import gravity
 from vanav.measurements import Events, collect_measurements, initial_state, prepare, mode_labels, tag_model
 from vanav.models import GravityAid, ImuModel
+from vanav.models.dvl import calibration_sigmas as dvl_calibration_sigmas
 from vanav.runstats import MekfStats, NisSeries
 from vanav.trajectory import Trajectory
 
@@ -72,7 +73,8 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     st = np.zeros(core.N_ST)
     t = t_imu[k0:]
     st[core.S_LAST_ABS] = t[0]
-    cfgv = MekfConfig.mark_diagonal(cfg.cfg_array(imu.t_acc_s, imu.t_gyro_s, g, True), imu.Q_continuous())
+    cfgv = MekfConfig.mark_diagonal(cfg.cfg_array(imu.t_acc_s, imu.t_gyro_s, g, True, dvl_calibration_sigmas(ds.suite)),
+                                    imu.Q_continuous())
     n = t.size
     out_x = np.empty((n, 16))
     out_sig = np.empty((n, 9))

@@ -14,7 +14,7 @@ import numpy as np
 from vanav.models.aids import DvlAid
 from vanav.suite import DvlConfig
 
-__all__ = ["DvlModel", "DVL_REJECT_REASONS", "A50_BEAMS"]
+__all__ = ["DvlModel", "DVL_REJECT_REASONS", "A50_BEAMS", "calibration_sigmas"]
 
 # Waterlinked A50: a convex Janus array of four beams 22.5 deg off the z axis, at azimuths
 # 45, 135, 225 and 315 deg; beam k measures A50_BEAMS[k] . v (v in the DVL frame).
@@ -66,3 +66,13 @@ class DvlModel:
         if altitude is not None and np.isfinite(altitude) and not (self.min_altitude_m <= altitude <= self.max_altitude_m):
             return "altitude"
         return None
+
+
+def calibration_sigmas(suite) -> tuple[float, float]:
+    """``(scale, misalignment [rad])`` 1-sigma of the DVL's residual calibration (``[dvl]
+    scale_sigma``, ``misalignment_sigma_deg``; zeros without a ``[dvl]`` section): what the
+    graphs estimate and the MEKF carries as a consider term on the position."""
+    dv = getattr(suite, "dvl", None)
+    if dv is None:
+        return (0.0, 0.0)
+    return (float(dv.scale_sigma), math.radians(float(dv.misalignment_sigma_deg)))
