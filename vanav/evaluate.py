@@ -21,6 +21,10 @@ a frame of their own; ``"se3"``: evo's Umeyama alignment):
 
 Against a reference with reported accuracies, the path length behind the drift figures is taken
 along its positions one second apart, so that its noise does not lengthen the path.
+
+The protection level's honesty: ``hpl_exceeded``, the share of samples whose horizontal error
+``e_p`` exceeds ``hpl95_m`` (:mod:`vanav.integrity`; with the reference's own horizontal
+covariance added, as in the NEES). An honest bound is exceeded in 5 % of the samples.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vanav.errors import InputError
+from vanav.integrity import hpl95
 from vanav.geometry import quat_conj, quat_log, quat_mul, quat_to_euler, rot_to_quat, ssa
 from vanav.streams import REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS, Table
 from vanav.stats import chi2_ppf
@@ -77,6 +82,9 @@ class Report:
                          f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band{skipped}")
             if m.get("reference_cov"):
                 lines.append(f"  (the NEES with the reference's reported covariance added: {m['reference_cov']})")
+            if np.isfinite(m.get("hpl_exceeded", np.nan)):
+                lines.append(f"protection level hpl95_m (median {m['hpl95_median_m']:.3f} m): exceeded by the horizontal "
+                             f"error in {100 * m['hpl_exceeded']:.1f} % of the samples (5 % is honest)")
             if m.get("align", "none") != "none":
                 lines.append("  (the NEES after an alignment: the alignment's own error is not in the covariance)")
         elif m.get("has_covariance"):
@@ -317,6 +325,8 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
     got: list = []
     tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align, reference_cov, got)
     C_ref = got[0]
+    C_h = traj.horizontal_cov(k) + (C_ref[:, :2, :2] if C_ref is not None else 0.0)
+    hpl = hpl95(C_h)
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)
     nees_dof = dof if _has(reference, ("qw", "qx", "qy", "qz")) else 3
@@ -348,6 +358,8 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
             "nees_dof": nees_dof,
             "nees_in_band": float(np.mean((nees[finite] >= lo) & (nees[finite] <= hi))) if np.any(finite) else float("nan"),
             "nees_skipped": int(np.sum(~finite)) if np.any(finite) else 0,
+            "hpl_exceeded": float(np.mean(e_p[np.isfinite(hpl)] > hpl[np.isfinite(hpl)])) if np.any(np.isfinite(hpl)) else float("nan"),
+            "hpl95_median_m": float(np.median(hpl[np.isfinite(hpl)])) if np.any(np.isfinite(hpl)) else float("nan"),
             "dnv_1m_95": bool(np.percentile(e_p, 95) <= 1.0),
             "align": align,
             "samples": int(tr.size),

@@ -154,7 +154,7 @@ def _quiet(fn):
 
 # -- Monte Carlo -----------------------------------------------------------------------------------
 METRICS = ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg", "vel_rmse_m_s", "nees_mean",
-           "nees_in_band")
+           "nees_in_band", "hpl_exceeded")
 
 
 @_quiet
@@ -200,6 +200,7 @@ class MonteCarloResult:
                          "rmse_max_m": float(rm.max()), "p95_mean_m": float(self.metric(b, "pos_p95_m").mean()),
                          "yaw_rmse_mean_deg": float(self.metric(b, "yaw_rmse_deg").mean()),
                          "anees_mean": float(a.mean()), "anees_in_band": float(np.mean((a >= lo) & (a <= hi))),
+                         "hpl_exceeded": float(np.mean(self.metric(b, "hpl_exceeded"))),
                          "band_lo": lo, "band_hi": hi,
                          "consistent": bool(lo <= a.mean() <= hi),
                          "run_time_mean_s": float(np.mean([r[b]["run_time_s"] for r in self.runs]))})
@@ -210,13 +211,13 @@ class MonteCarloResult:
         lines = [f"Monte Carlo: {self.scenario}, {len(self.runs)} seeds ({self.seeds[0]}..{self.seeds[-1]}); "
                  f"average NEES (6 dof) over the seeds on a 1-s grid, 95 % band [{lo:.2f}, {hi:.2f}]", "",
                  "| backend | RMSE e_p mean [m] | std | min..max | 95% e_p mean [m] | RMSE e_psi mean [deg] | "
-                 "ANEES mean | ANEES in band | consistent | run time [s] |",
-                 "|---|---|---|---|---|---|---|---|---|---|"]
+                 "ANEES mean | ANEES in band | consistent | hpl95 exceeded | run time [s] |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in self.summary_rows():
             lines.append(f"| {r['backend']} | {r['rmse_mean_m']:.4f} | {r['rmse_std_m']:.4f} | {r['rmse_min_m']:.4f}.."
                          f"{r['rmse_max_m']:.4f} | {r['p95_mean_m']:.4f} | {r['yaw_rmse_mean_deg']:.3f} | "
                          f"{r['anees_mean']:.2f} | {100 * r['anees_in_band']:.0f}% | {'yes' if r['consistent'] else 'NO'} | "
-                         f"{r['run_time_mean_s']:.2f} |")
+                         f"{100 * r['hpl_exceeded']:.1f}% | {r['run_time_mean_s']:.2f} |")
         return "\n".join(lines)
 
     def write(self, folder) -> Path:

@@ -3,11 +3,13 @@
 ``trajectory.csv`` columns (the format every backend and outside tool relies on)::
 
     t,n,e,d,vn,ve,vd,qw,qx,qy,qz,roll,pitch,yaw,bax,bay,baz,bgx,bgy,bgz,
-    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode[,cov_n_n,...,cov_rz_rz]
+    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode[,cov_n_n,...,cov_rz_rz],hpl95_m
 
 (the 1-sigma columns: NED position and velocity, body-frame attitude error), ``mode`` the
 aiding of that instant, then (when the backend has it) the 21 upper-triangle entries of the 6x6
-covariance of ``[dp_n, dtheta]``, so that a saved trajectory is evaluated exactly as in the run. ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
+covariance of ``[dp_n, dtheta]``, so that a saved trajectory is evaluated exactly as in the run,
+and last ``hpl95_m``, the horizontal protection level at 95 % (:mod:`vanav.integrity`; derived
+from the covariance, recomputed on reading). ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
 the dataset's original clock (``t0_ns``) so that evo can read it beside other tools' output.
 """
 
@@ -22,6 +24,7 @@ import numpy as np
 
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import quat_to_euler
+from vanav.integrity import hpl95
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_output_dir, record_outputs
 from vanav.streams import QUAT_NORM_TOL, TRAJECTORY_COLUMNS as CSV_COLUMNS, TRAJECTORY_COV_COLUMNS as COV_COLUMNS
@@ -116,6 +119,26 @@ class Trajectory:
     def __len__(self) -> int:
         return self.t.size
 
+    def horizontal_cov(self, rows=slice(None)) -> np.ndarray:
+        """The 2x2 covariance of the north and east position error at some rows (from the 6x6
+        covariance, else the 1-sigma columns)."""
+        if self.cov_pa is not None:
+            packed = self.cov_pa.packed[rows]
+            C = np.empty(packed.shape[:-1] + (2, 2))
+            C[..., 0, 0], C[..., 0, 1], C[..., 1, 1] = packed[..., 0], packed[..., 1], packed[..., 6]
+            C[..., 1, 0] = C[..., 0, 1]
+            return C
+        s = self.sigma[rows]
+        C = np.zeros(s.shape[:-1] + (2, 2))
+        C[..., 0, 0], C[..., 1, 1] = s[..., 0] ** 2, s[..., 1] ** 2
+        return C
+
+    @property
+    def hpl95(self) -> np.ndarray:
+        """``hpl95_m`` per row: the radius the horizontal error stays inside with 95 % probability
+        by the estimate's covariance (:func:`vanav.integrity.hpl95`)."""
+        return hpl95(self.horizontal_cov())
+
     @property
     def rpy(self) -> np.ndarray:
         return quat_to_euler(self.q)
@@ -177,18 +200,20 @@ class Trajectory:
         write_tum(tum_path, self.t[ok], self.p[ok], self.q[ok], self.t0_ns)
         cov = self.cov_pa
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ())) + "\n")
+            fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ()) + ("hpl95_m",)) + "\n")
             for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
                 sl = slice(a, a + _CHUNK)
                 num = np.column_stack([self.t[sl], self.p[sl], self.v[sl], self.q[sl], quat_to_euler(self.q[sl]),
                                        self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]])
                 cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
+                hpl = np.char.mod("%.6g", hpl95(self.horizontal_cov(sl)))
                 if cov is None:
-                    fh.writelines(",".join(row) + f",{m}\n" for row, m in zip(zip(*cols), self.mode[sl]))
+                    fh.writelines(",".join(row) + f",{m},{h}\n" for row, m, h in zip(zip(*cols), self.mode[sl], hpl))
                     continue
                 # covariances to 10 significant digits (a NEES to ~1e-9 relative)
                 tail = [",".join(r) for r in np.char.mod("%.10g", cov.packed[sl])]
-                fh.writelines(",".join(row) + f",{m},{c}\n" for row, m, c in zip(zip(*cols), self.mode[sl], tail))
+                fh.writelines(",".join(row) + f",{m},{c},{h}\n"
+                              for row, m, c, h in zip(zip(*cols), self.mode[sl], tail, hpl))
         record_outputs(folder, ("trajectory.csv", "trajectory.tum"))
         return csv_path, tum_path
 

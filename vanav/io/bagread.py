@@ -658,6 +658,30 @@ def list_topics(path: str | os.PathLike) -> BagInfo:
         reader.close()
 
 
+def _rtk_reference(reader, topic: str, faults: list, src: str, suite: Suite | None) -> Table:
+    """The RTK INS of a bag as a reference: ``topic`` (SbgEkfNav) with the attitude topic of the
+    suite's ``[topics] rtk_euler``, with the accuracies it reports (``sn..syaw``)."""
+    import dataclasses
+
+    if suite is None or suite.site.origin_lat_deg is None:
+        raise InputError(f"{src}: topic {topic} is an RTK INS in latitude and longitude: give a suite with [site] "
+                         "origin_lat_deg, origin_lon_deg and origin_alt_m (the NED origin) to compare with it")
+    topics = dataclasses.replace(suite.topics, rtk_nav=topic)
+    by_topic = _by_topic(reader)
+    if topics.rtk_euler not in by_topic:
+        raise InputError(f"{src}: no attitude topic {topics.rtk_euler} beside {topic} ([topics] rtk_euler)")
+    reader._vanav_wanted = by_topic[topic] + by_topic[topics.rtk_euler]
+    rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
+    if rtk is None:
+        raise InputError(f"{src}: {topic} and {topics.rtk_euler}: no navigation solution with an attitude within 20 ms")
+    cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz") + sum(REFERENCE_SIGMA_COLUMNS, ())
+    tab = Table(cols, np.column_stack([rtk[0] / 1e9, rtk[1]]))
+    out, fl = validate_rows(STREAMS["rtk"], tab.columns, tab.data, np.arange(len(tab)), f"{src}:{topic}", row_word="message")
+    for f in faults + fl:
+        warnings.warn(f.message(), DataWarning, stacklevel=3)
+    return out
+
+
 #: the types a single topic may have to be read as poses (:func:`read_poses`)
 POSE_TYPES = TOPIC_TYPES["reference"] + ("sensor_msgs/msg/NavSatFix",)
 
@@ -676,8 +700,11 @@ def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite:
             have = sorted(f"{c.topic} ({c.msgtype})" for c in reader.connections if c.msgtype in POSE_TYPES)
             raise InputError(f"{src}: no topic {topic} (pose topics in the bag: {', '.join(have) or 'none'})")
         kind = conns[0].msgtype
+        if kind == "sbg_driver/msg/SbgEkfNav":  # an RTK INS: its navigation and attitude topics together
+            return _rtk_reference(reader, topic, faults, src, suite)
         if kind not in POSE_TYPES:
-            raise InputError(f"{src}: topic {topic} has type {kind}; vanav reads poses from {' or '.join(POSE_TYPES)}")
+            raise InputError(f"{src}: topic {topic} has type {kind}; vanav reads poses from {' or '.join(POSE_TYPES)}"
+                             " or an sbg_driver SbgEkfNav")
         reader._vanav_wanted = conns
         stamps, msgs = _collect(reader, conns, topic, faults, src)
     finally:

@@ -1,0 +1,72 @@
+"""The horizontal protection level: exact radii of Gaussian errors, the trajectory column, and
+how often a known Gaussian error exceeds it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+import vanav
+from vanav.geometry import euler_to_quat
+from vanav.integrity import horizontal_radius, hpl95
+from vanav.streams import Table
+from vanav.trajectory import Trajectory
+
+
+def test_the_radius_of_a_circular_and_of_a_one_axis_error_are_the_closed_forms():
+    for s in (0.01, 1.0, 30.0):
+        assert hpl95(np.eye(2) * s * s) == pytest.approx(s * math.sqrt(-2.0 * math.log(0.05)), rel=1e-7)
+        assert hpl95(np.diag([s * s, 0.0])) == pytest.approx(s * sps.norm.ppf(0.975), rel=1e-7)
+        assert hpl95(np.diag([0.0, s * s])) == pytest.approx(s * sps.norm.ppf(0.975), rel=1e-7)
+    for p in (0.5, 0.99):  # a circle at any probability: the Rayleigh quantile
+        assert horizontal_radius(np.eye(2), p) == pytest.approx(math.sqrt(-2.0 * math.log(1.0 - p)), rel=1e-7)
+    assert np.isnan(hpl95(np.full((2, 2), np.nan)))
+    with pytest.raises(ValueError):
+        horizontal_radius(np.eye(2), 1.0)
+
+
+def test_a_gaussian_error_leaves_the_radius_in_five_percent_of_samples():
+    """Random covariances (rotated, from circular to nearly one-axis): 400,000 samples each leave
+    the 95 % radius 5 % of the time, to the binomial's sampling noise."""
+    rng = np.random.default_rng(3)
+    n = 400_000
+    for ratio in (1.0, 0.3, 0.05, 1e-4):
+        a = rng.uniform(0, np.pi)
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        C = R @ np.diag([4.0, 4.0 * ratio]) @ R.T
+        e = rng.multivariate_normal(np.zeros(2), C, n)
+        share = np.mean(np.hypot(e[:, 0], e[:, 1]) > hpl95(C))
+        assert share == pytest.approx(0.05, abs=4 * math.sqrt(0.05 * 0.95 / n)), ratio
+
+
+def test_trajectory_csv_carries_hpl95_and_eval_counts_its_exceedances(tmp_path):
+    """A synthetic estimate whose errors are drawn from its own covariance: the file's ``hpl95_m``
+    is the covariance's radius, and the evaluation finds the true error outside it in 5 % of the
+    samples; an estimate four times too confident is outside it most of the time."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    t = np.arange(n) * 0.5
+    A = rng.normal(size=(n, 2, 2)) * 0.1
+    Ch = A @ np.swapaxes(A, 1, 2) + np.eye(2) * 1e-4
+    cov = np.tile(np.eye(6) * 1e-6, (n, 1, 1))
+    cov[:, :2, :2] = Ch
+    e = np.einsum("nij,nj->ni", np.linalg.cholesky(Ch), rng.normal(size=(n, 2)))
+    q = np.array([euler_to_quat(0.0, 0.0, 0.0)] * n)
+    x = np.column_stack([np.zeros((n, 6)), np.zeros((n, 3)), q, np.zeros((n, 3))])
+    sig = np.sqrt(np.column_stack([np.einsum("nii->ni", cov[:, :3, :3]), np.full((n, 3), 1e-3), np.einsum("nii->ni", cov[:, 3:, 3:])]))
+    tr = Trajectory(t, x, sig, np.full(n, "ins"), "test", cov)
+    truth = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
+                  np.column_stack([t, e, np.zeros((n, 4)), q]))
+    csv, _ = tr.save(tmp_path / "out")
+    header = csv.read_text().splitlines()[0].split(",")
+    col = np.loadtxt(csv, delimiter=",", skiprows=1, usecols=header.index("hpl95_m"))
+    np.testing.assert_allclose(col, hpl95(Ch), rtol=1e-5)
+    back = vanav.load_trajectory(tmp_path / "out")
+    np.testing.assert_allclose(back.hpl95, tr.hpl95, rtol=1e-9)
+    m = vanav.evaluate(tr, truth).metrics
+    assert m["hpl_exceeded"] == pytest.approx(0.05, abs=4 * math.sqrt(0.05 * 0.95 / n))
+    tight = Trajectory(t, x, sig / 4.0, np.full(n, "ins"), "test", cov / 16.0)
+    assert vanav.evaluate(tight, truth).metrics["hpl_exceeded"] > 0.6
