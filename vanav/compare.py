@@ -64,7 +64,7 @@ def _row(res: BackendResult, duration: float) -> dict:
     m = res.report.metrics if res.report is not None else {}
     row = {"backend": res.backend}
     for key in ("pos_rmse_m", "pos_p95_m", "pos_max_m", "yaw_rmse_deg", "yaw_max_deg", "vel_rmse_m_s", "nees_mean",
-                "nees_in_band"):
+                "nees_in_band", "hpl_exceeded"):
         row[key] = m.get(key, math.nan)
     row["dnv_1m_95"] = m.get("dnv_1m_95", None)
     row["run_time_s"] = res.run_time_s
