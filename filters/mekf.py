@@ -79,7 +79,7 @@ class MekfConfig:
     record_nis: bool = False
 
     def __post_init__(self):
-        check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "dr_max_gyro_bias_sigma": (0.0, 10.0), "gravity_sigma": (0.0, 10.0),
+        check_settings("mekf", self, {"dropout_after_s": (0.0, 1e6), "dr_accel_psd": (0.0, 1e3), "dr_max_gyro_bias_sigma": (1e-9, 10.0), "gravity_sigma": (0.0, 10.0),
                                       "max_imu_dt_s": (0.0, 10.0), "late_window_s": (0.0, 3600.0),
                                       "gap_accel_psd": (0.0, 1e3), "gap_gyro_psd": (0.0, 10.0),
                                       "nis_window": (1, 10_000_000)},

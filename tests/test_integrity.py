@@ -70,3 +70,53 @@ def test_trajectory_csv_carries_hpl95_and_eval_counts_its_exceedances(tmp_path):
     assert m["hpl_exceeded"] == pytest.approx(0.05, abs=4 * math.sqrt(0.05 * 0.95 / n))
     tight = Trajectory(t, x, sig / 4.0, np.full(n, "ins"), "test", cov / 16.0)
     assert vanav.evaluate(tight, truth).metrics["hpl_exceeded"] > 0.6
+
+
+def test_a_reference_with_some_unusable_accuracies_keeps_its_poses_and_says_so():
+    """Reported 1-sigma that are negative or NaN make that row's covariance unknown: its pose still
+    counts for the errors, its NEES is left out and counted; the rest use theirs."""
+    from vanav.streams import STREAMS, validate_rows
+
+    rng = np.random.default_rng(5)
+    n = 1000
+    t = np.arange(n) * 0.1
+    sig = np.array([0.05, 0.05, 0.1, 0.03, 0.03, 0.03, 0.001, 0.001, 0.003])
+    q = np.array([euler_to_quat(0.0, 0.0, 0.3)] * n)
+    dp = rng.normal(size=(n, 3)) * sig[:3]
+    cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz", "sn", "se", "sd", "svn", "sve", "svd",
+            "sroll", "spitch", "syaw")
+    data = np.column_stack([t, dp, np.zeros((n, 3)), q, np.tile(sig, (n, 1))])
+    data[::10, 11] = -1.0  # 100 rows with a negative north sigma
+    data[5::10, 18] = np.nan  # 100 with an unknown heading sigma
+    ref, faults = validate_rows(STREAMS["truth"], cols, data, np.arange(n), "ref.csv")
+    assert len(ref) == n and len(faults) == 2 and all(f.kept for f in faults)
+    x = np.column_stack([np.zeros((n, 6)), np.zeros((n, 3)), q, np.zeros((n, 3))])
+    est = Trajectory(t, x, np.full((n, 9), 1e-4), np.full(n, "ins"), "test", np.tile(np.eye(6) * 1e-8, (n, 1, 1)))
+    m = vanav.evaluate(est, ref).metrics
+    assert m["samples"] == n and m["nees_reference_unknown"] == 200 and m["nees_skipped"] == 200
+    assert m["pos_rmse_m"] == pytest.approx(float(np.sqrt(np.mean(dp[:, 0] ** 2 + dp[:, 1] ** 2))), rel=1e-12)
+    assert 2.6 < m["nees_mean"] < 3.4  # the reference's own position noise: 3 of the 6 dof (attitude exact)
+
+
+def test_an_aligned_estimate_is_judged_with_its_covariance_rotated_alike():
+    """``align="yaw"`` rotates the estimate's positions; its position covariance turns with them,
+    so an estimate and the same estimate turned by 90 deg (covariance turned too) get one NEES."""
+    rng = np.random.default_rng(9)
+    n = 500
+    t = np.arange(n) * 0.2
+    path = np.column_stack([np.cos(t / 10.0) * 20.0, np.sin(t / 10.0) * 20.0, np.zeros(n)])
+    C = np.diag([0.04, 0.0004, 0.01, 1e-6, 1e-6, 1e-6])  # long in north, thin in east
+    err = rng.multivariate_normal(np.zeros(6), C, n)
+    q = np.array([euler_to_quat(0.0, 0.0, 0.0)] * n)
+    truth = Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"), np.column_stack([t, path, np.zeros((n, 3)), q]))
+    out = []
+    for yaw in (0.0, np.pi / 2):
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        J = np.eye(6)
+        J[:3, :3] = R
+        p = (path - err[:, :3]) @ R.T
+        qq = np.array([euler_to_quat(0.0, 0.0, yaw)] * n)
+        x = np.column_stack([p, np.zeros((n, 6)), qq, np.zeros((n, 3))])
+        est = Trajectory(t, x, np.full((n, 9), 0.1), np.full(n, "ins"), "test", np.tile(J @ C @ J.T, (n, 1, 1)))
+        out.append(vanav.evaluate(est, truth, align="yaw").metrics["nees_mean"])
+    assert out[0] == pytest.approx(out[1], rel=1e-6)

@@ -19,8 +19,9 @@ a frame of their own; ``"se3"``: evo's Umeyama alignment):
   with reported accuracies that are all zero is taken as exact. ``reference_cov=False`` leaves
   the reference's covariance out (the NEES of a reference taken as exact).
 
-Against a reference with reported accuracies, the path length behind the drift figures is taken
-along its positions one second apart, so that its noise does not lengthen the path.
+The path length behind the drift figures is taken along the reference's positions one second
+apart, so that the noise of a recorded reference (an RTK INS at 50 Hz) does not lengthen it;
+with ``align``, the estimate's position covariance is rotated with its positions.
 
 The protection level's honesty: ``hpl_exceeded``, the share of samples whose horizontal error
 ``e_p`` exceeds ``hpl95_m`` (:mod:`vanav.integrity`; with the reference's own horizontal
@@ -78,6 +79,8 @@ class Report:
         what = "pos+att" if m["nees_dof"] == 6 else "position"
         if np.isfinite(m["nees_mean"]):
             skipped = f"; {m['nees_skipped']} samples without a usable covariance left out" if m.get("nees_skipped") else ""
+            if m.get("nees_reference_unknown"):
+                skipped += f" ({m['nees_reference_unknown']} of them: the reference's own unknown)"
             lines.append(f"mean NEES ({what}, {m['nees_dof']} dof) {m['nees_mean']:.2f}, "
                          f"{100 * m['nees_in_band']:.0f}% of time inside the 95% band{skipped}")
             if m.get("reference_cov"):
@@ -87,6 +90,9 @@ class Report:
                              f"error in {100 * m['hpl_exceeded']:.1f} % of the samples (5 % is honest)")
             if m.get("align", "none") != "none":
                 lines.append("  (the NEES after an alignment: the alignment's own error is not in the covariance)")
+        elif m.get("nees_reference_unknown", 0) >= m.get("samples", 1):
+            lines.append("NEES: none: the reference's own covariance is unknown in every sample (--exact-reference "
+                         "takes the reference as exact)")
         elif m.get("has_covariance"):
             lines.append("NEES: none: the estimate's covariances are not positive definite")
         else:
@@ -107,7 +113,8 @@ def reference_covariance(ref: Table, rows=slice(None)) -> np.ndarray | None:
     syaw`` -- the accuracies of the Euler angles, as an INS reports them -- mapped to the body
     axes by ``dtheta = T(phi, theta)^-1 dTheta`` (``T`` the Euler-angle rate matrix of eq. (11)),
     whose inverse is ``[[1, 0, -s_theta], [0, c_phi, s_phi c_theta], [0, -s_phi, c_phi c_theta]]``.
-    A position-only reference with ``sigma_m`` (a GNSS file) gives it to all three axes."""
+    A position-only reference with ``sigma_m`` (a GNSS file) gives it to all three axes. Rows
+    whose reported uncertainty was unusable (read as NaN: unknown) are NaN: no NEES there."""
     n = len(ref.t[rows])
     if all(c in ref for c in TRAJECTORY_COV_COLUMNS):
         packed = ref[list(TRAJECTORY_COV_COLUMNS)][rows]
@@ -115,7 +122,7 @@ def reference_covariance(ref: Table, rows=slice(None)) -> np.ndarray | None:
         C = np.zeros((n, 6, 6))
         C[:, iu[0], iu[1]] = packed
         C = C + np.swapaxes(np.triu(C, 1), -1, -2)
-        return C if np.any(C) else None
+        return C if np.any(np.isnan(C)) or np.any(C) else None
     pos, _, att = REFERENCE_SIGMA_COLUMNS
     C = np.zeros((n, 6, 6))
     if all(c in ref for c in pos):
@@ -133,7 +140,7 @@ def reference_covariance(ref: Table, rows=slice(None)) -> np.ndarray | None:
         Ti[:, 1, 1], Ti[:, 1, 2] = cf, sf * ct
         Ti[:, 2, 1], Ti[:, 2, 2] = -sf, cf * ct
         C[:, 3:, 3:] = np.einsum("nij,nj,nkj->nik", Ti, s**2, Ti)
-    return C if np.any(C) else None
+    return C if np.any(np.isnan(C)) or np.any(C) else None  # NaN rows: a covariance reported as unusable (unknown)
 
 
 def _describe_reference_cov(C: np.ndarray | None, has_att: bool) -> str:
@@ -141,6 +148,9 @@ def _describe_reference_cov(C: np.ndarray | None, has_att: bool) -> str:
     if C is None:
         return ""
     d = np.sqrt(np.maximum(np.diagonal(C, axis1=1, axis2=2), 0.0))
+    d = d[np.all(np.isfinite(d), axis=1)]
+    if d.size == 0:
+        return "none usable"
     h = np.median(np.hypot(d[:, 0], d[:, 1]) / np.sqrt(2.0))
     words = f"position {100 * h:.1f} cm horizontal, {100 * np.median(d[:, 2]):.1f} cm vertical"
     if has_att:
@@ -216,12 +226,13 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         raise ValueError(f"association must be 'nearest' or 'interpolate', not {association!r}")
     q_hat = traj.q[k]
     p_ref = ref[["n", "e", "d"]][sel]
+    R_al = None
     if align != "none":
         if len(tr) < 3:
             raise InputError(f"{align} alignment needs at least 3 paired samples, the reference gives {len(tr)}")
-        R, t_al = _align(p, q_hat, p_ref, align)
-        p, v = p @ R.T + t_al, v @ R.T
-        q_hat = quat_mul(np.broadcast_to(rot_to_quat(R), q_hat.shape), q_hat)
+        R_al, t_al = _align(p, q_hat, p_ref, align)
+        p, v = p @ R_al.T + t_al, v @ R_al.T
+        q_hat = quat_mul(np.broadcast_to(rot_to_quat(R_al), q_hat.shape), q_hat)
     dp = p_ref - p
     dv = ref[["vn", "ve", "vd"]][sel] - v if _has(ref, ("vn", "ve", "vd")) else np.full_like(dp, np.nan)
     if _has(ref, ("qw", "qx", "qy", "qz")):
@@ -236,12 +247,18 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
     C_ref = reference_covariance(ref, sel) if reference_cov else None
     if _ref_cov_out is not None:
         _ref_cov_out.append(C_ref)
-    if C_ref is not None and traj.cov_pa is None:  # sigmas only: their diagonal, plus the reference's
+    if (C_ref is not None or R_al is not None) and traj.cov_pa is None:  # sigmas only: their diagonal
         s = traj.sigma[k][:, [0, 1, 2, 6, 7, 8]]
         C_est = np.zeros((len(tr), 6, 6))
         C_est[:, np.arange(6), np.arange(6)] = s**2
     else:
         C_est = traj.cov_pa[k] if traj.cov_pa is not None else None
+    if C_est is not None and R_al is not None:  # the aligned positions' covariance: rotated with them
+        J = np.eye(6)
+        J[:3, :3] = R_al  # (the body-frame attitude error is unchanged by a rotation of the world)
+        C_est = J @ C_est @ J.T
+    if _ref_cov_out is not None:
+        _ref_cov_out.append(C_est)
     if C_est is not None:
         C = (C_est if C_ref is None else C_est + C_ref)[:, idx[:, None], idx[None, :]]
         nees = np.full(len(tr), np.nan)
@@ -324,9 +341,10 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
         raise InputError(f"association window {max_diff!r}: must be a positive number of seconds")
     got: list = []
     tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align, reference_cov, got)
-    C_ref = got[0]
-    C_h = traj.horizontal_cov(k) + (C_ref[:, :2, :2] if C_ref is not None else 0.0)
+    C_ref, C_est = got[0], got[1]
+    C_h = (C_est[:, :2, :2] if C_est is not None else traj.horizontal_cov(k)) + (C_ref[:, :2, :2] if C_ref is not None else 0.0)
     hpl = hpl95(C_h)
+    ref_unknown = int(np.sum(~np.all(np.isfinite(C_ref), axis=(1, 2)))) if C_ref is not None else 0
     e_p = np.hypot(dp[:, 0], dp[:, 1])
     e_v = np.linalg.norm(dv, axis=1)
     nees_dof = dof if _has(reference, ("qw", "qx", "qy", "qz")) else 3
@@ -341,8 +359,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
         modes = None  # an estimate from a TUM file or a bag topic: no aiding modes, no dead-reckoning stretches
     has_att = _has(reference, ("qw", "qx", "qy", "qz"))
     path = p_ref if has_att else p_ref - dp  # a positions-only reference (GNSS) is noisy: the estimate's path
-    noisy = has_att and (C_ref is not None or (not reference_cov and reference_covariance(reference) is not None))
-    dist = _path_length(tr, path, 1.0 if noisy else 0.0)  # a noisy reference: along its positions 1 s apart
+    dist = _path_length(tr, path, 1.0 if has_att else 0.0)  # along the reference's positions 1 s apart
     with np.errstate(invalid="ignore"):
         metrics = {
             "pos_rmse_m": float(np.sqrt(np.mean(e_p**2))),
@@ -358,6 +375,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
             "nees_dof": nees_dof,
             "nees_in_band": float(np.mean((nees[finite] >= lo) & (nees[finite] <= hi))) if np.any(finite) else float("nan"),
             "nees_skipped": int(np.sum(~finite)) if np.any(finite) else 0,
+            "nees_reference_unknown": ref_unknown,
             "hpl_exceeded": float(np.mean(e_p[np.isfinite(hpl)] > hpl[np.isfinite(hpl)])) if np.any(np.isfinite(hpl)) else float("nan"),
             "hpl95_median_m": float(np.median(hpl[np.isfinite(hpl)])) if np.any(np.isfinite(hpl)) else float("nan"),
             "dnv_1m_95": bool(np.percentile(e_p, 95) <= 1.0),

@@ -96,9 +96,12 @@ class Fault:
     reason: str
     lines: tuple[int, ...]
     unit: str = "line"  # what ``lines`` number: file lines, messages of a topic, rows of a table
+    kept: bool = False  # the rows were kept (only a part of them left out, as the reason says)
 
     def message(self) -> str:
         shown = ", ".join(str(x) for x in self.lines[:8]) + (", ..." if len(self.lines) > 8 else "")
+        if self.kept:
+            return f"{self.file}: {len(self.lines)} row(s) with {self.reason} ({self.unit} {shown})"
         return f"{self.file}: dropped {len(self.lines)} row(s) with {self.reason} ({self.unit} {shown})"
 
 
@@ -116,6 +119,9 @@ class StreamSpec:
     integer: tuple[str, ...] = ()  # written without a decimal point
     quaternion: tuple[str, str, str, str] | None = None
     checks: tuple[tuple[str, Callable[[Table], np.ndarray]], ...] = field(default=())
+    # optional groups describing a row's uncertainty (a reference's reported accuracy): an unusable
+    # value blanks the group to NaN ("unknown") in its row, counted, and keeps the row
+    soft: tuple[tuple[str, ...], ...] = ()
 
 
 def _vec_norm(tab: Table, cols) -> np.ndarray:
@@ -136,13 +142,26 @@ def _not_positive_definite(tab: Table, upper: tuple[str, ...]) -> np.ndarray:
         return ~(np.linalg.eigvalsh(C)[:, 0] > 0.0)
 
 
-def _negative_sigma(tb: Table) -> np.ndarray:
-    cols = [c for group in REFERENCE_SIGMA_COLUMNS for c in group if c in tb]
-    return np.any(tb[cols] < 0.0, axis=1) if cols else np.zeros(len(tb), dtype=bool)
+def _unusable_uncertainty(group: tuple[str, ...], values: np.ndarray) -> np.ndarray:
+    """Rows whose uncertainty columns cannot be used: not finite, a 1-sigma below 0 or too large
+    to square, a covariance (upper triangle) that is not positive semi-definite. A reference's
+    covariance may be singular (a 2-D odometry's zeros): it is added to the estimate's, not inverted."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        bad = ~np.all(np.isfinite(values), axis=1) | np.any(np.abs(values) > 1e100, axis=1)
+        if len(group) in (6, 21) and group[0].startswith("cov_"):
+            n = 3 if len(group) == 6 else 6
+            iu = np.triu_indices(n)
+            C = np.zeros((len(values), n, n))
+            C[:, iu[0], iu[1]] = np.nan_to_num(values)
+            C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+            scale = np.maximum(np.max(np.abs(C), axis=(1, 2)), 1e-300)
+            bad |= np.linalg.eigvalsh(C)[:, 0] < -1e-9 * scale
+        else:
+            bad |= np.any(values < 0.0, axis=1)
+    return bad
 
 
-#: a reference's covariance may be singular (a 2-D odometry's zeros): it is added to the estimate's, not inverted
-_REFERENCE_CHECKS = (("a reported accuracy (sn..syaw) below 0", _negative_sigma),)
+_REFERENCE_SOFT = (*REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS)
 
 STREAMS: dict[str, StreamSpec] = {
     "imu": StreamSpec("imu", "imu.csv", ("t", "ax", "ay", "az", "wx", "wy", "wz")),
@@ -183,13 +202,13 @@ STREAMS: dict[str, StreamSpec] = {
     "truth": StreamSpec(
         "truth", "truth.csv", ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
         optional=(("bax", "bay", "baz", "bgx", "bgy", "bgz"), *REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS),
-        quaternion=("qw", "qx", "qy", "qz"), checks=_REFERENCE_CHECKS,
+        quaternion=("qw", "qx", "qy", "qz"), soft=_REFERENCE_SOFT,
     ),
     # vanav extension: the RTK INS reference as a receiver reports it (noisy, with its reported
     # accuracy), beside the exact truth.
     "rtk": StreamSpec(
         "rtk", "rtk.csv", ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-        optional=REFERENCE_SIGMA_COLUMNS, quaternion=("qw", "qx", "qy", "qz"), checks=_REFERENCE_CHECKS,
+        optional=REFERENCE_SIGMA_COLUMNS, quaternion=("qw", "qx", "qy", "qz"), soft=REFERENCE_SIGMA_COLUMNS,
     ),
 }
 
@@ -232,7 +251,20 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
             faults.append(Fault(fault_source, reason, tuple(int(x) for x in rows[bad]), row_word))
             data, rows = data[~bad], rows[~bad]
 
-    drop(~np.all(np.isfinite(data), axis=1), "NaN/Inf or empty values")
+    soft_cols: list[int] = []
+    for group in spec.soft:
+        idx = [columns.index(c) for c in group if c in columns]
+        if len(idx) != len(group):
+            continue
+        bad = _unusable_uncertainty(group, data[:, idx])
+        if np.any(bad):
+            data = data.copy()
+            data[np.ix_(bad, idx)] = np.nan
+            faults.append(Fault(fault_source, f"an unusable reported uncertainty in {group[0]}..{group[-1]} (left out as "
+                                "unknown; the rows kept)", tuple(int(x) for x in rows[bad]), row_word, kept=True))
+        soft_cols += idx
+    hard = np.setdiff1d(np.arange(len(columns)), soft_cols)
+    drop(~np.all(np.isfinite(data[:, hard]), axis=1), "NaN/Inf or empty values")
     if spec.quaternion is not None:
         tab = Table(columns, data)
         drop(np.abs(_vec_norm(tab, spec.quaternion) - 1.0) > QUAT_NORM_TOL, f"a quaternion norm off 1 by more than {QUAT_NORM_TOL}")

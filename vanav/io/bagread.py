@@ -8,6 +8,7 @@ and ``rtk`` streams, its latitude and longitude mapped to NED with eqs. (6)-(9) 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import warnings
@@ -558,7 +559,13 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
     data = np.column_stack([t, p, v, q])
     if msgtype != "geometry_msgs/msg/PoseStamped":  # the pose covariance, as vanav's [dp_n, dtheta] (body)
         C = np.array([np.asarray(m.pose.covariance, dtype=float).reshape(6, 6) for m in msgs])
-        if np.any(C) and np.all(np.isfinite(C)):
+        if np.any(np.nan_to_num(C)):  # all zeros: none reported
+            with np.errstate(invalid="ignore"):
+                asym = np.max(np.abs(C - np.swapaxes(C, 1, 2)), axis=(1, 2)) > 1e-9 * np.max(np.abs(C), axis=(1, 2))
+            if np.any(asym):
+                warnings.warn(f"{source}: {int(asym.sum())} message(s) with a pose covariance that is not symmetric: "
+                              "the mean of it and its transpose used", DataWarning, stacklevel=4)
+                C = 0.5 * (C + np.swapaxes(C, 1, 2))
             W = NED_ENU if world == "enu" else np.eye(3)
             Rt = np.swapaxes(quat_to_rot(np.nan_to_num(q)), 1, 2)
             J = np.zeros((len(t), 6, 6))
@@ -661,8 +668,6 @@ def list_topics(path: str | os.PathLike) -> BagInfo:
 def _rtk_reference(reader, topic: str, faults: list, src: str, suite: Suite | None) -> Table:
     """The RTK INS of a bag as a reference: ``topic`` (SbgEkfNav) with the attitude topic of the
     suite's ``[topics] rtk_euler``, with the accuracies it reports (``sn..syaw``)."""
-    import dataclasses
-
     if suite is None or suite.site.origin_lat_deg is None:
         raise InputError(f"{src}: topic {topic} is an RTK INS in latitude and longitude: give a suite with [site] "
                          "origin_lat_deg, origin_lon_deg and origin_alt_m (the NED origin) to compare with it")
@@ -721,14 +726,18 @@ def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite:
             raise InputError(f"{src}: topic {topic}: no fix in any of its {len(msgs)} messages (status -1)")
         mu0, l0, h0 = suite.site.origin_rad()
         p = llh_to_ned(np.radians(g["lat_deg"]), np.radians(g["lon_deg"]), g["alt_m"], mu0, l0, h0)
-        tab = Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
-        # the receiver's reported accuracy (ENU covariance diagonal -> NED 1-sigma), where it gives one
+        # the receiver's reported accuracy (ENU covariance diagonal -> NED 1-sigma), per fix: unknown
+        # (NaN, no NEES there) where its type is 0 or a variance is not a positive number
         fixed = [m for m in msgs if int(m.status.status) >= 0]
         var = np.array([np.asarray(m.position_covariance, dtype=float)[[4, 0, 8]] for m in fixed]).reshape(-1, 3)
         known = np.array([int(m.position_covariance_type) > 0 for m in fixed], dtype=bool)
-        if var.shape[0] == len(tab) and np.all(known) and np.all(var > 0):
-            tab = Table(tab.columns + ("sn", "se", "sd"), np.column_stack([tab.data, np.sqrt(var)]))
-        spec = STREAMS["position"]
+        with np.errstate(invalid="ignore"):
+            usable = known & np.all(np.isfinite(var) & (var > 0) & (var < 1e100), axis=1)
+        tab = Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
+        if var.shape[0] == len(tab) and np.any(usable):
+            sig = np.where(usable[:, None], np.sqrt(np.where(usable[:, None], var, 1.0)), np.nan)
+            tab = Table(tab.columns + ("sn", "se", "sd"), np.column_stack([tab.data, sig]))
+        spec = dataclasses.replace(STREAMS["position"], soft=(("sn", "se", "sd"),))
     else:
         tab = _reference_table(t, msgs, kind, frames, f"{src}:{topic}")
         spec = STREAMS["truth"]
