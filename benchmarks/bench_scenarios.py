@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import vanav
-from vanav.filters import MekfConfig
+from vanav.filters import MekfConfig, stream_mekf
 from vanav.plots import error_figure
 
 SCENARIOS = ("exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout")
@@ -82,27 +82,6 @@ def dead_reckoning(seeds: int) -> None:
             print(f"| {name} | {dr} | {a[0]:.3f} | {a[1]:.3f} | {a[2]:.2f} | {a[3]:.2f} | {100 * a[4]:.0f}% |", flush=True)
 
 
-def _stream(ds, cfg, every: int = 250):
-    """The streaming MEKF (its full covariance, biases included): ``(t, x, P, mode)`` every ``every`` samples."""
-    from vanav.filters import Mekf, initial_state, schedule_aids
-    from vanav.models import ImuModel
-
-    imu = ImuModel.from_config(ds.suite.imu)
-    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
-    k0, x0, _ = initial_state(ds, None, f_b)
-    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
-    by_k: dict = {}
-    for k, aid in items:
-        by_k.setdefault(k, []).append(aid)
-    m = Mekf.from_suite(ds.suite, x0, config=cfg, t0=ds.imu.t[k0])
-    t, out = ds.imu.t, []
-    for k in range(k0, t.size - 1):
-        m.step(f_b[k], w_b[k], t[k + 1] - t[k], by_k.get(k, []))
-        if k % every == 0:
-            out.append((t[k], m.posterior_x.copy(), m.posterior_P.copy(), m.mode))
-    return out
-
-
 def dvl_only(seeds: int) -> None:
     import dataclasses
 
@@ -122,7 +101,7 @@ def dvl_only(seeds: int) -> None:
             ds = dataclasses.replace(ds, suite=ds.suite.replace(initial_state=dataclasses.replace(ini, sigma_b_gyro=0.02)))
             tr = ds.truth
             for rule, cfg in rules.items():
-                res = _stream(ds, cfg)
+                res = list(stream_mekf(ds, cfg, every=250))
                 i = np.clip(np.searchsorted(tr.t, [r[0] for r in res]), 0, len(tr) - 1)
                 X, P = np.array([r[1] for r in res]), np.array([r[2] for r in res])
                 q = tr[["qw", "qx", "qy", "qz"]][i]

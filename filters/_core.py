@@ -280,31 +280,30 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _dvl_calibration_noise(P, R, vb, st, h, cfg):
+def _dvl_calibration_noise(P, R, vn0, vn1, vn2, st, h, cfg):
     """The position's share of the DVL's unestimated calibration (``[dvl] scale_sigma``,
     ``misalignment_sigma_deg``): a constant error of the body velocity, ``db = diag(s) v_b +
     dphi x v_b``, integrates to a position error ``T db`` over the time ``T`` without an absolute
-    aid. Its variance ``T^2 R C_b R'`` (``C_b = s^2 diag(v_b^2) + m^2 (|v_b|^2 I - v_b v_b')``) is
-    added as it grows: ``2 T h R C_b R'`` a step (a consider term: its correlation with the other
-    states is not carried)."""
+    aid. Its variance ``T^2 R C_b R'`` (``C_b = s^2 diag(v_b^2) + m^2 (|v_b|^2 I - v_b v_b')``, so
+    ``R C_b R' = s^2 R diag(v_b^2) R' + m^2 (|v|^2 I - v_n v_n')``) is added as it grows:
+    ``2 T h R C_b R'`` a step (a consider term: its correlation with the other states is not
+    carried). ``vn*``: the NED velocity. Allocates nothing (it runs every IMU sample)."""
     if st[S_HAVE_DVL] != 1.0 or (cfg[C_DVL_SCALE_VAR] == 0.0 and cfg[C_DVL_MIS_VAR] == 0.0):
         return
     T = st[S_SINCE_ABS]
     if T > 0.0:
         sv, mv = cfg[C_DVL_SCALE_VAR], cfg[C_DVL_MIS_VAR]
-        n2 = vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2]
-        Cb = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                Cb[i, j] = (sv * vb[i] * vb[i] + mv * n2 if i == j else 0.0) - mv * vb[i] * vb[j]
+        b0 = R[0, 0] * vn0 + R[1, 0] * vn1 + R[2, 0] * vn2  # v_b = R' v_n
+        b1 = R[0, 1] * vn0 + R[1, 1] * vn1 + R[2, 1] * vn2
+        b2 = R[0, 2] * vn0 + R[1, 2] * vn1 + R[2, 2] * vn2
+        n2 = vn0 * vn0 + vn1 * vn1 + vn2 * vn2
         k = 2.0 * T * h
         for i in range(3):
+            vi = vn0 if i == 0 else (vn1 if i == 1 else vn2)
             for j in range(3):
-                acc = 0.0
-                for a in range(3):
-                    for b in range(3):
-                        acc += R[i, a] * Cb[a, b] * R[j, b]
-                P[i, j] += k * acc
+                vj = vn0 if j == 0 else (vn1 if j == 1 else vn2)
+                scale = R[i, 0] * R[j, 0] * b0 * b0 + R[i, 1] * R[j, 1] * b1 * b1 + R[i, 2] * R[j, 2] * b2 * b2
+                P[i, j] += k * (sv * scale + mv * ((n2 if i == j else 0.0) - vi * vj))
     st[S_SINCE_ABS] = T + h
 
 
@@ -560,14 +559,13 @@ def predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf):
         q_scale = 1.0 / h if cfg[C_Q_IS_PSD] == 1.0 else 1.0
         R = blk[INS_R]
         if st[S_MODE] == 0.0:
-            vb = np.empty(3)
-            for i in range(3):
-                vb[i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5]
-            _dvl_calibration_noise(P, R, vb, st, h, cfg)
+            _dvl_calibration_noise(P, R, x[3], x[4], x[5], st, h, cfg)
             _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf)
         else:
             if cfg[C_DR_MODE] != DR_FREEZE:  # the paper's dead reckoning freezes the covariance
-                _dvl_calibration_noise(P, R, vhold[0:3], st, h, cfg)
+                _dvl_calibration_noise(P, R, R[0, 0] * vhold[0] + R[0, 1] * vhold[1] + R[0, 2] * vhold[2],
+                                       R[1, 0] * vhold[0] + R[1, 1] * vhold[1] + R[1, 2] * vhold[2],
+                                       R[2, 0] * vhold[0] + R[2, 1] * vhold[1] + R[2, 2] * vhold[2], st, h, cfg)
             _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf)
         if cfg[C_BIAS_DECAY] == 1.0:  # the estimates follow the biases' model, as their errors do
             da, dg = _decay(h, cfg[C_T_ACC]), _decay(h, cfg[C_T_GYRO])

@@ -24,7 +24,7 @@ from vanav.filters import _core as core
 from vanav.filters.mekf import MODE_NAMES, MekfConfig, initial_covariance
 from vanav.filters.realtime import PRIORITY
 
-__all__ = ["run_mekf", "schedule_aids", "initial_state"]
+__all__ = ["run_mekf", "schedule_aids", "initial_state", "stream_mekf"]
 
 
 
@@ -131,3 +131,26 @@ def _instants_in_gaps(t: np.ndarray, f: np.ndarray, w: np.ndarray, t_meas, max_d
     held = np.concatenate([np.arange(t.size), j[inside]])[order]  # zero-order hold of the sample before
     return (np.ascontiguousarray(t2[order]), np.ascontiguousarray(f[held]), np.ascontiguousarray(w[held]),
             np.concatenate([real, np.zeros(int(inside.sum()), dtype=bool)])[order])
+
+
+def stream_mekf(ds: Dataset, config: MekfConfig | None = None, every: int = 1):
+    """The streaming filter (:class:`~vanav.filters.Mekf`) over a recorded dataset, one IMU sample
+    at a time with its aids, as on the vehicle: yields ``(t, posterior x, posterior P, mode)``
+    every ``every`` samples -- the full 15x15 covariance, biases included, which a trajectory
+    does not keep. :func:`run_mekf` gives the same estimates compiled, faster."""
+    from vanav.filters.mekf import Mekf
+
+    cfg = config or MekfConfig.from_suite(ds.suite)
+    imu = ImuModel.from_config(ds.suite.imu)
+    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
+    k0, x0, _ = initial_state(ds, tag_model(ds), f_b)
+    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
+    by_k: dict = {}
+    for k, aid in items:
+        by_k.setdefault(k, []).append(aid)
+    m = Mekf.from_suite(ds.suite, x0, config=cfg, t0=ds.imu.t[k0])
+    t = ds.imu.t
+    for k in range(k0, t.size - 1):
+        m.step(f_b[k], w_b[k], t[k + 1] - t[k], by_k.get(k, []))
+        if (k - k0) % every == 0:
+            yield t[k], m.posterior_x.copy(), m.posterior_P.copy(), m.mode

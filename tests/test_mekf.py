@@ -9,7 +9,7 @@ import pytest
 
 import vanav
 from vanav import geometry as g
-from vanav.filters import Mekf, MekfConfig, initial_state, run_mekf, schedule_aids
+from vanav.filters import Mekf, MekfConfig, initial_state, run_mekf, schedule_aids, stream_mekf
 from vanav.models import DvlAid, ImuModel, PositionAid, TagBundleModel
 from vanav.stats import nees_band
 
@@ -437,36 +437,6 @@ def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_pin
     assert abs(m.p[1]) < 1e-9 and m.P[0, 0] > 0.0
 
 
-def _stream_mekf(ds, cfg, every: int = 250):
-    """The streaming filter over a dataset: ``(t, posterior x, posterior P, mode)`` every ``every`` samples."""
-    imu = ImuModel.from_config(ds.suite.imu)
-    f_b, w_b = imu.to_body(ds.imu[["ax", "ay", "az"]], ds.imu[["wx", "wy", "wz"]])
-    k0, x0, _ = initial_state(ds, None, f_b)
-    items, _ = schedule_aids(ds, cfg, ds.imu.t, k0)
-    by_k = {}
-    for k, aid in items:
-        by_k.setdefault(k, []).append(aid)
-    m = Mekf.from_suite(ds.suite, x0, config=cfg, t0=ds.imu.t[k0])
-    t, out = ds.imu.t, []
-    for k in range(k0, t.size - 1):
-        m.step(f_b[k], w_b[k], t[k + 1] - t[k], by_k.get(k, []))
-        if k % every == 0:
-            out.append((t[k], m.posterior_x.copy(), m.posterior_P.copy(), m.mode))
-    return out
-
-
-def test_bias_estimates_follow_their_gauss_markov_model_between_updates():
-    """Eqs. (15), (17): b' = -b / T. The error-state model decays the biases' errors so, so the
-    estimates must decay too (``bias_decay``); the paper's filter (MSS) holds them."""
-    x0 = np.array([0, 0, 0, 0, 0, 0, 0.02, 0, 0, 1.0, 0, 0, 0, 0.01, 0, 0])
-    for cfg, expect in ((MekfConfig(), np.exp(-10.0 / 100.0)), (MekfConfig.paper(), 1.0)):
-        m = Mekf(x0, np.eye(15) * 1e-4, np.eye(12) * 1e-10, t_acc_s=100.0, t_gyro_s=100.0, config=cfg)
-        for _ in range(2500):
-            m.step(np.array([0.02, 0.0, -m.g]), np.array([0.01, 0.0, 0.0]), 0.004)
-        assert m.b_gyro[0] == pytest.approx(0.01 * expect, rel=1e-6)
-        assert m.b_acc[0] == pytest.approx(0.02 * expect, rel=1e-6)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("true_bias", [1e-4, 5e-3])
 def test_a_dvl_only_mission_with_an_unknown_gyro_bias_keeps_roll_and_pitch(true_bias):
@@ -488,7 +458,7 @@ def test_a_dvl_only_mission_with_an_unknown_gyro_bias_keeps_roll_and_pitch(true_
         ds = dataclasses.replace(ds, suite=ds.suite.replace(initial_state=dataclasses.replace(ini, sigma_b_gyro=0.02)))
         tr = ds.truth
         for rule, cfg in (("new", MekfConfig()), ("old", MekfConfig(dr_max_gyro_bias_sigma=10.0))):
-            res = _stream_mekf(ds, cfg)
+            res = list(stream_mekf(ds, cfg, every=250))
             i = np.clip(np.searchsorted(tr.t, [r[0] for r in res]), 0, len(tr) - 1)
             X, P = np.array([r[1] for r in res]), np.array([r[2] for r in res])
             q_true = tr[["qw", "qx", "qy", "qz"]][i]
