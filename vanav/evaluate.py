@@ -111,7 +111,7 @@ def reference_covariance(ref: Table, rows=slice(None)) -> np.ndarray | None:
     A full pose covariance (``cov_n_n..cov_rz_rz``: an Odometry reference) is taken as it is.
     Else the 1-sigma columns: ``sn, se, sd`` on the position's diagonal, and ``sroll, spitch,
     syaw`` -- the accuracies of the Euler angles, as an INS reports them -- mapped to the body
-    axes by ``dtheta = T(phi, theta)^-1 dTheta`` (``T`` the Euler-angle rate matrix of eq. (11)),
+    axes by ``dtheta = T(phi, theta)^-1 dTheta`` (``T`` the Euler-angle rate matrix, ``dTheta/dt = T w``),
     whose inverse is ``[[1, 0, -s_theta], [0, c_phi, s_phi c_theta], [0, -s_phi, c_phi c_theta]]``.
     A position-only reference with ``sigma_m`` (a GNSS file) gives it to all three axes. Rows
     whose reported uncertainty was unusable (read as NaN: unknown) are NaN: no NEES there."""
