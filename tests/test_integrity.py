@@ -120,3 +120,19 @@ def test_an_aligned_estimate_is_judged_with_its_covariance_rotated_alike():
         est = Trajectory(t, x, np.full((n, 9), 0.1), np.full(n, "ins"), "test", np.tile(J @ C @ J.T, (n, 1, 1)))
         out.append(vanav.evaluate(est, truth, align="yaw").metrics["nees_mean"])
     assert out[0] == pytest.approx(out[1], rel=1e-6)
+
+
+def test_the_simulated_rtk_ins_judged_as_an_estimate_is_exactly_as_good_as_it_says():
+    """The simulator's RTK INS draws its noise from the 1-sigma it reports (Euler angles, NED
+    position): taken as an estimate against the exact truth, its NEES is chi-square with 6 dof
+    and its error leaves ``hpl95_m`` 5 % of the time -- through the reported-accuracy columns,
+    the Euler-to-body mapping and the protection level, independently of any filter."""
+    from vanav.references import as_trajectory
+
+    ds = vanav.simulate("exp2", seed=4)
+    m = vanav.evaluate(as_trajectory(ds.rtk, "rtk"), ds.truth).metrics
+    n = m["samples"]
+    assert n > 7000
+    assert m["nees_mean"] == pytest.approx(6.0, abs=4 * math.sqrt(12.0 / n))
+    assert m["nees_in_band"] == pytest.approx(0.95, abs=0.015)
+    assert m["hpl_exceeded"] == pytest.approx(0.05, abs=4 * math.sqrt(0.05 * 0.95 / n))

@@ -140,7 +140,7 @@ def load_source(spec: str, frames: str = "auto", suite=None) -> tuple[Trajectory
 def as_trajectory(obj, name: str = "") -> Trajectory:
     """An estimate from any source: a trajectory as it is, a reference table as a trajectory
     (NaN velocity where it has none; zero biases; its pose covariance where it carries the
-    ``cov_*`` columns, else NaN 1-sigma)."""
+    ``cov_*`` columns or reported 1-sigma ``sn..syaw``, else NaN 1-sigma)."""
     if isinstance(obj, Trajectory):
         return obj
     if not all(c in obj.columns for c in ("qw", "qx", "qy", "qz")):
@@ -157,6 +157,13 @@ def as_trajectory(obj, name: str = "") -> Trajectory:
         iu = np.triu_indices(6)
         d = [k for k, (i, j) in enumerate(zip(*iu)) if i == j]
         sigma[:, [0, 1, 2, 6, 7, 8]] = np.sqrt(np.maximum(cov[:, d], 0.0))
+    else:  # a reference table's reported 1-sigma (rtk.csv): the estimate's, attitude to body axes
+        from vanav.evaluate import reference_covariance
+
+        C = reference_covariance(obj)
+        if C is not None:
+            cov = C
+            sigma[:, [0, 1, 2, 6, 7, 8]] = np.sqrt(np.maximum(np.diagonal(C, axis1=1, axis2=2), 0.0))
     return Trajectory(obj.t.copy(), x, sigma, np.full(n, "", dtype=object).astype(str), name, cov_pa=cov)
 
 

@@ -144,13 +144,18 @@ class Trajectory:
         return quat_to_euler(self.q)
 
     def as_table(self):
-        """The estimate as a table of the ``truth`` stream's columns (to serve as a reference);
-        rows without a finite estimate are left out."""
+        """The estimate as a table of the ``truth`` stream's columns (to serve as a reference), with
+        its covariance (``cov_*``) when it has one -- as its Odometry carries it, so that a
+        trajectory and its Odometry are the same reference; rows without a finite estimate are
+        left out."""
         from vanav.streams import Table
 
         ok = np.asarray(self.mode) != "invalid"
-        return Table(("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz"),
-                     np.column_stack([self.t, self.p, self.v, self.q])[ok])
+        cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz")
+        data = np.column_stack([self.t, self.p, self.v, self.q])
+        if self.cov_pa is not None:
+            cols, data = cols + COV_COLUMNS, np.column_stack([data, self.cov_pa.packed])
+        return Table(cols, data[ok])
 
     @classmethod
     def concatenate(cls, parts: list["Trajectory"]) -> "Trajectory":
