@@ -39,7 +39,7 @@ from vanav.integrity import hpl95
 from vanav.geometry import quat_conj, quat_log, quat_mul, quat_to_euler, rot_to_quat, ssa
 from vanav.streams import REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS, Table
 from vanav.stats import chi2_ppf
-from vanav.trajectory import Trajectory
+from vanav.trajectory import CovarianceStack, Trajectory
 
 __all__ = ["Report", "evaluate", "errors_at", "reference_covariance", "ALIGNMENTS"]
 
@@ -117,11 +117,7 @@ def reference_covariance(ref: Table, rows=slice(None)) -> np.ndarray | None:
     whose reported uncertainty was unusable (read as NaN: unknown) are NaN: no NEES there."""
     n = len(ref.t[rows])
     if all(c in ref for c in TRAJECTORY_COV_COLUMNS):
-        packed = ref[list(TRAJECTORY_COV_COLUMNS)][rows]
-        iu = np.triu_indices(6)
-        C = np.zeros((n, 6, 6))
-        C[:, iu[0], iu[1]] = packed
-        C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+        C = CovarianceStack(ref[list(TRAJECTORY_COV_COLUMNS)][rows])[:]
         return C if np.any(np.isnan(C)) or np.any(C) else None
     pos, _, att = REFERENCE_SIGMA_COLUMNS
     C = np.zeros((n, 6, 6))
@@ -191,7 +187,7 @@ def _align(p_est, q_est, p_ref, how: str):
 
 
 def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_diff: float = 0.01, align: str = "none",
-              reference_cov: bool = True, _ref_cov_out: list | None = None):
+              reference_cov: bool = True):
     """Position, velocity and attitude errors and the NEES at the reference times inside the estimate:
     ``(t, dp, dv, e_psi, nees, k)`` (``k`` the estimate's rows; ``dv`` / ``e_psi`` NaN where the
     reference lacks velocity / attitude). The NEES's covariance is the estimate's plus the
@@ -201,6 +197,12 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
     ``max_diff`` seconds (what evo does, so that the APE agrees with ``evo_ape``);
     ``"interpolate"`` interpolates the estimate's position and velocity linearly.
     """
+    return _paired(traj, ref, association, max_diff, align, reference_cov)[:6]
+
+
+def _paired(traj: Trajectory, ref: Table, association: str, max_diff: float, align: str, reference_cov: bool):
+    """:func:`errors_at`'s work: its six results, then the estimate's and the reference's 6x6
+    covariances at the pairs (None where there is none), which the NEES used."""
     if align not in ALIGNMENTS:
         raise InputError(f"alignment {align!r}: one of {', '.join(ALIGNMENTS)}")
     if len(traj) == 0 or len(ref) == 0:
@@ -245,8 +247,6 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         e_psi = np.full(len(tr), np.nan)
         e, idx = dp, np.arange(3)
     C_ref = reference_covariance(ref, sel) if reference_cov else None
-    if _ref_cov_out is not None:
-        _ref_cov_out.append(C_ref)
     if (C_ref is not None or R_al is not None) and traj.cov_pa is None:  # sigmas only: their diagonal
         s = traj.sigma[k][:, [0, 1, 2, 6, 7, 8]]
         C_est = np.zeros((len(tr), 6, 6))
@@ -257,8 +257,6 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         J = np.eye(6)
         J[:3, :3] = R_al  # (the body-frame attitude error is unchanged by a rotation of the world)
         C_est = J @ C_est @ J.T
-    if _ref_cov_out is not None:
-        _ref_cov_out.append(C_est)
     if C_est is not None:
         C = (C_est if C_ref is None else C_est + C_ref)[:, idx[:, None], idx[None, :]]
         nees = np.full(len(tr), np.nan)
@@ -271,7 +269,7 @@ def errors_at(traj: Trajectory, ref: Table, association: str = "nearest", max_di
         with np.errstate(invalid="ignore", divide="ignore"):
             nees = np.sum((e / s) ** 2, axis=1)
             nees[~np.isfinite(nees)] = np.nan
-    return tr, dp, dv, e_psi, nees, (rows[k] if traj is not full else k)
+    return tr, dp, dv, e_psi, nees, (rows[k] if traj is not full else k), C_est, C_ref
 
 
 def _evo_metrics(tr: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
@@ -339,9 +337,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
         raise InputError(f"RPE distance {rpe_delta_m!r}: must be a positive number of metres")
     if not (np.isfinite(max_diff) and max_diff > 0):
         raise InputError(f"association window {max_diff!r}: must be a positive number of seconds")
-    got: list = []
-    tr, dp, dv, e_psi, nees, k = errors_at(traj, reference, association, max_diff, align, reference_cov, got)
-    C_ref, C_est = got[0], got[1]
+    tr, dp, dv, e_psi, nees, k, C_est, C_ref = _paired(traj, reference, association, max_diff, align, reference_cov)
     C_h = (C_est[:, :2, :2] if C_est is not None else traj.horizontal_cov(k)) + (C_ref[:, :2, :2] if C_ref is not None else 0.0)
     hpl = hpl95(C_h)
     ref_unknown = int(np.sum(~np.all(np.isfinite(C_ref), axis=(1, 2)))) if C_ref is not None else 0

@@ -128,16 +128,21 @@ def _vec_norm(tab: Table, cols) -> np.ndarray:
     return np.linalg.norm(tab[list(cols)], axis=1)
 
 
+def _symmetric(upper: np.ndarray) -> np.ndarray:
+    """Symmetric matrices ``(rows, n, n)`` from their upper triangles, row by row ``(rows, n(n+1)/2)``."""
+    n = int(round((np.sqrt(8 * upper.shape[1] + 1) - 1) / 2))
+    iu = np.triu_indices(n)
+    C = np.zeros((upper.shape[0], n, n))
+    C[:, iu[0], iu[1]] = upper
+    return C + np.swapaxes(np.triu(C, 1), -1, -2)
+
+
 def _not_positive_definite(tab: Table, upper: tuple[str, ...]) -> np.ndarray:
     """Rows whose covariance (``upper``: its upper triangle, row by row) is not positive definite;
     none where the table has no covariance columns."""
     if upper[0] not in tab or len(tab) == 0:
         return np.zeros(len(tab), dtype=bool)
-    n = int(round((np.sqrt(8 * len(upper) + 1) - 1) / 2))
-    iu = np.triu_indices(n)
-    C = np.zeros((len(tab), n, n))
-    C[:, iu[0], iu[1]] = tab[list(upper)]
-    C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+    C = _symmetric(tab[list(upper)])
     with np.errstate(invalid="ignore", over="ignore"):
         return ~(np.linalg.eigvalsh(C)[:, 0] > 0.0)
 
@@ -149,11 +154,7 @@ def _unusable_uncertainty(group: tuple[str, ...], values: np.ndarray) -> np.ndar
     with np.errstate(invalid="ignore", over="ignore"):
         bad = ~np.all(np.isfinite(values), axis=1) | np.any(np.abs(values) > 1e100, axis=1)
         if len(group) in (6, 21) and group[0].startswith("cov_"):
-            n = 3 if len(group) == 6 else 6
-            iu = np.triu_indices(n)
-            C = np.zeros((len(values), n, n))
-            C[:, iu[0], iu[1]] = np.nan_to_num(values)
-            C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+            C = _symmetric(np.nan_to_num(values))
             scale = np.maximum(np.max(np.abs(C), axis=(1, 2)), 1e-300)
             bad |= np.linalg.eigvalsh(C)[:, 0] < -1e-9 * scale
         else:

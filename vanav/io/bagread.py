@@ -282,8 +282,7 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         else:
             rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
             if rtk is not None:
-                cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz") + sum(REFERENCE_SIGMA_COLUMNS, ())
-                streams["rtk"] = streams["truth"] = Table(cols, np.column_stack([secs(rtk[0]), rtk[1]]))
+                streams["rtk"] = streams["truth"] = Table(_RTK_COLUMNS, np.column_stack([secs(rtk[0]), rtk[1]]))
     except InputError:
         raise
     except Exception as exc:  # a truncated or corrupt bag: say so, with the topic counts read so far
@@ -606,6 +605,10 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
     return rows
 
 
+#: the columns of the RTK INS as :func:`_rtk_rows` gives them (after ``t``): pose, velocity and reported accuracy
+_RTK_COLUMNS = STREAMS["rtk"].required + sum(REFERENCE_SIGMA_COLUMNS, ())
+
+
 def _rtk_rows(reader, by_topic, topics, faults: list, src: str, suite: Suite):
     """``(stamps, [n, e, d, vn, ve, vd, qw, qx, qy, qz, sn, se, sd, svn, sve, svd, sroll, spitch,
     syaw] rows)`` of the RTK INS, each navigation solution paired with the attitude within 20 ms,
@@ -679,8 +682,7 @@ def _rtk_reference(reader, topic: str, faults: list, src: str, suite: Suite | No
     rtk = _rtk_rows(reader, by_topic, topics, faults, src, suite)
     if rtk is None:
         raise InputError(f"{src}: {topic} and {topics.rtk_euler}: no navigation solution with an attitude within 20 ms")
-    cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz") + sum(REFERENCE_SIGMA_COLUMNS, ())
-    tab = Table(cols, np.column_stack([rtk[0] / 1e9, rtk[1]]))
+    tab = Table(_RTK_COLUMNS, np.column_stack([rtk[0] / 1e9, rtk[1]]))
     out, fl = validate_rows(STREAMS["rtk"], tab.columns, tab.data, np.arange(len(tab)), f"{src}:{topic}", row_word="message")
     for f in faults + fl:
         warnings.warn(f.message(), DataWarning, stacklevel=3)
@@ -727,12 +729,12 @@ def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite:
         mu0, l0, h0 = suite.site.origin_rad()
         p = llh_to_ned(np.radians(g["lat_deg"]), np.radians(g["lon_deg"]), g["alt_m"], mu0, l0, h0)
         # the receiver's reported accuracy (ENU covariance diagonal -> NED 1-sigma), per fix: unknown
-        # (NaN, no NEES there) where its type is 0 or a variance is not a positive number
+        # (NaN, no NEES there) where its type is 0 or a variance not above 0; the row checks (soft)
+        # count those and any that cannot be squared
         fixed = [m for m in msgs if int(m.status.status) >= 0]
         var = np.array([np.asarray(m.position_covariance, dtype=float)[[4, 0, 8]] for m in fixed]).reshape(-1, 3)
         known = np.array([int(m.position_covariance_type) > 0 for m in fixed], dtype=bool)
-        with np.errstate(invalid="ignore"):
-            usable = known & np.all(np.isfinite(var) & (var > 0) & (var < 1e100), axis=1)
+        usable = known & np.all(var > 0, axis=1)  # (NaN is not above 0)
         tab = Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
         if var.shape[0] == len(tab) and np.any(usable):
             sig = np.where(usable[:, None], np.sqrt(np.where(usable[:, None], var, 1.0)), np.nan)

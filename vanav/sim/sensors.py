@@ -25,7 +25,7 @@ import numpy as np
 
 from vanav.earth import ned_to_llh
 from vanav.geometry import euler_to_rot, quat_to_euler, rot_to_quat, so3_exp
-from vanav.streams import REFERENCE_SIGMA_COLUMNS, TAG_COV_COLUMNS, Table
+from vanav.streams import REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_COV_COLUMNS, Table
 from vanav.models import DvlModel, ImuModel, TagBundleModel, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory
@@ -234,7 +234,7 @@ def simulate_rtk(traj, duration: float, rng: np.random.Generator, st: SensorSett
     eul = s.euler + rng.normal(0.0, 1.0, s.euler.shape) * np.asarray(st.rtk_sigma_att_rad)
     q = rot_to_quat(euler_to_rot(eul[:, 0], eul[:, 1], eul[:, 2]))
     sig = np.r_[st.rtk_sigma_h_m, st.rtk_sigma_h_m, st.rtk_sigma_v_m, [st.rtk_sigma_vel_m_s] * 3, st.rtk_sigma_att_rad]
-    cols = ("t", "n", "e", "d", "vn", "ve", "vd", "qw", "qx", "qy", "qz") + sum(REFERENCE_SIGMA_COLUMNS, ())
+    cols = STREAMS["rtk"].required + sum(REFERENCE_SIGMA_COLUMNS, ())
     return Table(cols, np.column_stack([t, p, v, q, np.broadcast_to(sig, (t.size, 9))]))  # with its reported accuracy
 
 
