@@ -136,3 +136,67 @@ def test_the_simulated_rtk_ins_judged_as_an_estimate_is_exactly_as_good_as_it_sa
     assert m["nees_mean"] == pytest.approx(6.0, abs=4 * math.sqrt(12.0 / n))
     assert m["nees_in_band"] == pytest.approx(0.95, abs=0.015)
     assert m["hpl_exceeded"] == pytest.approx(0.05, abs=4 * math.sqrt(0.05 * 0.95 / n))
+
+
+def _fix_bag(path, ds, covariances, cov_type=2):
+    """The mission's GNSS fixes as NavSatFix messages with the given 3x3 diagonals (MCAP)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    st = get_typestore(Stores.ROS2_HUMBLE)
+    T = st.types
+    with Writer(path, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/fix", "sensor_msgs/msg/NavSatFix", typestore=st)
+        for row, var in zip(ds.gnss.data, covariances):
+            ns = int(ds.t0_ns + round(row[0] * 1e9))
+            h = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                         frame_id="gnss")
+            msg = T["sensor_msgs/msg/NavSatFix"](header=h, status=T["sensor_msgs/msg/NavSatStatus"](status=0, service=1),
+                                                 latitude=row[1], longitude=row[2], altitude=row[3],
+                                                 position_covariance=np.diag(var).reshape(9), position_covariance_type=cov_type)
+            w.write(conn, ns, st.serialize_cdr(msg, "sensor_msgs/msg/NavSatFix"))
+    return path
+
+
+def test_fix_covariances_are_taken_fix_by_fix_and_unusable_ones_are_unknown(tmp_path):
+    """A NavSatFix reference: one fix with a negative variance is unknown (its NEES left out,
+    counted), the others keep theirs; a topic whose every reported covariance is unusable has no
+    NEES at all, and says so, rather than passing as an exact reference."""
+    from vanav.io.bagread import read_poses
+    from vanav.references import on_clock
+
+    ds = vanav.simulate("exp2", seed=2).between(40.0, 100.0)
+    tr = vanav.run(ds)
+    n = len(ds.gnss)
+    good = np.tile([2.25, 2.25, 9.0], (n, 1))
+    one_bad = good.copy()
+    one_bad[7] = [-2.25, 2.25, 9.0]
+    for name, covs, unknown in (("one", one_bad, 1), ("all", -good, n)):
+        with pytest.warns(vanav.errors.DataWarning, match=f"{unknown} row\\(s\\) with an unusable reported uncertainty"):
+            ref = read_poses(_fix_bag(tmp_path / name, ds, covs), "/fix", suite=ds.suite)
+        rep = vanav.evaluate(tr, on_clock(ref, 0, ds.t0_ns))
+        assert rep.metrics["samples"] == n and rep.metrics["nees_reference_unknown"] == unknown
+        if unknown < n:
+            assert np.isfinite(rep.metrics["nees_mean"]) and rep.metrics["reference_cov"]
+        else:
+            assert np.isnan(rep.metrics["nees_mean"]) and "unknown in every sample" in str(rep)
+
+
+def test_unknown_rtk_accuracies_stay_unknown_through_a_bag(tmp_path):
+    """An RTK INS row whose reported accuracy is unknown (NaN) is written to the bag as NaN and read
+    back as unknown -- not as 0, which would claim an exact reference."""
+    import dataclasses
+
+    from vanav.io.bag import write_bag
+
+    ds = vanav.simulate("exp2", seed=1).between(40.0, 50.0)
+    rtk = ds.rtk.data.copy()
+    j = list(ds.rtk.columns).index("syaw")
+    rtk[::5, j] = np.nan
+    ds = dataclasses.replace(ds, rtk=Table(ds.rtk.columns, rtk))
+    with pytest.warns(vanav.errors.DataWarning, match="unusable reported uncertainty in sroll..syaw"):
+        back = vanav.load(write_bag(ds, tmp_path / "m", "mcap"), suite=ds.suite)
+    assert len(back.rtk) == len(ds.rtk)
+    unknown = ~np.isfinite(back.rtk["syaw"])
+    np.testing.assert_array_equal(unknown, ~np.isfinite(rtk[:, j]))
+    assert np.all(back.rtk["sn"][~unknown] > 0)

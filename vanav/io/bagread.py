@@ -736,7 +736,7 @@ def read_poses(path: str | os.PathLike, topic: str, frames: str = "auto", suite:
         known = np.array([int(m.position_covariance_type) > 0 for m in fixed], dtype=bool)
         usable = known & np.all(var > 0, axis=1)  # (NaN is not above 0)
         tab = Table(("t", "n", "e", "d"), np.column_stack([g.t, p]))
-        if var.shape[0] == len(tab) and np.any(usable):
+        if var.shape[0] == len(tab) and np.any(known):  # reported, even if none of it usable: unknown
             sig = np.where(usable[:, None], np.sqrt(np.where(usable[:, None], var, 1.0)), np.nan)
             tab = Table(tab.columns + ("sn", "se", "sd"), np.column_stack([tab.data, sig]))
         spec = dataclasses.replace(STREAMS["position"], soft=(("sn", "se", "sd"),))

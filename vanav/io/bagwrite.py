@@ -262,9 +262,9 @@ def _write_rtk(w, ds, ref) -> None:
     llh = ned_to_llh(ref[["n", "e", "d"]], mu0, l0, h0)
     eul = quat_to_euler(ref[["qw", "qx", "qy", "qz"]] / np.linalg.norm(ref[["qw", "qx", "qy", "qz"]], axis=1, keepdims=True))
     n = len(ref)
-    # the accuracies the INS reports: the reference's own sn..syaw; zeros (none: read back as an
-    # exact reference, as the table was taken) where it has none
-    acc_p, acc_v, acc_a = (np.nan_to_num(ref[list(g)]) if g[0] in ref else np.zeros((n, 3)) for g in REFERENCE_SIGMA_COLUMNS)
+    # the accuracies the INS reports: the reference's own sn..syaw (NaN where unknown: read back as
+    # unknown); zeros (none: read back as an exact reference, as the table was taken) where it has none
+    acc_p, acc_v, acc_a = (ref[list(g)] if g[0] in ref else np.zeros((n, 3)) for g in REFERENCE_SIGMA_COLUMNS)
     for i, row in enumerate(ref.data):
         t_ns = _ns(row[0], t0)
         us = np.uint32((t_ns // 1000) % (2**32))
