@@ -469,6 +469,46 @@ def test_hostile_inputs_are_counted_and_never_hang_or_kill_a_source(mission):
     assert c.malformed == 3
 
 
+def test_measurements_that_come_before_the_imu_are_used_as_offline(mission):
+    """A DVL report or a bundle pose that arrives before the IMU sample it follows (the IMU's
+    first packets late, a slow start) is the filter's all the same, as offline: delivered before
+    any IMU sample, the final estimate is, to rounding, that of the same messages in time order."""
+    from vanav.live.app import _replay_suite
+    from vanav.live.runtime import LiveRuntime
+
+    suite, _, start = _replay_suite(mission)
+    imu, dvl, tp = mission.imu.data[:1000], mission.dvl.data, mission.tag_pose.data
+    us = lambda t: (mission.t0_ns + int(round(t * 1e9))) // 1000  # noqa: E731
+    cols = [mission.dvl.columns.index(c) for c in ("vx", "vy", "vz", "valid", "altitude")]
+    reports = [(r[0], parse_report(report_json(us(r[0]), r[cols[:3]], bool(r[cols[3]]), r[cols[4]]), Counts()))
+               for r in dvl if r[0] <= imu[-1, 0]]
+    poses = [(r[0], r[1:]) for r in tp if r[0] <= imu[-1, 0]]
+
+    def feed(early_s):
+        """Every measurement before the IMU sample after it; those of the first ``early_s`` before any."""
+        rt = LiveRuntime(suite, start_us=start, keep_trajectory=True)
+        queue = sorted([(t, 0, r) for t, r in reports] + [(t, 1, r) for t, r in poses], key=lambda e: e[:2])
+        hand = lambda t, kind, r: rt.dvl(r, time.monotonic()) if kind == 0 else rt.pose(  # noqa: E731
+            mission.t0_ns + int(round(t * 1e9)), r, time.monotonic())
+        while queue and queue[0][0] < imu[0, 0] + early_s:
+            hand(*queue.pop(0))
+        for row in imu:
+            while queue and queue[0][0] <= row[0]:
+                hand(*queue.pop(0))
+            rt.imu(us(row[0]), row[1:4], row[4:7], time.monotonic())
+        rt.close()
+        return rt
+
+    in_order, early = feed(0.0), feed(0.4)
+    n_early = sum(t < imu[0, 0] + 0.4 for t, _ in reports)
+    assert n_early >= 3 and early.health.sources["dvl"]["messages"] == len(reports)
+    assert sum(early.health.sources[s]["clock"] + early.health.sources[s]["late"] for s in ("dvl", "camera")) == 0
+    a, b = in_order.trajectory(), early.trajectory()
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-9)
+    assert len(early.rt.mekf.nis) == len(in_order.rt.mekf.nis) > n_early
+
+
 def test_a_dvl_that_never_answers_is_stale(mission):
     from vanav.live.app import _replay_suite
     from vanav.live.runtime import LiveRuntime

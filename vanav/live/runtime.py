@@ -262,6 +262,7 @@ class LiveRuntime:
         self._stop = threading.Event()
         self._buffer: list = []  # IMU samples before the filter starts
         self._poses: list = []
+        self._parked: list = []  # measurements that came before the filter could take them (see _park)
         # each sample's final estimate, kept in memory only when asked (a mission of hours would not
         # fit; the recording holds the estimate at the output rate)
         self.keep_trajectory = keep_trajectory
@@ -347,7 +348,7 @@ class LiveRuntime:
             self.recorder.write(self.suite.topics.dvl, "dvl_msgs/msg/DVL", msg, report.t_us * 1000)
         t0_us = self.t0_us
         built = self._dvl_aids(msg, report, t0_us) if t0_us is not None else None
-        self._inbox.append(("dvl", report, msg, built, imu_now))
+        self._inbox.append(("dvl", report, msg, built, imu_now, arrival))
         self._take_inbox()
 
     def pose(self, stamp_ns: int | None, row, arrival: float) -> None:
@@ -365,7 +366,7 @@ class LiveRuntime:
             self._record_pose(stamp_ns, row)
         t0_us, started = self.t0_us, self.rt is not None
         built = self._pose_aids(stamp_ns, row, t0_us) if t0_us is not None and started else None
-        self._inbox.append(("pose", stamp_ns, row, built, imu_now))
+        self._inbox.append(("pose", stamp_ns, row, built, imu_now, arrival))
         self._take_inbox()
 
     def _take_inbox(self) -> None:
@@ -389,14 +390,33 @@ class LiveRuntime:
             return
         while inbox:
             item = inbox.popleft()
-            if item[0] == "dvl":
-                _, report, msg, built, imu_now = item
-                if built is None and self.t0_us is not None:  # the first IMU sample came meanwhile
-                    built = self._dvl_aids(msg, report, self.t0_us)
-                self._on_dvl(report, built, imu_now)
-            else:
-                self._on_pose(*item[1:])
+            self.health.sources["dvl" if item[0] == "dvl" else "camera"]["messages"] += 1
+            self._dispatch(item)
         self._apply_batch()
+
+    def _dispatch(self, item) -> None:
+        if item[0] == "dvl":
+            self._on_dvl(*item[1:])
+        else:
+            self._on_pose(*item[1:])
+
+    def _park(self, item) -> None:
+        """Keep a measurement the filter cannot take yet (no IMU sample has come, or not the one
+        the filter starts at) instead of dropping it: one stamped after the start is the filter's,
+        as offline, however the sources' deliveries interleaved. :meth:`_take_parked` takes them."""
+        self._parked.append(item)
+        del self._parked[:-256]
+
+    def _take_parked(self) -> None:
+        """(Once the filter has started.) The parked measurements, in their order of arrival."""
+        parked, self._parked = self._parked, []
+        for item in parked:
+            self._dispatch(item)
+
+    def _imu_now(self, imu_now_us, arrival):
+        """The IMU's clock at a measurement's arrival; for one that came before any IMU sample,
+        as it is known now."""
+        return self._imu_clock(arrival) if imu_now_us is None else imu_now_us
 
     def _imu_clock(self, arrival: float) -> int | None:
         """The IMU's clock [us] at ``arrival``, from its newest sample (time runs ``speed`` times the wall's)."""
@@ -532,6 +552,10 @@ class LiveRuntime:
             self._begin_alongside(self._buffer[0][0], x0, np.sqrt(np.diag(P0)), "restart")
             for t, f_b, w_b in self._buffer:
                 self._add_imu(t, f_b, w_b)
+            for t_pose, row in self._poses:
+                self._apply_pose(t_pose, row)
+            self._take_parked()
+            self._apply_batch()
             self._buffer, self._poses = [], []
             return
         if init is not None and init.has_state:
@@ -562,6 +586,7 @@ class LiveRuntime:
             self._add_imu(t, f_b, w_b)
         for t_pose, row in self._poses:
             self._apply_pose(t_pose, row)
+        self._take_parked()
         self._apply_batch()
         self._buffer, self._poses = [], []
 
@@ -616,10 +641,15 @@ class LiveRuntime:
             return False
         return True
 
-    def _on_dvl(self, rep, built, imu_now_us) -> None:
-        self.health.sources["dvl"]["messages"] += 1
-        if self.t0_us is None or not self._clock_ok("dvl", rep.t_us, imu_now_us):
+    def _on_dvl(self, rep, msg, built, imu_now_us, arrival) -> None:
+        """A report checked against the IMU's clock and its aids kept (parked before the start)."""
+        if self.rt is None:
+            self._park(("dvl", rep, msg, built, imu_now_us, arrival))
             return
+        if not self._clock_ok("dvl", rep.t_us, self._imu_now(imu_now_us, arrival)):
+            return
+        if built is None:  # the first IMU sample came after it
+            built = self._dvl_aids(msg, rep, self.t0_us)
         self._use_aids(built, "dvl")
 
     def _dvl_aids(self, msg, rep, t0_us: int):
@@ -642,13 +672,14 @@ class LiveRuntime:
                                      velocity_valid=rep.velocity_valid, status=rep.status,
                                      time_of_validity=rep.t_us, time_of_transmission=rep.t_transmit_us, form="json_v3.1")
 
-    def _on_pose(self, stamp_ns, row, built, imu_now_us) -> None:
-        h = self.health.sources["camera"]
-        h["messages"] += 1
-        if self.t0_us is None or not self._clock_ok("camera", stamp_ns // 1000, imu_now_us):
+    def _on_pose(self, stamp_ns, row, built, imu_now_us, arrival) -> None:
+        if self.t0_us is None:
+            self._park(("pose", stamp_ns, row, built, imu_now_us, arrival))
+            return
+        if not self._clock_ok("camera", stamp_ns // 1000, self._imu_now(imu_now_us, arrival)):
             return
         t = (stamp_ns - self.t0_us * 1000) / 1e9
-        if self.rt is None:
+        if self.rt is None:  # kept to start the filter from, and used once it has started
             if self.tags is not None and self.tags.reject_reason(row[0:3], int(row[7])) is None:
                 self._poses.append((t, row))
                 self._try_start()
