@@ -41,7 +41,10 @@ C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GY
 N_CFG = 13
 # st indices
 S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU, S_SINCE_ABS = range(8)
-N_ST = 8
+# the DVL calibration's consider term since the last absolute aid: D = int R diag(v_b) dt and
+# M = int R S(v_b) dt (3x3 each, row-major; see _dvl_calibration_noise)
+S_CAL_D, S_CAL_M = 8, 17
+N_ST = 26
 N_HOLD = 12
 # dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
 # propagated with the constant-acceleration velocity
@@ -281,30 +284,77 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _dvl_calibration_noise(P, R, vn0, vn1, vn2, st, h, cfg):
-    """The position's share of the DVL's unestimated calibration (``[dvl] scale_sigma``,
-    ``misalignment_sigma_deg``): a constant error of the body velocity, ``db = diag(s) v_b +
-    dphi x v_b``, integrates to a position error ``T db`` over the time ``T`` without an absolute
-    aid. Its variance ``T^2 R C_b R'`` (``C_b = s^2 diag(v_b^2) + m^2 (|v_b|^2 I - v_b v_b')``, so
-    ``R C_b R' = s^2 R diag(v_b^2) R' + m^2 (|v|^2 I - v_n v_n')``) is added as it grows:
-    ``2 T h R C_b R'`` a step (a consider term: its correlation with the other states is not
-    carried). ``vn*``: the NED velocity. Allocates nothing (it runs every IMU sample)."""
+    """The position's share of the DVL's unestimated calibration (``[dvl] scale_sigma`` ``s``,
+    ``misalignment_sigma_deg`` ``m``): constant errors of the body velocity, ``db = diag(v_b) ds
+    - S(v_b) dphi``, integrate to the position error ``D ds - M dphi`` since the last absolute
+    aid, with ``D = int R diag(v_b) dt`` and ``M = int R S(v_b) dt`` along the path actually
+    travelled (kept in ``st``). Its covariance ``s^2 D D' + m^2 M M'`` is added as it grows (a
+    consider term: its correlation with the other states is not carried). Along a straight line
+    this is ``T^2 R C_b R'``; where the vehicle turns, the errors of the legs partly cancel, as
+    they do in truth. ``vn*``: the NED velocity. Allocates nothing (it runs every IMU sample)."""
     if st[S_HAVE_DVL] != 1.0 or (cfg[C_DVL_SCALE_VAR] == 0.0 and cfg[C_DVL_MIS_VAR] == 0.0):
         return
-    T = st[S_SINCE_ABS]
-    if T > 0.0:
-        sv, mv = cfg[C_DVL_SCALE_VAR], cfg[C_DVL_MIS_VAR]
-        b0 = R[0, 0] * vn0 + R[1, 0] * vn1 + R[2, 0] * vn2  # v_b = R' v_n
-        b1 = R[0, 1] * vn0 + R[1, 1] * vn1 + R[2, 1] * vn2
-        b2 = R[0, 2] * vn0 + R[1, 2] * vn1 + R[2, 2] * vn2
-        n2 = vn0 * vn0 + vn1 * vn1 + vn2 * vn2
-        k = 2.0 * T * h
-        for i in range(3):
-            vi = vn0 if i == 0 else (vn1 if i == 1 else vn2)
-            for j in range(3):
-                vj = vn0 if j == 0 else (vn1 if j == 1 else vn2)
-                scale = R[i, 0] * R[j, 0] * b0 * b0 + R[i, 1] * R[j, 1] * b1 * b1 + R[i, 2] * R[j, 2] * b2 * b2
-                P[i, j] += k * (sv * scale + mv * ((n2 if i == j else 0.0) - vi * vj))
-    st[S_SINCE_ABS] = T + h
+    sv, mv = cfg[C_DVL_SCALE_VAR], cfg[C_DVL_MIS_VAR]
+    b0 = R[0, 0] * vn0 + R[1, 0] * vn1 + R[2, 0] * vn2  # v_b = R' v_n
+    b1 = R[0, 1] * vn0 + R[1, 1] * vn1 + R[2, 1] * vn2
+    b2 = R[0, 2] * vn0 + R[1, 2] * vn1 + R[2, 2] * vn2
+    # A = R diag(v_b), B = R S(v_b) (S(v) = [[0, -v2, v1], [v2, 0, -v0], [-v1, v0, 0]]), row by row
+    a00, a01, a02 = R[0, 0] * b0, R[0, 1] * b1, R[0, 2] * b2
+    a10, a11, a12 = R[1, 0] * b0, R[1, 1] * b1, R[1, 2] * b2
+    a20, a21, a22 = R[2, 0] * b0, R[2, 1] * b1, R[2, 2] * b2
+    for i in range(3):
+        for j in range(i, 3):
+            ai0 = a00 if i == 0 else (a10 if i == 1 else a20)
+            ai1 = a01 if i == 0 else (a11 if i == 1 else a21)
+            ai2 = a02 if i == 0 else (a12 if i == 1 else a22)
+            aj0 = a00 if j == 0 else (a10 if j == 1 else a20)
+            aj1 = a01 if j == 0 else (a11 if j == 1 else a21)
+            aj2 = a02 if j == 0 else (a12 if j == 1 else a22)
+            ci0, ci1, ci2 = R[i, 1] * b2 - R[i, 2] * b1, R[i, 2] * b0 - R[i, 0] * b2, R[i, 0] * b1 - R[i, 1] * b0
+            cj0, cj1, cj2 = R[j, 1] * b2 - R[j, 2] * b1, R[j, 2] * b0 - R[j, 0] * b2, R[j, 0] * b1 - R[j, 1] * b0
+            di, dj, mi, mj = S_CAL_D + 3 * i, S_CAL_D + 3 * j, S_CAL_M + 3 * i, S_CAL_M + 3 * j
+            # (D + hA)(D + hA)' - D D' = h (A D' + D A') + h^2 A A', and so for M with B
+            ad = ai0 * st[dj] + ai1 * st[dj + 1] + ai2 * st[dj + 2] + st[di] * aj0 + st[di + 1] * aj1 + st[di + 2] * aj2
+            aa = ai0 * aj0 + ai1 * aj1 + ai2 * aj2
+            cm = ci0 * st[mj] + ci1 * st[mj + 1] + ci2 * st[mj + 2] + st[mi] * cj0 + st[mi + 1] * cj1 + st[mi + 2] * cj2
+            cc = ci0 * cj0 + ci1 * cj1 + ci2 * cj2
+            inc = sv * (h * ad + h * h * aa) + mv * (h * cm + h * h * cc)
+            P[i, j] += inc
+            if j != i:
+                P[j, i] += inc
+    for i in range(3):
+        ai0 = a00 if i == 0 else (a10 if i == 1 else a20)
+        ai1 = a01 if i == 0 else (a11 if i == 1 else a21)
+        ai2 = a02 if i == 0 else (a12 if i == 1 else a22)
+        st[S_CAL_D + 3 * i] += h * ai0
+        st[S_CAL_D + 3 * i + 1] += h * ai1
+        st[S_CAL_D + 3 * i + 2] += h * ai2
+        st[S_CAL_M + 3 * i] += h * (R[i, 1] * b2 - R[i, 2] * b1)
+        st[S_CAL_M + 3 * i + 1] += h * (R[i, 2] * b0 - R[i, 0] * b2)
+        st[S_CAL_M + 3 * i + 2] += h * (R[i, 0] * b1 - R[i, 1] * b0)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def calibration_growth(out, k, c0, R, x, st, cfg):
+    """``out[k, c0:c0 + 3]``: the horizontal ``n-n, n-e, e-e`` of ``s^2 (A D' + D A') + m^2 (B M'
+    + M B')`` at the state's NED velocity (:func:`_dvl_calibration_noise`): the rate at which the
+    consider term grows now beyond its ``T^2`` part (:func:`vanav.integrity.trust_time`)."""
+    sv, mv = cfg[C_DVL_SCALE_VAR], cfg[C_DVL_MIS_VAR]
+    b0 = R[0, 0] * x[3] + R[1, 0] * x[4] + R[2, 0] * x[5]
+    b1 = R[0, 1] * x[3] + R[1, 1] * x[4] + R[2, 1] * x[5]
+    b2 = R[0, 2] * x[3] + R[1, 2] * x[4] + R[2, 2] * x[5]
+    c = c0
+    for i in range(2):
+        for j in range(i, 2):
+            acc = sv * (R[i, 0] * b0 * st[S_CAL_D + 3 * j] + R[i, 1] * b1 * st[S_CAL_D + 3 * j + 1]
+                        + R[i, 2] * b2 * st[S_CAL_D + 3 * j + 2] + st[S_CAL_D + 3 * i] * R[j, 0] * b0
+                        + st[S_CAL_D + 3 * i + 1] * R[j, 1] * b1 + st[S_CAL_D + 3 * i + 2] * R[j, 2] * b2)
+            ci0, ci1, ci2 = R[i, 1] * b2 - R[i, 2] * b1, R[i, 2] * b0 - R[i, 0] * b2, R[i, 0] * b1 - R[i, 1] * b0
+            cj0, cj1, cj2 = R[j, 1] * b2 - R[j, 2] * b1, R[j, 2] * b0 - R[j, 0] * b2, R[j, 0] * b1 - R[j, 1] * b0
+            acc += mv * (ci0 * st[S_CAL_M + 3 * j] + ci1 * st[S_CAL_M + 3 * j + 1] + ci2 * st[S_CAL_M + 3 * j + 2]
+                         + st[S_CAL_M + 3 * i] * cj0 + st[S_CAL_M + 3 * i + 1] * cj1 + st[S_CAL_M + 3 * i + 2] * cj2)
+            out[k, c] = acc
+            c += 1
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -691,6 +741,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             if ev_abs[j]:
                 st[S_LAST_ABS] = t
                 st[S_SINCE_ABS] = 0.0
+                st[S_CAL_D:S_CAL_M + 9] = 0.0
         m = int(np.sum(keep))
         if m > 0:
             if m == ma:
@@ -731,7 +782,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
 
 @njit(cache=True, error_model="numpy")
 def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs,
-                ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, max_dt, Qgap):
+                ev_gate, ev_nis, ev_status, out_x, out_sig, out_mode, out_ppa, out_hb, max_dt, Qgap):
     """Replay every IMU sample through :func:`update_core` and :func:`predict_core` (the steps of
     :func:`step_core`); events sorted by IMU index ``ev_k``.
 
@@ -764,6 +815,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
         out_x[k] = x
         out_mode[k] = mode
         record(out_sig, out_ppa, k, x, P, vhold, mode)
+        record_heading_bias(out_hb, k, x, P, st, cfg, ws3)
         Qk = Qgap if nsub > 1 else Qc
         predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         for s in range(1, nsub):
@@ -772,6 +824,29 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
             predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         j = j1
     return gaps
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def record_heading_bias(out_hb, k, x, P, st, cfg, ws3):
+    """What the trust time needs beyond the 6x6 (:func:`vanav.integrity.trust_time`): with
+    ``u`` the third row of ``R(q)`` (the NED heading error is ``u . dtheta``, the heading-rate
+    bias ``beta = u . db_g``), ``[var(beta), cov(psi, beta), cov(p_n, beta), cov(p_e, beta),
+    time since the last absolute aid, the consider term's rate (3, :func:`calibration_growth`)]``."""
+    R = ws3[W3_TMP]
+    quat_to_rot_into(x[9:13], R)
+    u0, u1, u2 = R[2, 0], R[2, 1], R[2, 2]
+    vb, cpb, cnb, ceb = 0.0, 0.0, 0.0, 0.0
+    for i in range(3):
+        ui = u0 if i == 0 else (u1 if i == 1 else u2)
+        for j in range(3):
+            uj = u0 if j == 0 else (u1 if j == 1 else u2)
+            vb += ui * P[12 + i, 12 + j] * uj
+            cpb += ui * P[9 + i, 12 + j] * uj
+        cnb += P[0, 12 + i] * ui
+        ceb += P[1, 12 + i] * ui
+    out_hb[k, 0], out_hb[k, 1], out_hb[k, 2], out_hb[k, 3] = vb, cpb, cnb, ceb
+    out_hb[k, 4] = st[S_SINCE_ABS]
+    calibration_growth(out_hb, k, 5, R, x, st, cfg)
 
 
 @njit(cache=True, error_model="numpy", inline="always")

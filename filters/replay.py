@@ -80,8 +80,9 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     out_sig = np.empty((n, 9))
     out_mode = np.empty(n, dtype=np.int64)
     out_ppa = np.empty((n, 21))
+    out_hb = np.empty((n, 8))  # what the trust time needs (core.record_heading_bias)
     gaps = core.replay_core(t, f_b[k0:], w_b[k0:], x, P, P0, vhold, st, imu.Q_continuous(), cfgv, ev_k, *ev.args(),
-                            ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s,
+                            ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, out_hb, cfg.max_imu_dt_s,
                             cfg.gap_noise(imu.Q_continuous(), True))
     del f_b, w_b  # the replay's inputs, before the outputs' labels are made (memory on long missions)
 
@@ -106,9 +107,9 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     # label INS instants by what aided them most recently: tag/gnss/position or dvl
     mode = mode_labels(t, ev.sensor, t[ev_k], base=mode_names)
     if not np.all(keep):
-        t, out_x, out_sig, mode, out_ppa = t[keep], out_x[keep], out_sig[keep], mode[keep], out_ppa[keep]
+        t, out_x, out_sig, mode, out_ppa, out_hb = t[keep], out_x[keep], out_sig[keep], mode[keep], out_ppa[keep], out_hb[keep]
     # out_ppa: the packed rows of a CovarianceStack
-    return Trajectory(t, out_x, out_sig, mode, "mekf", out_ppa, ds.t0_ns, stats, nis)
+    return Trajectory(t, out_x, out_sig, mode, "mekf", out_ppa, ds.t0_ns, stats, nis, heading_bias=out_hb)
 
 
 def _instants_in_gaps(t: np.ndarray, f: np.ndarray, w: np.ndarray, t_meas, max_dt: float):

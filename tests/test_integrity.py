@@ -200,3 +200,110 @@ def test_unknown_rtk_accuracies_stay_unknown_through_a_bag(tmp_path):
     unknown = ~np.isfinite(back.rtk["syaw"])
     np.testing.assert_array_equal(unknown, ~np.isfinite(rtk[:, j]))
     assert np.all(back.rtk["sn"][~unknown] > 0)
+
+
+# -- the trust time ------------------------------------------------------------------------------
+def _model(**kw):
+    from vanav.integrity import DriftModel
+
+    base = dict(q_pos=0.0, scale_var=0.0, mis_var=0.0, q_heading=0.0, q_bias=0.0, bias_var=0.0)
+    return DriftModel(**{**base, **kw})
+
+
+def _trust(C0, v, heading, model, limit, K1=None, K2=None):
+    from vanav.integrity import trust_time
+
+    C0 = np.asarray(C0, float)[None]
+    Z = np.zeros((1, 2, 2))
+    return float(trust_time(C0, np.asarray(v, float)[None], np.asarray(heading, float)[None],
+                            Z if K1 is None else K1, Z if K2 is None else K2, model, limit)[0])
+
+
+def test_the_trust_time_is_the_closed_form_of_each_growth_on_its_own():
+    """Each term alone, where the time to the limit has a closed form: a circular random walk
+    (``hpl95 = g(1) sqrt(c0 + q T)``), a heading error carried into cross-track by the speed,
+    fully correlated with the position error it adds to (``(s_p + v T s_psi)`` along one axis),
+    a heading-rate bias (``v b T^2 / 2``) and the calibration's ``T^2`` term along the track."""
+    g1, g0 = math.sqrt(-2.0 * math.log(0.05)), sps.norm.ppf(0.975)
+    c0, q, L = 0.01, 2e-3, 1.0
+    assert _trust(np.eye(2) * c0, [0.0, 0.0], [0, 0, 0, 0, 0, 0, 0], _model(q_pos=q), L) == pytest.approx(
+        (L * L / g1 ** 2 - c0) / q, rel=2e-3)
+    sp, spsi, v = 0.05, math.radians(0.5), 1.5  # north at 1.5 m/s: the heading error moves it east
+    h = [spsi ** 2, 0, 0, 0, sp * spsi, 0, 0]  # cov(p_e, psi) = s_p s_psi: correlation 1
+    got = _trust(np.diag([1e-12, sp * sp]), [v, 0.0], h, _model(), L)
+    assert got == pytest.approx((L / g0 - sp) / (v * spsi), rel=2e-3)
+    b = 1e-4  # a heading-rate bias alone: v b T^2 / 2 along east
+    got = _trust(np.eye(2) * 1e-12, [0.0, -v], [0, b * b, 0, 0, 0, 0, 0], _model(), L)
+    assert got == pytest.approx(math.sqrt(2.0 * L / (g0 * v * b)), rel=2e-3)
+    K2 = np.diag([1e-4, 0.0])[None]  # the calibration along north: s v T
+    assert _trust(np.eye(2) * 1e-12, [v, 0.0], [0] * 7, _model(), L, K2=K2) == pytest.approx(L / g0 / 1e-2, rel=2e-3)
+    # already beyond: 0; never within the horizon: inf; no covariance: NaN
+    assert _trust(np.eye(2) * 4.0, [0, 0], [0] * 7, _model(q_pos=q), L) == 0.0
+    assert _trust(np.eye(2) * 1e-4, [0, 0], [0] * 7, _model(), L) == math.inf
+    assert math.isnan(_trust(np.full((2, 2), np.nan), [0, 0], [0] * 7, _model(q_pos=q), L))
+
+
+def test_the_mekf_predicts_its_own_dead_reckoning_covariance():
+    """From an instant of a straight dead-reckoning leg (the tag dropout of exp2-dropout), the
+    predicted hpl95 some seconds ahead is the one the filter's own covariance reaches there (its
+    compiled propagation, independent of the closed form), within 3 %; and ``trust_s`` counts
+    down at one second per second while nothing changes but time."""
+    from vanav.geometry import quat_to_rot
+    from vanav.integrity import _predicted, consider_terms
+
+    ds = vanav.simulate("exp2-dropout", seed=1).between(100.0, 140.0)
+    tr = vanav.run(ds)
+    model, _ = tr.integrity_model
+    for t0 in (120.0, 128.0):
+        k = int(np.searchsorted(tr.t, t0))
+        one = tr.rows(slice(k, k + 1))
+        P, R = one.cov_pa[slice(None)], quat_to_rot(one.q)
+        u = R[:, 2, :]
+        hb = one.heading_bias
+        hd = np.column_stack([np.einsum("ni,nij,nj->n", u, P[:, 3:, 3:], u), hb[:, 0], hb[:, 1],
+                              np.einsum("nij,nj->ni", P[:, 0:2, 3:], u), hb[:, 2:4]])
+        K1, K2 = consider_terms(R, one.v, model, hb[:, 4], hb[:, 5:8])
+        sp = np.hypot(*one.v[0, :2])
+        for T in (5.0, 10.0):
+            C = _predicted(np.array([T]), one.horizontal_cov(), one.v[:, :2] / sp, np.array([sp]), hd, model, K1, K2)
+            assert hpl95(C)[0] == pytest.approx(tr.hpl95[np.searchsorted(tr.t, t0 + T)], rel=0.03), (t0, T)
+    from vanav.integrity import IntegrityConfig
+
+    trust, alert = tr.predict_integrity(model, IntegrityConfig(limit_m=0.2))
+    k1, k2 = np.searchsorted(tr.t, [124.0, 126.0])
+    assert trust[k1] - trust[k2] == pytest.approx(2.0, abs=0.3) and not alert[k1]
+    assert np.all(alert == (tr.hpl95 > 0.2))
+
+
+def test_trust_time_and_alert_travel_in_trajectory_csv(tmp_path):
+    ds = vanav.simulate("exp2-dropout", seed=2).between(105.0, 125.0)
+    tr = vanav.run(ds)
+    trust, alert = tr.trust()
+    assert np.all(np.isfinite(trust)) and np.all(trust > 0) and not alert.any()  # the 1-m default limit
+    tr.save(tmp_path / "o")
+    back = vanav.load_trajectory(tmp_path / "o")
+    np.testing.assert_allclose(back.integrity[0], trust, rtol=1e-5)
+    np.testing.assert_array_equal(back.integrity[1], alert)
+    # a trajectory made without a run predicts nothing: the columns are empty, and read as absent
+    bare = Trajectory(tr.t, tr.x, tr.sigma, tr.mode, "x", tr.cov_pa)
+    csv, _ = bare.save(tmp_path / "b")
+    assert csv.read_text().splitlines()[1].endswith(",,")
+    assert vanav.load_trajectory(tmp_path / "b").integrity is None
+
+
+@pytest.mark.parametrize("table, message", [
+    ({"limit_m": -1.0}, r"\[integrity\] limit_m: -1.0 must be in"),
+    ({"limit_m": float("nan")}, r"\[integrity\] limit_m: must be finite"),
+    ({"preset": "imo-z"}, r"\[integrity\] preset: 'imo-z' is not one of dnv, imo-c, imo-d"),
+    ({"preset": "imo-d", "limit_m": 1.0}, r"\[integrity\] limit_m: 1.0 disagrees with preset 'imo-d'"),
+    ({"horizon_s": 0.0}, r"\[integrity\] horizon_s"),
+    ({"limit": 1.0}, r"suite \[integrity\]: unknown key\(s\) limit"),
+])
+def test_integrity_settings_out_of_range_stop_with_one_line_naming_the_key(table, message):
+    from vanav.integrity import IntegrityConfig
+
+    suite = vanav.simulate("exp2", seed=0).between(0.0, 1.0).suite
+    bad = suite.replace(extra={**suite.extra, "integrity": table})
+    with pytest.raises(vanav.InputError, match=message):
+        IntegrityConfig.from_suite(bad)
+    assert IntegrityConfig.from_suite(suite.replace(extra={**suite.extra, "integrity": {"preset": "imo-d"}})).limit_m == 0.1

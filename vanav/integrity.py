@@ -16,16 +16,43 @@ are the DVL's residual calibration (a consider term, ``[dvl] scale_sigma``,
 ``misalignment_sigma_deg``) and the gated outliers (never fused); an undetected fault beyond
 them is not bounded. ``vanav eval`` reports how often the true error exceeded the bound (5 % is
 honest; 0 % is a bound too loose to steer by).
+
+``trust_s`` -- the trust time -- is the predicted time from now until ``hpl95_m`` would exceed
+``[integrity] limit_m`` if no absolute aid (tag pose, position fix) arrived: the horizontal
+covariance carried forward by the dead-reckoning error model (:class:`DriftModel`) at the
+present velocity, with the DVL keeping its lock. ``alert`` is raised while ``hpl95_m`` exceeds
+the limit (``trust_s`` is then 0); ``trust_s`` is ``inf`` when the limit is not reached within
+``[integrity] horizon_s``. The prediction at horizon ``T`` (``u`` the direction of travel, ``n``
+the one to its right, ``v`` the speed, ``tau`` the time since the last absolute aid)::
+
+    C(T) = C_h + q_p T I + T K1 + T^2 K2 + v^2 var(a) n n' + v (c n' + n c'),
+    a = int_0^T dpsi dt,   var(a) = T^2 P_pp - T^3 P_pb + T^4 P_bb / 4 + q_g T^3 / 3 + q_b T^5 / 20,
+    c = cov(dp_h, a) = T P_hp - T^2 P_hb / 2,
+
+from ``dp' = dpsi (z x v_n)`` and ``dpsi' = -beta - n_g`` (``dpsi`` the heading error, ``beta``
+the error of the heading-rate bias): ``q_p = sigma^2 dt + q_h dt^2 / 3`` the DVL's white
+velocity error integrated over its ping interval ``dt`` (and, for an estimator that holds the
+velocity between pings, the held velocity's random walk ``q_h``, the MEKF's ``[mekf]
+dr_accel_psd``), ``T K1 + T^2 K2`` the growth of the DVL's residual scale and misalignment
+error (:func:`consider_terms`), ``q_g``, ``q_b`` the gyro's angle and bias random walks. The
+heading-bias covariances come from the estimator when it carries them (the MEKF), else the
+bias's steady-state variance without correlation.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["horizontal_radius", "hpl95"]
+from vanav.errors import InputError
+
+__all__ = ["horizontal_radius", "hpl95", "IntegrityConfig", "DriftModel", "PRESETS", "trust_time", "consider_terms"]
+
+#: named limits at 95 %: DNV's requirement for port operations, IMO's levels C and D (A.915(22))
+PRESETS = {"dnv": 1.0, "imo-c": 1.0, "imo-d": 0.1}
 
 _GRID = 257  # points of rho in [0, 1]: linear interpolation to ~2e-6 relative
 
@@ -95,3 +122,148 @@ def horizontal_radius(C: np.ndarray, p: float = 0.95) -> np.ndarray:
 def hpl95(C: np.ndarray) -> np.ndarray:
     """``hpl95_m``: :func:`horizontal_radius` at 95 %."""
     return horizontal_radius(C, 0.95)
+
+
+@dataclass(frozen=True)
+class IntegrityConfig:
+    """``[integrity]`` (vanav extension): the horizontal limit the trust time and the alert refer
+    to, as a number or a named ``preset`` (:data:`PRESETS`), and how far ahead to predict."""
+
+    limit_m: float = 1.0  # hpl95_m above this raises the alert
+    preset: str = ""  # "dnv", "imo-c" or "imo-d": its limit
+    horizon_s: float = 3600.0  # trust_s beyond it is inf
+
+    @classmethod
+    def from_suite(cls, suite) -> "IntegrityConfig":
+        from vanav.suite import check_settings, extension_table
+
+        table = extension_table(suite, "integrity", cls)
+        cfg = cls(**table)
+        check_settings("integrity", cfg, {"limit_m": (1e-3, 1e5), "horizon_s": (1.0, 1e7)})
+        if cfg.preset:
+            if cfg.preset not in PRESETS:
+                raise InputError(f"[integrity] preset: {cfg.preset!r} is not one of {', '.join(PRESETS)}")
+            limit = PRESETS[cfg.preset]
+            if "limit_m" in table and table["limit_m"] != limit:
+                raise InputError(f"[integrity] limit_m: {table['limit_m']!r} disagrees with preset {cfg.preset!r} "
+                                 f"({limit:g} m); give one of the two")
+            cfg = cls(limit, cfg.preset, cfg.horizon_s)
+        return cfg
+
+
+@dataclass(frozen=True)
+class DriftModel:
+    """How the horizontal error grows in DVL dead reckoning (the terms of ``C(T)`` above)."""
+
+    q_pos: float  # [m^2/s] per horizontal axis: the DVL's white velocity error integrated
+    scale_var: float  # DVL residual scale factor variance
+    mis_var: float  # [rad^2] DVL residual misalignment variance
+    q_heading: float  # [rad^2/s] gyro angle random walk
+    q_bias: float  # [rad^2/s^3] gyro bias random walk
+    bias_var: float  # [rad^2/s^2] the heading-rate bias variance where the estimate carries none
+
+    @classmethod
+    def from_suite(cls, suite, dvl_interval_s: float, dvl_var: float | None = None, hold_psd: float = 0.0) -> "DriftModel":
+        """From the suite's ``[imu]`` and ``[dvl]``, the DVL's ping interval, (when the data
+        report one) its typical velocity variance per axis, and the held velocity's random walk
+        [m^2/s^3] of an estimator that holds it between pings."""
+        from vanav.models.dvl import calibration_sigmas
+
+        imu = suite.imu
+        sv = (suite.dvl.sigma_m_s ** 2 if suite.dvl is not None else 0.01 ** 2) if dvl_var is None else dvl_var
+        scale, mis = calibration_sigmas(suite)
+        q_b = imu.gyro_random_walk ** 2
+        dt = float(dvl_interval_s)
+        return cls(float(sv) * dt + float(hold_psd) * dt * dt / 3.0, scale * scale, mis * mis, imu.gyro_noise_density ** 2, q_b,
+                   q_b * imu.t_gyro_s / 2.0)
+
+    @classmethod
+    def from_dataset(cls, ds, hold_psd: float = 0.0) -> "DriftModel":
+        """:meth:`from_suite` with the ping interval (median spacing of valid samples) and the
+        median reported horizontal variance of the dataset's DVL stream."""
+        interval, var = 0.125, None
+        d = ds.dvl
+        if d is not None and len(d) > 1:
+            ok = d["valid"] > 0.5 if "valid" in d.columns else np.ones(len(d), bool)
+            t = d.t[ok]
+            if t.size > 1:
+                interval = float(np.median(np.diff(t)))
+            if ds.suite.dvl is not None and ds.suite.dvl.covariance == "report" and "cov_xx" in d.columns:
+                c = 0.5 * (d["cov_xx"][ok] + d["cov_yy"][ok])
+                c = c[np.isfinite(c) & (c > 0)]
+                if c.size:
+                    var = float(np.median(c))
+        return cls.from_suite(ds.suite, interval, var, hold_psd)
+
+
+def consider_terms(R, v_n, model: DriftModel, since_s, rate=None) -> tuple[np.ndarray, np.ndarray]:
+    """The DVL calibration's share of ``C(T)``, ``T K1 + T^2 K2`` (horizontal, ``(n, 2, 2)``
+    each): ``K2 = s^2 R diag(v_b^2) R' + m^2 (|v|^2 I - v v')`` at the present velocity, ``K1``
+    the estimator's present rate of its consider term (the MEKF's, along the path it travelled:
+    ``rate`` rows ``n-n, n-e, e-e``) or, without it, ``2 tau K2`` (a straight path since the last
+    absolute aid, ``tau = since_s``)."""
+    R = np.asarray(R, dtype=float)
+    v = np.asarray(v_n, dtype=float)
+    vb = np.einsum("nji,nj->ni", R, v)
+    K = model.scale_var * np.einsum("nik,nk,njk->nij", R, vb * vb, R)
+    K += model.mis_var * (np.einsum("ni,ni->n", v, v)[:, None, None] * np.eye(3) - v[:, :, None] * v[:, None, :])
+    K2 = K[:, 0:2, 0:2]
+    if rate is None:
+        K1 = 2.0 * np.nan_to_num(np.asarray(since_s, dtype=float), nan=0.0)[:, None, None] * K2
+    else:
+        r = np.asarray(rate, dtype=float)
+        K1 = np.stack([np.stack([r[:, 0], r[:, 1]], -1), np.stack([r[:, 1], r[:, 2]], -1)], -2)
+    return K1, K2
+
+
+def _predicted(T, C0, u, speed, heading, model, K1, K2):
+    """``C(T)`` (``(n, 2, 2)``) for one horizon ``T`` per row (``heading``: var_psi, var_beta,
+    cov(psi, beta), cov(p_h, psi) (2), cov(p_h, beta) (2))."""
+    vpsi, vb, cpb, chp, chb = heading[:, 0], heading[:, 1], heading[:, 2], heading[:, 3:5], heading[:, 5:7]
+    n = np.column_stack([-u[:, 1], u[:, 0]])
+    v2 = speed * speed
+    T2 = T * T
+    var_a = T2 * vpsi - T2 * T * cpb + 0.25 * T2 * T2 * vb + model.q_heading * T2 * T / 3.0 + model.q_bias * T2 * T2 * T / 20.0
+    c = T[:, None] * chp - 0.5 * T2[:, None] * chb
+    C = C0 + (model.q_pos * T)[:, None, None] * np.eye(2) + T[:, None, None] * K1 + T2[:, None, None] * K2
+    C = C + (v2 * var_a)[:, None, None] * (n[:, :, None] * n[:, None, :])
+    cn = speed[:, None, None] * (c[:, :, None] * n[:, None, :])
+    return C + cn + np.swapaxes(cn, 1, 2)
+
+
+def trust_time(C_h, v_h, heading, K1, K2, model: DriftModel, limit_m: float, horizon_s: float = 3600.0) -> np.ndarray:
+    """``trust_s`` per row: the smallest ``T`` at which ``hpl95`` of the predicted ``C(T)``
+    reaches ``limit_m``; 0 where it already does, ``inf`` where it does not within
+    ``horizon_s``, NaN where the covariance is not finite. ``C_h``: ``(n, 2, 2)``; ``v_h``:
+    ``(n, 2)`` north-east velocity; ``heading``: ``(n, 7)`` as :func:`_predicted` takes it
+    (NaN bias entries: the model's steady-state variance, no correlation); ``K1``, ``K2``: the
+    calibration's terms (:func:`consider_terms`). Bisection on ``log T`` (the growth is
+    monotone), to 0.1 %."""
+    C0 = np.asarray(C_h, dtype=float)
+    v = np.asarray(v_h, dtype=float)
+    nrow = C0.shape[0]
+    hd = np.array(heading, dtype=float).reshape(nrow, 7)
+    nob = ~np.isfinite(hd[:, 1])
+    hd[nob, 1], hd[nob, 2], hd[nob, 5:7] = model.bias_var, 0.0, 0.0
+    speed = np.hypot(v[:, 0], v[:, 1])
+    u = np.where(speed[:, None] > 1e-9, v / np.where(speed > 1e-9, speed, 1.0)[:, None], [1.0, 0.0])
+    good = (np.isfinite(C0).all(axis=(1, 2)) & np.isfinite(hd).all(axis=1) & np.isfinite(speed)
+            & np.isfinite(K1).all(axis=(1, 2)) & np.isfinite(K2).all(axis=(1, 2)))
+    C0, hd, speed, u, K1, K2 = (np.where(good.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0)
+                                for a in (C0, hd, speed, u, np.asarray(K1, float), np.asarray(K2, float)))
+
+    def above(T):
+        return hpl95(_predicted(T, C0, u, speed, hd, model, K1, K2)) >= limit_m
+
+    out = np.full(nrow, np.inf)
+    now = hpl95(C0) >= limit_m
+    out[now] = 0.0
+    todo = ~now & above(np.full(nrow, float(horizon_s)))
+    lo, hi = np.full(nrow, -3.0), np.full(nrow, math.log10(horizon_s))  # log10 T: from 1 ms
+    for _ in range(16):
+        mid = 0.5 * (lo + hi)
+        up = above(10.0 ** mid)
+        hi, lo = np.where(up, mid, hi), np.where(up, lo, mid)
+    out[todo] = 10.0 ** hi[todo]
+    out[~good] = np.nan
+    return out

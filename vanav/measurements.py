@@ -39,6 +39,7 @@ _AIDED = MODES[:4]
 
 #: the sensor names of the aids (chi-square gates, Huber thresholds and NIS are kept per sensor)
 SENSORS = ("dvl", "tag_position", "tag_heading", "gravity", "gnss", "position")
+ABSOLUTE_SENSORS = ("tag_position", "gnss", "position")  # the aids that fix the position
 
 
 def unit_quaternions(q) -> np.ndarray:

@@ -41,9 +41,17 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     if not isinstance(ds, Dataset):
         raise InputError(f"vanav.run: expected a Dataset (vanav.load(path) or vanav.simulate(...) makes one), "
                          f"got {type(ds).__name__}")
+    from vanav.integrity import DriftModel, IntegrityConfig
+
+    hold = 0.0  # the MEKF holds the DVL's velocity between pings in dead reckoning: its error grows
+    if backend == "mekf":
+        from vanav.filters import MekfConfig
+
+        hold = (options.get("config") or MekfConfig.from_suite(ds.suite)).dr_accel_psd
+    integrity = (DriftModel.from_dataset(ds, hold), IntegrityConfig.from_suite(ds.suite))
     spans = imu_segments(ds)
     if len(spans) == 1:
-        return _marked_invalid(_run_one(ds, backend, progress, options), ds.name)
+        return _with_integrity(_marked_invalid(_run_one(ds, backend, progress, options), ds.name), integrity)
     parts: list[Trajectory] = []
     for t0, t1 in spans:
         seg = ds.between(t0, t1)
@@ -65,7 +73,14 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
         parts.append(tr)
     if not parts:
         raise InputError(f"{ds.name}: no stretch of two or more IMU samples between gaps")
-    return _marked_invalid(Trajectory.concatenate(parts), ds.name)
+    return _with_integrity(_marked_invalid(Trajectory.concatenate(parts), ds.name), integrity)
+
+
+def _with_integrity(tr: Trajectory, integrity: tuple) -> Trajectory:
+    """The trust time, predicted when asked (:meth:`Trajectory.trust`), for the estimate and its variants."""
+    for t in (tr, *tr.variants.values()):
+        t.integrity_model = integrity
+    return tr
 
 
 def check_backend_settings(suite) -> None:
@@ -74,8 +89,11 @@ def check_backend_settings(suite) -> None:
     from vanav.filters import MekfConfig
     from vanav.graph import GraphConfig
 
+    from vanav.integrity import IntegrityConfig
+
     MekfConfig.from_suite(suite)
     GraphConfig.from_suite(suite)
+    IntegrityConfig.from_suite(suite)
 
 
 def _run_one(ds: Dataset, backend: str, progress: bool, options: dict) -> Trajectory:

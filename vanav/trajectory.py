@@ -3,13 +3,16 @@
 ``trajectory.csv`` columns (the format every backend and outside tool relies on)::
 
     t,n,e,d,vn,ve,vd,qw,qx,qy,qz,roll,pitch,yaw,bax,bay,baz,bgx,bgy,bgz,
-    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode[,cov_n_n,...,cov_rz_rz],hpl95_m
+    sn,se,sd,svn,sve,svd,sroll,spitch,syaw,mode[,cov_n_n,...,cov_rz_rz],hpl95_m,trust_s,alert
 
 (the 1-sigma columns: NED position and velocity, body-frame attitude error), ``mode`` the
 aiding of that instant, then (when the backend has it) the 21 upper-triangle entries of the 6x6
 covariance of ``[dp_n, dtheta]``, so that a saved trajectory is evaluated exactly as in the run,
-and last ``hpl95_m``, the horizontal protection level at 95 % (:mod:`vanav.integrity`; derived
-from the covariance, recomputed on reading). ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
+and last the integrity columns (:mod:`vanav.integrity`): ``hpl95_m``, the horizontal
+protection level at 95 % (derived from the covariance, recomputed on reading), ``trust_s``, the
+predicted time until it would exceed ``[integrity] limit_m`` without an absolute aid (``inf``:
+not within ``horizon_s``; empty where the run did not predict it), and ``alert`` (1 while
+``hpl95_m`` exceeds the limit, else 0; empty likewise). ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
 the dataset's original clock (``t0_ns``) so that evo can read it beside other tools' output.
 """
 
@@ -34,6 +37,7 @@ __all__ = ["Trajectory", "CovarianceStack", "CSV_COLUMNS", "load_trajectory", "w
 
 
 _CHUNK = 20_000  # rows formatted at a time when writing
+INTEGRITY_COLUMNS = ("hpl95_m", "trust_s", "alert")
 
 
 def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarray, t0_ns: int = 0) -> Path:
@@ -106,6 +110,13 @@ class Trajectory:
     stats: RunStats = field(default_factory=RunStats)
     nis: dict[str, NisSeries] = field(default_factory=dict)  # per sensor
     variants: dict = field(default_factory=dict)  # other estimates of the same run, e.g. "smoothed"
+    #: per row ``[var(beta), cov(psi, beta), cov(p_n, beta), cov(p_e, beta), since_abs_s]`` (the
+    #: heading-rate bias ``beta``; :func:`vanav.integrity.trust_time`) when the backend has them
+    heading_bias: np.ndarray | None = None
+    #: ``(trust_s, alert, limit_m)`` once predicted (:meth:`predict_integrity`; read back from a file)
+    integrity: tuple | None = None
+    #: ``(DriftModel, IntegrityConfig)`` a run attaches: :meth:`trust` predicts from it when asked
+    integrity_model: tuple | None = None
 
     def __post_init__(self):
         self.cov_pa = CovarianceStack.of(self.cov_pa)
@@ -138,6 +149,53 @@ class Trajectory:
         """``hpl95_m`` per row: the radius the horizontal error stays inside with 95 % probability
         by the estimate's covariance (:func:`vanav.integrity.hpl95`)."""
         return hpl95(self.horizontal_cov())
+
+    def trust(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(trust_s, alert)`` per row: as read or predicted, else predicted now from the model
+        the run attached (None without either)."""
+        if self.integrity is None and self.integrity_model is not None:
+            self.predict_integrity(*self.integrity_model)
+        return None if self.integrity is None else self.integrity[:2]
+
+    def predict_integrity(self, model, config, nis_absolute=None) -> tuple[np.ndarray, np.ndarray]:
+        """``trust_s`` and ``alert`` per row from a :class:`~vanav.integrity.DriftModel` and an
+        :class:`~vanav.integrity.IntegrityConfig` (kept in :attr:`integrity`, written by
+        :meth:`save`). Without the backend's heading-bias covariances, the model's
+        steady-state bias variance stands in; the time since the last absolute aid then comes
+        from the accepted innovations of ``nis_absolute`` (sensor names; default
+        :data:`vanav.measurements.ABSOLUTE_SENSORS`)."""
+        from vanav.geometry import quat_to_rot
+        from vanav.integrity import consider_terms, trust_time
+
+        n = len(self)
+        C_h = self.horizontal_cov()
+        R = quat_to_rot(self.q)
+        hd = np.full((n, 7), np.nan)
+        if self.cov_pa is not None:
+            P = self.cov_pa[slice(None)]
+            u = R[:, 2, :]  # the heading error is u . dtheta
+            hd[:, 0] = np.einsum("ni,nij,nj->n", u, P[:, 3:, 3:], u)
+            hd[:, 3:5] = np.einsum("nij,nj->ni", P[:, 0:2, 3:], u)
+        else:
+            hd[:, 0], hd[:, 3:5] = self.sigma[:, 8] ** 2, 0.0
+        rate = None
+        if self.heading_bias is not None:
+            hb = self.heading_bias
+            hd[:, 1], hd[:, 2], hd[:, 5:7] = hb[:, 0], hb[:, 1], hb[:, 2:4]
+            since, rate = hb[:, 4], hb[:, 5:8]
+        else:
+            from vanav.measurements import ABSOLUTE_SENSORS
+
+            names = ABSOLUTE_SENSORS if nis_absolute is None else nis_absolute
+            ta = [s.t[s.accepted] for k, s in self.nis.items() if k in names]
+            ta = np.sort(np.concatenate(ta)) if ta else np.empty(0)
+            j = np.searchsorted(ta, self.t, side="right") - 1
+            since = np.where(j >= 0, self.t - ta[np.maximum(j, 0)], self.t - self.t[0])
+        K1, K2 = consider_terms(R, self.v, model, since, rate)
+        trust = trust_time(C_h, self.v[:, 0:2], hd, K1, K2, model, config.limit_m, config.horizon_s)
+        alert = self.hpl95 > config.limit_m
+        self.integrity = (trust, alert, float(config.limit_m))
+        return trust, alert
 
     @property
     def rpy(self) -> np.ndarray:
@@ -183,12 +241,17 @@ class Trajectory:
                 variants[k] = cls.concatenate([p.variants[k] for p in parts])
         return cls(np.concatenate([p.t for p in parts]), np.concatenate([p.x for p in parts]),
                    np.concatenate([p.sigma for p in parts]), np.concatenate([np.asarray(p.mode, dtype=object) for p in parts]).astype(str),
-                   first.backend, cov, first.t0_ns, stats, nis, variants)
+                   first.backend, cov, first.t0_ns, stats, nis, variants,
+                   heading_bias=None if any(p.heading_bias is None for p in parts)
+                   else np.concatenate([p.heading_bias for p in parts]))
 
     def rows(self, idx) -> "Trajectory":
         """The trajectory of some rows (a slice, a mask or indices), with the same statistics."""
+        integ = None if self.integrity is None else (self.integrity[0][idx], self.integrity[1][idx], self.integrity[2])
         return Trajectory(self.t[idx], self.x[idx], self.sigma[idx], np.asarray(self.mode)[idx], self.backend,
-                          None if self.cov_pa is None else self.cov_pa.rows(idx), self.t0_ns, self.stats, self.nis)
+                          None if self.cov_pa is None else self.cov_pa.rows(idx), self.t0_ns, self.stats, self.nis,
+                          heading_bias=None if self.heading_bias is None else self.heading_bias[idx], integrity=integ,
+                          integrity_model=self.integrity_model)
 
     def every(self, stride: int) -> "Trajectory":
         return self.rows(slice(0, None, stride))
@@ -204,14 +267,21 @@ class Trajectory:
         ok = np.asarray(self.mode) != "invalid"
         write_tum(tum_path, self.t[ok], self.p[ok], self.q[ok], self.t0_ns)
         cov = self.cov_pa
+        self.trust()
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ()) + ("hpl95_m",)) + "\n")
+            fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ()) + INTEGRITY_COLUMNS) + "\n")
             for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
                 sl = slice(a, a + _CHUNK)
                 num = np.column_stack([self.t[sl], self.p[sl], self.v[sl], self.q[sl], quat_to_euler(self.q[sl]),
                                        self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]])
                 cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
                 hpl = np.char.mod("%.6g", hpl95(self.horizontal_cov(sl)))
+                if self.integrity is None:
+                    hpl = np.char.add(hpl, ",,")
+                else:
+                    trust = np.char.mod("%.6g", self.integrity[0][sl])
+                    hpl = np.char.add(np.char.add(np.char.add(hpl, ","), trust),
+                                      np.where(self.integrity[1][sl], ",1", ",0"))
                 if cov is None:
                     fh.writelines(",".join(row) + f",{m},{h}\n" for row, m, h in zip(zip(*cols), self.mode[sl], hpl))
                     continue
@@ -276,6 +346,15 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
         missing = next(c for c in COV_COLUMNS if c not in header)
         warnings.warn(f"{path}: column '{missing}' missing of the covariance columns cov_n_n..cov_rz_rz: the covariance "
                       "is not read (NEES from the 1-sigma columns)", DataWarning, stacklevel=2)
+    integrity = None
+    if "trust_s" in header and "alert" in header:
+        cells = np.array(rows, dtype=str)[:, [header.index("trust_s"), header.index("alert")]]
+        if np.all(cells != ""):
+            try:
+                trust, alert = cells[:, 0].astype(float), cells[:, 1].astype(float)
+            except ValueError:
+                raise InputError(f"{path}: column 'trust_s' or 'alert' holds something that is not a number") from None
+            integrity = (trust, alert > 0.5, float("nan"))
     mode = arr[:, -1].copy()
     qn = np.linalg.norm(x[:, 9:13], axis=1)
     bad = (mode != "invalid") & ~(np.abs(qn - 1.0) <= QUAT_NORM_TOL)
@@ -286,4 +365,4 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
                       stacklevel=2)
         mode[bad] = "invalid"
         x[bad] = np.nan
-    return Trajectory(num[:, 0], x, num[:, 20:29], mode, backend or path.parent.name, cov_pa=cov)
+    return Trajectory(num[:, 0], x, num[:, 20:29], mode, backend or path.parent.name, cov_pa=cov, integrity=integrity)
