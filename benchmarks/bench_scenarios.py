@@ -18,6 +18,14 @@ once the biases are known (``dr_max_gyro_bias_sigma``, the default), at once (th
 and never (``dead_reckoning = "off"``: the DVL always fused).
 
     python benchmarks/bench_scenarios.py --dvl-only --seeds 5
+
+``--integrity``: is ``hpl95_m`` a 95 % bound and is ``trust_s`` the time it keeps? Over many
+seeds on Dask (a local cluster), per scenario: the share of samples whose horizontal error
+exceeds ``hpl95_m`` (honest: 5 %), and, from an instant ``t_a`` on, the median predicted
+``trust_s`` for a limit against the time at which the 95th percentile (over the seeds) of the
+true error reaches that limit. Writes ``integrity.png``: error, bound and trust time against time.
+
+    python benchmarks/bench_scenarios.py --integrity --seeds 50
 """
 
 from __future__ import annotations
@@ -40,7 +48,10 @@ def main():
     ap.add_argument("-o", "--output", default="bench-out")
     ap.add_argument("--dead-reckoning", action="store_true", help="compare the DVL hold and constant acceleration")
     ap.add_argument("--dvl-only", action="store_true", help="attitude and bias on DVL-only missions, per rule")
+    ap.add_argument("--integrity", action="store_true", help="hpl95_m exceedance and trust_s against the truth")
     args = ap.parse_args()
+    if args.integrity:
+        return integrity(args.seeds, Path(args.output))
     if args.dead_reckoning:
         return dead_reckoning(args.seeds)
     if args.dvl_only:
@@ -114,6 +125,78 @@ def dvl_only(seeds: int) -> None:
         for rule, v in rows.items():
             a = np.mean(v, axis=0)
             print(f"| {b0:g} rad/s | {rule} | {a[0]:.2f} | {a[1]:.1f} | {a[2]:.1f} | {100 * a[3]:.0f}% |", flush=True)
+
+
+#: scenario -> (instant t_a the trust time is predicted from [s], limit [m]): the tag dropout's
+#: dead reckoning, and the DVL-only missions once settled, with limits they reach
+INTEGRITY_CASES = {"exp2-dropout": (112.0, 0.1), "exp1-s1": (10.0, 0.5), "exp1-s2": (10.0, 0.5), "exp1-s3": (10.0, 0.5)}
+
+
+def _integrity_task(name: str, seed: int, t_a: float, limit: float) -> dict:
+    # imports here: Dask ships this function by value, and the vanav package object does not pickle
+    import warnings
+
+    import numpy as np
+
+    import vanav
+    from vanav.integrity import IntegrityConfig
+
+    warnings.simplefilter("ignore")
+    ds = vanav.simulate(name, seed=seed)
+    tr = vanav.run(ds)
+    rep = vanav.evaluate(tr, ds.truth)
+    k = np.searchsorted(tr.t, rep.t - 1e-9).clip(0, len(tr) - 1)
+    hpl = tr.hpl95[k]
+    trust, _ = tr.predict_integrity(tr.integrity_model[0], IntegrityConfig(limit_m=limit))
+    sec = np.searchsorted(rep.t, np.arange(np.ceil(rep.t[0]), rep.t[-1]))  # 1-Hz rows for the figure
+    return {"exceeded": int(np.sum(rep.e_p > hpl)), "n": int(hpl.size), "trust_a": float(trust[np.searchsorted(tr.t, t_a)]),
+            "t": rep.t[sec], "e_p": rep.e_p[sec], "hpl": hpl[sec], "trust": trust[k][sec]}
+
+
+def integrity(seeds: int, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vanav.sweep import run_tasks
+
+    args = [(name, seed, *INTEGRITY_CASES[name]) for name in INTEGRITY_CASES for seed in range(seeds)]
+    res = run_tasks(_integrity_task, args, progress=True, desc="missions")
+    print(f"MEKF integrity over {seeds} seeds per scenario (Dask, local cluster)")
+    print("| scenario | hpl95_m exceeded | t_a [s] | limit [m] | trust_s at t_a (median) | p95 error reaches the limit after | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    fig, axes = plt.subplots(len(INTEGRITY_CASES), 1, figsize=(9, 2.6 * len(INTEGRITY_CASES)), squeeze=False)
+    for ax, name in zip(axes[:, 0], INTEGRITY_CASES):
+        mine = [r for a, r in zip(args, res) if a[0] == name]
+        t_a, limit = INTEGRITY_CASES[name]
+        share = sum(r["exceeded"] for r in mine) / sum(r["n"] for r in mine)
+        m = min(len(r["t"]) for r in mine)
+        t = mine[0]["t"][:m]
+        e95 = np.percentile(np.array([r["e_p"][:m] for r in mine]), 95, axis=0)
+        reach = np.flatnonzero((t >= t_a) & (e95 >= limit))
+        t_true = float(t[reach[0]] - t_a) if reach.size else float("inf")
+        t_pred = float(np.median([r["trust_a"] for r in mine]))
+        print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_pred:.1f} s | {t_true:.1f} s | {t_pred / t_true:.2f} |")
+        ax.plot(t, e95, "k", lw=1.2, label="95th percentile of the true error")
+        for r in mine[:5]:
+            ax.plot(t, r["e_p"][:m], color="0.75", lw=0.6)
+        ax.plot(t, np.median([r["hpl"][:m] for r in mine], axis=0), "C0", lw=1.2, label="hpl95_m (median)")
+        ax.axhline(limit, color="C3", ls="--", lw=0.8, label=f"limit {limit:g} m")
+        ax.axvline(t_a, color="0.5", ls=":", lw=0.8)
+        ax.set_ylabel("horizontal [m]")
+        ax.set_title(f"{name}: exceeded {100 * share:.1f} %; from t = {t_a:g} s trust_s {t_pred:.0f} s, truth {t_true:.0f} s",
+                     fontsize=9)
+        tw = ax.twinx()
+        tw.plot(t, np.median([r["trust"][:m] for r in mine], axis=0), "C2", lw=1.0)
+        tw.set_ylabel("trust_s [s] (green)", color="C2")
+        tw.set_yscale("log")
+    axes[0, 0].legend(fontsize=7, loc="upper left")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "integrity.png", dpi=110)
+    print(f"figure: {out / 'integrity.png'}")
 
 
 if __name__ == "__main__":

@@ -227,6 +227,25 @@ class Mekf:
     def state(self) -> NavState:
         return NavState.from_vector(self.x)
 
+    def heading_bias(self) -> np.ndarray:
+        """What the trust time needs beyond the position and attitude covariance, at the filter's
+        present state (as a replay records it for every sample; :mod:`vanav.integrity`)."""
+        out = np.empty((1, 8))
+        core.record_heading_bias(out, 0, self.x, self.P, self.st, self.cfg, core.workspace()[1])
+        return out[0]
+
+    def integrity(self, model, config) -> tuple[float, float, bool]:
+        """``(hpl95_m, trust_s, alert)`` of the present estimate (a :class:`~vanav.integrity.DriftModel`
+        and an :class:`~vanav.integrity.IntegrityConfig`)."""
+        from vanav.trajectory import Trajectory
+
+        P = self.P
+        idx = np.r_[0:3, 9:12]
+        one = Trajectory(np.array([self.t]), self.x[None].copy(), np.full((1, 9), np.nan), np.array(["live"]), "mekf",
+                         P[np.ix_(idx, idx)][None], heading_bias=self.heading_bias()[None])
+        trust, alert = one.predict_integrity(model, config)
+        return float(one.hpl95[0]), float(trust[0]), bool(alert[0])
+
     @property
     def n_resets(self) -> int:
         return int(self.st[core.S_N_RESETS])

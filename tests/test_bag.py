@@ -231,6 +231,10 @@ def _odometry(path):
     return out
 
 
+def _t_of(stamp, t0_ns: int) -> float:
+    return (stamp.sec * 10**9 + stamp.nanosec - t0_ns) * 1e-9
+
+
 @pytest.mark.parametrize("frames", ["ned", "ros"])
 def test_odometry_follows_ros_conventions(tmp_path, mission, frames):
     from vanav.geometry import quat_to_euler, quat_to_rot
@@ -282,6 +286,16 @@ def test_odometry_follows_ros_conventions(tmp_path, mission, frames):
     tf = topics["/tf"][k].transforms[0]
     assert (tf.header.frame_id, tf.child_frame_id) == (m.header.frame_id, m.child_frame_id)
     np.testing.assert_allclose([tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z], pos)
+    # the integrity beside it: once a second, the trajectory's own hpl95_m and trust_s
+    integ = topics["/vanav/mekf/integrity"]
+    trust, alert = tr.trust()
+    assert abs(len(integ) - (tr.t[-1] - tr.t[0])) <= 2
+    for msg in integ[::5]:
+        st = msg.status[0]
+        j = int(np.searchsorted(tr.t, _t_of(msg.header.stamp, tr.t0_ns) - 1e-6))
+        vals = {v.key: float(v.value) for v in st.values}
+        assert st.name == "vanav/mekf/integrity" and st.level == (2 if alert[j] else 0) and vals["limit_m"] == 1.0
+        assert vals["hpl95_m"] == pytest.approx(tr.hpl95[j], rel=1e-3) and vals["trust_s"] == pytest.approx(trust[j], rel=1e-3)
 
 
 @pytest.mark.slow

@@ -234,6 +234,12 @@ def test_the_recording_replays_to_the_live_trajectory(live_run):
     np.testing.assert_allclose(off.x[k], tr.x, rtol=0, atol=1e-9)
     assert ds.recording is not None and {t for t, *_ in ds.recording.topics} >= {
         "/adis_imu", "/dvl/data", "/apriltag_bundle_pose", "/vanav/mekf/odometry", "/vanav/health"}
+    # the integrity of the estimate at the last status: the offline run's at that time, as it was then
+    hpl, trust, alert = rt.integrity_now
+    k = int(np.searchsorted(off.t, rt.integrity_t - 1e-9))
+    assert hpl == pytest.approx(off.hpl95[k], rel=0.05) and not alert
+    integ = rt._health_json()["integrity"]
+    assert integ["limit_m"] == 1.0 and integ["hpl95_m"] == hpl and (integ["trust_s"] is None or integ["trust_s"] > 0)
 
 
 def test_odometry_reaches_the_navigation_system(live_run):

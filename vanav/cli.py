@@ -140,7 +140,18 @@ def _load_quiet(path, suite=None):
 
 
 def _run_summary(tr) -> str:
-    return tr.stats.summary(tr.t, tr.mode)
+    text = tr.stats.summary(tr.t, tr.mode)
+    got = tr.trust()
+    if got is not None and len(tr):
+        trust, alert = got
+        hpl = tr.hpl95
+        ok = np.isfinite(hpl)
+        if np.any(ok):
+            share = float(np.mean(alert[ok]))
+            low = float(np.nanmin(trust)) if np.any(np.isfinite(trust)) else float("nan")
+            text += (f"\nintegrity (limit {tr.integrity[2]:g} m): hpl95_m median {np.median(hpl[ok]):.3f} m, max "
+                     f"{np.max(hpl[ok]):.3f} m; alert {100 * share:.1f} % of the time; shortest trust_s {low:.0f} s")
+    return text
 
 
 #: what each command writes into its output folder (each replaced only when vanav wrote it)

@@ -355,6 +355,28 @@ def odometry_messages(tr, frames: str = "ned", omega=None, omega_var: float = 0.
     return p, rot_to_quat(Rn), v_b, w_b, Cpose, Ctw
 
 
+def _write_integrity(w, backend: str, tr) -> None:
+    got = tr.trust()
+    if got is None:
+        return
+    trust, alert = got
+    hpl = tr.hpl95
+    limit = tr.integrity[2]
+    topic, name = f"/vanav/{backend.replace('-', '_')}/integrity", f"vanav/{backend}/integrity"
+    KV, St, Arr = w.T("diagnostic_msgs/msg/KeyValue"), w.T("diagnostic_msgs/msg/DiagnosticStatus"), w.T("diagnostic_msgs/msg/DiagnosticArray")
+    next_t, last = -math.inf, None
+    for k in range(len(tr)):
+        if tr.mode[k] == "invalid" or (tr.t[k] < next_t and bool(alert[k]) == last):
+            continue
+        next_t, last = tr.t[k] + 1.0, bool(alert[k])
+        t_ns = _ns(tr.t[k], tr.t0_ns)
+        values = [KV(key="hpl95_m", value=f"{hpl[k]:.4g}"), KV(key="trust_s", value=f"{trust[k]:.4g}"),
+                  KV(key="limit_m", value=f"{limit:g}")]
+        st = St(level=2 if last else 0, name=name, message="ALERT: hpl95_m above the limit" if last else "ok",
+                hardware_id=backend, values=values)
+        w.write(topic, "diagnostic_msgs/msg/DiagnosticArray", Arr(header=w.header(t_ns, "", topic), status=[st]), t_ns)
+
+
 def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2", frames: str = "ned",
                    rates: dict | None = None, overwrite: bool = False) -> Path:
     """Estimates as ``nav_msgs/Odometry``, one topic per backend (``/vanav/<backend>/odometry``),
@@ -362,7 +384,11 @@ def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2
     backend when there are several). ``frames``: ``"ned"`` (``ned`` / ``base_link_frd``) or
     ``"ros"`` (REP-105 ``map`` ENU / REP-103 ``base_link`` FLU); see :func:`odometry_messages`.
     ``rates``: per backend ``(omega (n, 3), variance)`` from :func:`body_rates`; without it the
-    angular rate is unknown (covariance -1 on its diagonal, as ROS marks a field not provided)."""
+    angular rate is unknown (covariance -1 on its diagonal, as ROS marks a field not provided).
+    A trajectory that carries its integrity (:meth:`~vanav.trajectory.Trajectory.trust`) also
+    goes out as ``diagnostic_msgs/DiagnosticArray`` on ``/vanav/<backend>/integrity`` (status
+    ``vanav/<backend>/integrity``, level 2 while ``hpl95_m`` exceeds the limit, values
+    ``hpl95_m``, ``trust_s``, ``limit_m``) once a second and whenever the alert changes."""
     parent, child = ODOMETRY_FRAMES.get(frames, (None, None))
     if parent is None:
         raise InputError(f"odometry frames {frames!r}: one of {', '.join(ODOMETRY_FRAMES)}")
@@ -394,5 +420,6 @@ def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2
                 tf = TfS(header=w.header(t_ns, parent, "/tf"), child_frame_id=own_child,
                          transform=Tf(translation=_vec3(w, p[k]), rotation=rot))
                 w.write("/tf", "tf2_msgs/msg/TFMessage", TfM(transforms=[tf]), t_ns)
+            _write_integrity(w, backend, tr)
         w.flush()
     return path

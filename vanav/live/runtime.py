@@ -236,6 +236,11 @@ class LiveRuntime:
 
         self.suite = suite
         self.cfg = LiveConfig.from_suite(suite)
+        from vanav.integrity import IntegrityConfig
+
+        self.integrity_cfg = IntegrityConfig.from_suite(suite)
+        self.integrity_now = None  # (hpl95_m, trust_s, alert) at the status rate, of the estimate at integrity_t
+        self.integrity_t = None
         self.mekf_cfg = mekf_config or MekfConfig.from_suite(suite)
         self.imu_model = ImuModel.from_config(suite.imu)
         self._range = suite.imu.sensor_range()
@@ -444,6 +449,7 @@ class LiveRuntime:
                 self._check_health(now)
                 if now >= self._next_status:
                     self._next_status = now + self.cfg.status_every_s
+                    self._integrity()
                     line = self.status_line()
                     if self.status is not None:
                         self.status(line)
@@ -759,8 +765,29 @@ class LiveRuntime:
         except (OverflowError, OSError, ValueError, struct.error):  # not representable in ODOMETRY's floats
             self.sink_errors += 1
 
+    def _integrity(self) -> None:
+        """(Under the lock, at the status rate.) ``hpl95_m``, ``trust_s`` and the alert of the
+        present estimate, with the DVL's ping interval as measured so far."""
+        from vanav.integrity import DriftModel
+
+        if self.rt is None:
+            self.integrity_now = None
+            return
+        m = self.rt.mekf
+        n_dvl = self.health.sources["dvl"]["messages"]
+        span = m.t - (self._x0_t or 0.0)
+        interval = span / n_dvl if n_dvl > 10 and span > 0 else 0.125
+        model = DriftModel.from_suite(self.suite, interval, hold_psd=self.mekf_cfg.dr_accel_psd)
+        self.integrity_now = m.integrity(model, self.integrity_cfg)
+        self.integrity_t = m.t
+
     def _health_json(self) -> dict:
         out = {"mode": self.health.mode, **{k: dict(s) for k, s in self.health.sources.items()}}
+        if self.integrity_now is not None:
+            hpl, trust, alert = self.integrity_now
+            out["integrity"] = {"hpl95_m": hpl if math.isfinite(hpl) else None,
+                                "trust_s": trust if math.isfinite(trust) else None,  # null: beyond the horizon
+                                "alert": alert, "limit_m": self.integrity_cfg.limit_m}
         if self.alongside is not None:
             out["fixed-lag"] = dict(self.alongside.health)
         return out
@@ -777,7 +804,11 @@ class LiveRuntime:
         self.health.mode = mode
         s = np.sqrt(np.diag(m.P)[:2].sum())
         stale = [k for k, v in src.items() if v["stale"]]
-        return (f"vanav live: t {m.t:8.2f} s  {mode:18s} N {m.p[0]:8.2f} E {m.p[1]:8.2f} m  +-{s:.3f} m  "
+        integ = ""
+        if self.integrity_now is not None:
+            hpl, trust, alert = self.integrity_now
+            integ = f"hpl95 {hpl:.2f} m " + ("ALERT  " if alert else f"trust {trust:.0f} s  " if math.isfinite(trust) else "")
+        return (f"vanav live: t {m.t:8.2f} s  {mode:18s} N {m.p[0]:8.2f} E {m.p[1]:8.2f} m  +-{s:.3f} m  {integ}"
                 f"imu {src['imu']['messages']} dvl {src['dvl']['messages']} cam {src['camera']['messages']}"
                 + (f"  STALE: {', '.join(stale)}" if stale else "") + f"  late {self.rt.dropped_late}"
                 + (self._fl_status() if self.alongside is not None else ""))
@@ -840,6 +871,13 @@ class LiveRuntime:
             status.append(T["diagnostic_msgs/msg/DiagnosticStatus"](level=1 if s["stale"] else 0, name=f"vanav/{k}",
                                                                      message="stale" if s["stale"] else "ok",
                                                                      hardware_id=k, values=values))
+        if self.integrity_now is not None:  # ERROR while hpl95_m exceeds [integrity] limit_m
+            hpl, trust, alert = self.integrity_now
+            values = [KV(key="hpl95_m", value=f"{hpl:.4g}"), KV(key="trust_s", value=f"{trust:.4g}"),
+                      KV(key="limit_m", value=f"{self.integrity_cfg.limit_m:g}")]
+            status.append(T["diagnostic_msgs/msg/DiagnosticStatus"](
+                level=2 if alert else 0, name="vanav/integrity", message="ALERT: hpl95_m above the limit" if alert else "ok",
+                hardware_id="mekf", values=values))
         ns = self._last_imu[0] * 1000 if self._last_imu else self.t0_us * 1000
         msg = T["diagnostic_msgs/msg/DiagnosticArray"](header=_header(ns, ""), status=status)
         self.recorder.write("/vanav/health", "diagnostic_msgs/msg/DiagnosticArray", msg, ns)
