@@ -26,6 +26,9 @@ from numba import njit
 
 from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, cholesky_into, eval_aid_into, ins_blocks_into,
                                   ins_mechanise_into, quat_exp, quat_log, quat_mul, quat_to_rot, quat_to_rot_into, skew)
+from vanav.models.kernels import drop_stale_caches
+
+drop_stale_caches(__file__)  # before any of the kernels below loads from the cache
 
 N_COLS = 21
 

@@ -6,6 +6,9 @@ import numpy as np
 from numba import njit
 
 from vanav.models.kernels.rotation import quat_to_rot_into
+from vanav.models.kernels import drop_stale_caches
+
+drop_stale_caches(__file__)  # before any of the kernels below loads from the cache
 
 __all__ = ["odometry_covariances"]
 
