@@ -129,10 +129,11 @@ def dvl_only(seeds: int) -> None:
 
 #: scenario -> (instant t_a the trust time is predicted from [s], limit [m]): the tag dropout's
 #: dead reckoning, and the DVL-only missions once settled, with limits they reach
-INTEGRITY_CASES = {"exp2-dropout": (112.0, 0.1), "exp1-s1": (10.0, 0.5), "exp1-s2": (10.0, 0.5), "exp1-s3": (10.0, 0.5)}
+INTEGRITY_CASES = {"exp2-dropout": (112.0, (0.05, 0.1)), "exp1-s1": (10.0, (0.3, 0.5)), "exp1-s2": (10.0, (0.3, 0.5)),
+                   "exp1-s3": (10.0, (0.3, 0.5))}
 
 
-def _integrity_task(name: str, seed: int, t_a: float, limit: float) -> dict:
+def _integrity_task(name: str, seed: int, t_a: float, limits: tuple) -> dict:
     # imports here: Dask ships this function by value, and the vanav package object does not pickle
     import warnings
 
@@ -147,10 +148,12 @@ def _integrity_task(name: str, seed: int, t_a: float, limit: float) -> dict:
     rep = vanav.evaluate(tr, ds.truth)
     k = np.searchsorted(tr.t, rep.t - 1e-9).clip(0, len(tr) - 1)
     hpl = tr.hpl95[k]
-    trust, _ = tr.predict_integrity(tr.integrity_model[0], IntegrityConfig(limit_m=limit))
     sec = np.searchsorted(rep.t, np.arange(np.ceil(rep.t[0]), rep.t[-1]))  # 1-Hz rows for the figure
-    return {"exceeded": int(np.sum(rep.e_p > hpl)), "n": int(hpl.size), "trust_a": float(trust[np.searchsorted(tr.t, t_a)]),
-            "t": rep.t[sec], "e_p": rep.e_p[sec], "hpl": hpl[sec], "trust": trust[k][sec]}
+    out = {"exceeded": int(np.sum(rep.e_p > hpl)), "n": int(hpl.size), "t": rep.t[sec], "e_p": rep.e_p[sec], "hpl": hpl[sec]}
+    for limit in limits:
+        trust, _ = tr.predict_integrity(tr.integrity_model[0], IntegrityConfig(limit_m=limit))
+        out[limit] = (float(trust[np.searchsorted(tr.t, t_a)]), trust[k][sec])
+    return out
 
 
 def integrity(seeds: int, out: Path) -> None:
@@ -169,27 +172,29 @@ def integrity(seeds: int, out: Path) -> None:
     fig, axes = plt.subplots(len(INTEGRITY_CASES), 1, figsize=(9, 2.6 * len(INTEGRITY_CASES)), squeeze=False)
     for ax, name in zip(axes[:, 0], INTEGRITY_CASES):
         mine = [r for a, r in zip(args, res) if a[0] == name]
-        t_a, limit = INTEGRITY_CASES[name]
+        t_a, limits = INTEGRITY_CASES[name]
         share = sum(r["exceeded"] for r in mine) / sum(r["n"] for r in mine)
         m = min(len(r["t"]) for r in mine)
         t = mine[0]["t"][:m]
         e95 = np.percentile(np.array([r["e_p"][:m] for r in mine]), 95, axis=0)
-        reach = np.flatnonzero((t >= t_a) & (e95 >= limit))
-        t_true = float(t[reach[0]] - t_a) if reach.size else float("inf")
-        t_pred = float(np.median([r["trust_a"] for r in mine]))
-        print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_pred:.1f} s | {t_true:.1f} s | {t_pred / t_true:.2f} |")
         ax.plot(t, e95, "k", lw=1.2, label="95th percentile of the true error")
         for r in mine[:5]:
             ax.plot(t, r["e_p"][:m], color="0.75", lw=0.6)
         ax.plot(t, np.median([r["hpl"][:m] for r in mine], axis=0), "C0", lw=1.2, label="hpl95_m (median)")
-        ax.axhline(limit, color="C3", ls="--", lw=0.8, label=f"limit {limit:g} m")
         ax.axvline(t_a, color="0.5", ls=":", lw=0.8)
+        title = [f"{name}: exceeded {100 * share:.1f} %; from t = {t_a:g} s"]
+        for limit in limits:
+            reach = np.flatnonzero((t >= t_a) & (e95 >= limit))
+            t_true = float(t[reach[0]] - t_a) if reach.size else float("inf")
+            t_pred = float(np.median([r[limit][0] for r in mine]))
+            print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_pred:.1f} s | {t_true:.1f} s | {t_pred / t_true:.2f} |")
+            ax.axhline(limit, color="C3", ls="--", lw=0.8)
+            title.append(f"{limit:g} m: trust_s {t_pred:.0f} s, truth {t_true:.0f} s")
+        ax.set_title("; ".join(title), fontsize=9)
         ax.set_ylabel("horizontal [m]")
-        ax.set_title(f"{name}: exceeded {100 * share:.1f} %; from t = {t_a:g} s trust_s {t_pred:.0f} s, truth {t_true:.0f} s",
-                     fontsize=9)
         tw = ax.twinx()
-        tw.plot(t, np.median([r["trust"][:m] for r in mine], axis=0), "C2", lw=1.0)
-        tw.set_ylabel("trust_s [s] (green)", color="C2")
+        tw.plot(t, np.median([r[limits[-1]][1][:m] for r in mine], axis=0), "C2", lw=1.0)
+        tw.set_ylabel(f"trust_s [s], {limits[-1]:g} m", color="C2")
         tw.set_yscale("log")
     axes[0, 0].legend(fontsize=7, loc="upper left")
     axes[-1, 0].set_xlabel("t [s]")

@@ -31,9 +31,12 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, cholesky_into,
+from vanav.models.kernels import (AID_BEAM, AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, cholesky_into,
                                   dvl_body_velocity, eval_aid_into, ins_blocks_into, ins_mechanise_into, mm3, quat_mul,
                                   quat_retract_into, quat_to_rot, quat_to_rot_into, skew)
+from vanav.models.kernels import drop_stale_caches
+
+drop_stale_caches(__file__)  # before any of the kernels below loads from the cache
 
 # cfg indices
 C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GYRO, C_G, C_Q_DIAG, \
@@ -44,7 +47,8 @@ S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU, S_SINC
 # the DVL calibration's consider term since the last absolute aid: D = int R diag(v_b) dt and
 # M = int R S(v_b) dt (3x3 each, row-major; see _dvl_calibration_noise)
 S_CAL_D, S_CAL_M = 8, 17
-N_ST = 26
+S_HOLD_DV = 26  # the body velocity's change since the ping the hold holds (3; _dr_predict)
+N_ST = 29
 N_HOLD = 12
 # dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
 # propagated with the constant-acceleration velocity
@@ -395,8 +399,18 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
                 G[4, i, j] = hh * Sw[i, j] + ((-h + hh / t_gyro) if i == j else 0.0)  # (th, bg)
         _propagate_cov(P, G, _decay(h, cfg[C_T_ACC]), _decay(h, t_gyro), wsf, PATTERN_DR)
         _noise(P, R, Qc, q_scale, h, False, cfg[C_Q_DIAG] == 1.0)
+        f, w, g = fw[0], fw[1], cfg[C_G]
         for i in range(3):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
+            if cfg[C_DR_MODE] == DR_PROPAGATE:
+                # the hold's own error: the body velocity moves on as the IMU measures it,
+                # dv_b/dt = f + R' g - w x v_b, so the held one is off by its change since the
+                # ping, dv; its square is added as it grows (vibration averages out of dv)
+                j, k = (i + 1) % 3, (i + 2) % 3
+                dv = st[S_HOLD_DV + i]
+                dv_next = dv + h * (f[i] + g * R[2, i] - (w[j] * vhold[k] - w[k] * vhold[j]))
+                P[3 + i, 3 + i] += dv_next * dv_next - dv * dv
+                st[S_HOLD_DV + i] = dv_next
     for i in range(3):
         x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
     if cfg[C_DR_MODE] == DR_CONST_ACCEL and st[S_TAU] + h <= CA_HORIZON_S:
@@ -656,6 +670,58 @@ def enter_dropout(st, t, cfg, any_abs, P, x, vhold):
     return False
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _refresh_hold(vhold, st, cfg, t, v_new, Rb):
+    """A ping's body-origin velocity ``v_new`` (covariance ``Rb``, body frame) becomes the held one."""
+    if cfg[C_DR_MODE] == DR_CONST_ACCEL:  # the acceleration: smoothed differences of the pings
+        dtp = t - st[S_HOLD_T]
+        ok = st[S_HAVE_DVL] == 1.0 and 0.0 < dtp <= CA_MAX_PING_GAP_S
+        for i in range(3):
+            a_new = (v_new[i] - vhold[6 + i]) / dtp if ok else 0.0
+            vhold[3 + i] = vhold[3 + i] + CA_SMOOTHING * (a_new - vhold[3 + i]) if ok else 0.0
+            vhold[9 + i] = CA_SMOOTHING / (2.0 - CA_SMOOTHING) * 2.0 * Rb[i, i] / (dtp * dtp) if ok else 0.0
+            vhold[6 + i] = v_new[i]
+    vhold[0:3] = v_new
+    st[S_HAVE_DVL] = 1.0
+    st[S_HOLD_T] = t
+    st[S_TAU] = 0.0
+    st[S_HOLD_DV:S_HOLD_DV + 3] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, vhold, C):
+    """The beams of an instant (``AID_BEAM``; their body-frame directions the first column of
+    ``ev_Rd``): with three or more, the weighted least-squares body-origin velocity goes into
+    ``vhold[0:3]`` (``v_b = A^-1 sum(d z / s^2) - w x l``, ``A = sum(d d' / s^2)``) and ``A^-1``
+    into ``C``. Returns the number of beams (a solution only from three and a regular ``A``)."""
+    n = 0
+    A = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    lever = np.zeros(3)
+    for j in range(j0, j1):
+        if ev_typ[j] == AID_BEAM:
+            n += 1
+            wgt = 1.0 / ev_R[j][0, 0]
+            for a in range(3):
+                rhs[a] += ev_Rd[j][a, 0] * ev_z[j][0] * wgt
+                for b in range(3):
+                    A[a, b] += ev_Rd[j][a, 0] * ev_Rd[j][b, 0] * wgt
+            lever[:] = ev_lever[j]
+    if n < 3:
+        return n
+    if abs(np.linalg.det(A)) < 1e-12 * max(1.0, np.abs(A).max()) ** 3:
+        return 0
+    Ai = np.linalg.inv(A)
+    v = Ai @ rhs
+    wl = np.array([w_ins[1] * lever[2] - w_ins[2] * lever[1], w_ins[2] * lever[0] - w_ins[0] * lever[2],
+                   w_ins[0] * lever[1] - w_ins[1] * lever[0]])
+    for a in range(3):
+        vhold[a] = v[a] - wl[a]
+        for b in range(3):
+            C[a, b] = Ai[a, b]
+    return n
+
+
 @njit(cache=True, error_model="numpy")
 def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever, ev_Rd, ev_flag, ev_abs, ev_gate,
                 j0, j1, ev_nis, ev_status, ws15, ws3, wsf):
@@ -678,27 +744,22 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
         st[S_MODE] = 0.0
     prior_blocks(x, f, w, ws3)
     w_ins = ws3[W3_FW, 1]
-    # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l
+    # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l; so do
+    # three or more beams of a ping some beams lost (their least-squares solution)
     for j in range(j0, j1):
         if ev_typ[j] == AID_DVL:
-            v_new = dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j])
-            if cfg[C_DR_MODE] == DR_CONST_ACCEL:  # the acceleration: smoothed differences of the pings
-                dtp = t - st[S_HOLD_T]
-                ok = st[S_HAVE_DVL] == 1.0 and 0.0 < dtp <= CA_MAX_PING_GAP_S
-                Rb = _rotate_cov(ev_Rd[j], ev_R[j])
-                for i in range(3):
-                    a_new = (v_new[i] - vhold[6 + i]) / dtp if ok else 0.0
-                    vhold[3 + i] = vhold[3 + i] + CA_SMOOTHING * (a_new - vhold[3 + i]) if ok else 0.0
-                    vhold[9 + i] = CA_SMOOTHING / (2.0 - CA_SMOOTHING) * 2.0 * Rb[i, i] / (dtp * dtp) if ok else 0.0
-                    vhold[6 + i] = v_new[i]
-            vhold[0:3] = v_new
-            st[S_HAVE_DVL] = 1.0
-            st[S_HOLD_T] = t
-            st[S_TAU] = 0.0
+            _refresh_hold(vhold, st, cfg, t, dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j]),
+                          _rotate_cov(ev_Rd[j], ev_R[j]))
+    C_beams = np.zeros((3, 3))
+    n_beams = _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, vhold, C_beams)
+    if n_beams >= 3:
+        _refresh_hold(vhold, st, cfg, t, vhold[0:3].copy(), C_beams)
     if enter_dropout(st, t, cfg, any_abs, P, x, vhold):
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
                 _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
+        if n_beams >= 3:
+            _set_hold_block(P, C_beams.copy())
     n_ev = j1 - j0
     if st[S_MODE] == 0.0 and n_ev > 0:
         # all aids of the instant: residuals, Jacobians, noise; S of the stack computed once
@@ -778,6 +839,10 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
                 ev_status[j] = EV_HOLD
                 if cfg[C_DR_MODE] == DR_PROPAGATE or cfg[C_DR_MODE] == DR_CONST_ACCEL:
                     _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
+            elif ev_typ[j] == AID_BEAM and n_beams >= 3:  # fewer beams cannot hold a velocity
+                ev_status[j] = EV_HOLD
+        if n_beams >= 3 and (cfg[C_DR_MODE] == DR_PROPAGATE or cfg[C_DR_MODE] == DR_CONST_ACCEL):
+            _set_hold_block(P, C_beams.copy())
 
 
 @njit(cache=True, error_model="numpy")

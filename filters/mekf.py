@@ -62,7 +62,7 @@ class MekfConfig:
     dropout_after_s: float = 1.0
     dead_reckoning: str = "propagate"
     reset_on_recovery: bool | None = None
-    dr_accel_psd: float = 0.01
+    dr_accel_psd: float = 0.003  # beyond the velocity change the IMU measures (the hold's own error)
     dr_max_gyro_bias_sigma: float = 0.001
     bias_decay: bool = True
     gates: dict = field(default_factory=dict)

@@ -271,7 +271,7 @@ def test_the_mekf_predicts_its_own_dead_reckoning_covariance():
 
     trust, alert = tr.predict_integrity(model, IntegrityConfig(limit_m=0.2))
     k1, k2 = np.searchsorted(tr.t, [124.0, 126.0])
-    assert trust[k1] - trust[k2] == pytest.approx(2.0, abs=0.3) and not alert[k1]
+    assert trust[k1] - trust[k2] == pytest.approx(2.0, abs=0.5) and not alert[k1]  # the boat speeds up a little
     assert np.all(alert == (tr.hpl95 > 0.2))
 
 

@@ -339,6 +339,10 @@ def test_compiled_covariance_prediction_equals_the_dense_transition(kind):
         core.predict_core(x.copy(), Pc, vhold, st, h, np.zeros((12, 12)), cfg, ws3, wsf)  # no process noise
         Phi = _dense_transition(kind, g.quat_to_rot(q), f - x[6:9], w - x[13:16], vhold, h, t_acc, t_gyro)
         ref = Phi @ P @ Phi.T
+        if kind == "dr":  # and the hold's own error: the body velocity's change the IMU measures, squared
+            R = g.quat_to_rot(q)
+            dv = h * ((f - x[6:9]) + 9.81 * R[2, :] - np.cross(w - x[13:16], vhold))
+            ref[[3, 4, 5], [3, 4, 5]] += dv * dv
         np.testing.assert_allclose(Pc, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
         assert np.array_equal(Pc, Pc.T)
 

@@ -188,8 +188,8 @@ class DriftModel:
             t = d.t[ok]
             if t.size > 1:
                 interval = float(np.median(np.diff(t)))
-            if ds.suite.dvl is not None and ds.suite.dvl.covariance == "report" and "cov_xx" in d.columns:
-                c = 0.5 * (d["cov_xx"][ok] + d["cov_yy"][ok])
+            if ds.suite.dvl is not None and ds.suite.dvl.covariance == "report" and "cov_vx_vx" in d.columns:
+                c = 0.5 * (d["cov_vx_vx"][ok] + d["cov_vy_vy"][ok])
                 c = c[np.isfinite(c) & (c > 0)]
                 if c.size:
                     var = float(np.median(c))

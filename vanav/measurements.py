@@ -20,7 +20,7 @@ from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel
 from vanav.runstats import StreamCounts
-from vanav.streams import DVL_COV_COLUMNS, STREAMS, validate_rows
+from vanav.streams import BEAM_COLUMNS, DVL_COV_COLUMNS, STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
 __all__ = ["initial_state", "state_from_tag_pose", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
@@ -38,7 +38,7 @@ MODES = ("tag", "gnss", "position", "dvl", "ins", "dead-reckoning", "restart", "
 _AIDED = MODES[:4]
 
 #: the sensor names of the aids (chi-square gates, Huber thresholds and NIS are kept per sensor)
-SENSORS = ("dvl", "tag_position", "tag_heading", "gravity", "gnss", "position")
+SENSORS = ("dvl", "dvl_beam", "tag_position", "tag_heading", "gravity", "gnss", "position")
 ABSOLUTE_SENSORS = ("tag_position", "gnss", "position")  # the aids that fix the position
 
 
@@ -179,6 +179,9 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         alt = tab["altitude"] if "altitude" in tab else np.full(len(tab), np.nan)
         vel = tab[["vx", "vy", "vz"]]
         counts = StreamCounts(len(tab), {"no_bottom_lock": 0, "over_speed": 0, "altitude": 0})
+        beams = None  # a ping some beams lost: its valid beams aid one by one ([dvl] partial_lock = "beams")
+        if suite.dvl.partial_lock == "beams" and all(c in tab for c in BEAM_COLUMNS):
+            beams = (tab[list(BEAM_COLUMNS[:4])], tab[list(BEAM_COLUMNS[4:])] > 0.5)
         cov = None
         if suite.dvl.covariance == "report" and "cov_vx_vx" in tab:  # the sample's own covariance
             iu = _IU3
@@ -187,6 +190,14 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
             cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
         for i, tm in enumerate(tab.t):
             why = dvl.reject_reason(vel[i], bool(tab["valid"][i]), alt[i])
+            if why == "no_bottom_lock" and beams is not None and beams[1][i].any():
+                aids = dvl.beam_aids(beams[0][i], beams[1][i], alt[i], None if cov is None else cov[i])
+                if aids:
+                    counts.beam_pings += 1
+                    counts.beams_used += len(aids)
+                    if inside(tm):
+                        items.extend((float(tm), a) for a in aids)
+                    continue
             if why:
                 counts.rejected[why] += 1
             elif inside(tm):

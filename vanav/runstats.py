@@ -28,6 +28,8 @@ class StreamCounts:
 
     total: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
+    beam_pings: int = 0  # DVL pings some beams lost, used beam by beam
+    beams_used: int = 0
 
 
 @dataclass
@@ -151,6 +153,8 @@ class RunStats:
             mine.total += c.total
             for k, v in c.rejected.items():
                 mine.rejected[k] = mine.rejected.get(k, 0) + v
+            mine.beam_pings += c.beam_pings
+            mine.beams_used += c.beams_used
         for table, more in ((self.updates, other.updates), (self.gated, other.gated)):
             for k, v in more.items():
                 table[k] = table.get(k, 0) + v
@@ -169,7 +173,9 @@ class RunStats:
     def rejections(self) -> dict[str, dict[str, int]]:
         """Measurements not used, per stream: ``total`` and the count per acceptance rule, plus
         ``gated`` where a chi-square gate rejected some."""
-        out = {s: {"total": int(c.total), **{k: int(v) for k, v in c.rejected.items()}} for s, c in self.streams.items()}
+        out = {s: {"total": int(c.total), **{k: int(v) for k, v in c.rejected.items()},
+                   **({"beam_pings": c.beam_pings, "beams_used": c.beams_used} if c.beam_pings else {})}
+               for s, c in self.streams.items()}
         for sensor, n in self.gated.items():
             stream = "tags" if sensor.startswith("tag") else sensor
             if stream in out and n:
@@ -187,7 +193,8 @@ class RunStats:
             lines.append(f"  INVALID: {self.invalid_rows} rows without a finite estimate (mode invalid)")
         for sensor, c in self.streams.items():
             rej = ", ".join(f"{k} {v}" for k, v in c.rejected.items() if v)
-            lines.append(f"  {sensor:8s} {c.total} samples" + (f"; rejected: {rej}" if rej else "; none rejected"))
+            lines.append(f"  {sensor:8s} {c.total} samples" + (f"; rejected: {rej}" if rej else "; none rejected")
+                         + (f"; {c.beam_pings} partial-lock pings used as {c.beams_used} beams" if c.beam_pings else ""))
         lines.extend(self._gate_lines())
         modes, counts = np.unique(mode, return_counts=True)
         lines.append("  modes: " + ", ".join(f"{m} {100 * c / len(mode):.0f}%" for m, c in zip(modes, counts)))

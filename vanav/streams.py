@@ -28,6 +28,11 @@ TAG_COV_COLUMNS = tuple(f"cov_{_POSE6[i]}_{_POSE6[j]}" for i in range(6) for j i
 _V3 = ("vx", "vy", "vz")
 #: The 6 upper-triangle columns of a DVL sample's own 3x3 velocity covariance [(m/s)^2], as the A50 reports it.
 DVL_COV_COLUMNS = tuple(f"cov_{_V3[i]}_{_V3[j]}" for i in range(3) for j in range(i, 3))
+#: The A50's four beams (``dvl.csv``, optional, all or none): ``beam0..beam3`` the DVL's velocity
+#: along each beam's unit direction [m/s] (``vanav.models.dvl.A50_BEAMS``), ``beam0_valid..``
+#: 1 while that beam has bottom lock.
+BEAM_COLUMNS = tuple(f"beam{k}" for k in range(4)) + tuple(f"beam{k}_valid" for k in range(4))
+_BEAM_SOFT = tuple((f"beam{k}", f"beam{k}_valid") for k in range(4))
 
 _ERR6 = ("n", "e", "d", "rx", "ry", "rz")
 #: The 21 upper-triangle columns, after ``mode`` in ``trajectory.csv``, of the estimate's 6x6
@@ -147,6 +152,17 @@ def _not_positive_definite(tab: Table, upper: tuple[str, ...]) -> np.ndarray:
         return ~(np.linalg.eigvalsh(C)[:, 0] > 0.0)
 
 
+def _soft_bad(group: tuple[str, ...], values: np.ndarray) -> tuple[np.ndarray, str]:
+    """The rows of a soft group that cannot be used, and what they are called in the fault."""
+    if group[0].startswith("beam"):  # one DVL beam: a velocity and its lock flag
+        with np.errstate(invalid="ignore"):
+            bad = ~np.all(np.isfinite(values), axis=1) | (np.abs(values[:, 0]) > 100.0) | \
+                ((values[:, 1] != 0) & (values[:, 1] != 1))
+        return bad, f"a non-finite or impossible {group[0]} (that beam left out; the rows kept)"
+    return _unusable_uncertainty(group, values), \
+        f"an unusable reported uncertainty in {group[0]}..{group[-1]} (left out as unknown; the rows kept)"
+
+
 def _unusable_uncertainty(group: tuple[str, ...], values: np.ndarray) -> np.ndarray:
     """Rows whose uncertainty columns cannot be used: not finite, a 1-sigma below 0 or too large
     to square, a covariance (upper triangle) that is not positive semi-definite. A reference's
@@ -167,8 +183,8 @@ _REFERENCE_SOFT = (*REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS)
 STREAMS: dict[str, StreamSpec] = {
     "imu": StreamSpec("imu", "imu.csv", ("t", "ax", "ay", "az", "wx", "wy", "wz")),
     "dvl": StreamSpec(
-        "dvl", "dvl.csv", ("t", "vx", "vy", "vz", "valid"), optional=(("altitude",), ("fom",), DVL_COV_COLUMNS),
-        integer=("valid",),
+        "dvl", "dvl.csv", ("t", "vx", "vy", "vz", "valid"), optional=(("altitude",), ("fom",), DVL_COV_COLUMNS, BEAM_COLUMNS),
+        integer=("valid", *BEAM_COLUMNS[4:]), soft=_BEAM_SOFT,
         checks=(
             ("'valid' not 0 or 1", lambda tb: (tb["valid"] != 0) & (tb["valid"] != 1)),
             ("a speed above 100 m/s (not a DVL reading)", lambda tb: _vec_norm(tb, ("vx", "vy", "vz")) > 100.0),
@@ -257,12 +273,11 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
         idx = [columns.index(c) for c in group if c in columns]
         if len(idx) != len(group):
             continue
-        bad = _unusable_uncertainty(group, data[:, idx])
+        bad, what = _soft_bad(group, data[:, idx])
         if np.any(bad):
             data = data.copy()
             data[np.ix_(bad, idx)] = np.nan
-            faults.append(Fault(fault_source, f"an unusable reported uncertainty in {group[0]}..{group[-1]} (left out as "
-                                "unknown; the rows kept)", tuple(int(x) for x in rows[bad]), row_word, kept=True))
+            faults.append(Fault(fault_source, what, tuple(int(x) for x in rows[bad]), row_word, kept=True))
         soft_cols += idx
     hard = np.setdiff1d(np.arange(len(columns)), soft_cols)
     drop(~np.all(np.isfinite(data[:, hard]), axis=1), "NaN/Inf or empty values")

@@ -170,6 +170,10 @@ class DvlConfig:
     # "report": a sample's own covariance (the A50 reports one) where the stream carries it; "fixed": sigma_m_s
     covariance: str = field(default="report", metadata=_meta(
         lambda v: None if v in ("report", "fixed") else "is not report or fixed"))
+    # a ping some beams lost (valid false, per-beam columns): "beams" aids with each valid beam;
+    # "drop" discards it (the paper's all-beam rule)
+    partial_lock: str = field(default="beams", metadata=_meta(
+        lambda v: None if v in ("beams", "drop") else "is not beams or drop"))
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):

@@ -7,7 +7,7 @@
   :mod:`~vanav.models.position` -- the sensors' extrinsics, noise and acceptance rules.
 """
 
-from vanav.models.aids import Aid, DvlAid, GravityAid, HeadingAid, PositionAid, VelocityAid, noise_matrix
+from vanav.models.aids import Aid, BeamAid, DvlAid, GravityAid, HeadingAid, PositionAid, VelocityAid, noise_matrix
 from vanav.models.dvl import DVL_REJECT_REASONS, DvlModel
 from vanav.models.imu import ImuModel, gauss_markov_step, specific_force
 from vanav.models.position import GnssModel
@@ -15,7 +15,7 @@ from vanav.models.state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, N_ERR, ImuS
 from vanav.models.tags import TAG_REJECT_REASONS, TagBundleModel, TagPose
 
 __all__ = [
-    "Aid", "PositionAid", "VelocityAid", "DvlAid", "GravityAid", "HeadingAid", "noise_matrix",
+    "Aid", "PositionAid", "VelocityAid", "DvlAid", "BeamAid", "GravityAid", "HeadingAid", "noise_matrix",
     "DvlModel", "DVL_REJECT_REASONS", "ImuModel", "gauss_markov_step", "specific_force", "GnssModel",
     "NavState", "ImuSample", "IDX_P", "IDX_V", "IDX_BA", "IDX_TH", "IDX_BG", "N_ERR",
     "TagBundleModel", "TagPose", "TAG_REJECT_REASONS",

@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from vanav.models.kernels import (
+    AID_BEAM,
     AID_DVL,
     AID_GRAVITY,
     AID_HEADING,
@@ -32,7 +33,7 @@ from vanav.models.kernels import (
 )
 from vanav.models.state import ImuSample, NavState
 
-__all__ = ["Aid", "PositionAid", "VelocityAid", "DvlAid", "GravityAid", "HeadingAid", "noise_matrix"]
+__all__ = ["Aid", "PositionAid", "VelocityAid", "DvlAid", "BeamAid", "GravityAid", "HeadingAid", "noise_matrix"]
 
 V01 = np.array([0.0, 0.0, 1.0])  # eq. (20): normalised gravity direction in NED
 
@@ -160,6 +161,32 @@ class DvlAid(Aid):
         """Eq. (4): the body-origin velocity ``v_b = R_d z - (w - b_g) x l`` implied by the sample."""
         rate = np.zeros(3) if imu is None else np.asarray(imu.w, dtype=float) - x.b_gyro
         return dvl_body_velocity(self.z, self.R_d, rate, self.lever_arm)
+
+
+class BeamAid(Aid):
+    """One DVL beam's velocity: the DVL point's velocity along the beam, for a ping on which some
+    beams lost bottom lock (the others still measure). With ``d`` the beam's unit direction in
+    the DVL frame and ``d_b = R_d d`` in the body frame::
+
+        h = d_b . (R(q)^T v_n + (w_imu - b_gyro) x l)
+
+    Jacobian: ``d_b`` projects the DVL aid's rows. Three or more beams of one ping hold the
+    information of the 3-D sample they were solved from."""
+
+    name = "dvl_beam"
+    dim = 1
+    typ = AID_BEAM
+
+    def __init__(self, velocity, var, direction_dvl, lever_arm=(0.0, 0.0, 0.0), R_dvl_to_body=None):
+        Rd = np.eye(3) if R_dvl_to_body is None else np.asarray(R_dvl_to_body, dtype=float).reshape(3, 3)
+        d = np.asarray(direction_dvl, dtype=float).reshape(3)
+        B = np.zeros((3, 3))
+        B[:, 0] = Rd @ (d / np.linalg.norm(d))  # the beam matrix of the kernel
+        super().__init__([float(velocity)], var, lever_arm, B)
+        self.direction_dvl = d
+
+    def kernel_flag(self, imu_present: bool = True) -> int:
+        return 1 if imu_present else 0
 
 
 class GravityAid(Aid):

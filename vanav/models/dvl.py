@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vanav.models.aids import DvlAid
+from vanav.models.aids import BeamAid, DvlAid
 from vanav.suite import DvlConfig
 
 __all__ = ["DvlModel", "DVL_REJECT_REASONS", "A50_BEAMS", "calibration_sigmas"]
@@ -23,6 +23,9 @@ A50_BEAMS = np.array([[math.sin(_TILT) * math.cos(a), math.sin(_TILT) * math.sin
                       for a in np.radians([45.0, 135.0, 225.0, 315.0])])
 
 DVL_REJECT_REASONS = ("no_bottom_lock", "over_speed", "altitude")
+#: a beam's variance per sigma_m_s^2 when the ping reports none: the four-beam solution's horizontal
+#: variance is s^2 / (2 sin^2 22.5 deg)
+BEAM_VARIANCE_FACTOR = 2.0 * math.sin(_TILT) ** 2
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,27 @@ class DvlModel:
     def aid(self, v_dvl: np.ndarray, var=None) -> DvlAid:
         """The measurement object for one accepted sample."""
         return DvlAid(v_dvl, self.sigma_m_s**2 if var is None else var, self.lever_arm, self.R_dvl_to_body)
+
+    def beam_aids(self, beam_v, beam_valid, altitude: float | None = None, cov=None) -> list[BeamAid]:
+        """The aids of a ping on which some beams lost bottom lock: one :class:`BeamAid` per beam
+        that kept it (finite, within the speed and altitude limits). A beam's variance: from the
+        ping's reported 3x3 covariance ``C`` as the A50 solves it from four beams (``C = s^2
+        (B'B)^-1``, so ``s^2 = tr(C B'B) / 3``), else the one whose four-beam solution has
+        ``sigma_m_s`` horizontally (``s = sqrt(2) sin(22.5 deg) sigma_m_s``)."""
+        if altitude is not None and np.isfinite(altitude) and altitude >= 0 and not (
+                self.min_altitude_m <= altitude <= self.max_altitude_m):
+            return []
+        var = BEAM_VARIANCE_FACTOR * self.sigma_m_s ** 2
+        if cov is not None:
+            C = np.asarray(cov, dtype=float).reshape(3, 3)
+            if np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0):
+                var = float(np.trace(C @ (A50_BEAMS.T @ A50_BEAMS))) / 3.0
+        out = []
+        for k in range(4):
+            v = float(beam_v[k])
+            if beam_valid[k] and math.isfinite(v) and abs(v) <= self.max_speed_m_s:
+                out.append(BeamAid(v, var, A50_BEAMS[k], self.lever_arm, self.R_dvl_to_body))
+        return out
 
     def reject_reason(self, v_dvl: np.ndarray, valid: bool, altitude: float | None = None) -> str | None:
         """Why a sample may not aid (``None`` if it may): Section 2.4.2 uses bottom-locked samples

@@ -19,6 +19,7 @@ from vanav.sim.scenarios import scenario_trajectory as trajectory
 from vanav.sim.sensors import (
     SensorSettings,
     initial_state_section,
+    lose_beams,
     simulate_dvl,
     simulate_gnss,
     simulate_imu,
@@ -51,7 +52,10 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     rng_imu, rng_dvl, rng_cam, rng_rtk, rng_gnss, rng_init = np.random.default_rng(seed).spawn(6)
     T = base.duration
     imu, truth, b_acc, b_gyr = simulate_imu(traj, suite, T, rng_imu, st)
-    dvl = simulate_dvl(traj, suite, base, T, rng_dvl, st)  # the base schedule: shared samples
+    clean: list = []
+    dvl = simulate_dvl(traj, suite, base, T, rng_dvl, st, clean)  # the base schedule: shared samples
+    if sc.beam_loss:  # its own generator: the other streams stay those of the base
+        dvl = lose_beams(dvl, clean[0], sc.beam_loss, np.random.default_rng([seed, 0xBEA]), st)
     tags = simulate_tags(traj, suite, sc, T, rng_cam, st)
     rtk = simulate_rtk(traj, T, rng_rtk, st)
     gnss = simulate_gnss(traj, suite, T, rng_gnss, st)

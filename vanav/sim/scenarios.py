@@ -36,6 +36,9 @@ class Scenario:
     dvl_outliers: tuple[tuple[float, float, float], ...]  # (t_start, t_end, probability) windows
     dvl_outlier_base: float  # probability of a lost bottom lock outside the windows
     tag_dropouts: tuple[tuple[float, float], ...] = ()  # windows with no tag poses at all
+    # (t_start, t_end, probability) windows in which each beam alone loses lock (a dock wall, a
+    # steep slope, aeration): the ping is then partial, the other beams still measure
+    beam_loss: tuple[tuple[float, float, float], ...] = ()
 
 
 def _dock_point(along_normal: float, along_quay: float) -> tuple[float, float]:
@@ -144,6 +147,9 @@ SCENARIOS: dict[str, Scenario] = {
                  "exp1-s3", 150.0, True, ((150.0, 180.0, 0.6),), 0.01),
         Scenario("exp2-dropout", "Experiment 2 with a tag dropout from 110 s to the end",
                  "exp1-s3", 150.0, True, ((150.0, 180.0, 0.6),), 0.01, ((110.0, 150.0),)),
+        Scenario("exp1-partial-lock", "Experiment 1, scenario 1 with frequent partial bottom lock: from 20 to 170 s each "
+                 "beam alone loses lock 15 % of the time (DVL + gyro, no tags)", "exp1-s1", 180.0, False, (), 0.01,
+                 beam_loss=((20.0, 170.0, 0.15),)),
         Scenario("station-2h", "2 h holding station 8 m off the tags in waves, a short creep every minute "
                  "(long live replays, memory)", "station-2h", 7200.0, True, (), 0.01),
     )

@@ -119,8 +119,10 @@ def _markov_outliers(p: np.ndarray, rng: np.random.Generator, stay: float = 0.9)
     return out
 
 
-def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
-    """A50 samples: DVL-frame velocity, bottom-lock flag, altitude, figure of merit."""
+def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings,
+                 clean: list | None = None) -> Table:
+    """A50 samples: DVL-frame velocity, bottom-lock flag, altitude, figure of merit. ``clean``
+    (a list) receives the sensed velocity before the white noise (:func:`lose_beams`)."""
     model = DvlModel.from_config(suite.dvl)
 
     def altitude_of(s):
@@ -155,12 +157,42 @@ def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.rand
     lost |= np.linalg.norm(v_true, axis=1) > model.max_speed_m_s
     lost |= np.abs(s.euler[:, 1]) > st.dvl_max_pitch_rad
     v = v_sensed + rng.normal(0.0, st.dvl_white_sigma_m_s, v_true.shape)
+    if clean is not None:
+        clean.append(v_sensed)
     v[lost] = v_true[lost] + rng.normal(0.0, st.dvl_invalid_noise_m_s, (int(lost.sum()), 3))
     fom = np.where(lost, 10.0, st.dvl_white_sigma_m_s * (1.0 + 0.1 * altitude))
     return Table(
         ("t", "vx", "vy", "vz", "valid", "altitude", "fom"),
         np.column_stack([t, v, (~lost).astype(float), np.where(lost, -1.0, altitude), fom]),
     )
+
+
+def lose_beams(dvl: Table, v_clean: np.ndarray, windows, rng: np.random.Generator, st: SensorSettings) -> Table:
+    """The four beams of each ping (``beam0..beam3``, ``beam0_valid..``), with single beams losing
+    lock in bursts inside ``windows``. A ping all of whose beams keep lock keeps its velocity and
+    reports the beams it is solved from (their projections); a ping some beams lost is not valid
+    (the A50's rule) and its valid beams measure on their own: the sensed velocity along each
+    plus independent noise of the variance whose four-beam solution has the DVL's horizontal
+    sigma (``vanav.models.dvl.BEAM_VARIANCE_FACTOR``)."""
+    from vanav.models.dvl import A50_BEAMS, BEAM_VARIANCE_FACTOR
+
+    t = dvl.t
+    p = np.zeros(t.size)
+    for t0, t1, pk in windows:
+        p[(t >= t0) & (t < t1)] = pk
+    lost = np.column_stack([_markov_outliers(p, rng, stay=0.7) for _ in range(4)])
+    valid = dvl["valid"] > 0.5
+    partial = valid & lost.any(axis=1)
+    beams = dvl[["vx", "vy", "vz"]] @ A50_BEAMS.T
+    sb = math.sqrt(BEAM_VARIANCE_FACTOR) * st.dvl_white_sigma_m_s
+    own = v_clean @ A50_BEAMS.T + rng.normal(0.0, sb, (t.size, 4))
+    beams[partial] = own[partial]
+    beam_ok = valid[:, None] & ~lost
+    data = dvl.data.copy()
+    data[partial, dvl.columns.index("valid")] = 0.0
+    data[partial, dvl.columns.index("altitude")] = -1.0
+    return Table(dvl.columns + tuple(f"beam{k}" for k in range(4)) + tuple(f"beam{k}_valid" for k in range(4)),
+                 np.column_stack([data, beams, beam_ok.astype(float)]))
 
 
 def _bundle_cov(model: TagBundleModel, R_ct: np.ndarray, centres_cam: np.ndarray, size_m: float, fx: float, px: float) -> np.ndarray:

@@ -18,11 +18,11 @@ from numba import njit
 from vanav.models.kernels.linalg import cross3, mm3, mv3, skew
 from vanav.models.kernels.rotation import quat_to_rot, ssa
 
-__all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_DIMS", "eval_aid_into",
+__all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_BEAM", "AID_DIMS", "eval_aid_into",
            "dvl_body_velocity", "yaw_exact_row_into", "yaw_paper_row_into"]
 
-AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING = 0, 1, 2, 3, 4
-AID_DIMS = np.array([3, 3, 3, 3, 1], dtype=np.int64)
+AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING, AID_BEAM = 0, 1, 2, 3, 4, 5
+AID_DIMS = np.array([3, 3, 3, 3, 1, 1], dtype=np.int64)
 
 
 @njit(cache=True)
@@ -60,12 +60,15 @@ def eval_aid_into(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
     """Prediction ``h``, residual ``r = z - h`` and Jacobian ``H`` (rows 0..dim-1) of one aid.
 
     ``f_imu``, ``w_imu``: body-frame IMU sample of the instant (biases not removed).
-    ``flag``: DVL -- 1 to include the lever-arm rate term; heading -- 1 for eq. (27)'s gradient.
+    ``flag``: DVL, beam -- 1 to include the lever-arm rate term; heading -- 1 for eq. (27)'s gradient.
     For the gravity aid ``z`` is an output: ``-f_ins / |f_ins|``. Returns the dimension.
 
     Equations (Volden et al. 2023): position (18) with a lever arm ``h = p + R l``; NED
     velocity (19); DVL (4)-(5) ``h = R_d^T (R^T v + (w - b_g) x l)``; gravity reference
-    (20)-(22) ``h = R^T [0,0,1]``; heading (23)-(27) ``h = atan2(u_y, u_x)``.
+    (20)-(22) ``h = R^T [0,0,1]``; heading (23)-(27) ``h = atan2(u_y, u_x)``. One DVL beam
+    (``AID_BEAM``, 1-D): ``h = d_b . (R^T v + (w - b_g) x l)``, the DVL computation with ``R_d``
+    the beam matrix whose first column is the beam's direction in the body frame ``d_b = R_d d``
+    (the others zero): the velocity of the DVL point along the beam.
     """
     q = x[9:13]
     R = quat_to_rot(q)
@@ -86,7 +89,7 @@ def eval_aid_into(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
             h[i] = x[3 + i]
             H[i, 3 + i] = 1.0
         dim = 3
-    elif typ == AID_DVL:
+    elif typ == AID_DVL or typ == AID_BEAM:
         Rt, Rdt = R.T, R_d.T
         vb0 = mv3(Rt, x[3:6])  # R' v_n
         vb = vb0
@@ -104,7 +107,7 @@ def eval_aid_into(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
                 H[i, 9 + j] = Hth[i, j]
                 if flag == 1:
                     H[i, 12 + j] = Hbg[i, j]
-        dim = 3
+        dim = 1 if typ == AID_BEAM else 3
     elif typ == AID_GRAVITY:
         fi = f_imu - x[6:9]
         nf = math.sqrt(fi[0] ** 2 + fi[1] ** 2 + fi[2] ** 2)
