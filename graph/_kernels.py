@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import (AID_DVL, INS_NBLK, INS_R, cholesky_into, eval_aid_into, ins_blocks_into,
+from vanav.models.kernels import (AID_BEAM, AID_DVL, INS_NBLK, INS_R, cholesky_into, eval_aid_into, ins_blocks_into,
                                   ins_mechanise_into, quat_exp, quat_log, quat_mul, quat_to_rot, quat_to_rot_into, skew)
 from vanav.models.kernels import drop_stale_caches
 
@@ -109,19 +109,22 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
 
 @njit(cache=True, error_model="numpy")
 def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
-              cal, use_cal, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
+              cal, use_cal, R_dvl, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
     """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
 
     ``xk``: keyframe states (K x 16, Algorithm 2 order); ``kf_t``/``kf_i``: their times and the IMU
     sample each lies in. ``out_e2``: squared Mahalanobis norm of the residual (before the robust
     weight), ``out_wt``: the Huber weight applied to the rows (1 inside the threshold).
-    ``cal``: the DVL calibration estimate, applied to DVL measurements when ``use_cal``.
+    ``cal``: the DVL calibration estimate, applied to DVL measurements when ``use_cal`` (to a
+    beam ``z = d . diag(1+s) M h_dvl``, ``d = R_dvl' d_b`` its direction in the DVL frame, the
+    DVL's rotation ``R_dvl``).
     Returns the number of measurements that could not be evaluated (left with zero rows).
     """
     Mcal = quat_to_rot(quat_exp(cal[3:6]))
     Hcal = np.zeros((3, 6))
     Hc = np.zeros((3, 15))
     Hn = np.zeros((3, 15))
+    h3, r3, H3, z3 = np.zeros(3), np.zeros(3), np.zeros((3, 15)), np.zeros(3)
     m = anchor.size
     blks = np.empty((MAX_STEPS if want_jac else 0, 5, 3, 3))
     hs = np.empty(MAX_STEPS)
@@ -146,8 +149,28 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         zz[:] = z[e]
         d = eval_aid_into(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
         out_dim[e] = d
-        calibrated = use_cal and typ[e] == AID_DVL
-        if calibrated:  # z = diag(1+s) M h: residual, Jacobians wrt x (scaled) and wrt C
+        calibrated = use_cal and (typ[e] == AID_DVL or typ[e] == AID_BEAM)
+        if calibrated and typ[e] == AID_BEAM:  # the beam of the calibrated velocity, from the DVL's 3-D prediction
+            eval_aid_into(AID_DVL, x, f[j], w[j], z3, lever[e], R_dvl, flag[e], h3, r3, H3)
+            dvec = R_dvl.T @ Rd[e][:, 0]
+            Mh = Mcal @ h3
+            SMS = Mcal @ skew(h3.copy())
+            MH = Mcal @ H3
+            pred = 0.0
+            for c in range(6):
+                Hcal[0, c] = 0.0
+            for c in range(15):
+                H[0, c] = 0.0
+            for i in range(3):
+                k1 = dvec[i] * (1.0 + cal[i])
+                pred += k1 * Mh[i]
+                Hcal[0, i] = dvec[i] * Mh[i]
+                for c in range(3):
+                    Hcal[0, 3 + c] -= k1 * SMS[i, c]
+                for c in range(15):
+                    H[0, c] += k1 * MH[i, c]
+            r[0] = zz[0] - pred
+        elif calibrated:  # z = diag(1+s) M h: residual, Jacobians wrt x (scaled) and wrt C
             Mh = Mcal @ hh
             SMS = Mcal @ skew(hh.copy())
             for i in range(3):

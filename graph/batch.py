@@ -31,7 +31,7 @@ from vanav.graph import _kernels as kern
 from vanav.graph.config import GraphConfig
 from vanav.graph.gtsam_shims import C, insert_bias, insert_state, states_from_values, to_bias
 from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
-from vanav.graph.problem import Problem, build_problem, priors
+from vanav.graph.problem import DVL_SENSORS, Problem, build_problem, priors
 
 __all__ = ["run_batch", "optimise", "marginals", "measurement_factors", "imu_graph"]
 
@@ -50,7 +50,7 @@ def measurement_factors(prob: Problem, A, b, dim, meas=None, split: bool = False
     """
     m = prob.meas if meas is None else meas
     if split and prob.cal_sigma is not None:
-        dvl = m.sensor == "dvl"
+        dvl = np.isin(m.sensor, DVL_SENSORS)
         out = []
         for pick, use_cal in ((~dvl, False), (dvl, True)):
             if np.any(pick):

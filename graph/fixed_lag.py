@@ -40,7 +40,8 @@ from vanav.graph.config import GraphConfig
 from vanav.graph.gtsam_shims import (C, insert_bias, insert_keyframe, insert_state, insert_vector, state_vector, to_bias,
                                      to_pose)
 from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
-from vanav.graph.problem import Problem, bias_step, build_problem, linearize_interval, motion_factors, preintegrate, priors
+from vanav.graph.problem import (DVL_SENSORS, Problem, bias_step, build_problem, linearize_interval, motion_factors,
+                                 preintegrate, priors)
 
 __all__ = ["run_fixed_lag", "FixedLagRun"]
 
@@ -216,7 +217,7 @@ class FixedLagRun:
         if lp is None:
             lp = _lin_values(k, xk_row, self.cal)
         dims = dim.tolist()
-        dvl = (iv.meas.sensor == "dvl").tolist()
+        dvl = np.isin(iv.meas.sensor, DVL_SENSORS).tolist()
         parts = ((False, B(k), slice(9, 15)), (True, C, slice(15, 21))) if self.cal is not None else \
             ((None, B(k), slice(9, 15)),)
         out = []
@@ -330,7 +331,8 @@ class FixedLagRun:
         if self.prob.cal_sigma is None:
             return 1
         s = iv.meas.sensor
-        return int(np.any(s == "dvl")) + int(np.any(s != "dvl"))
+        on_cal = np.isin(s, DVL_SENSORS)
+        return int(np.any(on_cal)) + int(np.any(~on_cal))
 
     # -- one step -------------------------------------------------------------------------------
     def step(self, iv, last: bool = False) -> np.ndarray:

@@ -56,7 +56,7 @@ from vanav.graph.problem import Interval, Measurements, _midpoints, check_imu_de
 __all__ = ["KeyframeEstimate", "OnlineFixedLag"]
 
 #: the stream of each aid, by the aid's name (``[graph] aids`` names streams)
-_STREAM = {"dvl": "dvl", "tag_position": "tags", "tag_heading": "tags", "gnss": "gnss", "position": "position"}
+_STREAM = {"dvl": "dvl", "dvl_beam": "dvl", "tag_position": "tags", "tag_heading": "tags", "gnss": "gnss", "position": "position"}
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,7 @@ class _Constants:
         self.sig0 = init.sigmas()
         self.x0 = None
         self.cal_sigma = dvl_calibration_sigma(suite, cfg) if "dvl" in cfg.aids else None
+        self.R_dvl = np.asarray(suite.dvl.R_dvl_to_body if suite.dvl is not None else np.eye(3), dtype=float)  # beams
 
 
 class _Run(FixedLagRun):

@@ -228,6 +228,18 @@ def linearize_interval(prob, iv: Interval, x: np.ndarray, cal=None, want_jac: bo
                       iv.f, iv.w, np.zeros(len(iv.meas), dtype=np.int64), iv.meas, cal, want_jac)
 
 
+#: the sensors whose rows the DVL calibration enters (on the calibration's key)
+DVL_SENSORS = ("dvl", "dvl_beam")
+
+
+def _R_dvl(prob) -> np.ndarray:
+    """The DVL's rotation into the body (a beam's calibrated prediction needs its direction in the DVL frame)."""
+    if getattr(prob, "R_dvl", None) is not None:
+        return np.ascontiguousarray(prob.R_dvl, dtype=float)
+    dv = prob.ds.suite.dvl if getattr(prob, "ds", None) is not None else None
+    return np.ascontiguousarray(dv.R_dvl_to_body if dv is not None else np.eye(3), dtype=float)
+
+
 def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want_jac: bool):
     """The compiled linearisation of measurements ``m`` anchored at keyframes ``anchor`` (rows of
     ``xk``, ``kf_t``, ``kf_i``) with the IMU samples ``t, f, w``, into fresh arrays."""
@@ -239,7 +251,7 @@ def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want
     dim = np.zeros(n, dtype=np.int64)
     kern.linearize(xk, kf_t, kf_i, t, f, w, prob.g, prob.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd,
                    m.flag, m.huber, np.zeros(6) if cal is None else np.asarray(cal, dtype=float),
-                   prob.cal_sigma is not None, want_jac, A, b, e2, wt, dim)
+                   prob.cal_sigma is not None, _R_dvl(prob), want_jac, A, b, e2, wt, dim)
     return A, b, e2, wt, dim
 
 
@@ -304,6 +316,6 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     if np.any(np.diff(t_imu) > cfg.max_imu_dt_s):
         gap_params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk", cfg.gap_accel_psd,
                                 cfg.gap_gyro_psd)
-    cal_sigma = dvl_calibration_sigma(ds.suite, cfg) if np.any(meas.sensor == "dvl") else None
+    cal_sigma = dvl_calibration_sigma(ds.suite, cfg) if np.any(np.isin(meas.sensor, DVL_SENSORS)) else None
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
                    init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, gap_params)

@@ -431,6 +431,7 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
         return _with_covariance(("vx", "vy", "vz", "valid"), rows, covs)
     rows = []
     inconsistent = []
+    beam_rows = []  # per message: 4 beam velocities and 4 lock flags (NaN, 0 where not reported)
     for i, m in enumerate(msgs):
         v = np.array([m.velocity.x, m.velocity.y, m.velocity.z])
         if msgtype == "marine_acoustic_msgs/msg/Dvl":
@@ -445,6 +446,11 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
             covs.append(c.reshape(3, 3) if c.size == 9 else None)
         valid = bool(m.velocity_valid)
         beams = list(m.beams)
+        br = [math.nan] * 4 + [0.0] * 4
+        for b in beams:
+            if 0 <= int(b.id) < 4:
+                br[int(b.id)], br[4 + int(b.id)] = float(b.velocity), 1.0 if b.valid else 0.0
+        beam_rows.append(br)
         if beams:
             valid = valid and len(beams) == 4 and all(b.valid for b in beams)
             if valid:
@@ -456,7 +462,13 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
         rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
     if inconsistent:
         faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent), "message"))
-    return _with_covariance(("vx", "vy", "vz", "valid", "altitude", "fom"), rows, covs)
+    cols, rows = _with_covariance(("vx", "vy", "vz", "valid", "altitude", "fom"), rows, covs)
+    # the beams join the stream where some ping lost only some of them (a partial lock, used beam by beam)
+    if any(r[3] == 0.0 and 0 < sum(b[4:]) for r, b in zip(rows, beam_rows)):
+        from vanav.streams import BEAM_COLUMNS
+
+        cols, rows = cols + BEAM_COLUMNS, [list(r) + b for r, b in zip(rows, beam_rows)]
+    return cols, rows
 
 
 def _with_covariance(cols: tuple, rows: list, covs: list) -> tuple[tuple, list]:
