@@ -26,6 +26,13 @@ exceeds ``hpl95_m`` (honest: 5 %), and, from an instant ``t_a`` on, the median p
 true error reaches that limit. Writes ``integrity.png``: error, bound and trust time against time.
 
     python benchmarks/bench_scenarios.py --integrity --seeds 50
+
+``--beams``: beam-level DVL on ``exp1-partial-lock`` (single beams lose lock in bursts), each
+ping some beams lost used beam by beam (``[dvl] partial_lock = "beams"``) against the paper's
+all-beam rule (``"drop"``), same seeds, for the MEKF's default dead reckoning, the MEKF with the
+DVL always fused, and the fixed-lag smoother: pings lost, RMSE, drift, NEES, NIS per dof.
+
+    python benchmarks/bench_scenarios.py --beams --seeds 10
 """
 
 from __future__ import annotations
@@ -49,7 +56,10 @@ def main():
     ap.add_argument("--dead-reckoning", action="store_true", help="compare the DVL hold and constant acceleration")
     ap.add_argument("--dvl-only", action="store_true", help="attitude and bias on DVL-only missions, per rule")
     ap.add_argument("--integrity", action="store_true", help="hpl95_m exceedance and trust_s against the truth")
+    ap.add_argument("--beams", action="store_true", help="partial-lock pings beam by beam against the all-beam rule")
     args = ap.parse_args()
+    if args.beams:
+        return beams(args.seeds)
     if args.integrity:
         return integrity(args.seeds, Path(args.output))
     if args.dead_reckoning:
@@ -202,6 +212,50 @@ def integrity(seeds: int, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     fig.savefig(out / "integrity.png", dpi=110)
     print(f"figure: {out / 'integrity.png'}")
+
+
+
+def _beam_task(seed: int, partial_lock: str, how: str) -> dict:
+    import dataclasses
+    import warnings
+
+    import numpy as np
+
+    import vanav
+    from vanav.filters import MekfConfig
+
+    warnings.simplefilter("ignore")
+    ds = vanav.simulate("exp1-partial-lock", seed=seed)
+    ds = dataclasses.replace(ds, suite=ds.suite.replace(dvl=dataclasses.replace(ds.suite.dvl, partial_lock=partial_lock)))
+    if how == "fixed-lag":
+        tr = vanav.run(ds, "fixed-lag")
+    else:
+        tr = vanav.run(ds, config=MekfConfig.from_suite(ds.suite) if how == "mekf" else MekfConfig(dead_reckoning="off"))
+    m = vanav.evaluate(tr, ds.truth).metrics
+    c = tr.stats.streams["dvl"]
+    nis = {k: float(np.mean(v.value) / v.dim) for k, v in tr.nis.items() if k in ("dvl", "dvl_beam") and len(v.value)}
+    return {"lost": c.rejected.get("no_bottom_lock", 0), "beam_pings": c.beam_pings, "total": c.total,
+            "rmse": m["pos_rmse_m"], "drift": m["drift_pct"], "nees": m["nees_mean"], **{f"nis_{k}": v for k, v in nis.items()}}
+
+
+def beams(seeds: int) -> None:
+    from vanav.sweep import run_tasks
+
+    hows = {"mekf": "MEKF, dead reckoning (default)", "mekf-fused": "MEKF, DVL always fused", "fixed-lag": "fixed-lag smoother"}
+    args = [(seed, mode, how) for how in hows for mode in ("drop", "beams") for seed in range(seeds)]
+    res = run_tasks(_beam_task, args, progress=True, desc="missions")
+    print(f"exp1-partial-lock, mean over {seeds} seeds (same seeds): all-beam rule -> beam by beam")
+    print("| backend | pings lost | used as beams | RMSE e_p [m] | drift [%] | mean NEES (6 dof) | NIS/dof DVL | NIS/dof beam |")
+    print("|---|---|---|---|---|---|---|---|")
+    for how, label in hows.items():
+        def mean(mode, key):
+            vals = [r.get(key, np.nan) for a, r in zip(args, res) if a[1] == mode and a[2] == how]
+            return float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else float("nan")
+        tot = mean("drop", "total")
+        print(f"| {label} | {100 * mean('drop', 'lost') / tot:.1f} % -> {100 * mean('beams', 'lost') / tot:.1f} % | "
+              f"{mean('beams', 'beam_pings'):.0f} | {mean('drop', 'rmse'):.3f} -> {mean('beams', 'rmse'):.3f} | "
+              f"{mean('drop', 'drift'):.3f} -> {mean('beams', 'drift'):.3f} | {mean('drop', 'nees'):.2f} -> {mean('beams', 'nees'):.2f} | "
+              f"{mean('drop', 'nis_dvl'):.2f} -> {mean('beams', 'nis_dvl'):.2f} | {mean('beams', 'nis_dvl_beam'):.2f} |")
 
 
 if __name__ == "__main__":
