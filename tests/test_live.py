@@ -262,6 +262,23 @@ def test_odometry_reaches_the_navigation_system(live_run):
     assert 40.0 < rate < 55.0  # [live] output_rate_hz = 50
 
 
+def test_the_integrity_reaches_the_navigation_system_as_named_values(mission, tmp_path):
+    """hpl95_m, trust_s and the alert as NAMED_VALUE_FLOAT at the status rate, beside ODOMETRY."""
+    listener = OdometryListener().start()
+    try:
+        rt = run_live(LiveOptions(suite=mission.suite, replay=mission.between(33.0, 38.0), speed=3.0,
+                                  mavlink_out=f"udpout:127.0.0.1:{listener.port}", status=False))
+        time.sleep(0.3)
+    finally:
+        listener.stop()
+    got = {}
+    for _, m in listener.named:
+        got.setdefault(m.name, []).append(m.value)
+    assert {"hpl95_m", "trust_s", "alert"} <= set(got) and len(got["hpl95_m"]) >= 1
+    assert all(0.0 < v < 1.0 for v in got["hpl95_m"]) and set(got["alert"]) <= {0.0, 1.0}
+    assert got["hpl95_m"][-1] == pytest.approx(rt.integrity_now[0], rel=1e-6)
+
+
 @pytest.mark.slow
 def test_faults_are_survived_counted_and_nothing_is_lost(mission, tmp_path):
     d0 = float(mission.dvl.t[len(mission.dvl) // 2])

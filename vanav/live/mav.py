@@ -314,6 +314,19 @@ class OdometrySender:
         self.seq = (self.seq + 1) & 0xFF
         return self._view[:n]
 
+    def send_named(self, t_boot_ms: int, values: dict) -> None:
+        """``NAMED_VALUE_FLOAT`` per entry (names of up to 10 characters: ``hpl95_m``,
+        ``trust_s``, ``alert``), as ground stations and autopilot scripts read named values."""
+        from pymavlink.dialects.v20 import common as m
+
+        mav = m.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        for name, value in values.items():
+            mav.seq = self.seq
+            frame = m.MAVLink_named_value_float_message(int(t_boot_ms) & 0xFFFFFFFF, name.encode()[:10],
+                                                        float(value)).pack(mav)
+            self.seq = (self.seq + 1) & 0xFF
+            self.sock.sendto(frame, self.addr)
+
     def send_state(self, t_us: int, x, P, w_b, rate_var: float, reset_counter: int) -> None:
         """The estimate ``x``, ``P`` (16-state, 15x15) at ``t_us`` with the bias-uncorrected body
         rate ``w_b`` and the rate's variance."""
@@ -378,6 +391,7 @@ class OdometryListener(Worker):
         self.port = port
         self.conn = connection(f"udpin:127.0.0.1:{port}")
         self.messages: list = []
+        self.named: list = []  # (arrival, NAMED_VALUE_FLOAT)
         super().__init__("odometry-listener")
 
     def _close(self) -> None:
@@ -385,6 +399,6 @@ class OdometryListener(Worker):
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            msg = self.conn.recv_match(type="ODOMETRY", blocking=True, timeout=0.1)
+            msg = self.conn.recv_match(type=["ODOMETRY", "NAMED_VALUE_FLOAT"], blocking=True, timeout=0.1)
             if msg is not None:
-                self.messages.append((time.monotonic(), msg))
+                (self.messages if msg.get_type() == "ODOMETRY" else self.named).append((time.monotonic(), msg))

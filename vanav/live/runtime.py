@@ -780,6 +780,12 @@ class LiveRuntime:
         model = DriftModel.from_suite(self.suite, interval, hold_psd=self.mekf_cfg.dr_accel_psd)
         self.integrity_now = m.integrity(model, self.integrity_cfg)
         self.integrity_t = m.t
+        hpl, trust, alert = self.integrity_now
+        if self.sink is not None and math.isfinite(hpl):  # to the autopilot beside ODOMETRY (inf: beyond the horizon)
+            try:
+                self.sink.send_named(int(m.t * 1000), {"hpl95_m": hpl, "trust_s": trust, "alert": float(alert)})
+            except OSError:
+                self.sink_errors += 1
 
     def _health_json(self) -> dict:
         out = {"mode": self.health.mode, **{k: dict(s) for k, s in self.health.sources.items()}}
