@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import warnings
 
@@ -310,9 +311,17 @@ def test_vanav_live_replay_from_the_command_line_stops_on_sigint(tmp_path):
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     proc = subprocess.Popen([sys.executable, "-m", "vanav.cli", "live", "--replay", str(tmp_path / "m"), "--speed", "2",
                              "--record", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
-    time.sleep(9.0)  # the devices' and the filter's start included
+    lines: list = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 90.0  # the start (workers, compiled kernels) takes longer on a loaded machine
+    while time.monotonic() < deadline and not any(ln.startswith("vanav live: t ") for ln in lines[:]):
+        time.sleep(0.2)
+    time.sleep(2.0)  # a little of the mission, then the signal
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    proc.wait(timeout=30)
+    reader.join(timeout=10)
+    err = "".join(lines)
     assert proc.returncode == 0, err
     assert "vanav live: replaying exp2" in err and "vanav live: health:" in err and f"wrote {rec}" in err
     assert "vanav live: t " in err  # the status line
