@@ -96,6 +96,7 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
         stats.gated[name] = int(np.sum(mine & (ev.status == core.EV_GATED)))
         stats.updates[name] = int(np.sum(mine & (ev.status == core.EV_ACCEPTED)))
     stats.dead_reckoning_holds = int(np.sum(ev.status == core.EV_HOLD))
+    stats.beams_unused = int(np.sum((sensors == "dvl_beam") & (ev.status == core.EV_UNUSED)))
     stats.covariance_resets = int(st[core.S_N_RESETS])
     stats.covariance_repairs = int(st[core.S_N_REPAIRS])
     stats.imu_gaps_bridged = int(gaps)

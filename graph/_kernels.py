@@ -152,10 +152,17 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         calibrated = use_cal and (typ[e] == AID_DVL or typ[e] == AID_BEAM)
         if calibrated and typ[e] == AID_BEAM:  # the beam of the calibrated velocity, from the DVL's 3-D prediction
             eval_aid_into(AID_DVL, x, f[j], w[j], z3, lever[e], R_dvl, flag[e], h3, r3, H3)
-            dvec = R_dvl.T @ Rd[e][:, 0]
+            dvec = np.zeros(3)  # R_dvl' d_b, and M H3 by loops (no BLAS on strided views)
+            for i in range(3):
+                for c in range(3):
+                    dvec[i] += R_dvl[c, i] * Rd[e, c, 0]
             Mh = Mcal @ h3
             SMS = Mcal @ skew(h3.copy())
-            MH = Mcal @ H3
+            MH = np.zeros((3, 15))
+            for i in range(3):
+                for c in range(15):
+                    for kk in range(3):
+                        MH[i, c] += Mcal[i, kk] * H3[kk, c]
             pred = 0.0
             for c in range(6):
                 Hcal[0, c] = 0.0

@@ -155,3 +155,17 @@ def test_the_beam_variance_is_the_one_whose_four_beam_solution_has_the_dvls_sigm
     """Four beams of variance s^2 solve to a horizontal variance s^2 / (2 sin^2 22.5 deg)."""
     C = BEAM_VARIANCE_FACTOR * np.linalg.inv(A50_BEAMS.T @ A50_BEAMS)
     assert C[0, 0] == pytest.approx(1.0) and C[1, 1] == pytest.approx(1.0)
+
+
+def test_beams_that_solve_to_an_impossible_velocity_are_not_used():
+    """A ping's beams each within the DVL's range but solving to a speed it cannot measure (one
+    corrupted beam: the geometry multiplies it) are left out, as a full ping of that speed is."""
+    from vanav.models import DvlModel
+
+    dvl = DvlModel()
+    v = np.array([0.8, -0.2, 0.05])
+    b = A50_BEAMS @ v
+    assert len(dvl.beam_aids(b, [True, True, True, False])) == 3
+    b[0] = 3.0
+    assert dvl.beam_aids(b, [True, True, True, False]) == []
+    assert len(dvl.beam_aids(b, [True, True, False, False])) == 2  # two beams: no velocity to check

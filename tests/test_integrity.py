@@ -307,3 +307,36 @@ def test_integrity_settings_out_of_range_stop_with_one_line_naming_the_key(table
     with pytest.raises(vanav.InputError, match=message):
         IntegrityConfig.from_suite(bad)
     assert IntegrityConfig.from_suite(suite.replace(extra={**suite.extra, "integrity": {"preset": "imo-d"}})).limit_m == 0.1
+
+
+def test_integrity_without_any_absolute_aid_and_with_unknown_covariances(tmp_path):
+    """A DVL-only mission (no absolute aid ever: the time since the start stands in) predicts for
+    a trajectory read back from its file as for the run's own; rows without a covariance have
+    no bound, and that raises the alert (fail safe); the preset applies in Python too."""
+    from vanav.integrity import IntegrityConfig
+
+    ds = vanav.simulate("exp1-s1", seed=0).between(0.0, 30.0)
+    tr = vanav.run(ds)
+    tr.save(tmp_path / "o")
+    back = vanav.load_trajectory(tmp_path / "o")
+    back.integrity = None
+    trust, alert = back.predict_integrity(tr.integrity_model[0], IntegrityConfig())
+    assert np.all(np.isfinite(trust)) and not alert.any()
+    tr.cov_pa.packed[100:110] = np.nan
+    tr.integrity = None
+    trust, alert = tr.trust()
+    assert alert[100:110].all() and np.isnan(trust[100:110]).all() and not alert[:100].any()
+    assert IntegrityConfig(preset="imo-d").limit_m == 0.1
+    with pytest.raises(vanav.InputError, match="disagrees with preset"):
+        IntegrityConfig(limit_m=0.5, preset="imo-d")
+
+
+@pytest.mark.parametrize("cell, message", [("2", "column 'alert': '2' is not 0 or 1"), ("x", "column 'alert': 'x' is not a number")])
+def test_a_malformed_integrity_column_is_named_with_its_line(tmp_path, cell, message):
+    ds = vanav.simulate("exp2-dropout", seed=2).between(105.0, 106.0)
+    csv, _ = vanav.run(ds).save(tmp_path / "o")
+    lines = csv.read_text().splitlines()
+    lines[5] = lines[5].rsplit(",", 1)[0] + "," + cell
+    csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(vanav.InputError, match=rf"line 6, {message}"):
+        vanav.load_trajectory(csv)

@@ -133,21 +133,31 @@ class IntegrityConfig:
     preset: str = ""  # "dnv", "imo-c" or "imo-d": its limit
     horizon_s: float = 3600.0  # trust_s beyond it is inf
 
+    def __post_init__(self):
+        if self.preset:  # made in Python too: the preset's limit, not the default's
+            if not isinstance(self.preset, str) or self.preset not in PRESETS:
+                raise InputError(f"[integrity] preset: {self.preset!r} is not one of {', '.join(PRESETS)}")
+            if self.limit_m in (1.0, PRESETS[self.preset]):
+                object.__setattr__(self, "limit_m", PRESETS[self.preset])
+            else:
+                raise InputError(f"[integrity] limit_m: {self.limit_m!r} disagrees with preset {self.preset!r} "
+                                 f"({PRESETS[self.preset]:g} m); give one of the two")
+
     @classmethod
     def from_suite(cls, suite) -> "IntegrityConfig":
         from vanav.suite import check_settings, extension_table
 
         table = extension_table(suite, "integrity", cls)
-        cfg = cls(**table)
+        preset = table.pop("preset", "")
+        cfg = cls(**table)  # the numbers checked first, then the preset applied to them
         check_settings("integrity", cfg, {"limit_m": (1e-3, 1e5), "horizon_s": (1.0, 1e7)})
-        if cfg.preset:
-            if cfg.preset not in PRESETS:
-                raise InputError(f"[integrity] preset: {cfg.preset!r} is not one of {', '.join(PRESETS)}")
-            limit = PRESETS[cfg.preset]
-            if "limit_m" in table and table["limit_m"] != limit:
-                raise InputError(f"[integrity] limit_m: {table['limit_m']!r} disagrees with preset {cfg.preset!r} "
-                                 f"({limit:g} m); give one of the two")
-            cfg = cls(limit, cfg.preset, cfg.horizon_s)
+        if preset != "":
+            if not isinstance(preset, str) or preset not in PRESETS:
+                raise InputError(f"[integrity] preset: {preset!r} is not one of {', '.join(PRESETS)}")
+            if "limit_m" in table and table["limit_m"] != PRESETS[preset]:
+                raise InputError(f"[integrity] limit_m: {table['limit_m']!r} disagrees with preset {preset!r} "
+                                 f"({PRESETS[preset]:g} m); give one of the two")
+            cfg = cls(PRESETS[preset], preset, cfg.horizon_s)
         return cfg
 
 
@@ -256,7 +266,7 @@ def trust_time(C_h, v_h, heading, K1, K2, model: DriftModel, limit_m: float, hor
         return hpl95(_predicted(T, C0, u, speed, hd, model, K1, K2)) >= limit_m
 
     out = np.full(nrow, np.inf)
-    now = hpl95(C0) >= limit_m
+    now = hpl95(C0) > limit_m  # as the alert
     out[now] = 0.0
     todo = ~now & above(np.full(nrow, float(horizon_s)))
     lo, hi = np.full(nrow, -3.0), np.full(nrow, math.log10(horizon_s))  # log10 T: from 1 ms

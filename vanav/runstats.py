@@ -159,7 +159,7 @@ class RunStats:
             for k, v in more.items():
                 table[k] = table.get(k, 0) + v
         self.restarts.extend(other.restarts)
-        for name in ("dead_reckoning_holds", "covariance_resets", "covariance_repairs", "keyframes", "robust_downweighted",
+        for name in ("dead_reckoning_holds", "covariance_resets", "covariance_repairs", "beams_unused", "keyframes", "robust_downweighted",
                      "smoother_restarts", "too_late", "relinearized", "marginal_failures", "iterations", "qr_steps",
                      "unevaluated_measurements"):
             if hasattr(self, name) and hasattr(other, name):
@@ -194,7 +194,7 @@ class RunStats:
         for sensor, c in self.streams.items():
             rej = ", ".join(f"{k} {v}" for k, v in c.rejected.items() if v)
             lines.append(f"  {sensor:8s} {c.total} samples" + (f"; rejected: {rej}" if rej else "; none rejected")
-                         + (f"; {c.beam_pings} partial-lock pings used as {c.beams_used} beams" if c.beam_pings else ""))
+                         + (f"; {c.beam_pings} partial-lock pings given as {c.beams_used} beams" if c.beam_pings else ""))
         lines.extend(self._gate_lines())
         modes, counts = np.unique(mode, return_counts=True)
         lines.append("  modes: " + ", ".join(f"{m} {100 * c / len(mode):.0f}%" for m, c in zip(modes, counts)))
@@ -215,14 +215,18 @@ class MekfStats(RunStats):
     dead_reckoning_holds: int = 0
     covariance_resets: int = 0
     covariance_repairs: int = 0
+    beams_unused: int = 0  # beams of pings with fewer than three, in dead reckoning (no velocity to hold)
 
     def _gate_lines(self) -> list[str]:
         gated = {k: v for k, v in self.gated.items() if v}
         return ["  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected")]
 
     def _backend_lines(self) -> list[str]:
-        return [f"  covariance resets {self.covariance_resets}, repairs {self.covariance_repairs}, "
-                f"IMU gaps bridged {self.imu_gaps_bridged}"]
+        out = [f"  covariance resets {self.covariance_resets}, repairs {self.covariance_repairs}, "
+               f"IMU gaps bridged {self.imu_gaps_bridged}"]
+        if self.beams_unused:
+            out.append(f"  DVL beams not used: {self.beams_unused} (dead reckoning holds a velocity of three or more)")
+        return out
 
 
 @dataclass

@@ -190,10 +190,12 @@ class Trajectory:
             ta = [s.t[s.accepted] for k, s in self.nis.items() if k in names]
             ta = np.sort(np.concatenate(ta)) if ta else np.empty(0)
             j = np.searchsorted(ta, self.t, side="right") - 1
-            since = np.where(j >= 0, self.t - ta[np.maximum(j, 0)], self.t - self.t[0])
+            last = ta[np.maximum(j, 0)] if ta.size else np.full(n, np.nan)
+            since = np.where(j >= 0, self.t - last, self.t - (self.t[0] if n else 0.0))
         K1, K2 = consider_terms(R, self.v, model, since, rate)
         trust = trust_time(C_h, self.v[:, 0:2], hd, K1, K2, model, config.limit_m, config.horizon_s)
-        alert = self.hpl95 > config.limit_m
+        hpl = self.hpl95
+        alert = ~(hpl <= config.limit_m)  # an unknown bound (no covariance) is no bound: the alert too
         self.integrity = (trust, alert, float(config.limit_m))
         return trust, alert
 
@@ -260,6 +262,7 @@ class Trajectory:
         """Write ``trajectory.csv`` and ``trajectory.tum`` into ``folder`` (atomically; either
         replaced only when vanav wrote it, see :mod:`vanav.io.outputs`)."""
         folder = claim_output_dir(folder, ("trajectory.csv", "trajectory.tum"))
+        self.trust()  # before anything is written: a failure leaves nothing behind
         folder.mkdir(parents=True, exist_ok=True)
         csv_path, tum_path = folder / "trajectory.csv", folder / "trajectory.tum"
         # the TUM file has no mode column: rows without a finite estimate stay out of it; it is
@@ -267,7 +270,6 @@ class Trajectory:
         ok = np.asarray(self.mode) != "invalid"
         write_tum(tum_path, self.t[ok], self.p[ok], self.q[ok], self.t0_ns)
         cov = self.cov_pa
-        self.trust()
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ()) + INTEGRITY_COLUMNS) + "\n")
             for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
@@ -347,14 +349,34 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
         warnings.warn(f"{path}: column '{missing}' missing of the covariance columns cov_n_n..cov_rz_rz: the covariance "
                       "is not read (NEES from the 1-sigma columns)", DataWarning, stacklevel=2)
     integrity = None
-    if "trust_s" in header and "alert" in header:
+    if ("trust_s" in header) != ("alert" in header):
+        warnings.warn(f"{path}: one of the columns 'trust_s', 'alert' without the other: the integrity is not read",
+                      DataWarning, stacklevel=2)
+    elif "trust_s" in header:
         cells = np.array(rows, dtype=str)[:, [header.index("trust_s"), header.index("alert")]]
-        if np.all(cells != ""):
-            try:
-                trust, alert = cells[:, 0].astype(float), cells[:, 1].astype(float)
-            except ValueError:
-                raise InputError(f"{path}: column 'trust_s' or 'alert' holds something that is not a number") from None
-            integrity = (trust, alert > 0.5, float("nan"))
+        empty = cells == ""
+        if np.all(empty):
+            pass  # written without a prediction
+        elif np.any(empty):
+            k = int(np.flatnonzero(empty.any(axis=1))[0]) + 2
+            warnings.warn(f"{path}: line {k}: an empty 'trust_s' or 'alert' where other rows have them: the integrity "
+                          "is not read", DataWarning, stacklevel=2)
+        else:
+            vals = np.full(cells.shape, np.nan)
+            for j, col in enumerate(("trust_s", "alert")):
+                for k, c in enumerate(cells[:, j]):
+                    try:
+                        vals[k, j] = float(c)
+                    except ValueError:
+                        raise InputError(f"{path}: line {k + 2}, column '{col}': {str(c)!r} is not a number") from None
+            trust, alert = vals[:, 0], vals[:, 1]
+            bad = np.flatnonzero(~((alert == 0) | (alert == 1)))
+            if bad.size:
+                raise InputError(f"{path}: line {int(bad[0]) + 2}, column 'alert': {str(cells[bad[0], 1])!r} is not 0 or 1")
+            bad = np.flatnonzero(trust < 0)
+            if bad.size:
+                raise InputError(f"{path}: line {int(bad[0]) + 2}, column 'trust_s': {str(cells[bad[0], 0])!r} is negative")
+            integrity = (trust, alert == 1, float("nan"))
     mode = arr[:, -1].copy()
     qn = np.linalg.norm(x[:, 9:13], axis=1)
     bad = (mode != "invalid") & ~(np.abs(qn - 1.0) <= QUAT_NORM_TOL)

@@ -459,9 +459,11 @@ def _dvl_rows(msgs, msgtype: str, faults: list, source: str, frames: str = "auto
                 if np.linalg.norm(v_ls - v) > BEAM_TOLERANCE_M_S:
                     valid = False
                     inconsistent.append(i)
+                    br[4:] = [0.0] * 4  # neither the velocity nor its beams: the ping contradicts itself
         rows.append([*v, 1.0 if valid else 0.0, m.altitude, m.fom])
     if inconsistent:
-        faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid)", tuple(inconsistent), "message"))
+        faults.append(Fault(source, "a velocity inconsistent with its beams (marked invalid, beams and all; the rows kept)",
+                            tuple(inconsistent), "message", kept=True))
     cols, rows = _with_covariance(("vx", "vy", "vz", "valid", "altitude", "fom"), rows, covs)
     # the beams join the stream where some ping lost only some of them (a partial lock, used beam by beam)
     if any(r[3] == 0.0 and 0 < sum(b[4:]) for r, b in zip(rows, beam_rows)):

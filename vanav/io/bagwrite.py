@@ -381,9 +381,9 @@ def _write_integrity(w, backend: str, tr) -> None:
         next_t, last = tr.t[k] + 1.0, bool(alert[k])
         t_ns = _ns(tr.t[k], tr.t0_ns)
         values = [KV(key="hpl95_m", value=f"{hpl[k]:.4g}"), KV(key="trust_s", value=f"{trust[k]:.4g}"),
-                  KV(key="limit_m", value=f"{limit:g}")]
-        st = St(level=2 if last else 0, name=name, message="ALERT: hpl95_m above the limit" if last else "ok",
-                hardware_id=backend, values=values)
+                  KV(key="limit_m", value=f"{limit:g}"), KV(key="alert", value="1" if last else "0")]
+        why = "ALERT: hpl95_m above the limit" if np.isfinite(hpl[k]) else "ALERT: hpl95_m unknown (no covariance)"
+        st = St(level=2 if last else 0, name=name, message=why if last else "ok", hardware_id=backend, values=values)
         w.write(topic, "diagnostic_msgs/msg/DiagnosticArray", Arr(header=w.header(t_ns, "", topic), status=[st]), t_ns)
 
 
@@ -397,8 +397,9 @@ def write_odometry(trajectories: dict, path: str | os.PathLike, fmt: str = "bag2
     angular rate is unknown (covariance -1 on its diagonal, as ROS marks a field not provided).
     A trajectory that carries its integrity (:meth:`~vanav.trajectory.Trajectory.trust`) also
     goes out as ``diagnostic_msgs/DiagnosticArray`` on ``/vanav/<backend>/integrity`` (status
-    ``vanav/<backend>/integrity``, level 2 while ``hpl95_m`` exceeds the limit, values
-    ``hpl95_m``, ``trust_s``, ``limit_m``) once a second and whenever the alert changes."""
+    ``vanav/<backend>/integrity``, level 2 while ``hpl95_m`` exceeds the limit or is unknown,
+    values ``hpl95_m``, ``trust_s``, ``limit_m``, ``alert``) once a second and whenever the
+    alert changes."""
     parent, child = ODOMETRY_FRAMES.get(frames, (None, None))
     if parent is None:
         raise InputError(f"odometry frames {frames!r}: one of {', '.join(ODOMETRY_FRAMES)}")

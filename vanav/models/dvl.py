@@ -73,12 +73,14 @@ class DvlModel:
             C = np.asarray(cov, dtype=float).reshape(3, 3)
             if np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0):
                 var = float(np.trace(C @ (A50_BEAMS.T @ A50_BEAMS))) / 3.0
-        out = []
-        for k in range(4):
-            v = float(beam_v[k])
-            if beam_valid[k] and math.isfinite(v) and abs(v) <= self.max_speed_m_s:
-                out.append(BeamAid(v, var, A50_BEAMS[k], self.lever_arm, self.R_dvl_to_body))
-        return out
+        keep = [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))
+                and abs(float(beam_v[k])) <= self.max_speed_m_s]
+        if len(keep) >= 3:  # the velocity they solve to must be one the DVL can measure, as a full ping's
+            B = A50_BEAMS[keep]
+            v = np.linalg.lstsq(B, np.asarray(beam_v, dtype=float)[keep], rcond=None)[0]
+            if not float(np.linalg.norm(v)) <= self.max_speed_m_s:
+                return []
+        return [BeamAid(float(beam_v[k]), var, A50_BEAMS[k], self.lever_arm, self.R_dvl_to_body) for k in keep]
 
     def reject_reason(self, v_dvl: np.ndarray, valid: bool, altitude: float | None = None) -> str | None:
         """Why a sample may not aid (``None`` if it may): Section 2.4.2 uses bottom-locked samples
