@@ -673,3 +673,16 @@ def test_a_signal_to_the_whole_process_group_stops_live_cleanly(tmp_path):
             proc.wait(timeout=10)
     assert proc.returncode == 0, err
     assert rec.is_file() and "health" in err and "Traceback" not in err
+
+
+def test_a_partial_lock_is_used_live_as_offline(tmp_path):
+    """The A50 reports the beams of a ping some lost; the live MEKF uses them as vanav run does."""
+    mission = vanav.simulate("exp1-partial-lock", seed=1).between(20.0, 30.0)
+    partial = int(np.sum((mission.dvl["valid"] == 0) & (mission.dvl[[f"beam{k}_valid" for k in range(4)]].sum(axis=1) > 0)))
+    assert partial > 20
+    rt, _ = _live(mission, tmp_path, speed=3.0)
+    assert rt.health.sources["dvl"]["rejected"] == 0 and rt.rt.dropped_late == 0
+    tr, off = rt.trajectory(), vanav.run(mission)
+    t = tr.t + (tr.t0_ns - mission.t0_ns) * 1e-9
+    k = np.searchsorted(off.t, t - 1e-6)
+    assert np.max(np.linalg.norm(off.p[k] - tr.p, axis=1)) < 0.01

@@ -188,11 +188,13 @@ class A50Client(Worker):
                             self.counts.malformed += 1
 
 
-def report_json(t_us: int, v, valid: bool, altitude: float, fom: float = 0.002, cov=None) -> str:
-    """A velocity report as the A50 writes it, with the four beams the velocity implies."""
+def report_json(t_us: int, v, valid: bool, altitude: float, fom: float = 0.002, cov=None, beams=None) -> str:
+    """A velocity report as the A50 writes it, with the four beams the velocity implies, or the
+    given ``beams`` (``(velocities (4), lock flags (4))``: a ping some beams lost)."""
     v = np.asarray(v, dtype=float)
-    beams = [{"id": k, "velocity": float(A50_BEAMS[k] @ v), "distance": float(max(altitude, 0.0) / math.cos(_TILT)),
-              "rssi": -40.0, "nsd": -90.0, "beam_valid": bool(valid)} for k in range(4)]
+    bv, bok = (A50_BEAMS @ v, [valid] * 4) if beams is None else beams
+    beams = [{"id": k, "velocity": float(bv[k]) if bok[k] else 0.0, "distance": float(max(altitude, 0.0) / math.cos(_TILT)),
+              "rssi": -40.0, "nsd": -90.0, "beam_valid": bool(bok[k])} for k in range(4)]
     cov = np.eye(3) * fom * fom if cov is None else np.asarray(cov)
     return json.dumps({"time": 100.0, "vx": float(v[0]), "vy": float(v[1]), "vz": float(v[2]), "fom": float(fom),
                        "covariance": cov.tolist(), "altitude": float(altitude), "transducers": beams,
@@ -246,7 +248,8 @@ class SimulatedA50(Worker):
                     if jump and row[0] >= jump[0]:
                         t_us += int(round(jump[1] * 1e6))
                     alt = float(row[5]) if row.size > 5 else 1.0
-                    line = report_json(t_us, row[1:4], bool(row[4]), alt, fom=self.sigma) + "\n"
+                    beams = (row[6:10], row[10:14] > 0.5) if row.size >= 14 else None  # the dataset's own beams
+                    line = report_json(t_us, row[1:4], bool(row[4]), alt, fom=self.sigma, beams=beams) + "\n"
                     if every and (i + 1) % every == 0:
                         line += '{"type": "velocity", "vx": 0.1, "vy": \n'
                     try:

@@ -127,6 +127,10 @@ class LocalDevices:
             d = ds.dvl
             alt = d["altitude"] if "altitude" in d else np.ones(len(d))
             rows = np.column_stack([d.t, d[["vx", "vy", "vz"]], d["valid"], alt])
+            from vanav.streams import BEAM_COLUMNS
+
+            if all(c in d for c in BEAM_COLUMNS):  # a partial lock plays as the A50 reports it
+                rows = np.column_stack([rows, np.nan_to_num(d[list(BEAM_COLUMNS)])])
             sigma = ds.suite.dvl.sigma_m_s if ds.suite.dvl is not None else 0.01
             self.a50 = SimulatedA50(rows[rows[:, 0] <= self.t_last], ds.t0_ns, self.clock, faults=faults.get("dvl"),
                                     sigma_m_s=sigma)
