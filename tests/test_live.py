@@ -25,7 +25,8 @@ from vanav.live.app import LiveOptions, run_live
 from vanav.live.devices import ReplayClock, free_udp_port
 from vanav.live.mav import MavlinkImu, OdometryListener, SimulatedImu, imu_from_message
 
-pytestmark = pytest.mark.filterwarnings("ignore::vanav.DataWarning")
+# one worker for all of them: the live view's port, and no second live system competing for the cores
+pytestmark = [pytest.mark.filterwarnings("ignore::vanav.DataWarning"), pytest.mark.xdist_group("live")]
 
 
 @pytest.fixture(scope="module")
