@@ -21,8 +21,8 @@ honest; 0 % is a bound too loose to steer by).
 ``[integrity] limit_m`` if no absolute aid (tag pose, position fix) arrived: the horizontal
 covariance carried forward by the dead-reckoning error model (:class:`DriftModel`) at the
 present velocity, with the DVL keeping its lock. ``alert`` is raised while ``hpl95_m`` exceeds
-the limit (``trust_s`` is then 0); ``trust_s`` is ``inf`` when the limit is not reached within
-``[integrity] horizon_s``. The prediction at horizon ``T`` (``u`` the direction of travel, ``n``
+the limit (``trust_s`` is then 0) or is unknown; ``trust_s`` is ``inf`` when the limit is not
+reached within ``[integrity] horizon_s``. The prediction at horizon ``T`` (``u`` the direction of travel, ``n``
 the one to its right, ``v`` the speed, ``tau`` the time since the last absolute aid)::
 
     C(T) = C_h + q_p T I + T K1 + T^2 K2 + v^2 var(a) n n' + v (c n' + n c'),

@@ -12,7 +12,7 @@ and last the integrity columns (:mod:`vanav.integrity`): ``hpl95_m``, the horizo
 protection level at 95 % (derived from the covariance, recomputed on reading), ``trust_s``, the
 predicted time until it would exceed ``[integrity] limit_m`` without an absolute aid (``inf``:
 not within ``horizon_s``; empty where the run did not predict it), and ``alert`` (1 while
-``hpl95_m`` exceeds the limit, else 0; empty likewise). ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
+``hpl95_m`` exceeds the limit or is unknown, else 0; empty likewise). ``trajectory.tum``: ``t x y z qx qy qz qw`` with NED positions, on
 the dataset's original clock (``t0_ns``) so that evo can read it beside other tools' output.
 """
 
