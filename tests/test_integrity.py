@@ -340,3 +340,13 @@ def test_a_malformed_integrity_column_is_named_with_its_line(tmp_path, cell, mes
     csv.write_text("\n".join(lines) + "\n")
     with pytest.raises(vanav.InputError, match=rf"line 6, {message}"):
         vanav.load_trajectory(csv)
+
+
+def test_the_effective_suite_shows_the_limit_a_preset_gives(tmp_path, capsys):
+    from vanav.cli import main
+
+    path = tmp_path / "s.toml"
+    path.write_text('[integrity]\npreset = "imo-d"\n')
+    assert main(["suite", "show", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "[integrity] limit_m" in out and "= 0.1   (preset 'imo-d')" in out and "[integrity] horizon_s" in out

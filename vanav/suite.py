@@ -612,8 +612,17 @@ def describe_suite(suite: Suite) -> str:
             rows.append((f"[{name}] {f.name}", repr(v) if isinstance(v, str) else str(v), origin))
         for k, v in sec.extra.items():
             rows.append((f"[{name}] {k}", str(v), f"{src}: unknown key, not used"))
+    from vanav.integrity import IntegrityConfig  # the limit the trust time and the alert refer to
+
+    given = suite.extra.get("integrity", {}) if isinstance(suite.extra.get("integrity"), dict) else {}
+    integ = IntegrityConfig.from_suite(suite)
+    for f in dataclasses.fields(integ):
+        v = getattr(integ, f.name)
+        origin = src if f.name in given else (f"preset {integ.preset!r}" if f.name == "limit_m" and integ.preset else "default")
+        rows.append((f"[integrity] {f.name}", repr(v) if isinstance(v, str) else str(v), origin))
     for name in suite.extra:
-        rows.append((f"[{name}]", "(a section for a backend or an extension)", src))
+        if name != "integrity":
+            rows.append((f"[{name}]", "(a section for a backend or an extension)", src))
     width = max(len(r[0]) for r in rows)
     lines += [f"  {a:{width}s} = {b}" + (f"   ({c})" if c else "") for a, b, c in rows]
     return "\n".join(lines)
