@@ -158,6 +158,7 @@ def _soft_bad(group: tuple[str, ...], values: np.ndarray) -> tuple[np.ndarray, s
         with np.errstate(invalid="ignore"):
             bad = ~np.all(np.isfinite(values), axis=1) | (np.abs(values[:, 0]) > 100.0) | \
                 ((values[:, 1] != 0) & (values[:, 1] != 1))
+        bad &= ~np.all(np.isnan(values), axis=1)  # both empty: a beam not reported (or left out already)
         return bad, f"a non-finite or impossible {group[0]} (that beam left out; the rows kept)"
     return _unusable_uncertainty(group, values), \
         f"an unusable reported uncertainty in {group[0]}..{group[-1]} (left out as unknown; the rows kept)"
