@@ -169,3 +169,7 @@ def test_beams_that_solve_to_an_impossible_velocity_are_not_used():
     b[0] = 3.0
     assert dvl.beam_aids(b, [True, True, True, False]) == []
     assert len(dvl.beam_aids(b, [True, True, False, False])) == 2  # two beams: no velocity to check
+    assert dvl.beam_reject_reason(b, [True, True, True, False]) == "over_speed"
+    b[0] = 50.0  # one beam beyond the range, and a ping over the sea floor's range: the full ping's reasons
+    assert dvl.beam_reject_reason(b, [True, True, False, False]) == "over_speed"
+    assert dvl.beam_reject_reason(A50_BEAMS @ v, [True, True, True, False], altitude=80.0) == "altitude"

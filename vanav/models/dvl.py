@@ -65,22 +65,31 @@ class DvlModel:
         ping's reported 3x3 covariance ``C`` as the A50 solves it from four beams (``C = s^2
         (B'B)^-1``, so ``s^2 = tr(C B'B) / 3``), else the one whose four-beam solution has
         ``sigma_m_s`` horizontally (``s = sqrt(2) sin(22.5 deg) sigma_m_s``)."""
-        if altitude is not None and np.isfinite(altitude) and altitude >= 0 and not (
-                self.min_altitude_m <= altitude <= self.max_altitude_m):
+        if self.beam_reject_reason(beam_v, beam_valid, altitude) is not None:
             return []
         var = BEAM_VARIANCE_FACTOR * self.sigma_m_s ** 2
         if cov is not None:
             C = np.asarray(cov, dtype=float).reshape(3, 3)
             if np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0):
                 var = float(np.trace(C @ (A50_BEAMS.T @ A50_BEAMS))) / 3.0
-        keep = [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))
-                and abs(float(beam_v[k])) <= self.max_speed_m_s]
-        if len(keep) >= 3:  # the velocity they solve to must be one the DVL can measure, as a full ping's
-            B = A50_BEAMS[keep]
-            v = np.linalg.lstsq(B, np.asarray(beam_v, dtype=float)[keep], rcond=None)[0]
-            if not float(np.linalg.norm(v)) <= self.max_speed_m_s:
-                return []
+        keep = [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))]
         return [BeamAid(float(beam_v[k]), var, A50_BEAMS[k], self.lever_arm, self.R_dvl_to_body) for k in keep]
+
+    def beam_reject_reason(self, beam_v, beam_valid, altitude: float | None = None) -> str | None:
+        """Why a partial ping's beams may not aid (``None`` if they may), the full ping's reasons:
+        ``altitude`` outside the A50's range, ``over_speed`` for a beam beyond it or (three beams
+        or more) a velocity they solve to beyond it."""
+        if altitude is not None and np.isfinite(altitude) and altitude >= 0 and not (
+                self.min_altitude_m <= altitude <= self.max_altitude_m):
+            return "altitude"
+        keep = [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))]
+        if any(abs(float(beam_v[k])) > self.max_speed_m_s for k in keep):
+            return "over_speed"
+        if len(keep) >= 3:  # the velocity they solve to must be one the DVL can measure, as a full ping's
+            v = np.linalg.lstsq(A50_BEAMS[keep], np.asarray(beam_v, dtype=float)[keep], rcond=None)[0]
+            if not float(np.linalg.norm(v)) <= self.max_speed_m_s:
+                return "over_speed"
+        return None
 
     def reject_reason(self, v_dvl: np.ndarray, valid: bool, altitude: float | None = None) -> str | None:
         """Why a sample may not aid (``None`` if it may): Section 2.4.2 uses bottom-locked samples
