@@ -192,8 +192,11 @@ class Trajectory:
             j = np.searchsorted(ta, self.t, side="right") - 1
             last = ta[np.maximum(j, 0)] if ta.size else np.full(n, np.nan)
             since = np.where(j >= 0, self.t - last, self.t - (self.t[0] if n else 0.0))
-        K1, K2 = consider_terms(R, self.v, model, since, rate)
-        trust = trust_time(C_h, self.v[:, 0:2], hd, K1, K2, model, config.limit_m, config.horizon_s)
+        trust = np.empty(n)
+        for a in range(0, n, _CHUNK):  # a block at a time: a long mission's temporaries stay small
+            sl = slice(a, a + _CHUNK)
+            K1, K2 = consider_terms(R[sl], self.v[sl], model, since[sl], None if rate is None else rate[sl])
+            trust[sl] = trust_time(C_h[sl], self.v[sl, 0:2], hd[sl], K1, K2, model, config.limit_m, config.horizon_s)
         hpl = self.hpl95
         alert = ~(hpl <= config.limit_m)  # an unknown bound (no covariance) is no bound: the alert too
         self.integrity = (trust, alert, float(config.limit_m))
