@@ -29,6 +29,7 @@ from vanav.run import BACKENDS, check_backend_settings, run
 from vanav.sim import list_scenarios, simulate
 from vanav.streams import STREAMS
 from vanav.measurements import check_imu_axes
+from vanav.integrity import describe as integrity_settings
 from vanav.suite import default_suite, describe_suite, load_suite, save_suite
 from vanav.sweep import MissionSpec, montecarlo, tune
 from vanav.trajectory import write_tum
@@ -124,7 +125,7 @@ def _cmd_info(args) -> int:
         if ds.recording.imu_frame_id:
             print(f"IMU frame_id: {ds.recording.imu_frame_id!r}")
     check_imu_axes(ds)
-    print(describe_suite(ds.suite))
+    print(describe_suite(ds.suite, integrity_settings(ds.suite)))
     return EXIT_OK
 
 
@@ -330,7 +331,8 @@ def _cmd_live(args) -> int:
 
 
 def _cmd_suite_show(args) -> int:
-    print(describe_suite(load_suite(args.suite_file)))
+    the_suite = load_suite(args.suite_file)
+    print(describe_suite(the_suite, integrity_settings(the_suite)))
     return EXIT_OK
 
 

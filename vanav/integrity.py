@@ -161,6 +161,21 @@ class IntegrityConfig:
         return cfg
 
 
+def describe(suite) -> list[tuple[str, str, str]]:
+    """``([integrity] key, value, where it came from)`` rows of the effective settings, for
+    :func:`vanav.suite.describe_suite` (the limit a preset gives named as such)."""
+    src = suite.source or "given in Python"
+    raw = suite.extra.get("integrity", {})
+    given = raw if isinstance(raw, dict) else {}
+    cfg = IntegrityConfig.from_suite(suite)
+    rows = []
+    for name in ("limit_m", "preset", "horizon_s"):
+        v = getattr(cfg, name)
+        origin = src if name in given else (f"preset {cfg.preset!r}" if name == "limit_m" and cfg.preset else "default")
+        rows.append((f"[integrity] {name}", repr(v) if isinstance(v, str) else str(v), origin))
+    return rows
+
+
 @dataclass(frozen=True)
 class DriftModel:
     """How the horizontal error grows in DVL dead reckoning (the terms of ``C(T)`` above)."""

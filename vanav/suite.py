@@ -586,7 +586,7 @@ def suite_from_dict(data: dict, source: str = "suite") -> Suite:
     return Suite(**kwargs, extra=extra, sections_given=frozenset(kwargs), keys_given=given, source=source)
 
 
-def describe_suite(suite: Suite) -> str:
+def describe_suite(suite: Suite, settings=()) -> str:
     """The effective suite, one ``[section] key = value`` line a value, each with where it came
     from: the suite file, or ``default`` (a section or key the file left out). Unknown keys the
     file gave are listed as not used."""
@@ -612,16 +612,10 @@ def describe_suite(suite: Suite) -> str:
             rows.append((f"[{name}] {f.name}", repr(v) if isinstance(v, str) else str(v), origin))
         for k, v in sec.extra.items():
             rows.append((f"[{name}] {k}", str(v), f"{src}: unknown key, not used"))
-    from vanav.integrity import IntegrityConfig  # the limit the trust time and the alert refer to
-
-    given = suite.extra.get("integrity", {}) if isinstance(suite.extra.get("integrity"), dict) else {}
-    integ = IntegrityConfig.from_suite(suite)
-    for f in dataclasses.fields(integ):
-        v = getattr(integ, f.name)
-        origin = src if f.name in given else (f"preset {integ.preset!r}" if f.name == "limit_m" and integ.preset else "default")
-        rows.append((f"[integrity] {f.name}", repr(v) if isinstance(v, str) else str(v), origin))
+    rows.extend(settings)  # an extension's effective settings its owner describes ([integrity])
+    shown = {r[0].split("]")[0] + "]" for r in settings}
     for name in suite.extra:
-        if name != "integrity":
+        if f"[{name}]" not in shown:
             rows.append((f"[{name}]", "(a section for a backend or an extension)", src))
     width = max(len(r[0]) for r in rows)
     lines += [f"  {a:{width}s} = {b}" + (f"   ({c})" if c else "") for a, b, c in rows]
