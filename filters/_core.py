@@ -43,7 +43,7 @@ C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GY
     C_DVL_SCALE_VAR, C_DVL_MIS_VAR, C_DR_MAX_BG_VAR, C_BIAS_DECAY = range(13)
 N_CFG = 13
 # st indices
-S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU, S_SINCE_ABS = range(8)
+S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU = range(7)  # (7: unused)
 # the DVL calibration's consider term since the last absolute aid: D = int R diag(v_b) dt and
 # M = int R S(v_b) dt (3x3 each, row-major; see _dvl_calibration_noise)
 S_CAL_D, S_CAL_M = 8, 17
@@ -689,10 +689,10 @@ def _refresh_hold(vhold, st, cfg, t, v_new, Rb):
 
 
 @njit(cache=True, error_model="numpy")
-def _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, vhold, C):
+def _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_out, C):
     """The beams of an instant (``AID_BEAM``; their body-frame directions the first column of
     ``ev_Rd``): with three or more, the weighted least-squares body-origin velocity goes into
-    ``vhold[0:3]`` (``v_b = A^-1 sum(d z / s^2) - w x l``, ``A = sum(d d' / s^2)``) and ``A^-1``
+    ``v_out`` (``v_b = A^-1 sum(d z / s^2) - w x l``, ``A = sum(d d' / s^2)``) and ``A^-1``
     into ``C``. Returns the number of beams (a solution only from three and a regular ``A``)."""
     n = 0
     A = np.zeros((3, 3))
@@ -716,7 +716,7 @@ def _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, vhold, C)
     wl = np.array([w_ins[1] * lever[2] - w_ins[2] * lever[1], w_ins[2] * lever[0] - w_ins[0] * lever[2],
                    w_ins[0] * lever[1] - w_ins[1] * lever[0]])
     for a in range(3):
-        vhold[a] = v[a] - wl[a]
+        v_out[a] = v[a] - wl[a]
         for b in range(3):
             C[a, b] = Ai[a, b]
     return n
@@ -750,16 +750,16 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
         if ev_typ[j] == AID_DVL:
             _refresh_hold(vhold, st, cfg, t, dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j]),
                           _rotate_cov(ev_Rd[j], ev_R[j]))
-    C_beams = np.zeros((3, 3))
-    n_beams = _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, vhold, C_beams)
+    v_beams, C_beams = np.zeros(3), np.zeros((3, 3))
+    n_beams = _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_beams, C_beams)
     if n_beams >= 3:
-        _refresh_hold(vhold, st, cfg, t, vhold[0:3].copy(), C_beams)
+        _refresh_hold(vhold, st, cfg, t, v_beams, C_beams)
     if enter_dropout(st, t, cfg, any_abs, P, x, vhold):
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
                 _set_hold_block(P, _rotate_cov(ev_Rd[j], ev_R[j]))
         if n_beams >= 3:
-            _set_hold_block(P, C_beams.copy())
+            _set_hold_block(P, C_beams)
     n_ev = j1 - j0
     if st[S_MODE] == 0.0 and n_ev > 0:
         # all aids of the instant: residuals, Jacobians, noise; S of the stack computed once
@@ -801,7 +801,6 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             keep[o:o + d] = True
             if ev_abs[j]:
                 st[S_LAST_ABS] = t
-                st[S_SINCE_ABS] = 0.0
                 st[S_CAL_D:S_CAL_M + 9] = 0.0
         m = int(np.sum(keep))
         if m > 0:
@@ -842,7 +841,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             elif ev_typ[j] == AID_BEAM and n_beams >= 3:  # fewer beams cannot hold a velocity
                 ev_status[j] = EV_HOLD
         if n_beams >= 3 and (cfg[C_DR_MODE] == DR_PROPAGATE or cfg[C_DR_MODE] == DR_CONST_ACCEL):
-            _set_hold_block(P, C_beams.copy())
+            _set_hold_block(P, C_beams)
 
 
 @njit(cache=True, error_model="numpy")
@@ -880,7 +879,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
         out_x[k] = x
         out_mode[k] = mode
         record(out_sig, out_ppa, k, x, P, vhold, mode)
-        record_heading_bias(out_hb, k, x, P, st, cfg, ws3)
+        record_heading_bias(out_hb, k, t[k], x, P, st, cfg, ws3)
         Qk = Qgap if nsub > 1 else Qc
         predict_core(x, P, vhold, st, hs, Qk, cfg, ws3, wsf)
         for s in range(1, nsub):
@@ -892,7 +891,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def record_heading_bias(out_hb, k, x, P, st, cfg, ws3):
+def record_heading_bias(out_hb, k, t, x, P, st, cfg, ws3):
     """What the trust time needs beyond the 6x6 (:func:`vanav.integrity.trust_time`): with
     ``u`` the third row of ``R(q)`` (the NED heading error is ``u . dtheta``, the heading-rate
     bias ``beta = u . db_g``), ``[var(beta), cov(psi, beta), cov(p_n, beta), cov(p_e, beta),
@@ -910,7 +909,7 @@ def record_heading_bias(out_hb, k, x, P, st, cfg, ws3):
         cnb += P[0, 12 + i] * ui
         ceb += P[1, 12 + i] * ui
     out_hb[k, 0], out_hb[k, 1], out_hb[k, 2], out_hb[k, 3] = vb, cpb, cnb, ceb
-    out_hb[k, 4] = st[S_SINCE_ABS]
+    out_hb[k, 4] = t - st[S_LAST_ABS]
     calibration_growth(out_hb, k, 5, R, x, st, cfg)
 
 

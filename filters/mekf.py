@@ -231,7 +231,7 @@ class Mekf:
         """What the trust time needs beyond the position and attitude covariance, at the filter's
         present state (as a replay records it for every sample; :mod:`vanav.integrity`)."""
         out = np.empty((1, 8))
-        core.record_heading_bias(out, 0, self.x, self.P, self.st, self.cfg, core.workspace()[1])
+        core.record_heading_bias(out, 0, self.t, self.x, self.P, self.st, self.cfg, core.workspace()[1])
         return out[0]
 
     def integrity(self, model, config) -> tuple[float, float, bool]:

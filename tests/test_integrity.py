@@ -260,6 +260,8 @@ def test_the_mekf_predicts_its_own_dead_reckoning_covariance():
         P, R = one.cov_pa[slice(None)], quat_to_rot(one.q)
         u = R[:, 2, :]
         hb = one.heading_bias
+        tags = tr.nis["tag_position"]
+        assert hb[0, 4] == pytest.approx(one.t[0] - tags.t[tags.accepted & (tags.t <= t0)].max(), abs=0.005)  # since the last fix
         hd = np.column_stack([np.einsum("ni,nij,nj->n", u, P[:, 3:, 3:], u), hb[:, 0], hb[:, 1],
                               np.einsum("nij,nj->ni", P[:, 0:2, 3:], u), hb[:, 2:4]])
         K1, K2 = consider_terms(R, one.v, model, hb[:, 4], hb[:, 5:8])

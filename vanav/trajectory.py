@@ -324,7 +324,8 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
     for k, r in enumerate(rows, start=2):
         if len(r) != len(header):
             raise InputError(f"{path}: line {k}: {len(r)} fields, but the header has {len(header)}")
-    arr = np.array(rows, dtype=str)[:, idx]
+    table = np.array(rows, dtype=str)  # every cell, once: the columns below are taken from it
+    arr = table[:, idx]
     try:
         num = arr[:, :-1].astype(float)
     except ValueError:
@@ -342,7 +343,7 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
     cov = None
     present = [c for c in COV_COLUMNS if c in header]
     if len(present) == len(COV_COLUMNS):
-        cells = np.array(rows, dtype=str)[:, [header.index(c) for c in COV_COLUMNS]]
+        cells = table[:, [header.index(c) for c in COV_COLUMNS]]
         try:
             cov = cells.astype(float)
         except ValueError:
@@ -356,7 +357,7 @@ def load_trajectory(path: str | os.PathLike, backend: str = "") -> Trajectory:
         warnings.warn(f"{path}: one of the columns 'trust_s', 'alert' without the other: the integrity is not read",
                       DataWarning, stacklevel=2)
     elif "trust_s" in header:
-        cells = np.array(rows, dtype=str)[:, [header.index("trust_s"), header.index("alert")]]
+        cells = table[:, [header.index("trust_s"), header.index("alert")]]
         empty = cells == ""
         if np.all(empty):
             pass  # written without a prediction

@@ -365,6 +365,19 @@ def odometry_messages(tr, frames: str = "ned", omega=None, omega_var: float = 0.
     return p, rot_to_quat(Rn), v_b, w_b, Cpose, Ctw
 
 
+def integrity_status(T, name: str, hardware_id: str, hpl: float, trust: float, limit: float, alert: bool):
+    """One ``diagnostic_msgs/DiagnosticStatus`` of the integrity (``T``: the type by its name):
+    level 2 while the alert is raised (``hpl95_m`` above the limit, or unknown), values
+    ``hpl95_m``, ``trust_s``, ``limit_m``, ``alert``. The bags' integrity topics and the live
+    health record both carry it."""
+    KV = T("diagnostic_msgs/msg/KeyValue")
+    values = [KV(key="hpl95_m", value=f"{hpl:.4g}"), KV(key="trust_s", value=f"{trust:.4g}"),
+              KV(key="limit_m", value=f"{limit:g}"), KV(key="alert", value="1" if alert else "0")]
+    why = "ALERT: hpl95_m above the limit" if math.isfinite(hpl) else "ALERT: hpl95_m unknown (no covariance)"
+    return T("diagnostic_msgs/msg/DiagnosticStatus")(level=2 if alert else 0, name=name, message=why if alert else "ok",
+                                                     hardware_id=hardware_id, values=values)
+
+
 def _write_integrity(w, backend: str, tr) -> None:
     got = tr.trust()
     if got is None:
@@ -373,17 +386,14 @@ def _write_integrity(w, backend: str, tr) -> None:
     hpl = tr.hpl95
     limit = tr.integrity[2]
     topic, name = f"/vanav/{backend.replace('-', '_')}/integrity", f"vanav/{backend}/integrity"
-    KV, St, Arr = w.T("diagnostic_msgs/msg/KeyValue"), w.T("diagnostic_msgs/msg/DiagnosticStatus"), w.T("diagnostic_msgs/msg/DiagnosticArray")
+    Arr = w.T("diagnostic_msgs/msg/DiagnosticArray")
     next_t, last = -math.inf, None
     for k in range(len(tr)):
         if tr.mode[k] == "invalid" or (tr.t[k] < next_t and bool(alert[k]) == last):
             continue
         next_t, last = tr.t[k] + 1.0, bool(alert[k])
         t_ns = _ns(tr.t[k], tr.t0_ns)
-        values = [KV(key="hpl95_m", value=f"{hpl[k]:.4g}"), KV(key="trust_s", value=f"{trust[k]:.4g}"),
-                  KV(key="limit_m", value=f"{limit:g}"), KV(key="alert", value="1" if last else "0")]
-        why = "ALERT: hpl95_m above the limit" if np.isfinite(hpl[k]) else "ALERT: hpl95_m unknown (no covariance)"
-        st = St(level=2 if last else 0, name=name, message=why if last else "ok", hardware_id=backend, values=values)
+        st = integrity_status(w.T, name, backend, float(hpl[k]), float(trust[k]), limit, last)
         w.write(topic, "diagnostic_msgs/msg/DiagnosticArray", Arr(header=w.header(t_ns, "", topic), status=[st]), t_ns)
 
 

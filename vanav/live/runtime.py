@@ -877,13 +877,12 @@ class LiveRuntime:
             status.append(T["diagnostic_msgs/msg/DiagnosticStatus"](level=1 if s["stale"] else 0, name=f"vanav/{k}",
                                                                      message="stale" if s["stale"] else "ok",
                                                                      hardware_id=k, values=values))
-        if self.integrity_now is not None:  # ERROR while hpl95_m exceeds [integrity] limit_m
+        if self.integrity_now is not None:  # ERROR while hpl95_m exceeds [integrity] limit_m (or is unknown)
+            from vanav.io.bagwrite import integrity_status
+
             hpl, trust, alert = self.integrity_now
-            values = [KV(key="hpl95_m", value=f"{hpl:.4g}"), KV(key="trust_s", value=f"{trust:.4g}"),
-                      KV(key="limit_m", value=f"{self.integrity_cfg.limit_m:g}")]
-            status.append(T["diagnostic_msgs/msg/DiagnosticStatus"](
-                level=2 if alert else 0, name="vanav/integrity", message="ALERT: hpl95_m above the limit" if alert else "ok",
-                hardware_id="mekf", values=values))
+            status.append(integrity_status(T.__getitem__, "vanav/integrity", "mekf", hpl, trust,
+                                           self.integrity_cfg.limit_m, alert))
         ns = self._last_imu[0] * 1000 if self._last_imu else self.t0_us * 1000
         msg = T["diagnostic_msgs/msg/DiagnosticArray"](header=_header(ns, ""), status=status)
         self.recorder.write("/vanav/health", "diagnostic_msgs/msg/DiagnosticArray", msg, ns)

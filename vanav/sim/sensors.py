@@ -191,8 +191,9 @@ def lose_beams(dvl: Table, v_clean: np.ndarray, windows, rng: np.random.Generato
     data = dvl.data.copy()
     data[partial, dvl.columns.index("valid")] = 0.0
     data[partial, dvl.columns.index("altitude")] = -1.0
-    return Table(dvl.columns + tuple(f"beam{k}" for k in range(4)) + tuple(f"beam{k}_valid" for k in range(4)),
-                 np.column_stack([data, beams, beam_ok.astype(float)]))
+    from vanav.streams import BEAM_COLUMNS
+
+    return Table(dvl.columns + BEAM_COLUMNS, np.column_stack([data, beams, beam_ok.astype(float)]))
 
 
 def _bundle_cov(model: TagBundleModel, R_ct: np.ndarray, centres_cam: np.ndarray, size_m: float, fx: float, px: float) -> np.ndarray:
