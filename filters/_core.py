@@ -43,12 +43,14 @@ C_DROPOUT_AFTER, C_DR_MODE, C_RESET, C_DR_ACCEL_PSD, C_Q_IS_PSD, C_T_ACC, C_T_GY
     C_DVL_SCALE_VAR, C_DVL_MIS_VAR, C_DR_MAX_BG_VAR, C_BIAS_DECAY = range(13)
 N_CFG = 13
 # st indices
-S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU = range(7)  # (7: unused)
+S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU, S_DR_T = range(8)  # S_DR_T: dead reckoning since
 # the DVL calibration's consider term since the last absolute aid: D = int R diag(v_b) dt and
 # M = int R S(v_b) dt (3x3 each, row-major; see _dvl_calibration_noise)
 S_CAL_D, S_CAL_M = 8, 17
 S_HOLD_DV = 26  # the body velocity's change since the ping the hold holds (3; _dr_predict)
-N_ST = 29
+S_HOLD_LAG = 29  # the position the hold has lost since that ping, int R dv dt (3, NED; _dr_predict)
+S_LAG_SUM = 32  # the lags no ping made good since the last absolute aid (3, NED; _refresh_hold)
+N_ST = 35
 N_HOLD = 12
 # dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
 # propagated with the constant-acceleration velocity
@@ -57,6 +59,8 @@ DR_OFF, DR_PROPAGATE, DR_FREEZE, DR_CONST_ACCEL = 0, 1, 2, 3
 CA_MAX_PING_GAP_S = 1.0
 CA_HORIZON_S = 1.0
 CA_SMOOTHING = 0.2  # weight of the newest ping difference: a time constant of about five pings
+#: the held velocity's lag is made good at the next ping (trapezoid rule) for pings this close
+TRAPEZOID_MAX_GAP_S = 5.0
 # event status
 EV_UNUSED, EV_ACCEPTED, EV_GATED, EV_HOLD = 0, 1, 2, 3
 
@@ -99,7 +103,8 @@ W3_G = INS_NBLK
 W3_NG = 8
 W3_FW = W3_G + W3_NG
 W3_TMP = W3_FW + 1
-N_W3 = W3_TMP + 1
+W3_LAG = W3_TMP + 1  # rows: the hold's mean dv over a step, the lag before it (_dr_predict)
+N_W3 = W3_LAG + 1
 
 
 WF_ROW = 16  # row length of the flat prediction workspace: 15 and a zero pad (two AVX-512 vectors)
@@ -374,6 +379,17 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
     So A: (p,v) = R, (p,th) = -R S(v_hold), (th,th) = -S(w), (th,bg) = -I and the bias decays;
     A^2: (p,th) = R S(v_hold) S(w), (p,bg) = R S(v_hold), (th,th) = S(w)^2, (th,bg) = S(w) + I/Tg.
 
+    The hold's lag (``DR_PROPAGATE``): the body velocity moves on as the IMU measures it,
+    ``dv_b/dt = f + R' g - w x v_b``, so by ``tau`` after a ping the held one is off by ``dv`` and
+    the position by ``l = int R dv dt``. While the vehicle accelerates these lags have one sign
+    from ping to ping and add up (as white noise they would not). The next ping makes the lag
+    good instead (:func:`_refresh_hold`, the interval integrated by the trapezoid rule on the
+    two pings); only a lag no ping made good (pings more than :data:`TRAPEZOID_MAX_GAP_S`
+    apart) becomes a position error, a consider term of the sum of such lags since the last
+    absolute aid (:func:`_refresh_hold`). The IMU's ``dv`` bounds, it never moves the
+    position: over a gap its tilt and bias errors would add up from ping to ping just the same.
+    ``dr_accel_psd`` is a random walk of the held velocity beyond that.
+
     Constant acceleration: ``v_hold <- v_hold + h a`` while ``tau`` (the time since the ping) is
     within :data:`CA_HORIZON_S`, and the velocity slot grows by ``var(a) ((tau + h)^2 - tau^2)``:
     the extrapolation's error ``da tau`` (``var(a)``: two pings' noise over their spacing squared,
@@ -402,15 +418,16 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
         f, w, g = fw[0], fw[1], cfg[C_G]
         for i in range(3):
             P[3 + i, 3 + i] += cfg[C_DR_ACCEL_PSD] * h
-            if cfg[C_DR_MODE] == DR_PROPAGATE:
-                # the hold's own error: the body velocity moves on as the IMU measures it,
-                # dv_b/dt = f + R' g - w x v_b, so the held one is off by its change since the
-                # ping, dv; its square is added as it grows (vibration averages out of dv)
+        if cfg[C_DR_MODE] == DR_PROPAGATE:
+            dvm = ws3[W3_LAG, 0]  # the mean dv over the step
+            for i in range(3):
                 j, k = (i + 1) % 3, (i + 2) % 3
                 dv = st[S_HOLD_DV + i]
                 dv_next = dv + h * (f[i] + g * R[2, i] - (w[j] * vhold[k] - w[k] * vhold[j]))
-                P[3 + i, 3 + i] += dv_next * dv_next - dv * dv
+                dvm[i] = 0.5 * (dv + dv_next)
                 st[S_HOLD_DV + i] = dv_next
+            for i in range(3):
+                st[S_HOLD_LAG + i] += h * (R[i, 0] * dvm[0] + R[i, 1] * dvm[1] + R[i, 2] * dvm[2])
     for i in range(3):
         x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
     if cfg[C_DR_MODE] == DR_CONST_ACCEL and st[S_TAU] + h <= CA_HORIZON_S:
@@ -663,6 +680,12 @@ def enter_dropout(st, t, cfg, any_abs, P, x, vhold):
     if (st[S_MODE] == 0.0 and cfg[C_DR_MODE] != DR_OFF and st[S_HAVE_DVL] == 1.0 and not any_abs
             and t - st[S_LAST_ABS] > cfg[C_DROPOUT_AFTER] and bg <= cfg[C_DR_MAX_BG_VAR]):
         st[S_MODE] = 1.0
+        # the hold's lag starts at what the INS's body velocity has gained since the ping
+        R = quat_to_rot(x[9:13])
+        st[S_DR_T] = t
+        for i in range(3):
+            st[S_HOLD_DV + i] = R[0, i] * x[3] + R[1, i] * x[4] + R[2, i] * x[5] - vhold[i]
+            st[S_HOLD_LAG + i] = 0.0
         return True
     if st[S_MODE] == 1.0 and cfg[C_DR_MODE] != DR_FREEZE and bg > 4.0 * cfg[C_DR_MAX_BG_VAR]:
         _dr_to_ins(P, quat_to_rot(x[9:13]), vhold)
@@ -671,8 +694,38 @@ def enter_dropout(st, t, cfg, any_abs, P, x, vhold):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _refresh_hold(vhold, st, cfg, t, v_new, Rb):
-    """A ping's body-origin velocity ``v_new`` (covariance ``Rb``, body frame) becomes the held one."""
+def _refresh_hold(vhold, st, cfg, t, v_new, Rb, x, P, R):
+    """A ping's body-origin velocity ``v_new`` (covariance ``Rb``, body frame) becomes the held one.
+
+    In dead reckoning (``DR_PROPAGATE``) the position first makes good the held velocity's lag
+    over the interval since the last ping, ``c = R (v_new - v_hold) dt / 2`` (the trapezoid rule
+    on the two pings: what a velocity that changed linearly between them added), and the vertical
+    lag the IMU measured beyond it (heave between the pings) enters the covariance as its square;
+    horizontally the IMU's measured lag carries its tilt's leak of gravity and is not used. Pings further
+    apart than :data:`TRAPEZOID_MAX_GAP_S` are not interpolated; the lag the IMU measured over
+    that interval, ``l`` (:func:`_dr_predict`), joins the sum ``L`` of such lags since the last
+    absolute aid, whose consider term ``L L'`` the position covariance carries."""
+    dtp = t - st[S_HOLD_T]
+    if (st[S_MODE] == 1.0 and cfg[C_DR_MODE] == DR_PROPAGATE and st[S_HAVE_DVL] == 1.0
+            and 0.0 < dtp <= TRAPEZOID_MAX_GAP_S):
+        # held since the ping, or since dead reckoning began if later (the INS integrated before)
+        t0 = min(max(st[S_DR_T] - st[S_HOLD_T], 0.0), dtp)
+        k = 0.5 * (dtp * dtp - t0 * t0) / dtp
+        for i in range(3):
+            c = k * (R[i, 0] * (v_new[0] - vhold[0]) + R[i, 1] * (v_new[1] - vhold[1]) + R[i, 2] * (v_new[2] - vhold[2]))
+            x[i] += c
+            if i == 2:  # heave the two pings do not see: the vertical lag the IMU measured beyond c
+                P[2, 2] += (st[S_HOLD_LAG + 2] - c) ** 2
+    elif st[S_MODE] == 1.0 and cfg[C_DR_MODE] == DR_PROPAGATE and st[S_HAVE_DVL] == 1.0 and dtp > 0.0:
+        # a lag no ping made good stays an error of the position, and adds to the earlier ones
+        # with its sign: the consider term of their sum L, (L + l)(L + l)' - L L'
+        for i in range(3):
+            for j in range(3):
+                Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
+                P[i, j] += (Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j]) - Li * Lj
+        for i in range(3):
+            st[S_LAG_SUM + i] += st[S_HOLD_LAG + i]
+    st[S_HOLD_LAG:S_HOLD_LAG + 3] = 0.0
     if cfg[C_DR_MODE] == DR_CONST_ACCEL:  # the acceleration: smoothed differences of the pings
         dtp = t - st[S_HOLD_T]
         ok = st[S_HAVE_DVL] == 1.0 and 0.0 < dtp <= CA_MAX_PING_GAP_S
@@ -749,11 +802,11 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
     for j in range(j0, j1):
         if ev_typ[j] == AID_DVL:
             _refresh_hold(vhold, st, cfg, t, dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j]),
-                          _rotate_cov(ev_Rd[j], ev_R[j]))
+                          _rotate_cov(ev_Rd[j], ev_R[j]), x, P, ws3[INS_R])
     v_beams, C_beams = np.zeros(3), np.zeros((3, 3))
     n_beams = _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_beams, C_beams)
     if n_beams >= 3:
-        _refresh_hold(vhold, st, cfg, t, v_beams, C_beams)
+        _refresh_hold(vhold, st, cfg, t, v_beams, C_beams, x, P, ws3[INS_R])
     if enter_dropout(st, t, cfg, any_abs, P, x, vhold):
         for j in range(j0, j1):
             if ev_typ[j] == AID_DVL:
@@ -802,6 +855,7 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             if ev_abs[j]:
                 st[S_LAST_ABS] = t
                 st[S_CAL_D:S_CAL_M + 9] = 0.0
+                st[S_LAG_SUM:S_LAG_SUM + 3] = 0.0
         m = int(np.sum(keep))
         if m > 0:
             if m == ma:

@@ -20,7 +20,10 @@ velocity rotated by the gyro-driven attitude (lines 24-26). The paper leaves the
 unpropagated there and resets it to P0 at the first absolute measurement after the dropout
 (line 7): ``dead_reckoning="freeze"``. vanav's default, ``"propagate"``, propagates an
 honest dead-reckoning covariance instead (held-velocity error, attitude and gyro-bias
-errors), so no reset is needed and the uncertainty stays consistent through the dropout.
+errors), so no reset is needed and the uncertainty stays consistent through the dropout, and
+makes good the held velocity's lag at each ping (the interval since the last one integrated by
+the trapezoid rule on the two pings), which the paper's hold accumulates while the vehicle
+accelerates.
 Without DVL data the filter is an ordinary INS that propagates its covariance between fixes.
 """
 
@@ -62,7 +65,7 @@ class MekfConfig:
     dropout_after_s: float = 1.0
     dead_reckoning: str = "propagate"
     reset_on_recovery: bool | None = None
-    dr_accel_psd: float = 0.003  # beyond the velocity change the IMU measures (the hold's own error)
+    dr_accel_psd: float | None = None  # the held velocity's random walk (None: see hold_psd)
     dr_max_gyro_bias_sigma: float = 0.001
     bias_decay: bool = True
     gates: dict = field(default_factory=dict)
@@ -114,6 +117,14 @@ class MekfConfig:
         return cls(**extension_table(suite, "mekf", cls))
 
     @property
+    def hold_psd(self) -> float:
+        """``dr_accel_psd`` in effect: unset, 0 for ``"propagate"`` (whose hold makes its lag good
+        at each ping) and 0.003 for the dead reckonings that do not."""
+        if self.dr_accel_psd is not None:
+            return float(self.dr_accel_psd)
+        return 0.0 if self.dead_reckoning == "propagate" else 0.003
+
+    @property
     def resets(self) -> bool:
         return self.dead_reckoning == "freeze" if self.reset_on_recovery is None else bool(self.reset_on_recovery)
 
@@ -127,7 +138,7 @@ class MekfConfig:
         cfg[core.C_DROPOUT_AFTER] = self.dropout_after_s
         cfg[core.C_DR_MODE] = _DR[self.dead_reckoning]
         cfg[core.C_RESET] = 1.0 if self.resets else 0.0
-        cfg[core.C_DR_ACCEL_PSD] = self.dr_accel_psd
+        cfg[core.C_DR_ACCEL_PSD] = self.hold_psd
         cfg[core.C_DR_MAX_BG_VAR] = self.dr_max_gyro_bias_sigma ** 2
         cfg[core.C_BIAS_DECAY] = 1.0 if self.bias_decay else 0.0
         cfg[core.C_Q_IS_PSD] = 1.0 if q_is_psd else 0.0

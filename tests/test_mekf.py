@@ -3,6 +3,7 @@ the streaming and batch paths, gates and bad input."""
 
 from __future__ import annotations
 
+import math
 
 import numpy as np
 import pytest
@@ -47,35 +48,47 @@ def test_exp2_error_collapses_at_the_first_tag_pose_and_stays_below_1m(exp2_run)
 
 @pytest.mark.slow
 def test_dropout_grows_linearly_with_dvl_dead_reckoning_and_quadratically_without():
+    """exp2-dropout's 40 s without tags, seeds 0-2: the paper's DVL hold (``freeze``) drifts
+    linearly, a free INS quadratically and 5 times further; vanav's hold, its lag made good at
+    each ping, ends a fifth closer than the paper's (0.032 against 0.040 m)."""
     tt = np.arange(110.0, 149.9, 0.5)
-    dr, ins = [], []
+    dr, paper, ins = [], [], []
     for seed in range(3):
         ds = vanav.simulate("exp2-dropout", seed=seed)
-        r = vanav.evaluate(vanav.run(ds), ds.truth)
-        dr.append(np.interp(tt, r.t, r.e_p))
+        for out, cfg in ((dr, MekfConfig()), (paper, MekfConfig(dead_reckoning="freeze"))):
+            r = vanav.evaluate(vanav.run(ds, config=cfg), ds.truth)
+            out.append(np.interp(tt, r.t, r.e_p))
         r2 = vanav.evaluate(vanav.run(ds.without("dvl"), config=MekfConfig(dead_reckoning="off")), ds.truth)
         ins.append(np.interp(tt, r2.t, r2.e_p))
     A = np.column_stack([np.ones_like(tt), tt - 110.0, (tt - 110.0) ** 2])
-    c_dr = np.linalg.lstsq(A, np.mean(dr, axis=0), rcond=None)[0]
+    c_paper = np.linalg.lstsq(A, np.mean(paper, axis=0), rcond=None)[0]
     c_ins = np.linalg.lstsq(A, np.mean(ins, axis=0), rcond=None)[0]
-    assert abs(c_dr[2]) * 40**2 < c_dr[1] * 40  # dead reckoning: the linear term dominates
+    assert abs(c_paper[2]) * 40**2 < c_paper[1] * 40  # dead reckoning: the linear term dominates
     assert c_ins[2] * 40**2 > 3 * abs(c_ins[1]) * 40  # free INS: the quadratic term dominates
-    assert np.mean(dr, axis=0)[-1] < 0.3 and np.mean(ins, axis=0)[-1] > 5 * np.mean(dr, axis=0)[-1]
+    end_dr, end_paper = np.mean(dr, axis=0)[-1], np.mean(paper, axis=0)[-1]
+    assert end_dr < 0.9 * end_paper < 0.3 and np.mean(ins, axis=0)[-1] > 5 * end_paper
 
 
 @pytest.mark.slow
 def test_experiment1_scenario3_drifts_more_than_2_which_drifts_more_than_1():
+    """The paper's Experiment 1 with its dead reckoning (the DVL hold, ``freeze``), seeds 0-5:
+    scenario 3 (hard acceleration with outliers) drifts most, then 2, then 1. vanav's hold makes
+    the lag good at each ping and takes the most off scenario 3."""
     drift = {}
+    paper = MekfConfig(dead_reckoning="freeze")
     for name in ("exp1-s1", "exp1-s2", "exp1-s3"):
         errs = []
         for seed in range(6):
             ds = vanav.simulate(name, seed=seed)
-            tr = vanav.run(ds)
+            tr = vanav.run(ds, config=paper)
             assert ds.tag_pose is None and "tag" not in set(tr.mode)
             errs.append(vanav.evaluate(tr, ds.truth).metrics["pos_max_m"])
-        drift[name] = float(np.mean(errs))
-    assert drift["exp1-s3"] > drift["exp1-s2"] > drift["exp1-s1"]
-    assert drift["exp1-s3"] < 5.0  # about 1 % of the distance travelled at most
+            if name == "exp1-s3":
+                errs[-1] = (errs[-1], vanav.evaluate(vanav.run(ds), ds.truth).metrics["pos_max_m"])
+        drift[name] = np.mean(errs, axis=0)
+    assert drift["exp1-s3"][0] > drift["exp1-s2"] > drift["exp1-s1"]
+    assert drift["exp1-s3"][0] < 5.0  # about 1 % of the distance travelled at most
+    assert drift["exp1-s3"][1] < 0.9 * drift["exp1-s3"][0]
 
 
 @pytest.mark.slow
@@ -339,11 +352,12 @@ def test_compiled_covariance_prediction_equals_the_dense_transition(kind):
         core.predict_core(x.copy(), Pc, vhold, st, h, np.zeros((12, 12)), cfg, ws3, wsf)  # no process noise
         Phi = _dense_transition(kind, g.quat_to_rot(q), f - x[6:9], w - x[13:16], vhold, h, t_acc, t_gyro)
         ref = Phi @ P @ Phi.T
-        if kind == "dr":  # and the hold's own error: the body velocity's change the IMU measures, squared
+        np.testing.assert_allclose(Pc, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+        if kind == "dr":  # the hold's lag: the body velocity's change the IMU measures, integrated
             R = g.quat_to_rot(q)
             dv = h * ((f - x[6:9]) + 9.81 * R[2, :] - np.cross(w - x[13:16], vhold))
-            ref[[3, 4, 5], [3, 4, 5]] += dv * dv
-        np.testing.assert_allclose(Pc, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+            np.testing.assert_allclose(st[core.S_HOLD_DV:core.S_HOLD_DV + 3], dv, rtol=1e-12)
+            np.testing.assert_allclose(st[core.S_HOLD_LAG:core.S_HOLD_LAG + 3], h * R @ (dv / 2), rtol=1e-12)
         assert np.array_equal(Pc, Pc.T)
 
 
@@ -414,12 +428,13 @@ def test_the_gravity_reference_is_off_by_default_because_at_its_sigma_it_adds_no
     assert np.max(np.abs(off.q[k] - on.q[k])) < 1e-3
 
 
-@pytest.mark.parametrize("dr", ["propagate", "constant-acceleration"])
+@pytest.mark.parametrize("dr", ["freeze", "propagate", "constant-acceleration"])
 def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_ping(dr):
     """A level vehicle accelerating at 0.2 m/s^2 along north for 20 s, exact IMU and 5-Hz DVL,
-    no absolute aid: the nearest-neighbour hold (Algorithm 2) falls behind by ``a dt^2 / 2``
-    each ping interval -- 0.004 m, 0.38 m after 95 intervals -- while the paper's proposed
-    constant-acceleration model extrapolates the last two pings and follows the truth."""
+    no absolute aid: the paper's nearest-neighbour hold (Algorithm 2, ``freeze``) falls behind by
+    ``a dt^2 / 2`` each ping interval -- 0.004 m, 0.38 m after 95 intervals. vanav's hold makes
+    each interval's lag good at the next ping (the trapezoid rule), so only the last interval's
+    is left; the paper's proposed constant-acceleration model extrapolates the last two pings."""
     a, v0, rate, dt_ping = 0.2, 0.5, 250.0, 0.2
     x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
     m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig(dead_reckoning=dr))
@@ -433,12 +448,40 @@ def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_pin
     t_end = n * h
     err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
     assert m.mode == "dead-reckoning"
-    if dr == "propagate":
+    if dr == "freeze":
         lag = 0.5 * a * dt_ping**2 * (t_end - 1.0) / dt_ping  # from the entry into dead reckoning at 1 s
         assert err == pytest.approx(lag, rel=0.1)
+    elif dr == "propagate":
+        assert 0.0 <= err <= 0.5 * a * dt_ping**2 + 1e-6  # the lag since the last ping, no more
     else:
         assert abs(err) < 0.02
     assert abs(m.p[1]) < 1e-9 and m.P[0, 0] > 0.0
+
+
+def test_a_lag_no_ping_made_good_adds_up_in_the_covariance_with_its_sign():
+    """Pings 6 s apart (beyond the trapezoid's reach) while accelerating at 0.2 m/s^2: each gap
+    leaves the hold 3.6 m behind, the errors add with one sign, and so does the position's
+    variance: after n gaps it holds the square of their sum, not n times 3.6^2 m^2."""
+    from vanav.filters._core import TRAPEZOID_MAX_GAP_S
+
+    a, v0, rate, dt_ping = 0.2, 0.5, 100.0, 6.0
+    assert dt_ping > TRAPEZOID_MAX_GAP_S
+    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig(dr_accel_psd=0.0))
+    h = 1.0 / rate
+    every = int(round(dt_ping * rate))
+    n = 4 * every + 1
+    for k in range(n):
+        t = k * h
+        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if k % every == 0 else []
+        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
+    t_end = n * h
+    err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+    assert m.mode == "dead-reckoning"
+    # dead reckoning from 1 s: the first gap loses int_1^6 a t dt = 3.5 m, the next three 3.6 m
+    # each, the last step since the ping a h^2 / 2
+    assert err == pytest.approx(0.5 * a * (dt_ping**2 - 1.0) + 3 * 0.5 * a * dt_ping**2, rel=1e-3)
+    assert math.sqrt(m.P[0, 0]) == pytest.approx(err, rel=0.01)
 
 
 @pytest.mark.slow

@@ -47,7 +47,7 @@ def run(ds: Dataset, backend: str = "mekf", progress: bool = False, **options) -
     if backend == "mekf":
         from vanav.filters import MekfConfig
 
-        hold = (options.get("config") or MekfConfig.from_suite(ds.suite)).dr_accel_psd
+        hold = (options.get("config") or MekfConfig.from_suite(ds.suite)).hold_psd
     integrity = (DriftModel.from_dataset(ds, hold), IntegrityConfig.from_suite(ds.suite))
     spans = imu_segments(ds)
     if len(spans) == 1:

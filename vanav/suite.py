@@ -536,7 +536,7 @@ def check_settings(section: str, obj, bounds: dict[str, tuple[float, float]], po
         v = getattr(obj, f.name)
         hint = hints[f.name]
         where = f"[{section}] {f.name}"
-        if hint is float or hint is int:
+        if hint is float or hint is int or (hint == (float | None) and v is not None):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or (hint is int and not float(v).is_integer()):
                 raise _type_error(where, "a number" if hint is float else "an integer", v)
             if not math.isfinite(v):
@@ -548,7 +548,7 @@ def check_settings(section: str, obj, bounds: dict[str, tuple[float, float]], po
             raise _type_error(where, "a string", v)
         if f.name in positive and not v > 0:
             raise InputError(f"{where}: {v!r} must be > 0")
-        if f.name in bounds:
+        if f.name in bounds and v is not None:
             lo, hi = bounds[f.name]
             if not lo <= v <= hi:
                 raise InputError(f"{where}: {v!r} must be in [{lo:g}, {hi:g}]")

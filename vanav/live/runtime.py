@@ -777,7 +777,7 @@ class LiveRuntime:
         n_dvl = self.health.sources["dvl"]["messages"]
         span = m.t - (self._x0_t or 0.0)
         interval = span / n_dvl if n_dvl > 10 and span > 0 else 0.125
-        model = DriftModel.from_suite(self.suite, interval, hold_psd=self.mekf_cfg.dr_accel_psd)
+        model = DriftModel.from_suite(self.suite, interval, hold_psd=self.mekf_cfg.hold_psd)
         self.integrity_now = m.integrity(model, self.integrity_cfg)
         self.integrity_t = m.t
         hpl, trust, alert = self.integrity_now
