@@ -27,7 +27,8 @@ true error reaches that limit. Writes ``integrity.png``: error, bound and trust 
 
     python benchmarks/bench_scenarios.py --integrity --seeds 50
 
-``--beams``: beam-level DVL on ``exp1-partial-lock`` (single beams lose lock in bursts), each
+``--beams``: beam-level DVL on ``exp1-partial-lock`` (single beams lose lock in bursts) and
+``exp1-shoal`` (single beams lose lock where they meet a rock shoal's flanks too steeply), each
 ping some beams lost used beam by beam (``[dvl] partial_lock = "beams"``) against the paper's
 all-beam rule (``"drop"``), same seeds, for the MEKF's default dead reckoning, the MEKF with the
 DVL always fused, and the fixed-lag smoother: pings lost, RMSE, drift, NEES, NIS per dof.
@@ -215,7 +216,7 @@ def integrity(seeds: int, out: Path) -> None:
 
 
 
-def _beam_task(seed: int, partial_lock: str, how: str) -> dict:
+def _beam_task(seed: int, partial_lock: str, how: str, scenario: str = "exp1-partial-lock") -> dict:
     import dataclasses
     import warnings
 
@@ -225,7 +226,7 @@ def _beam_task(seed: int, partial_lock: str, how: str) -> dict:
     from vanav.filters import MekfConfig
 
     warnings.simplefilter("ignore")
-    ds = vanav.simulate("exp1-partial-lock", seed=seed)
+    ds = vanav.simulate(scenario, seed=seed)
     ds = dataclasses.replace(ds, suite=ds.suite.replace(dvl=dataclasses.replace(ds.suite.dvl, partial_lock=partial_lock)))
     if how == "fixed-lag":
         tr = vanav.run(ds, "fixed-lag")
@@ -242,17 +243,18 @@ def beams(seeds: int) -> None:
     from vanav.sweep import run_tasks
 
     hows = {"mekf": "MEKF, dead reckoning (default)", "mekf-fused": "MEKF, DVL always fused", "fixed-lag": "fixed-lag smoother"}
-    args = [(seed, mode, how) for how in hows for mode in ("drop", "beams") for seed in range(seeds)]
+    scenarios = ("exp1-partial-lock", "exp1-shoal")
+    args = [(seed, mode, how, sc) for sc in scenarios for how in hows for mode in ("drop", "beams") for seed in range(seeds)]
     res = run_tasks(_beam_task, args, progress=True, desc="missions")
-    print(f"exp1-partial-lock, mean over {seeds} seeds (same seeds): all-beam rule -> beam by beam")
-    print("| backend | pings lost | used as beams | RMSE e_p [m] | drift [%] | mean NEES (6 dof) | NIS/dof DVL | NIS/dof beam |")
-    print("|---|---|---|---|---|---|---|---|")
-    for how, label in hows.items():
+    print(f"mean over {seeds} seeds (same seeds): all-beam rule -> beam by beam")
+    print("| scenario | backend | pings lost | used as beams | RMSE e_p [m] | drift [%] | mean NEES (6 dof) | NIS/dof DVL | NIS/dof beam |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for sc, (how, label) in ((sc, item) for sc in scenarios for item in hows.items()):
         def mean(mode, key):
-            vals = [r.get(key, np.nan) for a, r in zip(args, res) if a[1] == mode and a[2] == how]
+            vals = [r.get(key, np.nan) for a, r in zip(args, res) if a[1] == mode and a[2] == how and a[3] == sc]
             return float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else float("nan")
         tot = mean("drop", "total")
-        print(f"| {label} | {100 * mean('drop', 'lost') / tot:.1f} % -> {100 * mean('beams', 'lost') / tot:.1f} % | "
+        print(f"| {sc} | {label} | {100 * mean('drop', 'lost') / tot:.1f} % -> {100 * mean('beams', 'lost') / tot:.1f} % | "
               f"{mean('beams', 'beam_pings'):.0f} | {mean('drop', 'rmse'):.3f} -> {mean('beams', 'rmse'):.3f} | "
               f"{mean('drop', 'drift'):.3f} -> {mean('beams', 'drift'):.3f} | {mean('drop', 'nees'):.2f} -> {mean('beams', 'nees'):.2f} | "
               f"{mean('drop', 'nis_dvl'):.2f} -> {mean('beams', 'nis_dvl'):.2f} | {mean('beams', 'nis_dvl_beam'):.2f} |")

@@ -54,8 +54,8 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     imu, truth, b_acc, b_gyr = simulate_imu(traj, suite, T, rng_imu, st)
     clean: list = []
     dvl = simulate_dvl(traj, suite, base, T, rng_dvl, st, clean)  # the base schedule: shared samples
-    if sc.beam_loss:  # its own generator: the other streams stay those of the base
-        dvl = lose_beams(dvl, clean[0], sc.beam_loss, np.random.default_rng([seed, 0xBEA]), st)
+    if sc.beam_loss or clean[1].any():  # its own generator: the other streams stay those of the base
+        dvl = lose_beams(dvl, clean[0], sc.beam_loss, np.random.default_rng([seed, 0xBEA]), st, clean[1])
     tags = simulate_tags(traj, suite, sc, T, rng_cam, st)
     rtk = simulate_rtk(traj, T, rng_rtk, st)
     gnss = simulate_gnss(traj, suite, T, rng_gnss, st)

@@ -121,6 +121,19 @@ def _manoeuvre_s2() -> HarborTrajectory:
     return HarborTrajectory(surge, heading, (n0, e0, 0.0), 180.0, **_waves(2))
 
 
+def _manoeuvre_shoal() -> HarborTrajectory:
+    """Up and down a lane 25 m off the quay at 0.8 m/s, over the rock shoal there
+    (``vanav.sim.sensors.SHOAL``) three times: on its flanks single DVL beams meet the rock too
+    steeply and lose lock."""
+    n0, e0 = _dock_point(-25.0, -80.0)
+    surge = SmoothSteps(0.3, ((0.0, 6.0, 0.5),))
+    heading = SmoothSteps(
+        FACING + math.pi / 2,
+        ((80.0, 10.0, math.radians(180.0)), (130.0, 10.0, math.radians(180.0))),
+    )
+    return HarborTrajectory(surge, heading, (n0, e0, 0.0), 180.0, **_waves(4))
+
+
 def _station_2h() -> HarborTrajectory:
     """Two hours holding station 8 m off the dockside, facing the tags, in waves: every minute a
     short creep towards the quay and back (so that the DVL's velocity is not always zero)."""
@@ -132,7 +145,8 @@ def _station_2h() -> HarborTrajectory:
     return HarborTrajectory(SmoothSteps(0.0, tuple(steps)), SmoothSteps(FACING), (n0, e0, 0.0), 7200.0, **_waves(4))
 
 
-MANOEUVRES = {"exp1-s1": _manoeuvre_s1, "exp1-s2": _manoeuvre_s2, "exp1-s3": _manoeuvre_s3, "station-2h": _station_2h}
+MANOEUVRES = {"exp1-s1": _manoeuvre_s1, "exp1-s2": _manoeuvre_s2, "exp1-s3": _manoeuvre_s3, "station-2h": _station_2h,
+              "exp1-shoal": _manoeuvre_shoal}
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
@@ -150,6 +164,8 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("exp1-partial-lock", "Experiment 1, scenario 1 with frequent partial bottom lock: from 20 to 170 s each "
                  "beam alone loses lock 15 % of the time (DVL + gyro, no tags)", "exp1-s1", 180.0, False, (), 0.01,
                  beam_loss=((20.0, 170.0, 0.15),)),
+        Scenario("exp1-shoal", "Experiment 1 over a rock shoal: up and down a lane 25 m off the quay, whose steep "
+                 "flanks lose single DVL beams (DVL + gyro, no tags)", "exp1-shoal", 180.0, False, (), 0.01),
         Scenario("station-2h", "2 h holding station 8 m off the tags in waves, a short creep every minute "
                  "(long live replays, memory)", "station-2h", 7200.0, True, (), 0.01),
     )

@@ -7,7 +7,9 @@
   4-15 Hz that falls with altitude over a rocky sea floor, a constant scale-factor error and
   misalignment (a calibrated but imperfect sensor), white noise, and bottom-lock loss
   in bursts (a two-state Markov chain whose rate follows the scenario's schedule), below the
-  minimum altitude, above 3.75 m/s and at steep pitch.
+  minimum altitude, above 3.75 m/s and at steep pitch. Each of the four beams is traced to the
+  floor (:func:`beam_geometry`): a beam that meets the quay's wall first, or the floor at a
+  grazing angle (a steep flank), loses lock alone, and its ping is partial.
 * Camera tag-bundle poses (ZED 2i left camera, 15 Hz): tags count only inside the horizontal
   and vertical field of view, facing the camera, with a detection probability that falls off
   around 24 m; noise from a pinhole error model that grows with distance (lateral ~ d,
@@ -68,13 +70,25 @@ def _dock_x(p: np.ndarray) -> np.ndarray:
     return p[..., 0] * math.cos(FACING) + p[..., 1] * math.sin(FACING)
 
 
+#: a rock shoal off the quay (dock frame: metres out, metres along; height, radius [m]) whose
+#: flanks, up to 39 deg, are steep enough to lose single DVL beams (:func:`beam_geometry`)
+SHOAL = (-25.0, -45.0, 4.0, 3.0)
+
+
+def _dock_y(p: np.ndarray) -> np.ndarray:
+    """Distance along the quay."""
+    return -p[..., 0] * math.sin(FACING) + p[..., 1] * math.cos(FACING)
+
+
 def seafloor_depth(p: np.ndarray) -> np.ndarray:
     """Depth [m] of the rocky harbor floor below the surface at NED position(s) ``p``."""
     x = np.minimum(_dock_x(p), 0.0)
     n, e = p[..., 0], p[..., 1]
     slope = 1.2 + 6.8 * (1.0 - np.exp(x / 15.0))
     rocks = 0.35 * np.sin(0.31 * n + 1.0) * np.sin(0.23 * e + 0.4) + 0.15 * np.sin(1.3 * n - 0.7 * e)
-    return slope + rocks
+    sx, sy, height, radius = SHOAL
+    d2 = ((_dock_x(p) - sx) ** 2 + (_dock_y(p) - sy) ** 2) / radius**2
+    return slope + rocks - height * np.exp(-0.5 * np.minimum(d2, 1e4))
 
 
 def simulate_imu(traj: HarborTrajectory, suite: Suite, duration: float, rng: np.random.Generator, st: SensorSettings):
@@ -122,7 +136,8 @@ def _markov_outliers(p: np.ndarray, rng: np.random.Generator, stay: float = 0.9)
 def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings,
                  clean: list | None = None) -> Table:
     """A50 samples: DVL-frame velocity, bottom-lock flag, altitude, figure of merit. ``clean``
-    (a list) receives the sensed velocity before the white noise (:func:`lose_beams`)."""
+    (a list) receives the sensed velocity before the white noise and the beams the harbor's
+    geometry loses (:func:`beam_geometry`), for :func:`lose_beams`."""
     model = DvlModel.from_config(suite.dvl)
 
     def altitude_of(s):
@@ -159,6 +174,7 @@ def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.rand
     v = v_sensed + rng.normal(0.0, st.dvl_white_sigma_m_s, v_true.shape)
     if clean is not None:
         clean.append(v_sensed)
+        clean.append(beam_geometry(s, model)[0])
     v[lost] = v_true[lost] + rng.normal(0.0, st.dvl_invalid_noise_m_s, (int(lost.sum()), 3))
     fom = np.where(lost, 10.0, st.dvl_white_sigma_m_s * (1.0 + 0.1 * altitude))
     return Table(
@@ -167,9 +183,49 @@ def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.rand
     )
 
 
-def lose_beams(dvl: Table, v_clean: np.ndarray, windows, rng: np.random.Generator, st: SensorSettings) -> Table:
+#: the A50 loses a beam whose echo comes in at more than this angle to the surface's normal
+#: (a grazing return off a steep slope), or off the quay's vertical wall
+MAX_BEAM_INCIDENCE_RAD = math.radians(55.0)
+
+
+def _floor_normal(p: np.ndarray, eps: float = 0.05) -> np.ndarray:
+    """Unit normal (pointing up, NED) of the sea floor under horizontal position(s) ``p``."""
+    dn = (seafloor_depth(p + [eps, 0.0, 0.0]) - seafloor_depth(p - [eps, 0.0, 0.0])) / (2 * eps)
+    de = (seafloor_depth(p + [0.0, eps, 0.0]) - seafloor_depth(p - [0.0, eps, 0.0])) / (2 * eps)
+    nrm = np.stack([dn, de, -np.ones_like(dn)], axis=-1)
+    return nrm / np.linalg.norm(nrm, axis=-1, keepdims=True)
+
+
+def beam_geometry(s, model) -> tuple[np.ndarray, np.ndarray]:
+    """Where each of the A50's four beams meets the harbor at the samples ``s``: ``(lost, range)``,
+    both ``(n, 4)``. A beam is traced from the DVL to the sea floor (three fixed-point steps on the
+    floor's depth); it is lost when it meets the quay's wall first, when it meets the floor more
+    steeply than :data:`MAX_BEAM_INCIDENCE_RAD`, or beyond the DVL's range (its slant range
+    within ``max_altitude_m`` over the beam's tilt)."""
+    from vanav.models.dvl import A50_BEAMS
+
+    p0 = s.p + np.einsum("nij,j->ni", s.R, model.lever_arm)
+    d = np.einsum("nij,kj->nki", s.R, A50_BEAMS @ model.R_dvl_to_body.T)  # (n, 4, 3) NED directions
+    p = p0[:, None, :]
+    r = np.maximum((seafloor_depth(p) - p[..., 2]) / np.maximum(d[..., 2], 1e-3), 0.0)
+    for _ in range(3):
+        hit = p + r[..., None] * d
+        r = np.maximum((seafloor_depth(hit) - p[..., 2]) / np.maximum(d[..., 2], 1e-3), 0.0)
+    hit = p + r[..., None] * d
+    cos_inc = -np.einsum("nki,nki->nk", d, _floor_normal(hit))
+    quay_n = np.array([math.cos(FACING), math.sin(FACING), 0.0])  # towards the quay
+    towards = d @ quay_n
+    r_wall = np.where(towards > 1e-9, -_dock_x(p) / np.maximum(towards, 1e-9), np.inf)
+    max_range = model.max_altitude_m / A50_BEAMS[0, 2]
+    lost = (r_wall < r) | (cos_inc < math.cos(MAX_BEAM_INCIDENCE_RAD)) | (r > max_range) | (d[..., 2] <= 1e-3)
+    return lost, r
+
+
+def lose_beams(dvl: Table, v_clean: np.ndarray, windows, rng: np.random.Generator, st: SensorSettings,
+               geometry: np.ndarray | None = None) -> Table:
     """The four beams of each ping (``beam0..beam3``, ``beam0_valid..``), with single beams losing
-    lock in bursts inside ``windows``. A ping all of whose beams keep lock keeps its velocity and
+    lock in bursts inside ``windows`` and where the harbor's ``geometry`` loses them (``(n, 4)``,
+    :func:`beam_geometry`: a steep slope, the quay's wall). A ping all of whose beams keep lock keeps its velocity and
     reports the beams it is solved from (their projections); a ping some beams lost is not valid
     (the A50's rule) and its valid beams measure on their own: the sensed velocity along each
     plus independent noise of the variance whose four-beam solution has the DVL's horizontal
@@ -181,6 +237,8 @@ def lose_beams(dvl: Table, v_clean: np.ndarray, windows, rng: np.random.Generato
     for t0, t1, pk in windows:
         p[(t >= t0) & (t < t1)] = pk
     lost = np.column_stack([_markov_outliers(p, rng, stay=0.7) for _ in range(4)])
+    if geometry is not None:
+        lost |= geometry
     valid = dvl["valid"] > 0.5
     partial = valid & lost.any(axis=1)
     beams = dvl[["vx", "vy", "vz"]] @ A50_BEAMS.T
