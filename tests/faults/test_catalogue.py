@@ -476,6 +476,81 @@ def _tag_poses_in_the_other_convention(tmp, mission):
     return ["run", str(m), "-o", str(tmp / "out")]
 
 
+_BEAMS: dict = {}
+
+
+def _beam_mission(tmp: Path) -> Path:
+    """15 s over the rock shoal (exp1-shoal), whose flanks lose single beams: dvl.csv has beams."""
+    if "ds" not in _BEAMS:
+        _BEAMS["ds"] = vanav.simulate("exp1-shoal", seed=0).between(30.0, 45.0)
+    return _BEAMS["ds"].save(tmp / "b")
+
+
+def _partial_row(m: Path) -> tuple[int, int]:
+    """A partial ping of dvl.csv (data row) and one of its valid beams."""
+    lines = (m / "dvl.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    for i, line in enumerate(lines[1:]):
+        cells = line.split(",")
+        ok = [k for k in range(4) if cells[header.index(f"beam{k}_valid")] == "1"]
+        if cells[header.index("valid")] == "0" and len(ok) == 3:
+            return i, ok[0]
+    raise AssertionError("no partial ping")
+
+
+def _bad_beam(value: str, column: str = "beam{k}"):
+    def build(tmp, mission):
+        m = _beam_mission(tmp)
+        row, k = _partial_row(m)
+        _edit_csv(m, "dvl.csv", row, column.format(k=k), value)
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
+def _beams_kept(tmp):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)
+        back = vanav.load(tmp / "b")
+    assert len(back.dvl) == len(_BEAMS["ds"].dvl)  # the ping kept; only its one beam left out
+    ok = back.dvl[[f"beam{k}_valid" for k in range(4)]] > 0.5
+    assert ok.sum() == (_BEAMS["ds"].dvl[[f"beam{k}_valid" for k in range(4)]] > 0.5).sum() - 1
+
+
+def _bag_ping_against_its_beams(tmp, mission):
+    from vanav.io.bag import write_bag
+
+    ds = vanav.simulate("exp1-shoal", seed=0).between(30.0, 45.0)
+    data = ds.dvl.data.copy()
+    full = np.flatnonzero(ds.dvl["valid"] > 0.5)
+    data[full[5], ds.dvl.columns.index("vx")] += 0.5  # the velocity no longer the solution of its beams
+    bag = write_bag(dataclasses.replace(ds, dvl=Table(ds.dvl.columns, data)), tmp / "m.mcap", "mcap")
+    return ["run", str(bag), "-o", str(tmp / "out")]
+
+
+def _alert_cell(cell: str, column: str = "alert"):
+    def build(tmp, mission):
+        est = tmp / "est"
+        vanav.run(vanav.load(mission)).save(est)
+        f = est / "trajectory.csv"
+        lines = f.read_text().splitlines()
+        header = lines[0].split(",")
+        cells = lines[5].split(",")
+        cells[header.index(column)] = cell
+        lines[5] = ",".join(cells)
+        f.write_text("\n".join(lines) + "\n")
+        return ["eval", str(est), str(mission)]
+    return build
+
+
+def _preset(tmp, mission, preset):
+    """The mission copied with ``[integrity] preset`` set (for a second key on top)."""
+    m = _copy(mission, tmp, "p")
+    data = tomllib.loads((m / "suite.toml").read_text())
+    data.setdefault("integrity", {})["preset"] = preset
+    (m / "suite.toml").write_text(tomli_w.dumps(data))
+    return m
+
+
 def _live(*extra):
     def build(tmp, mission):
         return ["live", "--replay", str(mission), "--foxglove", "off", "-q", *extra]
@@ -616,6 +691,25 @@ CASES = [
          _same_run_on_the_epoch_clock),
     Case("nanoseconds in imu.csv, seconds in dvl.csv", _ns_imu_seconds_dvl, 2,
          r"dvl.csv: column 't': .* on imu.csv's nanosecond clock"),
+    # beam-level DVL: a beam that cannot be used is left out, its ping and the other beams kept
+    Case("a NaN beam in dvl.csv", _bad_beam("nan"), 0,
+         r"dvl.csv: 1 row\(s\) with a non-finite or impossible beam\d \(that beam left out; the rows kept\)", _beams_kept),
+    Case("a beam of 500 m/s in dvl.csv", _bad_beam("500"), 0, r"non-finite or impossible beam\d \(that beam left out", _beams_kept),
+    Case("a beam lock flag of 2 in dvl.csv", _bad_beam("2", "beam{k}_valid"), 0,
+         r"non-finite or impossible beam\d \(that beam left out", _beams_kept),
+    Case("a bag ping whose velocity contradicts its beams (was used through the beams)", _bag_ping_against_its_beams, 0,
+         r"/dvl/data: 1 row\(s\) with a velocity inconsistent with its beams \(marked invalid, beams and all; the rows kept\) "
+         r"\(message 5\)"),
+    # integrity settings and columns
+    Case("[integrity] limit_m = -1", _with_suite("integrity", "limit_m", -1.0), 2, r"\[integrity\] limit_m: -1.0 must be in"),
+    Case("[integrity] limit_m = 1 with preset imo-d (0.1 m)",
+         lambda tmp, m: _with_suite("integrity", "limit_m", 1.0)(tmp, _preset(tmp, m, "imo-d")), 2,
+         r"\[integrity\] limit_m: 1.0 disagrees with preset 'imo-d'"),
+    Case("[integrity] preset = imo-z", _with_suite("integrity", "preset", "imo-z"), 2,
+         r"\[integrity\] preset: 'imo-z' is not one of dnv, imo-c, imo-d"),
+    Case("an alert of 2 in a trajectory.csv", _alert_cell("2"), 2, r"trajectory.csv: line 6, column 'alert': '2' is not 0 or 1"),
+    Case("an alert of x in a trajectory.csv", _alert_cell("x"), 2, r"trajectory.csv: line 6, column 'alert': 'x' is not a number"),
+    Case("a trust_s of -5 in a trajectory.csv", _alert_cell("-5", "trust_s"), 2, r"trajectory.csv: line 6, column 'trust_s': '-5' is negative"),
     # files that exist but cannot be read: an error naming them, never a silently missing stream
     Case("imu.csv is a directory", _replace_file("imu.csv", "directory"), 2, r"imu.csv: cannot be read \(Is a directory\)"),
     Case("a dangling dvl.csv link", _replace_file("dvl.csv", "dangling"), 2, r"dvl.csv: a symbolic link to nothing"),
