@@ -135,13 +135,7 @@ class IntegrityConfig:
 
     def __post_init__(self):
         if self.preset:  # made in Python too: the preset's limit, not the default's
-            if not isinstance(self.preset, str) or self.preset not in PRESETS:
-                raise InputError(f"[integrity] preset: {self.preset!r} is not one of {', '.join(PRESETS)}")
-            if self.limit_m in (1.0, PRESETS[self.preset]):
-                object.__setattr__(self, "limit_m", PRESETS[self.preset])
-            else:
-                raise InputError(f"[integrity] limit_m: {self.limit_m!r} disagrees with preset {self.preset!r} "
-                                 f"({PRESETS[self.preset]:g} m); give one of the two")
+            object.__setattr__(self, "limit_m", _preset_limit(self.preset, self.limit_m, self.limit_m != 1.0))
 
     @classmethod
     def from_suite(cls, suite) -> "IntegrityConfig":
@@ -151,14 +145,19 @@ class IntegrityConfig:
         preset = table.pop("preset", "")
         cfg = cls(**table)  # the numbers checked first, then the preset applied to them
         check_settings("integrity", cfg, {"limit_m": (1e-3, 1e5), "horizon_s": (1.0, 1e7)})
-        if preset != "":
-            if not isinstance(preset, str) or preset not in PRESETS:
-                raise InputError(f"[integrity] preset: {preset!r} is not one of {', '.join(PRESETS)}")
-            if "limit_m" in table and table["limit_m"] != PRESETS[preset]:
-                raise InputError(f"[integrity] limit_m: {table['limit_m']!r} disagrees with preset {preset!r} "
-                                 f"({PRESETS[preset]:g} m); give one of the two")
-            cfg = cls(PRESETS[preset], preset, cfg.horizon_s)
+        if preset != "":  # only the table shows whether limit_m was given
+            cfg = cls(_preset_limit(preset, table.get("limit_m"), "limit_m" in table), preset, cfg.horizon_s)
         return cfg
+
+
+def _preset_limit(preset, limit_m, given: bool) -> float:
+    """The limit of a named preset; a limit given beside it must be the preset's."""
+    if not isinstance(preset, str) or preset not in PRESETS:
+        raise InputError(f"[integrity] preset: {preset!r} is not one of {', '.join(PRESETS)}")
+    if given and limit_m != PRESETS[preset]:
+        raise InputError(f"[integrity] limit_m: {limit_m!r} disagrees with preset {preset!r} "
+                         f"({PRESETS[preset]:g} m); give one of the two")
+    return PRESETS[preset]
 
 
 def describe(suite) -> list[tuple[str, str, str]]:

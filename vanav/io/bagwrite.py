@@ -194,20 +194,18 @@ def _write_dvl(w, ds) -> None:
     fom = tab["fom"] if "fom" in tab else np.zeros(len(tab))
     from vanav.streams import BEAM_COLUMNS
 
-    own = all(c in tab for c in BEAM_COLUMNS)
-    if own:
-        bvel, bok = tab[list(BEAM_COLUMNS[:4])], tab[list(BEAM_COLUMNS[4:])] > 0.5
+    if all(c in tab for c in BEAM_COLUMNS):
+        bok = tab[list(BEAM_COLUMNS[4:])] > 0.5
+        bvel = np.where(bok, tab[list(BEAM_COLUMNS[:4])], 0.0)
+    else:  # the beams the velocity implies, locked as the ping
+        bvel, bok = tab[["vx", "vy", "vz"]] @ A50_BEAMS.T, np.repeat(tab["valid"][:, None] > 0.5, 4, axis=1)
     prev = None
     for i, row in enumerate(tab.data):
         t_ns = _ns(row[0], t0)
         v = row[1:4]
         valid = bool(row[4])
-        if own:
-            beams = [Beam(id=k, velocity=float(bvel[i, k]) if bok[i, k] else 0.0, distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
-                          rssi=-40.0, nsd=-90.0, valid=bool(bok[i, k])) for k in range(4)]
-        else:
-            beams = [Beam(id=k, velocity=float(A50_BEAMS[k] @ v), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
-                          rssi=-40.0, nsd=-90.0, valid=valid) for k in range(4)]
+        beams = [Beam(id=k, velocity=float(bvel[i, k]), distance=float(max(alt[i], 0.0) / math.cos(_TILT)),
+                      rssi=-40.0, nsd=-90.0, valid=bool(bok[i, k])) for k in range(4)]
         dt_ms = 0.0 if prev is None else (row[0] - prev) * 1e3
         prev = row[0]
         w.write(topics.dvl, "waterlinked_a50_ros_driver/msg/DVL", DVL(
