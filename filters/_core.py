@@ -61,6 +61,8 @@ CA_HORIZON_S = 1.0
 CA_SMOOTHING = 0.2  # weight of the newest ping difference: a time constant of about five pings
 #: the held velocity's lag is made good at the next ping (trapezoid rule) for pings this close
 TRAPEZOID_MAX_GAP_S = 5.0
+#: a gap longer than this carries the lag the IMU measures in the covariance until the next ping
+LAG_GRACE_S = 1.0
 # event status
 EV_UNUSED, EV_ACCEPTED, EV_GATED, EV_HOLD = 0, 1, 2, 3
 
@@ -384,9 +386,10 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
     the position by ``l = int R dv dt``. While the vehicle accelerates these lags have one sign
     from ping to ping and add up (as white noise they would not). The next ping makes the lag
     good instead (:func:`_refresh_hold`, the interval integrated by the trapezoid rule on the
-    two pings); only a lag no ping made good (pings more than :data:`TRAPEZOID_MAX_GAP_S`
-    apart) becomes a position error, a consider term of the sum of such lags since the last
-    absolute aid (:func:`_refresh_hold`). The IMU's ``dv`` bounds, it never moves the
+    two pings). Once a gap outlasts :data:`LAG_GRACE_S` its lag is carried in the position
+    covariance as a consider term, ``(L + l)(L + l)'`` with ``L`` the lags no ping made good since
+    the last absolute aid: the estimate has that error until a ping makes it good (then the
+    term goes) or, for pings more than :data:`TRAPEZOID_MAX_GAP_S` apart, for good. The IMU's ``dv`` bounds, it never moves the
     position: over a gap its tilt and bias errors would add up from ping to ping just the same.
     ``dr_accel_psd`` is a random walk of the held velocity beyond that.
 
@@ -426,8 +429,16 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
                 dv_next = dv + h * (f[i] + g * R[2, i] - (w[j] * vhold[k] - w[k] * vhold[j]))
                 dvm[i] = 0.5 * (dv + dv_next)
                 st[S_HOLD_DV + i] = dv_next
+            lo = ws3[W3_LAG, 1]
             for i in range(3):
+                lo[i] = st[S_HOLD_LAG + i] if st[S_TAU] > LAG_GRACE_S else 0.0
                 st[S_HOLD_LAG + i] += h * (R[i, 0] * dvm[0] + R[i, 1] * dvm[1] + R[i, 2] * dvm[2])
+            if st[S_TAU] + h > LAG_GRACE_S:  # a long gap: its lag is an error until a ping makes it good
+                for i in range(3):
+                    for j in range(3):
+                        Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
+                        P[i, j] += ((Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j])
+                                    - (Li + lo[i]) * (Lj + lo[j]))
     for i in range(3):
         x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
     if cfg[C_DR_MODE] == DR_CONST_ACCEL and st[S_TAU] + h <= CA_HORIZON_S:
@@ -711,6 +722,11 @@ def _refresh_hold(vhold, st, cfg, t, v_new, Rb, x, P, R):
         # held since the ping, or since dead reckoning began if later (the INS integrated before)
         t0 = min(max(st[S_DR_T] - st[S_HOLD_T], 0.0), dtp)
         k = 0.5 * (dtp * dtp - t0 * t0) / dtp
+        if st[S_TAU] > LAG_GRACE_S:  # the long gap's consider term goes: the lag is made good
+            for i in range(3):
+                for j in range(3):
+                    Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
+                    P[i, j] += Li * Lj - (Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j])
         for i in range(3):
             c = k * (R[i, 0] * (v_new[0] - vhold[0]) + R[i, 1] * (v_new[1] - vhold[1]) + R[i, 2] * (v_new[2] - vhold[2]))
             x[i] += c
@@ -718,11 +734,12 @@ def _refresh_hold(vhold, st, cfg, t, v_new, Rb, x, P, R):
                 P[2, 2] += (st[S_HOLD_LAG + 2] - c) ** 2
     elif st[S_MODE] == 1.0 and cfg[C_DR_MODE] == DR_PROPAGATE and st[S_HAVE_DVL] == 1.0 and dtp > 0.0:
         # a lag no ping made good stays an error of the position, and adds to the earlier ones
-        # with its sign: the consider term of their sum L, (L + l)(L + l)' - L L'
-        for i in range(3):
-            for j in range(3):
-                Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
-                P[i, j] += (Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j]) - Li * Lj
+        # with its sign: the consider term of their sum L, in P since the gap grew long
+        if st[S_TAU] <= LAG_GRACE_S:  # dead reckoning began late in the gap: not yet
+            for i in range(3):
+                for j in range(3):
+                    Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
+                    P[i, j] += (Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j]) - Li * Lj
         for i in range(3):
             st[S_LAG_SUM + i] += st[S_HOLD_LAG + i]
     st[S_HOLD_LAG:S_HOLD_LAG + 3] = 0.0

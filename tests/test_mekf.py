@@ -458,6 +458,26 @@ def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_pin
     assert abs(m.p[1]) < 1e-9 and m.P[0, 0] > 0.0
 
 
+def test_when_the_pings_stop_the_lag_the_imu_measures_is_in_the_covariance():
+    """Accelerating at 0.2 m/s^2, the 5-Hz DVL stops at 10 s (a bottom lost, or a ping of two
+    beams): by 14 s the held velocity is 0.84 m/s behind and the position 1.76 m. Before the
+    next ping could make it good the covariance carries that lag (it held 4.5 mm), so a fix
+    would be weighed as it should, not gated."""
+    a, v0, rate = 0.2, 0.5, 100.0
+    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig())
+    h = 1.0 / rate
+    n = int(14.0 * rate)
+    for k in range(n):
+        t = k * h
+        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if (k % 20 == 0 and t < 10.0) else []
+        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
+    t_end = n * h
+    err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+    assert err == pytest.approx(0.5 * a * 4.2**2, rel=1e-3)  # since the last ping, at 9.8 s
+    assert math.sqrt(m.P[0, 0]) == pytest.approx(err, rel=0.02)
+
+
 def test_a_lag_no_ping_made_good_adds_up_in_the_covariance_with_its_sign():
     """Pings 6 s apart (beyond the trapezoid's reach) while accelerating at 0.2 m/s^2: each gap
     leaves the hold 3.6 m behind, the errors add with one sign, and so does the position's

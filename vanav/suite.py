@@ -538,7 +538,7 @@ def check_settings(section: str, obj, bounds: dict[str, tuple[float, float]], po
         where = f"[{section}] {f.name}"
         if hint is float or hint is int or (hint == (float | None) and v is not None):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or (hint is int and not float(v).is_integer()):
-                raise _type_error(where, "a number" if hint is float else "an integer", v)
+                raise _type_error(where, "an integer" if hint is int else "a number", v)
             if not math.isfinite(v):
                 raise InputError(f"{where}: must be finite, got {v!r}")
         elif hint is bool or hint == (bool | None):
