@@ -428,6 +428,23 @@ def test_the_gravity_reference_is_off_by_default_because_at_its_sigma_it_adds_no
     assert np.max(np.abs(off.q[k] - on.q[k])) < 1e-3
 
 
+def _accelerating(config, a, v0, rate, dt_ping, t_end, pings_until=math.inf):
+    """A level vehicle accelerating at ``a`` along north from ``v0``, exact IMU, an exact DVL
+    every ``dt_ping`` until ``pings_until``, no absolute aid: the filter after ``t_end`` and
+    its along-track error."""
+    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
+    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=config)
+    h = 1.0 / rate
+    n = int(round(t_end * rate))
+    every = int(round(dt_ping * rate))
+    for k in range(n):
+        t = k * h
+        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if (k % every == 0 and t < pings_until) else []
+        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
+    t_end = n * h
+    return m, (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+
+
 @pytest.mark.parametrize("dr", ["freeze", "propagate", "constant-acceleration"])
 def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_ping(dr):
     """A level vehicle accelerating at 0.2 m/s^2 along north for 20 s, exact IMU and 5-Hz DVL,
@@ -435,18 +452,8 @@ def test_dead_reckoning_of_a_steady_acceleration_hold_lags_by_half_a_dt2_per_pin
     ``a dt^2 / 2`` each ping interval -- 0.004 m, 0.38 m after 95 intervals. vanav's hold makes
     each interval's lag good at the next ping (the trapezoid rule), so only the last interval's
     is left; the paper's proposed constant-acceleration model extrapolates the last two pings."""
-    a, v0, rate, dt_ping = 0.2, 0.5, 250.0, 0.2
-    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
-    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig(dead_reckoning=dr))
-    h = 1.0 / rate
-    n = int(20.0 * rate)
-    every = int(round(dt_ping * rate))
-    for k in range(n):
-        t = k * h
-        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if k % every == 0 else []
-        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
-    t_end = n * h
-    err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+    a, dt_ping, t_end = 0.2, 0.2, 20.0
+    m, err = _accelerating(MekfConfig(dead_reckoning=dr), a, 0.5, 250.0, dt_ping, t_end)
     assert m.mode == "dead-reckoning"
     if dr == "freeze":
         lag = 0.5 * a * dt_ping**2 * (t_end - 1.0) / dt_ping  # from the entry into dead reckoning at 1 s
@@ -463,17 +470,8 @@ def test_when_the_pings_stop_the_lag_the_imu_measures_is_in_the_covariance():
     beams): by 14 s the held velocity is 0.84 m/s behind and the position 1.76 m. Before the
     next ping could make it good the covariance carries that lag (it held 4.5 mm), so a fix
     would be weighed as it should, not gated."""
-    a, v0, rate = 0.2, 0.5, 100.0
-    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
-    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig())
-    h = 1.0 / rate
-    n = int(14.0 * rate)
-    for k in range(n):
-        t = k * h
-        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if (k % 20 == 0 and t < 10.0) else []
-        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
-    t_end = n * h
-    err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+    a = 0.2
+    m, err = _accelerating(MekfConfig(), a, 0.5, 100.0, 0.2, 14.0, pings_until=10.0)
     assert err == pytest.approx(0.5 * a * 4.2**2, rel=1e-3)  # since the last ping, at 9.8 s
     assert math.sqrt(m.P[0, 0]) == pytest.approx(err, rel=0.02)
 
@@ -484,19 +482,9 @@ def test_a_lag_no_ping_made_good_adds_up_in_the_covariance_with_its_sign():
     variance: after n gaps it holds the square of their sum, not n times 3.6^2 m^2."""
     from vanav.filters._core import TRAPEZOID_MAX_GAP_S
 
-    a, v0, rate, dt_ping = 0.2, 0.5, 100.0, 6.0
+    a, dt_ping = 0.2, 6.0
     assert dt_ping > TRAPEZOID_MAX_GAP_S
-    x0 = np.array([0, 0, 0, v0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0])
-    m = Mekf(x0, np.eye(15) * 1e-6, np.eye(12) * 1e-12, config=MekfConfig(dr_accel_psd=0.0))
-    h = 1.0 / rate
-    every = int(round(dt_ping * rate))
-    n = 4 * every + 1
-    for k in range(n):
-        t = k * h
-        aids = [DvlAid(np.array([v0 + a * t, 0.0, 0.0]), 1e-6)] if k % every == 0 else []
-        m.step(np.array([a, 0.0, -m.g]), np.zeros(3), h, aids)
-    t_end = n * h
-    err = (v0 * t_end + 0.5 * a * t_end**2) - m.p[0]
+    m, err = _accelerating(MekfConfig(dr_accel_psd=0.0), a, 0.5, 100.0, dt_ping, 4 * dt_ping + 0.01)
     assert m.mode == "dead-reckoning"
     # dead reckoning from 1 s: the first gap loses int_1^6 a t dt = 3.5 m, the next three 3.6 m
     # each, the last step since the ping a h^2 / 2

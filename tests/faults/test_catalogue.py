@@ -400,18 +400,23 @@ def _garbage_sibling_tum(tmp, mission):
     return ["eval", str(est), str(mission)]
 
 
-def _nonunit_quaternion_in_trajectory(tmp, mission):
+def _edited_trajectory(tmp, mission, lines_at: tuple, column: str, cell: str) -> Path:
+    """The mission's MEKF trajectory saved with one column's cell replaced on some file lines."""
     est = tmp / "est"
     vanav.run(vanav.load(mission)).save(est)
     f = est / "trajectory.csv"
     lines = f.read_text().splitlines()
     header = lines[0].split(",")
-    for k in (5, 6):
+    for k in lines_at:
         cells = lines[k].split(",")
-        cells[header.index("qw")] = "0.5"
+        cells[header.index(column)] = cell
         lines[k] = ",".join(cells)
     f.write_text("\n".join(lines) + "\n")
-    return ["eval", str(est), str(mission)]
+    return est
+
+
+def _nonunit_quaternion_in_trajectory(tmp, mission):
+    return ["eval", str(_edited_trajectory(tmp, mission, (5, 6), "qw", "0.5")), str(mission)]
 
 
 def _camchain_entry_not_a_mapping(tmp, mission):
@@ -529,16 +534,7 @@ def _bag_ping_against_its_beams(tmp, mission):
 
 def _alert_cell(cell: str, column: str = "alert"):
     def build(tmp, mission):
-        est = tmp / "est"
-        vanav.run(vanav.load(mission)).save(est)
-        f = est / "trajectory.csv"
-        lines = f.read_text().splitlines()
-        header = lines[0].split(",")
-        cells = lines[5].split(",")
-        cells[header.index(column)] = cell
-        lines[5] = ",".join(cells)
-        f.write_text("\n".join(lines) + "\n")
-        return ["eval", str(est), str(mission)]
+        return ["eval", str(_edited_trajectory(tmp, mission, (5,), column, cell)), str(mission)]
     return build
 
 
