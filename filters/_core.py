@@ -369,6 +369,16 @@ def calibration_growth(out, k, c0, R, x, st, cfg):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _lag_consider(P, st, a, b):
+    """The hold's lag as a consider term of the position: ``P += (L + a)(L + a)' - (L + b)(L + b)'``
+    with ``L`` the lags no ping made good since the last absolute aid (``S_LAG_SUM``)."""
+    for i in range(3):
+        for j in range(3):
+            Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
+            P[i, j] += (Li + a[i]) * (Lj + a[j]) - (Li + b[i]) * (Lj + b[j])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
@@ -388,9 +398,10 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
     good instead (:func:`_refresh_hold`, the interval integrated by the trapezoid rule on the
     two pings). Once a gap outlasts :data:`LAG_GRACE_S` its lag is carried in the position
     covariance as a consider term, ``(L + l)(L + l)'`` with ``L`` the lags no ping made good since
-    the last absolute aid: the estimate has that error until a ping makes it good (then the
-    term goes) or, for pings more than :data:`TRAPEZOID_MAX_GAP_S` apart, for good. The IMU's ``dv`` bounds, it never moves the
-    position: over a gap its tilt and bias errors would add up from ping to ping just the same.
+    the last absolute aid (:func:`_lag_consider`): the estimate has that error until a ping makes
+    it good (then the term goes) or, for pings more than :data:`TRAPEZOID_MAX_GAP_S` apart, for
+    good. The IMU's ``dv`` bounds, it never moves the position: over a gap its tilt and bias
+    errors would add up from ping to ping just the same.
     ``dr_accel_psd`` is a random walk of the held velocity beyond that.
 
     Constant acceleration: ``v_hold <- v_hold + h a`` while ``tau`` (the time since the ping) is
@@ -434,11 +445,7 @@ def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
                 lo[i] = st[S_HOLD_LAG + i] if st[S_TAU] > LAG_GRACE_S else 0.0
                 st[S_HOLD_LAG + i] += h * (R[i, 0] * dvm[0] + R[i, 1] * dvm[1] + R[i, 2] * dvm[2])
             if st[S_TAU] + h > LAG_GRACE_S:  # a long gap: its lag is an error until a ping makes it good
-                for i in range(3):
-                    for j in range(3):
-                        Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
-                        P[i, j] += ((Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j])
-                                    - (Li + lo[i]) * (Lj + lo[j]))
+                _lag_consider(P, st, st[S_HOLD_LAG:S_HOLD_LAG + 3], lo)
     for i in range(3):
         x[i] += h * (R[i, 0] * vhold[0] + R[i, 1] * vhold[1] + R[i, 2] * vhold[2])
     if cfg[C_DR_MODE] == DR_CONST_ACCEL and st[S_TAU] + h <= CA_HORIZON_S:
@@ -710,41 +717,35 @@ def _refresh_hold(vhold, st, cfg, t, v_new, Rb, x, P, R):
 
     In dead reckoning (``DR_PROPAGATE``) the position first makes good the held velocity's lag
     over the interval since the last ping, ``c = R (v_new - v_hold) dt / 2`` (the trapezoid rule
-    on the two pings: what a velocity that changed linearly between them added), and the vertical
-    lag the IMU measured beyond it (heave between the pings) enters the covariance as its square;
-    horizontally the IMU's measured lag carries its tilt's leak of gravity and is not used. Pings further
-    apart than :data:`TRAPEZOID_MAX_GAP_S` are not interpolated; the lag the IMU measured over
-    that interval, ``l`` (:func:`_dr_predict`), joins the sum ``L`` of such lags since the last
-    absolute aid, whose consider term ``L L'`` the position covariance carries."""
+    on the two pings: what a velocity that changed linearly between them added); the gap's
+    consider term (:func:`_dr_predict`) goes, and the vertical lag the IMU measured beyond ``c``
+    (heave between the pings) enters the covariance as its square (horizontally the IMU's lag
+    carries its tilt's leak of gravity and is not used). Pings further apart than
+    :data:`TRAPEZOID_MAX_GAP_S` are not interpolated: the lag the IMU measured, ``l``, joins the
+    sum ``L`` of lags no ping made good, whose consider term stays."""
     dtp = t - st[S_HOLD_T]
-    if (st[S_MODE] == 1.0 and cfg[C_DR_MODE] == DR_PROPAGATE and st[S_HAVE_DVL] == 1.0
-            and 0.0 < dtp <= TRAPEZOID_MAX_GAP_S):
-        # held since the ping, or since dead reckoning began if later (the INS integrated before)
-        t0 = min(max(st[S_DR_T] - st[S_HOLD_T], 0.0), dtp)
-        k = 0.5 * (dtp * dtp - t0 * t0) / dtp
-        if st[S_TAU] > LAG_GRACE_S:  # the long gap's consider term goes: the lag is made good
+    lag = st[S_HOLD_LAG:S_HOLD_LAG + 3]
+    if st[S_MODE] == 1.0 and cfg[C_DR_MODE] == DR_PROPAGATE and st[S_HAVE_DVL] == 1.0 and dtp > 0.0:
+        if dtp <= TRAPEZOID_MAX_GAP_S:
+            # held since the ping, or since dead reckoning began if later (the INS integrated before)
+            t0 = min(max(st[S_DR_T] - st[S_HOLD_T], 0.0), dtp)
+            k = 0.5 * (dtp * dtp - t0 * t0) / dtp
+            if st[S_TAU] > LAG_GRACE_S:  # the long gap's consider term goes: the lag is made good
+                _lag_consider(P, st, np.zeros(3), lag)
             for i in range(3):
-                for j in range(3):
-                    Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
-                    P[i, j] += Li * Lj - (Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j])
-        for i in range(3):
-            c = k * (R[i, 0] * (v_new[0] - vhold[0]) + R[i, 1] * (v_new[1] - vhold[1]) + R[i, 2] * (v_new[2] - vhold[2]))
-            x[i] += c
-            if i == 2:  # heave the two pings do not see: the vertical lag the IMU measured beyond c
-                P[2, 2] += (st[S_HOLD_LAG + 2] - c) ** 2
-    elif st[S_MODE] == 1.0 and cfg[C_DR_MODE] == DR_PROPAGATE and st[S_HAVE_DVL] == 1.0 and dtp > 0.0:
-        # a lag no ping made good stays an error of the position, and adds to the earlier ones
-        # with its sign: the consider term of their sum L, in P since the gap grew long
-        if st[S_TAU] <= LAG_GRACE_S:  # dead reckoning began late in the gap: not yet
+                c = k * (R[i, 0] * (v_new[0] - vhold[0]) + R[i, 1] * (v_new[1] - vhold[1]) + R[i, 2] * (v_new[2] - vhold[2]))
+                x[i] += c
+                if i == 2:  # heave the two pings do not see: the vertical lag the IMU measured beyond c
+                    P[2, 2] += (lag[2] - c) ** 2
+        else:
+            # a lag no ping made good stays an error of the position, and adds to the earlier ones
+            # with its sign: the consider term of their sum L, in P since the gap grew long
+            if st[S_TAU] <= LAG_GRACE_S:  # dead reckoning began late in the gap: not yet
+                _lag_consider(P, st, lag, np.zeros(3))
             for i in range(3):
-                for j in range(3):
-                    Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
-                    P[i, j] += (Li + st[S_HOLD_LAG + i]) * (Lj + st[S_HOLD_LAG + j]) - Li * Lj
-        for i in range(3):
-            st[S_LAG_SUM + i] += st[S_HOLD_LAG + i]
+                st[S_LAG_SUM + i] += lag[i]
     st[S_HOLD_LAG:S_HOLD_LAG + 3] = 0.0
     if cfg[C_DR_MODE] == DR_CONST_ACCEL:  # the acceleration: smoothed differences of the pings
-        dtp = t - st[S_HOLD_T]
         ok = st[S_HAVE_DVL] == 1.0 and 0.0 < dtp <= CA_MAX_PING_GAP_S
         for i in range(3):
             a_new = (v_new[i] - vhold[6 + i]) / dtp if ok else 0.0

@@ -192,14 +192,13 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
             why = dvl.reject_reason(vel[i], bool(tab["valid"][i]), alt[i])
             if why == "no_bottom_lock" and beams is not None and beams[1][i].any():
                 aids = dvl.beam_aids(beams[0][i], beams[1][i], alt[i], None if cov is None else cov[i])
-                if not aids:  # a partial ping's own reason
-                    why = dvl.beam_reject_reason(beams[0][i], beams[1][i], alt[i]) or "no_bottom_lock"
                 if aids:
                     counts.beam_pings += 1
                     counts.beams_used += len(aids)
                     if inside(tm):
                         items.extend((float(tm), a) for a in aids)
                     continue
+                why = dvl.beam_reject_reason(beams[0][i], beams[1][i], alt[i]) or "no_bottom_lock"  # its own reason
             if why:
                 counts.rejected[why] += 1
             elif inside(tm):

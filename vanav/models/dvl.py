@@ -72,8 +72,8 @@ class DvlModel:
             C = np.asarray(cov, dtype=float).reshape(3, 3)
             if np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0):
                 var = float(np.trace(C @ (A50_BEAMS.T @ A50_BEAMS))) / 3.0
-        keep = [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))]
-        return [BeamAid(float(beam_v[k]), var, A50_BEAMS[k], self.lever_arm, self.R_dvl_to_body) for k in keep]
+        return [BeamAid(float(beam_v[k]), var, A50_BEAMS[k], self.lever_arm, self.R_dvl_to_body)
+                for k in _locked(beam_v, beam_valid)]
 
     def beam_reject_reason(self, beam_v, beam_valid, altitude: float | None = None) -> str | None:
         """Why a partial ping's beams may not aid (``None`` if they may), the full ping's reasons:
@@ -82,7 +82,7 @@ class DvlModel:
         if altitude is not None and np.isfinite(altitude) and altitude >= 0 and not (
                 self.min_altitude_m <= altitude <= self.max_altitude_m):
             return "altitude"
-        keep = [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))]
+        keep = _locked(beam_v, beam_valid)
         if any(abs(float(beam_v[k])) > self.max_speed_m_s for k in keep):
             return "over_speed"
         if len(keep) >= 3:  # the velocity they solve to must be one the DVL can measure, as a full ping's
@@ -111,3 +111,8 @@ def calibration_sigmas(suite) -> tuple[float, float]:
     if dv is None:
         return (0.0, 0.0)
     return (float(dv.scale_sigma), math.radians(float(dv.misalignment_sigma_deg)))
+
+
+def _locked(beam_v, beam_valid) -> list[int]:
+    """The beams of a ping that kept lock and report a finite velocity."""
+    return [k for k in range(4) if beam_valid[k] and math.isfinite(float(beam_v[k]))]

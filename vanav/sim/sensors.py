@@ -82,12 +82,12 @@ def _dock_y(p: np.ndarray) -> np.ndarray:
 
 def seafloor_depth(p: np.ndarray) -> np.ndarray:
     """Depth [m] of the rocky harbor floor below the surface at NED position(s) ``p``."""
-    x = np.minimum(_dock_x(p), 0.0)
+    out = _dock_x(p)
     n, e = p[..., 0], p[..., 1]
-    slope = 1.2 + 6.8 * (1.0 - np.exp(x / 15.0))
+    slope = 1.2 + 6.8 * (1.0 - np.exp(np.minimum(out, 0.0) / 15.0))
     rocks = 0.35 * np.sin(0.31 * n + 1.0) * np.sin(0.23 * e + 0.4) + 0.15 * np.sin(1.3 * n - 0.7 * e)
     sx, sy, height, radius = SHOAL
-    d2 = ((_dock_x(p) - sx) ** 2 + (_dock_y(p) - sy) ** 2) / radius**2
+    d2 = ((out - sx) ** 2 + (_dock_y(p) - sy) ** 2) / radius**2
     return slope + rocks - height * np.exp(-0.5 * np.minimum(d2, 1e4))
 
 
