@@ -34,6 +34,14 @@ all-beam rule (``"drop"``), same seeds, for the MEKF's default dead reckoning, t
 DVL always fused, and the fixed-lag smoother: pings lost, RMSE, drift, NEES, NIS per dof.
 
     python benchmarks/bench_scenarios.py --beams --seeds 10
+
+``--harbor``: the whole-harbor mission ``harbor-tour`` (three docks 160-177 m apart along a quay,
+one tag bundle each, ``[[tags.bundle]]``), every backend, several seeds on Dask: the 95th
+percentile of the horizontal error while within 20 m of any bundle (goal: under DNV's 1 m), and
+for each leg between docks its length, the largest error on it and that error per distance.
+Writes ``harbor-tour-errors.png`` (seed 0).
+
+    python benchmarks/bench_scenarios.py --harbor --seeds 10
 """
 
 from __future__ import annotations
@@ -58,7 +66,10 @@ def main():
     ap.add_argument("--dvl-only", action="store_true", help="attitude and bias on DVL-only missions, per rule")
     ap.add_argument("--integrity", action="store_true", help="hpl95_m exceedance and trust_s against the truth")
     ap.add_argument("--beams", action="store_true", help="partial-lock pings beam by beam against the all-beam rule")
+    ap.add_argument("--harbor", action="store_true", help="harbor-tour: error near the docks, drift between them")
     args = ap.parse_args()
+    if args.harbor:
+        return harbor(args.seeds, Path(args.output))
     if args.beams:
         return beams(args.seeds)
     if args.integrity:
@@ -258,6 +269,60 @@ def beams(seeds: int) -> None:
               f"{mean('beams', 'beam_pings'):.0f} | {mean('drop', 'rmse'):.3f} -> {mean('beams', 'rmse'):.3f} | "
               f"{mean('drop', 'drift'):.3f} -> {mean('beams', 'drift'):.3f} | {mean('drop', 'nees'):.2f} -> {mean('beams', 'nees'):.2f} | "
               f"{mean('drop', 'nis_dvl'):.2f} -> {mean('beams', 'nis_dvl'):.2f} | {mean('beams', 'nis_dvl_beam'):.2f} |")
+
+
+def _harbor_task(seed: int, backend: str) -> dict:
+    import warnings
+
+    import vanav
+    from vanav.evaluate import dock_metrics
+    from vanav.measurements import tag_model
+
+    warnings.simplefilter("ignore")
+    ds = vanav.simulate("harbor-tour", seed=seed)
+    tr = vanav.run(ds, backend)
+    rep = vanav.evaluate(tr, ds.truth)
+    c = tr.stats.streams.get("tags")
+    return {"metrics": rep.metrics, "docks": dock_metrics(rep, ds.truth, tag_model(ds)),
+            "tag_rejected": dict(c.rejected) if c else {}, "tag_total": c.total if c else 0,
+            "figure": (tr, rep) if seed == 0 else None}
+
+
+def harbor(seeds: int, out: Path) -> None:
+    from vanav.sweep import run_tasks
+
+    backends = ("mekf", "fixed-lag", "batch")
+    args = [(seed, be) for be in backends for seed in range(seeds)]
+    res = run_tasks(_harbor_task, args, progress=True, desc="missions")
+    print(f"harbor-tour (10 min, three docks), mean over {seeds} seeds (worst seed in brackets)")
+    print("| backend | p95 e_p within 20 m of a bundle [m] | RMSE e_p [m] | mean NEES | hpl95_m exceeded | "
+          "leg A->B: max e_p [m] (drift %) | leg B->C | leg C->B |")
+    print("|---|---|---|---|---|---|---|---|")
+    figs = {}
+    for be in backends:
+        rs = [r for a, r in zip(args, res) if a[1] == be]
+        near = np.array([r["docks"]["near_p95_m"] for r in rs])
+        m = {k: np.array([r["metrics"][k] for r in rs]) for k in ("pos_rmse_m", "nees_mean", "hpl_exceeded")}
+        legs = []
+        for j in range(3):
+            e = np.array([r["docks"]["legs"][j]["max_error_m"] if len(r["docks"]["legs"]) > j else np.nan for r in rs])
+            d = np.array([r["docks"]["legs"][j]["drift_pct"] if len(r["docks"]["legs"]) > j else np.nan for r in rs])
+            legs.append(f"{np.nanmean(e):.3f} ({np.nanmean(d):.2f} %)")
+        print(f"| {be} | {near.mean():.3f} ({near.max():.3f}) | {m['pos_rmse_m'].mean():.3f} | {m['nees_mean'].mean():.2f} | "
+              f"{100 * m['hpl_exceeded'].mean():.1f} % | " + " | ".join(legs) + " |")
+        figs[be] = next(r["figure"] for a, r in zip(args, res) if a[1] == be and a[0] == 0) if seeds else None
+    r0 = res[0]
+    print("legs (seed 0): " + "; ".join(f"{leg['from']} -> {leg['to']} {leg['distance_m']:.0f} m" for leg in r0["docks"]["legs"]))
+    print(f"tag poses (seed 0): {r0['tag_total']}, rejected {r0['tag_rejected']}")
+    for be in backends:
+        by = np.array([[r["docks"]["near_p95_by_bundle"][k] for k in sorted(r["docks"]["near_p95_by_bundle"])]
+                       for a, r in zip(args, res) if a[1] == be])
+        names = sorted(r0["docks"]["near_p95_by_bundle"])
+        print(f"{be}: p95 e_p near each dock (mean over seeds): "
+              + ", ".join(f"{n} {v:.3f} m" for n, v in zip(names, by.mean(axis=0))))
+    if seeds:
+        error_figure({k: v for k, v in figs.items() if v is not None}, out / "harbor-tour-errors.png", title="harbor-tour")
+        print(f"figure in {out}/harbor-tour-errors.png")
 
 
 if __name__ == "__main__":

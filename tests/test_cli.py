@@ -33,7 +33,7 @@ def test_simulate_writes_a_loadable_dataset(tmp_path, capsys):
 def test_unknown_scenario_exits_2_with_one_line(tmp_path, capsys):
     assert main(["simulate", "exp9", "-o", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["vanav: error: unknown scenario 'exp9'; known: exp1-s1, exp1-s2, exp1-s3, exp2, exp2-dropout, exp1-partial-lock, exp1-shoal, station-2h"]
+    assert err == ["vanav: error: unknown scenario 'exp9'; known: exp1-s1, exp1-s2, exp1-s3, exp2, exp2-dropout, exp1-partial-lock, exp1-shoal, harbor-tour, station-2h"]
     assert not (tmp_path / "x").exists()
 
 

@@ -198,7 +198,7 @@ def test_gnss_and_rtk_are_near_truth(sim):
 
 
 def test_every_scenario_is_listed_and_simulates():
-    assert list(SCENARIOS) == ["exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout", "exp1-partial-lock", "exp1-shoal", "station-2h"]
+    assert list(SCENARIOS) == ["exp1-s1", "exp1-s2", "exp1-s3", "exp2", "exp2-dropout", "exp1-partial-lock", "exp1-shoal", "harbor-tour", "station-2h"]
     with pytest.raises(vanav.InputError, match="unknown scenario 'exp3'"):
         vanav.simulate("exp3")
 

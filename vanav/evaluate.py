@@ -41,7 +41,7 @@ from vanav.streams import REFERENCE_SIGMA_COLUMNS, TRAJECTORY_COV_COLUMNS, Table
 from vanav.stats import chi2_ppf
 from vanav.trajectory import CovarianceStack, Trajectory
 
-__all__ = ["Report", "evaluate", "errors_at", "reference_covariance", "ALIGNMENTS"]
+__all__ = ["dock_metrics", "Report", "evaluate", "errors_at", "reference_covariance", "ALIGNMENTS"]
 
 ALIGNMENTS = ("none", "yaw", "se3")
 #: aiding modes with an absolute fix: a dead-reckoning stretch is a run of rows with none of them
@@ -383,3 +383,38 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
             **_drift(e_p, dist, modes),
         }
     return Report(tr, e_p, e_psi, e_v, nees, metrics)
+
+
+def dock_metrics(report: Report, reference: Table, site, radius_m: float = 20.0) -> dict:
+    """A harbor with several tag regions (``site``: a :class:`~vanav.models.TagSite`): the
+    horizontal error while within ``radius_m`` of any bundle's tags (its 95th percentile, goal:
+    under DNV's 1 m) and each leg between two docks -- from leaving one bundle's radius to
+    reaching the next's -- with its length along the reference, the largest error on it and that
+    error per distance travelled (the drift of dead reckoning between docks). ``near_p95_by_bundle``
+    gives the 95th percentile near each bundle on its own."""
+    t = report.t
+    p = reference[["n", "e"]][np.clip(np.searchsorted(reference.t, t), 0, len(reference) - 1)]
+    tags = [b.tag_positions_n() for b in site.bundles]
+    dist = np.stack([np.min(np.linalg.norm(p[:, None, :] - np.array(list(c.values()))[None, :, :2], axis=2), axis=1)
+                     for c in tags], axis=1)  # (samples, bundles): to the nearest tag of each
+    near = dist.min(axis=1) <= radius_m
+    which = np.where(near, dist.argmin(axis=1), -1)
+    path = _path_length(t, np.column_stack([p, np.zeros(len(p))]), 1.0)
+    legs = []
+    last, left = None, None  # the bundle last near, the sample the vehicle left its radius
+    for i in range(t.size):
+        if which[i] >= 0:
+            if last is not None and left is not None:
+                d = float(path[i] - path[left])
+                e = float(np.max(report.e_p[left:i + 1]))
+                legs.append({"from": site[last].name, "to": site[which[i]].name, "distance_m": d,
+                             "max_error_m": e, "drift_pct": 100.0 * e / d if d > 1.0 else float("nan")})
+            last, left = int(which[i]), None
+        elif last is not None and left is None:
+            left = i
+    legs = [leg for leg in legs if leg["from"] != leg["to"] or leg["distance_m"] > 2 * radius_m]
+    by_bundle = {b.name: float(np.percentile(report.e_p[which == j], 95)) if np.any(which == j) else float("nan")
+                 for j, b in enumerate(site.bundles)}
+    return {"near_p95_m": float(np.percentile(report.e_p[near], 95)) if near.any() else float("nan"),
+            "near_p95_by_bundle": by_bundle, "near_fraction": float(np.mean(near)), "radius_m": float(radius_m),
+            "legs": legs}

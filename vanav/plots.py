@@ -12,7 +12,7 @@ import numpy as np
 from vanav.dataset import Dataset
 from vanav.geometry import quat_to_euler, quat_to_rot
 from vanav.io.atomic import atomic_write
-from vanav.models import DvlModel, ImuModel, TagBundleModel
+from vanav.models import DvlModel, ImuModel, TagSite
 from vanav.stats import chi2_ppf
 from vanav.suite import DvlConfig
 
@@ -38,15 +38,15 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     if truth is not None:
         ax.plot(truth["e"], truth["n"], "k-", lw=1.2, label="truth track")
         ax.plot(truth["e"][0], truth["n"][0], "go", label="start")
-    model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera) if ds.suite.tags else None
+    model = TagSite.from_config(ds.suite.tags, ds.suite.camera) if ds.suite.tags else None
     if model is not None:
-        tags = np.array([model.R_tag_n @ np.asarray(c) for c in model.layout.values()])
+        tags = model.tag_points_n()
         ax.plot(tags[:, 1], tags[:, 0], "rs", ms=6, label="tags")
     status = ""
     if ds.tag_pose is not None and model is not None:
         tp = ds.tag_pose
-        acc = np.array([model.reject_reason(r[1:4], int(r[8])) is None for r in tp.data])
-        pts = np.array([model.body_pose(_rot(r[4:8]), r[1:4])[0] for r in tp.data])
+        acc = model.accepted(tp)
+        pts = model.body_positions(tp)
         ax.plot(pts[acc, 1], pts[acc, 0], ".", color="tab:blue", ms=2, label="accepted tag poses (Alg. 1)")
         ax.plot(pts[~acc, 1], pts[~acc, 0], ".", color="tab:orange", ms=2, label="rejected tag poses")
         status = f", {int(acc.sum())}/{len(tp)} tag poses accepted"
@@ -94,11 +94,6 @@ def save_figure(fig, path) -> Path:
         fig.savefig(fh, format="png", dpi=110)
     plt.close(fig)
     return path
-
-
-def _rot(q):
-    q = np.asarray(q, dtype=float)
-    return quat_to_rot(q / math.sqrt(float(q @ q)))
 
 
 def error_figure(runs: dict, path: str | os.PathLike, title: str = "") -> Path:
@@ -155,8 +150,7 @@ def tag_acceptance_transitions(ds: Dataset, hold_s: float = 0.5) -> list[tuple[f
     (Algorithm 1) within the last ``hold_s`` seconds counts as aiding."""
     if ds.tag_pose is None or ds.suite.tags is None:
         return []
-    model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
-    t_acc = np.array([r[0] for r in ds.tag_pose.data if model.reject_reason(r[1:4], int(r[8])) is None])
+    t_acc = np.unique(ds.tag_pose.t[TagSite.from_config(ds.suite.tags, ds.suite.camera).accepted(ds.tag_pose)])
     out: list[tuple[float, bool]] = []
     if t_acc.size == 0:
         return out
@@ -190,8 +184,7 @@ def track_figure(ds: Dataset, trajs: dict, reference, path: str | os.PathLike) -
             k = min(int(np.searchsorted(tr.t, t_x)), len(tr) - 1)
             ax.plot(tr.p[k, 1], tr.p[k, 0], "^" if on else "v", color="g" if on else "r", ms=7)
     if ds.suite.tags is not None:
-        model = TagBundleModel.from_config(ds.suite.tags, ds.suite.camera)
-        tags = np.array([model.R_tag_n @ np.asarray(c) for c in model.layout.values()])
+        tags = TagSite.from_config(ds.suite.tags, ds.suite.camera).tag_points_n()
         ax.plot(tags[:, 1], tags[:, 0], "rs", ms=6, label="tags")
     for t_x, on in trans:
         axh.axvline(t_x, color="g" if on else "r", lw=0.9, ls="--")

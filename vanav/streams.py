@@ -18,7 +18,7 @@ import numpy as np
 
 from vanav.errors import InputError
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "REFERENCE_SIGMA_COLUMNS", "TAG_COV_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "REFERENCE_SIGMA_COLUMNS", "TAG_COV_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows", "out_of_order"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
@@ -127,6 +127,19 @@ class StreamSpec:
     # optional groups describing a row's uncertainty (a reference's reported accuracy): an unusable
     # value blanks the group to NaN ("unknown") in its row, counted, and keeps the row
     soft: tuple[tuple[str, ...], ...] = ()
+    # a column that orders rows of one time stamp (several bundle poses of one camera frame):
+    # with it, a repeated t is allowed when this column increases
+    tiebreak: str | None = None
+
+
+def out_of_order(step: np.ndarray, tie: np.ndarray | None) -> np.ndarray:
+    """Indices ``i`` where row ``i + 1`` does not come after row ``i``: its time step ``step[i]``
+    is negative, or zero without an increasing ``tie`` value (``tie``: the spec's tiebreak column,
+    or None)."""
+    bad = ~(step > 0)
+    if tie is not None and tie.size > 1:
+        bad &= ~((step == 0) & (np.diff(tie) > 0))
+    return np.flatnonzero(bad)
 
 
 def _vec_norm(tab: Table, cols) -> np.ndarray:
@@ -198,9 +211,12 @@ STREAMS: dict[str, StreamSpec] = {
     ),
     "tag_pose": StreamSpec(
         "tag_pose", "tag_pose.csv", ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags"),
-        optional=(TAG_COV_COLUMNS,), integer=("n_tags",), quaternion=("qw", "qx", "qy", "qz"),
+        optional=(TAG_COV_COLUMNS, ("bundle",)), integer=("n_tags", "bundle"), quaternion=("qw", "qx", "qy", "qz"),
+        tiebreak="bundle",
         checks=(
             ("'n_tags' not a whole number >= 0", lambda tb: (tb["n_tags"] < 0) | (tb["n_tags"] != np.round(tb["n_tags"]))),
+            ("'bundle' not a whole number >= 0",
+             lambda tb: (tb["bundle"] < 0) | (tb["bundle"] != np.round(tb["bundle"])) if "bundle" in tb else np.zeros(len(tb), bool)),
             ("a camera-tag distance above 1 km", lambda tb: _vec_norm(tb, ("x", "y", "z")) > 1000.0),
             ("a covariance that is not positive definite", lambda tb: _not_positive_definite(tb, TAG_COV_COLUMNS)),
         ),
@@ -298,7 +314,8 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
         raise InputError(f"{source}: no usable data rows ({why})")
 
     dt = np.diff(data[:, 0])
-    bad = np.flatnonzero(dt <= 0.0)
+    tie = data[:, columns.index(spec.tiebreak)] if spec.tiebreak in columns else None
+    bad = out_of_order(dt, tie)
     if bad.size:
         i = int(bad[0])
         what = "repeats" if dt[i] == 0 else "goes backwards from"

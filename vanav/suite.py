@@ -36,6 +36,7 @@ __all__ = ["describe_suite",
     "DvlConfig",
     "CameraConfig",
     "TagsConfig",
+    "BundleConfig",
     "PositionConfig",
     "InitialStateConfig",
     "DatasetInfo",
@@ -234,12 +235,38 @@ def _default_layout() -> dict[int, Vec3]:
 
 
 @dataclass(frozen=True)
+class BundleConfig:
+    """One ``[[tags.bundle]]`` entry: a tag region (a dock) with its own pose in NED.
+
+    ``layout`` maps tag id -> tag-centre position in this bundle's frame [m] (x right, y down,
+    z into the wall, as seen from the water); ``origin_n_m`` is the NED position of the bundle
+    frame's origin and ``psi_off_deg`` its wall's orientation, so that
+    ``T_tag^n = [R_z(-psi_off) R_x(pi/2), origin_n_m]``. ``name`` identifies the bundle in bags
+    (a bundle pose's ``frame_id``) and reports.
+    """
+
+    name: str
+    layout: dict
+    psi_off_deg: float = 228.5
+    origin_n_m: Vec3 = (0.0, 0.0, 0.0)
+
+    @property
+    def psi_off_rad(self) -> float:
+        return math.radians(self.psi_off_deg)
+
+
+@dataclass(frozen=True)
 class TagsConfig:
-    """``[tags]``: the dockside bundle, Algorithm 1's thresholds and the tag-aid noise.
+    """``[tags]``: the dockside bundle(s), Algorithm 1's thresholds and the tag-aid noise.
 
     ``layout`` maps tag id -> tag-centre position in the bundle (tag) frame [m]
     (x right, y down, z into the wall, as seen from the water); it is also the
     ID lookup table of Algorithm 1. In TOML: ``[tags.layout]`` with ``"0" = [0, 0, 0]``.
+    Its bundle's frame has its origin at the NED origin and its wall at ``psi_off_deg``.
+
+    Several tag regions are ``[[tags.bundle]]`` entries instead (:class:`BundleConfig`), each
+    with its own layout and pose in NED; tag IDs are unique across them, and Algorithm 1 and the
+    thresholds here apply to each bundle on its own. :attr:`bundles` gives the regions either way.
     """
 
     psi_off_deg: float = field(default=228.5, metadata=_meta(_ANGLES))
@@ -250,11 +277,40 @@ class TagsConfig:
     family: str = "tag36h11"
     size_m: float = field(default=0.412, metadata=_meta(_positive))
     layout: dict = field(default_factory=_default_layout)
+    bundle: tuple = ()  # the [[tags.bundle]] entries (BundleConfig); empty: the one bundle of `layout`
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.bundle:  # the tags are the bundles'; `layout` is not a second source of them
+            object.__setattr__(self, "layout", {})
+        seen: dict[int, str] = {}
+        names: set[str] = set()
+        for b in self.bundle:
+            if b.name in names:
+                raise InputError(f"[[tags.bundle]] name {b.name!r}: two bundles have this name")
+            names.add(b.name)
+            for tag_id in b.layout:
+                if tag_id in seen:
+                    raise InputError(f"[[tags.bundle]] {b.name!r} layout: tag id {tag_id} is also in bundle "
+                                     f"{seen[tag_id]!r} (tag IDs must be unique across the suite)")
+                seen[tag_id] = b.name
 
     @property
     def psi_off_rad(self) -> float:
         return math.radians(self.psi_off_deg)
+
+    @property
+    def bundles(self) -> tuple[BundleConfig, ...]:
+        """The tag regions: the ``[[tags.bundle]]`` entries, else the one bundle of ``layout``
+        (named ``"bundle"``, origin at the NED origin, wall at ``psi_off_deg``)."""
+        if self.bundle:
+            return self.bundle
+        return (BundleConfig("bundle", dict(self.layout), self.psi_off_deg, (0.0, 0.0, 0.0)),)
+
+    @property
+    def all_ids(self) -> set[int]:
+        """Every tag ID of the suite (of every bundle)."""
+        return {i for b in self.bundles for i in b.layout}
 
     @property
     def sigma_yaw_rad(self) -> float:
@@ -420,12 +476,23 @@ def _section_to_dict(sec) -> dict:
         if v is None:
             continue
         if f.name == "layout":
-            v = {str(k): [float(x) for x in xyz] for k, xyz in sorted(v.items())}
+            if getattr(sec, "bundle", ()):
+                continue  # the layouts are the bundles'
+            v = _layout_to_dict(v)
+        elif f.name == "bundle":
+            if not v:
+                continue
+            v = [{"name": b.name, "psi_off_deg": float(b.psi_off_deg), "origin_n_m": [float(x) for x in b.origin_n_m],
+                  "layout": _layout_to_dict(b.layout)} for b in v]
         elif isinstance(v, tuple):
             v = list(v)
         d[f.name] = v
     d.update(sec.extra)
     return d
+
+
+def _layout_to_dict(layout: dict) -> dict:
+    return {str(k): [float(x) for x in xyz] for k, xyz in sorted(layout.items())}
 
 
 def _type_error(where: str, expected: str, value) -> InputError:
@@ -492,6 +559,39 @@ def _parse_layout(where: str, value) -> dict[int, Vec3]:
     return out
 
 
+_BUNDLE_KEYS = ("name", "layout", "psi_off_deg", "origin_n_m")
+
+
+def _parse_bundles(where: str, value, tags_table: dict) -> tuple[BundleConfig, ...]:
+    """The ``[[tags.bundle]]`` entries: each a name, a layout of at least two tags (Algorithm 1
+    needs two in one frame), the wall's ``psi_off_deg`` (default: ``[tags] psi_off_deg``) and the
+    origin's NED position."""
+    if not isinstance(value, list) or not value or not all(isinstance(b, dict) for b in value):
+        raise _type_error(where, "one or more [[tags.bundle]] tables", value)
+    psi_default = tags_table.get("psi_off_deg", TagsConfig.__dataclass_fields__["psi_off_deg"].default)
+    out = []
+    for i, b in enumerate(value):
+        here = f"{where} #{i + 1}"
+        bad = sorted(set(b) - set(_BUNDLE_KEYS))
+        if bad:
+            raise InputError(f"{here}: unknown key {bad[0]!r}{_did_you_mean(bad[0], _BUNDLE_KEYS)}")
+        for key in ("name", "layout"):
+            if key not in b:
+                raise InputError(f"{here}: no {key} (every bundle needs a name and a layout)")
+        name = _convert(f"{here} name", str, b["name"], {})
+        if not name.strip():
+            raise InputError(f"{here} name: must not be empty")
+        layout = _parse_layout(f"{where} {name!r} layout", b["layout"])
+        if len(layout) < 2:
+            raise InputError(f"{where} {name!r} layout: {len(layout)} tag; a bundle needs at least two "
+                             "(Algorithm 1 accepts a pose from two tags of one bundle)")
+        psi = _convert(f"{here} psi_off_deg", float, b.get("psi_off_deg", psi_default), {"check": _ANGLES})
+        origin = _convert(f"{here} origin_n_m", Vec3, b.get("origin_n_m", [0.0, 0.0, 0.0]),
+                          {"length": 3, "check": _within(-1e7, 1e7, unit="m")})
+        out.append(BundleConfig(name, layout, psi, origin))
+    return tuple(out)
+
+
 def _build_section(cls, name: str, table: dict, source: str):
     if not isinstance(table, dict):
         raise _type_error(f"{source}: [{name}]", "a table", table)
@@ -505,6 +605,11 @@ def _build_section(cls, name: str, table: dict, source: str):
             f = known[key]
             if key == "layout":
                 kwargs[key] = _parse_layout(where, value)
+            elif key == "bundle" and cls is TagsConfig:
+                if "layout" in table:
+                    raise InputError(f"{source}: [tags] layout: give the tags either in [tags.layout] (one bundle) "
+                                     "or in [[tags.bundle]] entries, not both")
+                kwargs[key] = _parse_bundles(f"{source}: [[tags.bundle]]", value, table)
             else:
                 kwargs[key] = _convert(where, hints[key], value, dict(f.metadata))
             continue
@@ -604,7 +709,14 @@ def describe_suite(suite: Suite, settings=()) -> str:
                 continue
             v = getattr(sec, f.name)
             if f.name == "layout" and isinstance(v, dict):
+                if sec.bundle if isinstance(sec, TagsConfig) else False:
+                    continue  # the layouts are the bundles'
                 v = {int(k): list(xyz) for k, xyz in sorted(v.items())}
+            elif f.name == "bundle":
+                if not v:
+                    continue
+                v = "; ".join(f"{b.name}: ids {sorted(b.layout)} at {list(b.origin_n_m)} m, psi_off {b.psi_off_deg:g} deg"
+                              for b in v)
             elif isinstance(v, tuple):
                 v = list(v)
             given = suite.keys_given is None or f"{name}.{f.name}" in suite.keys_given

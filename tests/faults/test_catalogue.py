@@ -269,6 +269,30 @@ def _suite_text(text: str):
     return build
 
 
+def _with_bundles(*bundles):
+    """The suite's one [tags.layout] replaced by [[tags.bundle]] entries."""
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        data = tomllib.loads((m / "suite.toml").read_text())
+        data["tags"].pop("layout", None)
+        data["tags"]["bundle"] = list(bundles)
+        (m / "suite.toml").write_text(tomli_w.dumps(data))
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
+def _bundle_column(value: str):
+    """A ``bundle`` column in tag_pose.csv, ``value`` in its sixth row and 0 elsewhere."""
+    def build(tmp, mission):
+        m = _copy(mission, tmp)
+        f = m / "tag_pose.csv"
+        lines = f.read_text().splitlines()
+        lines = [lines[0] + ",bundle"] + [ln + ("," + value if i == 5 else ",0") for i, ln in enumerate(lines[1:])]
+        f.write_text("\n".join(lines) + "\n")
+        return ["run", str(m), "-o", str(tmp / "out")]
+    return build
+
+
 def _misspelt_dvl_topic(tmp, mission):
     from vanav.io.bag import write_bag
 
@@ -655,6 +679,18 @@ CASES = [
          r"\[dvl\] sigma_cm_s: unknown key, kept but not used \(did you mean sigma_m_s\?\)"),
     Case("rate_khz, an unknown key, is warned about", _with_suite("imu", "rate_khz", 0.25, "info"), 0,
          r"\[imu\] rate_khz: unknown key, kept but not used \(did you mean rate_hz\?\)"),
+    Case("two bundles share tag 1", _with_bundles({"name": "a", "layout": {"0": [0, 0, 0], "1": [1, 0, 0]}},
+                                                  {"name": "b", "layout": {"1": [0, 0, 0], "5": [1, 0, 0]}}), 2,
+         r"\[\[tags.bundle\]\] 'b' layout: tag id 1 is also in bundle 'a' \(tag IDs must be unique"),
+    Case("a bundle of one tag", _with_bundles({"name": "a", "layout": {"0": [0, 0, 0]}}), 2,
+         r"\[\[tags.bundle\]\] 'a' layout: 1 tag; a bundle needs at least two"),
+    Case("a bundle without a name", _with_bundles({"layout": {"0": [0, 0, 0], "1": [1, 0, 0]}}), 2,
+         r"\[\[tags.bundle\]\] #1: no name"),
+    Case("[tags.layout] and [[tags.bundle]] both", _suite_text('\n[[tags.bundle]]\nname = "x"\n'
+                                                              'layout = { "8" = [0, 0, 0], "9" = [1, 0, 0] }\n'), 2,
+         r"\[tags\] layout: give the tags either in \[tags.layout\] \(one bundle\) or in \[\[tags.bundle\]\]"),
+    Case("a bundle number of 1.5 in tag_pose.csv", _bundle_column("1.5"), 0,
+         r"tag_pose.csv: dropped 1 row\(s\) with 'bundle' not a whole number >= 0 \(line 7\)", _no_nan_rows),
     Case('tag layout keys "2" and "02"', _with_suite("tags.layout", "02", [5.0, 0.0, 0.0]), 2,
          r'tag id 2 appears twice \(as "2" and "02"\)'),
     Case("no [imu] section (NEES 27371 with exit 0, no word)", _without_section("imu"), 0,
@@ -739,6 +775,22 @@ def test_fault(case: Case, mission_dir, tmp_path, capsys):
 
 
 # -- the Python API ---------------------------------------------------------------------------------------
+def test_tag_poses_of_a_bundle_the_suite_does_not_have_are_counted_and_not_used(mission_dir):
+    """A ``bundle`` column naming bundle 4 of a suite with one: those rows are rejected as
+    ``unknown_bundle`` (counted, in the run's summary), the others used as before."""
+    ds = vanav.load(mission_dir)
+    tp = ds.tag_pose
+    b = np.zeros(len(tp))
+    b[::3] = 4
+    odd = dataclasses.replace(ds, tag_pose=Table(tp.columns + ("bundle",), np.column_stack([tp.data, b])))
+    tr = vanav.run(odd)
+    c = tr.stats.streams["tags"]
+    assert c.rejected["unknown_bundle"] == int(np.sum(b == 4)) and c.total == len(tp)
+    assert "unknown_bundle" in tr.stats.summary(tr.t, tr.mode)
+    ref = vanav.run(dataclasses.replace(ds, tag_pose=tp.mask(b != 4)))
+    np.testing.assert_array_equal(tr.p, ref.p)  # exactly as if those rows were not there
+
+
 def test_a_dataset_whose_arrays_hold_a_nan_is_run_with_the_rows_skipped_and_counted():
     ds = vanav.simulate("exp2", seed=1).between(40.0, 50.0)
     imu = ds.imu.data.copy()

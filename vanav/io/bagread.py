@@ -39,14 +39,19 @@ def _stamp_ns(msg) -> int:
     return int(st.sec) * 1_000_000_000 + int(st.nanosec)
 
 
-def _in_order(stamps: np.ndarray, topic: str, faults: list, source: str) -> np.ndarray:
+def _in_order(stamps: np.ndarray, topic: str, faults: list, source: str, keys=None) -> np.ndarray:
     """Keep-mask of messages in recording order whose header stamp is after the last kept one;
-    repeated and backward stamps are reported as faults (message indices)."""
+    repeated and backward stamps are reported as faults (message indices). With ``keys`` (one per
+    message, e.g. the bundle a pose is of) a repeated stamp is kept when its key is new at it."""
     keep = np.ones(stamps.size, dtype=bool)
     last = -(2**62)
+    at_last: set = set()
     dup, back = [], []
     for i, st in enumerate(stamps.tolist()):
         if st == last:
+            if keys is not None and keys[i] not in at_last:
+                at_last.add(keys[i])
+                continue
             keep[i] = False
             dup.append(i)
         elif st < last:
@@ -54,6 +59,7 @@ def _in_order(stamps: np.ndarray, topic: str, faults: list, source: str) -> np.n
             back.append(i)
         else:
             last = st
+            at_last = {keys[i]} if keys is not None else set()
     if dup:
         faults.append(Fault(f"{source}:{topic}", "a repeated header stamp", tuple(dup), "message"))
     if back:
@@ -77,8 +83,9 @@ def _raw_messages(reader, conns):
     return out
 
 
-def _collect(reader, conns, name: str, faults: list, source: str):
-    """Messages of one topic ordered by header stamp; duplicates and out-of-order dropped."""
+def _collect(reader, conns, name: str, faults: list, source: str, key=None):
+    """Messages of one topic ordered by header stamp; duplicates and out-of-order dropped
+    (``key(msg)``: messages of one stamp with different keys are not duplicates)."""
     stamps, msgs = [], []
     for conn, raw in _raw_messages(reader, conns):
         try:
@@ -90,7 +97,7 @@ def _collect(reader, conns, name: str, faults: list, source: str):
     if not stamps:
         return np.zeros(0, dtype=np.int64), []
     stamps = np.asarray(stamps, dtype=np.int64)
-    keep = _in_order(stamps, conns[0].topic, faults, source)
+    keep = _in_order(stamps, conns[0].topic, faults, source, None if key is None else [key(m) for m in msgs])
     return stamps[keep], [m for m, k in zip(msgs, keep) if k]
 
 
@@ -240,8 +247,10 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         info.topics = _topic_rows(by_topic, use)
         reader._vanav_wanted = [c for t in use for c in by_topic[t]]
 
-        def get(topic):
-            return _collect(reader, by_topic[topic], topic, faults, src) if topic in by_topic else (np.zeros(0, np.int64), [])
+        def get(topic, key=None):
+            if topic not in by_topic:
+                return np.zeros(0, np.int64), []
+            return _collect(reader, by_topic[topic], topic, faults, src, key)
 
         def kind(topic):
             return by_topic[topic][0].msgtype if topic in by_topic else ""
@@ -257,13 +266,22 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         if m_dvl:
             cols, rows = _dvl_rows(m_dvl, kind(topics.dvl), faults, f"{src}:{topics.dvl}", topics.frames)
             streams["dvl"] = Table(("t", *cols), np.column_stack([secs(s_dvl), rows]))
-        s_tag, m_tag = get(topics.tag_pose)
+        several = suite.tags is not None and len(suite.tags.bundles) > 1  # a frame's poses of several bundles
+        s_tag, m_tag = get(topics.tag_pose, (lambda m: str(m.header.frame_id)) if several else None)
         if m_tag:
-            rows = np.asarray(_tag_rows(s_tag, m_tag, get, suite, src), dtype=float).reshape(len(m_tag), -1)
+            keep, rows = _tag_rows(s_tag, m_tag, get, suite, src, faults)
+            rows = np.asarray(rows, dtype=float).reshape(len(rows), -1)
+            order = np.lexsort((rows[:, 29], s_tag[keep])) if len(rows) else np.zeros(0, np.int64)
+            rows, keep = rows[order], keep[order]  # by stamp, then bundle
             columns = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS
+            bundle = rows[:, 29:30] if several else None
+            rows = rows[:, :29]
             if not np.any(rows[:, 8:]):  # ROS: an all-zero covariance is "not known" -- the suite's sigmas apply
                 rows, columns = rows[:, :8], columns[:9]
-            streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag), rows]))
+            if bundle is not None:
+                rows, columns = np.column_stack([rows, bundle]), columns + ("bundle",)
+            if len(rows):
+                streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag[keep]), rows]))
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
             g = _gnss_table(secs(s_gnss), m_gnss, faults, f"{src}:{topics.gnss}")
@@ -592,19 +610,38 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
     return Table(cols, data)
 
 
-def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
-    """``[x, y, z, qw, qx, qy, qz, n_tags, cov(21)]`` per bundle pose, as ``T_cam^tag``; the tag
-    count from the detections topic at the same stamp."""
+def _tag_rows(stamps, msgs, get, suite: Suite, src: str, faults: list) -> tuple[np.ndarray, list]:
+    """``(kept, rows)``: the indices of the bundle poses read and ``[x, y, z, qw, qx, qy, qz,
+    n_tags, cov(21), bundle]`` for each, as ``T_cam^tag``; the tag count from the detections
+    topic at the same stamp.
+
+    With several ``[[tags.bundle]]`` the pose's ``frame_id`` names its bundle (as apriltag_ros
+    names a bundle's frame), the tag count is that of the bundle's IDs among the detections, and a
+    pose of an unknown frame is a fault (skipped, counted)."""
     topics = suite.topics
     s_det, m_det = get(topics.tag_detections)
-    det_count = {int(s): len(m.detections) for s, m in zip(s_det, m_det)}
+    several = suite.tags is not None and len(suite.tags.bundles) > 1
+    names = {b.name: i for i, b in enumerate(suite.tags.bundles)} if several else {}
+    if several:
+        ids_of = [set(b.layout) for b in suite.tags.bundles]
+        det_ids = {int(s): [int(i) for d in m.detections for i in np.atleast_1d(d.id)] for s, m in zip(s_det, m_det)}
+        det_count = {(s, b): sum(i in ids_of[b] for i in ids) for s, ids in det_ids.items() for b in range(len(ids_of))}
+    else:
+        det_count = {int(s): len(m.detections) for s, m in zip(s_det, m_det)}
     n_default = suite.tags.min_tags if suite.tags else 2
     if not det_count:
         warnings.warn(f"{src}: no {topics.tag_detections}; assuming {n_default} tags in every bundle pose",
                       DataWarning, stacklevel=4)
     iu = _IU6
-    rows = []
-    for s, m in zip(stamps, msgs):
+    rows, kept, unknown = [], [], []
+    for k, (s, m) in enumerate(zip(stamps, msgs)):
+        b = 0
+        if several:
+            b = names.get(str(m.header.frame_id))
+            if b is None:
+                unknown.append(k)
+                continue
+        kept.append(k)
         with_cov = hasattr(m.pose, "covariance")  # PoseWithCovarianceStamped; a PoseStamped has none
         pose = m.pose.pose if with_cov else m.pose
         p, o = pose.position, pose.orientation
@@ -615,8 +652,13 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str) -> list:
             R = quat_to_rot(q / np.linalg.norm(q))
             t_vec = -R.T @ t_vec
             q = rot_to_quat(R.T)
-        rows.append([*t_vec, *q, det_count.get(int(s), n_default), *cov[iu]])
-    return rows
+        n = det_count.get((int(s), b) if several else int(s), n_default)
+        rows.append([*t_vec, *q, n, *cov[iu], b])
+    if unknown:
+        frames = sorted({str(msgs[k].header.frame_id) for k in unknown})
+        faults.append(Fault(f"{src}:{topics.tag_pose}", f"a frame_id that names no [[tags.bundle]] ({', '.join(map(repr, frames[:3]))})",
+                            tuple(unknown), "message"))
+    return np.asarray(kept, dtype=np.int64), rows
 
 
 #: the columns of the RTK INS as :func:`_rtk_rows` gives them (after ``t``): pose, velocity and reported accuracy

@@ -21,6 +21,7 @@ from vanav.geometry import FRD_FLU, NED_ENU, quat_to_euler, quat_to_rot, rot_to_
 from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
+from vanav.models.tags import bundle_column
 from vanav.streams import REFERENCE_SIGMA_COLUMNS
 
 __all__ = ["write_bag", "write_odometry", "bag_path", "BAG_FORMATS"]
@@ -220,25 +221,32 @@ def _write_tag_poses(w, ds) -> None:
     Det = w.T("apriltag_ros/msg/AprilTagDetection")
     DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
     tp = ds.tag_pose
-    ids = sorted(ds.suite.tags.layout) if ds.suite.tags else [0, 1, 2]
+    bundles = ds.suite.tags.bundles if ds.suite.tags else ()
+    several = len(bundles) > 1  # then a pose's frame_id names its bundle
+    ids = [sorted(b.layout) for b in bundles] or [[0, 1, 2]]
     size = ds.suite.tags.size_m if ds.suite.tags else 0.412
     iu = np.triu_indices(6)
     has_cov = "cov_x_x" in tp
-    for row in tp.data:
+    b_of = bundle_column(tp)
+    dets: list = []
+    for i, row in enumerate(tp.data):
         t_ns = _ns(row[0], t0)
         cov = np.zeros((6, 6))
         if has_cov:
             cov[iu] = row[9:30]
             cov = cov + np.triu(cov, 1).T
         pwc = _pose_cov(w, row[1:4], row[4:8], cov)
+        b = int(b_of[i]) if int(b_of[i]) < len(ids) else 0
+        frame = bundles[b].name if several else "tag_bundle"
         w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
-                PWCS(header=w.header(t_ns, "tag_bundle", topics.tag_pose), pose=pwc), t_ns)
-        n = int(row[8])
-        dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([size]),
-                    pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
-                for k in range(n)]
-        w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
-                DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+                PWCS(header=w.header(t_ns, frame, topics.tag_pose), pose=pwc), t_ns)
+        dets += [Det(id=np.array([ids[b][k % len(ids[b])]], dtype=np.int32), size=np.array([size]),
+                     pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
+                 for k in range(int(row[8]))]
+        if i + 1 == len(tp) or tp.data[i + 1, 0] != row[0]:  # one detection array per frame, every bundle's tags
+            w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
+                    DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+            dets = []
 
 
 def _write_gnss(w, ds) -> None:

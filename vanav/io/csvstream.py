@@ -20,7 +20,7 @@ import numpy as np
 from vanav.errors import DataWarning, InputError
 from vanav.io.atomic import atomic_write
 from vanav.io.outputs import regular_file
-from vanav.streams import StreamSpec, Table, Fault, validate_rows
+from vanav.streams import StreamSpec, Table, Fault, out_of_order, validate_rows
 
 __all__ = ["read_stream", "write_stream", "StampClock"]
 
@@ -101,12 +101,12 @@ def read_stream(path: str | os.PathLike, spec: StreamSpec, imu_limits: tuple[flo
     else:
         data, rows = _parse_lines(name, raw, header, columns, take)
     if clock is not None:
-        _to_clock(name, spec, raw, end, take[0], data, rows, ns_column, clock)
+        _to_clock(name, spec, columns, raw, end, take[0], data, rows, ns_column, clock)
     del raw
     return validate_rows(spec, columns, data, rows, name, fault_source=path.name, imu_limits=imu_limits)
 
 
-def _to_clock(name, spec, raw, end, tcol, data, rows, ns_column, clock: StampClock) -> None:
+def _to_clock(name, spec, columns, raw, end, tcol, data, rows, ns_column, clock: StampClock) -> None:
     """Nanosecond stamps to seconds on the dataset's clock, in place (see :class:`StampClock`)."""
     t = data[:, 0]
     finite = t[np.isfinite(t)]
@@ -127,7 +127,8 @@ def _to_clock(name, spec, raw, end, tcol, data, rows, ns_column, clock: StampClo
     label = "t_ns" if ns_column else "t"
     stamps = exact if exact is not None else t
     step = np.diff(stamps)
-    back = np.flatnonzero(~(step > 0)) if stamps.size > 1 else np.zeros(0, int)
+    tie = data[:, columns.index(spec.tiebreak)] if spec.tiebreak in columns else None
+    back = out_of_order(step, tie) if stamps.size > 1 else np.zeros(0, int)
     if back.size and np.all(np.isfinite(stamps[back[0]:back[0] + 2])):
         i = int(back[0])
         what = "repeats" if step[i] == 0 else "goes backwards from"

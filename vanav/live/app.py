@@ -130,14 +130,14 @@ def _run_live(opts: LiveOptions, out, stop: threading.Event, held: dict) -> Live
     view = None
     if opts.foxglove:
         from vanav.live.view import LiveView
-        from vanav.models import TagBundleModel
+        from vanav.models import TagSite
 
         host, _, port = opts.foxglove.rpartition(":")
         try:
             port = int(port)
         except ValueError:
             raise InputError(f"--foxglove {opts.foxglove}: give HOST:PORT (e.g. 127.0.0.1:8765)") from None
-        view = LiveView(host or "127.0.0.1", port, tags=TagBundleModel.from_config(suite.tags, suite.camera)
+        view = LiveView(host or "127.0.0.1", port, tags=TagSite.from_config(suite.tags, suite.camera)
                         if suite.tags else None)
         print(f"vanav live: live view at {view.address} (open it in Foxglove: Open connection -> Foxglove WebSocket)",
               file=out)

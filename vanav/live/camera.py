@@ -91,7 +91,7 @@ class _StopOrOrphaned:
 
 def _work(source: str, suite_dict: dict, out, stop) -> None:
     """The worker process: detect and estimate the bundle pose of every frame, put
-    ``(stamp_ns or None, row, arrival_monotonic, counts)`` on ``out``."""
+    ``(stamp_ns or None, rows, arrival_monotonic, counts)`` on ``out`` (a row per bundle seen)."""
     from vanav.vision.frontend import detect_poses
 
     from vanav.live.worker import ignore_stop_signals
@@ -104,8 +104,8 @@ def _work(source: str, suite_dict: dict, out, stop) -> None:
             arrival = time.monotonic()
             t = 0.0 if stamp_ns is None else stamp_ns * 1e-9
             table, counts = detect_poses([(t, img, name)], suite)
-            row = table.data[0][1:] if len(table) else None
-            out.put((stamp_ns, row, arrival, counts.frames, counts.unreadable))
+            rows = [r[1:] for r in table.data]  # one bundle pose per bundle the frame sees
+            out.put((stamp_ns, rows, arrival, counts.frames, counts.unreadable))
     except InputError as exc:
         out.put(("error", str(exc)))
     out.put(("end", None))
@@ -147,10 +147,10 @@ class CameraWorker:
             if item[0] == "error":
                 self.error = item[1]
                 continue
-            stamp_ns, row, arrival, frames, unreadable = item
+            stamp_ns, rows, arrival, frames, unreadable = item
             self.counts["frames"] += frames
             self.counts["unreadable"] += unreadable
-            if row is not None:
+            for row in rows:
                 self.counts["poses"] += 1
                 self.on_pose(stamp_ns, np.asarray(row), arrival)
         self.ended.set()

@@ -40,7 +40,7 @@ from vanav.geometry import quat_to_rot, rot_to_euler
 from vanav.io.bagwrite import ros_covariances
 from vanav.io.rostypes import typestore
 from vanav.live._kernels import odometry_covariances
-from vanav.models import ImuModel, TagBundleModel
+from vanav.models import ImuModel, TagSite
 from vanav.streams import Table
 from vanav.suite import InitialStateConfig, Suite, save_suite
 
@@ -249,7 +249,7 @@ class LiveRuntime:
         self.gaps = 0  # IMU gaps longer than [imu] max_gap_s: the filter restarted after each
         self.sink_errors = 0
         self._warm_up()
-        self.tags = TagBundleModel.from_config(suite.tags, suite.camera) if suite.tags else None
+        self.tags = TagSite.from_config(suite.tags, suite.camera) if suite.tags else None
         self._lock = threading.Lock()
         self._closing = False
         self.sink = sink
@@ -579,7 +579,7 @@ class LiveRuntime:
             if not later:
                 return  # the IMU sample at the pose's time has not arrived yet
             k0 = later[0]
-            x0 = state_from_tag_pose(self.tags, row[0:3], row[3:7], self._buffer[k0][1])  # as offline
+            x0 = state_from_tag_pose(self.tags[_row_bundle(row)], row[0:3], row[3:7], self._buffer[k0][1])  # as offline
             self.init_source = "tag"
         if k0 is None:
             return
@@ -686,7 +686,7 @@ class LiveRuntime:
             return
         t = (stamp_ns - self.t0_us * 1000) / 1e9
         if self.rt is None:  # kept to start the filter from, and used once it has started
-            if self.tags is not None and self.tags.reject_reason(row[0:3], int(row[7])) is None:
+            if self.tags is not None and self.tags.reject_reason(row[0:3], int(row[7]), _row_bundle(row)) is None:
                 self._poses.append((t, row))
                 self._try_start()
             return
@@ -705,9 +705,10 @@ class LiveRuntime:
         if cov is not None:
             from vanav.streams import TAG_COV_COLUMNS
 
-            tab = Table(cols + TAG_COV_COLUMNS, np.array([[t, *row[0:8], *cov]]))
+            cols, vals = cols + TAG_COV_COLUMNS, [t, *row[0:8], *cov]
         else:
-            tab = Table(cols, np.array([[t, *row[0:8]]]))
+            vals = [t, *row[0:8]]
+        tab = Table(cols + ("bundle",), np.array([vals + [_row_bundle(row)]]))
         return self._build_aids(tag_pose=tab)
 
     def _build_aids(self, **streams):
@@ -901,3 +902,9 @@ class LiveRuntime:
                                np.sqrt(C[:, [3, 4, 5], [3, 4, 5]])])
         return Trajectory(t, x, sig, np.full(len(t), "live").astype(str), "mekf", C,
                           (self.t0_us or 0) * 1000)
+
+
+def _row_bundle(row) -> int:
+    """The bundle number of a live bundle-pose row (``tag_pose``'s columns after ``t``; the
+    ``bundle`` column, after the covariance, is absent for a suite of one bundle)."""
+    return int(row[29]) if len(row) >= 30 else 0

@@ -89,15 +89,15 @@ class LiveView:
         if self._tags is not None and not self._tags_sent:
             from vanav.geometry import rot_to_quat
 
-            qt = rot_to_quat(self._tags.R_tag_n)
             cubes = []
-            for tid, c in sorted(self._tags.layout.items()):
-                p = self._tags.R_tag_n @ np.asarray(c, dtype=float)
-                cubes.append(M.CubePrimitive(pose=M.Pose(position=M.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                                                         orientation=M.Quaternion(w=float(qt[0]), x=float(qt[1]),
-                                                                                  y=float(qt[2]), z=float(qt[3]))),
-                                             size=M.Vector3(x=self._tags.size_m, y=self._tags.size_m, z=0.02),
-                                             color=M.Color(r=1.0, g=0.2, b=0.2, a=0.9)))
+            for bundle in self._tags.bundles:
+                qt = rot_to_quat(bundle.R_tag_n)
+                orient = M.Quaternion(w=float(qt[0]), x=float(qt[1]), y=float(qt[2]), z=float(qt[3]))
+                for p in bundle.tag_positions_n().values():
+                    pos = M.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                    cubes.append(M.CubePrimitive(pose=M.Pose(position=pos, orientation=orient),
+                                                 size=M.Vector3(x=bundle.size_m, y=bundle.size_m, z=0.02),
+                                                 color=M.Color(r=1.0, g=0.2, b=0.2, a=0.9)))
             fg.log("/vanav/tags", M.SceneUpdate(entities=[M.SceneEntity(timestamp=ts, frame_id="ned", id="tags",
                                                                         cubes=cubes)]), log_time=ns)
             self._tags_sent = True

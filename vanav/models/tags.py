@@ -3,14 +3,17 @@
 Transforms are written ``T_a^b`` = pose of frame a in frame b, mapping a-coordinates into
 b-coordinates (``x_b = R_a^b x_a + t_a^b``). Frames:
 
-* ``n``: NED, origin at the centre of the reference tag;
-* ``tag``: the bundle frame of the fiducial front end (x right, y down, z into the wall,
-  as seen from the water), origin at the reference tag's centre;
+* ``n``: NED, origin at the centre of the reference tag (or the site origin);
+* ``tag``: a bundle frame of the fiducial front end (x right, y down, z into the wall,
+  as seen from the water), origin at the bundle's reference point;
 * ``cam``: the optical frame (x right, y down, z along the optical axis);
 * ``b``: the body frame (FRD).
 
-Eq. (1): ``T_b^n = T_tag^n T_cam^tag T_b^cam`` with ``T_tag^n = [R_z(-psi_off) R_x(pi/2), 0]``.
-The front end measures ``T_cam^tag`` (``tag_pose.csv``); ``T_b^cam`` comes from the suite.
+Eq. (1): ``T_b^n = T_tag^n T_cam^tag T_b^cam`` with ``T_tag^n = [R_z(-psi_off) R_x(pi/2), p_tag^n]``
+(the paper's single bundle has ``p_tag^n = 0``). The front end measures ``T_cam^tag``
+(``tag_pose.csv``); ``T_b^cam`` comes from the suite. A harbor with several tag regions has one
+:class:`TagBundleModel` per ``[[tags.bundle]]``, each with its own ``T_tag^n``, gathered in a
+:class:`TagSite`; a bundle pose names its bundle by its index in the suite.
 """
 
 from __future__ import annotations
@@ -21,16 +24,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vanav.geometry import rot_to_euler, rot_x, rot_z, skew, yaw_jacobian
+from vanav.geometry import quat_to_rot, rot_to_euler, rot_x, rot_z, skew, yaw_jacobian
 from vanav.models.aids import HeadingAid, PositionAid
 from vanav.suite import CameraConfig, TagsConfig
 
-__all__ = ["TagBundleModel", "TagPose", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
+__all__ = ["TagBundleModel", "TagSite", "TagPose", "bundle_column", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
 
 #: ``x_cam = P x_fwd``: a forward-looking (FRD-like) mount frame -> the optical frame.
 R_OPTICAL_FROM_FORWARD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
-TAG_REJECT_REASONS = ("too_few_tags", "too_far")
+TAG_REJECT_REASONS = ("too_few_tags", "too_far", "unknown_bundle")
 
 
 def _yaw_variance(R_bn: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -72,22 +75,33 @@ class TagBundleModel:
     sigma_pos_m: float = 0.1
     sigma_yaw_rad: float = math.radians(1.0)
     size_m: float = 0.412
+    p_tag_n: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the bundle frame's origin in NED
+    name: str = "bundle"
 
     @classmethod
-    def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None) -> "TagBundleModel":
+    def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None, bundle: int = 0) -> "TagBundleModel":
+        """The model of the suite's bundle number ``bundle`` (in ``[[tags.bundle]]`` order; the
+        one bundle of ``[tags] layout`` is number 0)."""
         camera = camera or CameraConfig()
         R_mount = camera.R_mount_to_body
+        region = tags.bundles[bundle]
         return cls(
-            psi_off=tags.psi_off_rad,
+            psi_off=region.psi_off_rad,
             t_b_cam=np.asarray(camera.t_b_cam_m, dtype=float),
             R_b_cam=R_OPTICAL_FROM_FORWARD @ R_mount.T,
             d_thres=tags.d_thres_m,
             min_tags=tags.min_tags,
-            layout=dict(tags.layout),
+            layout=dict(region.layout),
             sigma_pos_m=tags.sigma_pos_m,
             sigma_yaw_rad=tags.sigma_yaw_rad,
             size_m=tags.size_m,
+            p_tag_n=np.asarray(region.origin_n_m, dtype=float),
+            name=region.name,
         )
+
+    def tag_positions_n(self) -> dict[int, np.ndarray]:
+        """Each tag centre's NED position (id -> 3-vector)."""
+        return {i: self.R_tag_n @ np.asarray(c, dtype=float) + self.p_tag_n for i, c in sorted(self.layout.items())}
 
     # --- eq. (1) -------------------------------------------------------------------------
     @functools.cached_property
@@ -110,13 +124,13 @@ class TagBundleModel:
         R_cam_tag = np.asarray(R_cam_tag, dtype=float)
         R_bn = R_tn @ R_cam_tag @ self.R_b_cam
         t_tag = (R_cam_tag @ self.t_b_cam + np.asarray(t_cam_tag, dtype=float))[..., None]
-        return (R_tn @ t_tag)[..., 0], R_bn
+        return (R_tn @ t_tag)[..., 0] + self.p_tag_n, R_bn
 
     def camera_pose(self, p_n: np.ndarray, R_bn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inverse chain, ``T_cam^tag = (T_tag^n)^-1 T_b^n (T_b^cam)^-1`` -> ``(R_cam^tag, t_cam^tag)``."""
         R_nt = self.R_tag_n.T
         R_ct = R_nt @ R_bn @ self.R_b_cam.T
-        t_ct = R_nt @ np.asarray(p_n, dtype=float) - R_ct @ self.t_b_cam
+        t_ct = R_nt @ (np.asarray(p_n, dtype=float) - self.p_tag_n) - R_ct @ self.t_b_cam
         return R_ct, t_ct
 
     def body_pose_covariance(self, R_cam_tag: np.ndarray, cov_cam_tag: np.ndarray) -> np.ndarray:
@@ -191,3 +205,72 @@ class TagBundleModel:
         return [[PositionAid(p_n[i], pos_var[i], name="tag_position"),
                  HeadingAid(float(yaw[i]), float(yaw_var[i]), gradient=gradient, name="tag_heading")]
                 for i in range(n)]
+
+
+@dataclass(frozen=True)
+class TagSite:
+    """Every tag region of a suite: one :class:`TagBundleModel` per bundle, in the suite's order
+    (``tag_pose.csv``'s ``bundle`` column indexes it; without the column a pose is bundle 0).
+    Algorithm 1 applies to each bundle on its own."""
+
+    bundles: tuple
+
+    @classmethod
+    def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None) -> "TagSite":
+        return cls(tuple(TagBundleModel.from_config(tags, camera, i) for i in range(len(tags.bundles))))
+
+    def __len__(self) -> int:
+        return len(self.bundles)
+
+    def __getitem__(self, index: int) -> TagBundleModel:
+        return self.bundles[index]
+
+    def bundle(self, index) -> TagBundleModel | None:
+        """Bundle number ``index``, or ``None`` if the suite has no such bundle."""
+        i = int(index)
+        return self.bundles[i] if 0 <= i < len(self.bundles) and i == index else None
+
+    def index_of(self, name: str) -> int | None:
+        """The number of the bundle called ``name`` (``None``: no such bundle)."""
+        for i, b in enumerate(self.bundles):
+            if b.name == name:
+                return i
+        return None
+
+    def reject_reason(self, t_cam_tag: np.ndarray, n_tags: int, bundle: int = 0) -> str | None:
+        """Algorithm 1 for a pose of bundle number ``bundle``; ``"unknown_bundle"`` when the suite
+        has no such bundle."""
+        model = self.bundle(bundle)
+        if model is None:
+            return "unknown_bundle"
+        return model.reject_reason(t_cam_tag, n_tags)
+
+    def ids(self) -> set[int]:
+        return {i for b in self.bundles for i in b.layout}
+
+    def tag_points_n(self) -> np.ndarray:
+        """Every tag centre of every bundle in NED, ``(n, 3)``."""
+        return np.array([p for b in self.bundles for p in b.tag_positions_n().values()]).reshape(-1, 3)
+
+    def accepted(self, tp) -> np.ndarray:
+        """Algorithm 1's verdict on each row of a ``tag_pose`` table (True: accepted)."""
+        return np.array([self.reject_reason(r[1:4], int(r[8]), b) is None for r, b in zip(tp.data, bundle_column(tp))],
+                        dtype=bool)
+
+    def body_positions(self, tp) -> np.ndarray:
+        """The body position in NED of each row of a ``tag_pose`` table, ``(n, 3)`` (NaN for a row of
+        a bundle the suite does not have)."""
+        out = np.full((len(tp), 3), np.nan)
+        b_of = bundle_column(tp)
+        R_ct = quat_to_rot(tp[["qw", "qx", "qy", "qz"]] / np.linalg.norm(tp[["qw", "qx", "qy", "qz"]], axis=1)[:, None])
+        for b in np.unique(b_of):
+            model = self.bundle(b)
+            if model is not None:
+                m = b_of == b
+                out[m] = model.body_pose(R_ct[m], tp[["x", "y", "z"]][m])[0]
+        return out
+
+
+def bundle_column(tp) -> np.ndarray:
+    """The bundle number of each row of a ``tag_pose`` table (0 without a ``bundle`` column)."""
+    return tp["bundle"].astype(np.int64) if "bundle" in tp else np.zeros(len(tp), dtype=np.int64)

@@ -46,7 +46,7 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     ``with_tags`` overrides whether the tag-pose stream is kept (experiment 1 drops it)."""
     sc = get_scenario(scenario)
     base = get_scenario(sc.base)
-    suite = suite or simulation_suite()
+    suite = suite or simulation_suite(scenario)
     st = settings or SensorSettings()
     traj = trajectory(scenario, suite)
     rng_imu, rng_dvl, rng_cam, rng_rtk, rng_gnss, rng_init = np.random.default_rng(seed).spawn(6)

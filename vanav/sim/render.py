@@ -1,4 +1,4 @@
-"""Camera frames of the dockside tag bundle, rendered from the true camera pose.
+"""Camera frames of the dockside tag bundles, rendered from the true camera pose.
 
 The left ZED 2i camera of the suite (image size, pinhole intrinsics, radial-tangential
 distortion): each tag -- its 36h11 code from OpenCV's dictionary, the black square of side
@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vanav.io.atomic import atomic_write
-from vanav.models import TagBundleModel
+from vanav.models import TagSite
 from vanav.sim.scenarios import get_scenario, scenario_trajectory
 from vanav.vision.bundle import BundleLayout, tag_corners
 
@@ -44,13 +44,14 @@ class FrameRenderer:
     def __init__(self, suite, seed: int = 0, settings: RenderSettings | None = None):
         self.cam, self.tags = suite.camera, suite.tags
         self.st = settings or RenderSettings()
-        self.layout = BundleLayout.from_config(self.tags)
-        self.model = TagBundleModel.from_config(self.tags, self.cam)
+        self.layouts = [BundleLayout.from_config(self.tags, b) for b in range(len(self.tags.bundles))]
+        self.site = TagSite.from_config(self.tags, self.cam)
+        self.layout, self.model = self.layouts[0], self.site[0]
         self.W, self.H = (int(v) for v in self.cam.image_size)
         self.K = self.cam.K
         self.dist = np.asarray(self.cam.distortion, dtype=float)
         self.rng = np.random.default_rng(seed)
-        self._textures = {i: self._texture(i) for i in self.layout.ids}
+        self._textures = {i: self._texture(i) for lay in self.layouts for i in lay.ids}
         self._background = self._make_background()
         self._maps = None
         if np.any(self.dist != 0.0):
@@ -93,15 +94,23 @@ class FrameRenderer:
     # -- one frame -------------------------------------------------------------------------------
     def render(self, R_ct: np.ndarray, t_ct: np.ndarray, w_cam: np.ndarray | None = None,
                gain: float | None = None) -> np.ndarray:
-        """The frame seen by a camera at ``t_ct`` with orientation ``R_ct`` in the bundle frame
-        (``T_cam^tag``); ``w_cam`` its angular rate [rad/s] (motion blur)."""
-        st = self.st
+        """The frame seen by a camera at ``t_ct`` with orientation ``R_ct`` in the frame of bundle
+        0 (``T_cam^tag``); ``w_cam`` its angular rate [rad/s] (motion blur)."""
+        return self._render([(self.layout, R_ct, t_ct)], w_cam, gain)
+
+    def _render(self, views, w_cam, gain) -> np.ndarray:
+        """The frame with the tags of every ``(layout, R_ct, t_ct)`` of ``views`` drawn."""
         img = self._background.copy()
+        for layout, R_ct, t_ct in views:
+            self._draw_bundle(img, layout, R_ct, t_ct)
+        return self._finish(img, w_cam, gain)
+
+    def _draw_bundle(self, img, layout, R_ct, t_ct) -> None:
         R_tc = R_ct.T
         t_tc = -R_ct.T @ np.asarray(t_ct, dtype=float)
-        for tid, tex_full in self._textures.items():
-            c = self.layout.centres[tid]
-            quad = tag_corners(c, self.layout.size_m * 10.0 / 8.0)  # the white margin included
+        for tid, c in layout.centres.items():
+            tex_full = self._textures[tid]
+            quad = tag_corners(c, layout.size_m * 10.0 / 8.0)  # the white margin included
             cam_pts = quad @ R_tc.T + t_tc
             if np.any(cam_pts[:, 2] < 0.3):
                 continue
@@ -131,6 +140,10 @@ class FrameRenderer:
             region = img[y0:y1, x0:x1]
             shade = 0.85 + 0.15 * max(0.0, float(-(R_tc @ np.array([0.0, 0.0, 1.0]))[2]))
             region[:] = region * (1.0 - mask) + np.maximum(patch, 0.0) * shade * mask
+
+    def _finish(self, img, w_cam, gain) -> np.ndarray:
+        """Lens distortion, lighting, blur and noise."""
+        st = self.st
         if self._maps is not None:
             img = cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         g = gain if gain is not None else float(self.rng.uniform(*st.gain_range))
@@ -149,13 +162,13 @@ class FrameRenderer:
         return np.clip(img, 0, 255).astype(np.uint8)
 
     def frame_at(self, p_n: np.ndarray, R_bn: np.ndarray, w_b: np.ndarray | None = None, gain=None) -> np.ndarray:
-        """The frame for a body pose in NED (eq. (1) gives the camera pose)."""
-        R_ct, t_ct = self.model.camera_pose(p_n, R_bn)
+        """The frame for a body pose in NED, with every bundle of the suite in it (eq. (1) gives
+        the camera pose in each bundle's frame)."""
+        views = [(layout, *model.camera_pose(p_n, R_bn)) for layout, model in zip(self.layouts, self.site.bundles)]
         w_cam = None
         if w_b is not None:
-            R_cb = R_ct.T @ self.model.R_tag_n.T @ R_bn  # body -> camera
-            w_cam = R_cb @ np.asarray(w_b)
-        return self.render(R_ct, t_ct, w_cam, gain)
+            w_cam = self.model.R_b_cam @ np.asarray(w_b)  # body -> camera
+        return self._render(views, w_cam, gain)
 
 
 def mission_frames(scenario: str, suite, t_start: float = 0.0, t_end: float | None = None, seed: int = 0,

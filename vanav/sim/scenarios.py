@@ -39,6 +39,9 @@ class Scenario:
     # (t_start, t_end, probability) windows in which each beam alone loses lock (a dock wall, a
     # steep slope, aeration): the ping is then partial, the other beams still measure
     beam_loss: tuple[tuple[float, float, float], ...] = ()
+    # the harbor's tag regions when not the paper's one bundle ([[tags.bundle]] of the suite the
+    # simulator's sensors follow: simulation_suite(scenario))
+    bundles: tuple = ()
 
 
 def _dock_point(along_normal: float, along_quay: float) -> tuple[float, float]:
@@ -145,8 +148,48 @@ def _station_2h() -> HarborTrajectory:
     return HarborTrajectory(SmoothSteps(0.0, tuple(steps)), SmoothSteps(FACING), (n0, e0, 0.0), 7200.0, **_waves(4))
 
 
+#: the along-quay positions [m] of the three docks of ``harbor-tour`` (tags on the quay wall)
+HARBOR_DOCKS = (("dock-a", 0.0), ("dock-b", 159.7), ("dock-c", 336.5))
+
+
+def _harbor_bundles() -> tuple:
+    """Three docks on the quay, each with its own small bundle (irregular layouts, IDs unique
+    across the harbor): dock A three tags in a row, dock B three in an L, dock C four in a square."""
+    from vanav.suite import BundleConfig
+
+    layouts = (
+        {0: (0.0, 0.0, 0.0), 1: (1.0, 0.0, 0.0), 2: (2.0, 0.0, 0.0)},
+        {10: (0.0, 0.0, 0.0), 11: (1.2, 0.0, 0.0), 12: (0.0, -0.9, 0.0)},
+        {20: (0.0, 0.0, 0.0), 21: (1.0, 0.0, 0.0), 22: (0.0, -1.0, 0.0), 23: (1.0, -1.0, 0.0)},
+    )
+    out = []
+    for (name, along), layout in zip(HARBOR_DOCKS, layouts):
+        n, e = _dock_point(0.0, along)
+        out.append(BundleConfig(name, layout, 228.5, (n, e, 0.0)))
+    return tuple(out)
+
+
+def _harbor_tour() -> HarborTrajectory:
+    """Ten minutes: hold 12 m off dock A, reverse, transit 160 m along the quay at 1.5 m/s, face
+    and approach dock B, hold, on to dock C 177 m further, hold, and back to dock B."""
+    surge = [(22.0, 4.0, -0.5), (32.0, 4.0, 0.5), (40.0, 10.0, 1.5)]  # reverse 5 m, stop, off along the quay
+    heading = [(36.0, 12.0, math.radians(90.0))]
+    for t_arrive, t_leave in ((146.0, 200.0), (336.0, 390.0)):
+        surge += [(t_arrive, 8.0, -1.2), (t_arrive + 22.0, 6.0, -0.3),  # slow down, creep in, stop
+                  (t_leave, 4.0, -0.5), (t_leave + 10.0, 4.0, 0.5), (t_leave + 18.0, 10.0, 1.5)]
+        heading += [(t_arrive + 2.0, 12.0, math.radians(-90.0)), (t_leave + 14.0, 12.0, math.radians(90.0))]
+    heading[-1] = (404.0, 12.0, math.radians(-90.0))  # at dock C turn back towards dock B
+    surge += [(526.0, 8.0, -1.2), (548.0, 6.0, -0.3)]
+    heading.append((528.0, 12.0, math.radians(90.0)))
+    free = HarborTrajectory(SmoothSteps(0.0, tuple(surge)), SmoothSteps(FACING, tuple(heading)), (0.0, 0.0, 0.0),
+                            600.0, **_waves(5))
+    at = free.sample([10.0]).p[0]
+    n, e = _dock_point(-12.0, 1.0)  # 12 m off dock A's middle tag at 10 s
+    return dataclasses.replace(free, p0=(n - at[0], e - at[1], 0.0))
+
+
 MANOEUVRES = {"exp1-s1": _manoeuvre_s1, "exp1-s2": _manoeuvre_s2, "exp1-s3": _manoeuvre_s3, "station-2h": _station_2h,
-              "exp1-shoal": _manoeuvre_shoal}
+              "exp1-shoal": _manoeuvre_shoal, "harbor-tour": _harbor_tour}
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
@@ -166,6 +209,9 @@ SCENARIOS: dict[str, Scenario] = {
                  beam_loss=((20.0, 170.0, 0.15),)),
         Scenario("exp1-shoal", "Experiment 1 over a rock shoal: up and down a lane 25 m off the quay, whose steep "
                  "flanks lose single DVL beams (DVL + gyro, no tags)", "exp1-shoal", 180.0, False, (), 0.01),
+        Scenario("harbor-tour", "A whole harbor: 10 min along a quay with three docks 160-177 m apart, one tag bundle "
+                 "each; DVL dead reckoning between them, tag-aided at each dock", "harbor-tour", 600.0, True, (), 0.01,
+                 bundles=_harbor_bundles()),
         Scenario("station-2h", "2 h holding station 8 m off the tags in waves, a short creep every minute "
                  "(long live replays, memory)", "station-2h", 7200.0, True, (), 0.01),
     )
@@ -179,15 +225,20 @@ def get_scenario(name: str) -> Scenario:
         raise InputError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
 
 
-def simulation_suite() -> Suite:
-    """The suite the simulator's sensors follow: the paper's, with the IMU mounted at yaw = pi."""
+def simulation_suite(scenario: str | None = None) -> Suite:
+    """The suite the simulator's sensors follow: the paper's, with the IMU mounted at yaw = pi,
+    and the scenario's tag regions as ``[[tags.bundle]]`` when it has its own."""
     base = default_suite()
-    return base.replace(imu=dataclasses.replace(base.imu, rotation_rpy_deg=(0.0, 0.0, 180.0)))
+    suite = base.replace(imu=dataclasses.replace(base.imu, rotation_rpy_deg=(0.0, 0.0, 180.0)))
+    sc = get_scenario(scenario) if scenario is not None else None
+    if sc is not None and sc.bundles:
+        suite = suite.replace(tags=dataclasses.replace(suite.tags, bundle=sc.bundles))
+    return suite
 
 
 def scenario_trajectory(scenario: str, suite: Suite | None = None) -> HarborTrajectory:
     """The truth manoeuvre of a scenario (the full base manoeuvre: 180 s, two hours for ``station-2h``)."""
     sc = get_scenario(scenario)
-    suite = suite or simulation_suite()
+    suite = suite or simulation_suite(scenario)
     traj = MANOEUVRES[sc.base]()
     return dataclasses.replace(traj, g=float(gravity(suite.site.latitude_rad)))

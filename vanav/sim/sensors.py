@@ -28,7 +28,7 @@ import numpy as np
 from vanav.earth import ned_to_llh
 from vanav.geometry import euler_to_rot, quat_to_euler, rot_to_quat, so3_exp
 from vanav.streams import REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_COV_COLUMNS, Table
-from vanav.models import DvlModel, ImuModel, TagBundleModel, gauss_markov_step
+from vanav.models import DvlModel, ImuModel, TagBundleModel, TagSite, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory
 from vanav.suite import InitialStateConfig, Suite
@@ -275,9 +275,9 @@ def _bundle_cov(model: TagBundleModel, R_ct: np.ndarray, centres_cam: np.ndarray
 def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table | None:
     """Bundle poses ``T_cam^tag`` with ``n_tags`` and the covariance columns; ``None`` if never seen."""
     cam = suite.camera
-    model = TagBundleModel.from_config(suite.tags, cam)
-    ids = sorted(model.layout)
-    centres = np.array([model.layout[i] for i in ids])
+    site = TagSite.from_config(suite.tags, cam)
+    several = len(site) > 1  # then each row names its bundle
+    bundles = [(m, np.array([m.layout[i] for i in sorted(m.layout)])) for m in site.bundles]
     n = int(math.floor(duration * cam.rate_hz))
     t = (np.arange(n) + 0.5) / cam.rate_hz + rng.normal(0.0, st.cam_jitter_s, n)
     t = t[(t > 0) & (t < duration)]
@@ -287,32 +287,34 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
     for k in range(t.size):
         if any(a <= t[k] < b for a, b in sc.tag_dropouts) or rng.random() < st.cam_frame_drop:
             continue
-        R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
-        c = (centres - t_ct) @ R_ct  # tag centres in the camera frame (rows)
-        seen = []
-        for j in range(len(ids)):
-            x, y, z = c[j]
-            if z <= 0.5:
+        for b, (model, centres) in enumerate(bundles):
+            R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
+            c = (centres - t_ct) @ R_ct  # tag centres in the camera frame (rows)
+            seen = []
+            for j in range(len(centres)):
+                x, y, z = c[j]
+                if z <= 0.5:
+                    continue
+                if abs(math.atan2(x, z)) > 0.5 * cam.hfov_rad or abs(math.atan2(y, z)) > 0.5 * cam.vfov_rad:
+                    continue
+                ray = t_ct - centres[j]
+                if -ray[2] / np.linalg.norm(ray) < math.cos(st.tag_max_view_angle_rad):
+                    continue
+                d = float(np.linalg.norm(c[j]))
+                p_det = (1.0 - st.tag_miss) / (1.0 + math.exp((d - st.tag_range_50_m) / st.tag_range_width_m))
+                if rng.random() < p_det:
+                    seen.append(j)
+            if not seen:
                 continue
-            if abs(math.atan2(x, z)) > 0.5 * cam.hfov_rad or abs(math.atan2(y, z)) > 0.5 * cam.vfov_rad:
-                continue
-            ray = t_ct - centres[j]
-            if -ray[2] / np.linalg.norm(ray) < math.cos(st.tag_max_view_angle_rad):
-                continue
-            d = float(np.linalg.norm(c[j]))
-            p_det = (1.0 - st.tag_miss) / (1.0 + math.exp((d - st.tag_range_50_m) / st.tag_range_width_m))
-            if rng.random() < p_det:
-                seen.append(j)
-        if not seen:
-            continue
-        cov = _bundle_cov(model, R_ct, c[seen], model.size_m, cam.fx, st.pixel_sigma)
-        e = rng.multivariate_normal(np.zeros(6), cov)
-        t_meas = t_ct + e[:3]
-        q_meas = rot_to_quat(R_ct @ so3_exp(e[3:]))
-        rows.append(np.concatenate([[t[k]], t_meas, q_meas, [len(seen)], cov[iu]]))
+            cov = _bundle_cov(model, R_ct, c[seen], model.size_m, cam.fx, st.pixel_sigma)
+            e = rng.multivariate_normal(np.zeros(6), cov)
+            t_meas = t_ct + e[:3]
+            q_meas = rot_to_quat(R_ct @ so3_exp(e[3:]))
+            rows.append(np.concatenate([[t[k]], t_meas, q_meas, [len(seen)], cov[iu], [b] if several else []]))
     if not rows:
         return None
-    return Table(("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS, np.array(rows))
+    columns = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS + (("bundle",) if several else ())
+    return Table(columns, np.array(rows))
 
 
 def simulate_rtk(traj, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:

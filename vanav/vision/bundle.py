@@ -46,8 +46,10 @@ class BundleLayout:
     centres: dict
 
     @classmethod
-    def from_config(cls, tags) -> "BundleLayout":
-        return cls(float(tags.size_m), {int(k): np.asarray(v, dtype=float) for k, v in tags.layout.items()})
+    def from_config(cls, tags, bundle: int = 0) -> "BundleLayout":
+        """The layout of the suite's bundle number ``bundle`` (``[tags]``'s ``bundles`` order)."""
+        layout = tags.bundles[bundle].layout
+        return cls(float(tags.size_m), {int(k): np.asarray(v, dtype=float) for k, v in layout.items()})
 
     @property
     def ids(self) -> set:

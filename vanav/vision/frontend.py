@@ -29,7 +29,7 @@ from tqdm import tqdm
 from vanav.errors import InputError
 from vanav.io import is_bag
 from vanav.streams import TAG_COV_COLUMNS, Table
-from vanav.models import TagBundleModel
+from vanav.models import TagSite
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import TagDetector
 
@@ -170,13 +170,15 @@ def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_t
 
 
 def detect_poses(frames, suite, progress: bool = False, total: int | None = None) -> tuple[Table, DetectCounts]:
-    """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame and the counts."""
+    """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame and the counts: one
+    row per bundle a frame sees (with a ``bundle`` column when the suite has several)."""
     if suite.tags is None or suite.camera is None:
         raise InputError("vanav detect: the suite needs [camera] (intrinsics) and [tags] (bundle layout)")
     cam, tags = suite.camera, suite.tags
-    layout = BundleLayout.from_config(tags)
-    model = TagBundleModel.from_config(tags, cam)
-    det = TagDetector(ids=layout.ids)
+    layouts = [BundleLayout.from_config(tags, b) for b in range(len(tags.bundles))]
+    site = TagSite.from_config(tags, cam)
+    several = len(layouts) > 1  # then each row names its bundle
+    det = TagDetector(ids=tags.all_ids)
     K, dist = cam.K, np.asarray(cam.distortion, dtype=float)
     sigma, tag_sigma = cam.pixel_sigma, cam.tag_sigma_px
     counts = DetectCounts(rejected={"too_few_tags": 0, "too_far": 0, "no_pose": 0})
@@ -212,21 +214,26 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
             continue
         counts.with_tags += 1
         counts.detections += len(dets)
-        pose = estimate_bundle_pose(dets, layout, K, dist, sigma, tag_sigma)
-        if pose is None:
-            counts.rejected["no_pose"] += 1
-            continue
-        counts.poses += 1
-        why = model.reject_reason(pose.t, pose.n_tags)
-        if why:
-            counts.rejected[why] += 1
-        else:
-            counts.accepted += 1
-        rows.append(np.concatenate([[t], pose.t, pose.q, [pose.n_tags], pose.cov[iu]]))
+        for b, layout in enumerate(layouts):  # Algorithm 1 per bundle: a frame may see several
+            mine = [d for d in dets if d.id in layout.centres]
+            if not mine:
+                continue
+            pose = estimate_bundle_pose(mine, layout, K, dist, sigma, tag_sigma)
+            if pose is None:
+                counts.rejected["no_pose"] += 1
+                continue
+            counts.poses += 1
+            why = site[b].reject_reason(pose.t, pose.n_tags)
+            if why:
+                counts.rejected[why] += 1
+            else:
+                counts.accepted += 1
+            rows.append(np.concatenate([[t], pose.t, pose.q, [pose.n_tags], pose.cov[iu], [b] if several else []]))
     if bar is not None:
         bar.close()
-    data = np.array(rows) if rows else np.zeros((0, len(TAG_POSE_COLUMNS)))
-    return Table(TAG_POSE_COLUMNS, data), counts
+    columns = TAG_POSE_COLUMNS + (("bundle",) if several else ())
+    data = np.array(rows) if rows else np.zeros((0, len(columns)))
+    return Table(columns, data), counts
 
 
 def count_frames(path) -> int | None:

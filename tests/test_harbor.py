@@ -1,0 +1,250 @@
+"""Several tag regions (``[[tags.bundle]]``): the suite, eq. (1) per bundle against an analytic
+case, the dataset and bag formats, detection of two bundles in one frame, and the whole-harbor
+mission ``harbor-tour`` against its error and drift goals."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import numpy as np
+import pytest
+
+import vanav
+from vanav.cli import main
+from vanav.errors import InputError
+from vanav.evaluate import dock_metrics
+from vanav.geometry import euler_to_rot, quat_to_rot
+from vanav.measurements import collect_measurements, tag_model
+from vanav.models import TagBundleModel, TagSite
+from vanav.streams import Table
+from vanav.suite import BundleConfig, load_suite, save_suite
+
+TWO_DOCKS = """
+[tags]
+psi_off_deg = 228.5
+[[tags.bundle]]
+name = "north"
+layout = { "0" = [0, 0, 0], "1" = [1, 0, 0] }
+[[tags.bundle]]
+name = "east"
+psi_off_deg = 90.0
+origin_n_m = [100.0, 50.0, 0.0]
+layout = { "7" = [0, 0, 0], "8" = [0.8, 0, 0], "9" = [0, -0.7, 0] }
+"""
+
+
+def _suite(tmp_path, text=TWO_DOCKS):
+    path = tmp_path / "suite.toml"
+    path.write_text(text)
+    return load_suite(path)
+
+
+def test_bundles_are_read_written_back_and_the_single_layout_still_works(tmp_path):
+    s = _suite(tmp_path)
+    north, east = s.tags.bundles
+    assert (north.name, north.psi_off_deg, north.origin_n_m) == ("north", 228.5, (0.0, 0.0, 0.0))
+    assert (east.name, east.psi_off_deg, east.origin_n_m) == ("east", 90.0, (100.0, 50.0, 0.0))
+    assert east.layout == {7: (0.0, 0.0, 0.0), 8: (0.8, 0.0, 0.0), 9: (0.0, -0.7, 0.0)}
+    assert s.tags.all_ids == {0, 1, 7, 8, 9}
+    save_suite(s, tmp_path / "again.toml")
+    assert load_suite(tmp_path / "again.toml").tags == s.tags
+    one = vanav.default_suite().tags  # today's single-bundle suite: one bundle at the NED origin
+    (b,) = one.bundles
+    assert b.layout == one.layout and b.origin_n_m == (0.0, 0.0, 0.0) and b.psi_off_deg == one.psi_off_deg
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[[tags.bundle]]\nname = "a"\nlayout = { "0" = [0, 0, 0], "1" = [1, 0, 0] }\n'
+     '[[tags.bundle]]\nname = "b"\nlayout = { "1" = [0, 0, 0], "2" = [1, 0, 0] }\n',
+     "'b' layout: tag id 1 is also in bundle 'a'"),
+    ('[[tags.bundle]]\nname = "a"\nlayout = { "0" = [0, 0, 0] }\n', "'a' layout: 1 tag; a bundle needs at least two"),
+    ('[tags]\n[tags.layout]\n"0" = [0, 0, 0]\n[[tags.bundle]]\nname = "a"\nlayout = { "3" = [0, 0, 0], "4" = [1, 0, 0] }\n',
+     "[tags] layout: give the tags either"),
+    ('[[tags.bundle]]\nlayout = { "3" = [0, 0, 0], "4" = [1, 0, 0] }\n', "#1: no name"),
+    ('[[tags.bundle]]\nname = "a"\norigin = [0, 0, 0]\nlayout = { "3" = [0, 0, 0], "4" = [1, 0, 0] }\n',
+     "unknown key 'origin' (did you mean origin_n_m?)"),
+    ('[[tags.bundle]]\nname = "a"\norigin_n_m = [0, 0]\nlayout = { "3" = [0, 0, 0], "4" = [1, 0, 0] }\n',
+     "origin_n_m: expected a list of 3 numbers"),
+])
+def test_a_bad_bundle_stops_with_one_line_naming_the_key(tmp_path, capsys, text, message):
+    with pytest.raises(InputError, match=re.escape(message)):
+        _suite(tmp_path, text)
+    ds = tmp_path / "mission"
+    vanav.simulate("exp1-s1", seed=0).between(0.0, 5.0).save(ds)
+    (tmp_path / "bad.toml").write_text(text)
+    assert main(["run", str(ds), "--suite", str(tmp_path / "bad.toml"), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "bad.toml" in err[0]
+
+
+def test_eq1_per_bundle_against_an_analytic_case(tmp_path):
+    """Bundle "east": wall at psi_off = 90 deg (its z axis, into the wall, points south), origin at
+    (100, 50, 0). A level vehicle 5 m north of the origin heading south looks straight at it: the
+    camera's axes are the bundle's, and ``t_b^cam`` (the body origin in camera coordinates,
+    ``[0.06, 0.3115, 0.033]``) puts the camera at ``(0, 0, -5) - t_b^cam`` in the bundle frame."""
+    s = _suite(tmp_path)
+    site = TagSite.from_config(s.tags, s.camera)
+    east = site[1]
+    assert math.isclose(east.facing_yaw, math.pi) or math.isclose(east.facing_yaw, -math.pi)
+    R_bn = euler_to_rot(0.0, 0.0, math.pi)
+    p_n = np.array([105.0, 50.0, 0.0])
+    R_ct, t_ct = east.camera_pose(p_n, R_bn)
+    np.testing.assert_allclose(R_ct, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(t_ct, [-0.06, -0.3115, -5.033], atol=1e-12)
+    p_back, R_back = east.body_pose(R_ct, t_ct)
+    np.testing.assert_allclose(p_back, p_n, atol=1e-12)
+    np.testing.assert_allclose(R_back, R_bn, atol=1e-12)
+    # tag 8 sits 0.8 m to the right of the origin as seen from the water: facing south, right is west
+    np.testing.assert_allclose(east.tag_positions_n()[8], [100.0, 49.2, 0.0], atol=1e-12)
+    # the same pose of bundle "north" is another place: the bundle decides
+    assert np.linalg.norm(site[0].body_pose(R_ct, t_ct)[0] - p_n) > 50.0
+    assert site.reject_reason(t_ct, 2, 2) == "unknown_bundle" and site.reject_reason(t_ct, 2, 1) is None
+
+
+def _two_bundle_dataset(tmp_path):
+    """A slice of harbor-tour with, at some frames, a second pose of another bundle at the same
+    stamp (a frame that sees two docks)."""
+    ds = vanav.simulate("harbor-tour", seed=1).between(150.0, 175.0)
+    tp = ds.tag_pose
+    col = tp.columns.index("bundle")
+    extra = tp.data[::5].copy()
+    extra[:, col] = 2  # the same camera pose, read as one of dock C
+    data = np.vstack([tp.data, extra])
+    data = data[np.lexsort((data[:, col], data[:, 0]))]
+    return dataclasses.replace(ds, tag_pose=Table(tp.columns, data))
+
+
+@pytest.mark.parametrize("fmt", ["dir", "bag1", "mcap"])
+def test_poses_of_several_bundles_in_one_frame_survive_the_dataset_and_the_bags(tmp_path, fmt):
+    ds = _two_bundle_dataset(tmp_path)
+    tp = ds.tag_pose
+    assert np.any(np.diff(tp.t) == 0)  # repeated stamps: one per bundle
+    if fmt == "dir":
+        ds.save(tmp_path / "d")
+        back = vanav.load(tmp_path / "d")
+    else:
+        from vanav.io.bagwrite import write_bag
+
+        path = tmp_path / ("m.bag" if fmt == "bag1" else "m.mcap")
+        write_bag(ds, path, fmt)
+        back = vanav.load(path, suite=ds.suite)
+    got = back.tag_pose
+    assert got is not None and len(got) == len(tp)
+    np.testing.assert_array_equal(got["bundle"], tp["bundle"])
+    np.testing.assert_allclose(got[["x", "y", "z"]], tp[["x", "y", "z"]], atol=1e-9)
+    if fmt != "dir":  # the bag's tag counts are those of each bundle's IDs among the frame's detections
+        np.testing.assert_array_equal(got["n_tags"], tp["n_tags"])
+
+
+def test_a_repeated_stamp_of_one_bundle_and_an_unknown_bundle(tmp_path):
+    ds = _two_bundle_dataset(tmp_path)
+    ds.save(tmp_path / "d")
+    lines = (tmp_path / "d" / "tag_pose.csv").read_text().splitlines()
+    lines.insert(3, lines[2])  # the same stamp and bundle twice
+    (tmp_path / "d" / "tag_pose.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=r"tag_pose.csv: line 4, column 't': .* repeats"):
+        vanav.load(tmp_path / "d")
+    # poses of a bundle the suite does not have: counted, not used, the others unaffected
+    tp = ds.tag_pose
+    data = tp.data.copy()
+    data[:10, tp.columns.index("bundle")] = 7
+    bad = dataclasses.replace(ds, tag_pose=Table(tp.columns, data))
+    items, counts, _ = collect_measurements(bad, ("tags",))
+    assert counts["tags"].rejected["unknown_bundle"] == 10
+    acc = tag_model(ds).accepted(tp)
+    assert len(items) == 2 * (acc.sum() - acc[:10].sum())  # a position and a heading aid per pose
+
+
+def test_a_frame_that_sees_two_bundles_gives_two_poses(tmp_path):
+    from vanav.sim.render import FrameRenderer
+    from vanav.vision.frontend import detect_poses
+
+    base = vanav.default_suite()
+    b0 = BundleConfig("left", {0: (0.0, 0.0, 0.0), 1: (1.0, 0.0, 0.0), 2: (0.0, -0.8, 0.0)}, 228.5, (0.0, 0.0, 0.0))
+    model0 = TagBundleModel.from_config(dataclasses.replace(base.tags, bundle=(b0,)), base.camera)
+    # a second bundle 2.5 m to the right along the same wall, with its own frame (origin there)
+    right = model0.R_tag_n @ np.array([2.5, 0.0, 0.0])
+    b1 = BundleConfig("right", {5: (0.0, 0.0, 0.0), 6: (0.9, 0.0, 0.0), 7: (0.9, -0.8, 0.0)}, 228.5,
+                      tuple(map(float, right)))
+    suite = base.replace(tags=dataclasses.replace(base.tags, bundle=(b0, b1)))
+    site = TagSite.from_config(suite.tags, suite.camera)
+    R_bn = euler_to_rot(0.0, 0.0, site[0].facing_yaw)
+    p_n = site[0].body_pose(np.eye(3), np.array([1.5, 0.2, -5.0]))[0]  # 5 m off, between the two bundles
+    frame = FrameRenderer(suite, seed=2).frame_at(p_n, R_bn)
+    table, counts = detect_poses([(0.0, frame, "both")], suite)
+    assert len(table) == 2 and list(table["bundle"]) == [0, 1] and counts.accepted == 2
+    for row in table.data:
+        b = int(row[-1])
+        p, R = site[b].body_pose(quat_to_rot(row[4:8]), row[1:4])
+        assert np.linalg.norm(p - p_n) < 0.1, (b, p - p_n)  # the bound of the front end's tests at 6 m
+        other = site[1 - b].body_pose(quat_to_rot(row[4:8]), row[1:4])[0]
+        assert np.linalg.norm(other - p_n) > 2.0  # read in the other bundle's frame it would be 2.5 m off
+
+
+@pytest.fixture(scope="module")
+def tour():
+    return vanav.simulate("harbor-tour", seed=0)
+
+
+def test_harbor_tour_has_three_docks_and_every_one_aids(tour):
+    site = tag_model(tour)
+    assert [b.name for b in site.bundles] == ["dock-a", "dock-b", "dock-c"]
+    docks = [b.tag_positions_n()[min(b.layout)] for b in site.bundles]
+    gaps = [np.linalg.norm(docks[i + 1] - docks[i]) for i in range(2)]
+    assert all(100.0 <= g <= 200.0 for g in gaps), gaps
+    assert tour.duration == pytest.approx(600.0, abs=0.1)
+    items, counts, _ = collect_measurements(tour, ("tags",))
+    t_acc = np.array([t for t, _ in items])
+    rows = tour.tag_pose
+    acc = site.accepted(rows)
+    assert counts["tags"].total == len(rows)
+    for b in range(3):  # accepted poses of every dock, each mapped to where the vehicle truly was
+        m = acc & (rows["bundle"] == b)
+        assert m.sum() > 100
+        p = site.body_positions(rows.mask(m))
+        k = np.searchsorted(tour.truth.t, rows.t[m]).clip(0, len(tour.truth) - 1)
+        err = np.linalg.norm(p[:, :2] - tour.truth[["n", "e"]][k], axis=1)
+        assert np.median(err) < 0.1, (b, np.median(err))
+    assert t_acc.size == 2 * acc.sum()
+
+
+def test_harbor_tour_mekf_is_within_dnv_near_every_dock_and_drifts_little_between(tour):
+    tr = vanav.run(tour, "mekf")
+    rep = vanav.evaluate(tr, tour.truth)
+    m = dock_metrics(rep, tour.truth, tag_model(tour))
+    assert m["near_p95_m"] < 0.2, m  # goal: under DNV's 1 m at 95 %
+    assert all(v < 1.0 for v in m["near_p95_by_bundle"].values()), m  # each dock, arrivals included
+    legs = [(leg["from"], leg["to"]) for leg in m["legs"]]
+    assert legs == [("dock-a", "dock-b"), ("dock-b", "dock-c"), ("dock-c", "dock-b")], legs
+    for leg in m["legs"]:
+        assert 120.0 < leg["distance_m"] < 200.0 and leg["drift_pct"] < 1.0, leg
+    assert 3.0 < rep.metrics["nees_mean"] < 9.0 and rep.metrics["hpl_exceeded"] < 0.07, rep.metrics
+
+
+@pytest.mark.slow
+def test_harbor_tour_batch_smoother_uses_every_dock(tour):
+    ds = tour.between(0.0, 230.0)  # docks A and B
+    tr = vanav.run(ds, "batch")
+    rep = vanav.evaluate(tr, ds.truth)
+    m = dock_metrics(rep, ds.truth, tag_model(ds))
+    assert m["near_p95_by_bundle"]["dock-a"] < 0.1 and m["near_p95_by_bundle"]["dock-b"] < 0.1, m
+    assert 2.0 < rep.metrics["nees_mean"] < 10.0, rep.metrics
+
+
+def test_a_bag_pose_whose_frame_names_no_bundle_is_skipped_and_counted(tmp_path):
+    from vanav.io.bagwrite import write_bag
+
+    ds = _two_bundle_dataset(tmp_path)
+    path = write_bag(ds, tmp_path / "m.mcap", "mcap")
+    b = list(ds.suite.tags.bundles)
+    b[2] = dataclasses.replace(b[2], name="dock-z")  # the suite calls dock C otherwise
+    suite = ds.suite.replace(tags=dataclasses.replace(ds.suite.tags, bundle=tuple(b)))
+    with pytest.warns(vanav.DataWarning, match=r"frame_id that names no \[\[tags.bundle\]\] \('dock-c'\)"):
+        back = vanav.load(path, suite=suite)
+    n_c = int(np.sum(ds.tag_pose["bundle"] == 2))
+    assert n_c > 0 and len(back.tag_pose) == len(ds.tag_pose) - n_c
+    assert not np.any(back.tag_pose["bundle"] == 2)
+    (fault,) = [f for f in back.faults if "names no" in f.reason]
+    assert len(fault.lines) == n_c
