@@ -36,10 +36,12 @@ DVL always fused, and the fixed-lag smoother: pings lost, RMSE, drift, NEES, NIS
     python benchmarks/bench_scenarios.py --beams --seeds 10
 
 ``--harbor``: the whole-harbor mission ``harbor-tour`` (three docks 160-177 m apart along a quay,
-one tag bundle each, ``[[tags.bundle]]``), every backend, several seeds on Dask: the 95th
-percentile of the horizontal error while within 20 m of any bundle (goal: under DNV's 1 m), and
-for each leg between docks its length, the largest error on it and that error per distance.
-Writes ``harbor-tour-errors.png`` (seed 0).
+one tag bundle each, ``[[tags.bundle]]``; a bow and a stern camera, ``[[camera]]``), every
+backend and the MEKF with the bow camera alone, several seeds on Dask: the 95th percentile of
+the horizontal error while within 20 m of any bundle (goal: under DNV's 1 m), for each leg
+between docks its length, the largest error on it and that error per distance, and the largest
+error while leaving the last dock bow first (its tags behind the vehicle). Writes
+``harbor-tour-errors.png`` (seed 0).
 
     python benchmarks/bench_scenarios.py --harbor --seeds 10
 """
@@ -272,7 +274,10 @@ def beams(seeds: int) -> None:
 
 
 def _harbor_task(seed: int, backend: str) -> dict:
+    import dataclasses
     import warnings
+
+    import numpy as np
 
     import vanav
     from vanav.evaluate import dock_metrics
@@ -280,10 +285,14 @@ def _harbor_task(seed: int, backend: str) -> dict:
 
     warnings.simplefilter("ignore")
     ds = vanav.simulate("harbor-tour", seed=seed)
-    tr = vanav.run(ds, backend)
+    if backend == "mekf-bow":  # the bow camera alone, as the paper's vehicle
+        ds = dataclasses.replace(ds, tag_pose=ds.tag_pose.mask(ds.tag_pose["camera"] == 0))
+    tr = vanav.run(ds, backend.split("-bow")[0])
     rep = vanav.evaluate(tr, ds.truth)
     c = tr.stats.streams.get("tags")
+    late = rep.t > 585.0  # leaving dock B bow first: its tags behind, in the stern camera's view
     return {"metrics": rep.metrics, "docks": dock_metrics(rep, ds.truth, tag_model(ds)),
+            "leaving_max_m": float(np.max(rep.e_p[late])),
             "tag_rejected": dict(c.rejected) if c else {}, "tag_total": c.total if c else 0,
             "figure": (tr, rep) if seed == 0 else None}
 
@@ -291,13 +300,13 @@ def _harbor_task(seed: int, backend: str) -> dict:
 def harbor(seeds: int, out: Path) -> None:
     from vanav.sweep import run_tasks
 
-    backends = ("mekf", "fixed-lag", "batch")
+    backends = ("mekf", "mekf-bow", "fixed-lag", "batch")
     args = [(seed, be) for be in backends for seed in range(seeds)]
     res = run_tasks(_harbor_task, args, progress=True, desc="missions")
     print(f"harbor-tour (10 min, three docks), mean over {seeds} seeds (worst seed in brackets)")
     print("| backend | p95 e_p within 20 m of a bundle [m] | RMSE e_p [m] | mean NEES | hpl95_m exceeded | "
-          "leg A->B: max e_p [m] (drift %) | leg B->C | leg C->B |")
-    print("|---|---|---|---|---|---|---|---|")
+          "leg A->B: max e_p [m] (drift %) | leg B->C | leg C->B | leaving B: max e_p [m] |")
+    print("|---|---|---|---|---|---|---|---|---|")
     figs = {}
     for be in backends:
         rs = [r for a, r in zip(args, res) if a[1] == be]
@@ -308,9 +317,11 @@ def harbor(seeds: int, out: Path) -> None:
             e = np.array([r["docks"]["legs"][j]["max_error_m"] if len(r["docks"]["legs"]) > j else np.nan for r in rs])
             d = np.array([r["docks"]["legs"][j]["drift_pct"] if len(r["docks"]["legs"]) > j else np.nan for r in rs])
             legs.append(f"{np.nanmean(e):.3f} ({np.nanmean(d):.2f} %)")
+        leaving = np.array([r["leaving_max_m"] for r in rs])
         print(f"| {be} | {near.mean():.3f} ({near.max():.3f}) | {m['pos_rmse_m'].mean():.3f} | {m['nees_mean'].mean():.2f} | "
-              f"{100 * m['hpl_exceeded'].mean():.1f} % | " + " | ".join(legs) + " |")
-        figs[be] = next(r["figure"] for a, r in zip(args, res) if a[1] == be and a[0] == 0) if seeds else None
+              f"{100 * m['hpl_exceeded'].mean():.1f} % | " + " | ".join(legs) + f" | {leaving.mean():.3f} |")
+        if be != "mekf-bow":
+            figs[be] = next(r["figure"] for a, r in zip(args, res) if a[1] == be and a[0] == 0) if seeds else None
     r0 = res[0]
     print("legs (seed 0): " + "; ".join(f"{leg['from']} -> {leg['to']} {leg['distance_m']:.0f} m" for leg in r0["docks"]["legs"]))
     print(f"tag poses (seed 0): {r0['tag_total']}, rejected {r0['tag_rejected']}")

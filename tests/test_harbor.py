@@ -248,3 +248,113 @@ def test_a_bag_pose_whose_frame_names_no_bundle_is_skipped_and_counted(tmp_path)
     assert not np.any(back.tag_pose["bundle"] == 2)
     (fault,) = [f for f in back.faults if "names no" in f.reason]
     assert len(fault.lines) == n_c
+
+
+# -- several cameras ------------------------------------------------------------------------------------
+TWO_CAMERAS = """
+[[camera]]
+name = "bow"
+fx = 773.0
+fy = 773.0
+cx = 1104.0
+cy = 621.0
+[[camera]]
+name = "stern"
+fx = 640.0
+fy = 640.0
+cx = 640.0
+cy = 360.0
+image_size = [1280, 720]
+rotation_rpy_deg = [0.0, 0.0, 180.0]
+t_b_cam_m = [0.0, 0.3, -1.0]
+"""
+
+
+def test_cameras_are_read_written_back_and_a_camera_without_intrinsics_stops(tmp_path, capsys):
+    s = _suite(tmp_path, TWO_CAMERAS)
+    assert [c.name for c in s.cameras] == ["bow", "stern"] and s.camera.name == "bow"
+    assert s.camera_topics(1) == ("/stern/image_rect_gray", "/stern/apriltag_bundle_pose", "/stern/tag_detections")
+    save_suite(s, tmp_path / "again.toml")
+    assert load_suite(tmp_path / "again.toml").cameras == s.cameras
+    bad = TWO_CAMERAS.replace("fx = 640.0\nfy = 640.0\n", "")
+    with pytest.raises(InputError, match=r"\[\[camera\]\] #2 'stern': no fx, fy \(each camera needs its intrinsics"):
+        _suite(tmp_path, bad)
+    with pytest.raises(InputError, match=r"\[\[camera\]\] #2 'bow' name: 'bow' is the name of another camera"):
+        _suite(tmp_path, TWO_CAMERAS.replace('"stern"', '"bow"'))
+
+
+def test_eq1_through_a_stern_camera_against_an_analytic_case(tmp_path):
+    """A vehicle 6 m off the reference bundle with its stern to the wall: the aft camera's axes are
+    the bundle's, and it sits 1 m nearer the wall and 0.3 m above the vehicle centre."""
+    s = _suite(tmp_path, TWO_DOCKS + TWO_CAMERAS)
+    site = TagSite.from_suite(s)
+    stern, bow = site.bundle(0, 1), site.bundle(0, 0)
+    R_bn = euler_to_rot(0.0, 0.0, bow.facing_yaw + math.pi)
+    p_n = bow.R_tag_n @ np.array([0.0, 0.0, -6.0])
+    R_ct, t_ct = stern.camera_pose(p_n, R_bn)
+    np.testing.assert_allclose(R_ct, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(t_ct, [0.0, -0.3, -5.0], atol=1e-12)
+    np.testing.assert_allclose(stern.body_pose(R_ct, t_ct)[0], p_n, atol=1e-12)
+    assert site.reject_reason(t_ct, 2, 0, 1) is None and site.reject_reason(t_ct, 2, 0, 2) == "unknown_camera"
+
+
+@pytest.mark.parametrize("fmt", ["dir", "bag2"])
+def test_poses_of_two_cameras_survive_the_dataset_and_the_bags(tmp_path, fmt, tour):
+    ds = tour.between(555.0, 600.0)  # leaving dock B: the bow camera, then the stern camera
+    tp = ds.tag_pose
+    assert set(np.unique(tp["camera"])) == {0, 1}
+    if fmt == "dir":
+        ds.save(tmp_path / "d")
+        back = vanav.load(tmp_path / "d")
+    else:
+        from vanav.io.bagwrite import write_bag
+
+        back = vanav.load(write_bag(ds, tmp_path / "m", fmt), suite=ds.suite)
+    got = back.tag_pose
+    np.testing.assert_array_equal(got[["camera", "bundle", "n_tags"]], tp[["camera", "bundle", "n_tags"]])
+    np.testing.assert_allclose(got[["x", "y", "z", "qw"]], tp[["x", "y", "z", "qw"]], atol=1e-9)
+
+
+def test_the_stern_camera_keeps_the_tags_in_view_when_leaving_a_dock_bow_first(tour):
+    site = tag_model(tour)
+    tp = tour.tag_pose
+    acc = site.accepted(tp)
+    late = tp.t > 582.0  # turned, the stern to dock B, leaving at 1 m/s
+    assert not np.any(acc & late & (tp["camera"] == 0))  # the bow camera sees nothing of it
+    assert np.sum(acc & late & (tp["camera"] == 1)) > 100
+    both = vanav.run(tour.between(500.0, 600.0))
+    bow = vanav.run(dataclasses.replace(tour, tag_pose=tp.mask(tp["camera"] == 0)).between(500.0, 600.0))
+    e_both = vanav.evaluate(both, tour.truth)
+    e_bow = vanav.evaluate(bow, tour.truth)
+    k = e_both.t > 585.0
+    assert np.max(e_both.e_p[k]) < 0.05 and np.max(e_both.e_p[k]) < 0.7 * np.max(e_bow.e_p[k]), (
+        np.max(e_both.e_p[k]), np.max(e_bow.e_p[k]))
+    assert 2.0 < e_both.metrics["nees_mean"] < 10.0
+
+
+def test_detect_through_the_stern_camera(tmp_path, tour, capsys):
+    from vanav.sim.render import FrameRenderer
+
+    suite = tour.suite
+    site = tag_model(tour)
+    dock_b = site.bundle(1, 1)
+    R_bn = euler_to_rot(0.0, 0.0, dock_b.facing_yaw + math.pi)  # the stern to dock B, 7 m off its wall
+    p_n = dock_b.R_tag_n @ np.array([0.6, 0.0, -7.0]) + dock_b.p_tag_n
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    r = FrameRenderer(suite, seed=4, camera=1)
+    for k in range(3):
+        cv2.imwrite(str(folder / f"f{k}.png"), r.frame_at(p_n, R_bn))
+    vanav.save_suite(suite, tmp_path / "s.toml")
+    assert main(["detect", str(folder), "--suite", str(tmp_path / "s.toml"), "--camera", "stern", "-o", str(tmp_path / "out")]) == 0
+    from vanav.io import read_stream
+    from vanav.streams import STREAMS
+
+    got, _ = read_stream(tmp_path / "out" / "tag_pose.csv", STREAMS["tag_pose"])
+    assert len(got) == 3 and np.all(got["camera"] == 1) and np.all(got["bundle"] == 1)
+    p = site.body_positions(got)
+    assert np.max(np.linalg.norm(p - p_n, axis=1)) < 0.1
+    assert main(["detect", str(folder), "--suite", str(tmp_path / "s.toml"), "--camera", "aft", "-o", str(tmp_path / "o2")]) == 2
+    assert "the suite's cameras are camera, stern" in capsys.readouterr().err

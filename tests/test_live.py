@@ -445,7 +445,9 @@ def test_the_camera_worker_gives_what_vanav_detect_gives(tmp_path):
         w.stop()
     ref, _ = detect_poses(image_source(tmp_path / "src"), ds.suite)
     assert len(got) == len(ref) == len(rows) > 3
-    np.testing.assert_array_equal(np.array([r for _, r in got]), ref.data[:, 1:])
+    from vanav.models.tags import fixed_rows
+
+    np.testing.assert_array_equal(np.array([r for _, r in got]), fixed_rows(ref)[:, 1:])  # bundle, camera 0 appended
     np.testing.assert_allclose([(s - ds.t0_ns) * 1e-9 for s, _ in got], ref.t, atol=1e-6)
 
 

@@ -69,7 +69,8 @@ def _cmd_simulate(args) -> int:
         if args.images:
             from vanav.sim.render import mission_frames  # cv2 loads only for images
 
-            frames = mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=_progress(args))
+            frames = {c: mission_frames(args.scenario, ds.suite, t0, t1, seed=args.seed, progress=_progress(args), camera=c)
+                      for c in range(len(ds.suite.cameras))}
         out = write_bag(ds, target, args.format, images=frames, overwrite=args.force)
         save_suite(ds.suite, suite_path)
         record_outputs(suite_path.parent, [suite_path.name])
@@ -79,11 +80,14 @@ def _cmd_simulate(args) -> int:
     if args.images and args.format == "dir":
         from vanav.sim.render import render_mission  # cv2 loads only for images
 
-        folder = Path(args.output) / "images"
-        n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=_progress(args))
-        print(f"wrote {n} camera frames and index.csv to {folder} (vanav detect {folder} -o OUT)")
+        for c, cam in enumerate(ds.suite.cameras):  # the first camera's in images/, the others' in images_NAME/
+            folder = Path(args.output) / ("images" if c == 0 else f"images_{cam.name}")
+            n = render_mission(args.scenario, ds.suite, folder, t0, t1, seed=args.seed, progress=_progress(args), camera=c)
+            how = "" if c == 0 else f" --camera {cam.name}"
+            print(f"wrote {n} camera frames and index.csv to {folder} (vanav detect {folder}{how} -o OUT)")
     elif args.images:
-        print(f"the camera frames are on {ds.suite.topics.images} (sensor_msgs/Image, mono8) in {out}")
+        names = ", ".join(ds.suite.camera_topics(c)[0] for c in range(len(ds.suite.cameras)))
+        print(f"the camera frames are on {names} (sensor_msgs/Image, mono8) in {out}")
     return EXIT_OK
 
 
@@ -92,8 +96,13 @@ def _cmd_detect(args) -> int:
 
     claim_output_dir(args.output, DETECT_OUTPUTS)
     suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
-    frames = image_source(args.input, args.topic or suite.topics.images, suite.dataset.t0_ns, suite.topics.imu)
-    table, counts = detect_poses(frames, suite, progress=_progress(args), total=count_frames(args.input))
+    names = [c.name for c in suite.cameras]
+    if args.camera is not None and args.camera not in names:
+        raise InputError(f"vanav detect --camera {args.camera}: the suite's cameras are {', '.join(names) or 'none'}")
+    c = names.index(args.camera) if args.camera is not None else 0
+    topic = args.topic or (suite.camera_topics(c)[0] if suite.cameras else suite.topics.images)
+    frames = image_source(args.input, topic, suite.dataset.t0_ns, suite.topics.imu)
+    table, counts = detect_poses(frames, suite, progress=_progress(args), total=count_frames(args.input), camera=c)
     if len(table) == 0:
         raise InputError(f"{args.input}: no frame gave a bundle pose ({counts}); nothing written")
     out = Path(args.output)
@@ -504,7 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     dt = command("detect", "camera images (folder or bag topic) -> tag_pose.csv with covariance", long_run, suite_opt)
     dt.add_argument("input", help="image folder (index.csv or times in the file names) or ROS bag")
     dt.add_argument("-o", "--output", required=True, help="output folder for tag_pose.csv")
-    dt.add_argument("--topic", help="image topic in a bag (default: [topics] images)")
+    dt.add_argument("--topic", help="image topic in a bag (default: [topics] images, or the camera's)")
+    dt.add_argument("--camera", help="which [[camera]] took the images, by name (default: the first)")
     dt.set_defaults(func=_cmd_detect)
 
     r = command("run", "estimate a mission with one backend; writes trajectory.csv and trajectory.tum", long_run, suite_opt)

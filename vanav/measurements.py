@@ -19,7 +19,7 @@ from vanav.dataset import Dataset, check_imu_axes
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel, TagSite
-from vanav.models.tags import bundle_column
+from vanav.models.tags import bundle_column, camera_column
 from vanav.runstats import StreamCounts
 from vanav.streams import BEAM_COLUMNS, DVL_COV_COLUMNS, STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
@@ -105,7 +105,7 @@ def complete_suite(ds: Dataset) -> Dataset:
 
 def tag_model(ds: Dataset) -> TagSite | None:
     """Every tag region of the dataset's suite (``None`` without ``[tags]``)."""
-    return TagSite.from_config(ds.suite.tags, ds.suite.camera) if ds.suite.tags else None
+    return TagSite.from_suite(ds.suite) if ds.suite.tags else None
 
 
 def state_from_tag_pose(tags: TagBundleModel, t_cam_tag, q_cam_tag, f_b) -> np.ndarray:
@@ -146,12 +146,12 @@ def initial_state(ds: Dataset, tags: TagSite | None, f_b: np.ndarray) -> tuple[i
         return k0, np.concatenate([pv, np.zeros(3), q, np.zeros(3)]), "truth"
     if ds.tag_pose is not None and tags is not None:
         tp = ds.tag_pose
-        for row, b in zip(tp.data, bundle_column(tp)):
-            if tags.reject_reason(row[1:4], int(row[8]), b) is None:
+        for row, b, c in zip(tp.data, bundle_column(tp), camera_column(tp)):
+            if tags.reject_reason(row[1:4], int(row[8]), b, c) is None:
                 k0 = int(np.searchsorted(t, row[0] - 1e-9))
                 if k0 >= t.size:
                     break
-                return k0, state_from_tag_pose(tags[b], row[1:4], row[4:8], f_b[k0]), "tag"
+                return k0, state_from_tag_pose(tags.bundle(b, c), row[1:4], row[4:8], f_b[k0]), "tag"
     raise InputError(f"{ds.name}: no initial state (give [initial_state] in suite.toml, truth.csv or accepted tag poses)")
 
 
@@ -212,24 +212,24 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         has_cov = "cov_x_x" in tp
         iu = _IU6
         counts = StreamCounts(len(tp), {"too_few_tags": 0, "too_far": 0})
-        bundle = bundle_column(tp)
+        key = np.column_stack([bundle_column(tp), camera_column(tp)])  # (bundle, camera) of each row
         use = []
         for i, row in enumerate(tp.data):
-            why = tags.reject_reason(row[1:4], int(row[8]), bundle[i])
+            why = tags.reject_reason(row[1:4], int(row[8]), key[i, 0], key[i, 1])
             if why:
                 counts.rejected[why] = counts.rejected.get(why, 0) + 1
             elif inside(row[0]):
                 use.append(i)
         use = np.asarray(use, dtype=np.int64)
-        for b in np.unique(bundle[use]):  # the accepted ones, their chain evaluated at once per bundle
-            rows = tp.data[use[bundle[use] == b]]
+        for b, c in np.unique(key[use], axis=0):  # the accepted ones, the chain at once per bundle and camera
+            rows = tp.data[use[(key[use, 0] == b) & (key[use, 1] == c)]]
             cov = None
             if has_cov:
                 cov = np.zeros((len(rows), 6, 6))
                 cov[:, iu[0], iu[1]] = rows[:, 9:30]
                 cov = cov + np.swapaxes(np.triu(cov, 1), -1, -2)
             R_ct = quat_to_rot(unit_quaternions(rows[:, 4:8]))
-            pairs = tags[b].aids_many(R_ct, rows[:, 1:4], cov, use_front_end_cov=use_front_end_cov and has_cov,
+            pairs = tags.bundle(b, c).aids_many(R_ct, rows[:, 1:4], cov, use_front_end_cov=use_front_end_cov and has_cov,
                                       gradient=heading_gradient)
             for tm, pair in zip(rows[:, 0].tolist(), pairs):
                 items.append((tm, pair[0]))

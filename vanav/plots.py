@@ -38,7 +38,7 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     if truth is not None:
         ax.plot(truth["e"], truth["n"], "k-", lw=1.2, label="truth track")
         ax.plot(truth["e"][0], truth["n"][0], "go", label="start")
-    model = TagSite.from_config(ds.suite.tags, ds.suite.camera) if ds.suite.tags else None
+    model = TagSite.from_suite(ds.suite) if ds.suite.tags else None
     if model is not None:
         tags = model.tag_points_n()
         ax.plot(tags[:, 1], tags[:, 0], "rs", ms=6, label="tags")
@@ -150,7 +150,7 @@ def tag_acceptance_transitions(ds: Dataset, hold_s: float = 0.5) -> list[tuple[f
     (Algorithm 1) within the last ``hold_s`` seconds counts as aiding."""
     if ds.tag_pose is None or ds.suite.tags is None:
         return []
-    t_acc = np.unique(ds.tag_pose.t[TagSite.from_config(ds.suite.tags, ds.suite.camera).accepted(ds.tag_pose)])
+    t_acc = np.unique(ds.tag_pose.t[TagSite.from_suite(ds.suite).accepted(ds.tag_pose)])
     out: list[tuple[float, bool]] = []
     if t_acc.size == 0:
         return out
@@ -184,7 +184,7 @@ def track_figure(ds: Dataset, trajs: dict, reference, path: str | os.PathLike) -
             k = min(int(np.searchsorted(tr.t, t_x)), len(tr) - 1)
             ax.plot(tr.p[k, 1], tr.p[k, 0], "^" if on else "v", color="g" if on else "r", ms=7)
     if ds.suite.tags is not None:
-        tags = TagSite.from_config(ds.suite.tags, ds.suite.camera).tag_points_n()
+        tags = TagSite.from_suite(ds.suite).tag_points_n()
         ax.plot(tags[:, 1], tags[:, 0], "rs", ms=6, label="tags")
     for t_x, on in trans:
         axh.axvline(t_x, color="g" if on else "r", lw=0.9, ls="--")

@@ -127,18 +127,34 @@ class StreamSpec:
     # optional groups describing a row's uncertainty (a reference's reported accuracy): an unusable
     # value blanks the group to NaN ("unknown") in its row, counted, and keeps the row
     soft: tuple[tuple[str, ...], ...] = ()
-    # a column that orders rows of one time stamp (several bundle poses of one camera frame):
-    # with it, a repeated t is allowed when this column increases
-    tiebreak: str | None = None
+    # columns that order rows of one time stamp (the bundle poses of several cameras and bundles
+    # at one instant): a repeated t is allowed when these increase, compared in order
+    tiebreak: tuple[str, ...] = ()
+
+    def tie_columns(self, columns) -> np.ndarray | None:
+        """The indices of the tiebreak columns present among ``columns`` (None: none)."""
+        idx = [list(columns).index(c) for c in self.tiebreak if c in columns]
+        return np.asarray(idx) if idx else None
+
+
+def _not_an_index(tb: Table, name: str) -> np.ndarray:
+    if name not in tb:
+        return np.zeros(len(tb), bool)
+    v = tb[name]
+    return (v < 0) | (v != np.round(v))
 
 
 def out_of_order(step: np.ndarray, tie: np.ndarray | None) -> np.ndarray:
     """Indices ``i`` where row ``i + 1`` does not come after row ``i``: its time step ``step[i]``
-    is negative, or zero without an increasing ``tie`` value (``tie``: the spec's tiebreak column,
-    or None)."""
+    is negative, or zero without increasing ``tie`` values (``tie``: the spec's tiebreak columns,
+    ``(rows, k)``, compared in order; or None)."""
     bad = ~(step > 0)
-    if tie is not None and tie.size > 1:
-        bad &= ~((step == 0) & (np.diff(tie) > 0))
+    if tie is not None and tie.shape[0] > 1:
+        tie = tie.reshape(tie.shape[0], -1)
+        d = np.diff(tie, axis=0)
+        first = np.argmax(d != 0, axis=1)  # the first tiebreak column that differs decides
+        later = d[np.arange(d.shape[0]), first] > 0
+        bad &= ~((step == 0) & later)
     return np.flatnonzero(bad)
 
 
@@ -211,12 +227,12 @@ STREAMS: dict[str, StreamSpec] = {
     ),
     "tag_pose": StreamSpec(
         "tag_pose", "tag_pose.csv", ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags"),
-        optional=(TAG_COV_COLUMNS, ("bundle",)), integer=("n_tags", "bundle"), quaternion=("qw", "qx", "qy", "qz"),
-        tiebreak="bundle",
+        optional=(TAG_COV_COLUMNS, ("bundle",), ("camera",)), integer=("n_tags", "bundle", "camera"),
+        quaternion=("qw", "qx", "qy", "qz"), tiebreak=("camera", "bundle"),
         checks=(
             ("'n_tags' not a whole number >= 0", lambda tb: (tb["n_tags"] < 0) | (tb["n_tags"] != np.round(tb["n_tags"]))),
-            ("'bundle' not a whole number >= 0",
-             lambda tb: (tb["bundle"] < 0) | (tb["bundle"] != np.round(tb["bundle"])) if "bundle" in tb else np.zeros(len(tb), bool)),
+            ("'bundle' not a whole number >= 0", lambda tb: _not_an_index(tb, "bundle")),
+            ("'camera' not a whole number >= 0", lambda tb: _not_an_index(tb, "camera")),
             ("a camera-tag distance above 1 km", lambda tb: _vec_norm(tb, ("x", "y", "z")) > 1000.0),
             ("a covariance that is not positive definite", lambda tb: _not_positive_definite(tb, TAG_COV_COLUMNS)),
         ),
@@ -314,8 +330,8 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
         raise InputError(f"{source}: no usable data rows ({why})")
 
     dt = np.diff(data[:, 0])
-    tie = data[:, columns.index(spec.tiebreak)] if spec.tiebreak in columns else None
-    bad = out_of_order(dt, tie)
+    idx = spec.tie_columns(columns)
+    bad = out_of_order(dt, None if idx is None else data[:, idx])
     if bad.size:
         i = int(bad[0])
         what = "repeats" if dt[i] == 0 else "goes backwards from"

@@ -196,8 +196,18 @@ class CameraConfig:
     along the optical axis); with ``rotation_rpy_deg`` zero the optical axis is
     the body x axis (forward-looking camera), otherwise ``rotation_rpy_deg``
     rotates the camera's forward-looking mount frame into the body frame.
+
+    Several cameras are ``[[camera]]`` entries, each with these keys and its own intrinsics
+    (``fx``, ``fy``, ``cx``, ``cy`` required), extrinsics and rate; ``name`` tells them apart,
+    ``image_topic`` / ``tag_pose_topic`` are the topics of the second and later cameras in a bag
+    (empty: ``/<name>/image_rect_gray`` / ``/<name>/apriltag_bundle_pose``; its detections on
+    ``/<name>/tag_detections``; the first camera's are ``[topics]``'). The first is
+    :attr:`Suite.camera`.
     """
 
+    name: str = "camera"
+    image_topic: str = ""
+    tag_pose_topic: str = ""
     t_b_cam_m: Vec3 = field(default=(0.06, 0.3115, 0.033), metadata=_meta(_within(-100.0, 100.0, unit="m"), length=3))
     rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(_ANGLES, length=3))
     image_size: tuple[int, int] = field(default=(2208, 1242), metadata=_meta(length=2))
@@ -443,6 +453,8 @@ class Suite:
     topics: TopicsConfig = field(default_factory=TopicsConfig)
     dataset: DatasetInfo = field(default_factory=DatasetInfo)
     extra: dict = field(default_factory=dict)  # unknown sections, kept for the round trip
+    #: the second and later ``[[camera]]`` entries (the first is ``camera``)
+    extra_cameras: tuple = ()
     #: the sections a suite file gave (the others are defaults); a suite made in Python gives all
     sections_given: frozenset = field(default=frozenset({"site", "imu", "dvl", "camera", "tags", "position",
                                                          "initial_state", "topics", "dataset"}), compare=False, repr=False)
@@ -455,6 +467,19 @@ class Suite:
     def replace(self, **changes) -> "Suite":
         return dataclasses.replace(self, **changes)
 
+    @property
+    def cameras(self) -> tuple:
+        """Every camera: ``camera`` then ``extra_cameras`` (empty without ``[camera]``)."""
+        return ((self.camera,) if self.camera is not None else ()) + tuple(self.extra_cameras)
+
+    def camera_topics(self, index: int) -> tuple[str, str, str]:
+        """``(image, tag-pose, tag-detections topic)`` of camera number ``index`` in a bag."""
+        cam = self.cameras[index]
+        if index == 0:  # the first camera's are [topics]'
+            return self.topics.images, self.topics.tag_pose, self.topics.tag_detections
+        return (cam.image_topic or f"/{cam.name}/image_rect_gray", cam.tag_pose_topic or f"/{cam.name}/apriltag_bundle_pose",
+                f"/{cam.name}/tag_detections")
+
     def to_dict(self) -> dict:
         """The TOML-ready dictionary (``None`` values left out)."""
         out: dict[str, Any] = {}
@@ -463,6 +488,8 @@ class Suite:
             if sec is None:
                 continue
             out[name] = _section_to_dict(sec)
+        if self.extra_cameras and "camera" in out:
+            out["camera"] = [out["camera"]] + [_section_to_dict(c) for c in self.extra_cameras]
         out.update(self.extra)
         return out
 
@@ -677,11 +704,42 @@ def extension_table(suite: Suite, section: str, cls) -> dict:
     return table
 
 
+_INTRINSICS = ("fx", "fy", "cx", "cy")
+
+
+def _parse_cameras(entries: list, source: str) -> tuple:
+    """The ``[[camera]]`` entries: each a camera of its own, with its intrinsics given and a name
+    no other camera has."""
+    if not entries or not all(isinstance(c, dict) for c in entries):
+        raise _type_error(f"{source}: [[camera]]", "one or more [[camera]] tables", entries)
+    cams, names = [], set()
+    for i, table in enumerate(entries):
+        missing = [k for k in _INTRINSICS if k not in table]
+        label = f"[[camera]] #{i + 1}" + (f" {table['name']!r}" if isinstance(table.get("name"), str) else "")
+        if missing and len(entries) > 1:
+            raise InputError(f"{source}: {label}: no {', '.join(missing)} (each camera needs its intrinsics "
+                             "fx, fy, cx, cy)")
+        cam = _build_section(CameraConfig, f"camera #{i + 1}", table, source)
+        if cam.name in names:
+            raise InputError(f"{source}: {label} name: {cam.name!r} is the name of another camera")
+        names.add(cam.name)
+        cams.append(cam)
+    return tuple(cams)
+
+
 def suite_from_dict(data: dict, source: str = "suite") -> Suite:
     """Build a :class:`Suite` from a parsed TOML dictionary, checking every key."""
     kwargs: dict[str, Any] = {}
     extra: dict[str, Any] = {}
+    data = dict(data)
+    if isinstance(data.get("camera"), list):
+        cams = _parse_cameras(data["camera"], source)
+        kwargs["extra_cameras"] = cams[1:]
+        data["camera"] = data["camera"][0]
+        kwargs["camera"] = cams[0]
     for name, table in data.items():
+        if name == "camera" and "camera" in kwargs:
+            continue
         if name in _SECTIONS:
             kwargs[name] = _build_section(_SECTIONS[name], name, table, source)
         else:
@@ -724,6 +782,10 @@ def describe_suite(suite: Suite, settings=()) -> str:
             rows.append((f"[{name}] {f.name}", repr(v) if isinstance(v, str) else str(v), origin))
         for k, v in sec.extra.items():
             rows.append((f"[{name}] {k}", str(v), f"{src}: unknown key, not used"))
+    for i, cam in enumerate(suite.extra_cameras):
+        rows.append((f"[[camera]] #{i + 2}", f"{cam.name!r}: fx {cam.fx:g}, fy {cam.fy:g}, cx {cam.cx:g}, cy {cam.cy:g}, "
+                     f"t_b_cam_m {list(cam.t_b_cam_m)}, rotation_rpy_deg {list(cam.rotation_rpy_deg)}, "
+                     f"{cam.rate_hz:g} Hz", src))
     rows.extend(settings)  # an extension's effective settings its owner describes ([integrity])
     shown = {r[0].split("]")[0] + "]" for r in settings}
     for name in suite.extra:

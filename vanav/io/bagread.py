@@ -243,7 +243,8 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
     faults: list[Fault] = []
     info = BagInfo()
     try:
-        by_topic, use = _check_topics(reader, topics, src)
+        more = [(t, k) for c in range(1, len(suite.cameras)) for t, k in zip(suite.camera_topics(c)[1:], ("tag_pose", "tag_detections"))]
+        by_topic, use = _check_topics(reader, topics, src, more)
         info.topics = _topic_rows(by_topic, use)
         reader._vanav_wanted = [c for t in use for c in by_topic[t]]
 
@@ -267,21 +268,30 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
             cols, rows = _dvl_rows(m_dvl, kind(topics.dvl), faults, f"{src}:{topics.dvl}", topics.frames)
             streams["dvl"] = Table(("t", *cols), np.column_stack([secs(s_dvl), rows]))
         several = suite.tags is not None and len(suite.tags.bundles) > 1  # a frame's poses of several bundles
-        s_tag, m_tag = get(topics.tag_pose, (lambda m: str(m.header.frame_id)) if several else None)
-        if m_tag:
-            keep, rows = _tag_rows(s_tag, m_tag, get, suite, src, faults)
-            rows = np.asarray(rows, dtype=float).reshape(len(rows), -1)
-            order = np.lexsort((rows[:, 29], s_tag[keep])) if len(rows) else np.zeros(0, np.int64)
-            rows, keep = rows[order], keep[order]  # by stamp, then bundle
+        cams = len(suite.cameras) > 1  # the bundle poses of each camera on its own topic
+        stamps, rows = [], []
+        for c in range(max(1, len(suite.cameras))):
+            _, topic, det_topic = suite.camera_topics(c) if suite.cameras else ("", topics.tag_pose, topics.tag_detections)
+            s_tag, m_tag = get(topic, (lambda m: str(m.header.frame_id)) if several else None)
+            if m_tag:
+                keep, r = _tag_rows(s_tag, m_tag, get(det_topic), suite, src, faults, topic, det_topic)
+                stamps.append(s_tag[keep])
+                rows.append(np.column_stack([np.asarray(r, dtype=float).reshape(len(r), -1), np.full(len(r), c)]))
+        if rows:
+            s_tag, rows = np.concatenate(stamps), np.concatenate(rows)
+            order = np.lexsort((rows[:, 29], rows[:, 30], s_tag))  # by stamp, camera, bundle
+            s_tag, rows = s_tag[order], rows[order]
             columns = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS
-            bundle = rows[:, 29:30] if several else None
+            index = rows[:, 29:31]
             rows = rows[:, :29]
             if not np.any(rows[:, 8:]):  # ROS: an all-zero covariance is "not known" -- the suite's sigmas apply
                 rows, columns = rows[:, :8], columns[:9]
-            if bundle is not None:
-                rows, columns = np.column_stack([rows, bundle]), columns + ("bundle",)
+            if several:
+                rows, columns = np.column_stack([rows, index[:, 0]]), columns + ("bundle",)
+            if cams:
+                rows, columns = np.column_stack([rows, index[:, 1]]), columns + ("camera",)
             if len(rows):
-                streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag[keep]), rows]))
+                streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag), rows]))
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
             g = _gnss_table(secs(s_gnss), m_gnss, faults, f"{src}:{topics.gnss}")
@@ -353,7 +363,7 @@ def _topic_rows(by_topic: dict, use: dict) -> list:
             for t, cs in sorted(by_topic.items())]
 
 
-def _check_topics(reader, topics, src: str) -> tuple[dict, dict]:
+def _check_topics(reader, topics, src: str, more=()) -> tuple[dict, dict]:
     """``(connections by topic, {topic: stream it is read as})`` after checking that the IMU
     topic is there and that every topic vanav reads has a type it reads it as; the other
     topics are not looked at."""
@@ -379,6 +389,13 @@ def _check_topics(reader, topics, src: str) -> tuple[dict, dict]:
             if c.msgtype not in reader.typestore.types:
                 raise InputError(f"{src}: topic {topic}: no definition of {c.msgtype} in the bag")
         use[topic] = key
+    for topic, key in more:  # the bundle poses of the second and later cameras
+        if topic in by_topic:
+            bad = [c.msgtype for c in by_topic[topic] if c.msgtype not in TOPIC_TYPES[key]]
+            if bad:
+                raise InputError(f"{src}: topic {topic} (a [[camera]] {key} topic) has type {bad[0]}; vanav reads "
+                                 f"{key} from {' or '.join(TOPIC_TYPES[key])}")
+            use[topic] = key
     # a sensor whose topic is not there is left out: say so, it may be a misspelt [topics] entry
     for key in ("dvl", "tag_pose", "gnss"):
         topic = getattr(topics, key)
@@ -610,7 +627,8 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
     return Table(cols, data)
 
 
-def _tag_rows(stamps, msgs, get, suite: Suite, src: str, faults: list) -> tuple[np.ndarray, list]:
+def _tag_rows(stamps, msgs, detections, suite: Suite, src: str, faults: list, topic: str,
+              det_topic: str) -> tuple[np.ndarray, list]:
     """``(kept, rows)``: the indices of the bundle poses read and ``[x, y, z, qw, qx, qy, qz,
     n_tags, cov(21), bundle]`` for each, as ``T_cam^tag``; the tag count from the detections
     topic at the same stamp.
@@ -618,8 +636,7 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str, faults: list) -> tuple[
     With several ``[[tags.bundle]]`` the pose's ``frame_id`` names its bundle (as apriltag_ros
     names a bundle's frame), the tag count is that of the bundle's IDs among the detections, and a
     pose of an unknown frame is a fault (skipped, counted)."""
-    topics = suite.topics
-    s_det, m_det = get(topics.tag_detections)
+    s_det, m_det = detections
     several = suite.tags is not None and len(suite.tags.bundles) > 1
     names = {b.name: i for i, b in enumerate(suite.tags.bundles)} if several else {}
     if several:
@@ -630,7 +647,7 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str, faults: list) -> tuple[
         det_count = {int(s): len(m.detections) for s, m in zip(s_det, m_det)}
     n_default = suite.tags.min_tags if suite.tags else 2
     if not det_count:
-        warnings.warn(f"{src}: no {topics.tag_detections}; assuming {n_default} tags in every bundle pose",
+        warnings.warn(f"{src}: no {det_topic}; assuming {n_default} tags in every bundle pose of {topic}",
                       DataWarning, stacklevel=4)
     iu = _IU6
     rows, kept, unknown = [], [], []
@@ -648,7 +665,7 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str, faults: list) -> tuple[
         t_vec = np.array([p.x, p.y, p.z])
         q = np.array([o.w, o.x, o.y, o.z])
         cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6) if with_cov else np.zeros((6, 6))
-        if topics.tag_pose_convention == "bundle_in_camera":
+        if suite.topics.tag_pose_convention == "bundle_in_camera":
             R = quat_to_rot(q / np.linalg.norm(q))
             t_vec = -R.T @ t_vec
             q = rot_to_quat(R.T)
@@ -656,7 +673,7 @@ def _tag_rows(stamps, msgs, get, suite: Suite, src: str, faults: list) -> tuple[
         rows.append([*t_vec, *q, n, *cov[iu], b])
     if unknown:
         frames = sorted({str(msgs[k].header.frame_id) for k in unknown})
-        faults.append(Fault(f"{src}:{topics.tag_pose}", f"a frame_id that names no [[tags.bundle]] ({', '.join(map(repr, frames[:3]))})",
+        faults.append(Fault(f"{src}:{topic}", f"a frame_id that names no [[tags.bundle]] ({', '.join(map(repr, frames[:3]))})",
                             tuple(unknown), "message"))
     return np.asarray(kept, dtype=np.int64), rows
 

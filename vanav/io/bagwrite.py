@@ -21,7 +21,7 @@ from vanav.geometry import FRD_FLU, NED_ENU, quat_to_euler, quat_to_rot, rot_to_
 from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
-from vanav.models.tags import bundle_column
+from vanav.models.tags import bundle_column, camera_column
 from vanav.streams import REFERENCE_SIGMA_COLUMNS
 
 __all__ = ["write_bag", "write_odometry", "bag_path", "BAG_FORMATS"]
@@ -147,8 +147,9 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None, overw
     """Write a Dataset with the recorded system's topics and types (atomically; an existing bag
     is replaced only with ``overwrite``, anything else at ``path`` never).
 
-    ``images``: optional ``(t, gray uint8)`` camera frames, written as ``sensor_msgs/Image``
-    (``mono8``) on ``[topics] images``, one at a time (a mission's frames do not fit in memory)."""
+    ``images``: optional ``(t, gray uint8)`` camera frames (or ``{camera number: frames}``), written
+    as ``sensor_msgs/Image`` (``mono8``) on ``[topics] images`` (or each camera's image topic), one
+    at a time (a mission's frames do not fit in memory)."""
     with _atomic_bag(path, fmt, overwrite) as (bw, path):
         w = _Queue(bw)
         _write_imu(w, ds)
@@ -217,17 +218,28 @@ def _write_dvl(w, ds) -> None:
 def _write_tag_poses(w, ds) -> None:
     """Bundle poses (``PoseWithCovarianceStamped``) and their detections (the tag count)."""
     topics, t0 = ds.suite.topics, ds.t0_ns
+    tp = ds.tag_pose
+    bundles = ds.suite.tags.bundles if ds.suite.tags else ()
+    ids = [sorted(b.layout) for b in bundles] or [[0, 1, 2]]
+    size = ds.suite.tags.size_m if ds.suite.tags else 0.412
+    b_of, c_of = bundle_column(tp), camera_column(tp)
+    for c in np.unique(c_of):  # each camera's poses and detections on its own topics
+        if not 0 <= c < max(1, len(ds.suite.cameras)):
+            continue
+        _, pose_topic, det_topic = ds.suite.camera_topics(int(c)) if ds.suite.cameras else ("", topics.tag_pose,
+                                                                                             topics.tag_detections)
+        _write_camera_poses(w, tp.mask(c_of == c), b_of[c_of == c], bundles, ids, size, t0, pose_topic, det_topic)
+
+
+def _write_camera_poses(w, tp, b_of, bundles, ids, size, t0, pose_topic, det_topic) -> None:
+    """One camera's bundle poses (a pose's frame_id its bundle's name when there are several) and a
+    detection array per frame with the tags of every bundle it saw."""
     PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
     Det = w.T("apriltag_ros/msg/AprilTagDetection")
     DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
-    tp = ds.tag_pose
-    bundles = ds.suite.tags.bundles if ds.suite.tags else ()
     several = len(bundles) > 1  # then a pose's frame_id names its bundle
-    ids = [sorted(b.layout) for b in bundles] or [[0, 1, 2]]
-    size = ds.suite.tags.size_m if ds.suite.tags else 0.412
     iu = np.triu_indices(6)
     has_cov = "cov_x_x" in tp
-    b_of = bundle_column(tp)
     dets: list = []
     for i, row in enumerate(tp.data):
         t_ns = _ns(row[0], t0)
@@ -238,14 +250,14 @@ def _write_tag_poses(w, ds) -> None:
         pwc = _pose_cov(w, row[1:4], row[4:8], cov)
         b = int(b_of[i]) if int(b_of[i]) < len(ids) else 0
         frame = bundles[b].name if several else "tag_bundle"
-        w.write(topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped",
-                PWCS(header=w.header(t_ns, frame, topics.tag_pose), pose=pwc), t_ns)
+        w.write(pose_topic, "geometry_msgs/msg/PoseWithCovarianceStamped",
+                PWCS(header=w.header(t_ns, frame, pose_topic), pose=pwc), t_ns)
         dets += [Det(id=np.array([ids[b][k % len(ids[b])]], dtype=np.int32), size=np.array([size]),
-                     pose=PWCS(header=w.header(t_ns, "camera", topics.tag_detections + "/pose"), pose=pwc))
+                     pose=PWCS(header=w.header(t_ns, "camera", det_topic + "/pose"), pose=pwc))
                  for k in range(int(row[8]))]
         if i + 1 == len(tp) or tp.data[i + 1, 0] != row[0]:  # one detection array per frame, every bundle's tags
-            w.write(topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
-                    DetArr(header=w.header(t_ns, "camera", topics.tag_detections), detections=dets), t_ns)
+            w.write(det_topic, "apriltag_ros/msg/AprilTagDetectionArray",
+                    DetArr(header=w.header(t_ns, "camera", det_topic), detections=dets), t_ns)
             dets = []
 
 
@@ -294,16 +306,21 @@ def _write_rtk(w, ds, ref) -> None:
 
 
 def _write_images(bw, ds, images) -> None:
-    """Camera frames as ``mono8`` ``sensor_msgs/Image``, straight to the bag (not queued)."""
-    topics, t0 = ds.suite.topics, ds.t0_ns
+    """Camera frames as ``mono8`` ``sensor_msgs/Image``, straight to the bag (not queued):
+    ``images`` the first camera's ``(t, frame)``, or ``{camera number: (t, frame) ...}``, each on
+    its camera's image topic."""
+    t0 = ds.t0_ns
     Image = bw.T("sensor_msgs/msg/Image")
-    for t, img in images:
-        t_ns = _ns(t, t0)
-        img = np.ascontiguousarray(img, dtype=np.uint8)
-        h, wd = img.shape
-        bw.write(topics.images, "sensor_msgs/msg/Image", Image(
-            header=bw.header(t_ns, "zed2i_left_camera_optical_frame", topics.images), height=h, width=wd,
-            encoding="mono8", is_bigendian=0, step=wd, data=img.ravel()), t_ns)
+    for c, frames in (images.items() if isinstance(images, dict) else [(0, images)]):
+        topic = ds.suite.camera_topics(c)[0] if ds.suite.cameras else ds.suite.topics.images
+        frame_id = "zed2i_left_camera_optical_frame" if c == 0 else f"{ds.suite.cameras[c].name}_optical_frame"
+        for t, img in frames:
+            t_ns = _ns(t, t0)
+            img = np.ascontiguousarray(img, dtype=np.uint8)
+            h, wd = img.shape
+            bw.write(topic, "sensor_msgs/msg/Image", Image(
+                header=bw.header(t_ns, frame_id, topic), height=h, width=wd,
+                encoding="mono8", is_bigendian=0, step=wd, data=img.ravel()), t_ns)
 
 
 #: the frames of Odometry outputs: vanav's own axes, or REP-105/REP-103 (``map`` ENU, ``base_link`` FLU)

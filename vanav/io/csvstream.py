@@ -127,8 +127,8 @@ def _to_clock(name, spec, columns, raw, end, tcol, data, rows, ns_column, clock:
     label = "t_ns" if ns_column else "t"
     stamps = exact if exact is not None else t
     step = np.diff(stamps)
-    tie = data[:, columns.index(spec.tiebreak)] if spec.tiebreak in columns else None
-    back = out_of_order(step, tie) if stamps.size > 1 else np.zeros(0, int)
+    idx = spec.tie_columns(columns)
+    back = out_of_order(step, None if idx is None else data[:, idx]) if stamps.size > 1 else np.zeros(0, int)
     if back.size and np.all(np.isfinite(stamps[back[0]:back[0] + 2])):
         i = int(back[0])
         what = "repeats" if step[i] == 0 else "goes backwards from"

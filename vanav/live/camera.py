@@ -92,6 +92,7 @@ class _StopOrOrphaned:
 def _work(source: str, suite_dict: dict, out, stop) -> None:
     """The worker process: detect and estimate the bundle pose of every frame, put
     ``(stamp_ns or None, rows, arrival_monotonic, counts)`` on ``out`` (a row per bundle seen)."""
+    from vanav.models.tags import fixed_rows
     from vanav.vision.frontend import detect_poses
 
     from vanav.live.worker import ignore_stop_signals
@@ -104,7 +105,7 @@ def _work(source: str, suite_dict: dict, out, stop) -> None:
             arrival = time.monotonic()
             t = 0.0 if stamp_ns is None else stamp_ns * 1e-9
             table, counts = detect_poses([(t, img, name)], suite)
-            rows = [r[1:] for r in table.data]  # one bundle pose per bundle the frame sees
+            rows = [r[1:] for r in fixed_rows(table)]  # one bundle pose per bundle the frame sees
             out.put((stamp_ns, rows, arrival, counts.frames, counts.unreadable))
     except InputError as exc:
         out.put(("error", str(exc)))

@@ -136,7 +136,9 @@ class LocalDevices:
                                     sigma_m_s=sigma)
         self.camera = None
         if ds.tag_pose is not None and on_pose is not None:
-            tp = ds.tag_pose.data
+            from vanav.models.tags import fixed_rows
+
+            tp = fixed_rows(ds.tag_pose)
             self.camera = _PoseFeeder(tp[tp[:, 0] <= self.t_last], self.clock, on_pose, camera_latency_s,
                                       faults.get("camera"))
 

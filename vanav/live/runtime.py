@@ -249,7 +249,7 @@ class LiveRuntime:
         self.gaps = 0  # IMU gaps longer than [imu] max_gap_s: the filter restarted after each
         self.sink_errors = 0
         self._warm_up()
-        self.tags = TagSite.from_config(suite.tags, suite.camera) if suite.tags else None
+        self.tags = TagSite.from_suite(suite) if suite.tags else None
         self._lock = threading.Lock()
         self._closing = False
         self.sink = sink
@@ -579,7 +579,8 @@ class LiveRuntime:
             if not later:
                 return  # the IMU sample at the pose's time has not arrived yet
             k0 = later[0]
-            x0 = state_from_tag_pose(self.tags[_row_bundle(row)], row[0:3], row[3:7], self._buffer[k0][1])  # as offline
+            x0 = state_from_tag_pose(self.tags.bundle(_row_bundle(row), _row_camera(row)), row[0:3], row[3:7],
+                                     self._buffer[k0][1])  # as offline
             self.init_source = "tag"
         if k0 is None:
             return
@@ -686,7 +687,8 @@ class LiveRuntime:
             return
         t = (stamp_ns - self.t0_us * 1000) / 1e9
         if self.rt is None:  # kept to start the filter from, and used once it has started
-            if self.tags is not None and self.tags.reject_reason(row[0:3], int(row[7]), _row_bundle(row)) is None:
+            if self.tags is not None and self.tags.reject_reason(row[0:3], int(row[7]), _row_bundle(row),
+                                                                 _row_camera(row)) is None:
                 self._poses.append((t, row))
                 self._try_start()
             return
@@ -708,7 +710,7 @@ class LiveRuntime:
             cols, vals = cols + TAG_COV_COLUMNS, [t, *row[0:8], *cov]
         else:
             vals = [t, *row[0:8]]
-        tab = Table(cols + ("bundle",), np.array([vals + [_row_bundle(row)]]))
+        tab = Table(cols + ("bundle", "camera"), np.array([vals + [_row_bundle(row), _row_camera(row)]]))
         return self._build_aids(tag_pose=tab)
 
     def _build_aids(self, **streams):
@@ -851,14 +853,22 @@ class LiveRuntime:
             cov = cov + np.triu(cov, 1).T
         pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=row[0], y=row[1], z=row[2]),
                                            orientation=T["geometry_msgs/msg/Quaternion"](w=row[3], x=row[4], y=row[5], z=row[6]))
+        b, c = _row_bundle(row), _row_camera(row)
+        bundles = self.suite.tags.bundles if self.suite.tags is not None else ()
+        # as vanav's bags: with several bundles the frame_id names the bundle, each camera on its topics
+        frame = bundles[b].name if len(bundles) > 1 and b < len(bundles) else "camera"
+        _, pose_topic, det_topic = (self.suite.camera_topics(c) if c < len(self.suite.cameras)
+                                    else ("", self.suite.topics.tag_pose, self.suite.topics.tag_detections))
+        ids = sorted(bundles[b].layout) if b < len(bundles) else [0]
         msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-            header=_header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov.reshape(36)))
-        self.recorder.write(self.suite.topics.tag_pose, "geometry_msgs/msg/PoseWithCovarianceStamped", msg, stamp_ns)
+            header=_header(stamp_ns, frame), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov.reshape(36)))
+        self.recorder.write(pose_topic, "geometry_msgs/msg/PoseWithCovarianceStamped", msg, stamp_ns)
         Det = T["apriltag_ros/msg/AprilTagDetection"]
         empty = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
             header=_header(stamp_ns, "camera"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)))
-        dets = [Det(id=np.array([k], dtype=np.int32), size=np.array([0.0]), pose=empty) for k in range(int(row[7]))]
-        self.recorder.write(self.suite.topics.tag_detections, "apriltag_ros/msg/AprilTagDetectionArray",
+        dets = [Det(id=np.array([ids[k % len(ids)]], dtype=np.int32), size=np.array([0.0]), pose=empty)
+                for k in range(int(row[7]))]
+        self.recorder.write(det_topic, "apriltag_ros/msg/AprilTagDetectionArray",
                             T["apriltag_ros/msg/AprilTagDetectionArray"](header=_header(stamp_ns, "camera"), detections=dets),
                             stamp_ns)
 
@@ -905,6 +915,10 @@ class LiveRuntime:
 
 
 def _row_bundle(row) -> int:
-    """The bundle number of a live bundle-pose row (``tag_pose``'s columns after ``t``; the
-    ``bundle`` column, after the covariance, is absent for a suite of one bundle)."""
-    return int(row[29]) if len(row) >= 30 else 0
+    """The bundle number of a live bundle-pose row (:func:`vanav.models.tags.fixed_rows` after ``t``)."""
+    return int(row[29]) if len(row) >= 31 else 0
+
+
+def _row_camera(row) -> int:
+    """The camera number of a live bundle-pose row."""
+    return int(row[30]) if len(row) >= 31 else 0

@@ -13,7 +13,8 @@ Eq. (1): ``T_b^n = T_tag^n T_cam^tag T_b^cam`` with ``T_tag^n = [R_z(-psi_off) R
 (the paper's single bundle has ``p_tag^n = 0``). The front end measures ``T_cam^tag``
 (``tag_pose.csv``); ``T_b^cam`` comes from the suite. A harbor with several tag regions has one
 :class:`TagBundleModel` per ``[[tags.bundle]]``, each with its own ``T_tag^n``, gathered in a
-:class:`TagSite`; a bundle pose names its bundle by its index in the suite.
+:class:`TagSite` (one model per bundle and camera: ``T_b^cam`` is each camera's); a bundle pose
+names its bundle and camera by their indices in the suite.
 """
 
 from __future__ import annotations
@@ -28,12 +29,12 @@ from vanav.geometry import quat_to_rot, rot_to_euler, rot_x, rot_z, skew, yaw_ja
 from vanav.models.aids import HeadingAid, PositionAid
 from vanav.suite import CameraConfig, TagsConfig
 
-__all__ = ["TagBundleModel", "TagSite", "TagPose", "bundle_column", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
+__all__ = ["TagBundleModel", "TagSite", "TagPose", "bundle_column", "camera_column", "fixed_rows", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
 
 #: ``x_cam = P x_fwd``: a forward-looking (FRD-like) mount frame -> the optical frame.
 R_OPTICAL_FROM_FORWARD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
-TAG_REJECT_REASONS = ("too_few_tags", "too_far", "unknown_bundle")
+TAG_REJECT_REASONS = ("too_few_tags", "too_far", "unknown_bundle", "unknown_camera")
 
 
 def _yaw_variance(R_bn: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -209,15 +210,24 @@ class TagBundleModel:
 
 @dataclass(frozen=True)
 class TagSite:
-    """Every tag region of a suite: one :class:`TagBundleModel` per bundle, in the suite's order
-    (``tag_pose.csv``'s ``bundle`` column indexes it; without the column a pose is bundle 0).
-    Algorithm 1 applies to each bundle on its own."""
+    """Every tag region of a suite, as each camera sees it: one :class:`TagBundleModel` per
+    bundle and camera (``by_camera[c][b]``; ``bundles`` are camera 0's), in the suite's orders.
+    ``tag_pose.csv``'s ``bundle`` and ``camera`` columns index them (absent: 0). Algorithm 1
+    applies to each bundle on its own."""
 
     bundles: tuple
+    by_camera: tuple = ()
 
     @classmethod
-    def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None) -> "TagSite":
-        return cls(tuple(TagBundleModel.from_config(tags, camera, i) for i in range(len(tags.bundles))))
+    def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None, cameras=None) -> "TagSite":
+        cams = tuple(cameras) if cameras else (camera,)
+        grid = tuple(tuple(TagBundleModel.from_config(tags, c, i) for i in range(len(tags.bundles))) for c in cams)
+        return cls(grid[0], grid)
+
+    @classmethod
+    def from_suite(cls, suite) -> "TagSite":
+        """Every bundle of ``suite.tags`` through every camera of the suite."""
+        return cls.from_config(suite.tags, suite.camera, suite.cameras)
 
     def __len__(self) -> int:
         return len(self.bundles)
@@ -225,10 +235,17 @@ class TagSite:
     def __getitem__(self, index: int) -> TagBundleModel:
         return self.bundles[index]
 
-    def bundle(self, index) -> TagBundleModel | None:
-        """Bundle number ``index``, or ``None`` if the suite has no such bundle."""
-        i = int(index)
-        return self.bundles[i] if 0 <= i < len(self.bundles) and i == index else None
+    @property
+    def n_cameras(self) -> int:
+        return len(self.by_camera) or 1
+
+    def bundle(self, index, camera=0) -> TagBundleModel | None:
+        """Bundle number ``index`` seen by camera number ``camera``; ``None`` if there is none."""
+        grid = self.by_camera or (self.bundles,)
+        b, c = int(index), int(camera)
+        if not (b == index and c == camera and 0 <= c < len(grid) and 0 <= b < len(grid[c])):
+            return None
+        return grid[c][b]
 
     def index_of(self, name: str) -> int | None:
         """The number of the bundle called ``name`` (``None``: no such bundle)."""
@@ -237,10 +254,12 @@ class TagSite:
                 return i
         return None
 
-    def reject_reason(self, t_cam_tag: np.ndarray, n_tags: int, bundle: int = 0) -> str | None:
-        """Algorithm 1 for a pose of bundle number ``bundle``; ``"unknown_bundle"`` when the suite
-        has no such bundle."""
-        model = self.bundle(bundle)
+    def reject_reason(self, t_cam_tag: np.ndarray, n_tags: int, bundle: int = 0, camera: int = 0) -> str | None:
+        """Algorithm 1 for a pose of bundle number ``bundle`` from camera number ``camera``;
+        ``"unknown_bundle"`` / ``"unknown_camera"`` when the suite has no such bundle or camera."""
+        if not (int(camera) == camera and 0 <= camera < self.n_cameras):
+            return "unknown_camera"
+        model = self.bundle(bundle, camera)
         if model is None:
             return "unknown_bundle"
         return model.reject_reason(t_cam_tag, n_tags)
@@ -254,19 +273,20 @@ class TagSite:
 
     def accepted(self, tp) -> np.ndarray:
         """Algorithm 1's verdict on each row of a ``tag_pose`` table (True: accepted)."""
-        return np.array([self.reject_reason(r[1:4], int(r[8]), b) is None for r, b in zip(tp.data, bundle_column(tp))],
-                        dtype=bool)
+        return np.array([self.reject_reason(r[1:4], int(r[8]), b, c) is None
+                         for r, b, c in zip(tp.data, bundle_column(tp), camera_column(tp))], dtype=bool)
 
     def body_positions(self, tp) -> np.ndarray:
         """The body position in NED of each row of a ``tag_pose`` table, ``(n, 3)`` (NaN for a row of
-        a bundle the suite does not have)."""
+        a bundle or camera the suite does not have)."""
         out = np.full((len(tp), 3), np.nan)
-        b_of = bundle_column(tp)
-        R_ct = quat_to_rot(tp[["qw", "qx", "qy", "qz"]] / np.linalg.norm(tp[["qw", "qx", "qy", "qz"]], axis=1)[:, None])
-        for b in np.unique(b_of):
-            model = self.bundle(b)
+        key = np.column_stack([bundle_column(tp), camera_column(tp)])
+        q = tp[["qw", "qx", "qy", "qz"]]
+        R_ct = quat_to_rot(q / np.linalg.norm(q, axis=1)[:, None])
+        for b, c in np.unique(key, axis=0) if len(tp) else ():
+            model = self.bundle(b, c)
             if model is not None:
-                m = b_of == b
+                m = (key[:, 0] == b) & (key[:, 1] == c)
                 out[m] = model.body_pose(R_ct[m], tp[["x", "y", "z"]][m])[0]
         return out
 
@@ -274,3 +294,17 @@ class TagSite:
 def bundle_column(tp) -> np.ndarray:
     """The bundle number of each row of a ``tag_pose`` table (0 without a ``bundle`` column)."""
     return tp["bundle"].astype(np.int64) if "bundle" in tp else np.zeros(len(tp), dtype=np.int64)
+
+
+def camera_column(tp) -> np.ndarray:
+    """The camera number of each row of a ``tag_pose`` table (0 without a ``camera`` column)."""
+    return tp["camera"].astype(np.int64) if "camera" in tp else np.zeros(len(tp), dtype=np.int64)
+
+
+def fixed_rows(tp) -> np.ndarray:
+    """The rows of a ``tag_pose`` table in one fixed layout, whatever its optional columns:
+    ``t, x, y, z, qw, qx, qy, qz, n_tags``, the 21 covariance cells (zeros: none given), ``bundle``,
+    ``camera`` (the live system's rows)."""
+    n = len(tp)
+    cov = tp.data[:, 9:30] if "cov_x_x" in tp else np.zeros((n, 21))
+    return np.column_stack([tp.data[:, :9], cov, bundle_column(tp), camera_column(tp)]).reshape(n, 32)

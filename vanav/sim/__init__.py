@@ -56,7 +56,8 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     dvl = simulate_dvl(traj, suite, base, T, rng_dvl, st, clean)  # the base schedule: shared samples
     if sc.beam_loss or clean[1].any():  # its own generator: the other streams stay those of the base
         dvl = lose_beams(dvl, clean[0], sc.beam_loss, np.random.default_rng([seed, 0xBEA]), st, clean[1])
-    tags = simulate_tags(traj, suite, sc, T, rng_cam, st)
+    more = [np.random.default_rng([seed, 0xCA, c]) for c in range(1, len(suite.cameras))]  # the other cameras'
+    tags = simulate_tags(traj, suite, sc, T, rng_cam, st, more)
     rtk = simulate_rtk(traj, T, rng_rtk, st)
     gnss = simulate_gnss(traj, suite, T, rng_gnss, st)
     every = max(1, int(round(suite.imu.rate_hz / st.rtk_rate_hz)))

@@ -41,12 +41,12 @@ class RenderSettings:
 class FrameRenderer:
     """Render grayscale frames (uint8, ``image_size``) of the bundle seen from a camera pose."""
 
-    def __init__(self, suite, seed: int = 0, settings: RenderSettings | None = None):
-        self.cam, self.tags = suite.camera, suite.tags
+    def __init__(self, suite, seed: int = 0, settings: RenderSettings | None = None, camera: int = 0):
+        self.cam, self.tags = suite.cameras[camera], suite.tags
         self.st = settings or RenderSettings()
         self.layouts = [BundleLayout.from_config(self.tags, b) for b in range(len(self.tags.bundles))]
-        self.site = TagSite.from_config(self.tags, self.cam)
-        self.layout, self.model = self.layouts[0], self.site[0]
+        self.models = TagSite.from_suite(suite).by_camera[camera]  # every bundle through this camera
+        self.layout, self.model = self.layouts[0], self.models[0]
         self.W, self.H = (int(v) for v in self.cam.image_size)
         self.K = self.cam.K
         self.dist = np.asarray(self.cam.distortion, dtype=float)
@@ -164,7 +164,7 @@ class FrameRenderer:
     def frame_at(self, p_n: np.ndarray, R_bn: np.ndarray, w_b: np.ndarray | None = None, gain=None) -> np.ndarray:
         """The frame for a body pose in NED, with every bundle of the suite in it (eq. (1) gives
         the camera pose in each bundle's frame)."""
-        views = [(layout, *model.camera_pose(p_n, R_bn)) for layout, model in zip(self.layouts, self.site.bundles)]
+        views = [(layout, *model.camera_pose(p_n, R_bn)) for layout, model in zip(self.layouts, self.models)]
         w_cam = None
         if w_b is not None:
             w_cam = self.model.R_b_cam @ np.asarray(w_b)  # body -> camera
@@ -172,26 +172,28 @@ class FrameRenderer:
 
 
 def mission_frames(scenario: str, suite, t_start: float = 0.0, t_end: float | None = None, seed: int = 0,
-                   settings: RenderSettings | None = None, progress: bool = False):
-    """``(t, frame)`` at the camera rate, ``(k + 0.5) / rate_hz``, between ``t_start`` and ``t_end``."""
+                   settings: RenderSettings | None = None, progress: bool = False, camera: int = 0):
+    """``(t, frame)`` of camera number ``camera`` at its rate, ``(k + 0.5) / rate_hz``, between
+    ``t_start`` and ``t_end``."""
     sc = get_scenario(scenario)
     t_end = sc.duration if t_end is None else min(t_end, sc.duration)
-    rate = suite.camera.rate_hz
+    rate = suite.cameras[camera].rate_hz
     ks = np.arange(int(math.ceil(t_start * rate - 0.5)), int(math.floor(t_end * rate - 0.5)) + 1)
     times = (ks + 0.5) / rate
     truth = scenario_trajectory(scenario, suite).sample(times)
-    r = FrameRenderer(suite, seed, settings)
+    r = FrameRenderer(suite, seed + 7919 * camera, settings, camera)
     it = range(times.size)
     if progress:
-        it = tqdm(it, desc="rendering", unit="frame")
+        it = tqdm(it, desc=f"rendering {suite.cameras[camera].name}", unit="frame")
     for i in it:
         yield float(times[i]), r.frame_at(truth.p[i], truth.R[i], truth.w_b[i])
 
 
 def render_mission(scenario: str, suite, folder, t_start: float = 0.0, t_end: float | None = None, seed: int = 0,
-                   settings: RenderSettings | None = None, progress: bool = False, every: int = 1):
-    """Render the left camera's frames of a simulated mission at the camera rate into ``folder``
-    (PNG files and ``index.csv`` with ``t,file``); returns the number of frames written.
+                   settings: RenderSettings | None = None, progress: bool = False, every: int = 1, camera: int = 0):
+    """Render the frames of camera number ``camera`` (the first: the ZED's left) of a simulated
+    mission at its rate into ``folder`` (PNG files and ``index.csv`` with ``t,file``); returns the
+    number of frames written.
 
     Frames fall on ``(k + 0.5) / rate_hz`` (the simulator's camera schedule, without its jitter
     and drops); each is written atomically, the index last, so an interrupted run leaves no index
@@ -199,11 +201,11 @@ def render_mission(scenario: str, suite, folder, t_start: float = 0.0, t_end: fl
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for i, (t, img) in enumerate(mission_frames(scenario, suite, t_start, t_end, seed, settings, progress)):
+    for i, (t, img) in enumerate(mission_frames(scenario, suite, t_start, t_end, seed, settings, progress, camera)):
         if i % max(1, every):
             continue
         ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        name = f"frame_{int(round(t * suite.camera.rate_hz - 0.5)):06d}.png"
+        name = f"frame_{int(round(t * suite.cameras[camera].rate_hz - 0.5)):06d}.png"
         with atomic_write(out / name, "wb") as fh:
             fh.write(buf.tobytes())
         rows.append((t, name))

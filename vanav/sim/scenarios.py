@@ -42,6 +42,8 @@ class Scenario:
     # the harbor's tag regions when not the paper's one bundle ([[tags.bundle]] of the suite the
     # simulator's sensors follow: simulation_suite(scenario))
     bundles: tuple = ()
+    # more cameras than the suite's one ([[camera]] entries after the first, CameraConfig)
+    cameras: tuple = ()
 
 
 def _dock_point(along_normal: float, along_quay: float) -> tuple[float, float]:
@@ -152,6 +154,15 @@ def _station_2h() -> HarborTrajectory:
 HARBOR_DOCKS = (("dock-a", 0.0), ("dock-b", 159.7), ("dock-c", 336.5))
 
 
+def _stern_camera():
+    """A second camera looking aft: 1280x720 at 90 deg horizontal field of view, 15 Hz, 1 m aft
+    of the vehicle centre and 0.3 m up (``T_b^cam``'s translation: the centre in its frame)."""
+    from vanav.suite import CameraConfig
+
+    return CameraConfig(name="stern", t_b_cam_m=(0.0, 0.3, -1.0), rotation_rpy_deg=(0.0, 0.0, 180.0),
+                        image_size=(1280, 720), fx=640.0, fy=640.0, cx=640.0, cy=360.0, rate_hz=15.0)
+
+
 def _harbor_bundles() -> tuple:
     """Three docks on the quay, each with its own small bundle (irregular layouts, IDs unique
     across the harbor): dock A three tags in a row, dock B three in an L, dock C four in a square."""
@@ -171,7 +182,8 @@ def _harbor_bundles() -> tuple:
 
 def _harbor_tour() -> HarborTrajectory:
     """Ten minutes: hold 12 m off dock A, reverse, transit 160 m along the quay at 1.5 m/s, face
-    and approach dock B, hold, on to dock C 177 m further, hold, and back to dock B."""
+    and approach dock B, hold, on to dock C 177 m further, hold, back to dock B, and away from it
+    bow first (its tags then behind: the stern camera's)."""
     surge = [(22.0, 4.0, -0.5), (32.0, 4.0, 0.5), (40.0, 10.0, 1.5)]  # reverse 5 m, stop, off along the quay
     heading = [(36.0, 12.0, math.radians(90.0))]
     for t_arrive, t_leave in ((146.0, 200.0), (336.0, 390.0)):
@@ -179,8 +191,8 @@ def _harbor_tour() -> HarborTrajectory:
                   (t_leave, 4.0, -0.5), (t_leave + 10.0, 4.0, 0.5), (t_leave + 18.0, 10.0, 1.5)]
         heading += [(t_arrive + 2.0, 12.0, math.radians(-90.0)), (t_leave + 14.0, 12.0, math.radians(90.0))]
     heading[-1] = (404.0, 12.0, math.radians(-90.0))  # at dock C turn back towards dock B
-    surge += [(526.0, 8.0, -1.2), (548.0, 6.0, -0.3)]
-    heading.append((528.0, 12.0, math.radians(90.0)))
+    surge += [(526.0, 8.0, -1.2), (548.0, 6.0, -0.3), (580.0, 6.0, 1.0)]  # at dock B, then away bow first
+    heading += [(528.0, 12.0, math.radians(90.0)), (564.0, 14.0, math.radians(180.0))]  # turn the stern to the quay
     free = HarborTrajectory(SmoothSteps(0.0, tuple(surge)), SmoothSteps(FACING, tuple(heading)), (0.0, 0.0, 0.0),
                             600.0, **_waves(5))
     at = free.sample([10.0]).p[0]
@@ -210,8 +222,8 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("exp1-shoal", "Experiment 1 over a rock shoal: up and down a lane 25 m off the quay, whose steep "
                  "flanks lose single DVL beams (DVL + gyro, no tags)", "exp1-shoal", 180.0, False, (), 0.01),
         Scenario("harbor-tour", "A whole harbor: 10 min along a quay with three docks 160-177 m apart, one tag bundle "
-                 "each; DVL dead reckoning between them, tag-aided at each dock", "harbor-tour", 600.0, True, (), 0.01,
-                 bundles=_harbor_bundles()),
+                 "each, and a stern camera; DVL dead reckoning between them, tag-aided at each dock", "harbor-tour",
+                 600.0, True, (), 0.01, bundles=_harbor_bundles(), cameras=(_stern_camera(),)),
         Scenario("station-2h", "2 h holding station 8 m off the tags in waves, a short creep every minute "
                  "(long live replays, memory)", "station-2h", 7200.0, True, (), 0.01),
     )
@@ -227,12 +239,15 @@ def get_scenario(name: str) -> Scenario:
 
 def simulation_suite(scenario: str | None = None) -> Suite:
     """The suite the simulator's sensors follow: the paper's, with the IMU mounted at yaw = pi,
-    and the scenario's tag regions as ``[[tags.bundle]]`` when it has its own."""
+    and the scenario's tag regions as ``[[tags.bundle]]`` and its more cameras as ``[[camera]]``
+    entries when it has its own."""
     base = default_suite()
     suite = base.replace(imu=dataclasses.replace(base.imu, rotation_rpy_deg=(0.0, 0.0, 180.0)))
     sc = get_scenario(scenario) if scenario is not None else None
     if sc is not None and sc.bundles:
         suite = suite.replace(tags=dataclasses.replace(suite.tags, bundle=sc.bundles))
+    if sc is not None and sc.cameras:
+        suite = suite.replace(extra_cameras=sc.cameras)
     return suite
 
 

@@ -272,22 +272,44 @@ def _bundle_cov(model: TagBundleModel, R_ct: np.ndarray, centres_cam: np.ndarray
     return cov
 
 
-def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table | None:
-    """Bundle poses ``T_cam^tag`` with ``n_tags`` and the covariance columns; ``None`` if never seen."""
-    cam = suite.camera
-    site = TagSite.from_config(suite.tags, cam)
-    several = len(site) > 1  # then each row names its bundle
-    bundles = [(m, np.array([m.layout[i] for i in sorted(m.layout)])) for m in site.bundles]
+def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings,
+                  more_rngs=()) -> Table | None:
+    """Bundle poses ``T_cam^tag`` with ``n_tags`` and the covariance columns, from every camera
+    (camera ``c > 0`` draws from ``more_rngs[c - 1]``); ``None`` if never seen. With several bundles
+    or cameras the rows carry ``bundle`` / ``camera`` columns, ordered by time, camera, bundle."""
+    site = TagSite.from_suite(suite)
+    several, cams = len(site) > 1, len(suite.cameras) > 1
+    rows = []
+    for c, cam in enumerate(suite.cameras):
+        rows += _camera_tag_rows(traj, site.by_camera[c], cam, sc, duration, rng if c == 0 else more_rngs[c - 1], st,
+                                 several, c if cams else None)
+    if not rows:
+        return None
+    data = np.array(rows)
+    columns = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS
+    columns += (("bundle",) if several else ()) + (("camera",) if cams else ())
+    if cams:  # by time, camera, bundle
+        keys = [data[:, columns.index(k)] for k in ("bundle", "camera") if k in columns]
+        data = data[np.lexsort((*keys, data[:, 0]))]
+    return Table(columns, data)
+
+
+def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st: SensorSettings, with_bundle: bool,
+                     camera_index) -> list:
+    """One camera's bundle-pose rows (with a ``bundle`` cell if ``with_bundle``, a ``camera`` cell
+    unless ``camera_index`` is None)."""
+    models = [(m, np.array([m.layout[i] for i in sorted(m.layout)])) for m in bundles]
     n = int(math.floor(duration * cam.rate_hz))
     t = (np.arange(n) + 0.5) / cam.rate_hz + rng.normal(0.0, st.cam_jitter_s, n)
     t = t[(t > 0) & (t < duration)]
     truth = traj.sample(t)
     rows = []
     iu = np.triu_indices(6)
+    tail = [] if camera_index is None else [camera_index]
     for k in range(t.size):
         if any(a <= t[k] < b for a, b in sc.tag_dropouts) or rng.random() < st.cam_frame_drop:
             continue
-        for b, (model, centres) in enumerate(bundles):
+        for b, (model, centres) in enumerate(models):
             R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
             c = (centres - t_ct) @ R_ct  # tag centres in the camera frame (rows)
             seen = []
@@ -310,11 +332,9 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
             e = rng.multivariate_normal(np.zeros(6), cov)
             t_meas = t_ct + e[:3]
             q_meas = rot_to_quat(R_ct @ so3_exp(e[3:]))
-            rows.append(np.concatenate([[t[k]], t_meas, q_meas, [len(seen)], cov[iu], [b] if several else []]))
-    if not rows:
-        return None
-    columns = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "n_tags") + TAG_COV_COLUMNS + (("bundle",) if several else ())
-    return Table(columns, np.array(rows))
+            rows.append(np.concatenate([[t[k]], t_meas, q_meas, [len(seen)], cov[iu],
+                                        [b] if with_bundle else [], tail]))
+    return rows
 
 
 def simulate_rtk(traj, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:

@@ -169,15 +169,18 @@ def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_t
     raise InputError(f"{p}: not an image folder or a ROS bag")
 
 
-def detect_poses(frames, suite, progress: bool = False, total: int | None = None) -> tuple[Table, DetectCounts]:
-    """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame and the counts: one
-    row per bundle a frame sees (with a ``bundle`` column when the suite has several)."""
+def detect_poses(frames, suite, progress: bool = False, total: int | None = None,
+                 camera: int = 0) -> tuple[Table, DetectCounts]:
+    """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame of camera number
+    ``camera`` and the counts: one row per bundle a frame sees (with a ``bundle`` column when the
+    suite has several bundles, a ``camera`` column when it has several cameras)."""
     if suite.tags is None or suite.camera is None:
         raise InputError("vanav detect: the suite needs [camera] (intrinsics) and [tags] (bundle layout)")
-    cam, tags = suite.camera, suite.tags
+    cam, tags = suite.cameras[camera], suite.tags
     layouts = [BundleLayout.from_config(tags, b) for b in range(len(tags.bundles))]
-    site = TagSite.from_config(tags, cam)
+    models = TagSite.from_suite(suite).by_camera[camera]
     several = len(layouts) > 1  # then each row names its bundle
+    cams = len(suite.cameras) > 1  # and its camera
     det = TagDetector(ids=tags.all_ids)
     K, dist = cam.K, np.asarray(cam.distortion, dtype=float)
     sigma, tag_sigma = cam.pixel_sigma, cam.tag_sigma_px
@@ -223,15 +226,16 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
                 counts.rejected["no_pose"] += 1
                 continue
             counts.poses += 1
-            why = site[b].reject_reason(pose.t, pose.n_tags)
+            why = models[b].reject_reason(pose.t, pose.n_tags)
             if why:
                 counts.rejected[why] += 1
             else:
                 counts.accepted += 1
-            rows.append(np.concatenate([[t], pose.t, pose.q, [pose.n_tags], pose.cov[iu], [b] if several else []]))
+            rows.append(np.concatenate([[t], pose.t, pose.q, [pose.n_tags], pose.cov[iu], [b] if several else [],
+                                        [camera] if cams else []]))
     if bar is not None:
         bar.close()
-    columns = TAG_POSE_COLUMNS + (("bundle",) if several else ())
+    columns = TAG_POSE_COLUMNS + (("bundle",) if several else ()) + (("camera",) if cams else ())
     data = np.array(rows) if rows else np.zeros((0, len(columns)))
     return Table(columns, data), counts
 
