@@ -92,16 +92,11 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_detect(args) -> int:
-    from vanav.vision.frontend import count_frames, detect_poses, image_source  # cv2 loads here
+    from vanav.vision.frontend import count_frames, detect_poses  # cv2 loads here
 
     claim_output_dir(args.output, DETECT_OUTPUTS)
     suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
-    names = [c.name for c in suite.cameras]
-    if args.camera is not None and args.camera not in names:
-        raise InputError(f"vanav detect --camera {args.camera}: the suite's cameras are {', '.join(names) or 'none'}")
-    c = names.index(args.camera) if args.camera is not None else 0
-    topic = args.topic or (suite.camera_topics(c)[0] if suite.cameras else suite.topics.images)
-    frames = image_source(args.input, topic, suite.dataset.t0_ns, suite.topics.imu)
+    c, frames = _camera_frames(args, suite)
     table, counts = detect_poses(frames, suite, progress=_progress(args), total=count_frames(args.input), camera=c)
     if len(table) == 0:
         raise InputError(f"{args.input}: no frame gave a bundle pose ({counts}); nothing written")
@@ -111,6 +106,52 @@ def _cmd_detect(args) -> int:
     record_outputs(out, DETECT_OUTPUTS)
     print(counts)
     print(f"wrote {out / 'tag_pose.csv'} ({len(table)} bundle poses with covariance)")
+    return EXIT_OK
+
+
+def _camera_frames(args, suite):
+    """``(camera number, frames)`` of a detect-like command: ``--camera`` by name, ``--topic``."""
+    from vanav.vision.frontend import image_source
+
+    names = [c.name for c in suite.cameras]
+    if args.camera is not None and args.camera not in names:
+        raise InputError(f"vanav {args.command} --camera {args.camera}: the suite's cameras are {', '.join(names) or 'none'}")
+    c = names.index(args.camera) if args.camera is not None else 0
+    topic = args.topic or (suite.camera_topics(c)[0] if suite.cameras else suite.topics.images)
+    return c, image_source(args.input, topic, suite.dataset.t0_ns, suite.topics.imu)
+
+
+def _cmd_calibrate_tags(args) -> int:
+    from vanav.vision.calibrate import calibrate_bundle  # cv2, gtsam load here
+
+    out = Path(args.output)
+    if os.path.lexists(out) and not (out.is_file() and written_by_vanav(out.parent, out.name)):
+        raise InputError(f"{out}: exists and is not a bundle file vanav wrote (choose another path)")
+    if out.parent != Path("") and not out.parent.is_dir():
+        raise InputError(f"{out}: cannot write there ({out.parent} is not a folder)")
+    suite = resolve_suite(args.input, args.suite, what="camera and tag size")
+    if suite.camera is None or suite.tags is None:
+        raise InputError("vanav calibrate-tags: the suite needs [camera] (intrinsics) and [tags] (size_m)")
+    c, frames = _camera_frames(args, suite)
+    if args.reference is not None and args.reference < 0:
+        raise InputError(f"vanav calibrate-tags --reference {args.reference}: a tag ID is >= 0")
+    if _progress(args):
+        frames = tqdm(frames, desc="frames", unit="frame")
+    cal = calibrate_bundle(frames, suite.cameras[c], suite.tags.size_m, reference=args.reference)
+    with atomic_write(out, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write(cal.toml(suite.tags.size_m, suite.tags.family))
+    record_outputs(out.parent, [out.name])
+    for i in sorted(cal.tags):
+        t = cal.tags[i]
+        print(f"  tag {i:4d}: [{', '.join(f'{v:+.4f}' for v in t.centre)}] m, rpy [{', '.join(f'{v:+.3f}' for v in t.rpy_deg)}] deg"
+              + ("  (reference)" if i == cal.reference else
+                 f"  1-sigma {1e3 * max(t.sigma_pos_m):.2f} mm, {max(t.sigma_rot_deg):.3f} deg, {t.frames} frames"))
+    if cal.not_connected:
+        print(f"  not placed (never seen with a placed tag): {', '.join(map(str, cal.not_connected))}")
+    if cal.unreadable or cal.stopped:
+        print(f"  skipped: {cal.unreadable} unreadable frame(s)" + (f"; the input ended early: {cal.stopped}" if cal.stopped else ""))
+    print(f"wrote {out}: {len(cal.tags)} tags from {cal.frames_used} of {cal.frames_read} frames, corner RMS {cal.rms_px:.3f} px "
+          "(its [tags] layout replaces the suite's)")
     return EXIT_OK
 
 
@@ -516,6 +557,15 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--topic", help="image topic in a bag (default: [topics] images, or the camera's)")
     dt.add_argument("--camera", help="which [[camera]] took the images, by name (default: the first)")
     dt.set_defaults(func=_cmd_detect)
+
+    ct = command("calibrate-tags", "frames that see several tags -> each tag's pose in the bundle ([tags.layout])",
+                 long_run, suite_opt)
+    ct.add_argument("input", help="image folder (index.csv or times in the file names) or ROS bag")
+    ct.add_argument("-o", "--output", required=True, help="the bundle file to write (TOML, [tags] with its layout)")
+    ct.add_argument("--topic", help="image topic in a bag (default: [topics] images, or the camera's)")
+    ct.add_argument("--camera", help="which [[camera]] took the images, by name (default: the first)")
+    ct.add_argument("--reference", type=int, help="the tag whose frame is the bundle's (default: the one seen most)")
+    ct.set_defaults(func=_cmd_calibrate_tags)
 
     r = command("run", "estimate a mission with one backend; writes trajectory.csv and trajectory.tum", long_run, suite_opt)
     r.add_argument("input", help="dataset directory or ROS bag (.bag, ROS2 folder, .mcap)")

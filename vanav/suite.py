@@ -259,10 +259,16 @@ class BundleConfig:
     layout: dict
     psi_off_deg: float = 228.5
     origin_n_m: Vec3 = (0.0, 0.0, 0.0)
+    orientation: dict = field(default_factory=dict)  # id -> (roll, pitch, yaw) [deg] of a turned tag
 
     @property
     def psi_off_rad(self) -> float:
         return math.radians(self.psi_off_deg)
+
+    def tag_rotation(self, tag_id: int) -> np.ndarray:
+        """``R_tag_i^bundle``: the rotation of tag ``tag_id`` in the bundle frame (identity unless
+        the layout gives its angles)."""
+        return _rpy_to_rot(self.orientation.get(tag_id, (0.0, 0.0, 0.0)))
 
 
 @dataclass(frozen=True)
@@ -287,6 +293,8 @@ class TagsConfig:
     family: str = "tag36h11"
     size_m: float = field(default=0.412, metadata=_meta(_positive))
     layout: dict = field(default_factory=_default_layout)
+    #: id -> (roll, pitch, yaw) [deg] of tags turned in the bundle frame (the 6-number layout entries)
+    orientation: dict = field(default_factory=dict)
     bundle: tuple = ()  # the [[tags.bundle]] entries (BundleConfig); empty: the one bundle of `layout`
     extra: dict = field(default_factory=dict)
 
@@ -315,7 +323,7 @@ class TagsConfig:
         (named ``"bundle"``, origin at the NED origin, wall at ``psi_off_deg``)."""
         if self.bundle:
             return self.bundle
-        return (BundleConfig("bundle", dict(self.layout), self.psi_off_deg, (0.0, 0.0, 0.0)),)
+        return (BundleConfig("bundle", dict(self.layout), self.psi_off_deg, (0.0, 0.0, 0.0), dict(self.orientation)),)
 
     @property
     def all_ids(self) -> set[int]:
@@ -505,12 +513,14 @@ def _section_to_dict(sec) -> dict:
         if f.name == "layout":
             if getattr(sec, "bundle", ()):
                 continue  # the layouts are the bundles'
-            v = _layout_to_dict(v)
+            v = _layout_to_dict(v, sec.orientation)
+        elif f.name == "orientation":
+            continue  # in the layout's entries
         elif f.name == "bundle":
             if not v:
                 continue
             v = [{"name": b.name, "psi_off_deg": float(b.psi_off_deg), "origin_n_m": [float(x) for x in b.origin_n_m],
-                  "layout": _layout_to_dict(b.layout)} for b in v]
+                  "layout": _layout_to_dict(b.layout, b.orientation)} for b in v]
         elif isinstance(v, tuple):
             v = list(v)
         d[f.name] = v
@@ -518,8 +528,9 @@ def _section_to_dict(sec) -> dict:
     return d
 
 
-def _layout_to_dict(layout: dict) -> dict:
-    return {str(k): [float(x) for x in xyz] for k, xyz in sorted(layout.items())}
+def _layout_to_dict(layout: dict, orientation: dict | None = None) -> dict:
+    orientation = orientation or {}
+    return {str(k): [float(x) for x in (*xyz, *orientation.get(k, ()))] for k, xyz in sorted(layout.items())}
 
 
 def _type_error(where: str, expected: str, value) -> InputError:
@@ -569,10 +580,14 @@ def _stem(key: str) -> str:
     return key
 
 
-def _parse_layout(where: str, value) -> dict[int, Vec3]:
+def _parse_layout(where: str, value) -> tuple[dict[int, Vec3], dict[int, Vec3]]:
+    """``(centres, orientations)``: each tag's ``[x, y, z]`` [m], or ``[x, y, z, roll_deg,
+    pitch_deg, yaw_deg]`` for a tag turned in the bundle frame (ZYX angles of its rotation; a
+    calibrated layout, ``vanav calibrate-tags``)."""
     if not isinstance(value, dict) or not value:
         raise _type_error(where, 'a table of tag id -> [x, y, z] in metres, e.g. "0" = [0, 0, 0]', value)
     out: dict[int, Vec3] = {}
+    orient: dict[int, Vec3] = {}
     for k, xyz in value.items():
         try:
             tag_id = int(k)
@@ -582,8 +597,14 @@ def _parse_layout(where: str, value) -> dict[int, Vec3]:
             raise InputError(f"{where}: tag id {tag_id} is negative")
         if tag_id in out:
             raise InputError(f'{where}: tag id {tag_id} appears twice (as "{tag_id}" and "{k}")')
+        if isinstance(xyz, list) and len(xyz) == 6:
+            out[tag_id] = _convert(f'{where}."{k}"', Vec3, xyz[:3], {"length": 3, "check": _within(-1e4, 1e4, unit="m")})
+            orient[tag_id] = _convert(f'{where}."{k}" angles', Vec3, xyz[3:], {"length": 3, "check": _ANGLES})
+            continue
+        if isinstance(xyz, list) and len(xyz) not in (3, 6):
+            raise _type_error(f'{where}."{k}"', "[x, y, z] or [x, y, z, roll_deg, pitch_deg, yaw_deg]", xyz)
         out[tag_id] = _convert(f'{where}."{k}"', Vec3, xyz, {"length": 3})
-    return out
+    return out, orient
 
 
 _BUNDLE_KEYS = ("name", "layout", "psi_off_deg", "origin_n_m")
@@ -608,14 +629,14 @@ def _parse_bundles(where: str, value, tags_table: dict) -> tuple[BundleConfig, .
         name = _convert(f"{here} name", str, b["name"], {})
         if not name.strip():
             raise InputError(f"{here} name: must not be empty")
-        layout = _parse_layout(f"{where} {name!r} layout", b["layout"])
+        layout, orient = _parse_layout(f"{where} {name!r} layout", b["layout"])
         if len(layout) < 2:
             raise InputError(f"{where} {name!r} layout: {len(layout)} tag; a bundle needs at least two "
                              "(Algorithm 1 accepts a pose from two tags of one bundle)")
         psi = _convert(f"{here} psi_off_deg", float, b.get("psi_off_deg", psi_default), {"check": _ANGLES})
         origin = _convert(f"{here} origin_n_m", Vec3, b.get("origin_n_m", [0.0, 0.0, 0.0]),
                           {"length": 3, "check": _within(-1e7, 1e7, unit="m")})
-        out.append(BundleConfig(name, layout, psi, origin))
+        out.append(BundleConfig(name, layout, psi, origin, orient))
     return tuple(out)
 
 
@@ -631,7 +652,9 @@ def _build_section(cls, name: str, table: dict, source: str):
         if key in known:
             f = known[key]
             if key == "layout":
-                kwargs[key] = _parse_layout(where, value)
+                kwargs[key], orient = _parse_layout(where, value)
+                if orient:
+                    kwargs["orientation"] = orient
             elif key == "bundle" and cls is TagsConfig:
                 if "layout" in table:
                     raise InputError(f"{source}: [tags] layout: give the tags either in [tags.layout] (one bundle) "
@@ -770,6 +793,10 @@ def describe_suite(suite: Suite, settings=()) -> str:
                 if sec.bundle if isinstance(sec, TagsConfig) else False:
                     continue  # the layouts are the bundles'
                 v = {int(k): list(xyz) for k, xyz in sorted(v.items())}
+            elif f.name == "orientation":
+                if not v:
+                    continue
+                v = {int(k): list(a) for k, a in sorted(v.items())}
             elif f.name == "bundle":
                 if not v:
                     continue

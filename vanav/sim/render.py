@@ -110,12 +110,12 @@ class FrameRenderer:
         t_tc = -R_ct.T @ np.asarray(t_ct, dtype=float)
         for tid, c in layout.centres.items():
             tex_full = self._textures[tid]
-            quad = tag_corners(c, layout.size_m * 10.0 / 8.0)  # the white margin included
+            quad = layout.object_points(tid, layout.size_m * 10.0 / 8.0)  # the white margin included
             cam_pts = quad @ R_tc.T + t_tc
             if np.any(cam_pts[:, 2] < 0.3):
                 continue
-            # facing the camera? (the tag's normal -z in the bundle frame must point at the camera)
-            if (R_tc @ np.array([0.0, 0.0, -1.0])) @ (-(R_tc @ c + t_tc)) <= 0.0:
+            # facing the camera? (the tag's normal, its -z, must point at the camera)
+            if (R_tc @ layout.rotation(tid) @ np.array([0.0, 0.0, -1.0])) @ (-(R_tc @ c + t_tc)) <= 0.0:
                 continue
             px = (cam_pts[:, :2] / cam_pts[:, 2:3]) * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
             x0, y0 = np.floor(px.min(axis=0)).astype(int) - 2
@@ -138,7 +138,7 @@ class FrameRenderer:
             mask = cv2.warpPerspective(np.ones_like(tex, np.float32), Hm, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                        borderValue=0.0)
             region = img[y0:y1, x0:x1]
-            shade = 0.85 + 0.15 * max(0.0, float(-(R_tc @ np.array([0.0, 0.0, 1.0]))[2]))
+            shade = 0.85 + 0.15 * max(0.0, float(-(R_tc @ layout.rotation(tid) @ np.array([0.0, 0.0, 1.0]))[2]))
             region[:] = region * (1.0 - mask) + np.maximum(patch, 0.0) * shade * mask
 
     def _finish(self, img, w_cam, gain) -> np.ndarray:

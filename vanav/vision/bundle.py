@@ -40,28 +40,38 @@ def tag_corners(centre, size: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class BundleLayout:
-    """The bundle: tag side ``size_m`` and ``centres`` (id -> 3-vector, bundle frame)."""
+    """The bundle: tag side ``size_m``, ``centres`` (id -> 3-vector, bundle frame) and the
+    ``rotations`` of tags turned in the bundle frame (id -> ``R_tag^bundle``; absent: identity)."""
 
     size_m: float
     centres: dict
+    rotations: dict = None
 
     @classmethod
     def from_config(cls, tags, bundle: int = 0) -> "BundleLayout":
         """The layout of the suite's bundle number ``bundle`` (``[tags]``'s ``bundles`` order)."""
-        layout = tags.bundles[bundle].layout
-        return cls(float(tags.size_m), {int(k): np.asarray(v, dtype=float) for k, v in layout.items()})
+        b = tags.bundles[bundle]
+        rot = {int(k): b.tag_rotation(int(k)) for k in b.orientation}
+        return cls(float(tags.size_m), {int(k): np.asarray(v, dtype=float) for k, v in b.layout.items()}, rot)
 
     @property
     def ids(self) -> set:
         return set(self.centres)
 
-    def object_points(self, tag_id: int) -> np.ndarray:
-        return tag_corners(self.centres[tag_id], self.size_m)
+    def rotation(self, tag_id: int) -> np.ndarray:
+        return (self.rotations or {}).get(tag_id, np.eye(3))
+
+    def object_points(self, tag_id: int, size: float | None = None) -> np.ndarray:
+        """The 4 corners (AprilTag order) of tag ``tag_id`` in the bundle frame (``size``: of
+        another square about its centre, e.g. with the white margin)."""
+        local = tag_corners(np.zeros(3), self.size_m if size is None else size)
+        return self.centres[tag_id][None, :] + local @ self.rotation(tag_id).T
 
     @property
     def planar(self) -> bool:
         c = np.array(list(self.centres.values()))
-        return bool(np.ptp(c[:, 2]) < 1e-9)
+        turned = any(not np.allclose(self.rotation(i)[:, 2], [0.0, 0.0, 1.0]) for i in self.centres)
+        return bool(np.ptp(c[:, 2]) < 1e-9) and not turned
 
 
 @dataclass(frozen=True)
@@ -126,11 +136,12 @@ def _solve(dets, layout, K, dist, pixel_sigma, tag_sigma) -> BundlePose | None:
     dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
     cands = []
     if len(dets) == 1:
-        c0 = layout.centres[dets[0].id]
-        ok, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj - c0, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        c0, R0 = layout.centres[dets[0].id], layout.rotation(dets[0].id)
+        local = tag_corners(np.zeros(3), layout.size_m)
+        ok, rvecs, tvecs, _ = cv2.solvePnPGeneric(local, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
         for r, t in zip(rvecs, tvecs) if ok else []:
-            R = cv2.Rodrigues(r)[0]
-            cands.append((r.copy(), (t.ravel() - R @ c0).reshape(3, 1)))  # back to the bundle origin
+            R = cv2.Rodrigues(r)[0] @ R0.T  # the tag's pose -> the bundle origin's
+            cands.append((cv2.Rodrigues(R)[0], (t.ravel() - R @ c0).reshape(3, 1)))
     elif layout.planar:
         ok, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
         cands += list(zip(rvecs, tvecs)) if ok else []
