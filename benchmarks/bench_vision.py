@@ -10,6 +10,13 @@
    covariance, mean and median NEES (6 dof), Algorithm 1 acceptance; a figure.
 
     python benchmarks/bench_vision.py [--repeat 3] [--draws 12] [--figure benchmarks/figures/vision-distance.png]
+
+3. ``--calibrate N``: ``vanav calibrate-tags`` on N rendered frames (the ZED's 2208 x 1242, its
+   intrinsics) of a five-tag bundle whose tags sit off their nominal grid by centimetres and are
+   turned by degrees: each tag's position and angle error, its stated 1-sigma, and the time of
+   the bundle adjustment (median of ``--repeat`` runs, against the detection of the same frames).
+
+    python benchmarks/bench_vision.py --calibrate 200
 """
 
 from __future__ import annotations
@@ -145,12 +152,66 @@ def error_vs_distance(suite, draws, figure):
         print(f"wrote {_save(fig, figure)}")
 
 
+#: the irregular five-tag bundle of ``--calibrate`` (centres [m], ZYX angles [deg] of each tag)
+CAL_TRUE = {0: (0.0, 0.0, 0.0), 1: (1.013, 0.021, 0.012), 2: (2.034, -0.018, -0.025), 3: (0.021, -0.95, 0.03),
+            4: (1.07, -1.02, -0.04)}
+CAL_TURNED = {1: (1.5, -2.0, 3.0), 2: (-2.5, 1.0, -1.5), 3: (0.8, 2.2, 0.5), 4: (-1.2, -1.8, 2.5)}
+
+
+def calibrate(n: int, repeat: int) -> None:
+    import dataclasses
+    import math
+
+    from vanav.geometry import euler_to_rot
+    from vanav.vision.calibrate import calibrate_bundle
+
+    base = vanav.default_suite()
+    suite = base.replace(tags=dataclasses.replace(base.tags, layout=CAL_TRUE, orientation=CAL_TURNED, size_m=0.3))
+    r = FrameRenderer(suite, seed=1)
+    rng = np.random.default_rng(0)
+    frames = []
+    for k in range(n):  # 2.5-8 m off, looking at the bundle from the side and from below and above
+        R = so3_exp(np.radians(rng.normal(0.0, [8.0, 20.0, 5.0])))
+        t = np.array([1.0 + rng.normal(0, 0.8), -0.5 + rng.normal(0, 0.4), -rng.uniform(2.5, 8.0)])
+        frames.append((float(k), r.render(R, t), str(k)))
+    det = TagDetector()
+    t_det = statistics.median(_timed(lambda: [det.detect(f[1]) for f in frames]) for _ in range(repeat))
+    times, cal = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        cal = calibrate_bundle(frames, suite.camera, 0.3, reference=0)
+        times.append(time.perf_counter() - t0)
+    t_cal = statistics.median(times)
+    print(f"calibrate-tags on {n} rendered 2208x1242 frames: {cal.frames_used} used, corner RMS {cal.rms_px:.3f} px; "
+          f"{t_cal:.2f} s in all (median of {repeat}), {t_cal / t_det:.2f}x the detection of the same frames "
+          f"({t_det:.2f} s), i.e. the adjustment itself {t_cal - t_det:.2f} s")
+    print("| tag | position error [mm] | 1-sigma [mm] | angle error [deg] | 1-sigma [deg] | frames |")
+    print("|---|---|---|---|---|---|")
+    for i in sorted(CAL_TRUE):
+        t = cal.tags[i]
+        e = 1e3 * (t.centre - np.array(CAL_TRUE[i]))
+        R_t = euler_to_rot(*np.radians(CAL_TURNED.get(i, (0.0, 0.0, 0.0))))
+        R_e = euler_to_rot(*np.radians(t.rpy_deg))
+        ang = math.degrees(np.linalg.norm(so3_log(R_t.T @ R_e)))
+        print(f"| {i} | {', '.join(f'{v:+.2f}' for v in e)} | {', '.join(f'{1e3 * v:.2f}' for v in t.sigma_pos_m)} | "
+              f"{ang:.3f} | {', '.join(f'{v:.3f}' for v in t.sigma_rot_deg)} | {t.frames} |")
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--draws", type=int, default=12)
     ap.add_argument("--figure", default=None)
+    ap.add_argument("--calibrate", type=int, default=0, metavar="N", help="only the bundle calibration, on N frames")
     args = ap.parse_args()
+    if args.calibrate:
+        return calibrate(args.calibrate, args.repeat)
     suite = vanav.default_suite()
     speed_and_agreement(suite, args.repeat)
     error_vs_distance(suite, args.draws, args.figure)

@@ -49,7 +49,7 @@ S_MODE, S_LAST_ABS, S_HAVE_DVL, S_HOLD_T, S_N_RESETS, S_N_REPAIRS, S_TAU, S_DR_T
 S_CAL_D, S_CAL_M = 8, 17
 S_HOLD_DV = 26  # the body velocity's change since the ping the hold holds (3; _dr_predict)
 S_HOLD_LAG = 29  # the position the hold has lost since that ping, int R dv dt (3, NED; _dr_predict)
-S_LAG_SUM = 32  # the lags no ping made good since the last absolute aid (3, NED; _refresh_hold)
+S_LAG_SUM = 32  # the lags no ping made good, less what absolute aids measured of them (3, NED; _refresh_hold)
 N_ST = 35
 N_HOLD = 12
 # dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
@@ -297,8 +297,8 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
 def _dvl_calibration_noise(P, R, vn0, vn1, vn2, st, h, cfg):
     """The position's share of the DVL's unestimated calibration (``[dvl] scale_sigma`` ``s``,
     ``misalignment_sigma_deg`` ``m``): constant errors of the body velocity, ``db = diag(v_b) ds
-    - S(v_b) dphi``, integrate to the position error ``D ds - M dphi`` since the last absolute
-    aid, with ``D = int R diag(v_b) dt`` and ``M = int R S(v_b) dt`` along the path actually
+    - S(v_b) dphi``, integrate to the position error ``D ds - M dphi`` (less what absolute aids
+    measured of it, :func:`_consider_update`), with ``D = int R diag(v_b) dt`` and ``M = int R S(v_b) dt`` along the path actually
     travelled (kept in ``st``). Its covariance ``s^2 D D' + m^2 M M'`` is added as it grows (a
     consider term: its correlation with the other states is not carried). Along a straight line
     this is ``T^2 R C_b R'``; where the vehicle turns, the errors of the legs partly cancel, as
@@ -368,10 +368,32 @@ def calibration_growth(out, k, c0, R, x, st, cfg):
             c += 1
 
 
+@njit(cache=True)
+def _consider_update(st, base, row_stride, ncols, Kt, H):
+    """A consider parameter's position sensitivity (a 3 x ``ncols`` matrix in ``st``, element
+    ``(i, k)`` at ``base + i * row_stride + k``) through an update: the position error it left is
+    ``(I - K H)`` of it afterwards (Schmidt), so that a tag or fix that measures the position well
+    takes it all out and a weak one, as a far bundle pose, little."""
+    m = H.shape[0]
+    for k in range(ncols):
+        c0, c1, c2 = st[base + k], st[base + row_stride + k], st[base + 2 * row_stride + k]
+        if c0 == 0.0 and c1 == 0.0 and c2 == 0.0:
+            continue
+        d0 = d1 = d2 = 0.0
+        for a in range(m):
+            hc = H[a, 0] * c0 + H[a, 1] * c1 + H[a, 2] * c2
+            d0 += Kt[a, 0] * hc
+            d1 += Kt[a, 1] * hc
+            d2 += Kt[a, 2] * hc
+        st[base + k] = c0 - d0
+        st[base + row_stride + k] = c1 - d1
+        st[base + 2 * row_stride + k] = c2 - d2
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _lag_consider(P, st, a, b):
     """The hold's lag as a consider term of the position: ``P += (L + a)(L + a)' - (L + b)(L + b)'``
-    with ``L`` the lags no ping made good since the last absolute aid (``S_LAG_SUM``)."""
+    with ``L`` the lags no ping made good, less what absolute aids measured of them (``S_LAG_SUM``)."""
     for i in range(3):
         for j in range(3):
             Li, Lj = st[S_LAG_SUM + i], st[S_LAG_SUM + j]
@@ -872,8 +894,6 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             keep[o:o + d] = True
             if ev_abs[j]:
                 st[S_LAST_ABS] = t
-                st[S_CAL_D:S_CAL_M + 9] = 0.0
-                st[S_LAG_SUM:S_LAG_SUM + 3] = 0.0
         m = int(np.sum(keep))
         if m > 0:
             if m == ma:
@@ -886,6 +906,11 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
                 HP = HPa[idx]
                 S = Sa[idx][:, idx]
             Kt = _gain_t(HP, S)  # K' = S^-1 H P
+            # the consider terms' position errors (the DVL's calibration, the hold's lag) as far as
+            # the update measured them (a velocity aid measures none of it)
+            _consider_update(st, S_CAL_D, 3, 3, Kt, H)
+            _consider_update(st, S_CAL_M, 3, 3, Kt, H)
+            _consider_update(st, S_LAG_SUM, 1, 1, Kt, H)
             dx = np.zeros(15)
             for a in range(m):
                 for i in range(15):

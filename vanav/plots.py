@@ -57,15 +57,17 @@ def mission_overview(ds: Dataset, path: str | os.PathLike) -> Path:
     if truth is not None:
         v = np.linalg.norm(truth[["vn", "ve"]], axis=1)
         ax.plot(truth.t, v, "k-", lw=1, label="speed over ground")
-        ax2.plot(truth.t, np.hypot(truth["n"], truth["e"]), "r-", lw=1, label="distance to the reference tag")
+        pts = model.tag_points_n() if model is not None else np.zeros((1, 3))
+        near = np.min(np.hypot(truth["n"][:, None] - pts[None, :, 0], truth["e"][:, None] - pts[None, :, 1]), axis=1)
+        ax2.plot(truth.t, near, "r-", lw=1, label="distance to the nearest tag")
     if ds.dvl is not None:
         bad = ds.dvl["valid"] == 0
         ax.plot(ds.dvl.t[bad], np.full(int(bad.sum()), -0.05), "|", color="tab:red", ms=8, label="DVL without bottom lock")
     if model is not None:
-        ax2.axhline(model.d_thres, color="r", ls=":", lw=1, label="d_thres (Algorithm 1)")
+        ax2.axhline(model[0].d_thres, color="r", ls=":", lw=1, label="d_thres (Algorithm 1)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("speed over ground [m/s]")
-    ax2.set_ylabel("distance to the reference tag [m]", color="r")
+    ax2.set_ylabel("distance to the nearest tag [m]", color="r")
     ax.grid(True, alpha=0.3)
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
