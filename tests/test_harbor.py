@@ -5,6 +5,7 @@ mission ``harbor-tour`` against its error and drift goals."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 
@@ -55,6 +56,14 @@ def test_bundles_are_read_written_back_and_the_single_layout_still_works(tmp_pat
     assert b.layout == one.layout and b.origin_n_m == (0.0, 0.0, 0.0) and b.psi_off_deg == one.psi_off_deg
 
 
+@pytest.fixture(scope="module")
+def short_mission(tmp_path_factory):
+    """5 s of exp1-s1 as a dataset directory (only read)."""
+    folder = tmp_path_factory.mktemp("short") / "mission"
+    vanav.simulate("exp1-s1", seed=0).between(0.0, 5.0).save(folder)
+    return folder
+
+
 @pytest.mark.parametrize("text, message", [
     ('[[tags.bundle]]\nname = "a"\nlayout = { "0" = [0, 0, 0], "1" = [1, 0, 0] }\n'
      '[[tags.bundle]]\nname = "b"\nlayout = { "1" = [0, 0, 0], "2" = [1, 0, 0] }\n',
@@ -68,11 +77,10 @@ def test_bundles_are_read_written_back_and_the_single_layout_still_works(tmp_pat
     ('[[tags.bundle]]\nname = "a"\norigin_n_m = [0, 0]\nlayout = { "3" = [0, 0, 0], "4" = [1, 0, 0] }\n',
      "origin_n_m: expected a list of 3 numbers"),
 ])
-def test_a_bad_bundle_stops_with_one_line_naming_the_key(tmp_path, capsys, text, message):
+def test_a_bad_bundle_stops_with_one_line_naming_the_key(tmp_path, capsys, text, message, short_mission):
     with pytest.raises(InputError, match=re.escape(message)):
         _suite(tmp_path, text)
-    ds = tmp_path / "mission"
-    vanav.simulate("exp1-s1", seed=0).between(0.0, 5.0).save(ds)
+    ds = short_mission
     (tmp_path / "bad.toml").write_text(text)
     assert main(["run", str(ds), "--suite", str(tmp_path / "bad.toml"), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -103,10 +111,15 @@ def test_eq1_per_bundle_against_an_analytic_case(tmp_path):
     assert site.reject_reason(t_ct, 2, 2) == "unknown_bundle" and site.reject_reason(t_ct, 2, 1) is None
 
 
+@functools.lru_cache(maxsize=1)
+def _tour_slice():
+    return vanav.simulate("harbor-tour", seed=1).between(150.0, 175.0)
+
+
 def _two_bundle_dataset(tmp_path):
     """A slice of harbor-tour with, at some frames, a second pose of another bundle at the same
     stamp (a frame that sees two docks)."""
-    ds = vanav.simulate("harbor-tour", seed=1).between(150.0, 175.0)
+    ds = _tour_slice()
     tp = ds.tag_pose
     col = tp.columns.index("bundle")
     extra = tp.data[::5].copy()
@@ -358,3 +371,119 @@ def test_detect_through_the_stern_camera(tmp_path, tour, capsys):
     assert np.max(np.linalg.norm(p - p_n, axis=1)) < 0.1
     assert main(["detect", str(folder), "--suite", str(tmp_path / "s.toml"), "--camera", "aft", "-o", str(tmp_path / "o2")]) == 2
     assert "the suite's cameras are camera, stern" in capsys.readouterr().err
+
+
+# -- what a hostile sweep found: each a one-line stop, or skipped and counted -----------------------
+def test_poses_that_do_not_say_their_bundle_or_camera_stop(tmp_path, tour):
+    ds = tour.between(150.0, 160.0)
+    tp = ds.tag_pose
+    keep = [c for c in tp.columns if c != "bundle"]
+    with pytest.raises(InputError, match=r"tag_pose: no 'bundle' column, but the suite has 3 bundles \(dock-a, dock-b, dock-c\)"):
+        vanav.run(dataclasses.replace(ds, tag_pose=Table(keep, tp[keep])))
+    keep = [c for c in tp.columns if c != "camera"]
+    ds.save(tmp_path / "d")
+    lines = (tmp_path / "d" / "tag_pose.csv").read_text().splitlines()
+    i = lines[0].split(",").index("camera")
+    (tmp_path / "d" / "tag_pose.csv").write_text("\n".join(",".join(c for k, c in enumerate(ln.split(",")) if k != i)
+                                                            for ln in lines) + "\n")
+    with pytest.raises(InputError, match=r"tag_pose: no 'camera' column, but the suite has 2 cameras \(camera, stern\)"):
+        vanav.load(tmp_path / "d")
+
+
+def test_a_bag_of_several_bundles_read_with_a_suite_of_one_stops(tmp_path, tour):
+    from vanav.io.bagwrite import write_bag
+
+    ds = tour.between(0.0, 175.0)  # docks A and B
+    path = write_bag(ds, tmp_path / "m.mcap", "mcap")
+    a = ds.suite.tags.bundle[0]
+    one = ds.suite.replace(tags=dataclasses.replace(ds.suite.tags, bundle=(), layout=a.layout))  # [tags.layout]
+    with pytest.raises(InputError, match=r"bundle poses in 2 frames \(dock-a, dock-b\) but the suite has one bundle"):
+        vanav.load(path, suite=one)
+    named = ds.suite.replace(tags=dataclasses.replace(ds.suite.tags, bundle=(a,)))  # one named bundle: its poses only
+    with pytest.warns(vanav.DataWarning, match=r"names no \[\[tags.bundle\]\] \('dock-b'\)"):
+        back = vanav.load(path, suite=named)
+    assert len(back.tag_pose) == int(np.sum(ds.tag_pose["bundle"] == 0))
+
+
+@pytest.mark.parametrize("extra, message", [
+    ('tag_pose_topic = "/apriltag_bundle_pose"\n', r"\[\[camera\]\] #2 tag_pose_topic: '/apriltag_bundle_pose' is also \[topics\] tag_pose"),
+    ('image_topic = "/zed2i/zed_node/left/image_rect_gray"\n', r"\[\[camera\]\] #2 image_topic: .* is also \[topics\] images"),
+])
+def test_two_cameras_cannot_share_a_topic(tmp_path, extra, message):
+    with pytest.raises(InputError, match=message):
+        _suite(tmp_path, TWO_CAMERAS + extra)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace('name = "bow"\n', 'name = "bow"\ntag_pose_topic = "/bow/pose"\n'),
+     r"\[\[camera\]\] #1 'bow' tag_pose_topic: the first camera's topics are \[topics\] tag_pose"),
+    (lambda t: t.replace('name = "stern"', 'name = ""'), r"\[\[camera\]\] #2 '' name: '' is not a name"),
+    (lambda t: t.split("[[camera]]\nname = \"stern\"")[0].replace("fx = 773.0\n", ""),
+     r"\[\[camera\]\] #1 'bow': no fx \(each camera needs its intrinsics"),
+    (lambda t: t.replace("image_size = [1280, 720]", "image_size = [0, -5]"), r"image_size: .* must be 1 to 100000 pixels"),
+])
+def test_a_bad_camera_entry_stops_with_one_line(tmp_path, edit, message):
+    with pytest.raises(InputError, match=message):
+        _suite(tmp_path, edit(TWO_CAMERAS))
+
+
+def test_frames_of_another_size_than_the_camera_are_counted_not_detected(tmp_path, tour, capsys):
+    """The stern camera's frames read as the bow camera's (``--camera`` forgotten)."""
+    from vanav.sim.render import FrameRenderer
+    import cv2
+
+    site = tag_model(tour)
+    dock_b = site.bundle(1, 1)
+    p_n = dock_b.R_tag_n @ np.array([0.6, 0.0, -7.0]) + dock_b.p_tag_n
+    frame = FrameRenderer(tour.suite, seed=4, camera=1).frame_at(p_n, euler_to_rot(0.0, 0.0, dock_b.facing_yaw + math.pi))
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(folder / f"f{k}.png"), frame)
+    vanav.save_suite(tour.suite, tmp_path / "s.toml")
+    assert main(["detect", str(folder), "--suite", str(tmp_path / "s.toml"), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2 of 1280x720 pixels, not the camera's" in err[0]
+    assert main(["calibrate-tags", str(folder), "--suite", str(tmp_path / "s.toml"), "--bundle", "dock-b",
+                 "-o", str(tmp_path / "b.toml")]) == 2
+    assert "2 not of the camera's 2208x1242 pixels (another camera's?)" in capsys.readouterr().err
+
+
+def test_calibrating_one_bundle_of_several_from_one_viewpoint(tmp_path, tour, capsys):
+    """Frames of dock B through the stern camera, all from nearly one place: the result is that
+    bundle's [[tags.bundle]] entry, and its uncertainty grows with the frames that repeat a view."""
+    import tomllib
+
+    from vanav.sim.render import FrameRenderer
+    from vanav.suite import suite_from_dict
+    import cv2
+
+    site = tag_model(tour)
+    dock_b = site.bundle(1, 1)
+    r = FrameRenderer(tour.suite, seed=4, camera=1)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(3)
+    for k in range(12):  # a boat holding 6 m off, rolling a little
+        R_bn = euler_to_rot(*np.radians(rng.normal(0.0, [1.0, 0.5, 0.5])) + [0.0, 0.0, dock_b.facing_yaw + math.pi])
+        p_n = dock_b.R_tag_n @ np.array([0.6 + rng.normal(0.0, 0.03), 0.0, -6.0]) + dock_b.p_tag_n
+        cv2.imwrite(str(folder / f"f{k:02d}.png"), r.frame_at(p_n, R_bn))
+    vanav.save_suite(tour.suite, tmp_path / "s.toml")
+    out = tmp_path / "b.toml"
+    assert main(["calibrate-tags", str(folder), "--suite", str(tmp_path / "s.toml"), "--camera", "stern",
+                 "-o", str(out)]) == 2  # which bundle?
+    assert "say which the frames are of with --bundle NAME" in capsys.readouterr().err
+    assert main(["calibrate-tags", str(folder), "--suite", str(tmp_path / "s.toml"), "--camera", "stern",
+                 "--bundle", "dock-b", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "its [[tags.bundle]] 'dock-b' replaces the suite's" in printed and "move around the bundle" in printed
+    got = suite_from_dict(tomllib.loads(out.read_text())).tags
+    (b,) = got.bundle
+    assert b.name == "dock-b" and b.origin_n_m == pytest.approx(dock_b.p_tag_n) and set(b.layout) == {10, 11, 12}
+    assert b.layout[10] == (0.0, 0.0, 0.0)  # the tag at the bundle's origin is the reference
+    text = out.read_text()
+    for i, c in ((11, (1.2, 0.0, 0.0)), (12, (0.0, -0.9, 0.0))):
+        line = next(ln for ln in text.splitlines() if ln.startswith(f'"{i}"'))
+        mm = np.array([float(v) for v in line.split("1-sigma ")[1].split(" mm")[0].split(",")])
+        e = 1e3 * (np.array(b.layout[i]) - np.array(c))
+        assert np.all(np.abs(e) < 3.5 * mm + 0.5), (i, e, mm)  # honest from one viewpoint too

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import signal
 import sys
@@ -137,9 +138,26 @@ def _cmd_calibrate_tags(args) -> int:
         raise InputError(f"vanav calibrate-tags --reference {args.reference}: a tag ID is >= 0")
     if _progress(args):
         frames = tqdm(frames, desc="frames", unit="frame")
-    cal = calibrate_bundle(frames, suite.cameras[c], suite.tags.size_m, reference=args.reference)
+    bundle, ids = None, None
+    if suite.tags.bundle:  # several regions: one bundle at a time, its tags only
+        names = [b.name for b in suite.tags.bundles]
+        if args.bundle is None:
+            raise InputError(f"vanav calibrate-tags: the suite has [[tags.bundle]] entries ({', '.join(names)}): "
+                             "say which the frames are of with --bundle NAME")
+        if args.bundle not in names:
+            raise InputError(f"vanav calibrate-tags --bundle {args.bundle}: the suite's bundles are {', '.join(names)}")
+        bundle = suite.tags.bundles[names.index(args.bundle)]
+        ids = set(bundle.layout)
+    elif args.bundle is not None:
+        raise InputError(f"vanav calibrate-tags --bundle {args.bundle}: the suite has one bundle ([tags.layout]), "
+                         "no [[tags.bundle]] entries")
+    reference = args.reference
+    if reference is None and bundle is not None:  # the tag at the bundle frame's origin, if one is
+        at0 = [i for i, c in bundle.layout.items() if np.allclose(c, 0.0)]
+        reference = at0[0] if at0 else None
+    cal = calibrate_bundle(frames, suite.cameras[c], suite.tags.size_m, reference=reference, ids=ids)
     with atomic_write(out, "w", encoding="utf-8", newline="\n") as fh:
-        fh.write(cal.toml(suite.tags.size_m, suite.tags.family))
+        fh.write(cal.toml(suite.tags.size_m, suite.tags.family, bundle))
     record_outputs(out.parent, [out.name])
     for i in sorted(cal.tags):
         t = cal.tags[i]
@@ -148,10 +166,15 @@ def _cmd_calibrate_tags(args) -> int:
                  f"  1-sigma {1e3 * max(t.sigma_pos_m):.2f} mm, {max(t.sigma_rot_deg):.3f} deg, {t.frames} frames"))
     if cal.not_connected:
         print(f"  not placed (never seen with a placed tag): {', '.join(map(str, cal.not_connected))}")
-    if cal.unreadable or cal.stopped:
-        print(f"  skipped: {cal.unreadable} unreadable frame(s)" + (f"; the input ended early: {cal.stopped}" if cal.stopped else ""))
+    if cal.unreadable or cal.stopped or cal.wrong_size:
+        print(f"  skipped: {cal.unreadable} unreadable frame(s), {cal.wrong_size} of another size than the camera's"
+              + (f"; the input ended early: {cal.stopped}" if cal.stopped else ""))
+    if cal.inflation > 2.0:
+        print(f"  {cal.viewpoints} viewpoints for {cal.frames_used} frames: the uncertainty is {math.sqrt(cal.inflation):.1f}x "
+              "what the frames alone say (they repeat one view); move around the bundle for a better calibration")
+    what = f"its [[tags.bundle]] {bundle.name!r} replaces the suite's" if bundle else "its [tags] layout replaces the suite's"
     print(f"wrote {out}: {len(cal.tags)} tags from {cal.frames_used} of {cal.frames_read} frames, corner RMS {cal.rms_px:.3f} px "
-          "(its [tags] layout replaces the suite's)")
+          f"({what})")
     return EXIT_OK
 
 
@@ -564,7 +587,9 @@ def build_parser() -> argparse.ArgumentParser:
     ct.add_argument("-o", "--output", required=True, help="the bundle file to write (TOML, [tags] with its layout)")
     ct.add_argument("--topic", help="image topic in a bag (default: [topics] images, or the camera's)")
     ct.add_argument("--camera", help="which [[camera]] took the images, by name (default: the first)")
-    ct.add_argument("--reference", type=int, help="the tag whose frame is the bundle's (default: the one seen most)")
+    ct.add_argument("--reference", type=int, help="the tag whose frame is the bundle's (default: the one at the "
+                    "bundle's origin, else the one seen most)")
+    ct.add_argument("--bundle", help="with [[tags.bundle]] entries: which bundle the frames are of, by name")
     ct.set_defaults(func=_cmd_calibrate_tags)
 
     r = command("run", "estimate a mission with one backend; writes trajectory.csv and trajectory.tum", long_run, suite_opt)

@@ -28,7 +28,7 @@ from vanav.io.outputs import claim_dataset_dir, record_outputs
 from vanav.streams import STREAM_NAMES, STREAMS, Fault, Table
 from vanav.suite import Suite, default_suite, load_suite, save_suite
 
-__all__ = ["Dataset", "load", "check_imu_axes", "check_tag_convention", "resolve_suite", "suite_candidates", "STREAM_NAMES"]
+__all__ = ["Dataset", "load", "check_imu_axes", "check_tag_convention", "check_tag_columns", "resolve_suite", "suite_candidates", "STREAM_NAMES"]
 
 
 @dataclass(frozen=True)
@@ -267,7 +267,26 @@ def load(path: str | os.PathLike, suite: Suite | str | os.PathLike | None = None
     ds = Dataset(suite=the_suite, faults=faults, imu_gaps=gaps, source=str(path), recording=recording, **streams)
     check_imu_axes(ds)  # before any work: a wrong IMU frame runs to kilometres of error
     check_tag_convention(ds)
+    check_tag_columns(ds)
     return ds
+
+
+def check_tag_columns(ds: Dataset) -> None:
+    """Stop with one line when the suite has several bundles (cameras) and the bundle poses do
+    not say which each is of: read as all of the first, they would put the vehicle at the wrong
+    dock (through the wrong camera)."""
+    tp, tags = ds.tag_pose, ds.suite.tags
+    if tp is None or tags is None:
+        return
+    src = ds.source or ds.name
+    if len(tags.bundles) > 1 and "bundle" not in tp:
+        names = ", ".join(b.name for b in tags.bundles)
+        raise InputError(f"{src}: tag_pose: no 'bundle' column, but the suite has {len(tags.bundles)} bundles ({names}): "
+                         "each pose must say which it is of (0-based, in [[tags.bundle]] order)")
+    if len(ds.suite.cameras) > 1 and "camera" not in tp:
+        names = ", ".join(c.name for c in ds.suite.cameras)
+        raise InputError(f"{src}: tag_pose: no 'camera' column, but the suite has {len(ds.suite.cameras)} cameras ({names}): "
+                         "each pose must say which took it (0-based, in [[camera]] order)")
 
 
 def check_tag_convention(ds: Dataset) -> None:

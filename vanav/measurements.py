@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from vanav.dataset import Dataset, check_imu_axes
+from vanav.dataset import Dataset, check_imu_axes, check_tag_columns
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
 from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel, TagSite
@@ -66,6 +66,7 @@ def prepare(ds: Dataset) -> Dataset:
     if new:
         ds = dataclasses.replace(ds, faults=[*ds.faults, *new], **streams)
     check_imu_axes(ds)
+    check_tag_columns(ds)
     return complete_suite(ds)
 
 

@@ -3,7 +3,6 @@ atomically; nothing here computes navigation results."""
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 

@@ -141,7 +141,7 @@ def _not_an_index(tb: Table, name: str) -> np.ndarray:
     if name not in tb:
         return np.zeros(len(tb), bool)
     v = tb[name]
-    return (v < 0) | (v != np.round(v))
+    return (v < 0) | (v != np.round(v)) | (v > 1e6)
 
 
 def out_of_order(step: np.ndarray, tie: np.ndarray | None) -> np.ndarray:
@@ -231,8 +231,8 @@ STREAMS: dict[str, StreamSpec] = {
         quaternion=("qw", "qx", "qy", "qz"), tiebreak=("camera", "bundle"),
         checks=(
             ("'n_tags' not a whole number >= 0", lambda tb: (tb["n_tags"] < 0) | (tb["n_tags"] != np.round(tb["n_tags"]))),
-            ("'bundle' not a whole number >= 0", lambda tb: _not_an_index(tb, "bundle")),
-            ("'camera' not a whole number >= 0", lambda tb: _not_an_index(tb, "camera")),
+            ("'bundle' not a whole number in [0, 1e6]", lambda tb: _not_an_index(tb, "bundle")),
+            ("'camera' not a whole number in [0, 1e6]", lambda tb: _not_an_index(tb, "camera")),
             ("a camera-tag distance above 1 km", lambda tb: _vec_norm(tb, ("x", "y", "z")) > 1000.0),
             ("a covariance that is not positive definite", lambda tb: _not_positive_definite(tb, TAG_COV_COLUMNS)),
         ),
@@ -335,8 +335,12 @@ def validate_rows(spec: StreamSpec, columns: Sequence[str], data: np.ndarray, ro
     if bad.size:
         i = int(bad[0])
         what = "repeats" if dt[i] == 0 else "goes backwards from"
+        rule = "timestamps must increase"
+        if dt[i] == 0 and idx is not None:  # rows of one instant must be ordered by the tiebreak columns
+            names = [columns[j] for j in idx]
+            rule += f"; rows of one t, by increasing {', then '.join(names)}"
         raise InputError(
             f"{source}: {row_word} {int(rows[i + 1])}, column 't': {float(data[i + 1, 0])!r} {what} the previous t = {float(data[i, 0])!r} "
-            "(timestamps must increase)"
+            f"({rule})"
         )
     return Table(columns, data), faults

@@ -210,11 +210,12 @@ class CameraConfig:
     tag_pose_topic: str = ""
     t_b_cam_m: Vec3 = field(default=(0.06, 0.3115, 0.033), metadata=_meta(_within(-100.0, 100.0, unit="m"), length=3))
     rotation_rpy_deg: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_meta(_ANGLES, length=3))
-    image_size: tuple[int, int] = field(default=(2208, 1242), metadata=_meta(length=2))
+    image_size: tuple[int, int] = field(default=(2208, 1242), metadata=_meta(
+        lambda v: None if all(1 <= x <= 100_000 for x in v) else "must be 1 to 100000 pixels", length=2))
     fx: float = field(default=773.0, metadata=_meta(_positive))
     fy: float = field(default=773.0, metadata=_meta(_positive))
-    cx: float = 1104.0
-    cy: float = 621.0
+    cx: float = field(default=1104.0, metadata=_meta(_within(-1e5, 1e5, unit="px")))
+    cy: float = field(default=621.0, metadata=_meta(_within(-1e5, 1e5, unit="px")))
     distortion: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0), metadata=_meta(length=5))
     rate_hz: float = field(default=15.0, metadata=_meta(_positive))
     pixel_sigma: float = field(default=0.2, metadata=_meta(_positive))  # corner noise floor [px] (vision front end)
@@ -603,7 +604,7 @@ def _parse_layout(where: str, value) -> tuple[dict[int, Vec3], dict[int, Vec3]]:
             continue
         if isinstance(xyz, list) and len(xyz) not in (3, 6):
             raise _type_error(f'{where}."{k}"', "[x, y, z] or [x, y, z, roll_deg, pitch_deg, yaw_deg]", xyz)
-        out[tag_id] = _convert(f'{where}."{k}"', Vec3, xyz, {"length": 3})
+        out[tag_id] = _convert(f'{where}."{k}"', Vec3, xyz, {"length": 3, "check": _within(-1e4, 1e4, unit="m")})
     return out, orient
 
 
@@ -739,15 +740,35 @@ def _parse_cameras(entries: list, source: str) -> tuple:
     for i, table in enumerate(entries):
         missing = [k for k in _INTRINSICS if k not in table]
         label = f"[[camera]] #{i + 1}" + (f" {table['name']!r}" if isinstance(table.get("name"), str) else "")
-        if missing and len(entries) > 1:
+        if missing:
             raise InputError(f"{source}: {label}: no {', '.join(missing)} (each camera needs its intrinsics "
                              "fx, fy, cx, cy)")
+        if i == 0:
+            for key in ("image_topic", "tag_pose_topic"):
+                if table.get(key):
+                    raise InputError(f"{source}: {label} {key}: the first camera's topics are [topics] "
+                                     f"{'images' if key == 'image_topic' else 'tag_pose'}; set them there")
         cam = _build_section(CameraConfig, f"camera #{i + 1}", table, source)
+        if not cam.name.strip() or "/" in cam.name:
+            raise InputError(f"{source}: {label} name: {cam.name!r} is not a name (not empty, no '/')")
         if cam.name in names:
             raise InputError(f"{source}: {label} name: {cam.name!r} is the name of another camera")
         names.add(cam.name)
         cams.append(cam)
     return tuple(cams)
+
+
+def _check_camera_topics(suite: "Suite", source: str) -> None:
+    """Each camera's image and tag-pose topics its own (one topic read for two cameras would use
+    every pose twice, through both cameras' extrinsics)."""
+    seen: dict[str, str] = {}
+    for c in range(len(suite.cameras)):
+        image, pose, _ = suite.camera_topics(c)
+        for key, topic in (("image_topic", image), ("tag_pose_topic", pose)):
+            where = f"[[camera]] #{c + 1} {key}"
+            if topic in seen:
+                raise InputError(f"{source}: {where}: {topic!r} is also {seen[topic]}")
+            seen[topic] = where if c else f"[topics] {'images' if key == 'image_topic' else 'tag_pose'}"
 
 
 def suite_from_dict(data: dict, source: str = "suite") -> Suite:
@@ -769,7 +790,11 @@ def suite_from_dict(data: dict, source: str = "suite") -> Suite:
             extra[name] = table
     given = frozenset(f"{name}.{key}" for name, table in data.items() if name in _SECTIONS and isinstance(table, dict)
                       for key in table)
-    return Suite(**kwargs, extra=extra, sections_given=frozenset(kwargs), keys_given=given, source=source)
+    suite = Suite(**kwargs, extra=extra, sections_given=frozenset(k for k in kwargs if k != "extra_cameras"),
+                  keys_given=given, source=source)
+    if suite.extra_cameras:
+        _check_camera_topics(suite, source)
+    return suite
 
 
 def describe_suite(suite: Suite, settings=()) -> str:

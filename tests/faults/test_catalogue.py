@@ -690,7 +690,7 @@ CASES = [
                                                               'layout = { "8" = [0, 0, 0], "9" = [1, 0, 0] }\n'), 2,
          r"\[tags\] layout: give the tags either in \[tags.layout\] \(one bundle\) or in \[\[tags.bundle\]\]"),
     Case("a bundle number of 1.5 in tag_pose.csv", _bundle_column("1.5"), 0,
-         r"tag_pose.csv: dropped 1 row\(s\) with 'bundle' not a whole number >= 0 \(line 7\)", _no_nan_rows),
+         r"tag_pose.csv: dropped 1 row\(s\) with 'bundle' not a whole number in \[0, 1e6\] \(line 7\)", _no_nan_rows),
     Case('tag layout keys "2" and "02"', _with_suite("tags.layout", "02", [5.0, 0.0, 0.0]), 2,
          r'tag id 2 appears twice \(as "2" and "02"\)'),
     Case("no [imu] section (NEES 27371 with exit 0, no word)", _without_section("imu"), 0,

@@ -275,6 +275,8 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
             s_tag, m_tag = get(topic, (lambda m: str(m.header.frame_id)) if several else None)
             if m_tag:
                 keep, r = _tag_rows(s_tag, m_tag, get(det_topic), suite, src, faults, topic, det_topic)
+                if not r:
+                    continue
                 stamps.append(s_tag[keep])
                 rows.append(np.column_stack([np.asarray(r, dtype=float).reshape(len(r), -1), np.full(len(r), c)]))
         if rows:
@@ -637,14 +639,23 @@ def _tag_rows(stamps, msgs, detections, suite: Suite, src: str, faults: list, to
     names a bundle's frame), the tag count is that of the bundle's IDs among the detections, and a
     pose of an unknown frame is a fault (skipped, counted)."""
     s_det, m_det = detections
-    several = suite.tags is not None and len(suite.tags.bundles) > 1
+    # named bundles ([[tags.bundle]], even one): a pose's frame_id must name its bundle
+    several = suite.tags is not None and bool(suite.tags.bundle)
     names = {b.name: i for i, b in enumerate(suite.tags.bundles)} if several else {}
+    det_ids = {int(s): [int(i) for d in m.detections for i in np.atleast_1d(d.id)] for s, m in zip(s_det, m_det)}
     if several:
         ids_of = [set(b.layout) for b in suite.tags.bundles]
-        det_ids = {int(s): [int(i) for d in m.detections for i in np.atleast_1d(d.id)] for s, m in zip(s_det, m_det)}
         det_count = {(s, b): sum(i in ids_of[b] for i in ids) for s, ids in det_ids.items() for b in range(len(ids_of))}
     else:
-        det_count = {int(s): len(m.detections) for s, m in zip(s_det, m_det)}
+        frames = sorted({str(m.header.frame_id) for m in msgs})
+        if len(frames) > 1:  # poses of several bundles, read as of the one the suite has: the wrong docks
+            raise InputError(f"{src}: topic {topic}: bundle poses in {len(frames)} frames ({', '.join(frames[:4])}) but the "
+                             "suite has one bundle ([tags.layout]): give a [[tags.bundle]] for each, named as its frame_id")
+        layout = set(suite.tags.bundles[0].layout) if suite.tags is not None else set()
+        mine = any(i in layout for ids in det_ids.values() for i in ids)
+        # the detections of the suite's tags (all of them when none is: the IDs say nothing)
+        det_count = {int(s): (sum(any(int(i) in layout for i in np.atleast_1d(d.id)) for d in m.detections) if mine
+                              else len(m.detections)) for s, m in zip(s_det, m_det)}
     n_default = suite.tags.min_tags if suite.tags else 2
     if not det_count:
         warnings.warn(f"{src}: no {det_topic}; assuming {n_default} tags in every bundle pose of {topic}",

@@ -220,6 +220,7 @@ def _write_tag_poses(w, ds) -> None:
     topics, t0 = ds.suite.topics, ds.t0_ns
     tp = ds.tag_pose
     bundles = ds.suite.tags.bundles if ds.suite.tags else ()
+    named = bool(ds.suite.tags.bundle) if ds.suite.tags else False  # [[tags.bundle]]: frame_id = its name
     ids = [sorted(b.layout) for b in bundles] or [[0, 1, 2]]
     size = ds.suite.tags.size_m if ds.suite.tags else 0.412
     b_of, c_of = bundle_column(tp), camera_column(tp)
@@ -228,16 +229,15 @@ def _write_tag_poses(w, ds) -> None:
             continue
         _, pose_topic, det_topic = ds.suite.camera_topics(int(c)) if ds.suite.cameras else ("", topics.tag_pose,
                                                                                              topics.tag_detections)
-        _write_camera_poses(w, tp.mask(c_of == c), b_of[c_of == c], bundles, ids, size, t0, pose_topic, det_topic)
+        _write_camera_poses(w, tp.mask(c_of == c), b_of[c_of == c], bundles, named, ids, size, t0, pose_topic, det_topic)
 
 
-def _write_camera_poses(w, tp, b_of, bundles, ids, size, t0, pose_topic, det_topic) -> None:
-    """One camera's bundle poses (a pose's frame_id its bundle's name when there are several) and a
-    detection array per frame with the tags of every bundle it saw."""
+def _write_camera_poses(w, tp, b_of, bundles, named, ids, size, t0, pose_topic, det_topic) -> None:
+    """One camera's bundle poses (a pose's frame_id its bundle's name when the suite names them,
+    ``[[tags.bundle]]``) and a detection array per frame with the tags of every bundle it saw."""
     PWCS = w.T("geometry_msgs/msg/PoseWithCovarianceStamped")
     Det = w.T("apriltag_ros/msg/AprilTagDetection")
     DetArr = w.T("apriltag_ros/msg/AprilTagDetectionArray")
-    several = len(bundles) > 1  # then a pose's frame_id names its bundle
     iu = np.triu_indices(6)
     has_cov = "cov_x_x" in tp
     dets: list = []
@@ -249,7 +249,7 @@ def _write_camera_poses(w, tp, b_of, bundles, ids, size, t0, pose_topic, det_top
             cov = cov + np.triu(cov, 1).T
         pwc = _pose_cov(w, row[1:4], row[4:8], cov)
         b = int(b_of[i]) if int(b_of[i]) < len(ids) else 0
-        frame = bundles[b].name if several else "tag_bundle"
+        frame = bundles[b].name if named else "tag_bundle"
         w.write(pose_topic, "geometry_msgs/msg/PoseWithCovarianceStamped",
                 PWCS(header=w.header(t_ns, frame, pose_topic), pose=pwc), t_ns)
         dets += [Det(id=np.array([ids[b][k % len(ids[b])]], dtype=np.int32), size=np.array([size]),

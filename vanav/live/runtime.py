@@ -856,7 +856,8 @@ class LiveRuntime:
         b, c = _row_bundle(row), _row_camera(row)
         bundles = self.suite.tags.bundles if self.suite.tags is not None else ()
         # as vanav's bags: with several bundles the frame_id names the bundle, each camera on its topics
-        frame = bundles[b].name if len(bundles) > 1 and b < len(bundles) else "camera"
+        named = self.suite.tags is not None and bool(self.suite.tags.bundle)
+        frame = bundles[b].name if named and b < len(bundles) else "camera"
         _, pose_topic, det_topic = (self.suite.camera_topics(c) if c < len(self.suite.cameras)
                                     else ("", self.suite.topics.tag_pose, self.suite.topics.tag_detections))
         ids = sorted(bundles[b].layout) if b < len(bundles) else [0]

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from vanav.io.atomic import atomic_write
 from vanav.models import TagSite
 from vanav.sim.scenarios import get_scenario, scenario_trajectory
-from vanav.vision.bundle import BundleLayout, tag_corners
+from vanav.vision.bundle import BundleLayout
 
 __all__ = ["FrameRenderer", "RenderSettings"]
 

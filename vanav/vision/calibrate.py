@@ -12,7 +12,8 @@ The start: each detection's own pose by IPPE (the square tag's PnP); frames are 
 reference outwards (a frame's camera pose from its tags already placed, by PnP over all their
 corners; a new tag's pose from the frame it appears largest in). The uncertainty: the marginal
 covariance of each tag's pose, scaled by the corner noise the residuals show when that is larger
-than the assumed one.
+than the assumed one, and by the frames per distinct viewpoint (camera poses in 0.5 m, 5 deg
+cells): frames from one viewpoint repeat one detector error, which the residuals cannot show.
 """
 
 from __future__ import annotations
@@ -56,18 +57,29 @@ class BundleCalibration:
     not_connected: list = field(default_factory=list)  # IDs never seen with a placed tag
     unreadable: int = 0  # frames that were empty, corrupt or not grayscale images
     stopped: str = ""  # why the input ended early (a damaged bag), if it did
+    wrong_size: int = 0  # frames of another size than the camera's (another camera's?)
+    viewpoints: int = 0  # distinct camera poses among the frames used (0.5 m, 5 deg cells)
+    inflation: float = 1.0  # the covariance's factor for frames that repeat a viewpoint
 
     def layout(self) -> tuple[dict, dict]:
         """``(centres, orientations)`` as ``[tags.layout]`` holds them (angles in degrees)."""
         return ({i: tuple(map(float, t.centre)) for i, t in self.tags.items()},
                 {i: tuple(map(float, t.rpy_deg)) for i, t in self.tags.items() if i != self.reference})
 
-    def toml(self, size_m: float, family: str = "tag36h11") -> str:
+    def toml(self, size_m: float, family: str = "tag36h11", bundle=None) -> str:
         """``[tags]`` with ``size_m``, ``family`` and the calibrated ``[tags.layout]`` (each tag
-        ``[x, y, z, roll_deg, pitch_deg, yaw_deg]``; its 1-sigma and frame count as a comment)."""
+        ``[x, y, z, roll_deg, pitch_deg, yaw_deg]``; its 1-sigma and frame count as a comment), or,
+        for ``bundle`` (a suite's :class:`~vanav.suite.BundleConfig`), its ``[[tags.bundle]]``
+        entry with the calibrated layout."""
         lines = ["# vanav calibrate-tags: tag poses in the bundle frame of tag "
-                 f"{self.reference} ({self.frames_used} of {self.frames_read} frames, corner RMS {self.rms_px:.3f} px)",
-                 "[tags]", f"family = \"{family}\"", f"size_m = {float(size_m)!r}", "", "[tags.layout]"]
+                 f"{self.reference} ({self.frames_used} of {self.frames_read} frames, {self.viewpoints} viewpoints, "
+                 f"corner RMS {self.rms_px:.3f} px)", "[tags]", f"family = \"{family}\"", f"size_m = {float(size_m)!r}", ""]
+        if bundle is None:
+            lines.append("[tags.layout]")
+        else:
+            origin = ", ".join(repr(float(v)) for v in bundle.origin_n_m)
+            lines += ["[[tags.bundle]]", f"name = \"{bundle.name}\"", f"psi_off_deg = {float(bundle.psi_off_deg)!r}",
+                      f"origin_n_m = [{origin}]", "", "[tags.bundle.layout]"]
         for i in sorted(self.tags):
             t = self.tags[i]
             vals = ", ".join(f"{v:.6f}" for v in (*t.centre, *t.rpy_deg))
@@ -112,7 +124,8 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
     sigma = float(pixel_sigma if pixel_sigma is not None else camera.pixel_sigma)
     det = TagDetector(ids=ids)
     obs: list[dict] = []  # per usable frame: id -> undistorted corners (4, 2)
-    read, unreadable, stopped = 0, 0, ""
+    read, unreadable, stopped, wrong_size = 0, 0, "", 0
+    size = tuple(int(v) for v in camera.image_size)
     it = iter(frames)
     while True:
         try:
@@ -128,11 +141,18 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
         if img is None or img.ndim != 2 or min(img.shape) < 8:
             unreadable += 1
             continue
+        if (img.shape[1], img.shape[0]) != size:  # another camera's frame: these intrinsics are not its
+            wrong_size += 1
+            continue
         found = {d.id: _undistort(d.corners, K, dist) for d in det.detect(img)}
         if len(found) >= 2:
             obs.append(found)
     if len(obs) < 2:
-        raise InputError(f"calibrate-tags: {len(obs)} of {read} frames see two tags or more; at least 2 are needed")
+        why = ", ".join(w for w in (f"{unreadable} unreadable" if unreadable else "",
+                                    f"{wrong_size} not of the camera's {size[0]}x{size[1]} pixels (another camera's?)"
+                                    if wrong_size else "") if w)
+        raise InputError(f"calibrate-tags: {len(obs)} of {read} frames see two tags or more"
+                         f"{f' ({why})' if why else ''}; at least 2 are needed")
     seen: dict[int, int] = {}
     for o in obs:
         for i in o:
@@ -258,6 +278,16 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
     rms = float(np.sqrt(np.mean(res[good] ** 2))) if good.any() else float("nan")
     dof = max(1, int(good.sum()) - 6 * (len(used) + len(tag_pose) - 1))
     scale = max(1.0, float(np.sum(res[good] ** 2)) / dof / sigma**2)
+    # frames from one viewpoint repeat one detector error (blur, the pixel grid): count distinct
+    # camera poses (0.5 m, 5 deg cells) and scale the covariance by the frames per viewpoint
+    cells = set()
+    for f in used:
+        cp = result.atPose3(X(f))
+        axis = cp.rotation().matrix()[:, 2]
+        cells.add((*np.floor(np.asarray(cp.translation()) / 0.5).astype(int),
+                   *np.floor(np.degrees(np.arcsin(np.clip(axis[:2], -1, 1))) / 5.0).astype(int)))
+    inflation = max(1.0, len(used) / max(1, len(cells)))
+    scale *= inflation
     marg = gtsam.Marginals(graph, result)
     tags = {reference: TagEstimate(reference, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), n_det[reference])}
     for i in tag_pose:
@@ -269,7 +299,8 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
         C_t = R @ C[3:, 3:] @ R.T
         tags[i] = TagEstimate(i, np.asarray(p.translation()), np.degrees(rot_to_euler(R)), np.sqrt(np.diag(C_t)),
                               np.degrees(np.sqrt(np.diag(C[:3, :3]))), n_det[i])
-    return BundleCalibration(reference, tags, len(used), read, rms, not_connected, unreadable, stopped)
+    return BundleCalibration(reference, tags, len(used), read, rms, not_connected, unreadable, stopped, wrong_size,
+                             len(cells), inflation)
 
 
 def angle_between(R_a: np.ndarray, R_b: np.ndarray) -> float:

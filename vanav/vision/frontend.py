@@ -51,10 +51,14 @@ class DetectCounts:
     accepted: int = 0
     rejected: dict = field(default_factory=dict)
     stopped: str | None = None  # why the source ended early (the frames before it are kept)
+    wrong_size: int = 0  # frames of another size than the camera's image_size (the wrong camera?)
+    size_seen: tuple | None = None  # the first such frame's width and height
 
     def __str__(self) -> str:
         rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v) or "none"
-        out = (f"{self.frames} frames ({self.unreadable} unreadable, {self.out_of_order} out of order), "
+        size = (f", {self.wrong_size} of {self.size_seen[0]}x{self.size_seen[1]} pixels, not the camera's"
+                if self.wrong_size else "")
+        out = (f"{self.frames} frames ({self.unreadable} unreadable, {self.out_of_order} out of order{size}), "
                f"{self.with_tags} with bundle tags, {self.detections} tag detections, {self.poses} bundle poses: "
                f"{self.accepted} accepted by Algorithm 1, rejected: {rej}")
         return out + (f"; STOPPED EARLY: {self.stopped}" if self.stopped else "")
@@ -210,6 +214,13 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
             continue
         if not t > t_last:
             counts.out_of_order += 1
+            continue
+        if img.ndim != 2 or (img.shape[1], img.shape[0]) != tuple(cam.image_size):
+            if img.ndim == 2 and min(img.shape) >= 8:  # a frame of another camera: its intrinsics are not these
+                counts.wrong_size += 1
+                counts.size_seen = counts.size_seen or (img.shape[1], img.shape[0])
+            else:
+                counts.unreadable += 1
             continue
         t_last = t
         dets = det.detect(img)
