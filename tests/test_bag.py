@@ -133,15 +133,20 @@ def test_one_mission_from_its_directory_and_from_its_bag_is_equally_consistent(t
     """The same run of exp2 judged against the exact truth (its directory) and against the RTK INS
     of its bag, with the reported covariance added, gives the same mean NEES within the sampling
     noise (batch means of both series); with the noisy reference taken as exact it was hundreds of
-    times off. (Where the estimate itself is inconsistent the two views differ by construction:
-    the reference's own, consistent noise dilutes the estimate's share of the NEES.)"""
+    times off. Where the estimate's own NEES is off the dimension the two views differ by
+    construction: the reference's own, consistent noise dilutes the estimate's share of the NEES,
+    pulling the reference's view towards 6; the test allows that pull and no more."""
     ds = vanav.simulate("exp2", seed=seed)
     back = vanav.load(write_bag(ds, tmp_path / "m", "mcap"), suite=ds.suite)
     tr = vanav.run(back)
     a, b = vanav.evaluate(tr, ds.truth), vanav.evaluate(tr, back.truth)
     assert a.metrics["reference_cov"] == "" and b.metrics["reference_cov"]
     se = np.hypot(_batch_se(a.nees), _batch_se(b.nees))
-    assert abs(a.metrics["nees_mean"] - b.metrics["nees_mean"]) < 3 * se, (a.metrics["nees_mean"], b.metrics["nees_mean"], se)
+    # the reference's view lies between the exact one and the dimension (6), where the
+    # reference's own consistent share pulls it, within the sampling noise
+    lo, hi = sorted((a.metrics["nees_mean"], 6.0))
+    assert lo - 3 * se < b.metrics["nees_mean"] < hi + 3 * se, (a.metrics["nees_mean"], b.metrics["nees_mean"], se)
+    assert abs(a.metrics["nees_mean"] - b.metrics["nees_mean"]) < 3 * se + abs(6.0 - a.metrics["nees_mean"])
     assert min(a.metrics["nees_in_band"], b.metrics["nees_in_band"]) > 0.9
     assert vanav.evaluate(tr, back.truth, reference_cov=False).metrics["nees_mean"] > 100 * a.metrics["nees_mean"]
     # the noisy reference's path is not lengthened by its noise: the drift's distance is the truth's
