@@ -251,14 +251,19 @@ def _with_bom(name: str):
     return build
 
 
-def _without_section(section: str):
+def _edited_suite(edit):
+    """``vanav run`` of the mission with its suite.toml's table passed through ``edit``."""
     def build(tmp, mission):
         m = _copy(mission, tmp)
         data = tomllib.loads((m / "suite.toml").read_text())
-        data.pop(section)
+        edit(data)
         (m / "suite.toml").write_text(tomli_w.dumps(data))
         return ["run", str(m), "-o", str(tmp / "out")]
     return build
+
+
+def _without_section(section: str):
+    return _edited_suite(lambda data: data.pop(section))
 
 
 def _suite_text(text: str):
@@ -271,14 +276,10 @@ def _suite_text(text: str):
 
 def _with_bundles(*bundles):
     """The suite's one [tags.layout] replaced by [[tags.bundle]] entries."""
-    def build(tmp, mission):
-        m = _copy(mission, tmp)
-        data = tomllib.loads((m / "suite.toml").read_text())
+    def edit(data):
         data["tags"].pop("layout", None)
         data["tags"]["bundle"] = list(bundles)
-        (m / "suite.toml").write_text(tomli_w.dumps(data))
-        return ["run", str(m), "-o", str(tmp / "out")]
-    return build
+    return _edited_suite(edit)
 
 
 def _bundle_column(value: str):

@@ -28,6 +28,7 @@ from vanav.errors import InputError
 from vanav.geometry import rot_to_euler
 from vanav.vision.bundle import tag_corners
 from vanav.vision.detect import TagDetector
+from vanav.vision.frontend import frames_until_damage
 
 __all__ = ["TagEstimate", "BundleCalibration", "calibrate_bundle"]
 
@@ -124,19 +125,10 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
     sigma = float(pixel_sigma if pixel_sigma is not None else camera.pixel_sigma)
     det = TagDetector(ids=ids)
     obs: list[dict] = []  # per usable frame: id -> undistorted corners (4, 2)
-    read, unreadable, stopped, wrong_size = 0, 0, "", 0
+    read, unreadable, wrong_size = 0, 0, 0
+    stopped: list = []  # why a damaged source ended (the frames before it are kept)
     size = tuple(int(v) for v in camera.image_size)
-    it = iter(frames)
-    while True:
-        try:
-            _, img, _ = next(it)
-        except StopIteration:
-            break
-        except InputError as exc:  # damage part-way: keep what was read, say why it ended
-            if read == 0:
-                raise
-            stopped = str(exc)
-            break
+    for _, img, _ in frames_until_damage(frames, stopped):
         read += 1
         if img is None or img.ndim != 2 or min(img.shape) < 8:
             unreadable += 1
@@ -299,8 +291,8 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
         C_t = R @ C[3:, 3:] @ R.T
         tags[i] = TagEstimate(i, np.asarray(p.translation()), np.degrees(rot_to_euler(R)), np.sqrt(np.diag(C_t)),
                               np.degrees(np.sqrt(np.diag(C[:3, :3]))), n_det[i])
-    return BundleCalibration(reference, tags, len(used), read, rms, not_connected, unreadable, stopped, wrong_size,
-                             len(cells), inflation)
+    return BundleCalibration(reference, tags, len(used), read, rms, not_connected, unreadable,
+                             stopped[0] if stopped else "", wrong_size, len(cells), inflation)
 
 
 def angle_between(R_a: np.ndarray, R_b: np.ndarray) -> float:

@@ -173,6 +173,25 @@ def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_t
     raise InputError(f"{p}: not an image folder or a ROS bag")
 
 
+def frames_until_damage(frames, stopped: list):
+    """The frames of a source as they come; damage part-way (an :class:`InputError` after the
+    first frame) ends them with its reason appended to ``stopped``, damage before any raises."""
+    n = 0
+    it = iter(frames)
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except InputError as exc:
+            if n == 0:
+                raise
+            stopped.append(str(exc))
+            return
+        n += 1
+        yield item
+
+
 def detect_poses(frames, suite, progress: bool = False, total: int | None = None,
                  camera: int = 0) -> tuple[Table, DetectCounts]:
     """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame of camera number
@@ -195,17 +214,8 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
     bar = None
     if progress:
         bar = tqdm(total=total, desc="detect", unit="frame")
-    it = iter(frames)
-    while True:
-        try:
-            t, img, name = next(it)
-        except StopIteration:
-            break
-        except InputError as exc:  # damage part-way: keep what was read, say why it ended
-            if counts.frames == 0:
-                raise
-            counts.stopped = str(exc)
-            break
+    stopped: list = []
+    for t, img, name in frames_until_damage(frames, stopped):
         if bar is not None:
             bar.update()
         counts.frames += 1
@@ -246,6 +256,7 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
                                         [camera] if cams else []]))
     if bar is not None:
         bar.close()
+    counts.stopped = stopped[0] if stopped else None  # the frames before the damage are kept
     columns = TAG_POSE_COLUMNS + (("bundle",) if several else ()) + (("camera",) if cams else ())
     data = np.array(rows) if rows else np.zeros((0, len(columns)))
     return Table(columns, data), counts
