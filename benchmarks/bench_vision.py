@@ -17,11 +17,24 @@
    the bundle adjustment (median of ``--repeat`` runs, against the detection of the same frames).
 
     python benchmarks/bench_vision.py --calibrate 200
+
+4. ``--conditions N``: what a harbor camera sees, N rendered frames per condition (the ZED's
+   2208 x 1242; the three-tag bundle): nominal (6-12 m, facing), small tags (12-20 px a side,
+   16-26 m), oblique views (60-70 deg off the tags' normal), the motion blur of a rolling boat
+   (0.15-0.4 rad/s over a 15 ms exposure), low contrast, glare (a saturated sun reflection over
+   the bundle), a mooring line hanging across one tag near its edge, and frames without tags
+   (water and quay wall);
+   per condition and detector (vanav, and the AprilTag C library with ``quad_decimate=1``):
+   the recall of the tags fully in view, the tags the C library found that vanav missed, and
+   the false detections (an ID not in view, or corners over 5 px from the true ones).
+
+    python benchmarks/bench_vision.py --conditions 40
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 
@@ -197,6 +210,96 @@ def calibrate(n: int, repeat: int) -> None:
               f"{ang:.3f} | {', '.join(f'{v:.3f}' for v in t.sigma_rot_deg)} | {t.frames} |")
 
 
+def _condition_frames(suite, name: str, n: int, rng):
+    """``(frame, {id: true corners (4, 2)})`` of one condition (see the module doc)."""
+    import cv2
+
+    from vanav.sim.render import RenderSettings
+
+    cam = suite.camera
+    layout = BundleLayout.from_config(suite.tags)
+    settings = RenderSettings(exposure_s=0.015) if name == "motion blur" else None
+    r = FrameRenderer(suite, seed=int(rng.integers(1 << 30)), settings=settings)
+    K = cam.K
+    for _ in range(n):
+        w_cam = None
+        if name == "small tags (12-20 px)":
+            d = cam.fx * suite.tags.size_m / rng.uniform(12.0, 20.0)
+            R, t = so3_exp(np.radians(rng.normal(0.0, [3.0, 6.0, 2.0]))), np.array([1.0 + rng.normal(0, 1.0), 0.2, -d])
+        elif name == "oblique (60-70 deg)":
+            a = math.radians(rng.uniform(60.0, 70.0)) * rng.choice([-1.0, 1.0])
+            d = rng.uniform(4.0, 7.0)
+            R = so3_exp(np.array([0.0, a, 0.0]))  # the camera turned about its vertical axis ...
+            t = np.array([1.0 - d * math.sin(a), 0.3, -d * math.cos(a)])  # ... looking at the bundle's middle
+        elif name == "no tags (water, quay)":
+            R, t = so3_exp(np.radians([0.0, rng.choice([-1.0, 1.0]) * rng.uniform(75.0, 110.0), 0.0])), np.array([1.0, 0.3, -8.0])
+        else:
+            R, t = so3_exp(np.radians(rng.normal(0.0, [3.0, 10.0, 2.0]))), np.array([1.0 + rng.normal(0, 0.8), 0.3, -rng.uniform(6.0, 12.0)])
+            if name == "motion blur":
+                w_cam = np.array([rng.uniform(0.15, 0.4) * rng.choice([-1.0, 1.0]), rng.normal(0, 0.1), 0.0])
+        img = r.render(R, t, w_cam).astype(np.float32)
+        truth = {}
+        R_tc, t_tc = R.T, -R.T @ t
+        for tid in layout.ids:
+            pts = layout.object_points(tid) @ R_tc.T + t_tc
+            if np.any(pts[:, 2] <= 0.3):
+                continue
+            px = (pts[:, :2] / pts[:, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+            if np.all((px >= 2) & (px < np.array(cam.image_size) - 2)):
+                truth[tid] = px
+        if name == "low contrast":
+            img = 100.0 + 0.25 * (img - 100.0)
+        elif name == "glare" and truth:
+            c = np.mean(np.concatenate(list(truth.values())), axis=0) + rng.normal(0, 30.0, 2)
+            yy, xx = np.mgrid[:img.shape[0], :img.shape[1]]
+            s2 = (0.5 * np.ptp(np.concatenate(list(truth.values()))[:, 0]) + 20.0) ** 2
+            img = img + 180.0 * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2.0 * s2))
+        elif name == "mooring line" and truth:  # a rope hanging down across one tag, near its edge
+            c = truth[int(rng.choice(list(truth)))]
+            w = np.ptp(c[:, 0])
+            x = c[:, 0].min() + rng.uniform(0.1, 0.25) * w if rng.random() < 0.5 else c[:, 0].max() - rng.uniform(0.1, 0.25) * w
+            side = max(2, int(round(0.04 * w)))  # about 4 % of the tag's side
+            cv2.line(img, (int(x - 0.1 * w), 0), (int(x + 0.1 * w), img.shape[0] - 1), 25.0, side)
+        yield np.clip(img, 0, 255).astype(np.uint8), truth
+
+
+CONDITIONS = ("nominal", "small tags (12-20 px)", "oblique (60-70 deg)", "motion blur", "low contrast", "glare",
+              "mooring line", "no tags (water, quay)")
+
+
+def conditions(n: int) -> None:
+    try:
+        import pupil_apriltags
+    except ImportError:
+        print("pupil-apriltags is not installed (pip install pupil-apriltags): the C library's column is left out")
+        pupil_apriltags = None
+    suite = vanav.default_suite()
+    ours = TagDetector()
+    ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1) if pupil_apriltags else None
+    rng = np.random.default_rng(11)
+    print(f"{n} rendered 2208x1242 frames per condition; recall of the tags fully in view; "
+          "'C only': tags the C library found and vanav missed; false: detections of a tag not in view or 5 px off")
+    print("| condition | tags in view | vanav recall | C library recall | C only | vanav false | C library false |")
+    print("|---|---|---|---|---|---|---|")
+    for name in CONDITIONS:
+        tot = {"view": 0, "ours": 0, "ref": 0, "ref_only": 0, "fp_ours": 0, "fp_ref": 0}
+        for img, truth in _condition_frames(suite, name, n, rng):
+            tot["view"] += len(truth)
+            got_o = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
+            got_r = {d.tag_id: d.corners for d in ref.detect(img)} if ref else {}
+            for got, key in ((got_o, "ours"), (got_r, "ref")):
+                for tid, c in got.items():
+                    # AprilTag's pixel centres are at +0.5 of OpenCV's (integer) ones, both compared in AprilTag's
+                    ok = tid in truth and np.max(np.linalg.norm(c - (truth[tid] + 0.5), axis=1)) < 5.0
+                    tot[key] += ok
+                    tot["fp_" + key] += not ok
+            tot["ref_only"] += len((set(got_r) & set(truth)) - set(got_o))
+        v = max(tot["view"], 1)
+        cref = f"{100 * tot['ref'] / v:.1f} %" if ref else "-"
+        print(f"| {name} | {tot['view']} | {100 * tot['ours'] / v:.1f} % | {cref} | {tot['ref_only'] if ref else '-'} | "
+              f"{tot['fp_ours']} | {tot['fp_ref'] if ref else '-'} |")
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -209,7 +312,11 @@ def main():
     ap.add_argument("--draws", type=int, default=12)
     ap.add_argument("--figure", default=None)
     ap.add_argument("--calibrate", type=int, default=0, metavar="N", help="only the bundle calibration, on N frames")
+    ap.add_argument("--conditions", type=int, default=0, metavar="N",
+                    help="only recall and false detections per harbor condition, N frames each")
     args = ap.parse_args()
+    if args.conditions:
+        return conditions(args.conditions)
     if args.calibrate:
         return calibrate(args.calibrate, args.repeat)
     suite = vanav.default_suite()
