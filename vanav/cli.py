@@ -87,7 +87,7 @@ def _cmd_simulate(args) -> int:
             how = "" if c == 0 else f" --camera {cam.name}"
             print(f"wrote {n} camera frames and index.csv to {folder} (vanav detect {folder}{how} -o OUT)")
     elif args.images:
-        names = ", ".join(ds.suite.camera_topics(c)[0] for c in range(len(ds.suite.cameras)))
+        names = ", ".join(ds.suite.camera_topics(c)[0] for c in range(max(1, len(ds.suite.cameras))))
         print(f"the camera frames are on {names} (sensor_msgs/Image, mono8) in {out}")
     return EXIT_OK
 
@@ -118,7 +118,7 @@ def _camera_frames(args, suite):
     if args.camera is not None and args.camera not in names:
         raise InputError(f"vanav {args.command} --camera {args.camera}: the suite's cameras are {', '.join(names) or 'none'}")
     c = names.index(args.camera) if args.camera is not None else 0
-    topic = args.topic or (suite.camera_topics(c)[0] if suite.cameras else suite.topics.images)
+    topic = args.topic or suite.camera_topics(c)[0]
     return c, image_source(args.input, topic, suite.dataset.t0_ns, suite.topics.imu)
 
 

@@ -24,7 +24,7 @@ from vanav.runstats import StreamCounts
 from vanav.streams import BEAM_COLUMNS, DVL_COV_COLUMNS, STREAMS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
-__all__ = ["initial_state", "state_from_tag_pose", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "bundle_column", "unit_quaternions", "Events", "mode_labels",
+__all__ = ["initial_state", "state_from_tag_pose", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
            "AID_STREAMS", "MODES", "SENSORS"]
 
 #: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``), each with

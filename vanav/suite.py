@@ -482,10 +482,11 @@ class Suite:
         return ((self.camera,) if self.camera is not None else ()) + tuple(self.extra_cameras)
 
     def camera_topics(self, index: int) -> tuple[str, str, str]:
-        """``(image, tag-pose, tag-detections topic)`` of camera number ``index`` in a bag."""
-        cam = self.cameras[index]
-        if index == 0:  # the first camera's are [topics]'
+        """``(image, tag-pose, tag-detections topic)`` of camera number ``index`` in a bag (the
+        first camera's, or a suite's without ``[camera]``: ``[topics]``')."""
+        if index == 0:
             return self.topics.images, self.topics.tag_pose, self.topics.tag_detections
+        cam = self.cameras[index]
         return (cam.image_topic or f"/{cam.name}/image_rect_gray", cam.tag_pose_topic or f"/{cam.name}/apriltag_bundle_pose",
                 f"/{cam.name}/tag_detections")
 

@@ -271,7 +271,7 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
         cams = len(suite.cameras) > 1  # the bundle poses of each camera on its own topic
         stamps, rows = [], []
         for c in range(max(1, len(suite.cameras))):
-            _, topic, det_topic = suite.camera_topics(c) if suite.cameras else ("", topics.tag_pose, topics.tag_detections)
+            _, topic, det_topic = suite.camera_topics(c)
             s_tag, m_tag = get(topic, (lambda m: str(m.header.frame_id)) if several else None)
             if m_tag:
                 keep, r = _tag_rows(s_tag, m_tag, get(det_topic), suite, src, faults, topic, det_topic)

@@ -217,7 +217,7 @@ def _write_dvl(w, ds) -> None:
 
 def _write_tag_poses(w, ds) -> None:
     """Bundle poses (``PoseWithCovarianceStamped``) and their detections (the tag count)."""
-    topics, t0 = ds.suite.topics, ds.t0_ns
+    t0 = ds.t0_ns
     tp = ds.tag_pose
     bundles = ds.suite.tags.bundles if ds.suite.tags else ()
     named = bool(ds.suite.tags.bundle) if ds.suite.tags else False  # [[tags.bundle]]: frame_id = its name
@@ -227,8 +227,7 @@ def _write_tag_poses(w, ds) -> None:
     for c in np.unique(c_of):  # each camera's poses and detections on its own topics
         if not 0 <= c < max(1, len(ds.suite.cameras)):
             continue
-        _, pose_topic, det_topic = ds.suite.camera_topics(int(c)) if ds.suite.cameras else ("", topics.tag_pose,
-                                                                                             topics.tag_detections)
+        _, pose_topic, det_topic = ds.suite.camera_topics(int(c))
         _write_camera_poses(w, tp.mask(c_of == c), b_of[c_of == c], bundles, named, ids, size, t0, pose_topic, det_topic)
 
 
@@ -312,7 +311,7 @@ def _write_images(bw, ds, images) -> None:
     t0 = ds.t0_ns
     Image = bw.T("sensor_msgs/msg/Image")
     for c, frames in (images.items() if isinstance(images, dict) else [(0, images)]):
-        topic = ds.suite.camera_topics(c)[0] if ds.suite.cameras else ds.suite.topics.images
+        topic = ds.suite.camera_topics(c)[0]
         frame_id = "zed2i_left_camera_optical_frame" if c == 0 else f"{ds.suite.cameras[c].name}_optical_frame"
         for t, img in frames:
             t_ns = _ns(t, t0)

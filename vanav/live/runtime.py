@@ -858,8 +858,7 @@ class LiveRuntime:
         # as vanav's bags: with several bundles the frame_id names the bundle, each camera on its topics
         named = self.suite.tags is not None and bool(self.suite.tags.bundle)
         frame = bundles[b].name if named and b < len(bundles) else "camera"
-        _, pose_topic, det_topic = (self.suite.camera_topics(c) if c < len(self.suite.cameras)
-                                    else ("", self.suite.topics.tag_pose, self.suite.topics.tag_detections))
+        _, pose_topic, det_topic = self.suite.camera_topics(c if c < len(self.suite.cameras) else 0)
         ids = sorted(bundles[b].layout) if b < len(bundles) else [0]
         msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
             header=_header(stamp_ns, frame), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov.reshape(36)))

@@ -211,23 +211,25 @@ class TagBundleModel:
 @dataclass(frozen=True)
 class TagSite:
     """Every tag region of a suite, as each camera sees it: one :class:`TagBundleModel` per
-    bundle and camera (``by_camera[c][b]``; ``bundles`` are camera 0's), in the suite's orders.
-    ``tag_pose.csv``'s ``bundle`` and ``camera`` columns index them (absent: 0). Algorithm 1
-    applies to each bundle on its own."""
+    bundle and camera (``by_camera[c][b]``), in the suite's orders. ``tag_pose.csv``'s ``bundle``
+    and ``camera`` columns index them (absent: 0). Algorithm 1 applies to each bundle on its own."""
 
-    bundles: tuple
-    by_camera: tuple = ()
+    by_camera: tuple
 
     @classmethod
     def from_config(cls, tags: TagsConfig, camera: CameraConfig | None = None, cameras=None) -> "TagSite":
         cams = tuple(cameras) if cameras else (camera,)
-        grid = tuple(tuple(TagBundleModel.from_config(tags, c, i) for i in range(len(tags.bundles))) for c in cams)
-        return cls(grid[0], grid)
+        return cls(tuple(tuple(TagBundleModel.from_config(tags, c, i) for i in range(len(tags.bundles))) for c in cams))
 
     @classmethod
     def from_suite(cls, suite) -> "TagSite":
         """Every bundle of ``suite.tags`` through every camera of the suite."""
         return cls.from_config(suite.tags, suite.camera, suite.cameras)
+
+    @property
+    def bundles(self) -> tuple:
+        """The bundles as the first camera sees them."""
+        return self.by_camera[0]
 
     def __len__(self) -> int:
         return len(self.bundles)
@@ -237,22 +239,14 @@ class TagSite:
 
     @property
     def n_cameras(self) -> int:
-        return len(self.by_camera) or 1
+        return len(self.by_camera)
 
     def bundle(self, index, camera=0) -> TagBundleModel | None:
         """Bundle number ``index`` seen by camera number ``camera``; ``None`` if there is none."""
-        grid = self.by_camera or (self.bundles,)
         b, c = int(index), int(camera)
-        if not (b == index and c == camera and 0 <= c < len(grid) and 0 <= b < len(grid[c])):
+        if not (b == index and c == camera and 0 <= c < len(self.by_camera) and 0 <= b < len(self.by_camera[c])):
             return None
-        return grid[c][b]
-
-    def index_of(self, name: str) -> int | None:
-        """The number of the bundle called ``name`` (``None``: no such bundle)."""
-        for i, b in enumerate(self.bundles):
-            if b.name == name:
-                return i
-        return None
+        return self.by_camera[c][b]
 
     def reject_reason(self, t_cam_tag: np.ndarray, n_tags: int, bundle: int = 0, camera: int = 0) -> str | None:
         """Algorithm 1 for a pose of bundle number ``bundle`` from camera number ``camera``;
@@ -263,9 +257,6 @@ class TagSite:
         if model is None:
             return "unknown_bundle"
         return model.reject_reason(t_cam_tag, n_tags)
-
-    def ids(self) -> set[int]:
-        return {i for b in self.bundles for i in b.layout}
 
     def tag_points_n(self) -> np.ndarray:
         """Every tag centre of every bundle in NED, ``(n, 3)``."""

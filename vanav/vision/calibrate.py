@@ -18,7 +18,6 @@ cells): frames from one viewpoint repeat one detector error, which the residuals
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -294,8 +293,3 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
     return BundleCalibration(reference, tags, len(used), read, rms, not_connected, unreadable,
                              stopped[0] if stopped else "", wrong_size, len(cells), inflation)
 
-
-def angle_between(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """The angle [rad] of ``R_a^T R_b``."""
-    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
-    return float(math.acos(float(np.clip(c, -1.0, 1.0))))
