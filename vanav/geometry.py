@@ -119,25 +119,23 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
     Uses the numerically robust branch on the largest of ``qw, qx, qy, qz``.
     """
     R = np.asarray(R, dtype=float)
-    flat = R.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for i, m in enumerate(flat):
-        tr = m[0, 0] + m[1, 1] + m[2, 2]
-        cand = np.array([tr, m[0, 0], m[1, 1], m[2, 2]])
-        k = int(np.argmax(cand))
-        if k == 0:
-            s = 2.0 * np.sqrt(1.0 + tr)
-            q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        elif k == 1:
-            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-            q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        elif k == 2:
-            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-            q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        else:
-            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-            q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-        out[i] = q
+    m = R.reshape(-1, 3, 3)
+    r00, r11, r22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = r00 + r11 + r22
+    k = np.argmax(np.stack([tr, r00, r11, r22], axis=1), axis=1)
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    out = np.empty((m.shape[0], 4))
+    with np.errstate(invalid="ignore", divide="ignore"):  # each branch is used only where it is sound
+        for branch, diag, cols in (
+            (0, 1.0 + tr, lambda s: (0.25 * s, d21 / s, d02 / s, d10 / s)),
+            (1, 1.0 + r00 - r11 - r22, lambda s: (d21 / s, 0.25 * s, s01 / s, s02 / s)),
+            (2, 1.0 + r11 - r00 - r22, lambda s: (d02 / s, s01 / s, 0.25 * s, s12 / s)),
+            (3, 1.0 + r22 - r00 - r11, lambda s: (d10 / s, s02 / s, s12 / s, 0.25 * s)),
+        ):
+            sel = k == branch
+            if sel.any():
+                out[sel] = np.stack(cols(2.0 * np.sqrt(diag)), axis=1)[sel]
     return quat_normalize(out).reshape(R.shape[:-2] + (4,))
 
 

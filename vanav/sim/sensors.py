@@ -28,7 +28,7 @@ import numpy as np
 from vanav.earth import ned_to_llh
 from vanav.geometry import euler_to_rot, quat_to_euler, rot_to_quat, so3_exp
 from vanav.streams import REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_COV_COLUMNS, Table
-from vanav.models import DvlModel, ImuModel, TagBundleModel, TagSite, gauss_markov_step
+from vanav.models import DvlModel, ImuModel, TagSite, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory
 from vanav.suite import InitialStateConfig, Suite
@@ -107,11 +107,20 @@ def simulate_imu(traj: HarborTrajectory, suite: Suite, duration: float, rng: np.
     b_gyr[0] = rng.normal(0.0, st.gyro_bias0_sigma, 3)
     e_acc = rng.standard_normal((n, 3))
     e_gyr = rng.standard_normal((n, 3))
-    for k in range(1, n):
-        pa, sa = gauss_markov_step(cfg.t_acc_s, cfg.accel_random_walk, dt[k])
-        pg, sg = gauss_markov_step(cfg.t_gyro_s, cfg.gyro_random_walk, dt[k])
-        b_acc[k] = pa * b_acc[k - 1] + sa * e_acc[k]
-        b_gyr[k] = pg * b_gyr[k - 1] + sg * e_gyr[k]
+    steps = [(gauss_markov_step(cfg.t_acc_s, cfg.accel_random_walk, h_k), gauss_markov_step(cfg.t_gyro_s, cfg.gyro_random_walk, h_k))
+             for h_k in dt.tolist()]
+    (pa, sa), (pg, sg) = (np.array(v).T for v in zip(*steps))
+    w_acc, w_gyr = (sa[:, None] * e_acc).tolist(), (sg[:, None] * e_gyr).tolist()
+    pa, pg = pa.tolist(), pg.tolist()
+    ba, bg = b_acc[0].tolist(), b_gyr[0].tolist()
+    out_a, out_g = [ba], [bg]
+    for k in range(1, n):  # the recursion in plain floats: the same sums as with array rows, far faster
+        a, g, wa, wg = pa[k], pg[k], w_acc[k], w_gyr[k]
+        ba = [a * ba[0] + wa[0], a * ba[1] + wa[1], a * ba[2] + wa[2]]
+        bg = [g * bg[0] + wg[0], g * bg[1] + wg[1], g * bg[2] + wg[2]]
+        out_a.append(ba)
+        out_g.append(bg)
+    b_acc, b_gyr = np.array(out_a), np.array(out_g)
     s_a, s_g = model.white_noise_std(h)
     f_b = truth.f_b + b_acc + rng.normal(0.0, s_a, (n, 3))
     w_b = truth.w_b + b_gyr + rng.normal(0.0, s_g, (n, 3))
@@ -254,10 +263,9 @@ def lose_beams(dvl: Table, v_clean: np.ndarray, windows, rng: np.random.Generato
     return Table(dvl.columns + BEAM_COLUMNS, np.column_stack([data, beams, beam_ok.astype(float)]))
 
 
-def _bundle_cov(model: TagBundleModel, R_ct: np.ndarray, centres_cam: np.ndarray, size_m: float, fx: float, px: float) -> np.ndarray:
+def _bundle_cov(R_ct: np.ndarray, centres_cam: np.ndarray, size_m: float, fx: float, px: float) -> np.ndarray:
     """6x6 covariance of ``T_cam^tag`` ([dt tag frame, dphi camera frame]) for the detected tags."""
-    centroid = centres_cam.mean(axis=0)
-    D = float(np.linalg.norm(centroid))
+    D = float(np.linalg.norm(centres_cam.mean(axis=0)))
     span = size_m
     if len(centres_cam) > 1:
         span += max(float(np.linalg.norm(a - b)) for a in centres_cam for b in centres_cam)
@@ -297,44 +305,53 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
 def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st: SensorSettings, with_bundle: bool,
                      camera_index) -> list:
     """One camera's bundle-pose rows (with a ``bundle`` cell if ``with_bundle``, a ``camera`` cell
-    unless ``camera_index`` is None)."""
-    models = [(m, np.array([m.layout[i] for i in sorted(m.layout)])) for m in bundles]
+    unless ``camera_index`` is None).
+
+    The geometry (which tags each frame could see, at what distance) is computed for every frame
+    at once; the random draws then follow frame by frame, bundle by bundle, tag by tag."""
     n = int(math.floor(duration * cam.rate_hz))
     t = (np.arange(n) + 0.5) / cam.rate_hz + rng.normal(0.0, st.cam_jitter_s, n)
     t = t[(t > 0) & (t < duration)]
     truth = traj.sample(t)
-    rows = []
-    iu = np.triu_indices(6)
-    tail = [] if camera_index is None else [camera_index]
+    geo = []
+    for model in bundles:
+        centres = np.array([model.layout[i] for i in sorted(model.layout)])
+        R_nt = model.R_tag_n.T
+        R_ct = R_nt @ truth.R @ model.R_b_cam.T  # (n, 3, 3): the inverse chain of camera_pose, per frame
+        t_ct = (truth.p - model.p_tag_n) @ R_nt.T - R_ct @ model.t_b_cam
+        c = np.einsum("nij,nki->nkj", R_ct, centres[None, :, :] - t_ct[:, None, :])  # (n, tags, 3)
+        x, y, z = c[..., 0], c[..., 1], c[..., 2]
+        ray = t_ct[:, None, :] - centres[None, :, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ok = ((z > 0.5) & (np.abs(np.arctan2(x, z)) <= 0.5 * cam.hfov_rad)
+                  & (np.abs(np.arctan2(y, z)) <= 0.5 * cam.vfov_rad)
+                  & (-ray[..., 2] / np.linalg.norm(ray, axis=2) >= math.cos(st.tag_max_view_angle_rad)))
+        d = np.linalg.norm(c, axis=2)
+        p_det = (1.0 - st.tag_miss) / (1.0 + np.exp(np.clip((d - st.tag_range_50_m) / st.tag_range_width_m, -700, 700)))
+        geo.append((model, centres, ok, p_det))
+    picked, errs = [], []
     for k in range(t.size):
         if any(a <= t[k] < b for a, b in sc.tag_dropouts) or rng.random() < st.cam_frame_drop:
             continue
-        for b, (model, centres) in enumerate(models):
-            R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
-            c = (centres - t_ct) @ R_ct  # tag centres in the camera frame (rows)
-            seen = []
-            for j in range(len(centres)):
-                x, y, z = c[j]
-                if z <= 0.5:
-                    continue
-                if abs(math.atan2(x, z)) > 0.5 * cam.hfov_rad or abs(math.atan2(y, z)) > 0.5 * cam.vfov_rad:
-                    continue
-                ray = t_ct - centres[j]
-                if -ray[2] / np.linalg.norm(ray) < math.cos(st.tag_max_view_angle_rad):
-                    continue
-                d = float(np.linalg.norm(c[j]))
-                p_det = (1.0 - st.tag_miss) / (1.0 + math.exp((d - st.tag_range_50_m) / st.tag_range_width_m))
-                if rng.random() < p_det:
-                    seen.append(j)
+        for b, (model, centres, ok, p_det) in enumerate(geo):
+            seen = [j for j in np.flatnonzero(ok[k]) if rng.random() < p_det[k, j]]
             if not seen:
                 continue
-            cov = _bundle_cov(model, R_ct, c[seen], model.size_m, cam.fx, st.pixel_sigma)
-            e = rng.multivariate_normal(np.zeros(6), cov)
-            t_meas = t_ct + e[:3]
-            q_meas = rot_to_quat(R_ct @ so3_exp(e[3:]))
-            rows.append(np.concatenate([[t[k]], t_meas, q_meas, [len(seen)], cov[iu],
-                                        [b] if with_bundle else [], tail]))
-    return rows
+            # this frame's pose again, one matrix at a time: the noise drawn from its covariance
+            # (degenerate where two sigmas are equal) stays that of the frame-by-frame simulator
+            R_ct, t_ct = model.camera_pose(truth.p[k], truth.R[k])
+            cov = _bundle_cov(R_ct, ((centres - t_ct) @ R_ct)[seen], model.size_m, cam.fx, st.pixel_sigma)
+            errs.append(rng.multivariate_normal(np.zeros(6), cov))
+            picked.append((k, b, len(seen), R_ct, t_ct, cov))
+    if not picked:
+        return []
+    e = np.array(errs)
+    q_meas = rot_to_quat(np.array([p[3] for p in picked]) @ so3_exp(e[:, 3:]))
+    iu = np.triu_indices(6)
+    tail = [] if camera_index is None else [camera_index]
+    return [np.concatenate([[t[k]], t_ct + e[i, :3], q_meas[i], [n_seen], cov[iu],
+                            [b] if with_bundle else [], tail])
+            for i, (k, b, n_seen, _, t_ct, cov) in enumerate(picked)]
 
 
 def simulate_rtk(traj, duration: float, rng: np.random.Generator, st: SensorSettings) -> Table:
