@@ -374,6 +374,34 @@ def test_drift_is_the_final_error_per_distance_travelled():
     assert m["rpe_rmse_m"] == pytest.approx(0.5 * 10.0 / 39.9, rel=0.02)
 
 
+@pytest.mark.parametrize("delta_m", [1.0, 10.0, 35.0])
+def test_ape_and_rpe_are_evo_s_own_numbers(delta_m):
+    """vanav computes the APE and RPE on positions itself (evo's pose objects cost more than the
+    filter run); evo's metrics classes, run on the same pairs, are the reference."""
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.core.units import Unit
+
+    from vanav.evaluate import _ape_rpe
+
+    rng = np.random.default_rng(4)
+    t = np.arange(2000) * 0.05
+    p_ref = np.cumsum(rng.normal(0.0, [0.05, 0.05, 0.005], (t.size, 3)) + [0.04, 0.01, 0.0], axis=0)
+    p_ref[700:900] = p_ref[699]  # standing still
+    p_est = p_ref + np.cumsum(rng.normal(0.0, 0.01, (t.size, 3)), axis=0)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1))
+    ref = PoseTrajectory3D(positions_xyz=p_ref, orientations_quat_wxyz=q, timestamps=t)
+    est = PoseTrajectory3D(positions_xyz=p_est, orientations_quat_wxyz=q, timestamps=t)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta_m, delta_unit=Unit.meters, all_pairs=False)
+    rpe.process_data((ref, est))
+    ours = _ape_rpe(p_est, p_ref, delta_m)
+    assert ours[0] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-12)
+    assert ours[1] == pytest.approx(rpe.get_statistic(metrics.StatisticsType.rmse), rel=1e-12)
+    assert len(rpe.error) >= 4
+
+
 def test_a_position_only_reference_gives_a_3_dof_nees(tmp_path):
     from vanav.streams import Table
 

@@ -6,7 +6,9 @@ alignment of the estimate to the reference (``"yaw"``: translation and heading, 
 a frame of their own; ``"se3"``: evo's Umeyama alignment):
 
 * horizontal position error ``e_p = sqrt(dn^2 + de^2)`` (eq. (41)); the 3-D APE and the RPE of
-  the translation over ``rpe_delta_m`` metres travelled, both as ``evo.core.metrics`` computes them;
+  the translation over ``rpe_delta_m`` metres travelled, as ``evo.core.metrics`` defines them
+  (``translation_part``; the RPE over consecutive pairs, picked along the estimate's path; tests
+  hold both to evo's own numbers);
 * heading error ``e_psi = ssa(psi_hat - psi)`` (eq. (42)), where the reference has an attitude;
 * drift as a percentage of the distance travelled: over the whole run (final horizontal error
   over the reference's horizontal path length) and the worst dead-reckoning stretch (growth of
@@ -272,27 +274,31 @@ def _paired(traj: Trajectory, ref: Table, association: str, max_diff: float, ali
     return tr, dp, dv, e_psi, nees, (rows[k] if traj is not full else k), C_est, C_ref
 
 
-def _evo_metrics(tr: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
-    """``(APE RMSE, RPE RMSE over delta_m metres)`` of the translation, computed by evo on the
-    associated pairs (NaN where the path is shorter than ``delta_m``)."""
-    from evo.core import metrics
-    from evo.core.trajectory import PoseTrajectory3D
-    from evo.core.units import Unit
+def _ape_rpe(p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
+    """``(APE RMSE, RPE RMSE over delta_m metres)`` of the translation on associated pairs, as
+    evo's ``APE`` and ``RPE(translation_part, delta_unit=meters, all_pairs=False)`` compute them
+    (NaN where no pair is that far apart). Positions only: the translation part of evo's error
+    pose is the position difference when the attitude is left out of it, as here.
 
-    q = np.tile([1.0, 0.0, 0.0, 0.0], (tr.size, 1))
-    ref = PoseTrajectory3D(positions_xyz=p_ref, orientations_quat_wxyz=q, timestamps=tr)
-    est = PoseTrajectory3D(positions_xyz=p_est, orientations_quat_wxyz=q, timestamps=tr)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((ref, est))
-    rpe_rmse = float("nan")
-    if tr.size > 2 and ref.path_length > 2 * delta_m:
-        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta_m, delta_unit=Unit.meters, all_pairs=False)
-        try:
-            rpe.process_data((ref, est))
-            rpe_rmse = float(rpe.get_statistic(metrics.StatisticsType.rmse))
-        except Exception:  # evo finds no pair of the distance (a path with long still stretches)
-            pass
-    return float(ape.get_statistic(metrics.StatisticsType.rmse)), rpe_rmse
+    evo's RPE pairs: walking along the estimate, the path length since the last picked sample is
+    summed and a sample is picked (and the sum restarted) once it reaches ``delta_m``; each pair is
+    two consecutive picked samples, its error ``(p_est_j - p_est_i) - (p_ref_j - p_ref_i)``."""
+    d = p_est - p_ref
+    ape = float(np.sqrt(np.mean(np.sum(d * d, axis=1)))) if len(d) else float("nan")
+    step = np.linalg.norm(np.diff(p_ref, axis=0), axis=1)
+    if len(d) <= 2 or not float(np.sum(step)) > 2 * delta_m:
+        return ape, float("nan")
+    ids, run = [0], 0.0
+    for i, s_i in enumerate(np.linalg.norm(np.diff(p_est, axis=0), axis=1).tolist(), start=1):
+        run += s_i
+        if run >= delta_m:
+            ids.append(i)
+            run = 0.0
+    if len(ids) < 2:
+        return ape, float("nan")
+    ids = np.asarray(ids)
+    e = np.diff(d[ids], axis=0)
+    return ape, float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
 def _path_length(t: np.ndarray, p: np.ndarray, step_s: float = 0.0) -> np.ndarray:
@@ -346,7 +352,7 @@ def evaluate(traj: Trajectory, reference: Table, dof: int = 6, association: str 
     nees_dof = dof if _has(reference, ("qw", "qx", "qy", "qz")) else 3
     lo, hi = chi2_ppf(0.025, nees_dof), chi2_ppf(0.975, nees_dof)
     p_ref = reference[["n", "e", "d"]][np.searchsorted(reference.t, tr)]  # tr: the reference's own times
-    ape, rpe = _evo_metrics(tr, p_ref - dp, p_ref, rpe_delta_m)
+    ape, rpe = _ape_rpe(p_ref - dp, p_ref, rpe_delta_m)
     finite = np.isfinite(nees)
     if finite.sum() < 0.5 * finite.size:  # mostly without a covariance: none
         finite[:] = False
