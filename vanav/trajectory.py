@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import warnings
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,9 @@ __all__ = ["Trajectory", "CovarianceStack", "CSV_COLUMNS", "load_trajectory", "w
 
 _CHUNK = 20_000  # rows formatted at a time when writing
 INTEGRITY_COLUMNS = ("hpl95_m", "trust_s", "alert")
+# numbers as text: "%r" of a float is its repr (the shortest text that reads back to the same
+# float); one format per row, applied by the interpreter's own formatting, not per cell
+_TUM_ROW = "%.9f" + " %r" * 7 + "\n"
 
 
 def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarray, t0_ns: int = 0) -> Path:
@@ -49,8 +53,8 @@ def write_tum(path: str | os.PathLike, t: np.ndarray, p: np.ndarray, q: np.ndarr
     with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
         for a in range(0, t_abs.size, _CHUNK):
             qa = q[a:a + _CHUNK] / np.linalg.norm(q[a:a + _CHUNK], axis=1, keepdims=True)
-            rows = np.column_stack([t_abs[a:a + _CHUNK], p[a:a + _CHUNK], qa[:, 1:4], qa[:, 0]])
-            fh.writelines(f"{r[0]:.9f} " + " ".join(repr(float(v)) for v in r[1:]) + "\n" for r in rows)
+            rows = np.column_stack([t_abs[a:a + _CHUNK], p[a:a + _CHUNK], qa[:, 1:4], qa[:, 0]]).tolist()
+            fh.writelines(_TUM_ROW % tuple(r) for r in rows)
     return path
 
 
@@ -275,25 +279,21 @@ class Trajectory:
         cov = self.cov_pa
         with atomic_write(csv_path, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(",".join(CSV_COLUMNS + (COV_COLUMNS if cov is not None else ()) + INTEGRITY_COLUMNS) + "\n")
+            n_num = len(CSV_COLUMNS) - 1  # every column but the mode
+            fmt = ",".join(["%r"] * n_num) + ",%s" + (",%.10g" * 21 if cov is not None else "")
+            fmt += ",%.6g,,\n" if self.integrity is None else ",%.6g,%.6g,%d\n"
             for a in range(0, len(self), _CHUNK):  # a block at a time: text of every row at once is ~60 B a cell
                 sl = slice(a, a + _CHUNK)
                 num = np.column_stack([self.t[sl], self.p[sl], self.v[sl], self.q[sl], quat_to_euler(self.q[sl]),
-                                       self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]])
-                cols = [[repr(float(v)) for v in num[:, j]] for j in range(num.shape[1])]
-                hpl = np.char.mod("%.6g", hpl95(self.horizontal_cov(sl)))
-                if self.integrity is None:
-                    hpl = np.char.add(hpl, ",,")
-                else:
-                    trust = np.char.mod("%.6g", self.integrity[0][sl])
-                    hpl = np.char.add(np.char.add(np.char.add(hpl, ","), trust),
-                                      np.where(self.integrity[1][sl], ",1", ",0"))
-                if cov is None:
-                    fh.writelines(",".join(row) + f",{m},{h}\n" for row, m, h in zip(zip(*cols), self.mode[sl], hpl))
-                    continue
-                # covariances to 10 significant digits (a NEES to ~1e-9 relative)
-                tail = [",".join(r) for r in np.char.mod("%.10g", cov.packed[sl])]
-                fh.writelines(",".join(row) + f",{m},{c},{h}\n"
-                              for row, m, c, h in zip(zip(*cols), self.mode[sl], tail, hpl))
+                                       self.b_acc[sl], self.b_gyro[sl], self.sigma[sl]]).tolist()
+                cols = [num, [[m] for m in np.asarray(self.mode[sl]).tolist()]]
+                if cov is not None:  # covariances to 10 significant digits (a NEES to ~1e-9 relative)
+                    cols.append(cov.packed[sl].tolist())
+                cols.append([[h] for h in hpl95(self.horizontal_cov(sl)).tolist()])
+                if self.integrity is not None:
+                    cols.append([[tr, int(bool(al))] for tr, al in zip(np.asarray(self.integrity[0][sl]).tolist(),
+                                                                        np.asarray(self.integrity[1][sl]).tolist())])
+                fh.writelines(fmt % tuple(chain.from_iterable(parts)) for parts in zip(*cols))
         record_outputs(folder, ("trajectory.csv", "trajectory.tum"))
         return csv_path, tum_path
 
