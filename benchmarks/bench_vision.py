@@ -29,6 +29,18 @@
    the false detections (an ID not in view, or corners over 5 px from the true ones).
 
     python benchmarks/bench_vision.py --conditions 40
+
+5. ``--real DIR [DIR ...]``: real photographs (every ``.png``/``.jpg`` under each folder), tag for
+   tag against the C library (``quad_decimate=1``): the tags it finds, how many of them vanav
+   finds with and without its second look at rejected candidates, the tags only vanav finds,
+   the corner difference, and the median time per image of each. The sets measured (public
+   repositories; fetch them at these commits): swatbotics/apriltag 427a42c ``images/`` (BSD-2:
+   the lamp-lit room ``mapping_feb_2014``, the webcam ``clipboard``, ``hallway``),
+   amarburg/apriltags d3f89ac ``test/data`` (DSLR, 2592 x 3872, oblique and fisheye),
+   PhotonVision/photonvision e2a2c73 ``test-resources/testimages`` (FRC fields, glare),
+   lagadic/visp-images ca09c52 ``AprilTag``, and the duckietown set of ``pupil-apriltags``.
+
+    python benchmarks/bench_vision.py --real DIR [DIR ...]
 """
 
 from __future__ import annotations
@@ -274,15 +286,15 @@ def conditions(n: int) -> None:
         print("pupil-apriltags is not installed (pip install pupil-apriltags): the C library's column is left out")
         pupil_apriltags = None
     suite = vanav.default_suite()
-    ours = TagDetector()
+    ours, first = TagDetector(), TagDetector(second_look=False)
     ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1) if pupil_apriltags else None
     rng = np.random.default_rng(11)
     print(f"{n} rendered 2208x1242 frames per condition; recall of the tags fully in view; "
           "'C only': tags the C library found and vanav missed; false: detections of a tag not in view or 5 px off")
-    print("| condition | tags in view | vanav recall | C library recall | C only | vanav false | C library false |")
-    print("|---|---|---|---|---|---|---|")
+    print("| condition | tags in view | vanav recall | first pass alone | C library recall | C only | vanav false | C library false |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in CONDITIONS:
-        tot = {"view": 0, "ours": 0, "ref": 0, "ref_only": 0, "fp_ours": 0, "fp_ref": 0}
+        tot = {"view": 0, "ours": 0, "ref": 0, "ref_only": 0, "fp_ours": 0, "fp_ref": 0, "first": 0}
         for img, truth in _condition_frames(suite, name, n, rng):
             tot["view"] += len(truth)
             got_o = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
@@ -294,10 +306,48 @@ def conditions(n: int) -> None:
                     tot[key] += ok
                     tot["fp_" + key] += not ok
             tot["ref_only"] += len((set(got_r) & set(truth)) - set(got_o))
+            tot["first"] += len({d.id for d in first.detect(img)} & set(truth))
         v = max(tot["view"], 1)
         cref = f"{100 * tot['ref'] / v:.1f} %" if ref else "-"
-        print(f"| {name} | {tot['view']} | {100 * tot['ours'] / v:.1f} % | {cref} | {tot['ref_only'] if ref else '-'} | "
+        print(f"| {name} | {tot['view']} | {100 * tot['ours'] / v:.1f} % | {100 * tot['first'] / v:.1f} % | {cref} | {tot['ref_only'] if ref else '-'} | "
               f"{tot['fp_ours']} | {tot['fp_ref'] if ref else '-'} |")
+
+
+def real_sets(folders) -> None:
+    import cv2
+    import pupil_apriltags
+
+    from pathlib import Path
+
+    ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1)
+    ours, first = TagDetector(), TagDetector(second_look=False)
+    print("| image set | images | C library tags | vanav finds | first pass alone | vanav only | "
+          "corners: median, share < 0.3 px | ms per image: vanav, C library |")
+    print("|---|---|---|---|---|---|---|---|")
+    for folder in folders:
+        files = sorted(f for f in Path(folder).rglob("*") if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        n = {"ref": 0, "ours": 0, "first": 0, "only": 0}
+        diffs, t_o, t_r = [], [], []
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                continue
+            t0 = time.perf_counter()
+            r = {d.tag_id: d.corners for d in ref.detect(img)}
+            t1 = time.perf_counter()
+            got = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
+            t2 = time.perf_counter()
+            t_r.append(t1 - t0)
+            t_o.append(t2 - t1)
+            g0 = {d.id for d in first.detect(img)}
+            n["ref"] += len(r)
+            n["ours"] += len(set(r) & set(got))
+            n["first"] += len(set(r) & g0)
+            n["only"] += len(set(got) - set(r))
+            diffs += [np.linalg.norm(got[i] - r[i], axis=1) for i in set(r) & set(got)]
+        d = np.concatenate(diffs) if diffs else np.array([np.nan])
+        print(f"| {folder} | {len(t_o)} | {n['ref']} | {n['ours']} | {n['first']} | {n['only']} | "
+              f"{np.median(d):.2f} px, {np.mean(d < 0.3):.0%} | {1e3 * np.median(t_o):.1f}, {1e3 * np.median(t_r):.1f} |")
 
 
 def _timed(fn) -> float:
@@ -314,7 +364,11 @@ def main():
     ap.add_argument("--calibrate", type=int, default=0, metavar="N", help="only the bundle calibration, on N frames")
     ap.add_argument("--conditions", type=int, default=0, metavar="N",
                     help="only recall and false detections per harbor condition, N frames each")
+    ap.add_argument("--real", nargs="+", default=None, metavar="DIR",
+                    help="only real photographs, tag for tag against the C library")
     args = ap.parse_args()
+    if args.real:
+        return real_sets(args.real)
     if args.conditions:
         return conditions(args.conditions)
     if args.calibrate:

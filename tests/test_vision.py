@@ -60,6 +60,38 @@ def test_detector_finds_the_reference_tags_with_sub_pixel_agreement():
     assert np.median(d) < 0.25 and np.percentile(d, 90) < 0.6, (np.median(d), np.percentile(d, 90))
 
 
+REAL = Path(__file__).parent / "data" / "real_tags"
+
+
+def test_the_second_look_finds_on_real_photographs_what_the_c_library_finds():
+    """Real photographs nobody here made (``tests/data/real_tags``, with the C library's detections
+    and the photographs' own ground-truth IDs). In the lamp-lit room vanav finds every tag the C
+    library finds, tag for tag, and no ID that is not there; on the webcam's grid of 10-px tags
+    (below the 12-20 px of a far harbor tag) it finds nearly all. The first pass alone (OpenCV's
+    bit reading) finds markedly fewer: the second look is what closes the gap."""
+    ref = json.loads((REAL / "reference.json").read_text())
+    det, first = TagDetector(), TagDetector(second_look=False)
+    tally = {"room": [0, 0, 0], "grid": [0, 0, 0]}  # C library's tags, vanav's of them, first pass's
+    diffs = []
+    for name, tags in ref["c_library"].items():
+        img = cv2.imread(str(REAL / name), cv2.IMREAD_GRAYSCALE)
+        got = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in det.detect(img)}
+        got0 = {d.id for d in first.detect(img)}
+        ids = {int(t) for t in tags}
+        room = name in ref["groundtruth_ids"]
+        t = tally["room" if room else "grid"]
+        t[0], t[1], t[2] = t[0] + len(ids), t[1] + len(ids & set(got)), t[2] + len(ids & got0)
+        truth = set(ref["groundtruth_ids"][name]) if room else set(range(30))
+        assert set(got) <= truth, (name, set(got) - truth)  # no false IDs
+        if room:
+            assert ids <= set(got), (name, ids - set(got))  # tag for tag
+            diffs += [np.linalg.norm(got[int(i)] - np.asarray(c), axis=1) for i, c in tags.items()]
+    assert tally["room"][0] == 56 and tally["room"][2] <= 49, tally  # the first pass misses 7 of them
+    assert tally["grid"][0] == 269 and tally["grid"][1] >= 260 and tally["grid"][2] <= 240, tally
+    d = np.concatenate(diffs)
+    assert np.median(d) < 0.35, np.median(d)  # small, blurred tags: 0.30 px (0.18 px on the sharper duckietown set)
+
+
 @needs_data
 def test_rotation_series_recovers_the_turn_of_the_tag():
     K = np.array([329.8729619143081, 0.0, 528.0, 0.0, 332.94611303946357, 396.0, 0.0, 0.0, 1.0]).reshape(3, 3)

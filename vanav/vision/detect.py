@@ -5,7 +5,18 @@ check); its corners are then refined the way the AprilTag library's ``refine_edg
 each of the four sides of the black border the intensity step is located to a fraction of a pixel
 (the peak of the gradient along the side's normal, by a parabola through the three samples around
 it), a line is fitted through these edge points, and each corner is the intersection of its two
-sides. Measured on the real images of ``shared/data/apriltag-duckietown`` against the AprilTag 3 C
+sides.
+
+A second look recovers small tags: the detector's rejected candidates (quads whose bits it could
+not read, mostly tags of 12-20 px side, whose cells it samples too coarsely) have their corners
+refined the same way and their 8 x 8 cells read again at each cell's centre, bilinearly, sharpened by
+half a Laplacian of the cell grid (with the white ring around the tag; the C library's
+``decode_sharpening`` idea, which undoes the blur a small or moving tag spreads into neighbouring
+cells), against a threshold half-way between the black border and the bright cells. A candidate
+counts only if at most two of its 28 border cells read white and its 36 bits lie within 2 bits of
+a 36h11 code (the C library's default; 3 gave a wrong ID on the real images).
+
+Measured on the real images of ``shared/data/apriltag-duckietown`` against the AprilTag 3 C
 library (tests, benchmark): OpenCV's own corner refinements agree to 0.8-1 px (subpix, contour) or
 miss tags (its AprilTag refinement); the edge fit agrees to about 0.2 px.
 
@@ -111,6 +122,37 @@ def refine_corners(img: np.ndarray, corners: np.ndarray, samples: int = 24, reac
     return out
 
 
+_CELLS = 8  # 36h11: 6 x 6 data cells inside a one-cell black border
+_SQUARE = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+_j, _i = np.meshgrid(np.arange(-1, _CELLS + 1), np.arange(-1, _CELLS + 1))  # with the white ring around
+_CELL_CENTRES = ((np.stack([_j.ravel(), _i.ravel()], axis=1) + 0.5) / _CELLS).astype(np.float32)[None]
+_BORDER = np.ones((_CELLS, _CELLS), bool)
+_BORDER[1:-1, 1:-1] = False
+
+
+def read_cells(img: np.ndarray, quad: np.ndarray, dictionary, max_bits: int = 2, sharpen: float = 0.5,
+               max_border: int = 2, min_contrast: float = 12.0) -> tuple[int, int] | None:
+    """``(id, rotation)`` of the 36h11 code inside ``quad`` (4 x 2, OpenCV's clockwise candidate
+    order) or ``None``: the second look of the module doc. ``rotation`` as ``Dictionary.identify``."""
+    H = cv2.getPerspectiveTransform(_SQUARE, np.asarray(quad, np.float32))
+    p = cv2.perspectiveTransform(_CELL_CENTRES, H)[0]
+    n = _CELLS + 2
+    v = cv2.remap(img, p[:, :1].copy(), p[:, 1:].copy(), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE).reshape(n, n).astype(np.float64)
+    # a Laplacian takes back what the blur of a small or moving tag spread into the neighbours
+    c = v[1:-1, 1:-1]
+    m = c + sharpen * (4.0 * c - v[:-2, 1:-1] - v[2:, 1:-1] - v[1:-1, :-2] - v[1:-1, 2:])
+    inner = m[1:-1, 1:-1]
+    black, white = float(np.median(m[_BORDER])), float(np.percentile(inner, 90))
+    if white - black < min_contrast:
+        return None
+    thr = 0.5 * (black + white)
+    if np.count_nonzero(m[_BORDER] > thr) > max_border:
+        return None
+    ok, idx, rot = dictionary.identify((inner > thr).astype(np.uint8), max_bits / dictionary.maxCorrectionBits)
+    return (int(idx), int(rot)) if ok else None
+
+
 class TagDetector:
     """A configured 36h11 detector; :meth:`detect` takes a grayscale (uint8) image.
 
@@ -118,10 +160,13 @@ class TagDetector:
     ``refine``: ``"edges"`` (default, see the module doc), ``"subpix"`` (OpenCV's), ``"none"``.
     """
 
-    def __init__(self, ids=None, refine: str = "edges", min_perimeter_rate: float = 0.01):
+    def __init__(self, ids=None, refine: str = "edges", min_perimeter_rate: float = 0.01,
+                 second_look: bool = True):
         if refine not in ("edges", "subpix", "none"):
             raise ValueError(f"refine must be edges, subpix or none, not {refine!r}")
         dic = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+        self._dictionary = dic
+        self.second_look = bool(second_look)
         p = cv2.aruco.DetectorParameters()
         p.minMarkerPerimeterRate = min_perimeter_rate  # small, distant tags (default 0.03 of the image)
         # up to 4 of 36h11's 5 correctable bits (OpenCV's default: 3): 70 instead of 68 of the 71
@@ -138,22 +183,42 @@ class TagDetector:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         if img.dtype != np.uint8:
             raise ValueError(f"detect_tags: expected an 8-bit image, got {img.dtype}")
-        corners, ids, _ = self._det.detectMarkers(img)
-        if ids is None:
+        corners, ids, rejected = self._det.detectMarkers(img)
+        if ids is None and not (self.second_look and len(rejected)):
             return []
-        fimg = img.astype(np.float32) if self.refine == "edges" else None
+        fimg = img.astype(np.float32) if self.refine == "edges" or self.second_look else None
         out = []
-        for c, i in zip(corners, ids.ravel()):
+        for c, i in zip(corners, () if ids is None else ids.ravel()):
             tid = int(i)
             if self.ids is not None and tid not in self.ids:
                 continue
             c = c.reshape(4, 2).astype(float)[_ARUCO_TO_APRILTAG]
-            if fimg is not None:
+            if self.refine == "edges":
                 r = refine_corners(fimg, c)
                 if r is not None:
                     c = r
             out.append(Detection(tid, c))
+        if self.second_look:
+            out += self._second_look(img, fimg, rejected, {d.id for d in out})
         out.sort(key=lambda d: d.id)
+        return out
+
+    def _second_look(self, img, fimg, rejected, found: set) -> list[Detection]:
+        out = []
+        for q in rejected:
+            q = q.reshape(4, 2).astype(float)
+            r = refine_corners(fimg, q)
+            if r is not None:
+                q = r
+            got = read_cells(img, q, self._dictionary)
+            if got is None:
+                continue
+            tid, rot = got
+            if tid in found or (self.ids is not None and tid not in self.ids):
+                continue
+            found.add(tid)
+            # the detector's own step: rotate the candidate's corners to the code's orientation
+            out.append(Detection(tid, np.roll(q, rot, axis=0)[_ARUCO_TO_APRILTAG]))
         return out
 
 
