@@ -9,7 +9,8 @@ sides.
 
 A second look recovers small tags: the detector's rejected candidates (quads whose bits it could
 not read, mostly tags of 12-20 px side, whose cells it samples too coarsely) have their corners
-refined the same way and their 8 x 8 cells read again at each cell's centre, bilinearly, sharpened by
+refined the same way and their 8 x 8 cells read again at each cell's centre (exact bilinear values
+through the quad's homography), sharpened by
 half a Laplacian of the cell grid (with the white ring around the tag; the C library's
 ``decode_sharpening`` idea, which undoes the blur a small or moving tag spreads into neighbouring
 cells), against a threshold half-way between the black border and the bright cells. A candidate
@@ -29,10 +30,12 @@ half a pixel further right and down (``+0.5, +0.5``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 __all__ = ["Detection", "TagDetector", "detect_tags", "APRILTAG_TO_OPENCV_SHIFT"]
 
@@ -55,102 +58,172 @@ class Detection:
         return self.corners.mean(axis=0)
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    h, w = img.shape
-    x = np.clip(x, 0.0, w - 1.001)
-    y = np.clip(y, 0.0, h - 1.001)
-    x0 = np.floor(x).astype(np.intp)
-    y0 = np.floor(y).astype(np.intp)
-    fx, fy = x - x0, y - y0
-    a = img[y0, x0]
-    b = img[y0, x0 + 1]
-    c = img[y0 + 1, x0]
-    d = img[y0 + 1, x0 + 1]
-    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-
-
 def refine_corners(img: np.ndarray, corners: np.ndarray, samples: int = 24, reach: float = 2.5,
                    step: float = 0.5) -> np.ndarray | None:
     """Corners from lines fitted to the tag's four border edges (see the module doc).
 
-    ``corners`` (4 x 2) in any cyclic order; the same order comes back. ``None`` if an edge could
-    not be fitted (too small, too blurred, at the image border)."""
-    c = np.asarray(corners, dtype=float)
-    centre = c.mean(axis=0)
-    lines = []
-    offs = np.arange(-reach, reach + 1e-9, step)
-    for i in range(4):
-        p, q = c[i], c[(i + 1) % 4]
-        d = q - p
-        L = float(np.hypot(*d))
-        if L < 6.0:
-            return None
-        u = d / L
-        n = np.array([-u[1], u[0]])
-        if np.dot(n, centre - p) > 0:  # the normal points out of the tag: dark inside, bright outside
-            n = -n
-        ns = max(4, min(samples, int(L / 2)))
-        s = np.linspace(0.12, 0.88, ns)
-        base = p[None, :] + s[:, None] * d[None, :]
-        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
-        prof = _bilinear(img, pts[..., 0], pts[..., 1])  # (ns, m): inside (dark) -> outside (bright)
-        grad = np.diff(prof, axis=1)
-        k = np.argmax(grad, axis=1)
-        ok = (k > 0) & (k < grad.shape[1] - 1) & (grad[np.arange(ns), k] > 4.0)
-        if ok.sum() < 3:
-            return None
-        kk = k[ok]
-        g0, g1, g2 = grad[ok, kk - 1], grad[ok, kk], grad[ok, kk + 1]
-        den = g0 - 2 * g1 + g2
-        frac = np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / den, 0.0)
-        t = offs[0] + (kk + 0.5 + np.clip(frac, -0.5, 0.5)) * step  # the gradient sits between samples
-        e = base[ok] + t[:, None] * n[None, :]
-        mu = e.mean(axis=0)
-        _, _, vt = np.linalg.svd(e - mu, full_matrices=False)
-        direction = vt[0]
-        normal = np.array([-direction[1], direction[0]])
-        lines.append((normal, float(normal @ mu)))
+    ``img`` float32 (the grey values); ``corners`` (4 x 2) in any cyclic order; the same order
+    comes back. ``None`` if an edge could not be fitted (too small, too blurred, at the image
+    border)."""
     out = np.empty((4, 2))
+    ok = _refine_edges(np.ascontiguousarray(img, dtype=np.float32), np.ascontiguousarray(corners, dtype=np.float64),
+                       samples, reach, step, out)
+    return out if ok else None
+
+
+@njit(cache=True)
+def _sample(img, x, y):
+    """Bilinear grey value at ``(x, y)``, clamped inside the image."""
+    h, w = img.shape
+    x = min(max(x, 0.0), w - 1.001)
+    y = min(max(y, 0.0), h - 1.001)
+    x0, y0 = int(math.floor(x)), int(math.floor(y))
+    fx, fy = x - x0, y - y0
+    a, b = img[y0, x0], img[y0, x0 + 1]
+    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+@njit(cache=True)
+def _refine_edges(img, c, samples, reach, step, out):
+    """:func:`refine_corners` compiled: per side, the intensity profile along the side's normal
+    at up to ``samples`` points, the gradient peak located by a parabola, a total-least-squares
+    line through those edge points (the principal axis of their scatter); each corner where its
+    two sides meet. False where a side is too short, too weak or the fit runs off."""
+    m = int(math.floor((2.0 * reach + 1e-9) / step)) + 1
+    cx = 0.25 * (c[0, 0] + c[1, 0] + c[2, 0] + c[3, 0])
+    cy = 0.25 * (c[0, 1] + c[1, 1] + c[2, 1] + c[3, 1])
+    lines = np.empty((4, 3))  # normal x, normal y, offset
+    prof = np.empty(m)
+    ex = np.empty(samples)
+    ey = np.empty(samples)
     for i in range(4):
-        (n1, d1), (n2, d2) = lines[(i - 1) % 4], lines[i]
-        A = np.array([n1, n2])
-        if abs(np.linalg.det(A)) < 1e-6:
-            return None
-        out[i] = np.linalg.solve(A, [d1, d2])
-    if np.max(np.linalg.norm(out - c, axis=1)) > 3.0:  # the fit ran off: keep the detector's corners
-        return None
-    return out
+        px, py = c[i, 0], c[i, 1]
+        dx, dy = c[(i + 1) % 4, 0] - px, c[(i + 1) % 4, 1] - py
+        L = math.hypot(dx, dy)
+        if L < 6.0:
+            return False
+        nx, ny = -dy / L, dx / L
+        if nx * (cx - px) + ny * (cy - py) > 0:  # the normal points out of the tag: dark inside, bright outside
+            nx, ny = -nx, -ny
+        ns = max(4, min(samples, int(L / 2)))
+        if ns > ex.size:
+            ex = np.empty(ns)
+            ey = np.empty(ns)
+        n_ok = 0
+        for j in range(ns):
+            sj = 0.12 + (0.88 - 0.12) * j / (ns - 1)
+            bx, by = px + sj * dx, py + sj * dy
+            for k in range(m):
+                o = -reach + k * step
+                prof[k] = _sample(img, bx + o * nx, by + o * ny)
+            kbest, gbest = 0, prof[1] - prof[0]
+            for k in range(1, m - 1):
+                g = prof[k + 1] - prof[k]
+                if g > gbest:
+                    kbest, gbest = k, g
+            if kbest == 0 or kbest >= m - 2 or gbest <= 4.0:
+                continue
+            g0, g1, g2 = prof[kbest] - prof[kbest - 1], gbest, prof[kbest + 2] - prof[kbest + 1]
+            den = g0 - 2 * g1 + g2
+            frac = 0.5 * (g0 - g2) / den if abs(den) > 1e-9 else 0.0
+            t = -reach + (kbest + 0.5 + min(max(frac, -0.5), 0.5)) * step  # the gradient sits between samples
+            ex[n_ok] = bx + t * nx
+            ey[n_ok] = by + t * ny
+            n_ok += 1
+        if n_ok < 3:
+            return False
+        mx, my = 0.0, 0.0
+        for j in range(n_ok):
+            mx += ex[j]
+            my += ey[j]
+        mx /= n_ok
+        my /= n_ok
+        sxx, sxy, syy = 0.0, 0.0, 0.0
+        for j in range(n_ok):
+            ux, uy = ex[j] - mx, ey[j] - my
+            sxx += ux * ux
+            sxy += ux * uy
+            syy += uy * uy
+        ang = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # the principal axis: the line's direction
+        lx, ly = -math.sin(ang), math.cos(ang)
+        lines[i, 0], lines[i, 1], lines[i, 2] = lx, ly, lx * mx + ly * my
+    for i in range(4):
+        a1, b1, d1 = lines[(i - 1) % 4, 0], lines[(i - 1) % 4, 1], lines[(i - 1) % 4, 2]
+        a2, b2, d2 = lines[i, 0], lines[i, 1], lines[i, 2]
+        det = a1 * b2 - a2 * b1
+        if abs(det) < 1e-6:
+            return False
+        out[i, 0] = (d1 * b2 - d2 * b1) / det
+        out[i, 1] = (a1 * d2 - a2 * d1) / det
+    worst = 0.0
+    for i in range(4):
+        worst = max(worst, math.hypot(out[i, 0] - c[i, 0], out[i, 1] - c[i, 1]))
+    return worst <= 3.0  # beyond: the fit ran off, keep the detector's corners
 
 
 _CELLS = 8  # 36h11: 6 x 6 data cells inside a one-cell black border
-_SQUARE = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
-_j, _i = np.meshgrid(np.arange(-1, _CELLS + 1), np.arange(-1, _CELLS + 1))  # with the white ring around
-_CELL_CENTRES = ((np.stack([_j.ravel(), _i.ravel()], axis=1) + 0.5) / _CELLS).astype(np.float32)[None]
-_BORDER = np.ones((_CELLS, _CELLS), bool)
-_BORDER[1:-1, 1:-1] = False
 
 
 def read_cells(img: np.ndarray, quad: np.ndarray, dictionary, max_bits: int = 2, sharpen: float = 0.5,
                max_border: int = 2, min_contrast: float = 12.0) -> tuple[int, int] | None:
     """``(id, rotation)`` of the 36h11 code inside ``quad`` (4 x 2, OpenCV's clockwise candidate
-    order) or ``None``: the second look of the module doc. ``rotation`` as ``Dictionary.identify``."""
-    H = cv2.getPerspectiveTransform(_SQUARE, np.asarray(quad, np.float32))
-    p = cv2.perspectiveTransform(_CELL_CENTRES, H)[0]
-    n = _CELLS + 2
-    v = cv2.remap(img, p[:, :1].copy(), p[:, 1:].copy(), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_REPLICATE).reshape(n, n).astype(np.float64)
-    # a Laplacian takes back what the blur of a small or moving tag spread into the neighbours
-    c = v[1:-1, 1:-1]
-    m = c + sharpen * (4.0 * c - v[:-2, 1:-1] - v[2:, 1:-1] - v[1:-1, :-2] - v[1:-1, 2:])
-    inner = m[1:-1, 1:-1]
-    black, white = float(np.median(m[_BORDER])), float(np.percentile(inner, 90))
-    if white - black < min_contrast:
+    order) or ``None``: the second look of the module doc. ``rotation`` as ``Dictionary.identify``.
+    ``img``: the grey values as float32 (other types are converted, at the cost of a copy)."""
+    bits = np.empty((_CELLS - 2, _CELLS - 2), np.uint8)
+    f = img if img.dtype == np.float32 and img.flags.c_contiguous else np.ascontiguousarray(img, dtype=np.float32)
+    if not _read_grid(f, np.ascontiguousarray(quad, dtype=np.float64), sharpen, max_border, min_contrast, bits):
         return None
-    thr = 0.5 * (black + white)
-    if np.count_nonzero(m[_BORDER] > thr) > max_border:
-        return None
-    ok, idx, rot = dictionary.identify((inner > thr).astype(np.uint8), max_bits / dictionary.maxCorrectionBits)
+    ok, idx, rot = dictionary.identify(bits, max_bits / dictionary.maxCorrectionBits)
     return (int(idx), int(rot)) if ok else None
+
+
+@njit(cache=True)
+def _read_grid(img, q, sharpen, max_border, min_contrast, bits):
+    """The cell grid of :func:`read_cells`: the homography of the unit square onto ``q`` (corner
+    0 at ``(0, 0)``, then clockwise), the grey value at each cell's centre of the 10 x 10 grid
+    (the tag and the white ring around it), sharpened; ``bits`` gets the 6 x 6 data cells. False
+    where the contrast is too low or the border does not read black."""
+    n = _CELLS + 2
+    dx1, dx2, dx3 = q[1, 0] - q[2, 0], q[3, 0] - q[2, 0], q[0, 0] - q[1, 0] + q[2, 0] - q[3, 0]
+    dy1, dy2, dy3 = q[1, 1] - q[2, 1], q[3, 1] - q[2, 1], q[0, 1] - q[1, 1] + q[2, 1] - q[3, 1]
+    den = dx1 * dy2 - dx2 * dy1
+    if abs(den) < 1e-12:
+        return False
+    g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
+    a, b, c = q[1, 0] - q[0, 0] + g * q[1, 0], q[3, 0] - q[0, 0] + h * q[3, 0], q[0, 0]
+    d, e, f = q[1, 1] - q[0, 1] + g * q[1, 1], q[3, 1] - q[0, 1] + h * q[3, 1], q[0, 1]
+    v = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            u, w = (j - 0.5) / _CELLS, (i - 0.5) / _CELLS  # the centre of cell (i - 1, j - 1)
+            z = g * u + h * w + 1.0
+            if abs(z) < 1e-12:
+                return False
+            v[i, j] = _sample(img, (a * u + b * w + c) / z, (d * u + e * w + f) / z)
+    m = np.empty((_CELLS, _CELLS))  # a Laplacian takes back the blur spread into the neighbours
+    for i in range(_CELLS):
+        for j in range(_CELLS):
+            x = v[i + 1, j + 1]
+            m[i, j] = x + sharpen * (4.0 * x - v[i, j + 1] - v[i + 2, j + 1] - v[i + 1, j] - v[i + 1, j + 2])
+    border = np.empty(4 * (_CELLS - 1))
+    k = 0
+    for i in range(_CELLS):
+        for j in range(_CELLS):
+            if i == 0 or j == 0 or i == _CELLS - 1 or j == _CELLS - 1:
+                border[k] = m[i, j]
+                k += 1
+    inner = m[1:-1, 1:-1].copy()
+    black, white = np.median(border), np.percentile(inner, 90.0)
+    if white - black < min_contrast:
+        return False
+    thr = 0.5 * (black + white)
+    if np.sum(border > thr) > max_border:
+        return False
+    for i in range(_CELLS - 2):
+        for j in range(_CELLS - 2):
+            bits[i, j] = 1 if inner[i, j] > thr else 0
+    return True
 
 
 class TagDetector:
@@ -210,7 +283,7 @@ class TagDetector:
             r = refine_corners(fimg, q)
             if r is not None:
                 q = r
-            got = read_cells(img, q, self._dictionary)
+            got = read_cells(fimg, q, self._dictionary)
             if got is None:
                 continue
             tid, rot = got
