@@ -90,6 +90,13 @@ def test_the_second_look_finds_on_real_photographs_what_the_c_library_finds():
     assert tally["grid"][0] == 269 and tally["grid"][1] >= 260 and tally["grid"][2] <= 240, tally
     d = np.concatenate(diffs)
     assert np.median(d) < 0.35, np.median(d)  # small, blurred tags: 0.30 px (0.18 px on the sharper duckietown set)
+    # the other corner refinements find the same tags, and report their own corners for all of them
+    img = cv2.imread(str(REAL / "IMG_1428.JPG"), cv2.IMREAD_GRAYSCALE)
+    edges = {t.id: t.corners for t in det.detect(img)}
+    for refine in ("none", "subpix"):
+        other = {t.id: t.corners for t in TagDetector(refine=refine).detect(img)}
+        assert set(other) == set(edges) and 17 in other  # 17: found by the second look only
+        assert np.max(np.abs(other[17] - edges[17])) > 0.2
 
 
 @needs_data

@@ -277,7 +277,8 @@ def _paired(traj: Trajectory, ref: Table, association: str, max_diff: float, ali
 def _ape_rpe(p_est: np.ndarray, p_ref: np.ndarray, delta_m: float) -> tuple[float, float]:
     """``(APE RMSE, RPE RMSE over delta_m metres)`` of the translation on associated pairs, as
     evo's ``APE`` and ``RPE(translation_part, delta_unit=meters, all_pairs=False)`` compute them
-    (NaN where no pair is that far apart). Positions only: the translation part of evo's error
+    (the RPE NaN where the reference's path is at most ``2 delta_m`` long or no two picked samples
+    exist). Positions only: the translation part of evo's error
     pose is the position difference when the attitude is left out of it, as here.
 
     evo's RPE pairs: walking along the estimate, the path length since the last picked sample is

@@ -163,6 +163,8 @@ def _refine_edges(img, c, samples, reach, step, out):
 
 
 _CELLS = 8  # 36h11: 6 x 6 data cells inside a one-cell black border
+# OpenCV's CORNER_REFINE_SUBPIX defaults (window 5, 30 iterations, 0.1 px), for the second look's tags
+_SUBPIX_STOP = (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, 30, 0.1)
 
 
 def read_cells(img: np.ndarray, quad: np.ndarray, dictionary, max_bits: int = 2, sharpen: float = 0.5,
@@ -277,21 +279,29 @@ class TagDetector:
         return out
 
     def _second_look(self, img, fimg, rejected, found: set) -> list[Detection]:
+        """Tags among the rejected candidates. The cells are read through the edge-fitted corners
+        whatever ``refine`` says; the corners reported are those ``refine`` asks for, as for the
+        first pass's tags."""
         out = []
         for q in rejected:
-            q = q.reshape(4, 2).astype(float)
-            r = refine_corners(fimg, q)
-            if r is not None:
-                q = r
-            got = read_cells(fimg, q, self._dictionary)
+            raw = q.reshape(4, 2).astype(float)
+            fitted = refine_corners(fimg, raw)
+            got = read_cells(fimg, raw if fitted is None else fitted, self._dictionary)
             if got is None:
                 continue
             tid, rot = got
             if tid in found or (self.ids is not None and tid not in self.ids):
                 continue
             found.add(tid)
+            if self.refine == "edges" and fitted is not None:
+                c = fitted
+            elif self.refine == "subpix":
+                c = cv2.cornerSubPix(img, raw.astype(np.float32).reshape(-1, 1, 2), (5, 5), (-1, -1), _SUBPIX_STOP)
+                c = c.reshape(4, 2).astype(float)
+            else:
+                c = raw
             # the detector's own step: rotate the candidate's corners to the code's orientation
-            out.append(Detection(tid, np.roll(q, rot, axis=0)[_ARUCO_TO_APRILTAG]))
+            out.append(Detection(tid, np.roll(c, rot, axis=0)[_ARUCO_TO_APRILTAG]))
         return out
 
 
