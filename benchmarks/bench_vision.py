@@ -41,6 +41,14 @@
    lagadic/visp-images ca09c52 ``AprilTag``, and the duckietown set of ``pupil-apriltags``.
 
     python benchmarks/bench_vision.py --real DIR [DIR ...]
+
+6. ``--negatives N``: false detections of vanav and of the C library on N frames without a tag
+   (2208 x 1242): harbor clutter drawn at random -- a quay wall of bricks, dark and bright boxes
+   and windows (hulls, fenders, signs), checkerboard-like grids, mooring lines, ripples and
+   sensor noise, then blurred by up to 1.5 px -- every one of them a source of quads (the C
+   library, at 0.6 s a frame, on the first 200 frames only).
+
+    python benchmarks/bench_vision.py --negatives 2000
 """
 
 from __future__ import annotations
@@ -153,9 +161,9 @@ def error_vs_distance(suite, draws, figure):
     for d, f, a, e1, e2, s1, n1, n2 in rows:
         print(f"| {d:g} | {f}/{draws} | {a} | {e1:.3f} | {e2:.2f} | {s1:.3f} | {n1:.1f} | {n2:.1f} |")
     if figure:
-        from vanav.plots import _pyplot, _save
+        from vanav.plots import pyplot, save_figure
 
-        plt = _pyplot()
+        plt = pyplot()
         fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
         arr = np.array([[x if x is not None else np.nan for x in row] for row in rows], dtype=float)
         ax.semilogy(arr[:, 0], arr[:, 3], "o-", label="RMS position error")
@@ -174,7 +182,7 @@ def error_vs_distance(suite, draws, figure):
         ax2.grid(True, alpha=0.3)
         ax2.legend(fontsize=8)
         ax2.set_title("consistency of the pose covariance")
-        print(f"wrote {_save(fig, figure)}")
+        print(f"wrote {save_figure(fig, figure)}")
 
 
 #: the irregular five-tag bundle of ``--calibrate`` (centres [m], ZYX angles [deg] of each tag)
@@ -308,8 +316,9 @@ def conditions(n: int) -> None:
             tot["ref_only"] += len((set(got_r) & set(truth)) - set(got_o))
             tot["first"] += len({d.id for d in first.detect(img)} & set(truth))
         v = max(tot["view"], 1)
-        cref = f"{100 * tot['ref'] / v:.1f} %" if ref else "-"
-        print(f"| {name} | {tot['view']} | {100 * tot['ours'] / v:.1f} % | {100 * tot['first'] / v:.1f} % | {cref} | {tot['ref_only'] if ref else '-'} | "
+        pct = (lambda x: f"{100 * x / v:.1f} %") if tot["view"] else (lambda x: "-")
+        cref = pct(tot["ref"]) if ref else "-"
+        print(f"| {name} | {tot['view']} | {pct(tot['ours'])} | {pct(tot['first'])} | {cref} | {tot['ref_only'] if ref else '-'} | "
               f"{tot['fp_ours']} | {tot['fp_ref'] if ref else '-'} |")
 
 
@@ -350,6 +359,63 @@ def real_sets(folders) -> None:
               f"{np.median(d):.2f} px, {np.mean(d < 0.3):.0%} | {1e3 * np.median(t_o):.1f}, {1e3 * np.median(t_r):.1f} |")
 
 
+def _clutter_frame(rng, size=(2208, 1242)):
+    """One tag-free frame of harbor clutter (see the module doc)."""
+    import cv2
+
+    w, h = size
+    ax, ay = np.arange(w, dtype=np.float32) / rng.uniform(20, 200), np.arange(h, dtype=np.float32) / rng.uniform(30, 300)
+    img = (90.0 + 60.0 * rng.random() * np.linspace(0, 1, h, dtype=np.float32))[:, None] + 25.0 * (
+        np.outer(np.cos(ay), np.sin(ax)) + np.outer(np.sin(ay), np.cos(ax)))  # ripples: sin(ax + ay)
+    if rng.random() < 0.6:  # a quay wall of bricks
+        bw, bh = rng.uniform(20, 90), rng.uniform(10, 40)
+        top = int(rng.uniform(0, 0.5) * h)
+        for r in range(top, h, int(bh)):
+            off = (r // int(bh)) % 2 * bw / 2
+            for c in np.arange(-off, w, bw):
+                cv2.rectangle(img, (int(c), r), (int(c + bw) - 3, r + int(bh) - 3), float(rng.uniform(40, 200)), -1)
+    for _ in range(int(rng.integers(20, 80))):  # boxes, windows, fenders, signs; some framed
+        cx, cy, a, b = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(8, 150), rng.uniform(8, 150)
+        box = cv2.boxPoints(((cx, cy), (a, b), rng.uniform(0, 90))).astype(np.int32)
+        cv2.fillConvexPoly(img, box, float(rng.choice([rng.uniform(0, 50), rng.uniform(180, 255)])))
+        if rng.random() < 0.3:
+            inner = cv2.boxPoints(((cx, cy), (0.6 * a, 0.6 * b), rng.uniform(0, 90))).astype(np.int32)
+            cv2.fillConvexPoly(img, inner, float(rng.uniform(0, 255)))
+    for _ in range(int(rng.integers(0, 4))):  # grids: railings, nets, checkerboard-like panels
+        x0, y0, n, cell = rng.uniform(0, w), rng.uniform(0, h), int(rng.integers(3, 10)), rng.uniform(6, 30)
+        for i in range(n):
+            for j in range(n):
+                if (i + j) % 2 == 0 or rng.random() < 0.2:
+                    cv2.rectangle(img, (int(x0 + i * cell), int(y0 + j * cell)),
+                                  (int(x0 + (i + 1) * cell), int(y0 + (j + 1) * cell)), 20.0, -1)
+    for _ in range(int(rng.integers(0, 5))):  # mooring lines
+        cv2.line(img, (int(rng.uniform(0, w)), 0), (int(rng.uniform(0, w)), h - 1), 25.0, int(rng.integers(2, 9)))
+    img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.5)) + np.float32(rng.uniform(1, 6)) * rng.standard_normal(img.shape, dtype=np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def negatives(n: int) -> None:
+    try:
+        import pupil_apriltags
+    except ImportError:
+        pupil_apriltags = None
+    ours = TagDetector()
+    ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1) if pupil_apriltags else None
+    rng = np.random.default_rng(23)
+    fp_o = fp_r = frames_o = 0
+    for k in range(n):
+        img = _clutter_frame(rng)
+        d = ours.detect(img)
+        fp_o += len(d)
+        frames_o += bool(d)
+        if ref is not None and k < 200:  # the C library (0.6 s a frame) on the first 200
+            fp_r += len(ref.detect(img))
+        if (k + 1) % 200 == 0:
+            print(f"  {k + 1}/{n} frames: vanav {fp_o} false, C library {fp_r if ref else '-'}", flush=True)
+    print(f"{n} tag-free clutter frames 2208x1242: vanav {fp_o} false detections (in {frames_o} frames); "
+          f"C library {fp_r if ref else '-'} on the first {min(n, 200)}")
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -366,7 +432,10 @@ def main():
                     help="only recall and false detections per harbor condition, N frames each")
     ap.add_argument("--real", nargs="+", default=None, metavar="DIR",
                     help="only real photographs, tag for tag against the C library")
+    ap.add_argument("--negatives", type=int, default=0, metavar="N", help="only false detections on N tag-free frames")
     args = ap.parse_args()
+    if args.negatives:
+        return negatives(args.negatives)
     if args.real:
         return real_sets(args.real)
     if args.conditions:
