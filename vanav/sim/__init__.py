@@ -57,7 +57,10 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     if sc.beam_loss or clean[1].any():  # its own generator: the other streams stay those of the base
         dvl = lose_beams(dvl, clean[0], sc.beam_loss, np.random.default_rng([seed, 0xBEA]), st, clean[1])
     more = [np.random.default_rng([seed, 0xCA, c]) for c in range(1, len(suite.cameras))]  # the other cameras'
-    tags = simulate_tags(traj, suite, sc, T, rng_cam, st, more)
+    keep_tags = sc.with_tags if with_tags is None else with_tags
+    # the camera draws from generators of its own: leaving it out when its stream is dropped
+    # changes nothing else
+    tags = simulate_tags(traj, suite, sc, T, rng_cam, st, more) if keep_tags else None
     rtk = simulate_rtk(traj, T, rng_rtk, st)
     gnss = simulate_gnss(traj, suite, T, rng_gnss, st)
     every = max(1, int(round(suite.imu.rate_hz / st.rtk_rate_hz)))
@@ -67,7 +70,7 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
         suite=suite.replace(dataset=info, initial_state=init),
         imu=imu,
         dvl=dvl,
-        tag_pose=tags if (sc.with_tags if with_tags is None else with_tags) else None,
+        tag_pose=tags,
         gnss=gnss,
         truth=truth_table(truth, b_acc, b_gyr, every),
         rtk=rtk,
