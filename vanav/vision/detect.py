@@ -247,6 +247,10 @@ class TagDetector:
         # up to 4 of 36h11's 5 correctable bits (OpenCV's default: 3): 70 instead of 68 of the 71
         # reference tags, no false detections on the real images or on random block images
         p.errorCorrectionRate = 0.8
+        # candidates closer than this share of their perimeter count as one (OpenCV: 0.125, which
+        # under motion blur keeps a border's inner contour instead of the tag): 0.05 reads 3 more
+        # of 90 blurred tags and one more slanted DSLR tag, loses none, adds no false detection
+        p.minMarkerDistanceRate = 0.05
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX if refine == "subpix" else cv2.aruco.CORNER_REFINE_NONE
         self._det = cv2.aruco.ArucoDetector(dic, p)
         self.ids = None if ids is None else {int(i) for i in ids}
