@@ -87,7 +87,7 @@ def test_the_second_look_finds_on_real_photographs_what_the_c_library_finds():
             assert ids <= set(got), (name, ids - set(got))  # tag for tag
             diffs += [np.linalg.norm(got[int(i)] - np.asarray(c), axis=1) for i, c in tags.items()]
     assert tally["room"][0] == 56 and tally["room"][2] <= 49, tally  # the first pass misses 7 of them
-    assert tally["grid"][0] == 269 and tally["grid"][1] >= 260 and tally["grid"][2] <= 240, tally
+    assert tally["grid"][0] == 269 and tally["grid"][1] >= 264 and tally["grid"][2] <= 240, tally  # 265
     d = np.concatenate(diffs)
     assert np.median(d) < 0.35, np.median(d)  # small, blurred tags: 0.30 px (0.18 px on the sharper duckietown set)
     # the other corner refinements find the same tags, and report their own corners for all of them

@@ -9,9 +9,10 @@ sides.
 
 A second look recovers small tags: the detector's rejected candidates (quads whose bits it could
 not read, mostly tags of 12-20 px side, whose cells it samples too coarsely) have their corners
-refined the same way and their 8 x 8 cells read again at each cell's centre (exact bilinear values
-through the quad's homography), sharpened by
-half a Laplacian of the cell grid (with the white ring around the tag; the C library's
+refined the same way (or keep the detector's own where the fitted ones give no code: tags under
+12 px, whose edge fit can lock onto the data cells) and their 8 x 8 cells read again at each
+cell's centre (exact bilinear values through the quad's homography), sharpened by half a
+Laplacian of the cell grid (with the white ring around the tag; the C library's
 ``decode_sharpening`` idea, which undoes the blur a small or moving tag spreads into neighbouring
 cells), against a threshold half-way between the black border and the bright cells. A candidate
 counts only if at most two of its 28 border cells read white and its 36 bits lie within 2 bits of
@@ -291,6 +292,10 @@ class TagDetector:
             raw = q.reshape(4, 2).astype(float)
             fitted = refine_corners(fimg, raw)
             got = read_cells(fimg, raw if fitted is None else fitted, self._dictionary)
+            if got is None and fitted is not None:
+                # a tag of under 12 px: the edge fit can lock onto its data cells' edges; the
+                # detector's own corners then read where the fitted ones do not (and are kept)
+                got, fitted = read_cells(fimg, raw, self._dictionary), None
             if got is None:
                 continue
             tid, rot = got
