@@ -855,7 +855,7 @@ class LiveRuntime:
                                            orientation=T["geometry_msgs/msg/Quaternion"](w=row[3], x=row[4], y=row[5], z=row[6]))
         b, c = _row_bundle(row), _row_camera(row)
         bundles = self.suite.tags.bundles if self.suite.tags is not None else ()
-        # as vanav's bags: with several bundles the frame_id names the bundle, each camera on its topics
+        # as vanav's bags: with [[tags.bundle]] entries the frame_id names the bundle, each camera on its topics
         named = self.suite.tags is not None and bool(self.suite.tags.bundle)
         frame = bundles[b].name if named and b < len(bundles) else "camera"
         _, pose_topic, det_topic = self.suite.camera_topics(c if c < len(self.suite.cameras) else 0)

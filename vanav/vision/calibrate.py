@@ -27,7 +27,7 @@ from vanav.errors import InputError
 from vanav.geometry import rot_to_euler
 from vanav.vision.bundle import tag_corners
 from vanav.vision.detect import TagDetector
-from vanav.vision.frontend import frames_until_damage
+from vanav.vision.frontend import frame_problem, frames_until_damage
 
 __all__ = ["TagEstimate", "BundleCalibration", "calibrate_bundle"]
 
@@ -129,11 +129,10 @@ def calibrate_bundle(frames, camera, size_m: float, reference: int | None = None
     size = tuple(int(v) for v in camera.image_size)
     for _, img, _ in frames_until_damage(frames, stopped):
         read += 1
-        if img is None or img.ndim != 2 or min(img.shape) < 8:
-            unreadable += 1
-            continue
-        if (img.shape[1], img.shape[0]) != size:  # another camera's frame: these intrinsics are not its
-            wrong_size += 1
+        problem = frame_problem(img, size)
+        if problem:
+            unreadable += problem == "unreadable"
+            wrong_size += problem == "wrong_size"
             continue
         found = {d.id: _undistort(d.corners, K, dist) for d in det.detect(img)}
         if len(found) >= 2:

@@ -173,6 +173,17 @@ def image_source(path, topic: str | None = None, t0_ns: int | None = None, imu_t
     raise InputError(f"{p}: not an image folder or a ROS bag")
 
 
+def frame_problem(img, image_size) -> str | None:
+    """What keeps a frame from being detected with a camera of ``image_size`` (width, height):
+    ``"unreadable"`` (no 2-D grey image, or under 8 px a side), ``"wrong_size"`` (another size
+    than the camera's: another camera's frame, whose intrinsics these are not), or ``None``."""
+    if img is None or img.ndim != 2 or min(img.shape) < 8:
+        return "unreadable"
+    if (img.shape[1], img.shape[0]) != tuple(int(v) for v in image_size):
+        return "wrong_size"
+    return None
+
+
 def frames_until_damage(frames, stopped: list):
     """The frames of a source as they come; damage part-way (an :class:`InputError` after the
     first frame) ends them with its reason appended to ``stopped``, damage before any raises."""
@@ -225,12 +236,13 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
         if not t > t_last:
             counts.out_of_order += 1
             continue
-        if img.ndim != 2 or (img.shape[1], img.shape[0]) != tuple(cam.image_size):
-            if img.ndim == 2 and min(img.shape) >= 8:  # a frame of another camera: its intrinsics are not these
-                counts.wrong_size += 1
-                counts.size_seen = counts.size_seen or (img.shape[1], img.shape[0])
-            else:
-                counts.unreadable += 1
+        problem = frame_problem(img, cam.image_size)
+        if problem == "wrong_size":
+            counts.wrong_size += 1
+            counts.size_seen = counts.size_seen or (img.shape[1], img.shape[0])
+            continue
+        if problem:
+            counts.unreadable += 1
             continue
         t_last = t
         dets = det.detect(img)
