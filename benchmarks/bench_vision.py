@@ -55,7 +55,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -68,6 +70,26 @@ from vanav.sim.render import FrameRenderer
 from vanav.vision import TagDetector
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import APRILTAG_TO_OPENCV_SHIFT
+
+
+_C_LIBRARY: dict = {}  # kept for the whole run: see main()
+
+
+def _c_library(quad_decimate: float = 1.0, optional: bool = False):
+    """The AprilTag 3 C library's detector as every part compares against (``pupil-apriltags``:
+    tag36h11, one thread, edge refinement); ``None`` when ``optional`` and it is not installed."""
+    if quad_decimate in _C_LIBRARY:
+        return _C_LIBRARY[quad_decimate]
+    try:
+        import pupil_apriltags
+    except ImportError:
+        if not optional:
+            raise
+        print("pupil-apriltags is not installed (pip install pupil-apriltags): the C library's column is left out")
+        return None
+    det = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=quad_decimate, refine_edges=1)
+    _C_LIBRARY[quad_decimate] = det
+    return det
 
 
 def _median_ms(fn, frames, repeat):
@@ -83,8 +105,6 @@ def _median_ms(fn, frames, repeat):
 
 
 def speed_and_agreement(suite, repeat):
-    import pupil_apriltags
-
     cam = suite.camera
     layout = BundleLayout.from_config(suite.tags)
     model = TagBundleModel.from_config(suite.tags, cam)
@@ -98,8 +118,7 @@ def speed_and_agreement(suite, repeat):
     def ours_fn(img):
         return estimate_bundle_pose(ours.detect(img), layout, cam.K, cam.distortion, cam.pixel_sigma, cam.tag_sigma_px)
 
-    p1 = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1)
-    p2 = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=2.0, refine_edges=1)
+    p1, p2 = _c_library(1.0), _c_library(2.0)
     t_ours = _median_ms(ours_fn, frames, repeat)
     t_p1 = _median_ms(p1.detect, frames, repeat)
     t_p2 = _median_ms(p2.detect, frames, repeat)
@@ -288,14 +307,9 @@ CONDITIONS = ("nominal", "small tags (12-20 px)", "oblique (60-70 deg)", "motion
 
 
 def conditions(n: int) -> None:
-    try:
-        import pupil_apriltags
-    except ImportError:
-        print("pupil-apriltags is not installed (pip install pupil-apriltags): the C library's column is left out")
-        pupil_apriltags = None
+    ref = _c_library(optional=True)
     suite = vanav.default_suite()
     ours, first = TagDetector(), TagDetector(second_look=False)
-    ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1) if pupil_apriltags else None
     rng = np.random.default_rng(11)
     print(f"{n} rendered 2208x1242 frames per condition; recall of the tags fully in view; "
           "'C only': tags the C library found and vanav missed; false: detections of a tag not in view or 5 px off")
@@ -324,11 +338,10 @@ def conditions(n: int) -> None:
 
 def real_sets(folders) -> None:
     import cv2
-    import pupil_apriltags
 
     from pathlib import Path
 
-    ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1)
+    ref = _c_library()
     ours, first = TagDetector(), TagDetector(second_look=False)
     print("| image set | images | C library tags | vanav finds | first pass alone | vanav only | "
           "corners: median, share < 0.3 px | ms per image: vanav, C library |")
@@ -395,12 +408,8 @@ def _clutter_frame(rng, size=(2208, 1242)):
 
 
 def negatives(n: int) -> None:
-    try:
-        import pupil_apriltags
-    except ImportError:
-        pupil_apriltags = None
+    ref = _c_library(optional=True)
     ours = TagDetector()
-    ref = pupil_apriltags.Detector("tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=1) if pupil_apriltags else None
     rng = np.random.default_rng(23)
     fp_o = fp_r = frames_o = 0
     for k in range(n):
@@ -449,3 +458,8 @@ def main():
 
 if __name__ == "__main__":
     main()
+    # pupil-apriltags' Detector.__del__ (apriltag_detector_destroy) can crash the interpreter after
+    # detecting large frames: it took the buffered output of a part that ran after a freed
+    # detector with it. The detectors live until here; the output is flushed; no destructor runs.
+    sys.stdout.flush()
+    os._exit(0)
