@@ -24,13 +24,16 @@ import math
 import numpy as np
 from numba import njit
 
-from vanav.models.kernels import (AID_BEAM, AID_DVL, INS_NBLK, INS_R, cholesky_into, eval_aid_into, ins_blocks_into,
-                                  ins_mechanise_into, quat_exp, quat_log, quat_mul, quat_to_rot, quat_to_rot_into, skew)
+from vanav.models.kernels import (AID_BEAM, AID_CORNERS, AID_DVL, AID_POSE, INS_NBLK, INS_R, cholesky_into,
+                                  corner_rows_into, eval_aid_into, ins_blocks_into, ins_mechanise_into, pose_rows_into,
+                                  quat_exp, quat_log, quat_mul, quat_to_rot, quat_to_rot_into, skew)
 from vanav.models.kernels import drop_stale_caches
 
 drop_stale_caches(__file__)  # before any of the kernels below loads from the cache
 
 N_COLS = 21
+
+D_MAX = 8  # the widest measurement: one tag's four corners
 
 MAX_STEPS = 512  # IMU sub-steps from a keyframe to a measurement (the interval, with gap sub-steps)
 
@@ -109,7 +112,7 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
 
 @njit(cache=True, error_model="numpy")
 def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
-              cal, use_cal, R_dvl, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
+              cal, use_cal, R_dvl, pts, cams, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
     """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
 
     ``xk``: keyframe states (K x 16, Algorithm 2 order); ``kf_t``/``kf_i``: their times and the IMU
@@ -118,22 +121,28 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     ``cal``: the DVL calibration estimate, applied to DVL measurements when ``use_cal`` (to a
     beam ``z = d . diag(1+s) M h_dvl``, ``d = R_dvl' d_b`` its direction in the DVL frame, the
     DVL's rotation ``R_dvl``).
+    A tag's corners (``AID_CORNERS``, 8 rows): ``z`` the pixels, ``pts[e]`` the corner points
+    (NED), ``flag`` the camera's row of ``cams`` (packed cameras); a 6-DoF pose (``AID_POSE``):
+    ``z[:3]`` the position, ``Rd`` the attitude. The widths of ``z``, ``Rn``, ``out_A``, ``out_b``
+    (3, or :data:`D_MAX` with those) bound the measurement's dimension.
     Returns the number of measurements that could not be evaluated (left with zero rows).
     """
+    W = out_b.shape[1]
     Mcal = quat_to_rot(quat_exp(cal[3:6]))
     Hcal = np.zeros((3, 6))
-    Hc = np.zeros((3, 15))
-    Hn = np.zeros((3, 15))
+    Hc = np.zeros((D_MAX, 15))
+    Hn = np.zeros((D_MAX, 15))
+    dpc = np.zeros((D_MAX, 3))
     h3, r3, H3, z3 = np.zeros(3), np.zeros(3), np.zeros((3, 15)), np.zeros(3)
     m = anchor.size
     blks = np.empty((MAX_STEPS if want_jac else 0, 5, 3, 3))
     hs = np.empty(MAX_STEPS)
     x = np.empty(16)
-    hh = np.zeros(3)
-    r = np.zeros(3)
-    H = np.zeros((3, 15))
-    L = np.zeros((3, 3))
-    zz = np.zeros(3)
+    hh = np.zeros(D_MAX)
+    r = np.zeros(D_MAX)
+    H = np.zeros((D_MAX, 15))
+    L = np.zeros((D_MAX, D_MAX))
+    zz = np.zeros(D_MAX)
     xt = np.empty(16)
     bad = 0
     steps, j = 0, 0
@@ -146,8 +155,18 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
             Rk = quat_to_rot(xk[k, 9:13])
             steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_meas[e], g, max_dt, blks, hs)
         x[:] = xt
-        zz[:] = z[e]
-        d = eval_aid_into(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
+        for i in range(W):
+            zz[i] = z[e, i]
+        ok = True
+        if typ[e] == AID_CORNERS:
+            d = 8
+            ok = corner_rows_into(x, pts[e], cams[flag[e]], hh, H, dpc)
+            for i in range(8):
+                r[i] = zz[i] - hh[i]
+        elif typ[e] == AID_POSE:
+            d = pose_rows_into(x, zz, Rd[e], r, H)
+        else:
+            d = eval_aid_into(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
         out_dim[e] = d
         calibrated = use_cal and (typ[e] == AID_DVL or typ[e] == AID_BEAM)
         if calibrated and typ[e] == AID_BEAM:  # the beam of the calibrated velocity, from the DVL's 3-D prediction
@@ -178,8 +197,8 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                     H[0, c] += k1 * MH[i, c]
             r[0] = zz[0] - pred
         elif calibrated:  # z = diag(1+s) M h: residual, Jacobians wrt x (scaled) and wrt C
-            Mh = Mcal @ hh
-            SMS = Mcal @ skew(hh.copy())
+            Mh = Mcal @ hh[:3].copy()
+            SMS = Mcal @ skew(hh[:3].copy())
             for i in range(3):
                 r[i] = zz[i] - (1.0 + cal[i]) * Mh[i]
                 for c in range(6):
@@ -188,7 +207,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(3):
                     Hcal[i, 3 + c] = -(1.0 + cal[i]) * SMS[i, c]
             H[:3] = (np.diag(1.0 + cal[0:3]) @ Mcal) @ H[:3]
-        if steps < 0 or not cholesky_into(Rn[e], 0, d, L):
+        if steps < 0 or not ok or d > W or not cholesky_into(Rn[e], 0, d, L):
             bad += 1
             out_A[e] = 0.0
             out_b[e] = 0.0
@@ -203,7 +222,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 s -= L[i, kk] * out_b[e, kk]
             out_b[e, i] = s / L[i, i]
             e2 += out_b[e, i] ** 2
-        for i in range(d, 3):
+        for i in range(d, W):
             out_b[e, i] = 0.0
         out_e2[e] = e2
         wt = 1.0
@@ -225,7 +244,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(15):
                     Hc[i, c] = Hn[i, c]
         # error state [dp, dv, dba, dth, dbg] -> tangents [X: omega, v_body | V | B: acc, gyro]
-        Ht = np.zeros((3, 15))
+        Ht = np.zeros((D_MAX, 15))
         for i in range(d):
             for c in range(3):
                 Ht[i, c] = Hc[i, 9 + c]
@@ -236,10 +255,10 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 Ht[i, 6 + c] = Hc[i, 3 + c]
                 Ht[i, 9 + c] = Hc[i, 6 + c]
                 Ht[i, 12 + c] = Hc[i, 12 + c]
-        Ht2 = np.zeros((3, N_COLS))
+        Ht2 = np.zeros((D_MAX, N_COLS))
         Ht2[:, :15] = Ht
         if calibrated:
-            Ht2[:, 15:] = Hcal
+            Ht2[:3, 15:] = Hcal
         for i in range(d):
             for c in range(N_COLS):
                 s = Ht2[i, c]
@@ -249,7 +268,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         for i in range(d):
             for c in range(N_COLS):
                 out_A[e, i, c] *= sw
-        for i in range(d, 3):
+        for i in range(d, W):
             out_A[e, i, :] = 0.0
     return bad
 

@@ -60,7 +60,7 @@ def measurement_factors(prob: Problem, A, b, dim, meas=None, split: bool = False
 
 
 def _factors(prob: Problem, A, b, dim, anchor, cal: bool) -> list:
-    mask = np.arange(3)[None, :] < dim[:, None]
+    mask = np.arange(A.shape[1])[None, :] < dim[:, None]
     rows_A = A[mask]
     rows_b = b[mask]
     rows_k = np.repeat(anchor, dim)

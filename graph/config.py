@@ -20,6 +20,7 @@ _CHOICES = {
     "factorization": ("qr", "cholesky"),
     "dvl_calibration": ("auto", "off"),
     "heading_gradient": ("exact", "paper"),
+    "tag_factor": ("auto", "corners", "bundle-pose", "full-pose"),
 }
 
 
@@ -35,6 +36,7 @@ class GraphConfig:
     lag_s: float = 5.0
     aids: tuple = ("dvl", "tags")
     use_front_end_cov: bool = True
+    tag_factor: str = "auto"
     heading_gradient: str = "exact"
     huber: dict = field(default_factory=dict)
     optimizer: str = "levenberg-marquardt"

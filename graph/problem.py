@@ -23,7 +23,9 @@ from vanav.dataset import Dataset
 from vanav.earth import gravity
 from vanav.errors import InputError
 from vanav.geometry import quat_to_rot
-from vanav.measurements import Events, collect_measurements, initial_state, prepare, tag_model
+from vanav.measurements import (Events, collect_measurements, collect_tag_corners, collect_tag_poses, initial_state,
+                                prepare, tag_model)
+from vanav.models.kernels import AID_CORNERS, AID_POSE
 from vanav.models import ImuModel, gauss_markov_step
 from vanav.runstats import StreamCounts
 from vanav.suite import InitialStateConfig
@@ -64,12 +66,14 @@ class Measurements:
     huber: np.ndarray
     sensor: np.ndarray  # names
     dim: np.ndarray  # the measurement's dimension
+    pts: np.ndarray | None = None  # a tag's corner points (n x 4 x 3, NED), None without corner factors
 
     def __len__(self) -> int:
         return self.t.size
 
     def subset(self, idx) -> "Measurements":
-        return Measurements(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+        return Measurements(*(None if getattr(self, f.name) is None else getattr(self, f.name)[idx]
+                              for f in dataclasses.fields(self)))
 
 
 @dataclass
@@ -92,6 +96,7 @@ class Problem:
     counts: dict[str, StreamCounts]  # acceptance per aiding stream
     initialised_from: str
     cal_sigma: np.ndarray | None = None  # prior 1-sigma of the DVL calibration, None: not estimated
+    cams: np.ndarray | None = None  # the packed cameras of the corner factors (vanav.models.kernels.CAM_PARAMS)
     gap_params: object = None  # the preintegration parameters of an interval that bridges an IMU gap
     _bias_steps: tuple | None = field(default=None, repr=False)
 
@@ -240,18 +245,23 @@ def _R_dvl(prob) -> np.ndarray:
     return np.ascontiguousarray(dv.R_dvl_to_body if dv is not None else np.eye(3), dtype=float)
 
 
+_NO_PTS, _NO_CAMS = np.zeros((0, 4, 3)), np.zeros((1, 21))
+
+
 def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want_jac: bool):
     """The compiled linearisation of measurements ``m`` anchored at keyframes ``anchor`` (rows of
     ``xk``, ``kf_t``, ``kf_i``) with the IMU samples ``t, f, w``, into fresh arrays."""
     n = len(m)
-    A = np.zeros((n, 3, kern.N_COLS))
-    b = np.zeros((n, 3))
+    W = m.z.shape[1]
+    A = np.zeros((n, W, kern.N_COLS))
+    b = np.zeros((n, W))
     e2 = np.zeros(n)
     wt = np.zeros(n)
     dim = np.zeros(n, dtype=np.int64)
     kern.linearize(xk, kf_t, kf_i, t, f, w, prob.g, prob.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd,
                    m.flag, m.huber, np.zeros(6) if cal is None else np.asarray(cal, dtype=float),
-                   prob.cal_sigma is not None, _R_dvl(prob), want_jac, A, b, e2, wt, dim)
+                   prob.cal_sigma is not None, _R_dvl(prob), _NO_PTS if m.pts is None else m.pts,
+                   _NO_CAMS if getattr(prob, "cams", None) is None else prob.cams, want_jac, A, b, e2, wt, dim)
     return A, b, e2, wt, dim
 
 
@@ -282,6 +292,63 @@ def _midpoints(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
+def tag_factor_of(ds: Dataset, cfg: GraphConfig) -> str | None:
+    """The tag factor the graphs use on ``ds`` (``[graph] tag_factor``; ``"auto"``: the corners
+    where the dataset has ``tag_detections``, else the bundle pose), None without tag aiding.
+    ``"corners"`` without detections stops with one line."""
+    if "tags" not in cfg.aids or ds.suite.tags is None:
+        return None
+    kind = cfg.tag_factor
+    has = ds.tag_detections is not None and len(ds.tag_detections) > 0
+    if kind == "auto":
+        return "corners" if has else "bundle-pose"
+    if kind == "corners" and not has:
+        raise InputError(f"{ds.name}: [graph] tag_factor = \"corners\" needs each tag's corners (tag_detections.csv, "
+                         "or a bag's apriltag_msgs detections), and this dataset has none; use \"bundle-pose\"")
+    return kind
+
+
+def _corner_columns(c) -> list:
+    """The measurement columns of tag corner factors (see :func:`build_problem`)."""
+    n = len(c)
+    return [c.t, np.full(n, AID_CORNERS, dtype=np.int64), c.z, c.R, np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)),
+            c.camera.astype(np.int64), np.full(n, "tag_corners", dtype=object), np.full(n, 8, dtype=np.int64), c.points]
+
+
+def _pose_columns(p) -> list:
+    """The measurement columns of 6-DoF tag pose factors."""
+    n = len(p)
+    return [p.t, np.full(n, AID_POSE, dtype=np.int64), p.p, p.cov, np.zeros((n, 3)), p.R_bn, np.zeros(n, dtype=np.int64),
+            np.full(n, "tag_pose", dtype=object), np.full(n, 6, dtype=np.int64), None]
+
+
+def _join(a: list, b: list) -> list:
+    """Two sets of measurement columns ``[t, typ, z, R, lever, Rd, flag, sensor, dim, pts]`` as
+    one, in time order (stable: at one instant ``a``'s first), ``z`` and ``R`` widened to the
+    widest (unit variance beyond a measurement's dimension)."""
+    W = max(a[3].shape[1], b[3].shape[1])
+    out = []
+    for i, (x, y) in enumerate(zip(a, b)):
+        if i in (2, 3):  # z, R: widen to W
+            xs = []
+            for v in (x, y):
+                if i == 2:
+                    w = np.zeros((v.shape[0], W))
+                    w[:, :v.shape[1]] = v
+                else:
+                    w = np.tile(np.eye(W), (v.shape[0], 1, 1))
+                    w[:, :v.shape[1], :v.shape[2]] = v
+                xs.append(w)
+            out.append(np.concatenate(xs))
+        elif i == 9:  # corner points: zeros for the others
+            xs = [np.zeros((len(a[0]), 4, 3)) if x is None else x, np.zeros((len(b[0]), 4, 3)) if y is None else y]
+            out.append(np.concatenate(xs))
+        else:
+            out.append(np.concatenate([np.asarray(x), np.asarray(y)]))
+    order = np.argsort(out[0], kind="stable")
+    return [v[order] for v in out]
+
+
 def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     """Keyframes, IMU, initial state and packed measurements of a dataset."""
     ds = prepare(ds)
@@ -300,15 +367,28 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     if kf_i[-1] != t_imu.size - 1:
         kf_i = np.append(kf_i, t_imu.size - 1)
     kf_t = t_imu[kf_i]
-    items, counts, _ = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient,
+    kind = tag_factor_of(ds, cfg)
+    aids = cfg.aids if kind in ("bundle-pose", None) else tuple(a for a in cfg.aids if a != "tags")
+    items, counts, _ = collect_measurements(ds, aids, cfg.use_front_end_cov, cfg.heading_gradient,
                                             t_min=kf_t[0], t_max=kf_t[-1])
     ev = Events.pack([aid for _, aid in items])
     tm = np.array([t for t, _ in items], dtype=float)
+    cols = [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None]
+    cams = None
+    if kind == "corners":
+        corners, counts["tags"] = collect_tag_corners(ds, t_min=kf_t[0], t_max=kf_t[-1])
+        cols = _join(cols, _corner_columns(corners))
+        cams = corners.model.cameras
+    elif kind == "full-pose":
+        poses, tag_counts = collect_tag_poses(ds, cfg.use_front_end_cov, t_min=kf_t[0], t_max=kf_t[-1])
+        if poses is not None:
+            counts["tags"] = tag_counts
+            cols = _join(cols, _pose_columns(poses))
+    tm, typ, z, R, lever, Rd, flag, sensor, dim, pts = cols
     # anchor: the keyframe at or before the measurement (the last keyframe only for t == t_K)
     anchor = np.clip(np.searchsorted(kf_t, tm + 1e-12, side="right") - 1, 0, max(kf_t.size - 2, 0))
-    sensor = np.array(ev.sensor, dtype=object)
-    huber = np.array([float(cfg.huber.get(s) or 0.0) for s in ev.sensor])
-    meas = Measurements(tm, anchor.astype(np.int64), ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, huber, sensor, ev.dim)
+    huber = np.array([float(cfg.huber.get(s) or 0.0) for s in sensor])
+    meas = Measurements(tm, anchor.astype(np.int64), typ, z, R, lever, Rd, flag, huber, sensor, dim, pts)
     init = ds.suite.initial_state or InitialStateConfig()
     g = float(gravity(ds.suite.site.latitude_rad))
     params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk")
@@ -318,4 +398,4 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
                                 cfg.gap_gyro_psd)
     cal_sigma = dvl_calibration_sigma(ds.suite, cfg) if np.any(np.isin(meas.sensor, DVL_SENSORS)) else None
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
-                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, gap_params)
+                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, cams, gap_params)

@@ -34,7 +34,7 @@ def test_round_trip_is_exact(small):
     back = vanav.load(folder)
     assert back.equals(ds)
     assert back.t0_ns == ds.t0_ns == vanav.sim.T0_NS
-    assert set(back.streams()) == {"imu", "dvl", "tag_pose", "gnss", "truth", "rtk"}
+    assert set(back.streams()) == {"imu", "dvl", "tag_pose", "tag_detections", "gnss", "truth", "rtk"}
     assert back.faults == [] and back.imu_gaps == []
 
 

@@ -41,23 +41,30 @@ def _truth_states(ds, traj, t):
     return np.column_stack([s.p, s.v, ba, s.q, bg])
 
 
-@pytest.fixture(scope="module")
-def short_problem():
+#: each tag factor and the sensors it gives (beside the DVL's)
+TAG_SENSORS = {"bundle-pose": ("tag_position", "tag_heading"), "corners": ("tag_corners",), "full-pose": ("tag_pose",)}
+
+
+@pytest.fixture(scope="module", params=list(TAG_SENSORS))
+def short_problem(request):
     ds = vanav.simulate("exp2", seed=1).between(50.0, 58.0)
-    prob = build_problem(ds, GraphConfig())
+    prob = build_problem(ds, GraphConfig(tag_factor=request.param))
     ds_tr = run_mekf(ds)
     xk = ds_tr.x[np.searchsorted(ds_tr.t, prob.kf_t - 1e-9)].copy()
-    return prob, xk
+    return prob, xk, TAG_SENSORS[request.param]
 
 
 def test_factor_jacobians_match_numerical_differentiation(short_problem):
-    prob, xk = short_problem
+    """Every factor's Jacobian (the keyframe's tangents and the DVL calibration) against central
+    differences of its own residual, for each tag factor: bundle pose, the corners, the 6-DoF pose."""
+    prob, xk, tag_sensors = short_problem
     m = prob.meas
-    assert prob.cal_sigma is not None and {"dvl", "tag_position", "tag_heading"} <= set(m.sensor)
+    assert prob.cal_sigma is not None and {"dvl", *tag_sensors} == set(m.sensor)
     cal = np.array([0.002, -0.001, 0.003, 0.001, -0.002, 0.0015])
     A, b, e2, wt, dim = prob.linearize(xk, cal=cal)
     assert np.all(dim > 0) and np.all(wt == 1.0)
     np.testing.assert_allclose(e2, np.sum(b**2, axis=1))
+    np.testing.assert_array_equal(dim, [{"tag_corners": 8, "tag_pose": 6, "tag_heading": 1}.get(s, 3) for s in m.sensor])
     worst = {}
     for e in range(0, len(m), 7):
         k, d = m.anchor[e], dim[e]
@@ -75,7 +82,7 @@ def test_factor_jacobians_match_numerical_differentiation(short_problem):
         scale = max(1.0, np.abs(N).max())
         worst[m.sensor[e]] = max(worst.get(m.sensor[e], 0.0), np.abs(N - A[e, :d]).max() / scale)
     # exact but for the second-order transition over the <= 0.1 s to the measurement
-    assert worst["tag_position"] < 1e-3 and worst["tag_heading"] < 1e-3 and worst["dvl"] < 5e-3, worst
+    assert all(worst[s] < 1e-3 for s in tag_sensors) and worst["dvl"] < 5e-3, worst
 
 
 def test_a_ping_40ms_after_a_keyframe_is_predicted_at_its_own_time():
@@ -302,12 +309,13 @@ def test_block_marginalisation_keeps_the_online_estimate_and_survives_relinearis
     instead of 5 s: measured on the whole of exp2 / exp2-dropout, seeds 0-3, 3-6 % lower smoothed
     RMSE at the same NEES. Over this segment's first 10 s (the filter converging from the cut's
     initial state) which keyframes a block's later recording helps or hurts is down to chance,
-    so the comparison is made after it (measured: 2.5 vs 2.9 mm, NEES 2.99 vs 3.02)."""
+    so the comparison is made after it (measured: 2.5 vs 2.9 mm, NEES 2.99 vs 3.02). Measured
+    with the bundle-pose factor; the corners' (5.4 vs 5.0 mm here) only the equality holds for."""
     ds = vanav.simulate("exp2", seed=1).between(30.0, 90.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        every = run_fixed_lag(ds, GraphConfig(marginalize_every_s=0.0))
-        block = run_fixed_lag(ds, GraphConfig())
+        every = run_fixed_lag(ds, GraphConfig(marginalize_every_s=0.0, tag_factor="bundle-pose"))
+        block = run_fixed_lag(ds, GraphConfig(tag_factor="bundle-pose"))
     assert block.stats.smoother_restarts == 0
     np.testing.assert_allclose(block.x[:, :3], every.x[:, :3], rtol=0, atol=1e-6)
     np.testing.assert_allclose(block.sigma, every.sigma, rtol=1e-6)

@@ -21,10 +21,11 @@ pytestmark = pytest.mark.filterwarnings("ignore::vanav.DataWarning")
 
 @pytest.fixture(scope="module")
 def mission():
-    """30 s of exp2: DVL throughout, the tags from about 35 s, the approach and the turn."""
+    """30 s of exp2: DVL throughout, the tags from about 35 s, the approach and the turn (the
+    bundle poses: the online smoother is fed the live system's aids, not tag corners)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ds = vanav.simulate("exp2", seed=0).between(40.0, 70.0)
+        ds = vanav.simulate("exp2", seed=0).between(40.0, 70.0).without("tag_detections")
         prob = build_problem(ds)
     return ds, prob
 

@@ -106,6 +106,86 @@ def _small_rotation():
     return _vec(10.0 ** RNG.uniform(-12, -7))
 
 
+_CAM = np.array([773.0, 780.0, 1104.0, 621.0, -0.05, 0.01, 0.001, -0.002, 0.003])
+_K = np.array([[773.0, 0.0, 1104.0], [0.0, 780.0, 621.0], [0.0, 0.0, 1.0]])
+
+
+def _point_in_view():
+    return np.array([RNG.normal(0.0, 2.0), RNG.normal(0.0, 1.0), RNG.uniform(3.0, 25.0)])
+
+
+def _project_kernel(pc):
+    uv, J = np.zeros(2), np.zeros((2, 3))
+    assert k.project_into(pc, _CAM, uv, J)
+    return np.concatenate([uv, J.ravel()])
+
+
+def _project_opencv(pc):
+    """OpenCV's projectPoints: the point itself as the translation, so d uv / d t is d uv / d pc."""
+    import cv2
+
+    uv, J = cv2.projectPoints(np.zeros((1, 3)), np.zeros(3), pc, _K, _CAM[4:9])
+    return np.concatenate([uv.ravel(), J[:, 3:6].ravel()])
+
+
+def _corner_case():
+    """A state, four corner points 5-20 m ahead of its camera, and the packed camera."""
+    x = _state()
+    R_bc = g.quat_to_rot(g.quat_mul(np.array([0.5, 0.5, 0.5, 0.5]), _unit(np.r_[1.0, _vec(0.02)])))
+    t_bc = _vec(0.3)
+    camp = np.concatenate([_CAM, R_bc.ravel(), t_bc])
+    R = g.quat_to_rot(x[9:13])
+    pts = np.array([x[0:3] + R @ (R_bc.T @ (_point_in_view() - t_bc)) for _ in range(4)])
+    return x, pts, camp
+
+
+def _corners_kernel(x, pts, camp):
+    h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
+    assert k.corner_rows_into(x, pts, camp, h, H, dpc)
+    return np.concatenate([h, H.ravel(), dpc.ravel()])
+
+
+def _corners_reference(x, pts, camp):
+    """The corners through OpenCV's projectPoints, the Jacobian by the chain rule in NumPy."""
+    R, R_bc, t_bc = g.quat_to_rot(x[9:13]), camp[9:18].reshape(3, 3), camp[18:21]
+    h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
+    for i, P in enumerate(pts):
+        xb = R.T @ (P - x[0:3])
+        out = _project_opencv(R_bc @ xb + t_bc)
+        J = out[2:].reshape(2, 3)
+        h[2 * i:2 * i + 2], dpc[2 * i:2 * i + 2] = out[:2], J
+        H[2 * i:2 * i + 2, 0:3] = -J @ R_bc @ R.T
+        H[2 * i:2 * i + 2, IDX_TH] = J @ R_bc @ g.skew(xb)
+    return np.concatenate([h, H.ravel(), dpc.ravel()])
+
+
+def _pose_case():
+    x = _state()
+    return x, _vec(), g.quat_to_rot(x[9:13]) @ g.so3_exp(_vec(0.5))
+
+
+def _pose_kernel(x, z, R_z):
+    r, H = np.zeros(6), np.zeros((6, 15))
+    k.pose_rows_into(x, z, R_z, r, H)
+    return np.concatenate([r, H.ravel()])
+
+
+def _pose_reference(x, z, R_z):
+    """``[z - p, Log(R^T R_z)]`` by vanav.geometry; ``H = -dr/d(error state)`` by central differences."""
+    R = g.quat_to_rot(x[9:13])
+
+    def resid(d):
+        Rd = R @ g.so3_exp(d[IDX_TH])
+        return np.concatenate([z - (x[0:3] + d[0:3]), g.so3_log(Rd.T @ R_z)])
+
+    H = np.zeros((6, 15))
+    for c in range(15):
+        d = np.zeros(15)
+        d[c] = 1e-6
+        H[:, c] = -(resid(d) - resid(-d)) / 2e-6
+    return np.concatenate([resid(np.zeros(15)), H.ravel()])
+
+
 #: (name, kernel, twin, input maker, tolerance)
 TWINS = [
     ("skew", k.skew, g.skew, lambda: (_vec(),), 0.0),
@@ -130,11 +210,14 @@ TWINS = [
      lambda: (_vec(), g.quat_to_rot(_quat()), _vec(), _vec()), 1e-15),
     ("yaw_exact_row_into", _yaw_exact, g.yaw_jacobian, lambda: (g.quat_to_rot(_quat()),), 1e-12),
     ("yaw_paper_row_into", _yaw_paper, g.yaw_gradient_gibbs, lambda: (g.gibbs_from_quat(_quat()),), 1e-12),
+    ("project_into", _project_kernel, _project_opencv, lambda: (_point_in_view(),), 1e-13),
+    ("corner_rows_into", _corners_kernel, _corners_reference, _corner_case, 1e-12),
+    ("pose_rows_into", _pose_kernel, _pose_reference, _pose_case, 1e-8),
 ]
 
 
 def test_every_compiled_kernel_has_a_twin_here():
-    public = set(k.__all__) - {n for n in k.__all__ if n.startswith(("AID_", "INS_"))} - {"eval_aid_into"}
+    public = set(k.__all__) - {n for n in k.__all__ if n.startswith(("AID_", "INS_"))} - {"eval_aid_into", "CAM_PARAMS"}
     assert public == {name.split()[0] for name, *_ in TWINS}
 
 

@@ -582,8 +582,11 @@ def test_live_starts_from_the_first_accepted_tag_pose_as_offline():
 def test_the_fixed_lag_smoother_runs_alongside_as_offline(mission, tmp_path):
     """``--backends mekf,fixed-lag``: the smoother in its own process, fed what the MEKF is fed; its
     keyframes recorded beside the MEKF's, where the offline smoother puts them (MAVLink's float32
-    samples the only difference), none skipped at this speed."""
+    samples the only difference), none skipped at this speed. Fed the MEKF's aids, it takes the
+    bundle poses (not the corners the offline smoother prefers where a mission has them)."""
     from pathlib import Path
+
+    from vanav.graph import GraphConfig
 
     from rosbags.highlevel import AnyReader
 
@@ -600,7 +603,7 @@ def test_the_fixed_lag_smoother_runs_alongside_as_offline(mission, tmp_path):
             p = m.pose.pose.position
             rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, p.x, p.y, p.z, m.pose.covariance[0]))
     a = np.array(rows, dtype=float)
-    off = vanav.run(mission, backend="fixed-lag")
+    off = vanav.run(mission, backend="fixed-lag", config=GraphConfig.from_suite(mission.suite, tag_factor="bundle-pose"))
     t = (a[:, 0] - mission.t0_ns) * 1e-9
     k = np.searchsorted(off.t, t - 1e-6)
     assert len(a) >= 10 * mission.duration - 25 and np.max(np.abs(off.t[k] - t)) < 1e-5

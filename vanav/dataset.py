@@ -51,6 +51,7 @@ class Dataset:
     imu: Table
     dvl: Table | None = None
     tag_pose: Table | None = None
+    tag_detections: Table | None = None
     gnss: Table | None = None
     position: Table | None = None
     truth: Table | None = None

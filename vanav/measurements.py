@@ -18,13 +18,13 @@ import numpy as np
 from vanav.dataset import Dataset, check_imu_axes, check_tag_columns
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
-from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel, TagSite
+from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel, TagCornerModel, TagSite
 from vanav.models.tags import bundle_column, camera_column
 from vanav.runstats import StreamCounts
-from vanav.streams import BEAM_COLUMNS, DVL_COV_COLUMNS, STREAMS, validate_rows
+from vanav.streams import BEAM_COLUMNS, DVL_COV_COLUMNS, STREAMS, TAG_CORNER_COLUMNS, validate_rows
 from vanav.suite import DvlConfig, TagsConfig
 
-__all__ = ["initial_state", "state_from_tag_pose", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "unit_quaternions", "Events", "mode_labels",
+__all__ = ["initial_state", "state_from_tag_pose", "prepare", "check_imu_axes", "complete_suite", "collect_measurements", "collect_tag_corners", "collect_tag_poses", "TagCorners", "TagPoses6", "unit_quaternions", "Events", "mode_labels",
            "AID_STREAMS", "MODES", "SENSORS"]
 
 #: the measurement streams a backend may use (``aids`` in ``[mekf]`` / ``[graph]``), each with
@@ -39,8 +39,9 @@ MODES = ("tag", "gnss", "position", "dvl", "ins", "dead-reckoning", "restart", "
 _AIDED = MODES[:4]
 
 #: the sensor names of the aids (chi-square gates, Huber thresholds and NIS are kept per sensor)
-SENSORS = ("dvl", "dvl_beam", "tag_position", "tag_heading", "gravity", "gnss", "position")
-ABSOLUTE_SENSORS = ("tag_position", "gnss", "position")  # the aids that fix the position
+#: (``tag_corners``, ``tag_pose``: the factor graphs' tag factors of ``[graph] tag_factor``)
+SENSORS = ("dvl", "dvl_beam", "tag_position", "tag_heading", "gravity", "gnss", "position", "tag_corners", "tag_pose")
+ABSOLUTE_SENSORS = ("tag_position", "gnss", "position", "tag_corners", "tag_pose")  # the aids that fix the position
 
 
 def unit_quaternions(q) -> np.ndarray:
@@ -252,6 +253,103 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
         stats["position"] = StreamCounts(len(pos))
     items.sort(key=lambda ta: ta[0])
     return items, stats, tags
+
+
+@dataclasses.dataclass
+class TagCorners:
+    """Accepted tag detections as the factor graphs' corner factors: per detected tag its time
+    ``t``, ``camera`` number, corners ``z`` (n x 8 pixels), their known points ``points`` (n x 4 x 3,
+    NED) and covariance ``R`` (n x 8 x 8); ``model`` holds the packed cameras."""
+
+    t: np.ndarray
+    camera: np.ndarray
+    z: np.ndarray
+    points: np.ndarray
+    R: np.ndarray
+    model: TagCornerModel
+
+    def __len__(self) -> int:
+        return self.t.size
+
+
+def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = math.inf):
+    """``(corners, counts)``: the :class:`TagCorners` of ``tag_detections`` with
+    ``t_min <= t <= t_max`` (None without the stream or ``[tags]``) and their
+    :class:`~vanav.runstats.StreamCounts` (a tag of no bundle of the suite is ``unknown_tag``, a
+    camera the suite lacks ``unknown_camera``). No distance test: a tag's corners carry the
+    information its geometry gives, and their noise is that of the pixels."""
+    td = ds.tag_detections
+    if td is None or ds.suite.tags is None or len(td) == 0:
+        return None, None
+    model = TagCornerModel.from_suite(ds.suite)
+    cam = td["camera"].astype(np.int64) if "camera" in td else np.zeros(len(td), dtype=np.int64)
+    ids = td["id"].astype(np.int64)
+    counts = StreamCounts(len(td), {"unknown_tag": 0, "unknown_camera": 0})
+    keep = np.zeros(len(td), dtype=bool)
+    for i, (tag_id, c) in enumerate(zip(ids.tolist(), cam.tolist())):
+        why = model.reject_reason(tag_id, c)
+        if why:
+            counts.rejected[why] += 1
+        else:
+            keep[i] = True
+    t = td.t
+    keep &= (t >= t_min - 1e-9) & (t <= t_max + 1e-9)
+    idx = np.flatnonzero(keep)
+    R = np.stack([model.covariance(c) for c in range(model.cameras.shape[0])])[cam[idx]]
+    pts = np.array([model.points[i] for i in ids[idx].tolist()]).reshape(-1, 4, 3)
+    return TagCorners(t[idx].copy(), cam[idx], td[list(TAG_CORNER_COLUMNS)][idx], pts, R, model), counts
+
+
+@dataclasses.dataclass
+class TagPoses6:
+    """Accepted bundle poses as 6-DoF body poses (the factor graphs' ``full-pose`` factor): time
+    ``t``, NED position ``p`` (n x 3), attitude ``R_bn`` (n x 3 x 3) and the covariance ``cov``
+    (n x 6 x 6) over ``[dp_n, dtheta]`` (body-frame attitude error)."""
+
+    t: np.ndarray
+    p: np.ndarray
+    R_bn: np.ndarray
+    cov: np.ndarray
+
+    def __len__(self) -> int:
+        return self.t.size
+
+
+def collect_tag_poses(ds: Dataset, use_front_end_cov: bool = True, t_min: float = -math.inf, t_max: float = math.inf):
+    """``(poses, counts)``: the bundle poses Algorithm 1 accepts as :class:`TagPoses6` (with the
+    front end's covariance when ``use_front_end_cov`` and ``tag_pose.csv`` carries it, else the
+    suite's ``sigma_pos_m`` and ``sigma_yaw_deg`` on every axis) and the stream's counts, as
+    :func:`collect_measurements` counts them; ``(None, None)`` without tag poses."""
+    tp = ds.tag_pose
+    site = tag_model(ds) if tp is not None else None
+    if site is None:
+        return None, None
+    counts = StreamCounts(len(tp), {"too_few_tags": 0, "too_far": 0})
+    key = np.column_stack([bundle_column(tp), camera_column(tp)])
+    use = []
+    for i, row in enumerate(tp.data):
+        why = site.reject_reason(row[1:4], int(row[8]), key[i, 0], key[i, 1])
+        if why:
+            counts.rejected[why] = counts.rejected.get(why, 0) + 1
+        elif t_min - 1e-9 <= row[0] <= t_max + 1e-9:
+            use.append(i)
+    use = np.asarray(use, dtype=np.int64)
+    has_cov = "cov_x_x" in tp and use_front_end_cov
+    n = use.size
+    p, R_bn, cov = np.zeros((n, 3)), np.zeros((n, 3, 3)), np.zeros((n, 6, 6))
+    R_ct = quat_to_rot(unit_quaternions(tp.data[use, 4:8])) if n else np.zeros((0, 3, 3))
+    for b, c in np.unique(key[use], axis=0) if n else ():
+        m = (key[use, 0] == b) & (key[use, 1] == c)
+        model = site.bundle(b, c)
+        p[m], R_bn[m] = model.body_pose(R_ct[m], tp.data[use[m], 1:4])
+        if has_cov:
+            C = np.zeros((int(m.sum()), 6, 6))
+            C[:, _IU6[0], _IU6[1]] = tp.data[use[m], 9:30]
+            C = C + np.swapaxes(np.triu(C, 1), -1, -2)
+            cov[m] = model.body_pose_covariance(R_ct[m], C)
+        else:
+            cov[m] = np.diag([model.sigma_pos_m**2] * 3 + [model.sigma_yaw_rad**2] * 3)
+    return TagPoses6(tp.t[use].copy(), p, R_bn, cov), counts
 
 
 class Events:

@@ -18,13 +18,17 @@ import numpy as np
 
 from vanav.errors import InputError
 
-__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "REFERENCE_SIGMA_COLUMNS", "TAG_COV_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows", "out_of_order"]
+__all__ = ["Table", "StreamSpec", "Fault", "STREAMS", "STREAM_NAMES", "TRAJECTORY_COLUMNS", "TRAJECTORY_COV_COLUMNS", "REFERENCE_SIGMA_COLUMNS", "TAG_COV_COLUMNS", "TAG_CORNER_COLUMNS", "DVL_COV_COLUMNS", "QUAT_NORM_TOL", "validate_rows", "out_of_order"]
 
 _POSE6 = ("x", "y", "z", "rx", "ry", "rz")
 #: The 21 upper-triangle columns of the 6x6 covariance of ``T_cam^tag`` over
 #: ``[dt_x, dt_y, dt_z, dphi_x, dphi_y, dphi_z]`` (translation in the tag frame; rotation as a
 #: right perturbation, camera frame), row by row: ``cov_x_x, cov_x_y, ..., cov_rz_rz``.
 TAG_COV_COLUMNS = tuple(f"cov_{_POSE6[i]}_{_POSE6[j]}" for i in range(6) for j in range(i, 6))
+#: A detected tag's four corners in pixels (``u`` right, ``v`` down, origin at the top-left
+#: pixel's centre, as OpenCV's), in AprilTag's order: the tag's own (-s/2, +s/2), (+s/2, +s/2),
+#: (+s/2, -s/2), (-s/2, -s/2) in its bundle's x-y plane (``tag_detections.csv``).
+TAG_CORNER_COLUMNS = tuple(f"{a}{k}" for k in range(4) for a in "uv")
 _V3 = ("vx", "vy", "vz")
 #: The 6 upper-triangle columns of a DVL sample's own 3x3 velocity covariance [(m/s)^2], as the A50 reports it.
 DVL_COV_COLUMNS = tuple(f"cov_{_V3[i]}_{_V3[j]}" for i in range(3) for j in range(i, 3))
@@ -235,6 +239,17 @@ STREAMS: dict[str, StreamSpec] = {
             ("'camera' not a whole number in [0, 1e6]", lambda tb: _not_an_index(tb, "camera")),
             ("a camera-tag distance above 1 km", lambda tb: _vec_norm(tb, ("x", "y", "z")) > 1000.0),
             ("a covariance that is not positive definite", lambda tb: _not_positive_definite(tb, TAG_COV_COLUMNS)),
+        ),
+    ),
+    # vanav extension: every detected tag's four corners (the factor graphs' tightly coupled tag
+    # factors), one row per tag and frame, corners in the front end's order (see TAG_CORNER_COLUMNS)
+    "tag_detections": StreamSpec(
+        "tag_detections", "tag_detections.csv", ("t", "id") + TAG_CORNER_COLUMNS, optional=(("camera",),),
+        integer=("id", "camera"), tiebreak=("camera", "id"),
+        checks=(
+            ("'id' not a whole number in [0, 1e6]", lambda tb: _not_an_index(tb, "id")),
+            ("'camera' not a whole number in [0, 1e6]", lambda tb: _not_an_index(tb, "camera")),
+            ("a corner more than 1e5 px off the image", lambda tb: np.any(np.abs(tb[list(TAG_CORNER_COLUMNS)]) > 1e5, axis=1)),
         ),
     ),
     "gnss": StreamSpec(

@@ -29,7 +29,7 @@ from vanav.geometry import quat_to_rot, rot_to_euler, rot_x, rot_z, skew, yaw_ja
 from vanav.models.aids import HeadingAid, PositionAid
 from vanav.suite import CameraConfig, TagsConfig
 
-__all__ = ["TagBundleModel", "TagSite", "TagPose", "bundle_column", "camera_column", "fixed_rows", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
+__all__ = ["TagBundleModel", "TagSite", "TagPose", "TagCornerModel", "tag_corner_points", "CORNER_REJECT_REASONS", "bundle_column", "camera_column", "fixed_rows", "R_OPTICAL_FROM_FORWARD", "TAG_REJECT_REASONS"]
 
 #: ``x_cam = P x_fwd``: a forward-looking (FRD-like) mount frame -> the optical frame.
 R_OPTICAL_FROM_FORWARD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
@@ -299,3 +299,79 @@ def fixed_rows(tp) -> np.ndarray:
     n = len(tp)
     cov = tp.data[:, 9:30] if "cov_x_x" in tp else np.zeros((n, 21))
     return np.column_stack([tp.data[:, :9], cov, bundle_column(tp), camera_column(tp)]).reshape(n, 32)
+
+
+#: why a detected tag's corners are not used (``tag_detections``)
+CORNER_REJECT_REASONS = ("unknown_tag", "unknown_camera")
+
+
+@dataclass(frozen=True)
+class TagCornerModel:
+    """Each detected tag's four corners as a measurement: the known corner points in NED (from
+    the bundle layout, with each tag's orientation in it) seen through camera ``c``'s model and
+    extrinsics (``T_b^cam``), with the front end's corner noise.
+
+    ``points``: tag id -> its 4 corners in NED (4x3, AprilTag's order, see
+    :func:`tag_corner_points`); ``cameras``: one packed camera per suite camera
+    (:data:`vanav.models.kernels.CAM_PARAMS`: intrinsics, distortion, ``R_b^cam``, ``t_b^cam``);
+    ``pixel_sigma`` the independent noise of one corner coordinate and ``tag_sigma`` the error
+    common to a tag's four corners, per axis (both in pixels, the ``[camera]`` keys of the front
+    end): the 8x8 covariance of one tag is ``pixel_sigma^2 I + tag_sigma^2 (1 1^T (x) I_2)``.
+    """
+
+    points: dict
+    cameras: np.ndarray
+    pixel_sigma: np.ndarray  # per camera
+    tag_sigma: np.ndarray  # per camera
+
+    @classmethod
+    def from_suite(cls, suite) -> "TagCornerModel":
+        tags = suite.tags
+        site = TagSite.from_suite(suite)
+        points = {}
+        for b, region in enumerate(tags.bundles):
+            model = site.by_camera[0][b]
+            for tag_id, centre in region.layout.items():
+                local = tag_corner_points(centre, tags.size_m, region.tag_rotation(int(tag_id)))
+                points[int(tag_id)] = local @ model.R_tag_n.T + model.p_tag_n
+        cams = suite.cameras or (CameraConfig(),)
+        packed = np.zeros((len(cams), 21))
+        for c, cam in enumerate(cams):
+            chain = site.by_camera[c][0]  # the camera's T_b^cam as eq. (1) has it
+            packed[c, 0:4] = (cam.fx, cam.fy, cam.cx, cam.cy)
+            packed[c, 4:9] = np.asarray(cam.distortion, dtype=float)
+            packed[c, 9:18] = chain.R_b_cam.ravel()
+            packed[c, 18:21] = chain.t_b_cam
+        return cls(points, packed, np.array([c.pixel_sigma for c in cams]), np.array([c.tag_sigma_px for c in cams]))
+
+    def reject_reason(self, tag_id: int, camera: int) -> str | None:
+        if not (int(camera) == camera and 0 <= camera < self.cameras.shape[0]):
+            return "unknown_camera"
+        if int(tag_id) not in self.points:
+            return "unknown_tag"
+        return None
+
+    def covariance(self, camera: int) -> np.ndarray:
+        """The 8x8 covariance of one tag's corners ``[u0, v0, ..., u3, v3]`` from camera ``camera``."""
+        s, t = float(self.pixel_sigma[camera]), float(self.tag_sigma[camera])
+        return s * s * np.eye(8) + t * t * np.kron(np.ones((4, 4)), np.eye(2))
+
+    def predict(self, x: np.ndarray, tag_id: int, camera: int = 0) -> np.ndarray | None:
+        """The corners (4x2 pixels) of tag ``tag_id`` seen from the state 16-vector ``x``; None
+        when a corner is behind the camera."""
+        from vanav.models.kernels import corner_rows_into
+
+        h, H, d = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
+        ok = corner_rows_into(np.asarray(x, dtype=float), self.points[int(tag_id)], self.cameras[camera], h, H, d)
+        return h.reshape(4, 2) if ok else None
+
+
+def tag_corner_points(centre, size: float, R_tag_bundle: np.ndarray | None = None) -> np.ndarray:
+    """The 4 corners (4x3) of a tag of side ``size`` centred at ``centre`` in its bundle's frame,
+    turned by ``R_tag_bundle`` (None: not turned), in AprilTag's order: the tag's own
+    ``(-s/2, +s/2), (+s/2, +s/2), (+s/2, -s/2), (-s/2, -s/2)`` in its x-y plane."""
+    h = 0.5 * size
+    local = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+    if R_tag_bundle is not None:
+        local = local @ np.asarray(R_tag_bundle, dtype=float).T
+    return np.asarray(centre, dtype=float)[None, :] + local

@@ -60,7 +60,9 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
     keep_tags = sc.with_tags if with_tags is None else with_tags
     # the camera draws from generators of its own: leaving it out when its stream is dropped
     # changes nothing else
-    tags = simulate_tags(traj, suite, sc, T, rng_cam, st, more) if keep_tags else None
+    corner_rngs = [np.random.default_rng([seed, 0xC0, c]) for c in range(len(suite.cameras))]  # the corners' own
+    dets: list = []
+    tags = simulate_tags(traj, suite, sc, T, rng_cam, st, more, corner_rngs, dets) if keep_tags else None
     rtk = simulate_rtk(traj, T, rng_rtk, st)
     gnss = simulate_gnss(traj, suite, T, rng_gnss, st)
     every = max(1, int(round(suite.imu.rate_hz / st.rtk_rate_hz)))
@@ -71,6 +73,7 @@ def simulate(scenario: str = "exp2", seed: int = 0, suite: Suite | None = None,
         imu=imu,
         dvl=dvl,
         tag_pose=tags,
+        tag_detections=dets[0] if dets else None,
         gnss=gnss,
         truth=truth_table(truth, b_acc, b_gyr, every),
         rtk=rtk,

@@ -27,7 +27,7 @@ import numpy as np
 
 from vanav.earth import ned_to_llh
 from vanav.geometry import euler_to_rot, quat_to_euler, rot_to_quat, so3_exp
-from vanav.streams import REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_COV_COLUMNS, Table
+from vanav.streams import REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_CORNER_COLUMNS, TAG_COV_COLUMNS, Table
 from vanav.models import DvlModel, ImuModel, TagSite, gauss_markov_step
 from vanav.sim.scenarios import FACING, Scenario
 from vanav.sim.trajectory import HarborTrajectory
@@ -281,16 +281,24 @@ def _bundle_cov(R_ct: np.ndarray, centres_cam: np.ndarray, size_m: float, fx: fl
 
 
 def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.random.Generator, st: SensorSettings,
-                  more_rngs=()) -> Table | None:
+                  more_rngs=(), corner_rngs=None, detections: list | None = None) -> Table | None:
     """Bundle poses ``T_cam^tag`` with ``n_tags`` and the covariance columns, from every camera
     (camera ``c > 0`` draws from ``more_rngs[c - 1]``); ``None`` if never seen. With several bundles
-    or cameras the rows carry ``bundle`` / ``camera`` columns, ordered by time, camera, bundle."""
+    or cameras the rows carry ``bundle`` / ``camera`` columns, ordered by time, camera, bundle.
+
+    With ``corner_rngs`` (one generator per camera) ``detections`` receives the
+    ``tag_detections`` table: the four corners of every tag each frame saw, the true corners
+    through the camera model with the suite's corner noise (``[camera] pixel_sigma`` per
+    coordinate, ``tag_sigma_px`` common to a tag's corners), drawn from those generators only
+    (the bundle poses stay as without them)."""
     site = TagSite.from_suite(suite)
     several, cams = len(site) > 1, len(suite.cameras) > 1
-    rows = []
+    rows, seen = [], []
     for c, cam in enumerate(suite.cameras):
         rows += _camera_tag_rows(traj, site.by_camera[c], cam, sc, duration, rng if c == 0 else more_rngs[c - 1], st,
-                                 several, c if cams else None)
+                                 several, c if cams else None, seen if corner_rngs is not None else None)
+    if corner_rngs is not None and detections is not None:
+        detections.append(_corner_table(traj, suite, seen, corner_rngs, cams))
     if not rows:
         return None
     data = np.array(rows)
@@ -302,8 +310,36 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
     return Table(columns, data)
 
 
+def _corner_table(traj, suite: Suite, seen: list, rngs, cams: bool) -> Table | None:
+    """The ``tag_detections`` table of the tags ``seen`` (``(t, camera, bundle, ids)`` per frame
+    and bundle), ordered by time, camera and id; None if none."""
+    from vanav.models import TagCornerModel
+    from vanav.models.kernels import corner_rows_into
+
+    model = TagCornerModel.from_suite(suite)
+    truth = traj.sample(np.array([s[0] for s in seen])) if seen else None
+    out = []
+    h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
+    x = np.zeros(16)
+    for i, (t, c, _, ids) in enumerate(seen):
+        x[0:3] = truth.p[i]
+        x[9:13] = rot_to_quat(truth.R[i])
+        L = np.linalg.cholesky(model.covariance(c))
+        for tag_id in sorted(ids):
+            if not corner_rows_into(x, model.points[tag_id], model.cameras[c], h, H, dpc):
+                continue
+            z = h + L @ rngs[c].standard_normal(8)
+            out.append(np.concatenate([[t, tag_id], z, [c] if cams else []]))
+    if not out:
+        return None
+    data = np.array(out)
+    columns = ("t", "id") + TAG_CORNER_COLUMNS + (("camera",) if cams else ())
+    keys = (data[:, 1], data[:, -1], data[:, 0]) if cams else (data[:, 1], data[:, 0])
+    return Table(columns, data[np.lexsort(keys)])
+
+
 def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st: SensorSettings, with_bundle: bool,
-                     camera_index) -> list:
+                     camera_index, seen_out: list | None = None) -> list:
     """One camera's bundle-pose rows (with a ``bundle`` cell if ``with_bundle``, a ``camera`` cell
     unless ``camera_index`` is None).
 
@@ -343,6 +379,9 @@ def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st:
             cov = _bundle_cov(R_ct, ((centres - t_ct) @ R_ct)[seen], model.size_m, cam.fx, st.pixel_sigma)
             errs.append(rng.multivariate_normal(np.zeros(6), cov))
             picked.append((k, b, len(seen), R_ct, t_ct, cov))
+            if seen_out is not None:
+                ids = sorted(model.layout)
+                seen_out.append((t[k], 0 if camera_index is None else camera_index, b, [ids[j] for j in seen]))
     if not picked:
         return []
     e = np.array(errs)

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from vanav.geometry import rot_to_quat, so3_log
+from vanav.models.tags import tag_corner_points
 from vanav.vision.detect import Detection
 
 __all__ = ["BundleLayout", "BundlePose", "estimate_bundle_pose", "tag_corners"]
@@ -34,8 +35,7 @@ __all__ = ["BundleLayout", "BundlePose", "estimate_bundle_pose", "tag_corners"]
 
 def tag_corners(centre, size: float) -> np.ndarray:
     """The 4 corners (AprilTag order) of a tag centred at ``centre`` in the bundle frame."""
-    h = 0.5 * size
-    return np.asarray(centre, dtype=float)[None, :] + np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+    return tag_corner_points(centre, size)
 
 
 @dataclass(frozen=True)

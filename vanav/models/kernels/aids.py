@@ -18,11 +18,14 @@ from numba import njit
 from vanav.models.kernels.linalg import cross3, mm3, mv3, skew
 from vanav.models.kernels.rotation import quat_to_rot, ssa
 
-__all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_BEAM", "AID_DIMS", "eval_aid_into",
+__all__ = ["AID_POSITION", "AID_VELOCITY", "AID_DVL", "AID_GRAVITY", "AID_HEADING", "AID_BEAM", "AID_CORNERS", "AID_POSE", "AID_DIMS", "eval_aid_into", "pose_rows_into",
            "dvl_body_velocity", "yaw_exact_row_into", "yaw_paper_row_into"]
 
 AID_POSITION, AID_VELOCITY, AID_DVL, AID_GRAVITY, AID_HEADING, AID_BEAM = 0, 1, 2, 3, 4, 5
-AID_DIMS = np.array([3, 3, 3, 3, 1, 1], dtype=np.int64)
+#: the factor graphs' tag factors (not :func:`eval_aid_into`'s): one tag's four corners
+#: (:func:`vanav.models.kernels.camera.corner_rows_into`), a 6-DoF body pose (:func:`pose_rows_into`)
+AID_CORNERS, AID_POSE = 6, 7
+AID_DIMS = np.array([3, 3, 3, 3, 1, 1, 8, 6], dtype=np.int64)
 
 
 @njit(cache=True)
@@ -135,3 +138,38 @@ def eval_aid_into(typ, x, f_imu, w_imu, z, lever, R_d, flag, h, r, H):
     for i in range(dim):
         r[i] = z[i] - h[i]
     return dim
+
+
+@njit(cache=True)
+def pose_rows_into(x, z, R_z, r, H):
+    """Residual ``r`` (6) and Jacobian ``H`` (rows 0..5, error-state columns) of a body pose
+    measured as position ``z`` (NED) and attitude ``R_z`` (body to NED): ``r = [z - p,
+    Log(R^T R_z)]``, the attitude part in the body frame, so that with ``R = R_hat Exp(dtheta)``
+    ``r ~ r_hat - H dtheta`` for ``H = Jl^-1(r_hat)`` (the inverse left Jacobian of SO(3))."""
+    R = quat_to_rot(x[9:13])
+    for i in range(6):
+        for j in range(15):
+            H[i, j] = 0.0
+    E = mm3(R.T.copy(), R_z)
+    # rotation vector of E
+    c = 0.5 * (E[0, 0] + E[1, 1] + E[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    a = math.acos(c)
+    w = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    s = math.sin(a)
+    k = 0.5 if a < 1e-6 else 0.5 * a / s
+    phi = k * w
+    for i in range(3):
+        r[i] = z[i] - x[i]
+        r[3 + i] = phi[i]
+        H[i, i] = 1.0
+    S = skew(phi)
+    S2 = mm3(S, S)
+    if a < 1e-4:
+        coef = 1.0 / 12.0
+    else:
+        coef = (1.0 - a * s / (2.0 * (1.0 - math.cos(a)))) / (a * a)
+    for i in range(3):
+        for j in range(3):
+            H[3 + i, 9 + j] = (1.0 if i == j else 0.0) - 0.5 * S[i, j] + coef * S2[i, j]
+    return 6
