@@ -41,7 +41,7 @@ def test_round_trip_gives_identical_streams_and_trajectories(tmp_path, mission, 
     with warnings.catch_warnings():
         warnings.simplefilter("error", DataWarning)
         back = vanav.load(path, suite=mission.suite)
-    for name in ("imu", "dvl", "tag_pose", "gnss"):
+    for name in ("imu", "dvl", "tag_pose", "tag_detections", "gnss"):
         assert getattr(back, name).equals(getattr(mission, name)), name
     np.testing.assert_allclose(back.rtk[["n", "e", "d"]], mission.rtk[["n", "e", "d"]], atol=1e-8)
     a, b = vanav.run(mission), vanav.run(back)
@@ -60,6 +60,7 @@ def test_bag_has_exactly_the_recorded_systems_topics_and_types(tmp_path, mission
         "/dvl/data": "waterlinked_a50_ros_driver/msg/DVL",
         "/apriltag_bundle_pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
         "/tag_detections": "apriltag_ros/msg/AprilTagDetectionArray",
+        "/apriltag/detections": "apriltag_msgs/msg/AprilTagDetectionArray",  # vanav's: the corners, as ROS 2's node
         "/sbg/ekf_nav": "sbg_driver/msg/SbgEkfNav",
         "/sbg/ekf_euler": "sbg_driver/msg/SbgEkfEuler",
         "/gps/fix": "sensor_msgs/msg/NavSatFix",
@@ -322,7 +323,7 @@ def test_a_truncated_bag_reads_what_is_intact_and_says_where_it_ends(tmp_path, m
     n = len(back.imu)
     assert 0.5 * len(mission.imu) < n < 0.65 * len(mission.imu)
     np.testing.assert_array_equal(back.imu.data, mission.imu.data[:n])  # the intact part is exact
-    for name in ("dvl", "tag_pose"):  # every stream up to the cut, as recorded in time order
+    for name in ("dvl", "tag_pose", "tag_detections"):  # every stream up to the cut, as recorded in time order
         tab = getattr(back, name)
         assert tab.t[-1] > back.imu.t[-1] - 0.5 and tab.equals(getattr(mission, name).between(-1, tab.t[-1] + 1e-9))
     tr = vanav.run(back)  # and it navigates

@@ -357,3 +357,53 @@ def test_smoothed_values_are_recorded_in_the_last_update_before_their_keyframe_l
     assert span.min() >= 5.0 - 0.1 and span.max() <= 5.0 + block_s + 0.1
     if block_s:
         assert span.max() > 5.0 + block_s - 0.2  # the window does grow by a block before it shrinks
+
+
+def _window_stats(tr, truth, t0: float, t1: float):
+    r = vanav.evaluate(tr, truth)
+    m = (r.t >= t0) & (r.t < t1)
+    return float(np.sqrt(np.mean(r.e_p[m] ** 2))), float(np.nanmean(r.nees[m]))
+
+
+@pytest.fixture(scope="module")
+def tagged_mission():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = vanav.simulate("exp2", seed=2)
+        return ds, run_mekf(ds)
+
+
+@pytest.mark.parametrize("kind", ["corners", "full-pose", "bundle-pose"])
+def test_each_tag_factor_fixes_the_position_with_an_honest_covariance(tagged_mission, kind):
+    """exp2 batch while the tags are in view (40-130 s): millimetres, and a 6-dof NEES in the
+    honest-to-conservative range (the simulator draws each stream from the noise its model states).
+    The 6-DoF pose also pins roll and pitch from every frame, to 0.002 deg: there the estimate is
+    overconfident (measured on this mission: NEES 10.8, roll's 4.2 per axis, position's 3.4), the
+    only factor whose bound is wider."""
+    ds, mekf = tagged_mission
+    tr = run_batch(ds, GraphConfig(tag_factor=kind), init=mekf)
+    sensors = {"corners": {"tag_corners"}, "full-pose": {"tag_pose"}, "bundle-pose": {"tag_position", "tag_heading"}}[kind]
+    assert sensors <= set(tr.stats.updates) and "tags" in tr.stats.streams
+    rmse, nees = _window_stats(tr, ds.truth, 40.0, 130.0)
+    assert rmse < 0.01 and 1.5 < nees < (12.0 if kind == "full-pose" else 9.0), (rmse, nees)
+
+
+def test_one_tag_in_view_now_contributes(tagged_mission):
+    """Only one tag's corners, no bundle poses (Algorithm 1 would take none: two tags or more): the
+    corner factors alone hold the position to centimetres while the tags are in view, where the
+    DVL alone drifts by decimetres; the covariance stays honest."""
+    ds, mekf = tagged_mission
+    td = ds.tag_detections
+    one = dataclasses.replace(ds, tag_pose=None, tag_detections=td.mask(td["id"] == 1))
+    tr = run_batch(one, GraphConfig(), init=mekf)
+    assert tr.stats.updates["tag_corners"] == int(np.sum(td["id"] == 1)) > 1000
+    rmse, nees = _window_stats(tr, ds.truth, 40.0, 130.0)
+    dvl = run_batch(ds.without("tag_pose", "tag_detections"), GraphConfig(), init=mekf)
+    rmse_dvl, _ = _window_stats(dvl, ds.truth, 40.0, 130.0)
+    assert rmse < 0.03 and rmse_dvl > 5 * rmse and 1.5 < nees < 9.0, (rmse, rmse_dvl, nees)
+
+
+def test_corner_factors_without_detections_are_refused_in_one_line():
+    ds = vanav.simulate("exp2", seed=0).between(40.0, 50.0).without("tag_detections")
+    with pytest.raises(InputError, match=r'tag_factor = "corners" needs each tag\'s corners'):
+        build_problem(ds, GraphConfig(tag_factor="corners"))

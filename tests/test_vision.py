@@ -13,7 +13,7 @@ import pytest
 
 import vanav
 from vanav.cli import main
-from vanav.geometry import quat_to_rot, so3_exp, so3_log
+from vanav.geometry import rot_to_quat, quat_to_rot, so3_exp, so3_log
 from vanav.io import read_stream
 from vanav.streams import STREAMS
 from vanav.models import TagBundleModel
@@ -149,6 +149,38 @@ def test_rendered_poses_are_accurate_and_their_covariance_honest(renderer):
     assert stats[3.0][0] < stats[6.0][0] < stats[10.0][0]  # error grows with distance
     mean_nees = np.mean([v[1] for v in stats.values()])
     assert 0.5 < mean_nees < 12.0, stats  # 6 dof; conservative close in, see the README for far range
+
+
+def test_detected_corners_are_the_camera_models_within_their_stated_noise(renderer):
+    """The corners ``vanav detect`` writes (``tag_detections``) against the true corners through
+    the corner factors' camera model (the renderer's truth, an independent reference): at 3-20 m
+    the 8-dof NIS under ``corner_sigma_px`` and ``tag_sigma_px`` is honest to conservative (mean
+    <= 8 * 1.25) and the corner order is the model's (a swapped order would be tens of pixels)."""
+    from vanav.models import TagCornerModel
+
+    suite, r, layout = renderer
+    model = TagBundleModel.from_config(suite.tags, suite.camera)
+    corners = TagCornerModel.from_suite(suite)
+    rng = np.random.default_rng(4)
+    for d in (3.0, 10.0, 20.0):
+        frames, poses = [], []
+        for k in range(6):
+            R, t = _pose_facing(rng, d)
+            frames.append((float(k), r.render(R, t), f"{d}-{k}"))
+            poses.append((R, t))
+        out: list = []
+        _, counts = detect_poses(iter(frames), suite, corners=out)
+        td = out[0]
+        assert td.columns == ("t", "id", "u0", "v0", "u1", "v1", "u2", "v2", "u3", "v3") and len(td) >= 15, (d, counts)
+        nis, worst = [], 0.0
+        for row in td.data:
+            p_n, R_bn = model.body_pose(*poses[int(row[0])])
+            x = np.zeros(16)
+            x[0:3], x[9:13] = p_n, rot_to_quat(R_bn)
+            res = row[2:10] - corners.predict(x, int(row[1])).ravel()
+            worst = max(worst, float(np.abs(res).max()))
+            nis.append(res @ np.linalg.solve(corners.covariance(0), res))
+        assert worst < 2.0 and np.mean(nis) < 8 * 1.25, (d, worst, np.mean(nis))
 
 
 def test_algorithm1_accepts_at_19_m_and_rejects_beyond_the_20_m_threshold(renderer):

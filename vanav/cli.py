@@ -98,15 +98,19 @@ def _cmd_detect(args) -> int:
     claim_output_dir(args.output, DETECT_OUTPUTS)
     suite = resolve_suite(args.input, args.suite, what="camera and tag bundle")
     c, frames = _camera_frames(args, suite)
-    table, counts = detect_poses(frames, suite, progress=_progress(args), total=count_frames(args.input), camera=c)
+    corners: list = []
+    table, counts = detect_poses(frames, suite, progress=_progress(args), total=count_frames(args.input), camera=c,
+                                 corners=corners)
     if len(table) == 0:
         raise InputError(f"{args.input}: no frame gave a bundle pose ({counts}); nothing written")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     write_stream(out / "tag_pose.csv", table, STREAMS["tag_pose"])
+    write_stream(out / "tag_detections.csv", corners[0], STREAMS["tag_detections"])
     record_outputs(out, DETECT_OUTPUTS)
     print(counts)
-    print(f"wrote {out / 'tag_pose.csv'} ({len(table)} bundle poses with covariance)")
+    print(f"wrote {out / 'tag_pose.csv'} ({len(table)} bundle poses with covariance) and {out / 'tag_detections.csv'} "
+          f"({len(corners[0])} tags' corners)")
     return EXIT_OK
 
 
@@ -230,7 +234,7 @@ def _run_summary(tr) -> str:
 
 #: what each command writes into its output folder (each replaced only when vanav wrote it)
 RUN_OUTPUTS = ("trajectory.csv", "trajectory.tum", "truth.tum", "odometry", "odometry.bag", "odometry.mcap", "smoothed")
-DETECT_OUTPUTS = ("tag_pose.csv",)
+DETECT_OUTPUTS = ("tag_pose.csv", "tag_detections.csv")
 EVAL_OUTPUTS = ("eval.md", "eval.csv", "eval.png")
 COMPARE_OUTPUTS = ("comparison.md", "comparison.csv", "report.md", "report.html", "errors.png", "track.png", "dvl.png",
                    "overview.png",
@@ -574,9 +578,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render only the frames between T0 and T1 seconds (default: all)")
     s.set_defaults(func=_cmd_simulate)
 
-    dt = command("detect", "camera images (folder or bag topic) -> tag_pose.csv with covariance", long_run, suite_opt)
+    dt = command("detect", "camera images (folder or bag topic) -> tag_pose.csv with covariance, tag_detections.csv",
+                 long_run, suite_opt)
     dt.add_argument("input", help="image folder (index.csv or times in the file names) or ROS bag")
-    dt.add_argument("-o", "--output", required=True, help="output folder for tag_pose.csv")
+    dt.add_argument("-o", "--output", required=True, help="output folder for tag_pose.csv and tag_detections.csv")
     dt.add_argument("--topic", help="image topic in a bag (default: [topics] images, or the camera's)")
     dt.add_argument("--camera", help="which [[camera]] took the images, by name (default: the first)")
     dt.set_defaults(func=_cmd_detect)

@@ -220,6 +220,9 @@ class CameraConfig:
     rate_hz: float = field(default=15.0, metadata=_meta(_positive))
     pixel_sigma: float = field(default=0.2, metadata=_meta(_positive))  # corner noise floor [px] (vision front end)
     tag_sigma_px: float = field(default=0.3, metadata=_meta(_finite_nonneg))  # error common to a tag's 4 corners [px]
+    # one corner coordinate's own noise in the graphs' corner factors [px] (the detector's scatter
+    # on rendered frames: 0.19 px on 110-px tags, 0.3 px on 14-33 px ones)
+    corner_sigma_px: float = field(default=0.3, metadata=_meta(_positive))
     extra: dict = field(default_factory=dict)
 
     @property
@@ -406,6 +409,7 @@ class TopicsConfig:
     dvl: str = "/dvl/data"
     tag_pose: str = "/apriltag_bundle_pose"
     tag_detections: str = "/tag_detections"
+    tag_corners: str = "/apriltag/detections"  # apriltag_msgs/AprilTagDetectionArray: each tag's corners
     rtk_nav: str = "/sbg/ekf_nav"
     rtk_euler: str = "/sbg/ekf_euler"
     gnss: str = "/gps/fix"
@@ -489,6 +493,14 @@ class Suite:
         cam = self.cameras[index]
         return (cam.image_topic or f"/{cam.name}/image_rect_gray", cam.tag_pose_topic or f"/{cam.name}/apriltag_bundle_pose",
                 f"/{cam.name}/tag_detections")
+
+    def corner_topic(self, index: int) -> str:
+        """The topic of camera number ``index``'s tag detections with corners
+        (``apriltag_msgs/AprilTagDetectionArray``): ``[topics] tag_corners`` for the first,
+        ``/<name>/apriltag/detections`` for the others."""
+        if index == 0:
+            return self.topics.tag_corners
+        return f"/{self.cameras[index].name}/apriltag/detections"
 
     def to_dict(self) -> dict:
         """The TOML-ready dictionary (``None`` values left out)."""

@@ -24,7 +24,8 @@ from vanav.geometry import FRD_FLU, NED_ENU, euler_to_quat, quat_to_rot, rot_to_
 from vanav.io.rostypes import typestore
 from vanav.io.salvage import salvage
 from vanav.models.dvl import A50_BEAMS
-from vanav.streams import QUAT_NORM_TOL, REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_COV_COLUMNS, Fault, Table, validate_rows
+from vanav.streams import (QUAT_NORM_TOL, REFERENCE_SIGMA_COLUMNS, STREAMS, TAG_CORNER_COLUMNS, TAG_COV_COLUMNS, Fault, Table,
+                           validate_rows)
 from vanav.suite import Suite
 
 __all__ = ["read_bag", "read_poses", "list_topics", "POSE_TYPES", "BagInfo", "BEAM_TOLERANCE_M_S", "TOPIC_TYPES", "ros_to_ned"]
@@ -205,6 +206,7 @@ TOPIC_TYPES: dict[str, tuple[str, ...]] = {
             "geometry_msgs/msg/TwistStamped"),
     "tag_pose": ("geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseStamped"),
     "tag_detections": ("apriltag_ros/msg/AprilTagDetectionArray",),
+    "tag_corners": ("apriltag_msgs/msg/AprilTagDetectionArray",),
     "rtk_nav": ("sbg_driver/msg/SbgEkfNav",),
     "rtk_euler": ("sbg_driver/msg/SbgEkfEuler",),
     "gnss": ("sensor_msgs/msg/NavSatFix",),
@@ -244,6 +246,7 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
     info = BagInfo()
     try:
         more = [(t, k) for c in range(1, len(suite.cameras)) for t, k in zip(suite.camera_topics(c)[1:], ("tag_pose", "tag_detections"))]
+        more += [(suite.corner_topic(c), "tag_corners") for c in range(1, len(suite.cameras))]
         by_topic, use = _check_topics(reader, topics, src, more)
         info.topics = _topic_rows(by_topic, use)
         reader._vanav_wanted = [c for t in use for c in by_topic[t]]
@@ -294,6 +297,18 @@ def read_bag(path: str | os.PathLike, suite: Suite) -> tuple[dict[str, Table], l
                 rows, columns = np.column_stack([rows, index[:, 1]]), columns + ("camera",)
             if len(rows):
                 streams["tag_pose"] = Table(columns, np.column_stack([secs(s_tag), rows]))
+        corners = [_corner_rows(secs(s), m, c, faults, f"{src}:{suite.corner_topic(c)}")
+                   for c in range(max(1, len(suite.cameras))) for s, m in [get(suite.corner_topic(c))] if m]
+        if corners:
+            rows = np.concatenate(corners)
+            rows = rows[np.lexsort((rows[:, 1], rows[:, -1], rows[:, 0]))]  # by time, camera, id
+            columns = ("t", "id") + TAG_CORNER_COLUMNS
+            if cams:
+                columns += ("camera",)
+            else:
+                rows = rows[:, :-1]
+            if len(rows):
+                streams["tag_detections"] = Table(columns, rows)
         s_gnss, m_gnss = get(topics.gnss)
         if m_gnss:
             g = _gnss_table(secs(s_gnss), m_gnss, faults, f"{src}:{topics.gnss}")
@@ -326,6 +341,7 @@ def _validated(streams: dict[str, Table], faults: list[Fault], suite: Suite, src
     """Every stream through the stream model's row checks, exactly as a CSV file's (rows are
     numbered by message in their topic, duplicates already dropped)."""
     topic = {"imu": suite.topics.imu, "dvl": suite.topics.dvl, "tag_pose": suite.topics.tag_pose,
+             "tag_detections": suite.topics.tag_corners,
              "gnss": suite.topics.gnss, "truth": suite.topics.reference or suite.topics.rtk_nav, "rtk": suite.topics.rtk_nav}
     out = {}
     for name, tab in streams.items():
@@ -629,11 +645,29 @@ def _reference_table(t: np.ndarray, msgs, msgtype: str, setting: str, source: st
     return Table(cols, data)
 
 
+def _corner_rows(t: np.ndarray, msgs: list, camera: int, faults: list, src: str) -> np.ndarray:
+    """``tag_detections`` rows ``[t, id, u0, v0, ..., u3, v3, camera]`` of one camera's
+    ``apriltag_msgs/AprilTagDetectionArray`` messages (times ``t``); a tag ID seen twice in one
+    frame (two tags printed with one ID, or a misread) is ambiguous: both left out, counted."""
+    rows, twice = [], []
+    for i, (tm, m) in enumerate(zip(t.tolist(), msgs)):
+        ids = [int(d.id) for d in m.detections]
+        for d in m.detections:
+            if ids.count(int(d.id)) > 1:
+                twice.append(i)
+                continue
+            rows.append([tm, float(d.id), *(v for p in d.corners for v in (p.x, p.y)), float(camera)])
+    if twice:
+        faults.append(Fault(src, "a tag ID seen twice in one frame (both left out)", tuple(sorted(set(twice))), "message"))
+    return np.array(rows, dtype=float).reshape(-1, 11)
+
+
 def _tag_rows(stamps, msgs, detections, suite: Suite, src: str, faults: list, topic: str,
               det_topic: str) -> tuple[np.ndarray, list]:
     """``(kept, rows)``: the indices of the bundle poses read and ``[x, y, z, qw, qx, qy, qz,
     n_tags, cov(21), bundle]`` for each, as ``T_cam^tag``; the tag count from the detections
-    topic at the same stamp.
+    topic at the same stamp (a pose without one, where the topic has others, is left out and
+    counted: Algorithm 1 needs the count).
 
     With several ``[[tags.bundle]]`` the pose's ``frame_id`` names its bundle (as apriltag_ros
     names a bundle's frame), the tag count is that of the bundle's IDs among the detections, and a
@@ -661,7 +695,7 @@ def _tag_rows(stamps, msgs, detections, suite: Suite, src: str, faults: list, to
         warnings.warn(f"{src}: no {det_topic}; assuming {n_default} tags in every bundle pose of {topic}",
                       DataWarning, stacklevel=4)
     iu = _IU6
-    rows, kept, unknown = [], [], []
+    rows, kept, unknown, uncounted = [], [], [], []
     for k, (s, m) in enumerate(zip(stamps, msgs)):
         b = 0
         if several:
@@ -669,6 +703,9 @@ def _tag_rows(stamps, msgs, detections, suite: Suite, src: str, faults: list, to
             if b is None:
                 unknown.append(k)
                 continue
+        if det_count and int(s) not in det_ids:  # its detections lost (a truncated bag): Algorithm 1 cannot count
+            uncounted.append(k)
+            continue
         kept.append(k)
         with_cov = hasattr(m.pose, "covariance")  # PoseWithCovarianceStamped; a PoseStamped has none
         pose = m.pose.pose if with_cov else m.pose
@@ -686,6 +723,9 @@ def _tag_rows(stamps, msgs, detections, suite: Suite, src: str, faults: list, to
         frames = sorted({str(msgs[k].header.frame_id) for k in unknown})
         faults.append(Fault(f"{src}:{topic}", f"a frame_id that names no [[tags.bundle]] ({', '.join(map(repr, frames[:3]))})",
                             tuple(unknown), "message"))
+    if uncounted:
+        faults.append(Fault(f"{src}:{topic}", f"no {det_topic} message at its stamp (its tag count unknown)",
+                            tuple(uncounted), "message"))
     return np.asarray(kept, dtype=np.int64), rows
 
 

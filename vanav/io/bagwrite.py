@@ -22,7 +22,7 @@ from vanav.io.outputs import claim_bag, record_outputs
 from vanav.io.rostypes import typestore
 from vanav.models.dvl import A50_BEAMS, _TILT
 from vanav.models.tags import bundle_column, camera_column
-from vanav.streams import REFERENCE_SIGMA_COLUMNS
+from vanav.streams import REFERENCE_SIGMA_COLUMNS, TAG_CORNER_COLUMNS
 
 __all__ = ["write_bag", "write_odometry", "bag_path", "BAG_FORMATS"]
 
@@ -157,6 +157,8 @@ def write_bag(ds, path: str | os.PathLike, fmt: str = "bag2", images=None, overw
             _write_dvl(w, ds)
         if ds.tag_pose is not None:
             _write_tag_poses(w, ds)
+        if ds.tag_detections is not None:
+            _write_tag_corners(w, ds)
         if ds.gnss is not None:
             _write_gnss(w, ds)
         ref = ds.rtk if ds.rtk is not None else ds.truth
@@ -258,6 +260,32 @@ def _write_camera_poses(w, tp, b_of, bundles, named, ids, size, t0, pose_topic, 
             w.write(det_topic, "apriltag_ros/msg/AprilTagDetectionArray",
                     DetArr(header=w.header(t_ns, "camera", det_topic), detections=dets), t_ns)
             dets = []
+
+
+def _write_tag_corners(w, ds) -> None:
+    """Each camera's tag corners as ``apriltag_msgs/AprilTagDetectionArray``, one per frame (the
+    ROS 2 AprilTag node's detections: family, id, centre, corners; no homography)."""
+    Det = w.T("apriltag_msgs/msg/AprilTagDetection")
+    Arr = w.T("apriltag_msgs/msg/AprilTagDetectionArray")
+    Pt = w.T("apriltag_msgs/msg/Point")
+    td, t0 = ds.tag_detections, ds.t0_ns
+    family = ds.suite.tags.family if ds.suite.tags else "tag36h11"
+    cam = td["camera"].astype(np.int64) if "camera" in td else np.zeros(len(td), dtype=np.int64)
+    uv = td[list(TAG_CORNER_COLUMNS)].reshape(-1, 4, 2)
+    for c in np.unique(cam).tolist():
+        if not 0 <= c < max(1, len(ds.suite.cameras)):
+            continue
+        topic = ds.suite.corner_topic(c)
+        rows = np.flatnonzero(cam == c)
+        t = td.t[rows]
+        for grp in np.split(rows, np.flatnonzero(np.diff(t) != 0) + 1):
+            t_ns = _ns(td.t[grp[0]], t0)
+            dets = [Det(family=family, id=int(td["id"][i]), hamming=0, goodness=0.0, decision_margin=0.0,
+                        centre=Pt(x=float(uv[i, :, 0].mean()), y=float(uv[i, :, 1].mean())),
+                        corners=[Pt(x=float(a), y=float(b)) for a, b in uv[i]], homography=np.zeros(9))
+                    for i in grp.tolist()]
+            w.write(topic, "apriltag_msgs/msg/AprilTagDetectionArray",
+                    Arr(header=w.header(t_ns, "camera", topic), detections=dets), t_ns)
 
 
 def _write_gnss(w, ds) -> None:

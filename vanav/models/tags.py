@@ -314,9 +314,9 @@ class TagCornerModel:
     ``points``: tag id -> its 4 corners in NED (4x3, AprilTag's order, see
     :func:`tag_corner_points`); ``cameras``: one packed camera per suite camera
     (:data:`vanav.models.kernels.CAM_PARAMS`: intrinsics, distortion, ``R_b^cam``, ``t_b^cam``);
-    ``pixel_sigma`` the independent noise of one corner coordinate and ``tag_sigma`` the error
-    common to a tag's four corners, per axis (both in pixels, the ``[camera]`` keys of the front
-    end): the 8x8 covariance of one tag is ``pixel_sigma^2 I + tag_sigma^2 (1 1^T (x) I_2)``.
+    ``pixel_sigma`` the independent noise of one corner coordinate (``[camera] corner_sigma_px``)
+    and ``tag_sigma`` the error common to a tag's four corners, per axis (``tag_sigma_px``), both
+    in pixels: the 8x8 covariance of one tag is ``pixel_sigma^2 I + tag_sigma^2 (1 1^T (x) I_2)``.
     """
 
     points: dict
@@ -342,7 +342,7 @@ class TagCornerModel:
             packed[c, 4:9] = np.asarray(cam.distortion, dtype=float)
             packed[c, 9:18] = chain.R_b_cam.ravel()
             packed[c, 18:21] = chain.t_b_cam
-        return cls(points, packed, np.array([c.pixel_sigma for c in cams]), np.array([c.tag_sigma_px for c in cams]))
+        return cls(points, packed, np.array([c.corner_sigma_px for c in cams]), np.array([c.tag_sigma_px for c in cams]))
 
     def reject_reason(self, tag_id: int, camera: int) -> str | None:
         if not (int(camera) == camera and 0 <= camera < self.cameras.shape[0]):

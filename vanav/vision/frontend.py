@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from vanav.errors import InputError
 from vanav.io import is_bag
-from vanav.streams import TAG_COV_COLUMNS, Table
+from vanav.streams import TAG_CORNER_COLUMNS, TAG_COV_COLUMNS, Table
 from vanav.models import TagSite
 from vanav.vision.bundle import BundleLayout, estimate_bundle_pose
 from vanav.vision.detect import TagDetector
@@ -53,6 +53,7 @@ class DetectCounts:
     stopped: str | None = None  # why the source ended early (the frames before it are kept)
     wrong_size: int = 0  # frames of another size than the camera's image_size (the wrong camera?)
     size_seen: tuple | None = None  # the first such frame's width and height
+    duplicate_id: int = 0  # tags whose ID another tag of the frame has too (their corners not written)
 
     def __str__(self) -> str:
         rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v) or "none"
@@ -61,6 +62,8 @@ class DetectCounts:
         out = (f"{self.frames} frames ({self.unreadable} unreadable, {self.out_of_order} out of order{size}), "
                f"{self.with_tags} with bundle tags, {self.detections} tag detections, {self.poses} bundle poses: "
                f"{self.accepted} accepted by Algorithm 1, rejected: {rej}")
+        if self.duplicate_id:
+            out += f"; {self.duplicate_id} tags of an ID seen twice in a frame (their corners not written)"
         return out + (f"; STOPPED EARLY: {self.stopped}" if self.stopped else "")
 
 
@@ -204,10 +207,14 @@ def frames_until_damage(frames, stopped: list):
 
 
 def detect_poses(frames, suite, progress: bool = False, total: int | None = None,
-                 camera: int = 0) -> tuple[Table, DetectCounts]:
+                 camera: int = 0, corners: list | None = None) -> tuple[Table, DetectCounts]:
     """Bundle poses (``tag_pose.csv``'s table, with covariance) of every frame of camera number
     ``camera`` and the counts: one row per bundle a frame sees (with a ``bundle`` column when the
-    suite has several bundles, a ``camera`` column when it has several cameras)."""
+    suite has several bundles, a ``camera`` column when it has several cameras).
+
+    ``corners``: a list that receives the ``tag_detections`` table, every detected tag of the
+    suite's bundles with its corners (an ID twice in one frame is ambiguous: left out, counted as
+    ``duplicate_id``)."""
     if suite.tags is None or suite.camera is None:
         raise InputError("vanav detect: the suite needs [camera] (intrinsics) and [tags] (bundle layout)")
     cam, tags = suite.cameras[camera], suite.tags
@@ -219,7 +226,7 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
     K, dist = cam.K, np.asarray(cam.distortion, dtype=float)
     sigma, tag_sigma = cam.pixel_sigma, cam.tag_sigma_px
     counts = DetectCounts(rejected={"too_few_tags": 0, "too_far": 0, "no_pose": 0})
-    rows = []
+    rows, corner_rows = [], []
     iu = np.triu_indices(6)
     t_last = -np.inf
     bar = None
@@ -250,6 +257,14 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
             continue
         counts.with_tags += 1
         counts.detections += len(dets)
+        if corners is not None:
+            ids = [d.id for d in dets]
+            for d in sorted(dets, key=lambda d: d.id):
+                if ids.count(d.id) > 1:
+                    counts.duplicate_id += 1
+                    continue
+                corner_rows.append(np.concatenate([[t, d.id], np.asarray(d.corners, dtype=float).ravel(),
+                                                   [camera] if cams else []]))
         for b, layout in enumerate(layouts):  # Algorithm 1 per bundle: a frame may see several
             mine = [d for d in dets if d.id in layout.centres]
             if not mine:
@@ -271,6 +286,9 @@ def detect_poses(frames, suite, progress: bool = False, total: int | None = None
     counts.stopped = stopped[0] if stopped else None  # the frames before the damage are kept
     columns = TAG_POSE_COLUMNS + (("bundle",) if several else ()) + (("camera",) if cams else ())
     data = np.array(rows) if rows else np.zeros((0, len(columns)))
+    if corners is not None:
+        cc = ("t", "id") + TAG_CORNER_COLUMNS + (("camera",) if cams else ())
+        corners.append(Table(cc, np.array(corner_rows) if corner_rows else np.zeros((0, len(cc)))))
     return Table(columns, data), counts
 
 
