@@ -15,6 +15,10 @@ Speed (same process, same missions): the batch and fixed-lag wall times with eac
 ratios against the bundle-pose factor's, and the real-time factor (median of ``--repeat``).
 
     python benchmarks/bench_tag_factors.py [--seeds 2] [--repeat 3] [--figure benchmarks/figures/tag-factors.png]
+        [--cache DIR]
+
+``--cache DIR``: the detected streams of each seed are kept in ``DIR/seed-N`` (a dataset
+directory's ``tag_pose.csv`` and ``tag_detections.csv``) and read from there on the next run.
 """
 
 from __future__ import annotations
@@ -144,8 +148,8 @@ def accuracy(missions, figure: str | None):
             ax.set_xlabel("distance to the bundle [m]")
             ax.set_ylabel(lab)
             ax.grid(alpha=0.3)
-        axes[0].set_yscale("log")
-        axes[1].set_yscale("log")
+        for ax in axes:
+            ax.set_yscale("log")
         axes[2].axhline(6.0, color="0.5", ls=":", lw=0.8)
         axes[0].legend(fontsize=7)
         fig.suptitle(f"{SCENARIO} on rendered frames: tag factors by distance", fontsize=10)
@@ -187,16 +191,37 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--chunks", type=int, default=6, help="rendering chunks per seed (Dask tasks)")
     ap.add_argument("--figure", default=None)
+    ap.add_argument("--cache", default=None, help="keep (and reuse) each seed's detected streams here")
     args = ap.parse_args()
+    from pathlib import Path
+
     import vanav
+    from vanav.io import read_stream, write_stream
+    from vanav.streams import STREAMS
     from vanav.sweep import run_tasks
 
+    cache = Path(args.cache) if args.cache else None
+    names = ("tag_pose", "tag_detections")
+    todo = [s for s in range(args.seeds)
+            if cache is None or not all((cache / f"seed-{s}" / STREAMS[n].filename).exists() for n in names)]
     T = vanav.simulate(SCENARIO, seed=0, with_tags=True).duration
     edges = np.linspace(0.0, T + 1e-6, args.chunks + 1)
-    tasks = [(s, float(a), float(b)) for s in range(args.seeds) for a, b in zip(edges[:-1], edges[1:])]
-    res = run_tasks(_detect_chunk, tasks, progress=True, desc="render+detect")
+    tasks = [(s, float(a), float(b)) for s in todo for a, b in zip(edges[:-1], edges[1:])]
+    res = run_tasks(_detect_chunk, tasks, progress=True, desc="render+detect") if tasks else []
     chunks = [(s, a, r) for (s, a, _), r in zip(tasks, res)]
-    missions = [rendered_mission(s, chunks) for s in range(args.seeds)]
+    missions = []
+    for s in range(args.seeds):
+        if s in todo:
+            ds = rendered_mission(s, chunks)
+            if cache is not None:
+                (cache / f"seed-{s}").mkdir(parents=True, exist_ok=True)
+                for n in names:
+                    write_stream(cache / f"seed-{s}" / STREAMS[n].filename, getattr(ds, n), STREAMS[n])
+        else:
+            ds = vanav.simulate(SCENARIO, seed=s, with_tags=True)
+            ds = dataclasses.replace(ds, **{n: read_stream(cache / f"seed-{s}" / STREAMS[n].filename, STREAMS[n])[0]
+                                            for n in names})
+        missions.append(ds)
     for s, ds in enumerate(missions):
         print(f"seed {s}: {len(ds.tag_pose)} bundle poses, {len(ds.tag_detections)} tags' corners in "
               f"{np.unique(ds.tag_detections.t).size} frames")

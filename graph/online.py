@@ -24,7 +24,8 @@ has passed the next keyframe by ``hold_s``, so that aids arriving up to ``hold_s
 measurement time (a camera pose after detection, a DVL report after transmission) still land at
 their own keyframe; an aid older than that is counted (``stats.too_late``) and not used. Fed the
 samples and aids of a recording in time order, the keyframe estimates are those of
-``run_fixed_lag`` on it.
+``run_fixed_lag`` on it with ``[graph] tag_factor = "bundle-pose"``: the tags come as the aids it
+is handed (a bundle pose's position and heading), not as corners.
 
 When the smoother falls behind the data (``behind(t_newest)`` tells it the newest time known to
 the caller, e.g. what waits in its queue), keyframes are skipped: while the samples it adds are
