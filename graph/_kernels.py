@@ -112,7 +112,7 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
 
 @njit(cache=True, error_model="numpy")
 def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
-              cal, use_cal, R_dvl, pts, cams, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
+              cal, use_cal, R_dvl, pts, cams, clk, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
     """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
 
     ``xk``: keyframe states (K x 16, Algorithm 2 order); ``kf_t``/``kf_i``: their times and the IMU
@@ -125,9 +125,15 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     (NED), ``flag`` the camera's row of ``cams`` (packed cameras); a 6-DoF pose (``AID_POSE``):
     ``z[:3]`` the position, ``Rd`` the attitude. The widths of ``z``, ``Rn``, ``out_A``, ``out_b``
     (3, or :data:`D_MAX` with those) bound the measurement's dimension.
+    ``clk[e] >= 0``: the measurement's stamp is late by the clock offset ``cal[6 + clk[e]]``: it is
+    evaluated at ``t_meas - offset`` (after its keyframe: the caller anchors it so), and the
+    offset's column ``15 + 6 + clk[e]`` is ``dh/d offset = -dh/dt``, the prediction's rate from
+    the error-state Jacobian and the state's own rates (``v``, ``R (f - b_a) + g``, ``w - b_g``).
+    ``out_A`` has ``15 + len(cal)`` columns (at least 21).
     Returns the number of measurements that could not be evaluated (left with zero rows).
     """
     W = out_b.shape[1]
+    NC = out_A.shape[2]
     Mcal = quat_to_rot(quat_exp(cal[3:6]))
     Hcal = np.zeros((3, 6))
     Hc = np.zeros((D_MAX, 15))
@@ -150,10 +156,11 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     for e in range(m):
         k = anchor[e]
         # measurements of one instant (a tag pose's position and heading) share one propagation
-        if e == 0 or anchor[e - 1] != k or t_meas[e - 1] != t_meas[e]:
+        t_e = t_meas[e] - (cal[6 + clk[e]] if clk[e] >= 0 else 0.0)
+        if e == 0 or anchor[e - 1] != k or t_meas[e - 1] != t_meas[e] or clk[e - 1] != clk[e]:
             xt[:] = xk[k]
             Rk = quat_to_rot(xk[k, 9:13])
-            steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_meas[e], g, max_dt, blks, hs)
+            steps, j = propagate(xt, t_imu, f, w, kf_i[k], kf_t[k], t_e, g, max_dt, blks, hs)
         x[:] = xt
         for i in range(W):
             zz[i] = z[e, i]
@@ -255,18 +262,31 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 Ht[i, 6 + c] = Hc[i, 3 + c]
                 Ht[i, 9 + c] = Hc[i, 6 + c]
                 Ht[i, 12 + c] = Hc[i, 12 + c]
-        Ht2 = np.zeros((D_MAX, N_COLS))
+        Ht2 = np.zeros((D_MAX, NC))
         Ht2[:, :15] = Ht
         if calibrated:
-            Ht2[:3, 15:] = Hcal
+            Ht2[:3, 15:21] = Hcal
+        if clk[e] >= 0:  # dh/d offset = -(H_p v + H_v a + H_th w) at the measurement's time
+            Rm = quat_to_rot(x[9:13])
+            acc_n = np.zeros(3)
+            for i in range(3):
+                for c in range(3):
+                    acc_n[i] += Rm[i, c] * (f[j, c] - x[6 + c])
+            acc_n[2] += g
+            col = 21 + clk[e]
+            for i in range(d):
+                hd = 0.0
+                for c in range(3):
+                    hd += H[i, c] * x[3 + c] + H[i, 3 + c] * acc_n[c] + H[i, 9 + c] * (w[j, c] - x[13 + c])
+                Ht2[i, col] = -hd
         for i in range(d):
-            for c in range(N_COLS):
+            for c in range(NC):
                 s = Ht2[i, c]
                 for kk in range(i):
                     s -= L[i, kk] * out_A[e, kk, c]
                 out_A[e, i, c] = s / L[i, i]
         for i in range(d):
-            for c in range(N_COLS):
+            for c in range(NC):
                 out_A[e, i, c] *= sw
         for i in range(d, W):
             out_A[e, i, :] = 0.0

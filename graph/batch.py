@@ -31,7 +31,7 @@ from vanav.graph import _kernels as kern
 from vanav.graph.config import GraphConfig
 from vanav.graph.gtsam_shims import C, insert_bias, insert_state, states_from_values, to_bias
 from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
-from vanav.graph.problem import DVL_SENSORS, Problem, build_problem, priors
+from vanav.graph.problem import Problem, build_problem, priors
 
 __all__ = ["run_batch", "optimise", "marginals", "measurement_factors", "imu_graph"]
 
@@ -50,7 +50,7 @@ def measurement_factors(prob: Problem, A, b, dim, meas=None, split: bool = False
     """
     m = prob.meas if meas is None else meas
     if split and prob.cal_sigma is not None:
-        dvl = np.isin(m.sensor, DVL_SENSORS)
+        dvl = prob.on_cal(m)
         out = []
         for pick, use_cal in ((~dvl, False), (dvl, True)):
             if np.any(pick):
@@ -69,7 +69,7 @@ def _factors(prob: Problem, A, b, dim, anchor, cal: bool) -> list:
     cut = np.flatnonzero(np.diff(rows_k)) + 1
     starts = np.concatenate([[0], cut])
     ends = np.concatenate([cut, [rows_k.size]])
-    third, cols = (C, slice(15, 21)) if cal else (None, slice(9, 15))
+    third, cols = (C, slice(15, 15 + prob.n_cal)) if cal else (None, slice(9, 15))
     out = []
     for i0, i1 in zip(starts.tolist(), ends.tolist()):
         k = int(rows_k[i0])
@@ -87,7 +87,7 @@ def imu_graph(prob: Problem, xk: np.ndarray, progress: bool = False) -> gtsam.No
     again in Python at every iteration)."""
     graph = priors(prob.x0, prob.sig0)
     if prob.cal_sigma is not None:
-        graph.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
+        graph.add(gtsam.PriorFactorVector(C, np.zeros(prob.n_cal), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
     rng = range(prob.K - 1)
     if progress:
         rng = tqdm(rng, desc="preintegrating", unit="kf", leave=False)
@@ -139,16 +139,19 @@ def _fill_marginals(marg, prob: Problem, values, cov_X, cov_V, stats) -> None:
         except RuntimeError:
             cov_V[k] = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k)])).fullMatrix()[6:9, 6:9]
     if prob.cal_sigma is not None:
-        stats.dvl_calibration = DvlCalibration.from_estimate(values.atVector(C), marg.marginalCovariance(C))
+        cal, cov = values.atVector(C), marg.marginalCovariance(C)
+        if prob.dvl_cal:
+            stats.dvl_calibration = DvlCalibration.from_estimate(cal[0:6], cov[0:6, 0:6])
+        stats.clock_offsets = prob.clock_offsets(cal, cov)
 
 
-def _damped(lin, lam: float, K: int, with_cal: bool):
+def _damped(lin, lam: float, K: int, n_cal: int):
     """``lin`` plus Levenberg-Marquardt damping ``lam ||delta||^2`` on every variable."""
     trial = gtsam.GaussianFactorGraph()
     trial.push_back(lin)
     s = np.sqrt(lam)
-    if with_cal:
-        trial.push_back(gtsam.JacobianFactor(C, s * np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6)))
+    if n_cal:
+        trial.push_back(gtsam.JacobianFactor(C, s * np.eye(n_cal), np.zeros(n_cal), gtsam.noiseModel.Unit.Create(n_cal)))
     I6, I3, z6, z3 = s * np.eye(6), s * np.eye(3), np.zeros(6), np.zeros(3)
     u6, u3 = gtsam.noiseModel.Unit.Create(6), gtsam.noiseModel.Unit.Create(3)
     for k in range(K):
@@ -228,7 +231,7 @@ def optimise(prob: Problem, graph: gtsam.NonlinearFactorGraph, xk: np.ndarray, s
     for k in range(K):
         insert_state(values, k, xk[k])
     if prob.cal_sigma is not None:
-        values.insert(C, np.zeros(6))
+        values.insert(C, np.zeros(prob.n_cal))
     lam = 0.0
     lm = cfg.optimizer == "levenberg-marquardt"
     ordering = _chain_ordering(K, prob.cal_sigma is not None)
@@ -239,7 +242,7 @@ def optimise(prob: Problem, graph: gtsam.NonlinearFactorGraph, xk: np.ndarray, s
         lin = _linear_system(prob, graph, values, mlin)
         accepted = False
         for _ in range(8):  # damping attempts
-            trial = lin if lam == 0.0 else _damped(lin, lam, K, prob.cal_sigma is not None)
+            trial = lin if lam == 0.0 else _damped(lin, lam, K, prob.n_cal)
             try:
                 delta = trial.optimize(ordering)
             except RuntimeError:  # Cholesky calls it indeterminate: QR, then damping

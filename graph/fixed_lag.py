@@ -40,7 +40,7 @@ from vanav.graph.config import GraphConfig
 from vanav.graph.gtsam_shims import (C, insert_bias, insert_keyframe, insert_state, insert_vector, state_vector, to_bias,
                                      to_pose)
 from vanav.graph.outputs import keyframe_trajectory, nis_by_sensor
-from vanav.graph.problem import (DVL_SENSORS, Problem, bias_step, build_problem, linearize_interval, motion_factors,
+from vanav.graph.problem import (Problem, on_cal, bias_step, build_problem, linearize_interval, motion_factors,
                                  preintegrate, priors)
 
 __all__ = ["run_fixed_lag", "FixedLagRun"]
@@ -87,7 +87,7 @@ class FixedLagRun:
         self.lag = self._smoother_lag()
         self.smoother = self.factory(self.lag)
         self.t0 = float(prob.kf_t[0]) if t0 is None else float(t0)
-        self.cal = None if prob.cal_sigma is None else np.zeros(6)
+        self.cal = None if prob.cal_sigma is None else np.zeros(prob.cal_sigma.size)
         self.cal_cov = None
         self.stats = stats if stats is not None else prob.new_stats(FixedLagStats, "fixed-lag")
         self.stats.lag_s = prob.cfg.lag_s
@@ -217,8 +217,8 @@ class FixedLagRun:
         if lp is None:
             lp = _lin_values(k, xk_row, self.cal)
         dims = dim.tolist()
-        dvl = np.isin(iv.meas.sensor, DVL_SENSORS).tolist()
-        parts = ((False, B(k), slice(9, 15)), (True, C, slice(15, 21))) if self.cal is not None else \
+        dvl = on_cal(self.prob, iv.meas).tolist()
+        parts = ((False, B(k), slice(9, 15)), (True, C, slice(15, 15 + self.cal.size))) if self.cal is not None else \
             ((None, B(k), slice(9, 15)),)
         out = []
         for want, third, cols in parts:
@@ -248,7 +248,7 @@ class FixedLagRun:
         t0 = self._stamp(self.t0)
         ts = {X(0): t0, V(0): t0, B(0): t0}
         if self.cal is not None:
-            g.add(gtsam.PriorFactorVector(C, np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
+            g.add(gtsam.PriorFactorVector(C, np.zeros(prob.cal_sigma.size), gtsam.noiseModel.Diagonal.Sigmas(prob.cal_sigma)))
             ts[C] = t0
         self.smoother.update(g, vals, ts)
         cX, cV = self.marginals(0)
@@ -330,9 +330,8 @@ class FixedLagRun:
             return 0
         if self.prob.cal_sigma is None:
             return 1
-        s = iv.meas.sensor
-        on_cal = np.isin(s, DVL_SENSORS)
-        return int(np.any(on_cal)) + int(np.any(~on_cal))
+        mine = on_cal(self.prob, iv.meas)
+        return int(np.any(mine)) + int(np.any(~mine))
 
     # -- one step -------------------------------------------------------------------------------
     def step(self, iv, last: bool = False) -> np.ndarray:
@@ -490,7 +489,10 @@ def run_fixed_lag(ds: Dataset, config: GraphConfig | None = None, progress: bool
         warnings.warn(f"{ds.name}: the fixed-lag smoother restarted {stats.smoother_restarts} time(s) "
                       f"({stats.restart_reasons[0]})", DataWarning, stacklevel=2)
     if run.cal is not None:
-        stats.dvl_calibration = DvlCalibration.from_estimate(run.cal, run.cal_cov)
+        if prob.dvl_cal:
+            stats.dvl_calibration = DvlCalibration.from_estimate(
+                run.cal[0:6], None if run.cal_cov is None else run.cal_cov[0:6, 0:6])
+        stats.clock_offsets = prob.clock_offsets(run.cal, run.cal_cov)
     seen = run.dim > 0
     nis = nis_by_sensor(prob, np.where(seen, run.e2, 0.0), run.dim)
     stats.updates = {name: int(v.t.size) for name, v in nis.items()}

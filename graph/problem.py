@@ -67,6 +67,7 @@ class Measurements:
     sensor: np.ndarray  # names
     dim: np.ndarray  # the measurement's dimension
     pts: np.ndarray | None = None  # a tag's corner points (n x 4 x 3, NED), None without corner factors
+    clk: np.ndarray | None = None  # the clock offset (index in Problem.clocks) each is late by, -1: none; None: none at all
 
     def __len__(self) -> int:
         return self.t.size
@@ -95,9 +96,11 @@ class Problem:
     meas: Measurements
     counts: dict[str, StreamCounts]  # acceptance per aiding stream
     initialised_from: str
-    cal_sigma: np.ndarray | None = None  # prior 1-sigma of the DVL calibration, None: not estimated
+    cal_sigma: np.ndarray | None = None  # prior 1-sigma of the calibration vector C, None: not estimated
     cams: np.ndarray | None = None  # the packed cameras of the corner factors (vanav.models.kernels.CAM_PARAMS)
     gap_params: object = None  # the preintegration parameters of an interval that bridges an IMU gap
+    dvl_cal: bool = False  # C[0:6] is the DVL calibration, estimated (else held at 0 by its prior)
+    clocks: tuple = ()  # the aiding sensors whose clock offsets C[6:] are, in order
     _bias_steps: tuple | None = field(default=None, repr=False)
 
     @property
@@ -113,6 +116,22 @@ class Problem:
                    input_faults=[f.message() for f in self.ds.faults])
 
     @property
+    def n_cal(self) -> int:
+        """The length of the calibration vector ``C`` (0: none): the DVL's 6, then one per clock."""
+        return 0 if self.cal_sigma is None else self.cal_sigma.size
+
+    def on_cal(self, m: "Measurements") -> np.ndarray:
+        """Which of ``m`` depend on ``C`` (see :func:`on_cal`)."""
+        return on_cal(self, m)
+
+    def clock_offsets(self, cal, cov) -> dict:
+        """``{sensor: (offset [s], 1-sigma [s])}`` of the estimated clocks in ``C`` (and its covariance)."""
+        if not self.clocks or cal is None:
+            return {}
+        sd = np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return {name: (float(cal[6 + i]), float(sd[6 + i])) for i, name in enumerate(self.clocks)}
+
+    @property
     def combined(self) -> bool:
         return self.cfg.bias_model == "random-walk"
 
@@ -125,8 +144,12 @@ class Problem:
         """What the fixed-lag smoother needs of keyframe ``k``'s interval (to ``k+1``)."""
         i0, i1 = int(self.kf_i[k]), int(self.kf_i[k + 1])
         m0, m1 = np.searchsorted(self.meas.anchor, [k, k + 1], side="left")
-        return Interval(k, float(self.kf_t[k]), float(self.kf_t[k + 1]), self.t_imu[i0:i1 + 1], self.f_b[i0:i1 + 1],
-                        self.w_b[i0:i1 + 1], self.meas.subset(slice(m0, m1)), int(m0))
+        iv = Interval(k, float(self.kf_t[k]), float(self.kf_t[k + 1]), self.t_imu[i0:i1 + 1], self.f_b[i0:i1 + 1],
+                      self.w_b[i0:i1 + 1], self.meas.subset(slice(m0, m1)), int(m0))
+        if m1 > m0 and self.meas.t[m0:m1].max() > iv.t1:  # anchored before their interval (clock offsets)
+            i2 = int(min(np.searchsorted(self.t_imu, self.meas.t[m0:m1].max()) + 1, self.t_imu.size - 1))
+            iv.imu_meas = (self.t_imu[i0:i2 + 1], self.f_b[i0:i2 + 1], self.w_b[i0:i2 + 1])
+        return iv
 
     def bias_steps(self) -> tuple[np.ndarray, np.ndarray]:
         """``(phi, sd)`` of every keyframe interval's Gauss-Markov bias step (K-1 x 6, ``[acc, gyro]``):
@@ -171,6 +194,9 @@ class Interval:
     w: np.ndarray
     meas: Measurements
     first: int = 0
+    # the IMU samples from keyframe k over every measurement's time, where that runs past ``t1``
+    # (measurements anchored early for their clock offset); None: ``t, f, w``
+    imu_meas: tuple | None = None
 
 
 def preintegrate(prob, t: np.ndarray, f: np.ndarray, w: np.ndarray, bias: gtsam.imuBias.ConstantBias):
@@ -229,12 +255,18 @@ def motion_factors(prob, k: int, pim, bias_k: gtsam.imuBias.ConstantBias, bias_k
 def linearize_interval(prob, iv: Interval, x: np.ndarray, cal=None, want_jac: bool = True):
     """``(A, b, e2, wt, dim)`` of an interval's measurements at keyframe state ``x`` (see
     :meth:`Problem.linearize`), from the interval's own IMU samples."""
-    return _linearize(prob, x[None, :], np.array([iv.t0, iv.t1]), np.array([0, iv.t.size - 1], dtype=np.int64), iv.t,
-                      iv.f, iv.w, np.zeros(len(iv.meas), dtype=np.int64), iv.meas, cal, want_jac)
+    t, f, w = iv.imu_meas if iv.imu_meas is not None else (iv.t, iv.f, iv.w)
+    return _linearize(prob, x[None, :], np.array([iv.t0, iv.t1]), np.array([0, iv.t.size - 1], dtype=np.int64), t,
+                      f, w, np.zeros(len(iv.meas), dtype=np.int64), iv.meas, cal, want_jac)
 
 
 #: the sensors whose rows the DVL calibration enters (on the calibration's key)
 DVL_SENSORS = ("dvl", "dvl_beam")
+
+#: the clock each sensor's measurements are stamped by (``[graph] clock_offsets``): the DVL's,
+#: and the cameras' (one offset for every camera)
+_CLOCK_OF = {"dvl": "dvl", "dvl_beam": "dvl", "tag_position": "camera", "tag_heading": "camera",
+             "tag_corners": "camera", "tag_pose": "camera"}
 
 
 def _R_dvl(prob) -> np.ndarray:
@@ -248,20 +280,41 @@ def _R_dvl(prob) -> np.ndarray:
 _NO_PTS, _NO_CAMS = np.zeros((0, 4, 3)), np.zeros((1, 21))
 
 
+def on_cal(prob, m: Measurements) -> np.ndarray:
+    """Which of ``m`` depend on the calibration vector ``C`` of ``prob`` (their factors take
+    ``X, V, C``): the DVL's with its calibration estimated, and every measurement whose clock
+    offset is."""
+    dvl_cal = bool(getattr(prob, "dvl_cal", prob.cal_sigma is not None))
+    out = np.isin(m.sensor, DVL_SENSORS) if dvl_cal else np.zeros(len(m), dtype=bool)
+    if m.clk is not None:
+        out |= m.clk >= 0
+    return out
+
+
+def _no_clk(n: int) -> np.ndarray:
+    return np.full(n, -1, dtype=np.int64)
+
+
+def _n_cal(prob) -> int:
+    sig = getattr(prob, "cal_sigma", None)
+    return 0 if sig is None else int(sig.size)
+
+
 def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want_jac: bool):
     """The compiled linearisation of measurements ``m`` anchored at keyframes ``anchor`` (rows of
     ``xk``, ``kf_t``, ``kf_i``) with the IMU samples ``t, f, w``, into fresh arrays."""
     n = len(m)
     W = m.z.shape[1]
-    A = np.zeros((n, W, kern.N_COLS))
+    A = np.zeros((n, W, 15 + max(6, _n_cal(prob))))
     b = np.zeros((n, W))
     e2 = np.zeros(n)
     wt = np.zeros(n)
     dim = np.zeros(n, dtype=np.int64)
     kern.linearize(xk, kf_t, kf_i, t, f, w, prob.g, prob.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd,
-                   m.flag, m.huber, np.zeros(6) if cal is None else np.asarray(cal, dtype=float),
-                   prob.cal_sigma is not None, _R_dvl(prob), _NO_PTS if m.pts is None else m.pts,
-                   _NO_CAMS if getattr(prob, "cams", None) is None else prob.cams, want_jac, A, b, e2, wt, dim)
+                   m.flag, m.huber, np.zeros(max(6, _n_cal(prob))) if cal is None else np.asarray(cal, dtype=float),
+                   bool(getattr(prob, "dvl_cal", prob.cal_sigma is not None)), _R_dvl(prob),
+                   _NO_PTS if m.pts is None else m.pts, _NO_CAMS if getattr(prob, "cams", None) is None else prob.cams,
+                   _no_clk(n) if m.clk is None else m.clk, want_jac, A, b, e2, wt, dim)
     return A, b, e2, wt, dim
 
 
@@ -397,5 +450,20 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
         gap_params = imu_params(imu, g, cfg.integration_sigma, cfg.bias_model == "random-walk", cfg.gap_accel_psd,
                                 cfg.gap_gyro_psd)
     cal_sigma = dvl_calibration_sigma(ds.suite, cfg) if np.any(np.isin(meas.sensor, DVL_SENSORS)) else None
+    dvl_cal = cal_sigma is not None
+    clocks: tuple = ()
+    if cfg.clock_offsets == "estimate":
+        kind_of = np.array([_CLOCK_OF.get(x, "") for x in sensor], dtype=object)
+        clocks = tuple(c for c in ("dvl", "camera") if np.any(kind_of == c))
+        if clocks:
+            meas.clk = np.array([clocks.index(k) if k in clocks else -1 for k in kind_of], dtype=np.int64)
+            # anchored at the keyframe before the earliest instant the offset's prior allows
+            late = np.where(meas.clk >= 0, 5.0 * cfg.clock_offset_sigma_s, 0.0)
+            meas.anchor = np.clip(np.searchsorted(kf_t, tm - late + 1e-12, side="right") - 1, 0,
+                                  max(kf_t.size - 2, 0)).astype(np.int64)
+            order = np.lexsort((np.arange(len(meas)), meas.anchor))  # by keyframe, stable
+            meas = meas.subset(order)
+            cal_sigma = np.concatenate([cal_sigma if dvl_cal else np.ones(6), np.full(len(clocks), cfg.clock_offset_sigma_s)])
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
-                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, cams, gap_params)
+                   init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, cams, gap_params,
+                   dvl_cal=dvl_cal, clocks=clocks)

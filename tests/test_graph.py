@@ -407,3 +407,30 @@ def test_corner_factors_without_detections_are_refused_in_one_line():
     ds = vanav.simulate("exp2", seed=0).between(40.0, 50.0).without("tag_detections")
     with pytest.raises(InputError, match=r'tag_factor = "corners" needs each tag\'s corners'):
         build_problem(ds, GraphConfig(tag_factor="corners"))
+
+
+def test_clock_offsets_are_recovered_and_the_errors_they_caused_disappear():
+    """The camera's stamps 30 ms and the DVL's 50 ms late against the IMU (Kalibr finds 20-50 ms on
+    real suites): ignored, the batch's NEES is in the hundreds; estimated (``[graph] clock_offsets
+    = "estimate"``), both smoothers recover each offset within 3 ms, inside 3 of its reported
+    sigmas, and the batch's error and NEES are those of the mission without offsets."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        clean = vanav.simulate("exp2", seed=0)
+        late = vanav.simulate("exp2", seed=0, settings=SensorSettings(cam_clock_offset_s=0.030, dvl_clock_offset_s=0.050))
+        m_clean, m_late = run_mekf(clean), run_mekf(late)
+        est = GraphConfig(clock_offsets="estimate")
+        ref = vanav.evaluate(run_batch(clean, GraphConfig(), init=m_clean), clean.truth).metrics
+        ignored = vanav.evaluate(run_batch(late, GraphConfig(), init=m_late), late.truth).metrics
+        batch = run_batch(late, est, init=m_late)
+        fixed = run_fixed_lag(late, est)
+    for tr in (batch, fixed):
+        got = tr.stats.clock_offsets
+        assert set(got) == {"dvl", "camera"}
+        for name, truth in (("camera", 0.030), ("dvl", 0.050)):
+            value, sigma = got[name]
+            assert abs(value - truth) < 0.003 and abs(value - truth) < 3.0 * sigma + 1e-4, (name, got)
+    fixed_m = vanav.evaluate(batch, late.truth).metrics
+    assert ignored["nees_mean"] > 50.0
+    assert fixed_m["pos_rmse_m"] < 1.1 * ref["pos_rmse_m"] + 5e-4 and fixed_m["nees_mean"] < 1.2 * ref["nees_mean"]
+    assert "clock offsets (stamps late by): dvl +5" in batch.stats.summary(batch.t, batch.mode)

@@ -236,6 +236,7 @@ class SmootherStats(RunStats):
     keyframes: int = 0
     robust_downweighted: int = 0
     dvl_calibration: DvlCalibration | None = None
+    clock_offsets: dict = field(default_factory=dict)  # sensor -> (offset [s], 1-sigma [s]) when estimated
     timings_s: dict[str, float] = field(default_factory=dict)
 
     def _details(self) -> str:
@@ -248,6 +249,9 @@ class SmootherStats(RunStats):
         if c is not None:
             lines.append("  DVL calibration: scale " + ", ".join(f"{100 * v:+.2f}%" for v in c.scale)
                          + "; misalignment " + ", ".join(f"{v:+.3f}" for v in c.misalignment_deg) + " deg")
+        if self.clock_offsets:
+            lines.append("  clock offsets (stamps late by): " + ", ".join(
+                f"{k} {1e3 * v:+.1f} +- {1e3 * sd:.1f} ms" for k, (v, sd) in self.clock_offsets.items()))
         return lines
 
     def _more_lines(self) -> list[str]:

@@ -49,6 +49,8 @@ class SensorSettings:
     dvl_misalignment_sigma_rad: float = math.radians(0.1)  # residual mounting misalignment
     dvl_invalid_noise_m_s: float = 0.5  # what an unlocked A50 reports: garbage about the truth
     dvl_max_pitch_rad: float = math.radians(20.0)
+    dvl_clock_offset_s: float = 0.0  # the DVL's stamps late against the IMU clock by this (a constant)
+    cam_clock_offset_s: float = 0.0  # the camera's, likewise
     cam_jitter_s: float = 2e-3
     cam_frame_drop: float = 0.05
     tag_miss: float = 0.03  # per-tag miss probability inside range (gives single-tag frames)
@@ -188,7 +190,7 @@ def simulate_dvl(traj, suite: Suite, sc: Scenario, duration: float, rng: np.rand
     fom = np.where(lost, 10.0, st.dvl_white_sigma_m_s * (1.0 + 0.1 * altitude))
     return Table(
         ("t", "vx", "vy", "vz", "valid", "altitude", "fom"),
-        np.column_stack([t, v, (~lost).astype(float), np.where(lost, -1.0, altitude), fom]),
+        np.column_stack([t + st.dvl_clock_offset_s, v, (~lost).astype(float), np.where(lost, -1.0, altitude), fom]),
     )
 
 
@@ -311,7 +313,7 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
 
 
 def _corner_table(traj, suite: Suite, seen: list, rngs, cams: bool) -> Table | None:
-    """The ``tag_detections`` table of the tags ``seen`` (``(t, camera, bundle, ids)`` per frame
+    """The ``tag_detections`` table of the tags ``seen`` (``(t, camera, bundle, ids, stamp)`` per frame
     and bundle), ordered by time, camera and id; None if none."""
     from vanav.models import TagCornerModel
     from vanav.models.kernels import corner_rows_into
@@ -321,7 +323,7 @@ def _corner_table(traj, suite: Suite, seen: list, rngs, cams: bool) -> Table | N
     out = []
     h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
     x = np.zeros(16)
-    for i, (t, c, _, ids) in enumerate(seen):
+    for i, (_, c, _, ids, t) in enumerate(seen):  # the truth at the frame's time, its stamp in the table
         x[0:3] = truth.p[i]
         x[9:13] = rot_to_quat(truth.R[i])
         L = np.linalg.cholesky(model.covariance(c))
@@ -381,14 +383,15 @@ def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st:
             picked.append((k, b, len(seen), R_ct, t_ct, cov))
             if seen_out is not None:
                 ids = sorted(model.layout)
-                seen_out.append((t[k], 0 if camera_index is None else camera_index, b, [ids[j] for j in seen]))
+                seen_out.append((t[k], 0 if camera_index is None else camera_index, b, [ids[j] for j in seen],
+                                 t[k] + st.cam_clock_offset_s))
     if not picked:
         return []
     e = np.array(errs)
     q_meas = rot_to_quat(np.array([p[3] for p in picked]) @ so3_exp(e[:, 3:]))
     iu = np.triu_indices(6)
     tail = [] if camera_index is None else [camera_index]
-    return [np.concatenate([[t[k]], t_ct + e[i, :3], q_meas[i], [n_seen], cov[iu],
+    return [np.concatenate([[t[k] + st.cam_clock_offset_s], t_ct + e[i, :3], q_meas[i], [n_seen], cov[iu],
                             [b] if with_bundle else [], tail])
             for i, (k, b, n_seen, _, t_ct, cov) in enumerate(picked)]
 
