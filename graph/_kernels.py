@@ -112,7 +112,7 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
 
 @njit(cache=True, error_model="numpy")
 def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
-              cal, use_cal, R_dvl, pts, cams, clk, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
+              cal, use_cal, R_dvl, pts, cams, ext_col, cam_jl, clk, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
     """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
 
     ``xk``: keyframe states (K x 16, Algorithm 2 order); ``kf_t``/``kf_i``: their times and the IMU
@@ -129,6 +129,9 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     evaluated at ``t_meas - offset`` (after its keyframe: the caller anchors it so), and the
     offset's column ``15 + 6 + clk[e]`` is ``dh/d offset = -dh/dt``, the prediction's rate from
     the error-state Jacobian and the state's own rates (``v``, ``R (f - b_a) + g``, ``w - b_g``).
+    A camera whose ``ext_col[c] >= 0`` has its extrinsics estimated: ``cams`` holds them at ``cal``
+    (``R_b^cam = Exp(phi) R0``, ``t_b^cam = t0 + dt``, ``C[ext_col[c]:+6] = [phi, dt]``) and its
+    corners get the columns ``dh/dphi = -J S(R_b^cam x_b) Jl(phi)`` (``cam_jl[c]``), ``dh/ddt = J``.
     ``out_A`` has ``15 + len(cal)`` columns (at least 21).
     Returns the number of measurements that could not be evaluated (left with zero rows).
     """
@@ -139,6 +142,8 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     Hc = np.zeros((D_MAX, 15))
     Hn = np.zeros((D_MAX, 15))
     dpc = np.zeros((D_MAX, 3))
+    rot4 = np.zeros((4, 3))
+    SJ = np.zeros((3, 3))
     h3, r3, H3, z3 = np.zeros(3), np.zeros(3), np.zeros((3, 15)), np.zeros(3)
     m = anchor.size
     blks = np.empty((MAX_STEPS if want_jac else 0, 5, 3, 3))
@@ -167,7 +172,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         ok = True
         if typ[e] == AID_CORNERS:
             d = 8
-            ok = corner_rows_into(x, pts[e], cams[flag[e]], hh, H, dpc)
+            ok = corner_rows_into(x, pts[e], cams[flag[e]], hh, H, dpc, rot4)
             for i in range(8):
                 r[i] = zz[i] - hh[i]
         elif typ[e] == AID_POSE:
@@ -279,6 +284,25 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(3):
                     hd += H[i, c] * x[3 + c] + H[i, 3 + c] * acc_n[c] + H[i, 9 + c] * (w[j, c] - x[13 + c])
                 Ht2[i, col] = -hd
+        if typ[e] == AID_CORNERS and ext_col[flag[e]] >= 0:
+            col = 15 + ext_col[flag[e]]
+            Jl = cam_jl[flag[e]]
+            for kc in range(4):
+                S = skew(rot4[kc].copy())
+                for a in range(3):
+                    for b_ in range(3):
+                        acc = 0.0
+                        for q in range(3):
+                            acc += S[a, q] * Jl[q, b_]
+                        SJ[a, b_] = acc
+                for r_ in range(2):
+                    i = 2 * kc + r_
+                    for b_ in range(3):
+                        acc = 0.0
+                        for a in range(3):
+                            acc += dpc[i, a] * SJ[a, b_]
+                        Ht2[i, col + b_] = -acc
+                        Ht2[i, col + 3 + b_] = dpc[i, b_]
         for i in range(d):
             for c in range(NC):
                 s = Ht2[i, c]

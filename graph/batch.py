@@ -143,6 +143,7 @@ def _fill_marginals(marg, prob: Problem, values, cov_X, cov_V, stats) -> None:
         if prob.dvl_cal:
             stats.dvl_calibration = DvlCalibration.from_estimate(cal[0:6], cov[0:6, 0:6])
         stats.clock_offsets = prob.clock_offsets(cal, cov)
+        stats.camera_extrinsics = prob.camera_extrinsics(cal, cov)
 
 
 def _damped(lin, lam: float, K: int, n_cal: int):

@@ -22,7 +22,7 @@ from gtsam.symbol_shorthand import B, V, X
 from vanav.dataset import Dataset
 from vanav.earth import gravity
 from vanav.errors import InputError
-from vanav.geometry import quat_to_rot
+from vanav.geometry import quat_to_rot, so3_exp, so3_left_jacobian
 from vanav.measurements import (Events, collect_measurements, collect_tag_corners, collect_tag_poses, initial_state,
                                 prepare, tag_model)
 from vanav.models.kernels import AID_CORNERS, AID_POSE
@@ -101,6 +101,7 @@ class Problem:
     gap_params: object = None  # the preintegration parameters of an interval that bridges an IMU gap
     dvl_cal: bool = False  # C[0:6] is the DVL calibration, estimated (else held at 0 by its prior)
     clocks: tuple = ()  # the aiding sensors whose clock offsets C[6:] are, in order
+    ext_col: np.ndarray | None = None  # per camera: where its extrinsics [rotation (3), translation (3)] start in C, -1: not estimated
     _bias_steps: tuple | None = field(default=None, repr=False)
 
     @property
@@ -123,6 +124,23 @@ class Problem:
     def on_cal(self, m: "Measurements") -> np.ndarray:
         """Which of ``m`` depend on ``C`` (see :func:`on_cal`)."""
         return on_cal(self, m)
+
+    def camera_extrinsics(self, cal, cov) -> dict:
+        """``{camera name: {...}}`` of the estimated extrinsics in ``C``: the rotation correction
+        ``rotation_deg`` (rotation vector ``phi``, ``R_b^cam = Exp(phi) R_b^cam(suite)``, camera
+        frame) and ``translation_m`` (added to the suite's ``t_b_cam_m``), each with its 1-sigma."""
+        if self.ext_col is None or cal is None:
+            return {}
+        sd = np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        out = {}
+        for c, col in enumerate(self.ext_col.tolist()):
+            if col < 0:
+                continue
+            name = self.ds.suite.cameras[c].name if c < len(self.ds.suite.cameras) else f"camera{c}"
+            out[name] = {"rotation_deg": np.degrees(cal[col:col + 3]).tolist(),
+                         "rotation_sigma_deg": np.degrees(sd[col:col + 3]).tolist(),
+                         "translation_m": cal[col + 3:col + 6].tolist(), "translation_sigma_m": sd[col + 3:col + 6].tolist()}
+        return out
 
     def clock_offsets(self, cal, cov) -> dict:
         """``{sensor: (offset [s], 1-sigma [s])}`` of the estimated clocks in ``C`` (and its covariance)."""
@@ -277,7 +295,7 @@ def _R_dvl(prob) -> np.ndarray:
     return np.ascontiguousarray(dv.R_dvl_to_body if dv is not None else np.eye(3), dtype=float)
 
 
-_NO_PTS, _NO_CAMS = np.zeros((0, 4, 3)), np.zeros((1, 21))
+_NO_PTS, _NO_CAMS, _NO_EXT, _NO_JL = np.zeros((0, 4, 3)), np.zeros((1, 21)), np.full(1, -1, dtype=np.int64), np.eye(3)[None]
 
 
 def on_cal(prob, m: Measurements) -> np.ndarray:
@@ -288,7 +306,31 @@ def on_cal(prob, m: Measurements) -> np.ndarray:
     out = np.isin(m.sensor, DVL_SENSORS) if dvl_cal else np.zeros(len(m), dtype=bool)
     if m.clk is not None:
         out |= m.clk >= 0
+    ext = getattr(prob, "ext_col", None)
+    if ext is not None:
+        out |= (m.typ == AID_CORNERS) & (ext[np.clip(m.flag, 0, ext.size - 1)] >= 0)
     return out
+
+
+def _cameras_at(prob, cal):
+    """``(packed cameras, per-camera C column of its extrinsics, per-camera Jl(phi))`` at the
+    calibration ``cal``: each estimated camera's ``R_b^cam = Exp(phi) R0``, ``t_b^cam = t0 + dt``."""
+    cams = getattr(prob, "cams", None)
+    ext = getattr(prob, "ext_col", None)
+    if cams is None:
+        return _NO_CAMS, _NO_EXT, _NO_JL
+    if ext is None or cal is None:
+        return cams, np.full(cams.shape[0], -1, dtype=np.int64), np.tile(np.eye(3), (cams.shape[0], 1, 1))
+    out = cams.copy()
+    jl = np.tile(np.eye(3), (cams.shape[0], 1, 1))
+    for c, col in enumerate(ext.tolist()):
+        if col < 0:
+            continue
+        phi = np.asarray(cal[col:col + 3], dtype=float)
+        out[c, 9:18] = (so3_exp(phi) @ cams[c, 9:18].reshape(3, 3)).ravel()
+        out[c, 18:21] = cams[c, 18:21] + cal[col + 3:col + 6]
+        jl[c] = so3_left_jacobian(phi)
+    return out, ext, jl
 
 
 def _no_clk(n: int) -> np.ndarray:
@@ -313,7 +355,7 @@ def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want
     kern.linearize(xk, kf_t, kf_i, t, f, w, prob.g, prob.cfg.max_imu_dt_s, anchor, m.t, m.typ, m.z, m.R, m.lever, m.Rd,
                    m.flag, m.huber, np.zeros(max(6, _n_cal(prob))) if cal is None else np.asarray(cal, dtype=float),
                    bool(getattr(prob, "dvl_cal", prob.cal_sigma is not None)), _R_dvl(prob),
-                   _NO_PTS if m.pts is None else m.pts, _NO_CAMS if getattr(prob, "cams", None) is None else prob.cams,
+                   _NO_PTS if m.pts is None else m.pts, *_cameras_at(prob, cal),
                    _no_clk(n) if m.clk is None else m.clk, want_jac, A, b, e2, wt, dim)
     return A, b, e2, wt, dim
 
@@ -464,6 +506,16 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
             order = np.lexsort((np.arange(len(meas)), meas.anchor))  # by keyframe, stable
             meas = meas.subset(order)
             cal_sigma = np.concatenate([cal_sigma if dvl_cal else np.ones(6), np.full(len(clocks), cfg.clock_offset_sigma_s)])
+    ext_col = None
+    if cfg.camera_extrinsics == "estimate" and cams is not None:
+        seen = sorted(set(meas.flag[meas.typ == AID_CORNERS].tolist()))
+        if seen:
+            base = cal_sigma if cal_sigma is not None else np.ones(6)  # the DVL's block held at 0 by its prior
+            ext_col = np.full(cams.shape[0], -1, dtype=np.int64)
+            block = np.array([math.radians(cfg.extrinsics_sigma_deg)] * 3 + [cfg.extrinsics_sigma_m] * 3)
+            for i, c in enumerate(seen):
+                ext_col[c] = base.size + 6 * i
+            cal_sigma = np.concatenate([base, np.tile(block, len(seen))])
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
                    init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, cams, gap_params,
-                   dvl_cal=dvl_cal, clocks=clocks)
+                   dvl_cal=dvl_cal, clocks=clocks, ext_col=ext_col)

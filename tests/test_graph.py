@@ -434,3 +434,36 @@ def test_clock_offsets_are_recovered_and_the_errors_they_caused_disappear():
     assert ignored["nees_mean"] > 50.0
     assert fixed_m["pos_rmse_m"] < 1.1 * ref["pos_rmse_m"] + 5e-4 and fixed_m["nees_mean"] < 1.2 * ref["nees_mean"]
     assert "clock offsets (stamps late by): dvl +5" in batch.stats.summary(batch.t, batch.mode)
+
+
+def test_camera_extrinsics_are_recovered_from_one_tag_aided_mission():
+    """The suite's camera wrong by 1 deg (0.6, -0.5, 0.6 deg about its mount axes) and 5.2 cm:
+    with the corner factors and ``[graph] camera_extrinsics = "estimate"`` the batch recovers the
+    rotation within 0.1 deg and the translation within 1 cm per axis from the 3-minute exp1-s3
+    (measured: 0.02 deg, 5 mm), each inside 3 of its reported sigmas, and the position error
+    comes back from 25 cm to that of the correct suite (16.7 -> 18.2 mm measured)."""
+    from vanav.geometry import so3_log
+    from vanav.models import TagSite
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = vanav.simulate("exp1-s3", seed=0, with_tags=True)
+        cam = ds.suite.camera
+        wrong_cam = dataclasses.replace(cam, rotation_rpy_deg=tuple(np.add(cam.rotation_rpy_deg, (0.6, -0.5, 0.6))),
+                                        t_b_cam_m=tuple(np.add(cam.t_b_cam_m, (0.03, -0.03, 0.03))))
+        wrong = dataclasses.replace(ds, suite=ds.suite.replace(camera=wrong_cam))
+        mekf = run_mekf(ds)
+        right = vanav.evaluate(run_batch(ds, GraphConfig(), init=mekf), ds.truth).metrics
+        as_is = vanav.evaluate(run_batch(wrong, GraphConfig(), init=mekf), ds.truth).metrics
+        tr = run_batch(wrong, GraphConfig(camera_extrinsics="estimate"), init=mekf)
+    R_true = TagSite.from_suite(ds.suite).by_camera[0][0].R_b_cam
+    R_wrong = TagSite.from_suite(wrong.suite).by_camera[0][0].R_b_cam
+    phi = np.degrees(so3_log(R_true @ R_wrong.T))  # R_b^cam = Exp(phi) R_b^cam(suite)
+    e = tr.stats.camera_extrinsics[cam.name]
+    rot_err = np.abs(np.asarray(e["rotation_deg"]) - phi)
+    tr_err = np.abs(np.asarray(e["translation_m"]) - np.subtract(cam.t_b_cam_m, wrong_cam.t_b_cam_m))
+    assert np.all(rot_err < 0.1) and np.all(rot_err < 3 * np.asarray(e["rotation_sigma_deg"]) + 1e-3), (rot_err, e)
+    assert np.all(tr_err < 0.01) and np.all(tr_err < 3 * np.asarray(e["translation_sigma_m"]) + 1e-3), (tr_err, e)
+    m = vanav.evaluate(tr, ds.truth).metrics
+    assert as_is["pos_rmse_m"] > 10 * right["pos_rmse_m"]
+    assert m["pos_rmse_m"] < 1.2 * right["pos_rmse_m"] and m["nees_mean"] < 9.0, (m["pos_rmse_m"], right["pos_rmse_m"])

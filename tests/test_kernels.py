@@ -140,23 +140,24 @@ def _corner_case():
 
 
 def _corners_kernel(x, pts, camp):
-    h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
-    assert k.corner_rows_into(x, pts, camp, h, H, dpc)
-    return np.concatenate([h, H.ravel(), dpc.ravel()])
+    h, H, dpc, rot = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3)), np.zeros((4, 3))
+    assert k.corner_rows_into(x, pts, camp, h, H, dpc, rot)
+    return np.concatenate([h, H.ravel(), dpc.ravel(), rot.ravel()])
 
 
 def _corners_reference(x, pts, camp):
     """The corners through OpenCV's projectPoints, the Jacobian by the chain rule in NumPy."""
     R, R_bc, t_bc = g.quat_to_rot(x[9:13]), camp[9:18].reshape(3, 3), camp[18:21]
-    h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
+    h, H, dpc, rot = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3)), np.zeros((4, 3))
     for i, P in enumerate(pts):
         xb = R.T @ (P - x[0:3])
+        rot[i] = R_bc @ xb
         out = _project_opencv(R_bc @ xb + t_bc)
         J = out[2:].reshape(2, 3)
         h[2 * i:2 * i + 2], dpc[2 * i:2 * i + 2] = out[:2], J
         H[2 * i:2 * i + 2, 0:3] = -J @ R_bc @ R.T
         H[2 * i:2 * i + 2, IDX_TH] = J @ R_bc @ g.skew(xb)
-    return np.concatenate([h, H.ravel(), dpc.ravel()])
+    return np.concatenate([h, H.ravel(), dpc.ravel(), rot.ravel()])
 
 
 def _pose_case():

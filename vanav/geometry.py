@@ -46,6 +46,7 @@ __all__ = [
     "rot_y",
     "rot_z",
     "ssa",
+    "so3_left_jacobian",
 ]
 
 #: NED <-> ENU axes (x east, y north, z up) and FRD <-> FLU body axes (ROS's REP-103/105): each its own inverse
@@ -224,6 +225,17 @@ def so3_exp(theta: np.ndarray) -> np.ndarray:
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vector ``Log(R)``."""
     return quat_log(rot_to_quat(R))
+
+
+def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """The left Jacobian of SO(3), ``Exp(phi + d) = Exp(Jl(phi) d) Exp(phi)`` to first order:
+    ``I + (1 - cos a)/a^2 S + (a - sin a)/a^3 S^2`` (``S = skew(phi)``, ``a = |phi|``)."""
+    phi = np.asarray(phi, dtype=float)
+    a = float(np.linalg.norm(phi))
+    S = skew(phi)
+    if a < 1e-5:
+        return np.eye(3) + 0.5 * S + S @ S / 6.0
+    return np.eye(3) + (1.0 - np.cos(a)) / a**2 * S + (a - np.sin(a)) / a**3 * S @ S
 
 
 def t_quat(w: np.ndarray) -> np.ndarray:

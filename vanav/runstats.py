@@ -237,6 +237,7 @@ class SmootherStats(RunStats):
     robust_downweighted: int = 0
     dvl_calibration: DvlCalibration | None = None
     clock_offsets: dict = field(default_factory=dict)  # sensor -> (offset [s], 1-sigma [s]) when estimated
+    camera_extrinsics: dict = field(default_factory=dict)  # camera -> rotation/translation corrections with 1-sigma
     timings_s: dict[str, float] = field(default_factory=dict)
 
     def _details(self) -> str:
@@ -252,6 +253,11 @@ class SmootherStats(RunStats):
         if self.clock_offsets:
             lines.append("  clock offsets (stamps late by): " + ", ".join(
                 f"{k} {1e3 * v:+.1f} +- {1e3 * sd:.1f} ms" for k, (v, sd) in self.clock_offsets.items()))
+        for name, e in self.camera_extrinsics.items():
+            lines.append(f"  camera {name} extrinsics: rotation " + ", ".join(
+                f"{v:+.3f}" for v in e["rotation_deg"]) + " deg (+- " + ", ".join(f"{v:.3f}" for v in e["rotation_sigma_deg"])
+                + "), translation " + ", ".join(f"{100 * v:+.1f}" for v in e["translation_m"]) + " cm (+- "
+                + ", ".join(f"{100 * v:.1f}" for v in e["translation_sigma_m"]) + ")")
         return lines
 
     def _more_lines(self) -> list[str]:

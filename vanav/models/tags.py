@@ -362,7 +362,8 @@ class TagCornerModel:
         from vanav.models.kernels import corner_rows_into
 
         h, H, d = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
-        ok = corner_rows_into(np.asarray(x, dtype=float), self.points[int(tag_id)], self.cameras[camera], h, H, d)
+        ok = corner_rows_into(np.asarray(x, dtype=float), self.points[int(tag_id)], self.cameras[camera], h, H, d,
+                              np.zeros((4, 3)))
         return h.reshape(4, 2) if ok else None
 
 

@@ -321,14 +321,14 @@ def _corner_table(traj, suite: Suite, seen: list, rngs, cams: bool) -> Table | N
     model = TagCornerModel.from_suite(suite)
     truth = traj.sample(np.array([s[0] for s in seen])) if seen else None
     out = []
-    h, H, dpc = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3))
+    h, H, dpc, rot = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3)), np.zeros((4, 3))
     x = np.zeros(16)
     for i, (_, c, _, ids, t) in enumerate(seen):  # the truth at the frame's time, its stamp in the table
         x[0:3] = truth.p[i]
         x[9:13] = rot_to_quat(truth.R[i])
         L = np.linalg.cholesky(model.covariance(c))
         for tag_id in sorted(ids):
-            if not corner_rows_into(x, model.points[tag_id], model.cameras[c], h, H, dpc):
+            if not corner_rows_into(x, model.points[tag_id], model.cameras[c], h, H, dpc, rot):
                 continue
             z = h + L @ rngs[c].standard_normal(8)
             out.append(np.concatenate([[t, tag_id], z, [c] if cams else []]))

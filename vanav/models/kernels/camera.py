@@ -55,11 +55,12 @@ def project_into(pc, cam, uv, J):
 
 
 @njit(cache=True)
-def corner_rows_into(x, pts, camp, h, H, dpc):
+def corner_rows_into(x, pts, camp, h, H, dpc, rot):
     """Prediction ``h`` (8: ``u0, v0, ..., u3, v3``) of the four corners ``pts`` (4x3, NED) of one
     tag and ``H`` (8x15, error-state columns ``[dp, dv, db_a, dtheta, db_g]``); ``dpc`` (8x3) gets
-    ``d uv / d x_cam`` of each corner (for the camera's own parameters). ``camp``: the packed
-    camera (:data:`CAM_PARAMS`). False when a corner is not in front of the camera."""
+    ``d uv / d x_cam`` of each corner and ``rot`` (4x3) each corner's ``R_b^cam x_b`` (for the
+    camera's own extrinsics). ``camp``: the packed camera (:data:`CAM_PARAMS`). False when a corner
+    is not in front of the camera."""
     R = quat_to_rot(x[9:13])
     Rbc = camp[9:18].reshape(3, 3)
     tbc = camp[18:21]
@@ -77,7 +78,8 @@ def corner_rows_into(x, pts, camp, h, H, dpc):
                 acc += R[j, i] * (pts[k, j] - x[j])
             xb[i] = acc
         for i in range(3):
-            pc[i] = tbc[i] + Rbc[i, 0] * xb[0] + Rbc[i, 1] * xb[1] + Rbc[i, 2] * xb[2]
+            rot[k, i] = Rbc[i, 0] * xb[0] + Rbc[i, 1] * xb[1] + Rbc[i, 2] * xb[2]
+            pc[i] = tbc[i] + rot[k, i]
         if not project_into(pc, camp, uv, J):
             return False
         # G = J R_b^cam (2x3): d uv / d x_b
