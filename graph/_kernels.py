@@ -112,7 +112,8 @@ def propagate(x, t_imu, f, w, i0, t0, t_end, g, max_dt, blks, hs):
 
 @njit(cache=True, error_model="numpy")
 def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn, lever, Rd, flag, huber,
-              cal, use_cal, R_dvl, pts, cams, ext_col, cam_jl, clk, want_jac, out_A, out_b, out_e2, out_wt, out_dim):
+              cal, use_cal, R_dvl, pts, cams, ext_col, cam_jl, clk, lev_col, want_jac, out_A, out_b, out_e2, out_wt,
+              out_dim):
     """Whitened Jacobian ``A`` (d x 15, keyframe tangents) and residual ``b = z - h`` per measurement.
 
     ``xk``: keyframe states (K x 16, Algorithm 2 order); ``kf_t``/``kf_i``: their times and the IMU
@@ -132,6 +133,8 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     A camera whose ``ext_col[c] >= 0`` has its extrinsics estimated: ``cams`` holds them at ``cal``
     (``R_b^cam = Exp(phi) R0``, ``t_b^cam = t0 + dt``, ``C[ext_col[c]:+6] = [phi, dt]``) and its
     corners get the columns ``dh/dphi = -J S(R_b^cam x_b) Jl(phi)`` (``cam_jl[c]``), ``dh/ddt = J``.
+    ``lev_col >= 0``: the DVL's lever arm is the measurement's plus ``C[lev_col:+3]``, whose columns
+    are ``dh/dl = R_d^T S(w - b_g)`` (scaled as the calibration scales the prediction).
     ``out_A`` has ``15 + len(cal)`` columns (at least 21).
     Returns the number of measurements that could not be evaluated (left with zero rows).
     """
@@ -143,6 +146,9 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
     Hn = np.zeros((D_MAX, 15))
     dpc = np.zeros((D_MAX, 3))
     rot4 = np.zeros((4, 3))
+    lv = np.zeros(3)
+    Hl = np.zeros((3, 3))
+    dvec = np.zeros(3)
     SJ = np.zeros((3, 3))
     h3, r3, H3, z3 = np.zeros(3), np.zeros(3), np.zeros((3, 15)), np.zeros(3)
     m = anchor.size
@@ -178,12 +184,15 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
         elif typ[e] == AID_POSE:
             d = pose_rows_into(x, zz, Rd[e], r, H)
         else:
-            d = eval_aid_into(typ[e], x, f[j], w[j], zz, lever[e], Rd[e], flag[e], hh, r, H)
+            is_dvl = typ[e] == AID_DVL or typ[e] == AID_BEAM
+            for i in range(3):
+                lv[i] = lever[e, i] + (cal[lev_col + i] if lev_col >= 0 and is_dvl else 0.0)
+            d = eval_aid_into(typ[e], x, f[j], w[j], zz, lv, Rd[e], flag[e], hh, r, H)
         out_dim[e] = d
         calibrated = use_cal and (typ[e] == AID_DVL or typ[e] == AID_BEAM)
         if calibrated and typ[e] == AID_BEAM:  # the beam of the calibrated velocity, from the DVL's 3-D prediction
-            eval_aid_into(AID_DVL, x, f[j], w[j], z3, lever[e], R_dvl, flag[e], h3, r3, H3)
-            dvec = np.zeros(3)  # R_dvl' d_b, and M H3 by loops (no BLAS on strided views)
+            eval_aid_into(AID_DVL, x, f[j], w[j], z3, lv, R_dvl, flag[e], h3, r3, H3)
+            dvec[:] = 0.0  # R_dvl' d_b, and M H3 by loops (no BLAS on strided views)
             for i in range(3):
                 for c in range(3):
                     dvec[i] += R_dvl[c, i] * Rd[e, c, 0]
@@ -219,6 +228,27 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(3):
                     Hcal[i, 3 + c] = -(1.0 + cal[i]) * SMS[i, c]
             H[:3] = (np.diag(1.0 + cal[0:3]) @ Mcal) @ H[:3]
+        lever_rows = lev_col >= 0 and flag[e] == 1 and (typ[e] == AID_DVL or typ[e] == AID_BEAM)
+        if lever_rows:  # dh/dl = R_d^T S(w - b_g), through the calibration where it applies
+            Sw = skew(w[j] - x[13:16])
+            Rsrc = R_dvl if (calibrated and typ[e] == AID_BEAM) else np.ascontiguousarray(Rd[e])
+            G = np.ascontiguousarray(Rsrc.T) @ Sw
+            if calibrated:
+                G = Mcal @ G
+            for i in range(3):
+                for c in range(3):
+                    Hl[i, c] = 0.0
+            if typ[e] == AID_BEAM and calibrated:
+                for c in range(3):
+                    for i in range(3):
+                        Hl[0, c] += dvec[i] * (1.0 + cal[i]) * G[i, c]
+            elif typ[e] == AID_BEAM:
+                for c in range(3):
+                    Hl[0, c] = G[0, c]
+            else:
+                for i in range(3):
+                    for c in range(3):
+                        Hl[i, c] = (1.0 + cal[i]) * G[i, c] if calibrated else G[i, c]
         if steps < 0 or not ok or d > W or not cholesky_into(Rn[e], 0, d, L):
             bad += 1
             out_A[e] = 0.0
@@ -284,6 +314,10 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                 for c in range(3):
                     hd += H[i, c] * x[3 + c] + H[i, 3 + c] * acc_n[c] + H[i, 9 + c] * (w[j, c] - x[13 + c])
                 Ht2[i, col] = -hd
+        if lever_rows:
+            for i in range(d):
+                for c in range(3):
+                    Ht2[i, 15 + lev_col + c] = Hl[i, c]
         if typ[e] == AID_CORNERS and ext_col[flag[e]] >= 0:
             col = 15 + ext_col[flag[e]]
             Jl = cam_jl[flag[e]]

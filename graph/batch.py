@@ -144,6 +144,7 @@ def _fill_marginals(marg, prob: Problem, values, cov_X, cov_V, stats) -> None:
             stats.dvl_calibration = DvlCalibration.from_estimate(cal[0:6], cov[0:6, 0:6])
         stats.clock_offsets = prob.clock_offsets(cal, cov)
         stats.camera_extrinsics = prob.camera_extrinsics(cal, cov)
+        stats.dvl_lever_arm = prob.dvl_lever_arm(cal, cov)
 
 
 def _damped(lin, lam: float, K: int, n_cal: int):

@@ -23,6 +23,7 @@ _CHOICES = {
     "tag_factor": ("auto", "corners", "bundle-pose", "full-pose"),
     "clock_offsets": ("off", "estimate"),
     "camera_extrinsics": ("off", "estimate"),
+    "dvl_lever_arm": ("off", "estimate"),
 }
 
 
@@ -59,6 +60,8 @@ class GraphConfig:
     camera_extrinsics: str = "off"
     extrinsics_sigma_deg: float = 2.0
     extrinsics_sigma_m: float = 0.1
+    dvl_lever_arm: str = "off"
+    lever_arm_sigma_m: float = 0.1
     integration_sigma: float = 1e-4
     max_imu_dt_s: float = 0.05
     gap_accel_psd: float = 0.2
@@ -70,11 +73,12 @@ class GraphConfig:
                                        "relinearize_every_s": (0.0, 1e5), "covariance_every_s": (0.0, 1e5),
                                        "marginalize_every_s": (0.0, 1e5), "integration_sigma": (0.0, 1.0), "clock_offset_sigma_s": (0.0, 1.0), "extrinsics_sigma_deg": (0.0, 90.0),
                                        "extrinsics_sigma_m": (0.0, 10.0),
+                                       "lever_arm_sigma_m": (0.0, 10.0),
                                        "max_imu_dt_s": (0.0, 10.0), "gap_accel_psd": (0.0, 1e3),
                                        "gap_gyro_psd": (0.0, 10.0)},
                        positive=("lag_s", "tolerance", "relinearize_rad", "relinearize_m_s", "relinearize_every_s",
                                  "covariance_every_s", "integration_sigma", "max_imu_dt_s", "clock_offset_sigma_s",
-                                 "extrinsics_sigma_deg", "extrinsics_sigma_m"))
+                                 "extrinsics_sigma_deg", "extrinsics_sigma_m", "lever_arm_sigma_m"))
         if not (0.1 <= self.keyframe_hz <= 1000.0):
             raise InputError(f"[graph] keyframe_hz: {self.keyframe_hz!r} is not in [0.1, 1000]")
         if not (self.lag_s > 0.0):

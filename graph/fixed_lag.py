@@ -494,6 +494,7 @@ def run_fixed_lag(ds: Dataset, config: GraphConfig | None = None, progress: bool
                 run.cal[0:6], None if run.cal_cov is None else run.cal_cov[0:6, 0:6])
         stats.clock_offsets = prob.clock_offsets(run.cal, run.cal_cov)
         stats.camera_extrinsics = prob.camera_extrinsics(run.cal, run.cal_cov)
+        stats.dvl_lever_arm = prob.dvl_lever_arm(run.cal, run.cal_cov)
     seen = run.dim > 0
     nis = nis_by_sensor(prob, np.where(seen, run.e2, 0.0), run.dim)
     stats.updates = {name: int(v.t.size) for name, v in nis.items()}

@@ -102,6 +102,7 @@ class Problem:
     dvl_cal: bool = False  # C[0:6] is the DVL calibration, estimated (else held at 0 by its prior)
     clocks: tuple = ()  # the aiding sensors whose clock offsets C[6:] are, in order
     ext_col: np.ndarray | None = None  # per camera: where its extrinsics [rotation (3), translation (3)] start in C, -1: not estimated
+    lev_col: int = -1  # where the DVL lever arm's correction (3) starts in C, -1: not estimated
     _bias_steps: tuple | None = field(default=None, repr=False)
 
     @property
@@ -141,6 +142,17 @@ class Problem:
                          "rotation_sigma_deg": np.degrees(sd[col:col + 3]).tolist(),
                          "translation_m": cal[col + 3:col + 6].tolist(), "translation_sigma_m": sd[col + 3:col + 6].tolist()}
         return out
+
+    def dvl_lever_arm(self, cal, cov) -> dict:
+        """The DVL lever arm with the estimated correction (``lever_arm_m``, body frame) and its
+        1-sigma (``sigma_m``); empty when it is not estimated."""
+        if self.lev_col < 0 or cal is None:
+            return {}
+        sd = np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        base = np.asarray(self.ds.suite.dvl.lever_arm_m, dtype=float)
+        c = self.lev_col
+        return {"lever_arm_m": (base + cal[c:c + 3]).tolist(), "correction_m": cal[c:c + 3].tolist(),
+                "sigma_m": sd[c:c + 3].tolist()}
 
     def clock_offsets(self, cal, cov) -> dict:
         """``{sensor: (offset [s], 1-sigma [s])}`` of the estimated clocks in ``C`` (and its covariance)."""
@@ -309,6 +321,8 @@ def on_cal(prob, m: Measurements) -> np.ndarray:
     ext = getattr(prob, "ext_col", None)
     if ext is not None:
         out |= (m.typ == AID_CORNERS) & (ext[np.clip(m.flag, 0, ext.size - 1)] >= 0)
+    if getattr(prob, "lev_col", -1) >= 0:
+        out |= np.isin(m.sensor, DVL_SENSORS)
     return out
 
 
@@ -356,7 +370,7 @@ def _linearize(prob, xk, kf_t, kf_i, t, f, w, anchor, m: Measurements, cal, want
                    m.flag, m.huber, np.zeros(max(6, _n_cal(prob))) if cal is None else np.asarray(cal, dtype=float),
                    bool(getattr(prob, "dvl_cal", prob.cal_sigma is not None)), _R_dvl(prob),
                    _NO_PTS if m.pts is None else m.pts, *_cameras_at(prob, cal),
-                   _no_clk(n) if m.clk is None else m.clk, want_jac, A, b, e2, wt, dim)
+                   _no_clk(n) if m.clk is None else m.clk, int(getattr(prob, "lev_col", -1)), want_jac, A, b, e2, wt, dim)
     return A, b, e2, wt, dim
 
 
@@ -516,6 +530,11 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
             for i, c in enumerate(seen):
                 ext_col[c] = base.size + 6 * i
             cal_sigma = np.concatenate([base, np.tile(block, len(seen))])
+    lev_col = -1
+    if cfg.dvl_lever_arm == "estimate" and np.any(np.isin(meas.sensor, DVL_SENSORS)):
+        base = cal_sigma if cal_sigma is not None else np.ones(6)
+        lev_col = int(base.size)
+        cal_sigma = np.concatenate([base, np.full(3, cfg.lever_arm_sigma_m)])
     return Problem(ds, cfg, t_imu, f_b, w_b, g, imu, params, x0.astype(float),
                    init.sigmas(), kf_i.astype(np.int64), kf_t, meas, counts, source, cal_sigma, cams, gap_params,
-                   dvl_cal=dvl_cal, clocks=clocks, ext_col=ext_col)
+                   dvl_cal=dvl_cal, clocks=clocks, ext_col=ext_col, lev_col=lev_col)

@@ -45,22 +45,33 @@ def _truth_states(ds, traj, t):
 TAG_SENSORS = {"bundle-pose": ("tag_position", "tag_heading"), "corners": ("tag_corners",), "full-pose": ("tag_pose",)}
 
 
-@pytest.fixture(scope="module", params=list(TAG_SENSORS))
+#: everything the calibration vector can hold: the DVL's, both clocks, the camera's T_b^cam, the lever arm
+_ALL_CAL = dict(clock_offsets="estimate", camera_extrinsics="estimate", dvl_lever_arm="estimate")
+
+
+@pytest.fixture(scope="module", params=[*TAG_SENSORS, "corners+calibration"])
 def short_problem(request):
     ds = vanav.simulate("exp2", seed=1).between(50.0, 58.0)
-    prob = build_problem(ds, GraphConfig(tag_factor=request.param))
+    kind = request.param.split("+")[0]
+    cfg = GraphConfig(tag_factor=kind, **(_ALL_CAL if "+" in request.param else {}))
+    prob = build_problem(ds, cfg)
     ds_tr = run_mekf(ds)
     xk = ds_tr.x[np.searchsorted(ds_tr.t, prob.kf_t - 1e-9)].copy()
-    return prob, xk, TAG_SENSORS[request.param]
+    return prob, xk, TAG_SENSORS[kind]
 
 
 def test_factor_jacobians_match_numerical_differentiation(short_problem):
-    """Every factor's Jacobian (the keyframe's tangents and the DVL calibration) against central
-    differences of its own residual, for each tag factor: bundle pose, the corners, the 6-DoF pose."""
+    """Every factor's Jacobian (the keyframe's tangents and the calibration vector) against central
+    differences of its own residual, for each tag factor: bundle pose, the corners, the 6-DoF pose;
+    and the corners with everything estimated (clock offsets, camera extrinsics, lever arm)."""
     prob, xk, tag_sensors = short_problem
     m = prob.meas
     assert prob.cal_sigma is not None and {"dvl", *tag_sensors} == set(m.sensor)
     cal = np.array([0.002, -0.001, 0.003, 0.001, -0.002, 0.0015])
+    if prob.n_cal > 6:  # offsets of 30 / 20 ms, a 1-deg / 3-cm camera, a 4-cm lever-arm error
+        assert prob.n_cal == 6 + 2 + 6 + 3 and prob.clocks == ("dvl", "camera")
+        cal = np.concatenate([cal, [0.03, 0.02], np.radians([0.5, -0.6, 0.5]), [0.03, -0.02, 0.01], [0.04, -0.02, 0.01]])
+    nc = 15 + cal.size
     A, b, e2, wt, dim = prob.linearize(xk, cal=cal)
     assert np.all(dim > 0) and np.all(wt == 1.0)
     np.testing.assert_allclose(e2, np.sum(b**2, axis=1))
@@ -69,11 +80,11 @@ def test_factor_jacobians_match_numerical_differentiation(short_problem):
     for e in range(0, len(m), 7):
         k, d = m.anchor[e], dim[e]
         sub = m.subset([e])
-        N = np.zeros((d, 21))
-        for c in range(21):
+        N = np.zeros((d, nc))
+        for c in range(nc):
             r = []
             for sgn in (1.0, -1.0):
-                dd = np.zeros(21)
+                dd = np.zeros(nc)
                 dd[c] = sgn * 1e-6
                 xp = xk.copy()
                 xp[k] = _retract(xk[k], dd[:15])
@@ -81,7 +92,8 @@ def test_factor_jacobians_match_numerical_differentiation(short_problem):
             N[:, c] = -(r[0] - r[1]) / 2e-6  # b = L^-1 (z - h): A = -db/dx
         scale = max(1.0, np.abs(N).max())
         worst[m.sensor[e]] = max(worst.get(m.sensor[e], 0.0), np.abs(N - A[e, :d]).max() / scale)
-    # exact but for the second-order transition over the <= 0.1 s to the measurement
+    # exact but for the second-order transition over the <= 0.1 s to the measurement (<= 0.35 s
+    # anchored early for a clock offset)
     assert all(worst[s] < 1e-3 for s in tag_sensors) and worst["dvl"] < 5e-3, worst
 
 
@@ -467,3 +479,25 @@ def test_camera_extrinsics_are_recovered_from_one_tag_aided_mission():
     m = vanav.evaluate(tr, ds.truth).metrics
     assert as_is["pos_rmse_m"] > 10 * right["pos_rmse_m"]
     assert m["pos_rmse_m"] < 1.2 * right["pos_rmse_m"] and m["nees_mean"] < 9.0, (m["pos_rmse_m"], right["pos_rmse_m"])
+
+
+def test_the_dvl_lever_arm_is_recovered():
+    """The suite's DVL lever arm wrong by 5 cm on each axis: estimated (``[graph] dvl_lever_arm =
+    "estimate"``) on the 3-minute exp1-s3 the batch puts it within 1 cm of the true (0.8, 0, 0.35) m
+    (measured: 3 mm), inside 3 of its sigmas, and the error and NEES the wrong arm caused go."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = vanav.simulate("exp1-s3", seed=0, with_tags=True)
+        dv = ds.suite.dvl
+        wrong = dataclasses.replace(ds, suite=ds.suite.replace(
+            dvl=dataclasses.replace(dv, lever_arm_m=tuple(np.add(dv.lever_arm_m, (0.05, -0.05, 0.05))))))
+        mekf = run_mekf(ds)
+        right = vanav.evaluate(run_batch(ds, GraphConfig(), init=mekf), ds.truth).metrics
+        as_is = vanav.evaluate(run_batch(wrong, GraphConfig(), init=mekf), ds.truth).metrics
+        tr = run_batch(wrong, GraphConfig(dvl_lever_arm="estimate"), init=mekf)
+    la = tr.stats.dvl_lever_arm
+    err = np.abs(np.subtract(la["lever_arm_m"], dv.lever_arm_m))
+    assert np.all(err < 0.01) and np.all(err < 3 * np.asarray(la["sigma_m"])), la
+    m = vanav.evaluate(tr, ds.truth).metrics
+    assert as_is["nees_mean"] > 2 * right["nees_mean"] and as_is["pos_rmse_m"] > 2 * right["pos_rmse_m"]
+    assert m["pos_rmse_m"] < 1.1 * right["pos_rmse_m"] and m["nees_mean"] < 1.2 * right["nees_mean"]

@@ -238,6 +238,7 @@ class SmootherStats(RunStats):
     dvl_calibration: DvlCalibration | None = None
     clock_offsets: dict = field(default_factory=dict)  # sensor -> (offset [s], 1-sigma [s]) when estimated
     camera_extrinsics: dict = field(default_factory=dict)  # camera -> rotation/translation corrections with 1-sigma
+    dvl_lever_arm: dict = field(default_factory=dict)  # the estimated lever arm, its correction and 1-sigma [m]
     timings_s: dict[str, float] = field(default_factory=dict)
 
     def _details(self) -> str:
@@ -258,6 +259,10 @@ class SmootherStats(RunStats):
                 f"{v:+.3f}" for v in e["rotation_deg"]) + " deg (+- " + ", ".join(f"{v:.3f}" for v in e["rotation_sigma_deg"])
                 + "), translation " + ", ".join(f"{100 * v:+.1f}" for v in e["translation_m"]) + " cm (+- "
                 + ", ".join(f"{100 * v:.1f}" for v in e["translation_sigma_m"]) + ")")
+        if self.dvl_lever_arm:
+            la = self.dvl_lever_arm
+            lines.append("  DVL lever arm: " + ", ".join(f"{100 * v:+.1f}" for v in la["lever_arm_m"]) + " cm (+- "
+                         + ", ".join(f"{100 * v:.1f}" for v in la["sigma_m"]) + ")")
         return lines
 
     def _more_lines(self) -> list[str]:
