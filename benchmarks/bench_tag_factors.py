@@ -88,7 +88,6 @@ def _bands(ds, tr):
 
 
 def accuracy(missions, figure: str | None):
-    import vanav
     from vanav.filters import run_mekf
     from vanav.graph import GraphConfig, run_batch, run_fixed_lag
 
