@@ -17,6 +17,9 @@ ratios against the bundle-pose factor's, and the real-time factor (median of ``-
     python benchmarks/bench_tag_factors.py [--seeds 2] [--repeat 3] [--figure benchmarks/figures/tag-factors.png]
         [--cache DIR]
 
+``--speed-only``: the speed alone, on the simulated mission's own tag streams (seed 0: 1412
+bundle poses, ~3900 tags' corners), without rendering.
+
 ``--cache DIR``: the detected streams of each seed are kept in ``DIR/seed-N`` (a dataset
 directory's ``tag_pose.csv`` and ``tag_detections.csv``) and read from there on the next run.
 """
@@ -169,6 +172,10 @@ def speed(ds, repeat: int):
               f"corners), median of {repeat}")
         print("| factor | batch [s] | ratio | fixed-lag [s] | ratio | fixed-lag x real time |")
         print("|---|---|---|---|---|---|")
+        for k in KINDS:  # warm: every kernel and code path once, on a short piece
+            short = ds.between(60.0, 75.0)
+            run_batch(short, GraphConfig(tag_factor=k), init=run_mekf(short))
+            run_fixed_lag(short, GraphConfig(tag_factor=k))
         base = None
         for k in KINDS:
             tb, tf = [], []
@@ -191,7 +198,17 @@ def main():
     ap.add_argument("--chunks", type=int, default=6, help="rendering chunks per seed (Dask tasks)")
     ap.add_argument("--figure", default=None)
     ap.add_argument("--cache", default=None, help="keep (and reuse) each seed's detected streams here")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the speed, on the simulated mission's own tag streams (no rendering)")
     args = ap.parse_args()
+    if args.speed_only:
+        import vanav
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = vanav.simulate(SCENARIO, seed=0, with_tags=True)
+        speed(ds, args.repeat)
+        return
     from pathlib import Path
 
     import vanav

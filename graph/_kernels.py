@@ -251,6 +251,7 @@ def linearize(xk, kf_t, kf_i, t_imu, f, w, g, max_dt, anchor, t_meas, typ, z, Rn
                         Hl[i, c] = (1.0 + cal[i]) * G[i, c] if calibrated else G[i, c]
         if steps < 0 or not ok or d > W or not cholesky_into(Rn[e], 0, d, L):
             bad += 1
+            out_dim[e] = 0  # not evaluated: no rows
             out_A[e] = 0.0
             out_b[e] = 0.0
             out_e2[e] = 0.0

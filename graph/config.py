@@ -94,8 +94,8 @@ class GraphConfig:
         for k, v in self.huber.items():
             if k not in SENSORS:
                 raise InputError(f"[graph] huber.{k}: not a sensor (one of {', '.join(SENSORS)})")
-            if v is not None and not (float(v) > 0.0):
-                raise InputError(f"[graph] huber.{k}: {v!r} must be > 0")
+            if v is not None and not (float(v) >= 0.0):
+                raise InputError(f"[graph] huber.{k}: {v!r} must be >= 0 (0: none)")
         if int(self.max_iterations) < 1:
             raise InputError("[graph] max_iterations must be >= 1")
 

@@ -312,26 +312,18 @@ class FixedLagRun:
             for k in ks[moved].tolist():
                 x = self._estimate(k, est)
                 redo_remove.extend(self.lin_at[k][0])
-                for f in self._meas_factors(self._iv[k], x):
+                fs = self._meas_factors(self._iv[k], x)
+                for f in fs:
                     redo_add.add(f)
-                redo_k.append((k, x))
+                redo_k.append((k, x, len(fs)))
         if redo_remove:
             self.smoother.update(redo_add, gtsam.Values(), {}, redo_remove)
             new_slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())
             pos = 0
-            for k, x in redo_k:
-                n = self._n_meas_factors(self._iv[k])
+            for k, x, n in redo_k:
                 self.lin_at[k] = (new_slots[pos:pos + n], x)
                 pos += n
             self.stats.relinearized += len(redo_k)
-
-    def _n_meas_factors(self, iv) -> int:
-        if not len(iv.meas):
-            return 0
-        if self.prob.cal_sigma is None:
-            return 1
-        mine = on_cal(self.prob, iv.meas)
-        return int(np.any(mine)) + int(np.any(~mine))
 
     # -- one step -------------------------------------------------------------------------------
     def step(self, iv, last: bool = False) -> np.ndarray:

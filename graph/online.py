@@ -52,7 +52,7 @@ from vanav.graph.config import GraphConfig
 from vanav.graph.fixed_lag import FixedLagRun
 from vanav.graph.gtsam_shims import imu_params
 from vanav.graph.outputs import covariance_to_error_state
-from vanav.graph.problem import Interval, Measurements, _midpoints, check_imu_densities, dvl_calibration_sigma
+from vanav.graph.problem import Interval, Measurements, _midpoints, check_imu_densities, dvl_calibration_sigma, huber_threshold
 
 __all__ = ["KeyframeEstimate", "OnlineFixedLag"]
 
@@ -326,7 +326,7 @@ class OnlineFixedLag:
         ev = Events.pack([aid for _, aid in items])
         n = len(items)
         sensor = np.array(ev.sensor, dtype=object)
-        huber = np.array([float(self.cfg.huber.get(s) or 0.0) for s in ev.sensor])
+        huber = np.array([huber_threshold(self.cfg, s) for s in ev.sensor])
         return Measurements(np.array([t for t, _ in items], dtype=float), np.zeros(n, dtype=np.int64), ev.typ, ev.z,
                             ev.R, ev.lever, ev.Rd, ev.flag, huber, sensor, ev.dim)
 

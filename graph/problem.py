@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import gtsam
@@ -21,7 +22,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from vanav.dataset import Dataset
 from vanav.earth import gravity
-from vanav.errors import InputError
+from vanav.errors import DataWarning, InputError
 from vanav.geometry import quat_to_rot, so3_exp, so3_left_jacobian
 from vanav.measurements import (Events, collect_measurements, collect_tag_corners, collect_tag_poses, initial_state,
                                 prepare, tag_model)
@@ -401,6 +402,18 @@ def _midpoints(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
+#: the Huber thresholds [sigma] that apply unless ``[graph] huber`` sets them (0 there: none): a
+#: tag's corners (8 dof; 4.5 sigma is past the 99.5 % point of their norm) -- a misread corner,
+#: a reflection or a corner off by hundreds of pixels would otherwise pull with full weight
+DEFAULT_HUBER = {"tag_corners": 4.5}
+
+
+def huber_threshold(cfg: GraphConfig, sensor: str) -> float:
+    """The Huber threshold of ``sensor``'s factors (0: Gaussian)."""
+    v = cfg.huber.get(sensor, DEFAULT_HUBER.get(sensor))
+    return float(v or 0.0)
+
+
 def tag_factor_of(ds: Dataset, cfg: GraphConfig) -> str | None:
     """The tag factor the graphs use on ``ds`` (``[graph] tag_factor``; ``"auto"``: the corners
     where the dataset has ``tag_detections``, else the bundle pose), None without tag aiding.
@@ -485,9 +498,21 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     cols = [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None]
     cams = None
     if kind == "corners":
-        corners, counts["tags"] = collect_tag_corners(ds, t_min=kf_t[0], t_max=kf_t[-1])
-        cols = _join(cols, _corner_columns(corners))
-        cams = corners.model.cameras
+        corners, tag_counts = collect_tag_corners(ds, t_min=kf_t[0], t_max=kf_t[-1])
+        if len(corners) == 0 and cfg.tag_factor == "auto" and ds.tag_pose is not None:
+            warnings.warn(f"{ds.name}: none of the {tag_counts.total} tags' corners could be used "
+                          f"({', '.join(f'{k} {v}' for k, v in tag_counts.rejected.items() if v)}): the bundle poses "
+                          "aid instead ([graph] tag_factor = \"auto\")", DataWarning, stacklevel=2)
+            kind = "bundle-pose"
+            items, counts, _ = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient,
+                                                    t_min=kf_t[0], t_max=kf_t[-1])
+            ev = Events.pack([aid for _, aid in items])
+            tm = np.array([t for t, _ in items], dtype=float)
+            cols = [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None]
+        else:
+            counts["tags"] = tag_counts
+            cols = _join(cols, _corner_columns(corners))
+            cams = corners.model.cameras
     elif kind == "full-pose":
         poses, tag_counts = collect_tag_poses(ds, cfg.use_front_end_cov, t_min=kf_t[0], t_max=kf_t[-1])
         if poses is not None:
@@ -496,7 +521,7 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     tm, typ, z, R, lever, Rd, flag, sensor, dim, pts = cols
     # anchor: the keyframe at or before the measurement (the last keyframe only for t == t_K)
     anchor = np.clip(np.searchsorted(kf_t, tm + 1e-12, side="right") - 1, 0, max(kf_t.size - 2, 0))
-    huber = np.array([float(cfg.huber.get(s) or 0.0) for s in sensor])
+    huber = np.array([huber_threshold(cfg, s) for s in sensor])
     meas = Measurements(tm, anchor.astype(np.int64), typ, z, R, lever, Rd, flag, huber, sensor, dim, pts)
     init = ds.suite.initial_state or InitialStateConfig()
     g = float(gravity(ds.suite.site.latitude_rad))

@@ -236,3 +236,16 @@ def test_between_and_without():
     assert tab.between(2.0, 5.0).t.tolist() == [2.0, 3.0, 4.0]
     with pytest.raises(ValueError):
         Table(("x", "t"), np.zeros((1, 2)))
+
+
+def test_corners_of_several_cameras_must_say_which_camera(tmp_path):
+    import dataclasses
+
+    from vanav.streams import Table
+
+    ds = vanav.simulate("harbor-tour", seed=0).between(0.0, 30.0)
+    td = ds.tag_detections
+    keep = [c for c in td.columns if c != "camera"]
+    no_cam = dataclasses.replace(ds, tag_detections=Table(keep, td[keep]))
+    with pytest.raises(vanav.errors.InputError, match=r"tag_detections: no 'camera' column, but the suite has 2 cameras"):
+        vanav.run(no_cam, "batch")

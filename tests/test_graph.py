@@ -501,3 +501,39 @@ def test_the_dvl_lever_arm_is_recovered():
     m = vanav.evaluate(tr, ds.truth).metrics
     assert as_is["nees_mean"] > 2 * right["nees_mean"] and as_is["pos_rmse_m"] > 2 * right["pos_rmse_m"]
     assert m["pos_rmse_m"] < 1.1 * right["pos_rmse_m"] and m["nees_mean"] < 1.2 * right["nees_mean"]
+
+
+def test_bad_corners_are_rejected_or_outweighed_and_counted():
+    """Corners no detector would give are left out and counted (off the image: 3000 px; mirrored:
+    the wrong winding), plausible-looking wrong ones (300 and 50 px off) are outweighed by the
+    default Huber threshold of the corner factors: the error is that of the clean mission."""
+    from vanav.measurements import collect_tag_corners
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = vanav.simulate("exp2", seed=0).between(0.0, 60.0)
+        td = ds.tag_detections
+        d = td.data.copy()
+        d[200, 2::2] += 3000.0
+        d[300, 2::2] += 300.0
+        d[400, 2::2] += 50.0
+        d[500, 2:10] = d[500, [4, 5, 2, 3, 8, 9, 6, 7]]  # corners 0<->1, 2<->3: mirrored
+        bad = dataclasses.replace(ds, tag_detections=Table(td.columns, d))
+        _, counts = collect_tag_corners(bad)
+        assert counts.rejected["off_image"] == 1 and counts.rejected["bad_quad"] == 1
+        clean = vanav.evaluate(vanav.run(ds, "batch"), ds.truth).metrics
+        for backend in ("batch", "fixed-lag"):
+            m = vanav.evaluate(vanav.run(bad, backend), ds.truth).metrics
+            ref = clean if backend == "batch" else vanav.evaluate(vanav.run(ds, backend), ds.truth).metrics
+            assert m["pos_max_m"] < ref["pos_max_m"] + 0.005, (backend, m["pos_max_m"], ref["pos_max_m"])
+
+
+def test_auto_falls_back_to_the_bundle_poses_when_no_corner_can_be_used():
+    ds = vanav.simulate("exp2", seed=0).between(40.0, 60.0)
+    td = ds.tag_detections
+    d = td.data.copy()
+    d[:, 1] += 100  # every tag of no bundle
+    odd = dataclasses.replace(ds, tag_detections=Table(td.columns, d))
+    with pytest.warns(vanav.errors.DataWarning, match="none of the .* tags' corners could be used .*unknown_tag"):
+        prob = build_problem(odd, GraphConfig())
+    assert {"tag_position", "tag_heading"} <= set(prob.meas.sensor)

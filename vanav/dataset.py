@@ -277,9 +277,14 @@ def check_tag_columns(ds: Dataset) -> None:
     not say which each is of: read as all of the first, they would put the vehicle at the wrong
     dock (through the wrong camera)."""
     tp, tags = ds.tag_pose, ds.suite.tags
+    src = ds.source or ds.name
+    td = ds.tag_detections
+    if td is not None and len(ds.suite.cameras) > 1 and "camera" not in td:
+        names = ", ".join(c.name for c in ds.suite.cameras)
+        raise InputError(f"{src}: tag_detections: no 'camera' column, but the suite has {len(ds.suite.cameras)} cameras "
+                         f"({names}): each tag's corners must say which camera saw them (0-based, in [[camera]] order)")
     if tp is None or tags is None:
         return
-    src = ds.source or ds.name
     if len(tags.bundles) > 1 and "bundle" not in tp:
         names = ", ".join(b.name for b in tags.bundles)
         raise InputError(f"{src}: tag_pose: no 'bundle' column, but the suite has {len(tags.bundles)} bundles ({names}): "

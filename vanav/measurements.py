@@ -18,7 +18,7 @@ import numpy as np
 from vanav.dataset import Dataset, check_imu_axes, check_tag_columns
 from vanav.errors import DataWarning, InputError
 from vanav.geometry import euler_to_quat, quat_to_rot, rot_to_euler
-from vanav.models import DvlModel, GnssModel, PositionAid, TagBundleModel, TagCornerModel, TagSite
+from vanav.models import CORNER_REJECT_REASONS, DvlModel, GnssModel, PositionAid, TagBundleModel, TagCornerModel, TagSite
 from vanav.models.tags import bundle_column, camera_column
 from vanav.runstats import StreamCounts
 from vanav.streams import BEAM_COLUMNS, DVL_COV_COLUMNS, STREAMS, TAG_CORNER_COLUMNS, validate_rows
@@ -98,9 +98,9 @@ def complete_suite(ds: Dataset) -> Dataset:
         changes["dvl"] = DvlConfig()
         warnings.warn(f"{ds.name}: dvl data but no [dvl] section; using its defaults (lever arm 0, "
                       f"sigma {DvlConfig().sigma_m_s} m/s)", DataWarning, stacklevel=3)
-    if ds.tag_pose is not None and ds.suite.tags is None:
+    if (ds.tag_pose is not None or ds.tag_detections is not None) and ds.suite.tags is None:
         changes["tags"] = TagsConfig()
-        warnings.warn(f"{ds.name}: tag poses but no [tags] section; using its defaults (psi_off "
+        warnings.warn(f"{ds.name}: tag poses or corners but no [tags] section; using its defaults (psi_off "
                       f"{TagsConfig().psi_off_deg} deg, d_thres {TagsConfig().d_thres_m} m)", DataWarning, stacklevel=3)
     return dataclasses.replace(ds, suite=ds.suite.replace(**changes)) if changes else ds
 
@@ -276,7 +276,8 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     """``(corners, counts)``: the :class:`TagCorners` of ``tag_detections`` with
     ``t_min <= t <= t_max`` (None without the stream or ``[tags]``) and their
     :class:`~vanav.runstats.StreamCounts` (a tag of no bundle of the suite is ``unknown_tag``, a
-    camera the suite lacks ``unknown_camera``). No distance test: a tag's corners carry the
+    camera the suite lacks ``unknown_camera``, corners off the image ``off_image``, four that are no
+    tag's (wrong order, collapsed) ``bad_quad``). No distance test: a tag's corners carry the
     information its geometry gives, and their noise is that of the pixels."""
     td = ds.tag_detections
     if td is None or ds.suite.tags is None or len(td) == 0:
@@ -284,10 +285,12 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     model = TagCornerModel.from_suite(ds.suite)
     cam = td["camera"].astype(np.int64) if "camera" in td else np.zeros(len(td), dtype=np.int64)
     ids = td["id"].astype(np.int64)
-    counts = StreamCounts(len(td), {"unknown_tag": 0, "unknown_camera": 0})
+    counts = StreamCounts(len(td), {r: 0 for r in CORNER_REJECT_REASONS})
     keep = np.zeros(len(td), dtype=bool)
+    uv = td[list(TAG_CORNER_COLUMNS)].reshape(-1, 4, 2)
+    cams = ds.suite.cameras
     for i, (tag_id, c) in enumerate(zip(ids.tolist(), cam.tolist())):
-        why = model.reject_reason(tag_id, c)
+        why = model.reject_reason(tag_id, c) or _quad_problem(uv[i], cams[c].image_size if c < len(cams) else None)
         if why:
             counts.rejected[why] += 1
         else:
@@ -298,6 +301,22 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     R = np.stack([model.covariance(c) for c in range(model.cameras.shape[0])])[cam[idx]]
     pts = np.array([model.points[i] for i in ids[idx].tolist()]).reshape(-1, 4, 3)
     return TagCorners(t[idx].copy(), cam[idx], td[list(TAG_CORNER_COLUMNS)][idx], pts, R, model), counts
+
+
+def _quad_problem(uv: np.ndarray, image_size) -> str | None:
+    """Why four detected corners cannot be a tag's: ``off_image`` (a corner more than 2 px outside
+    the camera's image), ``bad_quad`` (not a convex quadrilateral of a pixel or more wound as a tag
+    seen from its front is: the corners in the wrong order, mirrored, or collapsed)."""
+    if image_size is not None:
+        w, h = image_size
+        if np.any(uv[:, 0] < -2.0) or np.any(uv[:, 0] > w + 2.0) or np.any(uv[:, 1] < -2.0) or np.any(uv[:, 1] > h + 2.0):
+            return "off_image"
+    e = np.roll(uv, -1, axis=0) - uv
+    turn = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    area = 0.5 * float(np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1]))
+    if not (area <= -1.0 and np.all(turn < 0.0)):  # AprilTag's order runs counter-clockwise on screen (y down)
+        return "bad_quad"
+    return None
 
 
 @dataclasses.dataclass

@@ -658,7 +658,8 @@ def _corner_rows(t: np.ndarray, msgs: list, camera: int, faults: list, src: str)
                 continue
             rows.append([tm, float(d.id), *(v for p in d.corners for v in (p.x, p.y)), float(camera)])
     if twice:
-        faults.append(Fault(src, "a tag ID seen twice in one frame (both left out)", tuple(sorted(set(twice))), "message"))
+        faults.append(Fault(src, "a tag ID seen twice in one frame (those detections left out; the others kept)",
+                            tuple(sorted(set(twice))), "message", kept=True))
     return np.array(rows, dtype=float).reshape(-1, 11)
 
 

@@ -302,7 +302,7 @@ def fixed_rows(tp) -> np.ndarray:
 
 
 #: why a detected tag's corners are not used (``tag_detections``)
-CORNER_REJECT_REASONS = ("unknown_tag", "unknown_camera")
+CORNER_REJECT_REASONS = ("unknown_tag", "unknown_camera", "off_image", "bad_quad")
 
 
 @dataclass(frozen=True)

@@ -290,9 +290,9 @@ def simulate_tags(traj, suite: Suite, sc: Scenario, duration: float, rng: np.ran
 
     With ``corner_rngs`` (one generator per camera) ``detections`` receives the
     ``tag_detections`` table: the four corners of every tag each frame saw, the true corners
-    through the camera model with the suite's corner noise (``[camera] pixel_sigma`` per
+    through the camera model with the suite's corner noise (``[camera] corner_sigma_px`` per
     coordinate, ``tag_sigma_px`` common to a tag's corners), drawn from those generators only
-    (the bundle poses stay as without them)."""
+    (the bundle poses stay as without them); a tag partly outside the frame is not among them."""
     site = TagSite.from_suite(suite)
     several, cams = len(site) > 1, len(suite.cameras) > 1
     rows, seen = [], []
@@ -330,6 +330,9 @@ def _corner_table(traj, suite: Suite, seen: list, rngs, cams: bool) -> Table | N
         for tag_id in sorted(ids):
             if not corner_rows_into(x, model.points[tag_id], model.cameras[c], h, H, dpc, rot):
                 continue
+            w_px, h_px = suite.cameras[c].image_size
+            if np.any(h[0::2] < 0.0) or np.any(h[0::2] > w_px - 1) or np.any(h[1::2] < 0.0) or np.any(h[1::2] > h_px - 1):
+                continue  # a tag partly out of the frame is not detected
             z = h + L @ rngs[c].standard_normal(8)
             out.append(np.concatenate([[t, tag_id], z, [c] if cams else []]))
     if not out:
