@@ -319,22 +319,27 @@ def _corner_table(traj, suite: Suite, seen: list, rngs, cams: bool) -> Table | N
     from vanav.models.kernels import corner_rows_into
 
     model = TagCornerModel.from_suite(suite)
-    truth = traj.sample(np.array([s[0] for s in seen])) if seen else None
+    if not seen:
+        return None
+    truth = traj.sample(np.array([s[0] for s in seen]))
+    q = rot_to_quat(truth.R)  # every frame's at once
+    chol = [np.linalg.cholesky(model.covariance(c)) for c in range(model.cameras.shape[0])]
+    size = [(float(c.image_size[0] - 1), float(c.image_size[1] - 1)) for c in suite.cameras]
     out = []
     h, H, dpc, rot = np.zeros(8), np.zeros((8, 15)), np.zeros((8, 3)), np.zeros((4, 3))
     x = np.zeros(16)
     for i, (_, c, _, ids, t) in enumerate(seen):  # the truth at the frame's time, its stamp in the table
         x[0:3] = truth.p[i]
-        x[9:13] = rot_to_quat(truth.R[i])
-        L = np.linalg.cholesky(model.covariance(c))
+        x[9:13] = q[i]
+        w_px, h_px = size[c]
         for tag_id in sorted(ids):
             if not corner_rows_into(x, model.points[tag_id], model.cameras[c], h, H, dpc, rot):
                 continue
-            w_px, h_px = suite.cameras[c].image_size
-            if np.any(h[0::2] < 0.0) or np.any(h[0::2] > w_px - 1) or np.any(h[1::2] < 0.0) or np.any(h[1::2] > h_px - 1):
+            u, v = h[0::2], h[1::2]
+            if u.min() < 0.0 or u.max() > w_px or v.min() < 0.0 or v.max() > h_px:
                 continue  # a tag partly out of the frame is not detected
-            z = h + L @ rngs[c].standard_normal(8)
-            out.append(np.concatenate([[t, tag_id], z, [c] if cams else []]))
+            z = h + chol[c] @ rngs[c].standard_normal(8)
+            out.append((t, tag_id, *z.tolist(), *((c,) if cams else ())))
     if not out:
         return None
     data = np.array(out)
