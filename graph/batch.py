@@ -193,7 +193,8 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     """Smooth a whole mission; returns the trajectory (IMU rate by default) with marginal 1-sigma.
 
     ``init``: the trajectory to start from (the MEKF's, for ``[graph] init = "mekf"``, the default;
-    :func:`vanav.run` runs the MEKF first and passes it).
+    :func:`vanav.run` runs the MEKF first and passes it). From the IMU alone (``init = "imu"``)
+    with corner factors and bundle poses, a batch on the bundle poses gives the guess first.
     """
     wall0 = time.perf_counter()
     prob = build_problem(ds, config)
@@ -201,6 +202,12 @@ def run_batch(ds: Dataset, config: GraphConfig | None = None, init: Trajectory |
     tm = stats.timings_s
     tm["problem"] = time.perf_counter() - wall0
     t0 = time.perf_counter()
+    if init is None and np.any(prob.meas.sensor == "tag_corners") and ds.tag_pose is not None:
+        # the corners are projective: from a guess metres off (the IMU's alone) they can settle
+        # on a wrong minimum. The bundle poses, linear in the position, give the guess first
+        import dataclasses
+
+        init = run_batch(ds, dataclasses.replace(prob.cfg, tag_factor="bundle-pose", output="keyframes"))
     xk = _initial_guess(prob, init)
     tm["initial_guess"] = time.perf_counter() - t0
     t0 = time.perf_counter()

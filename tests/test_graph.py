@@ -53,7 +53,7 @@ _ALL_CAL = dict(clock_offsets="estimate", camera_extrinsics="estimate", dvl_leve
 def short_problem(request):
     ds = vanav.simulate("exp2", seed=1).between(50.0, 58.0)
     kind = request.param.split("+")[0]
-    cfg = GraphConfig(tag_factor=kind, **(_ALL_CAL if "+" in request.param else {}))
+    cfg = GraphConfig(tag_factor=kind, huber={"tag_corners": 0.0}, **(_ALL_CAL if "+" in request.param else {}))
     prob = build_problem(ds, cfg)
     ds_tr = run_mekf(ds)
     xk = ds_tr.x[np.searchsorted(ds_tr.t, prob.kf_t - 1e-9)].copy()
