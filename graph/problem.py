@@ -430,6 +430,16 @@ def tag_factor_of(ds: Dataset, cfg: GraphConfig) -> str | None:
     return kind
 
 
+def _aid_columns(ds: Dataset, cfg: GraphConfig, aids, kf_t) -> tuple[list, dict]:
+    """``(columns, counts)``: the measurement columns (see :func:`_join`) of the shared layer's aids
+    of the streams ``aids`` between the first and last keyframe, and their acceptance counts."""
+    items, counts, _ = collect_measurements(ds, aids, cfg.use_front_end_cov, cfg.heading_gradient,
+                                            t_min=kf_t[0], t_max=kf_t[-1])
+    ev = Events.pack([aid for _, aid in items])
+    tm = np.array([t for t, _ in items], dtype=float)
+    return [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None], counts
+
+
 def _corner_columns(c) -> list:
     """The measurement columns of tag corner factors (see :func:`build_problem`)."""
     n = len(c)
@@ -491,11 +501,7 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     kf_t = t_imu[kf_i]
     kind = tag_factor_of(ds, cfg)
     aids = cfg.aids if kind in ("bundle-pose", None) else tuple(a for a in cfg.aids if a != "tags")
-    items, counts, _ = collect_measurements(ds, aids, cfg.use_front_end_cov, cfg.heading_gradient,
-                                            t_min=kf_t[0], t_max=kf_t[-1])
-    ev = Events.pack([aid for _, aid in items])
-    tm = np.array([t for t, _ in items], dtype=float)
-    cols = [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None]
+    cols, counts = _aid_columns(ds, cfg, aids, kf_t)
     cams = None
     if kind == "corners":
         corners, tag_counts = collect_tag_corners(ds, t_min=kf_t[0], t_max=kf_t[-1])
@@ -504,11 +510,9 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
                           f"({', '.join(f'{k} {v}' for k, v in tag_counts.rejected.items() if v)}): the bundle poses "
                           "aid instead ([graph] tag_factor = \"auto\")", DataWarning, stacklevel=2)
             kind = "bundle-pose"
-            items, counts, _ = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient,
-                                                    t_min=kf_t[0], t_max=kf_t[-1])
-            ev = Events.pack([aid for _, aid in items])
-            tm = np.array([t for t, _ in items], dtype=float)
-            cols = [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None]
+            tag_cols, tag_only = _aid_columns(ds, cfg, ("tags",), kf_t)
+            counts.update(tag_only)
+            cols = _join(cols, tag_cols)
         else:
             counts["tags"] = tag_counts
             cols = _join(cols, _corner_columns(corners))
