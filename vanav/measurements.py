@@ -286,15 +286,22 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     cam = td["camera"].astype(np.int64) if "camera" in td else np.zeros(len(td), dtype=np.int64)
     ids = td["id"].astype(np.int64)
     counts = StreamCounts(len(td), {r: 0 for r in CORNER_REJECT_REASONS})
-    keep = np.zeros(len(td), dtype=bool)
     uv = td[list(TAG_CORNER_COLUMNS)].reshape(-1, 4, 2)
     cams = ds.suite.cameras
-    for i, (tag_id, c) in enumerate(zip(ids.tolist(), cam.tolist())):
-        why = model.reject_reason(tag_id, c) or _quad_problem(uv[i], cams[c].image_size if c < len(cams) else None)
-        if why:
-            counts.rejected[why] += 1
-        else:
-            keep[i] = True
+    n_cam = model.cameras.shape[0]
+    why = np.full(len(td), "", dtype=object)  # the first reason that applies, in this order
+    known_cam = (cam >= 0) & (cam < n_cam)
+    why[~known_cam] = "unknown_camera"
+    open_ = why == ""
+    why[open_ & ~np.isin(ids, np.fromiter(model.points, dtype=np.int64, count=len(model.points)))] = "unknown_tag"
+    size = np.array([cams[c].image_size if cams[c].image_size is not None else (np.inf, np.inf) for c in range(n_cam)],
+                    dtype=float).reshape(-1, 2)
+    wh = size[np.where(known_cam, cam, 0)] if n_cam else np.full((len(td), 2), np.inf)
+    why[(why == "") & _off_image(uv, wh)] = "off_image"
+    why[(why == "") & _bad_quad(uv)] = "bad_quad"
+    for r in CORNER_REJECT_REASONS:
+        counts.rejected[r] += int(np.sum(why == r))
+    keep = why == ""
     t = td.t
     keep &= (t >= t_min - 1e-9) & (t <= t_max + 1e-9)
     idx = np.flatnonzero(keep)
@@ -303,20 +310,25 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     return TagCorners(t[idx].copy(), cam[idx], td[list(TAG_CORNER_COLUMNS)][idx], pts, R, model), counts
 
 
-def _quad_problem(uv: np.ndarray, image_size) -> str | None:
-    """Why four detected corners cannot be a tag's: ``off_image`` (a corner more than 2 px outside
-    the camera's image), ``bad_quad`` (not a convex quadrilateral of a pixel or more wound as a tag
-    seen from its front is: the corners in the wrong order, mirrored, or collapsed)."""
-    if image_size is not None:
-        w, h = image_size
-        if np.any(uv[:, 0] < -2.0) or np.any(uv[:, 0] > w + 2.0) or np.any(uv[:, 1] < -2.0) or np.any(uv[:, 1] > h + 2.0):
-            return "off_image"
-    e = np.roll(uv, -1, axis=0) - uv
-    turn = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
-    area = 0.5 * float(np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1]))
-    if not (area <= -1.0 and np.all(turn < 0.0)):  # AprilTag's order runs counter-clockwise on screen (y down)
-        return "bad_quad"
-    return None
+def _off_image(uv: np.ndarray, wh: np.ndarray) -> np.ndarray:
+    """Per tag (``uv``: n x 4 x 2 corners, ``wh``: n x 2 image sizes): a corner more than 2 px
+    outside its camera's image."""
+    u, v = uv[..., 0], uv[..., 1]
+    w, h = wh[:, :1], wh[:, 1:]
+    return np.any((u < -2.0) | (u > w + 2.0) | (v < -2.0) | (v > h + 2.0), axis=1)
+
+
+def _bad_quad(uv: np.ndarray) -> np.ndarray:
+    """Per tag (``uv``: n x 4 x 2): four corners that are not a convex quadrilateral of a pixel or
+    more wound as a tag seen from its front is (the corners in the wrong order, mirrored, or
+    collapsed). AprilTag's order runs counter-clockwise on screen (y down): negative area, every
+    turn negative."""
+    nxt = np.roll(uv, -1, axis=1)
+    e = nxt - uv
+    e1 = np.roll(e, -1, axis=1)
+    turn = e[..., 0] * e1[..., 1] - e[..., 1] * e1[..., 0]
+    area = 0.5 * np.sum(uv[..., 0] * nxt[..., 1] - nxt[..., 0] * uv[..., 1], axis=1)
+    return ~((area <= -1.0) & np.all(turn < 0.0, axis=1))
 
 
 @dataclasses.dataclass
