@@ -57,9 +57,9 @@ def main():
 
     def replay():
         out_x, out_sig = np.empty((n, 16)), np.empty((n, 9))
-        out_mode, out_ppa = np.empty(n, dtype=np.int64), np.empty((n, 21))
+        out_mode, out_ppa, out_hb = np.empty(n, dtype=np.int64), np.empty((n, 21)), np.empty((n, 8))
         core.replay_core(t, f_b, w_b, x0.copy(), P0.copy(), P0, np.zeros(3), np.zeros(core.N_ST), Q, cfgv, ev_k,
-                         *ev.args(), ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, cfg.max_imu_dt_s,
+                         *ev.args(), ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, out_hb, cfg.max_imu_dt_s,
                          cfg.gap_noise(Q, True))
 
     t_core = median_time(replay, args.repeat)
@@ -70,10 +70,12 @@ def main():
         by_k.setdefault(k, []).append(aid)
     m_steps = min(n, 20000)
 
-    def stream():
+    def stream(steps=m_steps):
         m = Mekf.from_suite(ds.suite, x0, config=cfg)
-        for k in range(m_steps - 1):
+        for k in range(steps - 1):
             m.step(f_b[k], w_b[k], t[k + 1] - t[k], by_k.get(k, ()))
+
+    stream(min(n, 2000))  # the streaming kernels are their own compiled functions: load or compile them first
 
     t_stream = median_time(stream, max(1, args.repeat // 2)) / (m_steps - 1) * n
 
