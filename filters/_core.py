@@ -132,7 +132,7 @@ PATTERN_INS, PATTERN_DR = 0, 1
 _FM = {"contract", "nsz"}
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _rows3(W, xo, oo, row, G, ga, ka, gb, kb, gc, kc):
     """Rows of block ``row`` of ``out = Ad X`` on the flat workspace ``W`` (``X`` at offset ``xo``,
     ``out`` at ``oo``, rows of ``WF_ROW``): ``X_row + G[ga] X_ka + G[gb] X_kb + G[gc] X_kc`` (``k*``:
@@ -151,7 +151,7 @@ def _rows3(W, xo, oo, row, G, ga, ka, gb, kb, gc, kc):
                         + c0 * W[xc + j] + c1 * W[xc + n + j] + c2 * W[xc + 2 * n + j])
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _rows2(W, xo, oo, row, G, ga, ka, gb, kb):
     """:func:`_rows3` with two general blocks."""
     n = WF_ROW
@@ -166,7 +166,7 @@ def _rows2(W, xo, oo, row, G, ga, ka, gb, kb):
                         + b0 * W[xb + j] + b1 * W[xb + n + j] + b2 * W[xb + 2 * n + j])
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+@njit(cache=True, error_model="numpy", fastmath=_FM)
 def _rows_scaled(W, xo, oo, row, c):
     """Rows of block ``row``: ``out = c X_row`` (a diagonal block of ``Ad``, nothing else in its row)."""
     n = WF_ROW
@@ -195,7 +195,7 @@ def _dr_left(G, ca, cg, W, xo, oo):
     _rows_scaled(W, xo, oo, 4, cg)  # bg
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _ad_left(G, ca, cg, W, xo, oo, pattern):
     """``out = Ad X`` for the step's sparsity pattern."""
     if pattern == PATTERN_INS:
@@ -264,7 +264,7 @@ def _repair(P, st, L):
         st[S_N_REPAIRS] += 1.0
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
     """Covariance prediction with ``Ad = I + hA + (hA)^2/2`` (eqs. (38), (40)) and the INS
     propagation (eqs. (29)-(33)), from the prior-state blocks ``blk`` and sample ``fw``.
@@ -293,7 +293,7 @@ def _ins_predict(x, P, blk, fw, h, Qc, q_scale, cfg, ws3, wsf):
     ins_mechanise_into(x, R, fw[0], fw[1], h, cfg[C_G])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _dvl_calibration_noise(P, R, vn0, vn1, vn2, st, h, cfg):
     """The position's share of the DVL's unestimated calibration (``[dvl] scale_sigma`` ``s``,
     ``misalignment_sigma_deg`` ``m``): constant errors of the body velocity, ``db = diag(v_b) ds
@@ -345,7 +345,7 @@ def _dvl_calibration_noise(P, R, vn0, vn1, vn2, st, h, cfg):
         st[S_CAL_M + 3 * i + 2] += h * (R[i, 0] * b1 - R[i, 1] * b0)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def calibration_growth(out, k, c0, R, x, st, cfg):
     """``out[k, c0:c0 + 3]``: the horizontal ``n-n, n-e, e-e`` of ``s^2 (A D' + D A') + m^2 (B M'
     + M B')`` at the state's NED velocity (:func:`_dvl_calibration_noise`): the rate at which the
@@ -390,7 +390,7 @@ def _consider_update(st, base, row_stride, ncols, Kt, H):
         st[base + 2 * row_stride + k] = c2 - d2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _lag_consider(P, st, a, b):
     """The hold's lag as a consider term of the position: ``P += (L + a)(L + a)' - (L + b)(L + b)'``
     with ``L`` the lags no ping made good, less what absolute aids measured of them (``S_LAG_SUM``)."""
@@ -400,7 +400,7 @@ def _lag_consider(P, st, a, b):
             P[i, j] += (Li + a[i]) * (Lj + a[j]) - (Li + b[i]) * (Lj + b[j])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _dr_predict(x, P, blk, fw, vhold, st, h, Qc, q_scale, cfg, ws3, wsf):
     """DVL dead reckoning (Algorithm 2, lines 24-26) and, in vanav's default, its covariance.
 
@@ -665,7 +665,7 @@ def step_core(x, P, P0, vhold, st, t, f, w, h, Qc, cfg,
     predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf):
     """The prediction over ``h`` after :func:`update_core` (from the prior-state blocks it left in
     ``ws3``): INS (eqs. (29)-(33), (38)-(40)) or, in dropout, DVL dead reckoning.
@@ -695,7 +695,7 @@ def predict_core(x, P, vhold, st, h, Qc, cfg, ws3, wsf):
                 x[13 + i] *= dg
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def prior_blocks(x, f, w, ws3):
     """The prior quantities of the step (MSS order): ``R(q)``, ``f_ins``, ``w_ins`` and the blocks
     of the transition, into ``ws3``."""
@@ -708,7 +708,7 @@ def prior_blocks(x, f, w, ws3):
     ins_blocks_into(blk, fw[0], fw[1])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def enter_dropout(st, t, cfg, any_abs, P, x, vhold):
     """Enter dead reckoning when no absolute aid came for too long, a DVL exists and the gyro
     biases are known well enough to hold the attitude by the gyro alone (their largest variance
@@ -733,7 +733,7 @@ def enter_dropout(st, t, cfg, any_abs, P, x, vhold):
     return False
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _refresh_hold(vhold, st, cfg, t, v_new, Rb, x, P, R):
     """A ping's body-origin velocity ``v_new`` (covariance ``Rb``, body frame) becomes the held one.
 
@@ -952,7 +952,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     Records the posterior at each sample time. Returns the number of bridged gaps.
     """
     n = t.size
-    j = 0
+    j = np.int64(0)  # not the literal 0: update_core is then compiled once, for int64, as step_core calls it
     n_ev = ev_k.size
     gaps = 0
     ws15, ws3, wsf = workspace()
@@ -987,7 +987,7 @@ def replay_core(t, f, w, x, P, P0, vhold, st, Qc, cfg, ev_k, ev_typ, ev_z, ev_R,
     return gaps
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def record_heading_bias(out_hb, k, t, x, P, st, cfg, ws3):
     """What the trust time needs beyond the 6x6 (:func:`vanav.integrity.trust_time`): with
     ``u`` the third row of ``R(q)`` (the NED heading error is ``u . dtheta``, the heading-rate
@@ -1010,7 +1010,7 @@ def record_heading_bias(out_hb, k, t, x, P, st, cfg, ws3):
     calibration_growth(out_hb, k, 5, R, x, st, cfg)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def record(out_sig, out_ppa, k, x, P, vhold, mode):
     """1-sigma of position, NED velocity and attitude; the pos+att 6x6 covariance block's upper
     triangle (21, row by row: :class:`vanav.trajectory.CovarianceStack`)."""
