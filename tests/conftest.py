@@ -10,6 +10,18 @@ import pytest
 import vanav
 
 
+def pytest_configure(config):
+    """Compile the numba kernels once, before the xdist workers start (each would otherwise
+    compile the same kernels at its first MEKF or smoother run, and so would every command-line
+    test's subprocess started before a worker finished): ``vanav compile``'s two processes. With
+    the cache in place this only loads it."""
+    if hasattr(config, "workerinput") or config.option.collectonly:
+        return
+    from vanav.warm import compile_kernels
+
+    compile_kernels(jobs=2)
+
+
 @functools.lru_cache(maxsize=None)
 def _sim(name: str, seed: int):
     return vanav.simulate(name, seed=seed)

@@ -137,3 +137,19 @@ def test_a_signal_while_the_command_loads_ends_in_one_line(tmp_path, sig, after_
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and err == "vanav: interrupted\n", err
+
+
+def test_compile_builds_the_kernels_of_the_parts_asked_and_names_a_bad_part(capsys):
+    from vanav.filters import _core as core
+    from vanav.live import mav
+
+    assert main(["compile", "--parts", "streaming,live", "-j", "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [ln.split()[0] for ln in out[:2]] == ["streaming", "live"] and out[2].startswith("compiled 2 part(s)")
+    # compiled (or loaded) for the argument types the backends pass: one signature each
+    assert len(core.step_core.signatures) == 1
+    assert len(mav.odometry_frame.signatures) == 1
+    for bad in (["--parts", "mekf,gpu"], ["--parts", ","], ["-j", "0"]):
+        assert main(["compile", *bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and ("'gpu'" in err[0] or "--parts" in err[0] or "--jobs" in err[0]), err

@@ -519,6 +519,26 @@ def _cmd_demo(args) -> int:
     return EXIT_OK
 
 
+def _warm_parts() -> tuple[str, ...]:
+    from vanav.warm import PARTS
+
+    return PARTS
+
+
+def _cmd_compile(args) -> int:
+    from vanav.warm import compile_kernels
+
+    parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
+    unknown = [p for p in parts if p not in _warm_parts()]
+    if unknown or not parts:
+        raise InputError(f"--parts: unknown part '{unknown[0] if unknown else ''}' (one of {', '.join(_warm_parts())})")
+    if args.jobs < 1:
+        raise InputError(f"--jobs: {args.jobs} is not a number of processes (1 or more)")
+    total = compile_kernels(parts, jobs=args.jobs, on_done=lambda p, s: print(f"{p:<10} {s:6.1f} s", flush=True))
+    print(f"compiled {len(total)} part(s); later runs load them from the cache")
+    return EXIT_OK
+
+
 class _Help(argparse.HelpFormatter):
     """Help that shows every option's default (where it has one that a flag does not say itself)."""
 
@@ -684,6 +704,14 @@ def build_parser() -> argparse.ArgumentParser:
     i = command("info", "validate an input and summarise it: streams, bag topics, the effective suite", suite_opt)
     i.add_argument("input", help="dataset directory or ROS bag")
     i.set_defaults(func=_cmd_info)
+
+    cp = command("compile", "compile the numba kernels into their cache now (once per install), so that the first "
+                 "mission starts at full speed")
+    cp.add_argument("--parts", default=",".join(_warm_parts()),
+                    help="which kernels, comma-separated")
+    cp.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                    help="processes compiling at once")
+    cp.set_defaults(func=_cmd_compile)
 
     st = command("suite", "suite files: import Kalibr calibrations, show the effective suite")
     ssub = st.add_subparsers(dest="suite_command", required=True, metavar="ACTION")

@@ -1,0 +1,141 @@
+"""Compile vanav's numba kernels into their on-disk cache ahead of use (``vanav compile``).
+
+The MEKF, the smoothers' linearisation, the fiducial reader and the live outputs are compiled
+by numba the first time they run and cached beside their sources; from then on a process only
+loads them. On a fresh install that first compilation is long, and it would otherwise fall on
+the first mission (on the vehicle: right after power-on). :func:`compile_kernels` pays it up
+front, each part by running a short simulated mission through
+the code that uses it, so the kernels are compiled for exactly the argument types the backends
+pass. Parts run in separate processes when ``jobs > 1``; :data:`PLAN` keeps the kernels that
+two parts share in one process, so that no kernel is compiled twice at the same time.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+
+__all__ = ["PARTS", "PLAN", "compile_kernels", "compile_part"]
+
+#: what can be compiled, in the order of :data:`PLAN`'s queues
+PARTS = ("mekf", "streaming", "graph", "vision", "live")
+#: the parts as two queues (one process each with two jobs): the MEKF replay and the streaming
+#: step share the update kernel; the smoothers start from the IMU alone (no MEKF run) and the
+#: vision and live kernels are their own
+PLAN = (("mekf", "streaming"), ("graph", "vision", "live"))
+
+
+def _mission():
+    from vanav.sim import simulate
+
+    return simulate("exp2", seed=0).between(40.0, 42.0)  # DVL and tag poses, with their corners
+
+
+def compile_part(part: str) -> float:
+    """Compile (or load) the kernels of ``part`` in this process; returns the seconds it took."""
+    if part not in PARTS:
+        raise ValueError(f"unknown part '{part}' (one of {', '.join(PARTS)})")
+    import numpy as np
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a 2-s mission: its warnings are not the user's
+        if part == "mekf":
+            from vanav.run import run
+
+            run(_mission(), "mekf")
+        elif part == "streaming":
+            from vanav.filters import Mekf, RealtimeMekf
+            from vanav.models import DvlModel, PositionAid
+            from vanav.suite import default_suite
+
+            suite = default_suite()
+            x0 = np.zeros(16)
+            x0[9] = 1.0
+            rt = RealtimeMekf(Mekf.from_suite(suite, x0), stack_gravity=True)
+            f = np.array([0.0, 0.0, -9.81])
+            dvl = DvlModel.from_config(suite.dvl)
+            for k in range(6):
+                rt.add_imu(0.004 * k, f, np.zeros(3))
+                if k == 2:
+                    rt.add_aid(0.009, dvl.aid(np.zeros(3)))
+                if k == 4:
+                    rt.add_aid(0.017, PositionAid(np.zeros(3), 1.0))
+            rt.current()
+        elif part == "graph":
+            from vanav.graph import GraphConfig
+            from vanav.run import run
+
+            ds = _mission()
+            run(ds, "fixed-lag")
+            run(ds, "batch", config=GraphConfig(init="imu"))
+            run(ds, "batch", config=GraphConfig(init="imu", tag_factor="corners"))
+        elif part == "vision":
+            from vanav.sim.render import mission_frames
+            from vanav.suite import default_suite
+            from vanav.vision import detect_tags
+
+            _, frame = next(mission_frames("exp2", default_suite(), 60.0, 60.1))
+            detect_tags(frame)
+        else:  # live
+            from vanav.live.mav import OdometrySender, highres_imu_frame, parse_highres_imu
+            from vanav.live.runtime import odometry_cdr
+
+            x0 = np.zeros(16)
+            x0[9] = 1.0
+            parse_highres_imu(highres_imu_frame(0, 1, 1, 0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
+            odometry_cdr(0, "ned", "base_link_frd", x0, np.eye(15))
+            sender = OdometrySender("udpout:127.0.0.1:9")
+            try:
+                sender.frame(0, x0, np.eye(15), np.zeros(3), 1.0, 0)  # compiled, not sent
+            finally:
+                sender.close()
+    return time.perf_counter() - t0
+
+
+def _queue_in_process(parts: tuple[str, ...]) -> dict[str, float]:
+    """One queue of :data:`PLAN` in a fresh Python process (``python -m vanav.warm PART...``)."""
+    r = subprocess.run([sys.executable, "-m", "vanav.warm", *parts], capture_output=True, text=True)
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no message"])[-1]
+        raise RuntimeError(f"compiling {', '.join(parts)} failed: {last}")
+    out = {}
+    for line in r.stdout.splitlines():
+        name, _, secs = line.partition(" ")
+        if name in parts:
+            out[name] = float(secs)
+    return out
+
+
+def compile_kernels(parts: tuple[str, ...] = PARTS, jobs: int = 1, on_done=None) -> dict[str, float]:
+    """Compile the kernels of ``parts`` (all by default); returns the seconds each took (a load
+    when the cache is already there). ``jobs > 1``: :data:`PLAN`'s queues in
+    separate processes at once; ``on_done(part, seconds)`` is called as each part ends."""
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown:
+        raise ValueError(f"unknown part '{unknown[0]}' (one of {', '.join(PARTS)})")
+    queues = [tuple(p for p in q if p in parts) for q in PLAN]
+    queues = [q for q in queues if q]
+    out: dict[str, float] = {}
+    if jobs <= 1 or len(queues) == 1:
+        for q in queues:
+            for p in q:
+                out[p] = compile_part(p)
+                if on_done is not None:
+                    on_done(p, out[p])
+        return out
+    with ThreadPoolExecutor(max_workers=min(jobs, len(queues))) as pool:
+        for res in pool.map(_queue_in_process, queues):
+            for p, s in res.items():
+                out[p] = s
+                if on_done is not None:
+                    on_done(p, s)
+    return {p: out[p] for p in PARTS if p in out}
+
+
+if __name__ == "__main__":  # one queue, from compile_kernels(jobs > 1)
+    for _p in sys.argv[1:]:
+        print(_p, f"{compile_part(_p):.3f}", flush=True)
