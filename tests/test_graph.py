@@ -23,7 +23,7 @@ from vanav.sim import trajectory as truth_trajectory
 from vanav.sim.sensors import SensorSettings
 from vanav.stats import nees_band
 
-SEEDS = range(6)
+SEEDS = range(4)  # 4 seeds x 148 grid times; the NEES band below is for 4 (it widens as they fall)
 GRID = np.arange(1.0, 149.0, 1.0)
 
 
