@@ -792,6 +792,37 @@ def test_tag_poses_of_a_bundle_the_suite_does_not_have_are_counted_and_not_used(
     np.testing.assert_array_equal(tr.p, ref.p)  # exactly as if those rows were not there
 
 
+@pytest.mark.parametrize("fault,reason", [("id", "unknown_tag"), ("u0", "off_image"), ("mirror", "bad_quad")])
+def test_a_tag_detection_the_corner_factors_cannot_use_is_counted_and_changes_nothing(mission_dir, tmp_path, capsys,
+                                                                                         fault, reason):
+    """One row of ``tag_detections.csv`` with a tag of no bundle, a corner off the image, or its
+    corners mirrored (the order of a tag seen from behind): ``vanav run --backend batch`` says
+    it in the summary, and the trajectory is bit for bit that of the mission without the row."""
+    m = _copy(mission_dir, tmp_path, "m")
+    lines = (m / "tag_detections.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    t = [ln.split(",")[0] for ln in lines[1:]]
+    k = next(i for i in range(len(t) - 1) if t[i] == t[i - 1] and t[i] != t[i + 1]) + 1  # last of a frame's rows
+    row = lines[k].split(",")
+    if fault == "id":
+        row[header.index("id")] = "99"
+    elif fault == "u0":
+        row[header.index("u0")] = "5000.0"
+    else:  # corners 1 and 3 swapped: wound clockwise on screen
+        for a, b in (("u1", "u3"), ("v1", "v3")):
+            i, j = header.index(a), header.index(b)
+            row[i], row[j] = row[j], row[i]
+    (m / "tag_detections.csv").write_text("\n".join(lines[:k] + [",".join(row)] + lines[k + 1:]) + "\n")
+    assert main(["run", str(m), "--backend", "batch", "-o", str(tmp_path / "out")]) == 0
+    assert re.search(rf"rejected: {reason} 1\b", capsys.readouterr().out)
+    ref = _copy(mission_dir, tmp_path, "ref")
+    (ref / "tag_detections.csv").write_text("\n".join(lines[:k] + lines[k + 1:]) + "\n")
+    assert main(["run", str(ref), "--backend", "batch", "-o", str(tmp_path / "out_ref")]) == 0
+    a, b = vanav.load_trajectory(tmp_path / "out"), vanav.load_trajectory(tmp_path / "out_ref")
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.sigma, b.sigma)
+
+
 def test_a_dataset_whose_arrays_hold_a_nan_is_run_with_the_rows_skipped_and_counted():
     ds = vanav.simulate("exp2", seed=1).between(40.0, 50.0)
     imu = ds.imu.data.copy()
