@@ -109,9 +109,11 @@ def test_a_backend_never_imports_the_other(backend, other):
 
 def test_the_shared_layer_imports_no_backend_except_where_it_composes_them():
     # vanav.run composes the backends (MEKF first, then the batch from it), vanav.live runs them on
-    # the vehicle; nothing else of the shared layer may depend on either
+    # the vehicle, vanav.warm runs each once to compile it; nothing else of the shared layer may
+    # depend on either
     bad = sorted(f"{n} imports {m}" for n, ms in GRAPH.items()
-                 if not n.startswith(("vanav.filters", "vanav.graph", "vanav.live")) and n != "vanav.run" for m in ms
+                 if not n.startswith(("vanav.filters", "vanav.graph", "vanav.live")) and n not in ("vanav.run", "vanav.warm")
+                 for m in ms
                  if m.startswith(("vanav.filters", "vanav.graph")))
     assert not bad, bad
 
