@@ -295,7 +295,7 @@ def linearize_interval(prob, iv: Interval, x: np.ndarray, cal=None, want_jac: bo
 DVL_SENSORS = ("dvl", "dvl_beam")
 
 #: the clock each sensor's measurements are stamped by (``[graph] clock_offsets``): the DVL's,
-#: and the cameras' (one offset for every camera)
+#: and the camera's ("camera"; with several cameras seen, one each: "camera:<name>")
 _CLOCK_OF = {"dvl": "dvl", "dvl_beam": "dvl", "tag_position": "camera", "tag_heading": "camera",
              "tag_corners": "camera", "tag_pose": "camera"}
 
@@ -437,25 +437,28 @@ def _aid_columns(ds: Dataset, cfg: GraphConfig, aids, kf_t) -> tuple[list, dict]
                                             t_min=kf_t[0], t_max=kf_t[-1])
     ev = Events.pack([aid for _, aid in items])
     tm = np.array([t for t, _ in items], dtype=float)
-    return [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None], counts
+    cam = np.array([-1 if aid.camera is None else aid.camera for _, aid in items], dtype=np.int64)
+    return [tm, ev.typ, ev.z, ev.R, ev.lever, ev.Rd, ev.flag, np.array(ev.sensor, dtype=object), ev.dim, None, cam], counts
 
 
 def _corner_columns(c) -> list:
     """The measurement columns of tag corner factors (see :func:`build_problem`)."""
     n = len(c)
     return [c.t, np.full(n, AID_CORNERS, dtype=np.int64), c.z, c.R, np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)),
-            c.camera.astype(np.int64), np.full(n, "tag_corners", dtype=object), np.full(n, 8, dtype=np.int64), c.points]
+            c.camera.astype(np.int64), np.full(n, "tag_corners", dtype=object), np.full(n, 8, dtype=np.int64), c.points,
+            c.camera.astype(np.int64)]
 
 
 def _pose_columns(p) -> list:
     """The measurement columns of 6-DoF tag pose factors."""
     n = len(p)
     return [p.t, np.full(n, AID_POSE, dtype=np.int64), p.p, p.cov, np.zeros((n, 3)), p.R_bn, np.zeros(n, dtype=np.int64),
-            np.full(n, "tag_pose", dtype=object), np.full(n, 6, dtype=np.int64), None]
+            np.full(n, "tag_pose", dtype=object), np.full(n, 6, dtype=np.int64), None,
+            np.zeros(n, dtype=np.int64) if p.camera is None else np.asarray(p.camera, dtype=np.int64)]
 
 
 def _join(a: list, b: list) -> list:
-    """Two sets of measurement columns ``[t, typ, z, R, lever, Rd, flag, sensor, dim, pts]`` as
+    """Two sets of measurement columns ``[t, typ, z, R, lever, Rd, flag, sensor, dim, pts, camera]`` as
     one, in time order (stable: at one instant ``a``'s first), ``z`` and ``R`` widened to the
     widest (unit variance beyond a measurement's dimension)."""
     W = max(a[3].shape[1], b[3].shape[1])
@@ -522,7 +525,7 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
         if poses is not None:
             counts["tags"] = tag_counts
             cols = _join(cols, _pose_columns(poses))
-    tm, typ, z, R, lever, Rd, flag, sensor, dim, pts = cols
+    tm, typ, z, R, lever, Rd, flag, sensor, dim, pts, cam = cols
     # anchor: the keyframe at or before the measurement (the last keyframe only for t == t_K)
     anchor = np.clip(np.searchsorted(kf_t, tm + 1e-12, side="right") - 1, 0, max(kf_t.size - 2, 0))
     huber = np.array([huber_threshold(cfg, s) for s in sensor])
@@ -539,7 +542,15 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     clocks: tuple = ()
     if cfg.clock_offsets == "estimate":
         kind_of = np.array([_CLOCK_OF.get(x, "") for x in sensor], dtype=object)
-        clocks = tuple(c for c in ("dvl", "camera") if np.any(kind_of == c))
+        seen = sorted(set(cam[kind_of == "camera"].tolist()))
+        order = ["dvl", "camera"]
+        if len(seen) > 1:  # several cameras: a clock each, "camera:<name>", in the suite's order
+            names = [c.name for c in ds.suite.cameras]
+            order = ["dvl"]
+            for c in seen:
+                order.append(f"camera:{names[c] if 0 <= c < len(names) else c}")
+                kind_of[(kind_of == "camera") & (cam == c)] = order[-1]
+        clocks = tuple(c for c in order if np.any(kind_of == c))
         if clocks:
             meas.clk = np.array([clocks.index(k) if k in clocks else -1 for k in kind_of], dtype=np.int64)
             # anchored at the keyframe before the earliest instant the offset's prior allows

@@ -96,6 +96,30 @@ def test_clock_offsets_are_recovered_and_the_errors_they_caused_disappear():
     assert "clock offsets (stamps late by): dvl +5" in batch.stats.summary(batch.t, batch.mode)
 
 
+@pytest.mark.slow
+def test_each_of_two_cameras_has_its_own_clock_offset():
+    """harbor-tour leaving dock B (500-600 s): the bow camera's stamps 30 ms late, the stern
+    camera's 10 ms, the DVL's 50 ms. One offset for both cameras would settle between the two;
+    each camera's own (``camera:<name>``) is recovered within 3 ms, inside 3 of its sigmas, by the
+    batch on the corners and on the bundle poses and by the fixed-lag smoother."""
+    truth = {"camera:camera": 0.030, "camera:stern": 0.010, "dvl": 0.050}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = vanav.simulate("harbor-tour", seed=0, settings=SensorSettings(cam_clock_offset_s=(0.030, 0.010),
+                                                                           dvl_clock_offset_s=0.050)).between(500.0, 600.0)
+        assert set(np.unique(ds.tag_pose["camera"])) == {0, 1}
+        runs = [vanav.run(ds, "batch", config=GraphConfig(clock_offsets="estimate", tag_factor=kind))
+                for kind in ("corners", "bundle-pose")]
+        runs.append(run_fixed_lag(ds, GraphConfig(clock_offsets="estimate")))
+    for tr in runs:
+        got = tr.stats.clock_offsets
+        assert list(got) == ["dvl", "camera:camera", "camera:stern"], got
+        for name, value in truth.items():
+            est, sigma = got[name]
+            assert abs(est - value) < 0.003 and abs(est - value) < 3.0 * sigma, (name, got)
+    assert runs[0].stats.clock_offsets["camera:stern"][1] < 0.001  # the corners pin each camera's to under a ms
+
+
 def test_camera_extrinsics_are_recovered_from_one_tag_aided_mission():
     """The suite's camera wrong by 1 deg (0.6, -0.5, 0.6 deg about its mount axes) and 5.2 cm:
     with the corner factors and ``[graph] camera_extrinsics = "estimate"`` the batch recovers the

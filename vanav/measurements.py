@@ -234,6 +234,7 @@ def collect_measurements(ds: Dataset, aids=("dvl", "tags"), use_front_end_cov: b
             pairs = tags.bundle(b, c).aids_many(R_ct, rows[:, 1:4], cov, use_front_end_cov=use_front_end_cov and has_cov,
                                       gradient=heading_gradient)
             for tm, pair in zip(rows[:, 0].tolist(), pairs):
+                pair[0].camera = pair[1].camera = int(c)
                 items.append((tm, pair[0]))
                 items.append((tm, pair[1]))
         stats["tags"] = counts
@@ -341,6 +342,7 @@ class TagPoses6:
     p: np.ndarray
     R_bn: np.ndarray
     cov: np.ndarray
+    camera: np.ndarray | None = None  # the camera number of each (None: the first camera's)
 
     def __len__(self) -> int:
         return self.t.size
@@ -380,7 +382,7 @@ def collect_tag_poses(ds: Dataset, use_front_end_cov: bool = True, t_min: float 
             cov[m] = model.body_pose_covariance(R_ct[m], C)
         else:
             cov[m] = np.diag([model.sigma_pos_m**2] * 3 + [model.sigma_yaw_rad**2] * 3)
-    return TagPoses6(tp.t[use].copy(), p, R_bn, cov), counts
+    return TagPoses6(tp.t[use].copy(), p, R_bn, cov, key[use, 1].astype(np.int64)), counts
 
 
 class Events:

@@ -66,6 +66,7 @@ class Aid:
     dim: int = 0
     typ: int = -1
     absolute: bool = False  # fixes position (ends a DVL dead-reckoning dropout)
+    camera: int | None = None  # a camera's aid: the suite's camera number (its clock, in the smoothers)
 
     def __init__(self, z, var, lever_arm=(0.0, 0.0, 0.0), R_d=None, flag: int = 0):
         self.z = np.asarray(z, dtype=float).reshape(self.dim)

@@ -50,7 +50,7 @@ class SensorSettings:
     dvl_invalid_noise_m_s: float = 0.5  # what an unlocked A50 reports: garbage about the truth
     dvl_max_pitch_rad: float = math.radians(20.0)
     dvl_clock_offset_s: float = 0.0  # the DVL's stamps late against the IMU clock by this (a constant)
-    cam_clock_offset_s: float = 0.0  # the camera's, likewise
+    cam_clock_offset_s: float | tuple = 0.0  # the camera's, likewise (a tuple: each camera's, in the suite's order)
     cam_jitter_s: float = 2e-3
     cam_frame_drop: float = 0.05
     tag_miss: float = 0.03  # per-tag miss probability inside range (gives single-tag frames)
@@ -65,6 +65,14 @@ class SensorSettings:
     rtk_sigma_att_rad: tuple = (math.radians(0.05), math.radians(0.05), math.radians(0.2))
     gnss_rate_hz: float = 1.0
     gnss_sigma_m: float = 1.5
+
+    def camera_clock_offset(self, camera: int) -> float:
+        """How late camera number ``camera``'s stamps are (``cam_clock_offset_s``: one for every
+        camera, or a tuple of each camera's; a camera beyond the tuple: 0)."""
+        off = self.cam_clock_offset_s
+        if isinstance(off, (tuple, list)):
+            return float(off[camera]) if camera < len(off) else 0.0
+        return float(off)
 
 
 def _dock_x(p: np.ndarray) -> np.ndarray:
@@ -355,6 +363,7 @@ def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st:
 
     The geometry (which tags each frame could see, at what distance) is computed for every frame
     at once; the random draws then follow frame by frame, bundle by bundle, tag by tag."""
+    late = st.camera_clock_offset(0 if camera_index is None else camera_index)
     n = int(math.floor(duration * cam.rate_hz))
     t = (np.arange(n) + 0.5) / cam.rate_hz + rng.normal(0.0, st.cam_jitter_s, n)
     t = t[(t > 0) & (t < duration)]
@@ -392,14 +401,14 @@ def _camera_tag_rows(traj, bundles, cam, sc: Scenario, duration: float, rng, st:
             if seen_out is not None:
                 ids = sorted(model.layout)
                 seen_out.append((t[k], 0 if camera_index is None else camera_index, b, [ids[j] for j in seen],
-                                 t[k] + st.cam_clock_offset_s))
+                                 t[k] + late))
     if not picked:
         return []
     e = np.array(errs)
     q_meas = rot_to_quat(np.array([p[3] for p in picked]) @ so3_exp(e[:, 3:]))
     iu = np.triu_indices(6)
     tail = [] if camera_index is None else [camera_index]
-    return [np.concatenate([[t[k] + st.cam_clock_offset_s], t_ct + e[i, :3], q_meas[i], [n_seen], cov[iu],
+    return [np.concatenate([[t[k] + late], t_ct + e[i, :3], q_meas[i], [n_seen], cov[iu],
                             [b] if with_bundle else [], tail])
             for i, (k, b, n_seen, _, t_ct, cov) in enumerate(picked)]
 
