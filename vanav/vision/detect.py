@@ -18,8 +18,8 @@ cells), against a threshold half-way between the black border and the bright cel
 counts only if at most two of its 28 border cells read white and its 36 bits lie within 2 bits of
 a 36h11 code (the C library's default; 3 gave a wrong ID on the real images).
 
-Measured on the real images of ``shared/data/apriltag-duckietown`` against the AprilTag 3 C
-library (tests, benchmark): OpenCV's own corner refinements agree to 0.8-1 px (subpix, contour) or
+Measured on real photographs of 36h11 tags (the duckietown AprilTag test images) against the
+AprilTag 3 C library (tests, benchmark): OpenCV's own corner refinements agree to 0.8-1 px (subpix, contour) or
 miss tags (its AprilTag refinement); the edge fit agrees to about 0.2 px.
 
 Corner order and pixel convention (``Detection.corners``, 4 x 2): AprilTag's order -- as seen on
