@@ -145,11 +145,22 @@ def test_compile_builds_the_kernels_of_the_parts_asked_and_names_a_bad_part(caps
 
     assert main(["compile", "--parts", "streaming,live", "-j", "1"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert [ln.split()[0] for ln in out[:2]] == ["streaming", "live"] and out[2].startswith("compiled 2 part(s)")
+    assert [ln.split()[0] for ln in out[:2]] == ["streaming", "live"] and out[2].startswith("2 part(s) ready")
     # compiled (or loaded) for the argument types the backends pass: one signature each
     assert len(core.step_core.signatures) == 1
     assert len(mav.odometry_frame.signatures) == 1
-    for bad in (["--parts", "mekf,gpu"], ["--parts", ","], ["-j", "0"]):
+    from vanav.warm import is_compiled
+
+    assert is_compiled()  # the demo's "compiling first" notice stays off
+    cache_file = core.replay_core._cache._cache_file
+    real = cache_file._index_path
+    try:
+        cache_file._index_path = real + ".absent"
+        assert not is_compiled()  # a fresh install: the demo says why its first step is long
+    finally:
+        cache_file._index_path = real
+    for bad in (["--parts", "mekf,gpu"], ["--parts", ","], ["-j", "0"], ["-j", "x"], ["--bogus"]):
         assert main(["compile", *bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and ("'gpu'" in err[0] or "--parts" in err[0] or "--jobs" in err[0]), err
+        assert len(err) == 1 and err[0].startswith("vanav: error: "), err
+        assert any(k in err[0] for k in ("'gpu'", "--parts", "--jobs", "-j/--jobs", "--bogus")), err

@@ -486,6 +486,11 @@ def _cmd_demo(args) -> int:
     tables = []
     with tqdm(total=1 + 2 * len(scenarios), desc="demo", unit="step", disable=not _progress(args)) as bar:
         # compile (or load from the cache) the compiled cores first, so the speed columns are the backends'
+        from vanav.warm import is_compiled
+
+        if not is_compiled():
+            print("vanav: compiling the numba kernels first (once per install, about a minute and a half; "
+                  "'vanav compile' does it ahead)", file=sys.stderr, flush=True)
         warm = simulate("exp2", seed=args.seed).between(40.0, 42.0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DataWarning)
@@ -535,8 +540,16 @@ def _cmd_compile(args) -> int:
     if args.jobs < 1:
         raise InputError(f"--jobs: {args.jobs} is not a number of processes (1 or more)")
     total = compile_kernels(parts, jobs=args.jobs, on_done=lambda p, s: print(f"{p:<10} {s:6.1f} s", flush=True))
-    print(f"compiled {len(total)} part(s); later runs load them from the cache")
+    print(f"{len(total)} part(s) ready in numba's cache (compiled where they were not; later runs only load them)")
     return EXIT_OK
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with vanav's rule for bad input: one line naming it and exit status 2 (argparse
+    itself prints its usage block first and a line of its own)."""
+
+    def error(self, message):
+        raise InputError(f"{message} (see {self.prog} --help)")
 
 
 class _Help(argparse.HelpFormatter):
@@ -569,7 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
                            help="suite.toml to use instead of the input's own (default: suite.toml in a dataset, "
                                 "INPUT.suite.toml beside a bag, else the paper's suite with a warning)")
 
-    p = argparse.ArgumentParser(prog="vanav", description="Visual-acoustic navigation for small USVs in harbors: an "
+    p = _Parser(prog="vanav", description="Visual-acoustic navigation for small USVs in harbors: an "
                                 "INS aided by a DVL and AprilTag bundle poses (MEKF in real time, GTSAM smoothers)",
                                 formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"vanav {_version()}")

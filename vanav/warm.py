@@ -18,7 +18,7 @@ import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["PARTS", "PLAN", "compile_kernels", "compile_part"]
+__all__ = ["PARTS", "PLAN", "compile_kernels", "compile_part", "is_compiled"]
 
 #: what can be compiled, in the order of :data:`PLAN`'s queues
 PARTS = ("mekf", "streaming", "graph", "vision", "live")
@@ -26,6 +26,20 @@ PARTS = ("mekf", "streaming", "graph", "vision", "live")
 #: step share the update kernel; the smoothers start from the IMU alone (no MEKF run) and the
 #: vision and live kernels are their own
 PLAN = (("mekf", "streaming"), ("graph", "vision", "live"))
+
+
+def is_compiled() -> bool:
+    """Whether the MEKF's replay kernel, the longest to compile, is in numba's cache already (a
+    cheap look at its index file; True when that cannot be told, so that nobody is warned
+    wrongly)."""
+    try:
+        from pathlib import Path
+
+        from vanav.filters import _core
+
+        return Path(_core.replay_core._cache._cache_file._index_path).is_file()
+    except Exception:  # numba's cache layout is its own: unknown is "compiled"
+        return True
 
 
 def _mission():
