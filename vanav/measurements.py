@@ -287,19 +287,8 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     cam = td["camera"].astype(np.int64) if "camera" in td else np.zeros(len(td), dtype=np.int64)
     ids = td["id"].astype(np.int64)
     counts = StreamCounts(len(td), {r: 0 for r in CORNER_REJECT_REASONS})
-    uv = td[list(TAG_CORNER_COLUMNS)].reshape(-1, 4, 2)
-    cams = ds.suite.cameras
-    n_cam = model.cameras.shape[0]
-    why = np.full(len(td), "", dtype=object)  # the first reason that applies, in this order
-    known_cam = (cam >= 0) & (cam < n_cam)
-    why[~known_cam] = "unknown_camera"
-    open_ = why == ""
-    why[open_ & ~np.isin(ids, np.fromiter(model.points, dtype=np.int64, count=len(model.points)))] = "unknown_tag"
-    size = np.array([cams[c].image_size if cams[c].image_size is not None else (np.inf, np.inf) for c in range(n_cam)],
-                    dtype=float).reshape(-1, 2)
-    wh = size[np.where(known_cam, cam, 0)] if n_cam else np.full((len(td), 2), np.inf)
-    why[(why == "") & _off_image(uv, wh)] = "off_image"
-    why[(why == "") & _bad_quad(uv)] = "bad_quad"
+    uv8 = td[list(TAG_CORNER_COLUMNS)]
+    why = model.reject_reasons(ids, cam, uv8.reshape(-1, 4, 2))
     for r in CORNER_REJECT_REASONS:
         counts.rejected[r] += int(np.sum(why == r))
     keep = why == ""
@@ -308,28 +297,7 @@ def collect_tag_corners(ds: Dataset, t_min: float = -math.inf, t_max: float = ma
     idx = np.flatnonzero(keep)
     R = np.stack([model.covariance(c) for c in range(model.cameras.shape[0])])[cam[idx]]
     pts = np.array([model.points[i] for i in ids[idx].tolist()]).reshape(-1, 4, 3)
-    return TagCorners(t[idx].copy(), cam[idx], td[list(TAG_CORNER_COLUMNS)][idx], pts, R, model), counts
-
-
-def _off_image(uv: np.ndarray, wh: np.ndarray) -> np.ndarray:
-    """Per tag (``uv``: n x 4 x 2 corners, ``wh``: n x 2 image sizes): a corner more than 2 px
-    outside its camera's image."""
-    u, v = uv[..., 0], uv[..., 1]
-    w, h = wh[:, :1], wh[:, 1:]
-    return np.any((u < -2.0) | (u > w + 2.0) | (v < -2.0) | (v > h + 2.0), axis=1)
-
-
-def _bad_quad(uv: np.ndarray) -> np.ndarray:
-    """Per tag (``uv``: n x 4 x 2): four corners that are not a convex quadrilateral of a pixel or
-    more wound as a tag seen from its front is (the corners in the wrong order, mirrored, or
-    collapsed). AprilTag's order runs counter-clockwise on screen (y down): negative area, every
-    turn negative."""
-    nxt = np.roll(uv, -1, axis=1)
-    e = nxt - uv
-    e1 = np.roll(e, -1, axis=1)
-    turn = e[..., 0] * e1[..., 1] - e[..., 1] * e1[..., 0]
-    area = 0.5 * np.sum(uv[..., 0] * nxt[..., 1] - nxt[..., 0] * uv[..., 1], axis=1)
-    return ~((area <= -1.0) & np.all(turn < 0.0, axis=1))
+    return TagCorners(t[idx].copy(), cam[idx], uv8[idx], pts, R, model), counts
 
 
 @dataclasses.dataclass

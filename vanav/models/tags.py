@@ -305,6 +305,27 @@ def fixed_rows(tp) -> np.ndarray:
 CORNER_REJECT_REASONS = ("unknown_tag", "unknown_camera", "off_image", "bad_quad")
 
 
+def off_image(uv: np.ndarray, wh: np.ndarray) -> np.ndarray:
+    """Per tag (``uv``: n x 4 x 2 corners, ``wh``: n x 2 image sizes): a corner more than 2 px
+    outside its camera's image."""
+    u, v = uv[..., 0], uv[..., 1]
+    w, h = wh[:, :1], wh[:, 1:]
+    return np.any((u < -2.0) | (u > w + 2.0) | (v < -2.0) | (v > h + 2.0), axis=1)
+
+
+def bad_quad(uv: np.ndarray) -> np.ndarray:
+    """Per tag (``uv``: n x 4 x 2): four corners that are not a convex quadrilateral of a pixel or
+    more wound as a tag seen from its front is (the corners in the wrong order, mirrored, or
+    collapsed). AprilTag's order runs counter-clockwise on screen (y down): negative area, every
+    turn negative."""
+    nxt = np.roll(uv, -1, axis=1)
+    e = nxt - uv
+    e1 = np.roll(e, -1, axis=1)
+    turn = e[..., 0] * e1[..., 1] - e[..., 1] * e1[..., 0]
+    area = 0.5 * np.sum(uv[..., 0] * nxt[..., 1] - nxt[..., 0] * uv[..., 1], axis=1)
+    return ~((area <= -1.0) & np.all(turn < 0.0, axis=1))
+
+
 @dataclass(frozen=True)
 class TagCornerModel:
     """Each detected tag's four corners as a measurement: the known corner points in NED (from
@@ -323,6 +344,7 @@ class TagCornerModel:
     cameras: np.ndarray
     pixel_sigma: np.ndarray  # per camera
     tag_sigma: np.ndarray  # per camera
+    image_size: np.ndarray  # per camera: width, height [px] (inf: not given)
 
     @classmethod
     def from_suite(cls, suite) -> "TagCornerModel":
@@ -342,14 +364,28 @@ class TagCornerModel:
             packed[c, 4:9] = np.asarray(cam.distortion, dtype=float)
             packed[c, 9:18] = chain.R_b_cam.ravel()
             packed[c, 18:21] = chain.t_b_cam
-        return cls(points, packed, np.array([c.corner_sigma_px for c in cams]), np.array([c.tag_sigma_px for c in cams]))
+        size = np.array([c.image_size if c.image_size is not None else (np.inf, np.inf) for c in cams],
+                        dtype=float).reshape(-1, 2)
+        return cls(points, packed, np.array([c.corner_sigma_px for c in cams]), np.array([c.tag_sigma_px for c in cams]),
+                   size)
 
-    def reject_reason(self, tag_id: int, camera: int) -> str | None:
-        if not (int(camera) == camera and 0 <= camera < self.cameras.shape[0]):
-            return "unknown_camera"
-        if int(tag_id) not in self.points:
-            return "unknown_tag"
-        return None
+    def reject_reasons(self, ids: np.ndarray, cameras: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Per detected tag (``ids``, ``cameras``; ``uv``: n x 4 x 2 corners), why its corners are
+        not used, ``""`` when they are: the first of :data:`CORNER_REJECT_REASONS` that applies in
+        the order camera, tag, image, quadrilateral -- a camera the suite lacks, a tag of no bundle,
+        a corner more than 2 px outside its camera's image (``image_size``; unknown: no test), four
+        corners that are no tag's as AprilTag orders them (see :func:`bad_quad`)."""
+        ids, cameras = np.asarray(ids, dtype=np.int64), np.asarray(cameras, dtype=np.int64)
+        n_cam = self.cameras.shape[0]
+        why = np.full(ids.size, "", dtype=object)
+        known_cam = (cameras >= 0) & (cameras < n_cam)
+        why[~known_cam] = "unknown_camera"
+        known_tag = np.isin(ids, np.fromiter(self.points, dtype=np.int64, count=len(self.points)))
+        why[(why == "") & ~known_tag] = "unknown_tag"
+        wh = self.image_size[np.where(known_cam, cameras, 0)] if n_cam else np.full((ids.size, 2), np.inf)
+        why[(why == "") & off_image(uv, wh)] = "off_image"
+        why[(why == "") & bad_quad(uv)] = "bad_quad"
+        return why
 
     def covariance(self, camera: int) -> np.ndarray:
         """The 8x8 covariance of one tag's corners ``[u0, v0, ..., u3, v3]`` from camera ``camera``."""
