@@ -127,13 +127,17 @@ class Problem:
         """Which of ``m`` depend on ``C`` (see :func:`on_cal`)."""
         return on_cal(self, m)
 
+    def _cal_sigmas(self, cov) -> np.ndarray:
+        """The 1-sigma of each entry of ``C`` from its covariance (NaN without one)."""
+        return np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
     def camera_extrinsics(self, cal, cov) -> dict:
         """``{camera name: {...}}`` of the estimated extrinsics in ``C``: the rotation correction
         ``rotation_deg`` (rotation vector ``phi``, ``R_b^cam = Exp(phi) R_b^cam(suite)``, camera
         frame) and ``translation_m`` (added to the suite's ``t_b_cam_m``), each with its 1-sigma."""
         if self.ext_col is None or cal is None:
             return {}
-        sd = np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        sd = self._cal_sigmas(cov)
         out = {}
         for c, col in enumerate(self.ext_col.tolist()):
             if col < 0:
@@ -149,7 +153,7 @@ class Problem:
         1-sigma (``sigma_m``); empty when it is not estimated."""
         if self.lev_col < 0 or cal is None:
             return {}
-        sd = np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        sd = self._cal_sigmas(cov)
         base = np.asarray(self.ds.suite.dvl.lever_arm_m, dtype=float)
         c = self.lev_col
         return {"lever_arm_m": (base + cal[c:c + 3]).tolist(), "correction_m": cal[c:c + 3].tolist(),
@@ -159,7 +163,7 @@ class Problem:
         """``{sensor: (offset [s], 1-sigma [s])}`` of the estimated clocks in ``C`` (and its covariance)."""
         if not self.clocks or cal is None:
             return {}
-        sd = np.full(self.n_cal, np.nan) if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        sd = self._cal_sigmas(cov)
         return {name: (float(cal[6 + i]), float(sd[6 + i])) for i, name in enumerate(self.clocks)}
 
     @property
@@ -543,14 +547,13 @@ def build_problem(ds: Dataset, cfg: GraphConfig | None = None) -> Problem:
     if cfg.clock_offsets == "estimate":
         kind_of = np.array([_CLOCK_OF.get(x, "") for x in sensor], dtype=object)
         seen = sorted(set(cam[kind_of == "camera"].tolist()))
-        order = ["dvl", "camera"]
+        camera_clocks = ["camera"]
         if len(seen) > 1:  # several cameras: a clock each, "camera:<name>", in the suite's order
             names = [c.name for c in ds.suite.cameras]
-            order = ["dvl"]
-            for c in seen:
-                order.append(f"camera:{names[c] if 0 <= c < len(names) else c}")
-                kind_of[(kind_of == "camera") & (cam == c)] = order[-1]
-        clocks = tuple(c for c in order if np.any(kind_of == c))
+            camera_clocks = [f"camera:{names[c] if 0 <= c < len(names) else c}" for c in seen]
+            for c, name in zip(seen, camera_clocks):
+                kind_of[(kind_of == "camera") & (cam == c)] = name
+        clocks = tuple(k for k in ["dvl", *camera_clocks] if np.any(kind_of == k))
         if clocks:
             meas.clk = np.array([clocks.index(k) if k in clocks else -1 for k in kind_of], dtype=np.int64)
             # anchored at the keyframe before the earliest instant the offset's prior allows
