@@ -19,7 +19,7 @@ import numpy as np
 from vanav.filters.mekf import Mekf
 from vanav.models import Aid, GravityAid
 
-__all__ = ["RealtimeMekf"]
+__all__ = ["RealtimeMekf", "warm_up"]
 
 #: the order aids of one instant are stacked in (as the replay stacks them)
 PRIORITY = {"tag_position": 0, "tag_heading": 1, "gnss": 2, "position": 3, "gravity": 4, "dvl": 5}
@@ -210,3 +210,23 @@ class RealtimeMekf:
         if len(self._done) >= 2:
             return self._done[-1].t - self._done[-2].t
         return 0.0
+
+
+def warm_up(suite, config=None) -> None:
+    """A few samples of a resting vehicle, a DVL ping (when the suite has a DVL) and a position
+    through a :class:`RealtimeMekf`: the streaming filter's kernels compiled or loaded now, not at
+    the first sample (``vanav live`` does this before its sources connect; ``vanav compile``)."""
+    from vanav.models import DvlModel, PositionAid
+
+    x0 = np.zeros(16)
+    x0[9] = 1.0
+    rt = RealtimeMekf(Mekf.from_suite(suite, x0, config=config), stack_gravity=True)
+    f = np.array([0.0, 0.0, -9.81])
+    dvl = DvlModel.from_config(suite.dvl) if suite.dvl is not None else None
+    for k in range(6):
+        rt.add_imu(0.004 * k, f, np.zeros(3))
+        if k == 2 and dvl is not None:
+            rt.add_aid(0.009, dvl.aid(np.zeros(3)))
+        if k == 4:
+            rt.add_aid(0.017, PositionAid(np.zeros(3), 1.0))
+    rt.current()

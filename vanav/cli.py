@@ -34,6 +34,7 @@ from vanav.integrity import describe as integrity_settings
 from vanav.suite import default_suite, describe_suite, load_suite, save_suite
 from vanav.sweep import MissionSpec, montecarlo, tune
 from vanav.trajectory import write_tum
+from vanav.warm import PARTS as WARM_PARTS, check_parts, compile_kernels, is_compiled
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -486,16 +487,10 @@ def _cmd_demo(args) -> int:
     tables = []
     with tqdm(total=1 + 2 * len(scenarios), desc="demo", unit="step", disable=not _progress(args)) as bar:
         # compile (or load from the cache) the compiled cores first, so the speed columns are the backends'
-        from vanav.warm import is_compiled
-
         if not is_compiled():
             print("vanav: compiling the numba kernels first (once per install, about a minute and a half; "
                   "'vanav compile' does it ahead)", file=sys.stderr, flush=True)
-        warm = simulate("exp2", seed=args.seed).between(40.0, 42.0)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DataWarning)
-            for b in BACKENDS:
-                run(warm, backend=b)
+        compile_kernels(("mekf", "graph"))
         bar.update()
         for name in scenarios:
             ds = simulate(name, seed=args.seed)
@@ -524,21 +519,14 @@ def _cmd_demo(args) -> int:
     return EXIT_OK
 
 
-def _warm_parts() -> tuple[str, ...]:
-    from vanav.warm import PARTS
-
-    return PARTS
-
-
 def _cmd_compile(args) -> int:
-    from vanav.warm import compile_kernels
-
     parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
-    unknown = [p for p in parts if p not in _warm_parts()]
-    if unknown or not parts:
-        raise InputError(f"--parts: unknown part '{unknown[0] if unknown else ''}' (one of {', '.join(_warm_parts())})")
     if args.jobs < 1:
         raise InputError(f"--jobs: {args.jobs} is not a number of processes (1 or more)")
+    try:
+        check_parts(parts)
+    except ValueError as exc:
+        raise InputError(f"--parts: {exc}") from None
     total = compile_kernels(parts, jobs=args.jobs, on_done=lambda p, s: print(f"{p:<10} {s:6.1f} s", flush=True))
     print(f"{len(total)} part(s) ready in numba's cache (compiled where they were not; later runs only load them)")
     return EXIT_OK
@@ -720,7 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cp = command("compile", "compile the numba kernels into their cache now (once per install), so that the first "
                  "mission starts at full speed")
-    cp.add_argument("--parts", default=",".join(_warm_parts()),
+    cp.add_argument("--parts", default=",".join(WARM_PARTS),
                     help="which kernels, comma-separated")
     cp.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1),
                     help="processes compiling at once")

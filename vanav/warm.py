@@ -18,7 +18,7 @@ import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["PARTS", "PLAN", "compile_kernels", "compile_part", "is_compiled"]
+__all__ = ["PARTS", "PLAN", "compile_kernels", "compile_part", "check_parts", "is_compiled"]
 
 #: what can be compiled, in the order of :data:`PLAN`'s queues
 PARTS = ("mekf", "streaming", "graph", "vision", "live")
@@ -50,10 +50,7 @@ def _mission():
 
 def compile_part(part: str) -> float:
     """Compile (or load) the kernels of ``part`` in this process; returns the seconds it took."""
-    if part not in PARTS:
-        raise ValueError(f"unknown part '{part}' (one of {', '.join(PARTS)})")
-    import numpy as np
-
+    check_parts((part,))
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a 2-s mission: its warnings are not the user's
@@ -62,23 +59,10 @@ def compile_part(part: str) -> float:
 
             run(_mission(), "mekf")
         elif part == "streaming":
-            from vanav.filters import Mekf, RealtimeMekf
-            from vanav.models import DvlModel, PositionAid
+            from vanav.filters.realtime import warm_up
             from vanav.suite import default_suite
 
-            suite = default_suite()
-            x0 = np.zeros(16)
-            x0[9] = 1.0
-            rt = RealtimeMekf(Mekf.from_suite(suite, x0), stack_gravity=True)
-            f = np.array([0.0, 0.0, -9.81])
-            dvl = DvlModel.from_config(suite.dvl)
-            for k in range(6):
-                rt.add_imu(0.004 * k, f, np.zeros(3))
-                if k == 2:
-                    rt.add_aid(0.009, dvl.aid(np.zeros(3)))
-                if k == 4:
-                    rt.add_aid(0.017, PositionAid(np.zeros(3), 1.0))
-            rt.current()
+            warm_up(default_suite())
         elif part == "graph":
             from vanav.graph import GraphConfig
             from vanav.run import run
@@ -95,58 +79,55 @@ def compile_part(part: str) -> float:
             _, frame = next(mission_frames("exp2", default_suite(), 60.0, 60.1))
             detect_tags(frame)
         else:  # live
-            from vanav.live.mav import OdometrySender, highres_imu_frame, parse_highres_imu
-            from vanav.live.runtime import odometry_cdr
+            from vanav.live.runtime import warm_outputs
 
-            x0 = np.zeros(16)
-            x0[9] = 1.0
-            parse_highres_imu(highres_imu_frame(0, 1, 1, 0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
-            odometry_cdr(0, "ned", "base_link_frd", x0, np.eye(15))
-            sender = OdometrySender("udpout:127.0.0.1:9")
-            try:
-                sender.frame(0, x0, np.eye(15), np.zeros(3), 1.0, 0)  # compiled, not sent
-            finally:
-                sender.close()
+            warm_outputs()
     return time.perf_counter() - t0
 
 
-def _queue_in_process(parts: tuple[str, ...]) -> dict[str, float]:
-    """One queue of :data:`PLAN` in a fresh Python process (``python -m vanav.warm PART...``)."""
-    r = subprocess.run([sys.executable, "-m", "vanav.warm", *parts], capture_output=True, text=True)
-    if r.returncode != 0:
-        last = (r.stderr.strip().splitlines() or ["no message"])[-1]
-        raise RuntimeError(f"compiling {', '.join(parts)} failed: {last}")
+def _queue_in_process(parts: tuple[str, ...], on_done=None) -> dict[str, float]:
+    """One queue of :data:`PLAN` in a fresh Python process (``python -m vanav.warm PART...``),
+    ``on_done(part, seconds)`` as the process reports each part."""
+    proc = subprocess.Popen([sys.executable, "-m", "vanav.warm", *parts], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     out = {}
-    for line in r.stdout.splitlines():
-        name, _, secs = line.partition(" ")
+    for line in proc.stdout:
+        name, _, secs = line.strip().partition(" ")
         if name in parts:
             out[name] = float(secs)
+            if on_done is not None:
+                on_done(name, out[name])
+    err = proc.stderr.read()
+    if proc.wait() != 0:
+        last = (err.strip().splitlines() or ["no message"])[-1]
+        raise RuntimeError(f"compiling {', '.join(parts)} failed: {last}")
     return out
+
+
+def check_parts(parts) -> None:
+    """ValueError naming the first of ``parts`` that is not one of :data:`PARTS` (or none given)."""
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown or not parts:
+        raise ValueError(f"unknown part '{unknown[0] if unknown else ''}' (one of {', '.join(PARTS)})")
 
 
 def compile_kernels(parts: tuple[str, ...] = PARTS, jobs: int = 1, on_done=None) -> dict[str, float]:
     """Compile the kernels of ``parts`` (all by default); returns the seconds each took (a load
-    when the cache is already there). ``jobs > 1``: :data:`PLAN`'s queues in
-    separate processes at once; ``on_done(part, seconds)`` is called as each part ends."""
-    unknown = [p for p in parts if p not in PARTS]
-    if unknown:
-        raise ValueError(f"unknown part '{unknown[0]}' (one of {', '.join(PARTS)})")
-    queues = [tuple(p for p in q if p in parts) for q in PLAN]
-    queues = [q for q in queues if q]
+    when the cache is already there), in the order of :data:`PARTS`. ``jobs > 1``: :data:`PLAN`'s
+    queues in separate processes at once; ``on_done(part, seconds)`` is called as each part
+    ends (from the queues' threads)."""
+    check_parts(parts)
+    queues = [q for q in (tuple(p for p in plan if p in parts) for plan in PLAN) if q]
     out: dict[str, float] = {}
     if jobs <= 1 or len(queues) == 1:
-        for q in queues:
-            for p in q:
-                out[p] = compile_part(p)
-                if on_done is not None:
-                    on_done(p, out[p])
-        return out
-    with ThreadPoolExecutor(max_workers=min(jobs, len(queues))) as pool:
-        for res in pool.map(_queue_in_process, queues):
-            for p, s in res.items():
-                out[p] = s
-                if on_done is not None:
-                    on_done(p, s)
+        for p in (p for q in queues for p in q):
+            out[p] = compile_part(p)
+            if on_done is not None:
+                on_done(p, out[p])
+    else:
+        with ThreadPoolExecutor(max_workers=min(jobs, len(queues))) as pool:
+            for res in pool.map(lambda q: _queue_in_process(q, on_done), queues):
+                out.update(res)
     return {p: out[p] for p in PARTS if p in out}
 
 

@@ -150,6 +150,22 @@ def _cdr_string(s: bytes, offset: int) -> bytes:
     return b"\x00" * pad + struct.pack("<I", len(s) + 1) + s + b"\x00"
 
 
+def warm_outputs() -> None:
+    """The live outputs' compiled pieces loaded: the MAVLink IMU parser, the ``ODOMETRY`` frame and
+    the recorded ``nav_msgs/Odometry`` (a frame is built for the discard port, not sent)."""
+    from vanav.live.mav import OdometrySender, highres_imu_frame, parse_highres_imu
+
+    x0 = np.zeros(16)
+    x0[9] = 1.0
+    parse_highres_imu(highres_imu_frame(0, 1, 1, 0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
+    odometry_cdr(0, "ned", "base_link_frd", x0, np.eye(15))
+    sender = OdometrySender("udpout:127.0.0.1:9")
+    try:
+        sender.frame(0, x0, np.eye(15), np.zeros(3), 1.0, 0)  # compiled, not sent
+    finally:
+        sender.close()
+
+
 def odometry_cdr(ns: int, frame: str, child: str, x, P, out: np.ndarray | None = None) -> bytes:
     """A ``nav_msgs/msg/Odometry`` of the state serialised as ROS 2 CDR straight from the numbers
     (what the type store's serialiser gives -- a test holds them equal -- at a fraction of its
@@ -313,24 +329,10 @@ class LiveRuntime:
     def _warm_up(self) -> None:
         """Load the filter's compiled kernels now, not at the first sample (a second's stall there
         would overflow the sockets' buffers)."""
-        from vanav.filters import Mekf, RealtimeMekf
-        from vanav.models import PositionAid
+        from vanav.filters.realtime import warm_up
 
-        x0 = np.zeros(16)
-        x0[9] = 1.0
-        rt = RealtimeMekf(Mekf.from_suite(self.suite, x0, config=self.mekf_cfg), stack_gravity=True)
-        f = np.array([0.0, 0.0, -9.81])
-        for k in range(3):
-            rt.add_imu(0.004 * k, f, np.zeros(3))
-        rt.add_aid(0.008, PositionAid(np.zeros(3), 1.0))
-        rt.current()
-        rt.add_imu(0.012, f, np.zeros(3))
-        from vanav.live.mav import OdometrySender
-
-        odometry_cdr(0, "ned", "base_link_frd", x0, np.eye(15))
-        sender = OdometrySender("udpout:127.0.0.1:9")
-        sender.frame(0, x0, np.eye(15), np.zeros(3), 1.0, 0)  # compiled, not sent
-        sender.close()
+        warm_up(self.suite, self.mekf_cfg)
+        warm_outputs()
 
     # -- sources call these (any thread) -----------------------------------------------------
     def imu(self, t_us: int, f, w, arrival: float) -> None:
