@@ -172,8 +172,8 @@ def speed(ds, repeat: int):
               f"corners), median of {repeat}")
         print("| factor | batch [s] | ratio | fixed-lag [s] | ratio | fixed-lag x real time |")
         print("|---|---|---|---|---|---|")
+        short = ds.between(60.0, 75.0)
         for k in KINDS:  # warm: every kernel and code path once, on a short piece
-            short = ds.between(60.0, 75.0)
             run_batch(short, GraphConfig(tag_factor=k), init=run_mekf(short))
             run_fixed_lag(short, GraphConfig(tag_factor=k))
         base = None
