@@ -597,6 +597,9 @@ def _live_bad_graph(tmp, mission):
 
 
 CASES = [
+    Case("run: an unknown backend (was argparse's usage block and a line of its own)",
+         lambda tmp, m: ["run", str(m), "--backend", "ekf", "-o", str(tmp / "o")], 2,
+         r"^vanav: error: argument --backend: invalid choice: 'ekf' .*\(see vanav run --help\)\n$"),
     Case("eval: a negative RPE distance", _rpe_negative, 2, r"--rpe-delta -5: must be > 0 metres"),
     Case("live: a speed of 1e-300 (was thread tracebacks)", _live("--speed", "1e-300"), 2,
          r"--speed 1e-300: must be a number from 0.01 to 1000"),
