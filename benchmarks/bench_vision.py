@@ -32,7 +32,8 @@
 
 5. ``--real DIR [DIR ...]``: real photographs (every ``.png``/``.jpg`` under each folder), tag for
    tag against the C library (``quad_decimate=1``): the tags it finds, how many of them vanav
-   finds with and without its second look at rejected candidates, the tags only vanav finds,
+   finds (and finds without its quad finder, and with OpenCV's first pass alone), the tags only
+   vanav finds,
    the corner difference, and the median time per image of each. The sets measured (public
    repositories; fetch them at these commits): swatbotics/apriltag 427a42c ``images/`` (BSD-2:
    the lamp-lit room ``mapping_feb_2014``, the webcam ``clipboard``, ``hallway``),
@@ -309,14 +310,14 @@ CONDITIONS = ("nominal", "small tags (12-20 px)", "oblique (60-70 deg)", "motion
 def conditions(n: int) -> None:
     ref = _c_library(optional=True)
     suite = vanav.default_suite()
-    ours, first = TagDetector(), TagDetector(second_look=False)
+    ours, first, no_quads = TagDetector(), TagDetector(second_look=False, quad_finder=False), TagDetector(quad_finder=False)
     rng = np.random.default_rng(11)
     print(f"{n} rendered 2208x1242 frames per condition; recall of the tags fully in view; "
           "'C only': tags the C library found and vanav missed; false: detections of a tag not in view or 5 px off")
-    print("| condition | tags in view | vanav recall | first pass alone | C library recall | C only | vanav false | C library false |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| condition | tags in view | vanav recall | without the quad finder | first pass alone | C library recall | C only | vanav false | C library false |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name in CONDITIONS:
-        tot = {"view": 0, "ours": 0, "ref": 0, "ref_only": 0, "fp_ours": 0, "fp_ref": 0, "first": 0}
+        tot = {"view": 0, "ours": 0, "ref": 0, "ref_only": 0, "fp_ours": 0, "fp_ref": 0, "first": 0, "no_quads": 0}
         for img, truth in _condition_frames(suite, name, n, rng):
             tot["view"] += len(truth)
             got_o = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
@@ -329,10 +330,11 @@ def conditions(n: int) -> None:
                     tot["fp_" + key] += not ok
             tot["ref_only"] += len((set(got_r) & set(truth)) - set(got_o))
             tot["first"] += len({d.id for d in first.detect(img)} & set(truth))
+            tot["no_quads"] += len({d.id for d in no_quads.detect(img)} & set(truth))
         v = max(tot["view"], 1)
         pct = (lambda x: f"{100 * x / v:.1f} %") if tot["view"] else (lambda x: "-")
         cref = pct(tot["ref"]) if ref else "-"
-        print(f"| {name} | {tot['view']} | {pct(tot['ours'])} | {pct(tot['first'])} | {cref} | {tot['ref_only'] if ref else '-'} | "
+        print(f"| {name} | {tot['view']} | {pct(tot['ours'])} | {pct(tot['no_quads'])} | {pct(tot['first'])} | {cref} | {tot['ref_only'] if ref else '-'} | "
               f"{tot['fp_ours']} | {tot['fp_ref'] if ref else '-'} |")
 
 
@@ -342,13 +344,15 @@ def real_sets(folders) -> None:
     from pathlib import Path
 
     ref = _c_library()
-    ours, first = TagDetector(), TagDetector(second_look=False)
-    print("| image set | images | C library tags | vanav finds | first pass alone | vanav only | "
+    ours = TagDetector()
+    no_quads, first = TagDetector(quad_finder=False), TagDetector(second_look=False, quad_finder=False)
+    print("| image set | images | C library tags | vanav finds | without the quad finder | first pass alone | vanav only | "
           "corners: median, share < 0.3 px | ms per image: vanav, C library |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
+    missed = []
     for folder in folders:
         files = sorted(f for f in Path(folder).rglob("*") if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
-        n = {"ref": 0, "ours": 0, "first": 0, "only": 0}
+        n = {"ref": 0, "ours": 0, "first": 0, "no_quads": 0, "only": 0}
         diffs, t_o, t_r = [], [], []
         for f in files:
             img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
@@ -361,15 +365,18 @@ def real_sets(folders) -> None:
             t2 = time.perf_counter()
             t_r.append(t1 - t0)
             t_o.append(t2 - t1)
-            g0 = {d.id for d in first.detect(img)}
             n["ref"] += len(r)
             n["ours"] += len(set(r) & set(got))
-            n["first"] += len(set(r) & g0)
+            n["first"] += len(set(r) & {d.id for d in first.detect(img)})
+            n["no_quads"] += len(set(r) & {d.id for d in no_quads.detect(img)})
             n["only"] += len(set(got) - set(r))
             diffs += [np.linalg.norm(got[i] - r[i], axis=1) for i in set(r) & set(got)]
+            missed += [(f.name, i, r[i]) for i in sorted(set(r) - set(got))]
         d = np.concatenate(diffs) if diffs else np.array([np.nan])
-        print(f"| {folder} | {len(t_o)} | {n['ref']} | {n['ours']} | {n['first']} | {n['only']} | "
+        print(f"| {folder} | {len(t_o)} | {n['ref']} | {n['ours']} | {n['no_quads']} | {n['first']} | {n['only']} | "
               f"{np.median(d):.2f} px, {np.mean(d < 0.3):.0%} | {1e3 * np.median(t_o):.1f}, {1e3 * np.median(t_r):.1f} |")
+    for name, i, c in missed:
+        print(f"missed: {name} tag {i}, the C library's corners {np.round(c, 1).tolist()}")
 
 
 def _clutter_frame(rng, size=(2208, 1242)):

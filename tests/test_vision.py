@@ -63,31 +63,34 @@ def test_detector_finds_the_reference_tags_with_sub_pixel_agreement():
 REAL = Path(__file__).parent / "data" / "real_tags"
 
 
-def test_the_second_look_finds_on_real_photographs_what_the_c_library_finds():
+def test_on_real_photographs_vanav_finds_every_tag_the_c_library_finds():
     """Real photographs nobody here made (``tests/data/real_tags``, with the C library's detections
-    and the photographs' own ground-truth IDs). In the lamp-lit room vanav finds every tag the C
-    library finds, tag for tag, and no ID that is not there; on the webcam's grid of 10-px tags
-    (below the 12-20 px of a far harbor tag) it finds nearly all. The first pass alone (OpenCV's
-    bit reading) finds markedly fewer: the second look is what closes the gap."""
+    and the photographs' own ground-truth IDs): in the lamp-lit room and on the webcam's grid of
+    10-px tags (below the 12-20 px of a far harbor tag) vanav finds every tag the C library finds,
+    tag for tag, and no ID that is not there. OpenCV's first pass alone finds markedly fewer; the
+    second look at its rejected candidates closes most of the gap, the quad finder of the
+    AprilTag library's kind the rest (four 10-px grid tags OpenCV never proposes)."""
     ref = json.loads((REAL / "reference.json").read_text())
-    det, first = TagDetector(), TagDetector(second_look=False)
-    tally = {"room": [0, 0, 0], "grid": [0, 0, 0]}  # C library's tags, vanav's of them, first pass's
+    det = TagDetector()
+    first = TagDetector(second_look=False, quad_finder=False)
+    second = TagDetector(quad_finder=False)
+    tally = {"room": [0, 0, 0, 0], "grid": [0, 0, 0, 0]}  # C library's tags, vanav's, first pass's, second look's
     diffs = []
     for name, tags in ref["c_library"].items():
         img = cv2.imread(str(REAL / name), cv2.IMREAD_GRAYSCALE)
         got = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in det.detect(img)}
-        got0 = {d.id for d in first.detect(img)}
+        got0, got1 = {d.id for d in first.detect(img)}, {d.id for d in second.detect(img)}
         ids = {int(t) for t in tags}
         room = name in ref["groundtruth_ids"]
         t = tally["room" if room else "grid"]
-        t[0], t[1], t[2] = t[0] + len(ids), t[1] + len(ids & set(got)), t[2] + len(ids & got0)
+        t[:] = [t[0] + len(ids), t[1] + len(ids & set(got)), t[2] + len(ids & got0), t[3] + len(ids & got1)]
         truth = set(ref["groundtruth_ids"][name]) if room else set(range(30))
         assert set(got) <= truth, (name, set(got) - truth)  # no false IDs
+        assert ids <= set(got), (name, ids - set(got))  # tag for tag
         if room:
-            assert ids <= set(got), (name, ids - set(got))  # tag for tag
             diffs += [np.linalg.norm(got[int(i)] - np.asarray(c), axis=1) for i, c in tags.items()]
     assert tally["room"][0] == 56 and tally["room"][2] <= 49, tally  # the first pass misses 7 of them
-    assert tally["grid"][0] == 269 and tally["grid"][1] >= 264 and tally["grid"][2] <= 240, tally  # 265
+    assert tally["grid"][0] == 269 and tally["grid"][2] <= 240 and tally["grid"][3] <= 266, tally  # 235, 265
     d = np.concatenate(diffs)
     assert np.median(d) < 0.35, np.median(d)  # small, blurred tags: 0.30 px (0.18 px on the sharper duckietown set)
     # the other corner refinements find the same tags, and report their own corners for all of them

@@ -18,6 +18,12 @@ cells), against a threshold half-way between the black border and the bright cel
 counts only if at most two of its 28 border cells read white and its 36 bits lie within 2 bits of
 a 36h11 code (the C library's default; 3 gave a wrong ID on the real images).
 
+A quad finder of the AprilTag library's kind (:mod:`vanav.vision.quads`: regions of a
+local-extrema threshold, the boundary between each black and white pair, four lines fitted to
+it) proposes the quads OpenCV never does -- large, blurred tags at a strong slant, whose black
+border is wider than every window of OpenCV's adaptive threshold, and tags of about 10 px --
+and its quads whose centre lies in no tag found so far are read as the rejected candidates are.
+
 Measured on real photographs of 36h11 tags (the duckietown AprilTag test images) against the
 AprilTag 3 C library (tests, benchmark): OpenCV's own corner refinements agree to 0.8-1 px (subpix, contour) or
 miss tags (its AprilTag refinement); the edge fit agrees to about 0.2 px.
@@ -181,6 +187,13 @@ def read_cells(img: np.ndarray, quad: np.ndarray, dictionary, max_bits: int = 2,
     return (int(idx), int(rot)) if ok else None
 
 
+def _read(img, quad, dictionary):
+    """:func:`read_cells` sharpened, then (a large blurred tag, whose cells the sharpening
+    overshoots) plain."""
+    got = read_cells(img, quad, dictionary)
+    return got if got is not None else read_cells(img, quad, dictionary, sharpen=0.0)
+
+
 @njit(cache=True)
 def _read_grid(img, q, sharpen, max_border, min_contrast, bits):
     """The cell grid of :func:`read_cells`: the homography of the unit square onto ``q`` (corner
@@ -234,15 +247,26 @@ class TagDetector:
 
     ``ids``: keep only these tag IDs (the bundle's lookup table); ``None`` keeps every 36h11 tag.
     ``refine``: ``"edges"`` (default, see the module doc), ``"subpix"`` (OpenCV's), ``"none"``.
+    ``second_look``: read OpenCV's rejected candidates again; ``quad_finder``: propose quads of
+    our own as well (:func:`vanav.vision.quads.find_quads`, on the image shrunk by
+    ``quad_decimate``; ``quad_contrast``: the grey-level range below which a region takes no side).
     """
 
     def __init__(self, ids=None, refine: str = "edges", min_perimeter_rate: float = 0.01,
-                 second_look: bool = True):
+                 second_look: bool = True, quad_finder: bool = True, quad_decimate: int = 1,
+                 quad_contrast: int = 15):
         if refine not in ("edges", "subpix", "none"):
             raise ValueError(f"refine must be edges, subpix or none, not {refine!r}")
+        if not (isinstance(quad_decimate, (int, np.integer)) and quad_decimate >= 1):
+            raise ValueError(f"quad_decimate must be a whole number >= 1, not {quad_decimate!r}")
+        if not 1 <= quad_contrast <= 255:
+            raise ValueError(f"quad_contrast must lie in 1..255, not {quad_contrast!r}")
         dic = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
         self._dictionary = dic
         self.second_look = bool(second_look)
+        self.quad_finder = bool(quad_finder)
+        self.quad_decimate = quad_decimate
+        self.quad_contrast = int(quad_contrast)
         p = cv2.aruco.DetectorParameters()
         p.minMarkerPerimeterRate = min_perimeter_rate  # small, distant tags (default 0.03 of the image)
         # up to 4 of 36h11's 5 correctable bits (OpenCV's default: 3): 70 instead of 68 of the 71
@@ -280,8 +304,28 @@ class TagDetector:
             out.append(Detection(tid, c))
         if self.second_look:
             out += self._second_look(img, fimg, rejected, {d.id for d in out})
+        if self.quad_finder:
+            out += self._second_look(img, fimg, self._own_quads(img, out), {d.id for d in out})
         out.sort(key=lambda d: d.id)
         return out
+
+    def _own_quads(self, img, found) -> list:
+        """The quads of :func:`vanav.vision.quads.find_quads` whose centre lies in no tag found
+        so far, as ``cv2.aruco`` gives its candidates (``(1, 4, 2)`` float32 each)."""
+        from vanav.vision.quads import find_quads
+
+        quads = find_quads(img, decimate=self.quad_decimate, min_contrast=self.quad_contrast)
+        if not len(quads):
+            return []
+        keep = np.ones(len(quads), bool)
+        if found:  # inside a found tag's (convex) quad: on the same side of all four sides
+            c = np.array([d.corners for d in found])  # (F, 4, 2)
+            e = np.roll(c, -1, axis=1) - c
+            r = quads.mean(axis=1)[:, None, None, :] - c[None]  # (Q, F, 4, 2)
+            cross = e[None, :, :, 0] * r[..., 1] - e[None, :, :, 1] * r[..., 0]
+            inside = np.all(cross >= 0, axis=2) | np.all(cross <= 0, axis=2)
+            keep = ~np.any(inside, axis=1)
+        return [q.reshape(1, 4, 2).astype(np.float32) for q in quads[keep]]
 
     def _second_look(self, img, fimg, rejected, found: set) -> list[Detection]:
         """Tags among the rejected candidates. The cells are read through the edge-fitted corners
@@ -291,11 +335,11 @@ class TagDetector:
         for q in rejected:
             raw = q.reshape(4, 2).astype(float)
             fitted = refine_corners(fimg, raw)
-            got = read_cells(fimg, raw if fitted is None else fitted, self._dictionary)
+            got = _read(fimg, raw if fitted is None else fitted, self._dictionary)
             if got is None and fitted is not None:
                 # a tag of under 12 px: the edge fit can lock onto its data cells' edges; the
                 # detector's own corners then read where the fitted ones do not (and are kept)
-                got, fitted = read_cells(fimg, raw, self._dictionary), None
+                got, fitted = _read(fimg, raw, self._dictionary), None
             if got is None:
                 continue
             tid, rot = got

@@ -1,0 +1,101 @@
+"""The quad finder of the AprilTag library's kind (vanav.vision.quads), on images whose quads are
+known exactly: a dark square drawn at sub-pixel corners, its light negative, noise alone."""
+
+import cv2
+import numpy as np
+import pytest
+
+from vanav.vision import TagDetector
+from vanav.vision.quads import find_quads, threshold
+
+SHIFT = 4  # cv2.fillPoly's fractional bits
+
+
+def _square(centre, side, angle_deg, size=(480, 640), dark=40, light=210, blur=1.0):
+    """A filled square with sub-pixel corners (OpenCV's pixel convention), blurred; the corners
+    in cv2.aruco's winding (clockwise on the screen)."""
+    a = np.radians(angle_deg)
+    u, v = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    c = np.array(centre, float)
+    corners = np.array([c - u * side / 2 - v * side / 2, c + u * side / 2 - v * side / 2,
+                        c + u * side / 2 + v * side / 2, c - u * side / 2 + v * side / 2])
+    hi = 8  # drawn 8x larger, then averaged down: the area of each pixel inside the square
+    big = np.full((size[0] * hi, size[1] * hi), float(light), np.float32)
+    pts = np.round(((corners + 0.5) * hi - 0.5) * (1 << SHIFT)).astype(np.int32)
+    cv2.fillPoly(big, [pts], float(dark), lineType=cv2.LINE_8, shift=SHIFT)
+    img = cv2.resize(big, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(img, (0, 0), blur)
+    return np.clip(img, 0, 255).astype(np.uint8), corners
+
+
+def _match(quad, corners):
+    """The largest distance between the quad's corners and the true ones, over the four cyclic
+    shifts of the same winding (the starting corner is the finder's choice)."""
+    return min(np.max(np.linalg.norm(np.roll(quad, k, axis=0) - corners, axis=1)) for k in range(4))
+
+
+@pytest.mark.parametrize("angle", [0.0, 17.0, 38.0, 62.0])
+def test_a_dark_square_gives_one_quad_at_its_corners(angle):
+    img, corners = _square((300.3, 241.7), 90.0, angle)
+    q = find_quads(img)
+    assert len(q) == 1
+    # rough corners, for the edge refinement to finish: within a pixel
+    assert _match(q[0], corners) < 1.0, (q[0], corners)
+    # wound as cv2.aruco winds its candidates: clockwise on the screen (y down), positive area
+    x, y = q[0][:, 0], q[0][:, 1]
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) == pytest.approx(90.0**2, rel=0.03)
+
+
+def test_decimated_search_reports_full_resolution_corners():
+    img, corners = _square((301.0, 240.0), 120.0, 25.0, blur=1.5)
+    q = find_quads(img, decimate=2)
+    assert len(q) == 1 and _match(q[0], corners) < 2.0, (q, corners)
+
+
+def test_a_light_square_on_dark_is_not_a_tag():
+    img, _ = _square((300.0, 240.0), 90.0, 20.0, dark=210, light=40)
+    # the square's border runs the other way (white inside): an AprilTag's black border is dark
+    # inside; the frame of the image around it is no quad either
+    assert len(find_quads(img)) == 0
+
+
+def test_noise_and_flat_regions_give_nothing():
+    rng = np.random.default_rng(5)
+    for sigma in (2.0, 4.0, 8.0):
+        img = np.clip(128 + sigma * rng.standard_normal((480, 640)), 0, 255).astype(np.uint8)
+        if sigma == 2.0:  # the local range (12 x 12 px) stays under the contrast asked for: no side taken
+            assert np.mean(threshold(img, 15) == 127) > 0.95
+        # speckle rarely has four straight sides, and what it has reads as no tag
+        assert len(find_quads(img)) <= 3, sigma
+        assert TagDetector().detect(img) == [], sigma
+    assert len(find_quads(np.zeros((5, 5), np.uint8))) == 0  # smaller than three tiles
+
+
+def test_quads_too_small_or_too_thin_are_left_out():
+    small, _ = _square((300.0, 240.0), 6.0, 10.0, blur=0.5)
+    assert len(find_quads(small, min_side_px=8.0)) == 0
+    # a long thin bar: its short sides are under the minimum side
+    img = np.full((480, 640), 210, np.uint8)
+    img[200:205, 100:500] = 40
+    assert len(find_quads(img, min_side_px=8.0)) == 0
+
+
+def test_the_regions_are_opencvs_connected_components():
+    """Step 2 against an independent labelling: OpenCV's, black 4-connected, white 8-connected,
+    on a random ternary image (speckle, so that regions merge in every possible way)."""
+    from vanav.vision.quads import _components
+
+    rng = np.random.default_rng(9)
+    im = rng.choice(np.array([0, 127, 255], np.uint8), size=(120, 160), p=[0.4, 0.2, 0.4])
+    parent = np.empty(im.size, np.int32)
+    size = np.empty(im.size, np.int32)
+    _components(im, parent, size)
+    roots = parent.reshape(im.shape)
+    for value, conn in ((0, 4), (255, 8)):
+        n, lab = cv2.connectedComponents((im == value).view(np.uint8), connectivity=conn, ltype=cv2.CV_32S)
+        mine = roots[im == value]
+        assert len(np.unique(mine)) == n - 1
+        # the same partition: each OpenCV label maps to one root and back
+        pairs = np.unique(np.column_stack([lab[im == value], mine]), axis=0)
+        assert len(pairs) == n - 1
+        assert sorted(size[np.unique(mine)]) == sorted(np.bincount(lab[im == value])[1:])
