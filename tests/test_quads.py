@@ -99,3 +99,27 @@ def test_the_regions_are_opencvs_connected_components():
         pairs = np.unique(np.column_stack([lab[im == value], mine]), axis=0)
         assert len(pairs) == n - 1
         assert sorted(size[np.unique(mine)]) == sorted(np.bincount(lab[im == value])[1:])
+
+
+def test_the_threshold_is_the_local_extrema_midpoint():
+    """Step 1 against its definition written with OpenCV's morphology: per 4 x 4 tile the
+    minimum and maximum, widened over the 3 x 3 neighbouring tiles; white above the midpoint,
+    black at or below it, unknown where the range is under the contrast; the last partial
+    tiles take their neighbours' range."""
+    rng = np.random.default_rng(4)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (123, 457)).astype(np.uint8), (0, 0), 2.0)
+    img[:, :200] = 128 + (img[:, :200].astype(int) - 128) // 6  # a low-contrast half
+    h, w = img.shape
+    th, tw = h // 4, w // 4
+    tiles = img[: th * 4, : tw * 4].reshape(th, 4, tw, 4)
+    k = np.ones((3, 3), np.uint8)
+    lo = cv2.erode(np.ascontiguousarray(tiles.min(axis=(1, 3))), k, borderType=cv2.BORDER_REPLICATE).astype(int)
+    hi = cv2.dilate(np.ascontiguousarray(tiles.max(axis=(1, 3))), k, borderType=cv2.BORDER_REPLICATE).astype(int)
+    ry, rx = np.minimum(np.arange(h) // 4, th - 1), np.minimum(np.arange(w) // 4, tw - 1)
+    lo, hi = lo[ry][:, rx], hi[ry][:, rx]
+    for contrast in (5, 15, 40):
+        want = np.where(img.astype(int) > lo + (hi - lo) // 2, 255, 0).astype(np.uint8)
+        want[hi - lo < contrast] = 127
+        got = threshold(img, contrast)
+        assert np.array_equal(got, want), contrast
+        assert 0.0 < np.mean(got == 127) < 1.0, contrast  # both kinds of tile in the test

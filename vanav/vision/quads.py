@@ -80,17 +80,24 @@ def _threshold(img, min_contrast, out):
                     a = min(a, lo[yy, xx])
                     b = max(b, hi[yy, xx])
             lo3[ty, tx], hi3[ty, tx] = a, b
-    for y in range(h):
-        ty = min(y // _TILE, th - 1)  # the last partial tiles take their neighbours' range
-        for x in range(w):
-            tx = min(x // _TILE, tw - 1)
-            a, b = np.int32(lo3[ty, tx]), np.int32(hi3[ty, tx])
-            if b - a < min_contrast:
-                out[y, x] = _UNKNOWN
-            elif np.int32(img[y, x]) > a + (b - a) // 2:
-                out[y, x] = 255
-            else:
-                out[y, x] = 0
+    cut = np.empty((th, tw), np.int16)  # the tile's midpoint, -1 where its range is too small
+    for ty in range(th):
+        for tx in range(tw):
+            a, b = np.int16(lo3[ty, tx]), np.int16(hi3[ty, tx])
+            cut[ty, tx] = -1 if b - a < min_contrast else a + (b - a) // 2
+    for ty in range(th):
+        y1 = h if ty == th - 1 else (ty + 1) * _TILE  # the last partial tiles take their neighbours' range
+        for tx in range(tw):
+            x1 = w if tx == tw - 1 else (tx + 1) * _TILE
+            c = cut[ty, tx]
+            for y in range(ty * _TILE, y1):
+                for x in range(tx * _TILE, x1):
+                    if c < 0:
+                        out[y, x] = _UNKNOWN
+                    elif np.int16(img[y, x]) > c:
+                        out[y, x] = 255
+                    else:
+                        out[y, x] = 0
 
 
 @njit(cache=True)
