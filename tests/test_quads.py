@@ -123,3 +123,11 @@ def test_the_threshold_is_the_local_extrema_midpoint():
         got = threshold(img, contrast)
         assert np.array_equal(got, want), contrast
         assert 0.0 < np.mean(got == 127) < 1.0, contrast  # both kinds of tile in the test
+
+
+def test_a_square_cut_by_the_frame_is_not_a_quad():
+    # the frame's edge would stand in for its fourth side, with corners where the square has none
+    img, corners = _square((630.0, 240.0), 90.0, 12.0)
+    assert corners[:, 0].max() > 640 and len(find_quads(img)) == 0
+    img, _ = _square((560.0, 240.0), 90.0, 12.0)  # fully inside, a few pixels from the edge
+    assert len(find_quads(img)) == 1

@@ -21,7 +21,9 @@ another route (Olson 2011; Wang and Olson 2016), which this module follows:
    segment within ``max_line_mse`` and the sides at least ``min_angle_deg`` apart. The corners
    are where consecutive lines meet.
 
-Only clusters with the black side inside are kept (dark tag on a light ground). Corners are in
+Only clusters with the black side inside are kept (dark tag on a light ground), and none that
+reaches the edge of the frame (a tag cut by it would be given the frame's edge for a side and
+corners where the tag has none). Corners are in
 OpenCV's pixel convention (the centre of the top-left pixel is ``(0, 0)``) and wind as
 ``cv2.aruco``'s (clockwise on the screen, the image ``y`` axis down); they are rough (about a
 pixel) and meant for the edge refinement and the cell reading of :mod:`vanav.vision.detect`.
@@ -277,6 +279,10 @@ def _fit_quad(xs, ys, gxs, gys, img, min_side, max_mse, cos_crit, quad):
         return False
     if n > 4 * ((xmax - xmin) + (ymax - ymin)):  # more points than four straight sides have: ragged
         return False
+    hh, ww = img.shape
+    if xmin < 4 or ymin < 4 or xmax > 2 * ww - 6 or ymax > 2 * hh - 6:
+        return False  # cut by the frame: the edge of the image would stand in for a side
+
     cx = 0.5 * (xmin + xmax) + 0.05118
     cy = 0.5 * (ymin + ymax) - 0.028581
     dot = 0.0
@@ -288,7 +294,6 @@ def _fit_quad(xs, ys, gxs, gys, img, min_side, max_mse, cos_crit, quad):
     for i in range(n):
         ang[i] = math.atan2(ys[i] - cy, xs[i] - cx)
     order = np.argsort(ang)
-    hh, ww = img.shape
     m = np.zeros((n + 1, 6))
     for j in range(n):
         i = order[j]
