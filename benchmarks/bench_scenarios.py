@@ -23,7 +23,8 @@ and never (``dead_reckoning = "off"``: the DVL always fused).
 seeds on Dask (a local cluster), per scenario: the share of samples whose horizontal error
 exceeds ``hpl95_m`` (honest: 5 %), and, from an instant ``t_a`` on, the median predicted
 ``trust_s`` for a limit against the time at which the 95th percentile (over the seeds) of the
-true error reaches that limit. Writes ``integrity.png``: error, bound and trust time against time.
+true error reaches that limit, and the time at which the median bound itself reaches it (what a
+perfect prediction of the bound would give). Writes ``integrity.png``: error, bound and trust time against time.
 
     python benchmarks/bench_scenarios.py --integrity --seeds 50
 
@@ -191,8 +192,9 @@ def integrity(seeds: int, out: Path) -> None:
     args = [(name, seed, *INTEGRITY_CASES[name]) for name in INTEGRITY_CASES for seed in range(seeds)]
     res = run_tasks(_integrity_task, args, progress=True, desc="missions")
     print(f"MEKF integrity over {seeds} seeds per scenario (Dask, local cluster)")
-    print("| scenario | hpl95_m exceeded | t_a [s] | limit [m] | trust_s at t_a (median) | p95 error reaches the limit after | ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| scenario | hpl95_m exceeded | t_a [s] | limit [m] | trust_s at t_a (median) | p95 error reaches the limit after | ratio "
+          "| the bound itself (median) reaches it after | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|")
     fig, axes = plt.subplots(len(INTEGRITY_CASES), 1, figsize=(9, 2.6 * len(INTEGRITY_CASES)), squeeze=False)
     for ax, name in zip(axes[:, 0], INTEGRITY_CASES):
         mine = [r for a, r in zip(args, res) if a[0] == name]
@@ -211,7 +213,13 @@ def integrity(seeds: int, out: Path) -> None:
             reach = np.flatnonzero((t >= t_a) & (e95 >= limit))
             t_true = float(t[reach[0]] - t_a) if reach.size else float("inf")
             t_pred = float(np.median([r[limit][0] for r in mine]))
-            print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_pred:.1f} s | {t_true:.1f} s | {t_pred / t_true:.2f} |")
+            # what a perfect prediction of the bound would give: when the median hpl95_m itself
+            # reaches the limit (a miss there is the bound's sharpness, not the prediction's)
+            h50 = np.median([r["hpl"][:m] for r in mine], axis=0)
+            own = np.flatnonzero((t >= t_a) & (h50 >= limit))
+            t_own = float(t[own[0]] - t_a) if own.size else float("inf")
+            print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_pred:.1f} s | {t_true:.1f} s | {t_pred / t_true:.2f} "
+                  f"| {t_own:.1f} s | {t_own / t_true:.2f} |")
             ax.axhline(limit, color="C3", ls="--", lw=0.8)
             title.append(f"{limit:g} m: trust_s {t_pred:.0f} s, truth {t_true:.0f} s")
         ax.set_title("; ".join(title), fontsize=9)

@@ -267,6 +267,7 @@ class TagDetector:
         self.quad_finder = bool(quad_finder)
         self.quad_decimate = quad_decimate
         self.quad_contrast = int(quad_contrast)
+        self._workspace = None
         p = cv2.aruco.DetectorParameters()
         p.minMarkerPerimeterRate = min_perimeter_rate  # small, distant tags (default 0.03 of the image)
         # up to 4 of 36h11's 5 correctable bits (OpenCV's default: 3): 70 instead of 68 of the 71
@@ -312,9 +313,11 @@ class TagDetector:
     def _own_quads(self, img, found) -> list:
         """The quads of :func:`vanav.vision.quads.find_quads` whose centre lies in no tag found
         so far, as ``cv2.aruco`` gives its candidates (``(1, 4, 2)`` float32 each)."""
-        from vanav.vision.quads import find_quads
+        from vanav.vision.quads import Workspace, find_quads
 
-        quads = find_quads(img, decimate=self.quad_decimate, min_contrast=self.quad_contrast)
+        if self._workspace is None:
+            self._workspace = Workspace()
+        quads = find_quads(img, decimate=self.quad_decimate, min_contrast=self.quad_contrast, workspace=self._workspace)
         if not len(quads):
             return []
         keep = np.ones(len(quads), bool)

@@ -21,9 +21,9 @@ another route (Olson 2011; Wang and Olson 2016), which this module follows:
    segment within ``max_line_mse`` and the sides at least ``min_angle_deg`` apart. The corners
    are where consecutive lines meet.
 
-Only clusters with the black side inside are kept (dark tag on a light ground), and none that
-reaches the edge of the frame (a tag cut by it would be given the frame's edge for a side and
-corners where the tag has none). Corners are in
+Only clusters with the black side inside are kept (dark tag on a light ground), and no quad
+whose black region reaches the edge of the frame outside it (a tag cut by the frame whose fit
+took the frame's edge for a side, with corners where the tag has none). Corners are in
 OpenCV's pixel convention (the centre of the top-left pixel is ``(0, 0)``) and wind as
 ``cv2.aruco``'s (clockwise on the screen, the image ``y`` axis down); they are rough (about a
 pixel) and meant for the edge refinement and the cell reading of :mod:`vanav.vision.detect`.
@@ -39,17 +39,35 @@ import cv2
 import numpy as np
 from numba import njit
 
-__all__ = ["find_quads"]
+__all__ = ["find_quads", "Workspace"]
 
 _TILE = 4
 _UNKNOWN = 127
 
 
-def threshold(gray: np.ndarray, min_contrast: int = 5) -> np.ndarray:
-    """The ternary image of step 1: 0 black, 255 white, 127 unknown."""
+class Workspace:
+    """The per-pixel buffers of one search, kept for the next frame of the same size (fresh
+    ones cost more than the search's first steps: the first touch of every page). One per
+    thread: :class:`~vanav.vision.TagDetector` holds its own."""
+
+    def __init__(self):
+        self.shape = None
+
+    def buffers(self, shape):
+        if self.shape != shape:
+            n = shape[0] * shape[1]
+            self.ternary = np.empty(shape, np.uint8)
+            self.parent, self.size = np.empty(n, np.int32), np.empty(n, np.int32)
+            self.shape = shape
+        return self.ternary, self.parent, self.size
+
+
+def threshold(gray: np.ndarray, min_contrast: int = 5, out: np.ndarray | None = None) -> np.ndarray:
+    """The ternary image of step 1: 0 black, 255 white, 127 unknown (into ``out`` if given)."""
     img = np.ascontiguousarray(gray, dtype=np.uint8)
     h, w = img.shape
-    out = np.empty((h, w), np.uint8)
+    if out is None:
+        out = np.empty((h, w), np.uint8)
     if h < _TILE or w < _TILE:
         out[:] = _UNKNOWN
         return out
@@ -63,17 +81,26 @@ def _threshold(img, min_contrast, out):
     th, tw = h // _TILE, w // _TILE
     lo = np.empty((th, tw), np.uint8)
     hi = np.empty((th, tw), np.uint8)
-    for ty in range(th):
+    cmin = np.empty(w, np.uint8)
+    cmax = np.empty(w, np.uint8)
+    for ty in range(th):  # each tile row: the column extremes over its rows, then over 4 columns
+        y0 = ty * _TILE
+        for x in range(w):
+            cmin[x] = img[y0, x]
+            cmax[x] = img[y0, x]
+        for y in range(y0 + 1, y0 + _TILE):
+            for x in range(w):
+                v = img[y, x]
+                cmin[x] = min(cmin[x], v)
+                cmax[x] = max(cmax[x], v)
         for tx in range(tw):
-            a, b = 255, 0
-            for y in range(ty * _TILE, ty * _TILE + _TILE):
-                for x in range(tx * _TILE, tx * _TILE + _TILE):
-                    v = img[y, x]
-                    a = min(a, v)
-                    b = max(b, v)
+            x0 = tx * _TILE
+            a, b = cmin[x0], cmax[x0]
+            for x in range(x0 + 1, x0 + _TILE):
+                a = min(a, cmin[x])
+                b = max(b, cmax[x])
             lo[ty, tx], hi[ty, tx] = a, b
-    lo3 = np.empty((th, tw), np.uint8)
-    hi3 = np.empty((th, tw), np.uint8)
+    row = np.empty(w, np.int16)  # the cut of each pixel's tile along a row; -1: too flat
     for ty in range(th):
         for tx in range(tw):
             a, b = 255, 0
@@ -81,25 +108,15 @@ def _threshold(img, min_contrast, out):
                 for xx in range(max(tx - 1, 0), min(tx + 2, tw)):
                     a = min(a, lo[yy, xx])
                     b = max(b, hi[yy, xx])
-            lo3[ty, tx], hi3[ty, tx] = a, b
-    cut = np.empty((th, tw), np.int16)  # the tile's midpoint, -1 where its range is too small
-    for ty in range(th):
-        for tx in range(tw):
-            a, b = np.int16(lo3[ty, tx]), np.int16(hi3[ty, tx])
-            cut[ty, tx] = -1 if b - a < min_contrast else a + (b - a) // 2
-    for ty in range(th):
-        y1 = h if ty == th - 1 else (ty + 1) * _TILE  # the last partial tiles take their neighbours' range
-        for tx in range(tw):
-            x1 = w if tx == tw - 1 else (tx + 1) * _TILE
-            c = cut[ty, tx]
-            for y in range(ty * _TILE, y1):
-                for x in range(tx * _TILE, x1):
-                    if c < 0:
-                        out[y, x] = _UNKNOWN
-                    elif np.int16(img[y, x]) > c:
-                        out[y, x] = 255
-                    else:
-                        out[y, x] = 0
+            c = -1 if np.int16(b) - np.int16(a) < min_contrast else np.int16(a) + (np.int16(b) - np.int16(a)) // 2
+            x1 = w if tx == tw - 1 else (tx + 1) * _TILE  # the last partial tiles take their neighbours' range
+            for x in range(tx * _TILE, x1):
+                row[x] = c
+        y1 = h if ty == th - 1 else (ty + 1) * _TILE
+        for y in range(ty * _TILE, y1):
+            for x in range(w):
+                c = row[x]
+                out[y, x] = _UNKNOWN if c < 0 else (255 if np.int16(img[y, x]) > c else 0)
 
 
 @njit(cache=True)
@@ -280,8 +297,6 @@ def _fit_quad(xs, ys, gxs, gys, img, min_side, max_mse, cos_crit, quad):
     if n > 4 * ((xmax - xmin) + (ymax - ymin)):  # more points than four straight sides have: ragged
         return False
     hh, ww = img.shape
-    if xmin < 4 or ymin < 4 or xmax > 2 * ww - 6 or ymax > 2 * hh - 6:
-        return False  # cut by the frame: the edge of the image would stand in for a side
 
     cx = 0.5 * (xmin + xmax) + 0.05118
     cy = 0.5 * (ymin + ymax) - 0.028581
@@ -392,9 +407,11 @@ def _fit_quad(xs, ys, gxs, gys, img, min_side, max_mse, cos_crit, quad):
 
 
 @njit(cache=True)
-def _quads(key_sorted, order, px, py, gx, gy, img, min_points, max_points, min_side, max_mse, cos_crit):
+def _quads(key_sorted, order, px, py, gx, gy, img, im_flat, min_points, max_points, min_side, max_mse, cos_crit):
     n = key_sorted.size
+    npix = im_flat.size
     out = np.empty((max(16, n // 64), 4, 2))
+    black = np.empty(out.shape[0], np.int64)
     nq = 0
     quad = np.empty((4, 2))
     a = 0
@@ -403,6 +420,7 @@ def _quads(key_sorted, order, px, py, gx, gy, img, min_points, max_points, min_s
         while b < n and key_sorted[b] == key_sorted[a]:
             b += 1
         sz = b - a
+        r0, r1 = key_sorted[a] // npix, key_sorted[a] % npix
         if min_points <= sz <= max_points:
             sel = order[a:b]
             if _fit_quad(px[sel].astype(np.float64), py[sel].astype(np.float64), gx[sel].astype(np.float64),
@@ -411,16 +429,22 @@ def _quads(key_sorted, order, px, py, gx, gy, img, min_points, max_points, min_s
                     grown = np.empty((2 * nq, 4, 2))
                     grown[:nq] = out
                     out = grown
+                    g2 = np.empty(2 * nq, np.int64)
+                    g2[:nq] = black
+                    black = g2
                 out[nq] = quad
+                black[nq] = r0 if im_flat[r0] == 0 else r1
                 nq += 1
         a = b
-    return out[:nq]
+    return out[:nq], black[:nq]
 
 
 def find_quads(gray: np.ndarray, decimate: int = 1, min_side_px: float = 8.0, min_contrast: int = 15,
-               min_region_px: int = 25, max_line_mse: float = 10.0, min_angle_deg: float = 10.0) -> np.ndarray:
+               min_region_px: int = 25, max_line_mse: float = 10.0, min_angle_deg: float = 10.0,
+               workspace: Workspace | None = None) -> np.ndarray:
     """Candidate quads (``(k, 4, 2)``, full-resolution pixels, see the module doc) in an 8-bit
-    grey image. ``min_side_px`` is in full-resolution pixels."""
+    grey image. ``min_side_px`` is in full-resolution pixels; ``workspace`` (a
+    :class:`Workspace`) keeps the buffers for the next call."""
     img = np.asarray(gray)
     if img.ndim != 2 or img.dtype != np.uint8:
         raise ValueError(f"find_quads: expected a 2-D 8-bit grey image, got {img.dtype} of shape {img.shape}")
@@ -430,9 +454,8 @@ def find_quads(gray: np.ndarray, decimate: int = 1, min_side_px: float = 8.0, mi
     h, w = work.shape
     if h < 3 * _TILE or w < 3 * _TILE:
         return np.empty((0, 4, 2))
-    im = threshold(work, min_contrast)
-    parent = np.empty(h * w, np.int32)
-    size = np.empty(h * w, np.int32)
+    im, parent, size = (workspace or Workspace()).buffers((h, w))
+    threshold(work, min_contrast, out=im)
     _components(im, parent, size)
     e = np.empty(0, np.int64)
     e32 = np.empty(0, np.int32)
@@ -444,8 +467,32 @@ def find_quads(gray: np.ndarray, decimate: int = 1, min_side_px: float = 8.0, mi
     _boundary_points(im, parent, size, min_region_px, True, key, px, py, gx, gy)
     order = np.argsort(key)
     side = min_side_px / d
-    q = _quads(key[order], order, px, py, gx, gy, work, 4 * int(side), 4 * (2 * w + 2 * h), side, max_line_mse,
+    q, black = _quads(key[order], order, px, py, gx, gy, work, im.ravel(), 4 * int(side), 4 * (2 * w + 2 * h), side, max_line_mse,
                math.cos(math.radians(min_angle_deg)))
+    q = q[_inside_the_frame(q, black, im, parent)]
     if d > 1:
         q = q * d + 0.5 * (d - 1)
     return q
+
+
+def _inside_the_frame(q: np.ndarray, black: np.ndarray, im: np.ndarray, parent: np.ndarray, slack: float = 1.5) -> np.ndarray:
+    """Which quads hold every pixel of the frame's edge that their black region reaches (within
+    ``slack`` px). A tag cut by the frame, whose fit took the frame's edge for a side, leaves its
+    black border outside the quad there; a tag whose corner only touches the edge, or whose
+    corner the fit put beyond it, keeps it inside."""
+    h, w = im.shape
+    ys = np.concatenate([np.arange(h), np.arange(h), np.zeros(w, int), np.full(w, h - 1)])
+    xs = np.concatenate([np.zeros(h, int), np.full(h, w - 1), np.arange(w), np.arange(w)])
+    known = im[ys, xs] != _UNKNOWN
+    ys, xs = ys[known], xs[known]
+    roots = parent[ys * w + xs]
+    keep = np.ones(len(q), bool)
+    for k in np.flatnonzero(np.isin(black, roots)):
+        pts = np.column_stack([xs, ys])[roots == black[k]].astype(float)
+        c = q[k]
+        e = np.roll(c, -1, axis=0) - c
+        nrm = np.hypot(e[:, 0], e[:, 1])
+        # signed distance inside each side (the corners wind clockwise on the screen: inside is to the right)
+        dist = (e[None, :, 0] * (pts[:, None, 1] - c[None, :, 1]) - e[None, :, 1] * (pts[:, None, 0] - c[None, :, 0])) / nrm
+        keep[k] = bool(np.all(dist >= -slack))
+    return keep
