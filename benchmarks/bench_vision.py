@@ -359,8 +359,14 @@ def real_sets(folders) -> None:
             if img is None:
                 continue
             t0 = time.perf_counter()
-            r = {d.tag_id: d.corners for d in ref.detect(img)}
+            found = ref.detect(img)
             t1 = time.perf_counter()
+            # an ID the scene shows more than once (a stress-test mosaic): vanav reports it once;
+            # its corners are compared with the nearest of the C library's
+            every: dict = {}
+            for det in found:
+                every.setdefault(det.tag_id, []).append(det.corners)
+            r = {i: c[0] for i, c in every.items()}
             got = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
             t2 = time.perf_counter()
             t_r.append(t1 - t0)
@@ -370,7 +376,7 @@ def real_sets(folders) -> None:
             n["first"] += len(set(r) & {d.id for d in first.detect(img)})
             n["no_quads"] += len(set(r) & {d.id for d in no_quads.detect(img)})
             n["only"] += len(set(got) - set(r))
-            diffs += [np.linalg.norm(got[i] - r[i], axis=1) for i in set(r) & set(got)]
+            diffs += [min((np.linalg.norm(got[i] - c, axis=1) for c in every[i]), key=np.max) for i in set(r) & set(got)]
             missed += [(f.name, i, r[i]) for i in sorted(set(r) - set(got))]
         d = np.concatenate(diffs) if diffs else np.array([np.nan])
         print(f"| {folder} | {len(t_o)} | {n['ref']} | {n['ours']} | {n['no_quads']} | {n['first']} | {n['only']} | "

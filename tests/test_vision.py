@@ -56,8 +56,8 @@ def test_detector_finds_the_reference_tags_with_sub_pixel_agreement():
                 found += 1
                 diffs.append(np.linalg.norm(got[int(tid)] - np.asarray(corners), axis=1))
     d = np.concatenate(diffs)
-    assert total == 71 and found >= 70  # recall 70/71 of what the C library finds (70 deg oblique: missed)
-    assert np.median(d) < 0.25 and np.percentile(d, 90) < 0.6, (np.median(d), np.percentile(d, 90))
+    assert total == 71 and found == 71  # every tag the C library finds (the 70-deg view: by the quad finder)
+    assert np.median(d) < 0.15 and np.percentile(d, 90) < 0.4, (np.median(d), np.percentile(d, 90))  # 0.085, 0.25
 
 
 REAL = Path(__file__).parent / "data" / "real_tags"
@@ -69,7 +69,7 @@ def test_on_real_photographs_vanav_finds_every_tag_the_c_library_finds():
     10-px tags (below the 12-20 px of a far harbor tag) vanav finds every tag the C library finds,
     tag for tag, and no ID that is not there. OpenCV's first pass alone finds markedly fewer; the
     second look at its rejected candidates closes most of the gap, the quad finder of the
-    AprilTag library's kind the rest (four 10-px grid tags OpenCV never proposes)."""
+    AprilTag library's kind the rest (a 10-px grid tag OpenCV never proposes)."""
     ref = json.loads((REAL / "reference.json").read_text())
     det = TagDetector()
     first = TagDetector(second_look=False, quad_finder=False)
@@ -90,9 +90,10 @@ def test_on_real_photographs_vanav_finds_every_tag_the_c_library_finds():
         if room:
             diffs += [np.linalg.norm(got[int(i)] - np.asarray(c), axis=1) for i, c in tags.items()]
     assert tally["room"][0] == 56 and tally["room"][2] <= 49, tally  # the first pass misses 7 of them
-    assert tally["grid"][0] == 269 and tally["grid"][2] <= 240 and tally["grid"][3] <= 266, tally  # 235, 265
+    # the first pass alone 235; the second look 268; the quad finder the last one
+    assert tally["grid"][0] == 269 and tally["grid"][2] <= 240 and tally["grid"][3] < tally["grid"][1], tally
     d = np.concatenate(diffs)
-    assert np.median(d) < 0.35, np.median(d)  # small, blurred tags: 0.30 px (0.18 px on the sharper duckietown set)
+    assert np.median(d) < 0.15, np.median(d)  # 0.09 px (0.30 px with the edge peak alone, before its centroid pass)
     # the other corner refinements find the same tags, and report their own corners for all of them
     img = cv2.imread(str(REAL / "IMG_1428.JPG"), cv2.IMREAD_GRAYSCALE)
     edges = {t.id: t.corners for t in det.detect(img)}

@@ -1,11 +1,13 @@
 """AprilTag 36h11 detection: OpenCV's ArUco detector, then sub-pixel corners from the tag's edges.
 
 ``cv2.aruco`` with ``DICT_APRILTAG_36h11`` finds and decodes the tags (quads, bits, Hamming
-check); its corners are then refined the way the AprilTag library's ``refine_edges`` does it: along
-each of the four sides of the black border the intensity step is located to a fraction of a pixel
-(the peak of the gradient along the side's normal, by a parabola through the three samples around
-it), a line is fitted through these edge points, and each corner is the intersection of its two
-sides.
+check); its corners are then refined from the tag's edges, in two passes: along each of the four
+sides of the black border the intensity step is located to a fraction of a pixel -- first at the
+peak of the gradient along the side's normal (a parabola through the three samples around it),
+then, with the profiles centred on the edge the first pass found, at the centroid of the squared
+rising gradient across the profile (the AprilTag library's ``refine_edges`` weighting; the peak
+alone is noisy, the centroid alone is pulled towards wherever the profile was centred) -- a line
+is fitted through these edge points, and each corner is the intersection of its two sides.
 
 A second look recovers small tags: the detector's rejected candidates (quads whose bits it could
 not read, mostly tags of 12-20 px side, whose cells it samples too coarsely) have their corners
@@ -26,7 +28,8 @@ and its quads whose centre lies in no tag found so far are read as the rejected 
 
 Measured on real photographs of 36h11 tags (the duckietown AprilTag test images) against the
 AprilTag 3 C library (tests, benchmark): OpenCV's own corner refinements agree to 0.8-1 px (subpix, contour) or
-miss tags (its AprilTag refinement); the edge fit agrees to about 0.2 px.
+miss tags (its AprilTag refinement); the edge fit agrees to about 0.1 px (0.2-0.3 px with the
+peak alone), and on rendered frames lies as close to the true corners as the C library's.
 
 Corner order and pixel convention (``Detection.corners``, 4 x 2): AprilTag's order -- as seen on
 an upright tag, bottom-left, bottom-right, top-right, top-left (counter-clockwise with the image
@@ -73,8 +76,12 @@ def refine_corners(img: np.ndarray, corners: np.ndarray, samples: int = 24, reac
     comes back. ``None`` if an edge could not be fitted (too small, too blurred, at the image
     border)."""
     out = np.empty((4, 2))
-    ok = _refine_edges(np.ascontiguousarray(img, dtype=np.float32), np.ascontiguousarray(corners, dtype=np.float64),
-                       samples, reach, step, out)
+    f = np.ascontiguousarray(img, dtype=np.float32)
+    ok = _refine_edges(f, np.ascontiguousarray(corners, dtype=np.float64), samples, reach, step, out)
+    if ok:  # the second pass: the same profiles centred on the edges the first found
+        out2 = np.empty((4, 2))
+        if _refine_edges(f, out.copy(), samples, reach, step, out2, True):
+            out = out2
     return out if ok else None
 
 
@@ -92,16 +99,18 @@ def _sample(img, x, y):
 
 
 @njit(cache=True)
-def _refine_edges(img, c, samples, reach, step, out):
-    """:func:`refine_corners` compiled: per side, the intensity profile along the side's normal
-    at up to ``samples`` points, the gradient peak located by a parabola, a total-least-squares
-    line through those edge points (the principal axis of their scatter); each corner where its
-    two sides meet. False where a side is too short, too weak or the fit runs off."""
+def _refine_edges(img, c, samples, reach, step, out, centroid=False):
+    """:func:`refine_corners` compiled, one pass: per side, the intensity profile along the side's
+    normal at up to ``samples`` points, the edge located by the gradient's peak (a parabola) or,
+    ``centroid``, by the centroid of the squared rising gradient, a total-least-squares line
+    through those edge points (the principal axis of their scatter); each corner where its two
+    sides meet. False where a side is too short, too weak or the fit runs off."""
     m = int(math.floor((2.0 * reach + 1e-9) / step)) + 1
     cx = 0.25 * (c[0, 0] + c[1, 0] + c[2, 0] + c[3, 0])
     cy = 0.25 * (c[0, 1] + c[1, 1] + c[2, 1] + c[3, 1])
     lines = np.empty((4, 3))  # normal x, normal y, offset
     prof = np.empty(m)
+    span = int(round(1.0 / step))
     ex = np.empty(samples)
     ey = np.empty(samples)
     for i in range(4):
@@ -131,10 +140,23 @@ def _refine_edges(img, c, samples, reach, step, out):
                     kbest, gbest = k, g
             if kbest == 0 or kbest >= m - 2 or gbest <= 4.0:
                 continue
-            g0, g1, g2 = prof[kbest] - prof[kbest - 1], gbest, prof[kbest + 2] - prof[kbest + 1]
-            den = g0 - 2 * g1 + g2
-            frac = 0.5 * (g0 - g2) / den if abs(den) > 1e-9 else 0.0
-            t = -reach + (kbest + 0.5 + min(max(frac, -0.5), 0.5)) * step  # the gradient sits between samples
+            if centroid:
+                # the centroid of the squared rising gradient (over +-1 px) across the whole
+                # profile, which is centred on the edge the first pass found
+                Mn, Mc = 0.0, 0.0
+                for k in range(span, m - span):
+                    g = prof[k + span] - prof[k - span]
+                    if g > 0.0:
+                        Mn += g * g * k
+                        Mc += g * g
+                if Mc <= 0.0:
+                    continue
+                t = -reach + (Mn / Mc) * step
+            else:
+                g0, g1, g2 = prof[kbest] - prof[kbest - 1], gbest, prof[kbest + 2] - prof[kbest + 1]
+                den = g0 - 2 * g1 + g2
+                frac = 0.5 * (g0 - g2) / den if abs(den) > 1e-9 else 0.0
+                t = -reach + (kbest + 0.5 + min(max(frac, -0.5), 0.5)) * step  # the gradient sits between samples
             ex[n_ok] = bx + t * nx
             ey[n_ok] = by + t * ny
             n_ok += 1
