@@ -25,8 +25,9 @@
    the bundle), a mooring line hanging across one tag near its edge, and frames without tags
    (water and quay wall);
    per condition and detector (vanav, and the AprilTag C library with ``quad_decimate=1``):
-   the recall of the tags fully in view, the tags the C library found that vanav missed, and
-   the false detections (an ID not in view, or corners over 5 px from the true ones).
+   the recall of the tags fully in view, the tags the C library found that vanav missed, the
+   false detections (an ID not in view, or corners over 5 px from the true ones), and the median
+   distance of each one's corners from the true ones (tags both find).
 
     python benchmarks/bench_vision.py --conditions 40
 
@@ -314,10 +315,12 @@ def conditions(n: int) -> None:
     rng = np.random.default_rng(11)
     print(f"{n} rendered 2208x1242 frames per condition; recall of the tags fully in view; "
           "'C only': tags the C library found and vanav missed; false: detections of a tag not in view or 5 px off")
-    print("| condition | tags in view | vanav recall | without the quad finder | first pass alone | C library recall | C only | vanav false | C library false |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| condition | tags in view | vanav recall | without the quad finder | first pass alone | C library recall | C only | vanav false | C library false "
+          "| corner error median [px]: vanav, C library |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in CONDITIONS:
         tot = {"view": 0, "ours": 0, "ref": 0, "ref_only": 0, "fp_ours": 0, "fp_ref": 0, "first": 0, "no_quads": 0}
+        err = {"ours": [], "ref": []}  # distance to the true corners, tags both find
         for img, truth in _condition_frames(suite, name, n, rng):
             tot["view"] += len(truth)
             got_o = {d.id: d.corners + APRILTAG_TO_OPENCV_SHIFT for d in ours.detect(img)}
@@ -329,13 +332,18 @@ def conditions(n: int) -> None:
                     tot[key] += ok
                     tot["fp_" + key] += not ok
             tot["ref_only"] += len((set(got_r) & set(truth)) - set(got_o))
+            for tid in set(got_o) & set(got_r) & set(truth):
+                err["ours"].append(np.linalg.norm(got_o[tid] - (truth[tid] + 0.5), axis=1))
+                err["ref"].append(np.linalg.norm(got_r[tid] - (truth[tid] + 0.5), axis=1))
             tot["first"] += len({d.id for d in first.detect(img)} & set(truth))
             tot["no_quads"] += len({d.id for d in no_quads.detect(img)} & set(truth))
         v = max(tot["view"], 1)
         pct = (lambda x: f"{100 * x / v:.1f} %") if tot["view"] else (lambda x: "-")
         cref = pct(tot["ref"]) if ref else "-"
+        med = (f"{np.median(np.concatenate(err['ours'])):.2f}, {np.median(np.concatenate(err['ref'])):.2f}"
+               if err["ours"] else "-")
         print(f"| {name} | {tot['view']} | {pct(tot['ours'])} | {pct(tot['no_quads'])} | {pct(tot['first'])} | {cref} | {tot['ref_only'] if ref else '-'} | "
-              f"{tot['fp_ours']} | {tot['fp_ref'] if ref else '-'} |")
+              f"{tot['fp_ours']} | {tot['fp_ref'] if ref else '-'} | {med} |")
 
 
 def real_sets(folders) -> None:
