@@ -475,9 +475,10 @@ def find_quads(gray: np.ndarray, decimate: int = 1, min_side_px: float = 8.0, mi
     return q
 
 
-def _inside_the_frame(q: np.ndarray, black: np.ndarray, im: np.ndarray, parent: np.ndarray, slack: float = 1.5) -> np.ndarray:
+def _inside_the_frame(q: np.ndarray, black: np.ndarray, im: np.ndarray, parent: np.ndarray, slack: float = 2.0) -> np.ndarray:
     """Which quads hold every pixel of the frame's edge that their black region reaches (within
-    ``slack`` px). A tag cut by the frame, whose fit took the frame's edge for a side, leaves its
+    ``slack`` px: the 2 px a corner may lie beyond the image for the measurement layer,
+    :func:`vanav.models.tags.off_image`). A tag cut by the frame, whose fit took the frame's edge for a side, leaves its
     black border outside the quad there; a tag whose corner only touches the edge, or whose
     corner the fit put beyond it, keeps it inside."""
     h, w = im.shape
