@@ -131,3 +131,37 @@ def test_a_square_cut_by_the_frame_is_not_a_quad():
     assert corners[:, 0].max() > 640 and len(find_quads(img)) == 0
     img, _ = _square((560.0, 240.0), 90.0, 12.0)  # fully inside, a few pixels from the edge
     assert len(find_quads(img)) == 1
+
+
+
+def _polygon(corners, size=(480, 640), dark=40, light=210, blur=1.0):
+    """A filled quadrilateral of any sub-pixel corners, drawn as :func:`_square` draws."""
+    hi = 8
+    big = np.full((size[0] * hi, size[1] * hi), float(light), np.float32)
+    pts = np.round(((np.asarray(corners) + 0.5) * hi - 0.5) * (1 << SHIFT)).astype(np.int32)
+    cv2.fillPoly(big, [pts], float(dark), lineType=cv2.LINE_8, shift=SHIFT)
+    img = cv2.resize(big, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    return np.clip(cv2.GaussianBlur(img, (0, 0), blur), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("edge", ["top", "bottom", "left", "right"])
+@pytest.mark.parametrize("cut", [24.0, 32.0])
+def test_a_slanted_quad_whose_corner_the_frame_cuts_off_is_found_with_that_corner(edge, cut):
+    # a tag seen at a steep slant (90 x 500 px, as amarburg's oblique tag 45), its sharp corner
+    # ``cut`` px beyond the frame: the parts of its four sides in view fit four lines, which meet
+    # there (the C library finds such tags this way; where the cut leaves too little of the two
+    # sides that meet beyond it, 4-20 px here, neither finds them); the same at every edge
+    c = np.array([[336.0, 0.0], [393.0, 260.0], [372.0, 505.0], [301.0, 244.0]])
+    c[:, 1] -= cut
+    size = (480, 640)
+    if edge == "bottom":
+        c[:, 1] = 479.0 - c[:, 1]
+        c = c[::-1]
+    if edge in ("left", "right"):
+        c, size = c[:, ::-1][::-1].copy(), (640, 480)
+    if edge == "right":
+        c[:, 0] = 479.0 - c[:, 0]
+        c = c[::-1]
+    q = find_quads(_polygon(c, size))
+    assert len(q) == 1
+    assert _match(q[0], c) < 1.6, (q[0], c)  # 0.3-0.6 px at 24, 1.2-1.6 px at 32 (the corner beyond)

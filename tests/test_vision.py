@@ -327,3 +327,22 @@ def test_a_truncated_bag_stops_with_one_line_naming_it(tmp_path, capsys):
     assert main(["detect", str(cut), "--suite", str(bag) + ".suite.toml", "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cut.bag" in err[0] and not (tmp_path / "out" / "tag_pose.csv").exists()
+
+
+def test_a_real_tag_whose_corner_the_frame_cuts_off_is_found_as_the_c_library_finds_it():
+    """amarburg's oblique tag 45 (``tests/data/real_tags_lgpl``): the C library reports it with a
+    corner 23 px beyond the frame, where the lines of its visible sides meet; vanav finds it as
+    well, with that corner there, and the measurement layer then drops it (a corner over 2 px
+    outside the image). The two side corners of so slanted a tag are ill-defined (their sides
+    meet at 163 and 156 deg): the C library's own move by 7 px when the picture is cropped
+    differently, so the check is 2 px."""
+    from vanav.models.tags import off_image
+
+    img = cv2.imread(str(Path(__file__).parent / "data" / "real_tags_lgpl" / "oblique_tag45_cut.png"), cv2.IMREAD_GRAYSCALE)
+    c_lib = np.array([[145.493, 481.763], [166.239, 237.555], [109.343, -23.083], [73.907, 220.921]]) - 0.5
+    got = TagDetector().detect(img)
+    assert [d.id for d in got] == [45]
+    err = np.linalg.norm(got[0].corners - c_lib, axis=1)
+    assert np.all(err < 2.0), err  # 0.08, 1.8, 0.9, 0.4 px
+    assert got[0].corners[2, 1] < -20.0
+    assert off_image(got[0].corners[None], np.array([[img.shape[1], img.shape[0]]]))[0]

@@ -15,6 +15,8 @@ another route (Olson 2011; Wang and Olson 2016), which this module follows:
    both at least ``min_region_px`` large gives a boundary point half-way between them, with
    the direction from black to white; the points are grouped by the pair of regions they
    separate. A tag's outer edge is one cluster: its black border against the white around it.
+   As in the C library, the scan starts on the second row: no pair runs along the top row or
+   between it and the next (a tag cut by the top of the frame keeps only its sides there).
 4. **Four lines per cluster.** The points are ordered by angle around the cluster's centre and
    the four corners are chosen among the peaks of a local line-fit error (the ends of straight
    runs): of every choice of four peaks, the one whose four straight segments fit best, each
@@ -191,11 +193,13 @@ def _components(im, parent, size):
 @njit(cache=True)
 def _boundary_points(im, parent, size, min_region, fill, key, px, py, gx, gy):
     """Step 3: count (``fill`` False) or write the boundary points; returns their number. A
-    point's key is the pair of regions it separates."""
+    point's key is the pair of regions it separates. The pairs start from rows 1 to ``h - 2``
+    and columns 1 to ``w - 2``, as the C library's (the top row's pairs, along the frame's edge
+    where a tag is cut off, made the fit miss such tags that the C library finds)."""
     h, w = im.shape
     npix = np.int64(h) * w
     n = 0
-    for y in range(h - 1):
+    for y in range(1, h - 1):
         last = False  # the previous pixel's (1, 1) point is this one's (-1, 1): not twice
         for x in range(1, w - 1):
             v0 = im[y, x]
