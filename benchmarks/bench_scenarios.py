@@ -22,9 +22,11 @@ and never (``dead_reckoning = "off"``: the DVL always fused).
 ``--integrity``: is ``hpl95_m`` a 95 % bound and is ``trust_s`` the time it keeps? Over many
 seeds on Dask (a local cluster), per scenario: the share of samples whose horizontal error
 exceeds ``hpl95_m`` (honest: 5 %), and, from an instant ``t_a`` on, the median predicted
-``trust_s`` for a limit against the time at which the 95th percentile (over the seeds) of the
-true error reaches that limit, and the time at which the median bound itself reaches it (what a
-perfect prediction of the bound would give). Writes ``integrity.png``: error, bound and trust time against time.
+``trust_s`` for a limit -- at the present velocity, and along the scenario's plan (its surge
+and heading as commanded, ``vanav.sim.plan``) -- against the time at which the 95th percentile
+(over the seeds) of the true error reaches that limit, and the time at which the median bound
+itself reaches it (what a perfect prediction of the bound would give). Writes
+``integrity.png``: error, bound and trust time against time.
 
     python benchmarks/bench_scenarios.py --integrity --seeds 50
 
@@ -165,6 +167,7 @@ def _integrity_task(name: str, seed: int, t_a: float, limits: tuple) -> dict:
     import numpy as np
 
     import vanav
+    import vanav.sim
     from vanav.integrity import IntegrityConfig
 
     warnings.simplefilter("ignore")
@@ -175,9 +178,12 @@ def _integrity_task(name: str, seed: int, t_a: float, limits: tuple) -> dict:
     hpl = tr.hpl95[k]
     sec = np.searchsorted(rep.t, np.arange(np.ceil(rep.t[0]), rep.t[-1]))  # 1-Hz rows for the figure
     out = {"exceeded": int(np.sum(rep.e_p > hpl)), "n": int(hpl.size), "t": rep.t[sec], "e_p": rep.e_p[sec], "hpl": hpl[sec]}
+    plan = vanav.sim.plan(name)  # the manoeuvre as commanded: surge and heading, no waves
     for limit in limits:
         trust, _ = tr.predict_integrity(tr.integrity_model[0], IntegrityConfig(limit_m=limit))
-        out[limit] = (float(trust[np.searchsorted(tr.t, t_a)]), trust[k][sec])
+        along, _ = tr.predict_integrity(tr.integrity_model[0], IntegrityConfig(limit_m=limit), plan=plan)
+        j = np.searchsorted(tr.t, t_a)
+        out[limit] = (float(trust[j]), trust[k][sec], float(along[j]), along[k][sec])
     return out
 
 
@@ -192,9 +198,9 @@ def integrity(seeds: int, out: Path) -> None:
     args = [(name, seed, *INTEGRITY_CASES[name]) for name in INTEGRITY_CASES for seed in range(seeds)]
     res = run_tasks(_integrity_task, args, progress=True, desc="missions")
     print(f"MEKF integrity over {seeds} seeds per scenario (Dask, local cluster)")
-    print("| scenario | hpl95_m exceeded | t_a [s] | limit [m] | trust_s at t_a (median) | p95 error reaches the limit after | ratio "
-          "| the bound itself (median) reaches it after | ratio |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scenario | hpl95_m exceeded | t_a [s] | limit [m] | p95 error reaches the limit after | trust_s at t_a (median), "
+          "present velocity | ratio | along the plan | ratio | the bound itself (median) reaches it after | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     fig, axes = plt.subplots(len(INTEGRITY_CASES), 1, figsize=(9, 2.6 * len(INTEGRITY_CASES)), squeeze=False)
     for ax, name in zip(axes[:, 0], INTEGRITY_CASES):
         mine = [r for a, r in zip(args, res) if a[0] == name]
@@ -213,19 +219,21 @@ def integrity(seeds: int, out: Path) -> None:
             reach = np.flatnonzero((t >= t_a) & (e95 >= limit))
             t_true = float(t[reach[0]] - t_a) if reach.size else float("inf")
             t_pred = float(np.median([r[limit][0] for r in mine]))
+            t_plan = float(np.median([r[limit][2] for r in mine]))
             # what a perfect prediction of the bound would give: when the median hpl95_m itself
             # reaches the limit (a miss there is the bound's sharpness, not the prediction's)
             h50 = np.median([r["hpl"][:m] for r in mine], axis=0)
             own = np.flatnonzero((t >= t_a) & (h50 >= limit))
             t_own = float(t[own[0]] - t_a) if own.size else float("inf")
-            print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_pred:.1f} s | {t_true:.1f} s | {t_pred / t_true:.2f} "
-                  f"| {t_own:.1f} s | {t_own / t_true:.2f} |")
+            print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_true:.1f} s | {t_pred:.1f} s | {t_pred / t_true:.2f} "
+                  f"| {t_plan:.1f} s | {t_plan / t_true:.2f} | {t_own:.1f} s | {t_own / t_true:.2f} |")
             ax.axhline(limit, color="C3", ls="--", lw=0.8)
-            title.append(f"{limit:g} m: trust_s {t_pred:.0f} s, truth {t_true:.0f} s")
+            title.append(f"{limit:g} m: trust_s {t_plan:.0f} s (plan), {t_pred:.0f} s (present velocity), truth {t_true:.0f} s")
         ax.set_title("; ".join(title), fontsize=9)
         ax.set_ylabel("horizontal [m]")
         tw = ax.twinx()
-        tw.plot(t, np.median([r[limits[-1]][1][:m] for r in mine], axis=0), "C2", lw=1.0)
+        tw.plot(t, np.median([r[limits[-1]][1][:m] for r in mine], axis=0), "C2", lw=0.8, ls=":")
+        tw.plot(t, np.median([r[limits[-1]][3][:m] for r in mine], axis=0), "C2", lw=1.0)
         tw.set_ylabel(f"trust_s [s], {limits[-1]:g} m", color="C2")
         tw.set_yscale("log")
     axes[0, 0].legend(fontsize=7, loc="upper left")

@@ -51,6 +51,7 @@ S_HOLD_DV = 26  # the body velocity's change since the ping the hold holds (3; _
 S_HOLD_LAG = 29  # the position the hold has lost since that ping, int R dv dt (3, NED; _dr_predict)
 S_LAG_SUM = 32  # the lags no ping made good, less what absolute aids measured of them (3, NED; _refresh_hold)
 N_ST = 35
+N_HB = 20  # columns of record_heading_bias
 N_HOLD = 12
 # dead-reckoning modes: covariance off / propagated / frozen (all with the held velocity), and
 # propagated with the constant-acceleration velocity
@@ -992,7 +993,10 @@ def record_heading_bias(out_hb, k, t, x, P, st, cfg, ws3):
     """What the trust time needs beyond the 6x6 (:func:`vanav.integrity.trust_time`): with
     ``u`` the third row of ``R(q)`` (the NED heading error is ``u . dtheta``, the heading-rate
     bias ``beta = u . db_g``), ``[var(beta), cov(psi, beta), cov(p_n, beta), cov(p_e, beta),
-    time since the last absolute aid, the consider term's rate (3, :func:`calibration_growth`)]``."""
+    time since the last absolute aid, the consider term's rate (3, :func:`calibration_growth`),
+    the north and east rows of ``D`` and of ``M`` (6 each, row by row: the position's
+    sensitivities to the DVL's calibration errors, :func:`_dvl_calibration_noise`)]``
+    (:data:`N_HB` columns)."""
     R = ws3[W3_TMP]
     quat_to_rot_into(x[9:13], R)
     u0, u1, u2 = R[2, 0], R[2, 1], R[2, 2]
@@ -1008,6 +1012,9 @@ def record_heading_bias(out_hb, k, t, x, P, st, cfg, ws3):
     out_hb[k, 0], out_hb[k, 1], out_hb[k, 2], out_hb[k, 3] = vb, cpb, cnb, ceb
     out_hb[k, 4] = t - st[S_LAST_ABS]
     calibration_growth(out_hb, k, 5, R, x, st, cfg)
+    for i in range(6):
+        out_hb[k, 8 + i] = st[S_CAL_D + i]
+        out_hb[k, 14 + i] = st[S_CAL_M + i]
 
 
 @njit(cache=True, error_model="numpy")

@@ -241,7 +241,7 @@ class Mekf:
     def heading_bias(self) -> np.ndarray:
         """What the trust time needs beyond the position and attitude covariance, at the filter's
         present state (as a replay records it for every sample; :mod:`vanav.integrity`)."""
-        out = np.empty((1, 8))
+        out = np.empty((1, core.N_HB))
         core.record_heading_bias(out, 0, self.t, self.x, self.P, self.st, self.cfg, core.workspace()[1])
         return out[0]
 

@@ -80,7 +80,7 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     out_sig = np.empty((n, 9))
     out_mode = np.empty(n, dtype=np.int64)
     out_ppa = np.empty((n, 21))
-    out_hb = np.empty((n, 8))  # what the trust time needs (core.record_heading_bias)
+    out_hb = np.empty((n, core.N_HB))  # what the trust time needs (core.record_heading_bias)
     gaps = core.replay_core(t, f_b[k0:], w_b[k0:], x, P, P0, vhold, st, imu.Q_continuous(), cfgv, ev_k, *ev.args(),
                             ev.nis, ev.status, out_x, out_sig, out_mode, out_ppa, out_hb, cfg.max_imu_dt_s,
                             cfg.gap_noise(imu.Q_continuous(), True))

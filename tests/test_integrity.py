@@ -4,6 +4,7 @@ how often a known Gaussian error exceeds it."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -352,3 +353,83 @@ def test_the_effective_suite_shows_the_limit_a_preset_gives(tmp_path, capsys):
     assert main(["suite", "show", str(path)]) == 0
     out = capsys.readouterr().out
     assert "[integrity] limit_m" in out and "= 0.1   (preset 'imo-d')" in out and "[integrity] horizon_s" in out
+
+
+def test_along_the_plan_the_trust_time_is_when_the_filters_own_bound_reaches_the_limit():
+    """exp2-dropout at 112 s: the boat creeps at 0.08 m/s and speeds up to 0.4 m/s within the
+    next 3 s. At the present velocity the trust time is 1.7-2.3x the time the filter's own
+    covariance (its compiled propagation along the path it then travels) takes to reach the
+    limit; along the commanded manoeuvre (``vanav.sim.plan``) it is that time within 3 %. Once
+    the speed is steady both agree; and a plan of the present velocity held is the closed form."""
+    import vanav.sim
+    from vanav.integrity import IntegrityConfig, Plan
+
+    ds = vanav.simulate("exp2-dropout", seed=1).between(100.0, 150.0)
+    tr = vanav.run(ds)
+    model, _ = tr.integrity_model
+    plan = vanav.sim.plan("exp2-dropout")
+    for t0, speeding_up in ((112.0, True), (120.0, False)):
+        k = int(np.searchsorted(tr.t, t0))
+        one = tr.rows(slice(k, k + 1))
+        for limit in (0.05, 0.1):
+            own = tr.t[np.flatnonzero((tr.t >= t0) & (tr.hpl95 >= limit))[0]] - t0
+            cfg = IntegrityConfig(limit_m=limit)
+            along = one.predict_integrity(model, cfg, plan=plan)[0][0]
+            present = one.predict_integrity(model, cfg)[0][0]
+            assert along == pytest.approx(own, rel=0.03), (t0, limit, along, own)  # 14.1 / 13.8 s, 32.7 / 32.9 s
+            if speeding_up:
+                assert present > 1.6 * own, (t0, limit, present, own)  # 22.9 s, 74.4 s
+            else:
+                assert present == pytest.approx(own, rel=0.05), (t0, limit, present, own)
+            held = Plan.along(one.t, one.v[:, :2])
+            assert one.predict_integrity(model, cfg, plan=held)[0][0] == pytest.approx(present, rel=0.01)
+
+
+def test_a_plan_file_is_read_with_its_heading_and_bad_rows_are_named(tmp_path):
+    from vanav.integrity import Plan, read_plan
+
+    p = tmp_path / "plan.csv"
+    p.write_text("t,vn,ve\n0,0,0\n10,1,0\n20,0,1\n30,0.01,0\n")
+    plan = read_plan(p)
+    # the heading along the velocity, held where the vehicle (nearly) stops; the first rows take the first heading
+    np.testing.assert_allclose(plan.yaw, [0.0, 0.0, np.pi / 2, np.pi / 2])
+    p.write_text("t,vn,ve,yaw\n0,1,0,3.1\n1,1,0,-3.1\n")
+    np.testing.assert_allclose(read_plan(p).yaw, [3.1, 2 * np.pi - 3.1])  # unwrapped: no turn through zero
+    for text, message in [("t,vn\n0,1\n", "plan column 've' missing"), ("t,vn,ve\n0,1,0\n0,1,0\n", "line 3: time 0 does not increase"),
+                          ("t,vn,ve\n0,1,0\n1,x,0\n", "line 3: a cell of t,vn,ve is missing or not a number"),
+                          ("t,vn,ve\n0,nan,0\n", "line 2: a non-finite value"), ("", "empty plan file"), ("t,vn,ve\n", "the plan has no rows")]:
+        p.write_text(text)
+        with pytest.raises(vanav.InputError, match=re.escape(message)):
+            read_plan(p)
+    with pytest.raises(vanav.InputError, match="times must increase"):
+        Plan([0.0, 0.0], [[1.0, 0.0], [1.0, 0.0]], [0.0, 0.0])
+
+
+def test_vanav_run_predicts_the_trust_time_along_a_plan_file(tmp_path, capsys):
+    """``vanav simulate --plan`` writes the manoeuvre as commanded; ``vanav run --plan`` writes
+    the trust time predicted along it into trajectory.csv (the Python API's, to the file's
+    rounding), and a plan that cannot be read stops before anything runs."""
+    import vanav.sim
+    from vanav.cli import main
+    from vanav.integrity import read_plan, write_plan
+
+    ds = vanav.simulate("exp2-dropout", seed=3).between(100.0, 135.0)
+    ds.save(tmp_path / "sim")
+    write_plan(vanav.sim.plan("exp2-dropout"), tmp_path / "plan.csv")
+    plan = read_plan(tmp_path / "plan.csv")
+    assert main(["run", str(tmp_path / "sim"), "--plan", str(tmp_path / "plan.csv"), "-o", str(tmp_path / "o"), "-q"]) == 0
+    assert "trust_s predicted along the plan" in capsys.readouterr().out
+    back = vanav.load_trajectory(tmp_path / "o")
+    tr = vanav.run(vanav.load(tmp_path / "sim"))
+    along = tr.predict_integrity(*tr.integrity_model, plan=plan)[0].copy()
+    present = tr.predict_integrity(*tr.integrity_model)[0]
+    np.testing.assert_allclose(back.integrity[0], along, rtol=1e-4)
+    k = np.searchsorted(tr.t, 112.0)
+    assert present[k] > 1.5 * along[k]  # the boat speeds up just after 112 s (limit 1 m)
+    (tmp_path / "bad.csv").write_text("t,vn,ve\n0,1,0\n-1,1,0\n")
+    assert main(["run", str(tmp_path / "sim"), "--plan", str(tmp_path / "bad.csv"), "-o", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"vanav: error: {tmp_path / 'bad.csv'}: line 3: time -1 does not increase (previous 0)"] and not (tmp_path / "o2").exists()
+    assert main(["simulate", "exp1-s1", "-o", str(tmp_path / "s1"), "--plan", str(tmp_path / "s1-plan.csv")]) == 0
+    p1 = read_plan(tmp_path / "s1-plan.csv")
+    np.testing.assert_allclose(p1.v_ne[::100], vanav.sim.plan("exp1-s1").v_ne[::100], atol=1e-6)

@@ -61,6 +61,9 @@ def _cmd_simulate(args) -> int:
     t0, t1 = args.images_between if args.images_between else (0.0, None)
     if args.images_between and not (0.0 <= t0 < t1 and np.isfinite(t1)):
         raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: give 0 <= T0 < T1 seconds")
+    if args.plan and os.path.lexists(args.plan) and not (args.force and written_by_vanav(Path(args.plan).parent, Path(args.plan).name)):
+        raise InputError(f"{args.plan}: exists; vanav does not overwrite it (choose another path"
+                         f"{'' if args.force else ', or --force to replace what vanav wrote'})")
     ds = simulate(args.scenario, seed=args.seed)
     if args.images_between and t0 >= ds.duration:
         raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: the mission ends at {ds.duration:g} s")
@@ -79,6 +82,13 @@ def _cmd_simulate(args) -> int:
         print(f"wrote {suite_path} (the simulated suite; pass it with --suite)")
     print(ds.summary())
     print(f"wrote {out}")
+    if args.plan:
+        from vanav.integrity import write_plan
+        from vanav.sim import plan as scenario_plan
+
+        write_plan(scenario_plan(args.scenario), args.plan)
+        record_outputs(Path(args.plan).parent, [Path(args.plan).name])
+        print(f"wrote {args.plan} (the manoeuvre as commanded: vanav run {out} --plan {args.plan} -o OUT)")
     if args.images and args.format == "dir":
         from vanav.sim.render import render_mission  # cv2 loads only for images
 
@@ -259,10 +269,19 @@ def _bag_format_of(path: Path) -> tuple[str, str]:
 
 
 def _cmd_run(args) -> int:
+    from vanav.integrity import read_plan
+
     claim_output_dir(args.output, RUN_OUTPUTS)
+    plan = read_plan(args.plan) if args.plan else None
     ds = load(args.input, suite=args.suite)
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend, progress=_progress(args))
+    if plan is not None:
+        if plan.t[-1] < 0.0 or plan.t[0] > ds.duration:
+            print(f"warning: {args.plan}: the plan ({plan.t[0]:g} to {plan.t[-1]:g} s) lies outside the mission "
+                  f"(0 to {ds.duration:g} s): its end rows hold", file=sys.stderr)
+        for t in (tr, *tr.variants.values()):
+            t.predict_integrity(*t.integrity_model, plan=plan)
     out = Path(args.output)
     # everything else first, trajectory.csv (the file readers open) last: an interrupt leaves no
     # folder that looks complete
@@ -286,6 +305,8 @@ def _cmd_run(args) -> int:
     csv, tum = tr.save(out)
     record_outputs(out, RUN_OUTPUTS)
     print(_run_summary(tr))
+    if plan is not None:
+        print(f"trust_s predicted along the plan {args.plan} ({len(plan.t)} rows, {plan.t[0]:g} to {plan.t[-1]:g} s)")
     if ds.truth is not None:
         reference = "the RTK INS" if ds.truth is ds.rtk else "truth"
         print(f"against {reference}:")
@@ -597,6 +618,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--images", action="store_true", help="also render the left camera's frames (OUT/images)")
     s.add_argument("--images-between", nargs=2, type=float, metavar=("T0", "T1"),
                    help="render only the frames between T0 and T1 seconds (default: all)")
+    s.add_argument("--plan", metavar="CSV", help="also write the manoeuvre as commanded (surge and heading, without "
+                   "the waves) as a plan for vanav run --plan")
     s.set_defaults(func=_cmd_simulate)
 
     dt = command("detect", "camera images (folder or bag topic) -> tag_pose.csv with covariance, tag_detections.csv",
@@ -627,6 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", choices=["ned", "ros"], default="ned",
                    help="axes of the Odometry bag written for a bag input: ned (ned / base_link_frd) or ros "
                         "(REP-105 map ENU / REP-103 base_link FLU)")
+    r.add_argument("--plan", metavar="CSV", help="the planned motion (t,vn,ve[,yaw] on the mission's clock): trust_s "
+                   "predicted along it instead of at the present velocity")
     r.set_defaults(func=_cmd_run)
 
     c = command("compare", "one mission through several backends: table, figures and a report", long_run, suite_opt)

@@ -37,6 +37,15 @@ dr_accel_psd``), ``T K1 + T^2 K2`` the growth of the DVL's residual scale and mi
 error (:func:`consider_terms`), ``q_g``, ``q_b`` the gyro's angle and bias random walks. The
 heading-bias covariances come from the estimator when it carries them (the MEKF), else the
 bias's steady-state variance without correlation.
+
+The present velocity is a poor guide where the vehicle is about to change it: leaving a dock
+at a crawl and speeding up five-fold, the trust time at the present velocity is about twice the time
+the error's bound really takes. Where the planned motion is known (the autopilot's route and
+speed set-points: a :class:`Plan`, ``vanav run --plan``), :func:`trust_time_along` carries the
+same error model along it instead, step by step: the heading error's lever is the planned
+velocity, the DVL calibration's sensitivities ``D``, ``M`` grow along the planned path (and
+correlate with those of the path travelled so far), and the attitude turns by the plan's
+heading changes. With a plan of the present velocity held it is the closed form above.
 """
 
 from __future__ import annotations
@@ -46,10 +55,12 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 
 from vanav.errors import InputError
 
-__all__ = ["horizontal_radius", "hpl95", "IntegrityConfig", "DriftModel", "PRESETS", "trust_time", "consider_terms"]
+__all__ = ["horizontal_radius", "hpl95", "IntegrityConfig", "DriftModel", "PRESETS", "trust_time", "consider_terms", "Plan",
+           "read_plan", "write_plan", "trust_time_along"]
 
 #: named limits at 95 %: DNV's requirement for port operations, IMO's levels C and D (A.915(22))
 PRESETS = {"dnv": 1.0, "imo-c": 1.0, "imo-d": 0.1}
@@ -291,3 +302,301 @@ def trust_time(C_h, v_h, heading, K1, K2, model: DriftModel, limit_m: float, hor
     out[todo] = 10.0 ** hi[todo]
     out[~good] = np.nan
     return out
+
+
+# -- the trust time along a planned route ----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The motion the vehicle is to make: its planned north-east velocity ``v_ne`` (``(m, 2)``,
+    m/s) and heading ``yaw`` (rad, from north towards east) at times ``t`` (s, the mission's
+    clock, increasing). Between the rows it is interpolated linearly; before the first and after
+    the last the end rows hold. A route an autopilot follows (its legs and speed set-points)
+    gives it; :func:`read_plan` reads it from a file."""
+
+    t: np.ndarray
+    v_ne: np.ndarray
+    yaw: np.ndarray
+
+    def __post_init__(self):
+        t = np.asarray(self.t, dtype=float)
+        v = np.asarray(self.v_ne, dtype=float).reshape(-1, 2)
+        yaw = np.asarray(self.yaw, dtype=float).reshape(-1)
+        if t.ndim != 1 or t.size < 1 or v.shape[0] != t.size or yaw.size != t.size:
+            raise InputError(f"plan: t, v_ne and yaw must have one row per time (got {t.shape}, {v.shape}, {yaw.shape})")
+        if not (np.isfinite(t).all() and np.isfinite(v).all() and np.isfinite(yaw).all()):
+            raise InputError("plan: non-finite values")
+        if np.any(np.diff(t) <= 0.0):
+            raise InputError(f"plan: times must increase (row {int(np.flatnonzero(np.diff(t) <= 0.0)[0]) + 1})")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "v_ne", v)
+        object.__setattr__(self, "yaw", np.unwrap(yaw))
+
+    @classmethod
+    def along(cls, t, v_ne, min_speed: float = 0.05) -> "Plan":
+        """A plan from velocities alone: the heading along the velocity, held where the speed is
+        under ``min_speed`` (the first such rows take the first heading there is)."""
+        v = np.asarray(v_ne, dtype=float).reshape(-1, 2)
+        moving = np.hypot(v[:, 0], v[:, 1]) >= min_speed
+        yaw = np.arctan2(v[:, 1], v[:, 0])
+        if not moving.any():
+            return cls(t, v, np.zeros(len(v)))
+        idx = np.where(moving, np.arange(len(v)), 0)
+        idx = np.maximum.accumulate(idx)
+        idx[: int(np.argmax(moving))] = int(np.argmax(moving))
+        return cls(t, v, yaw[idx])
+
+
+PLAN_COLUMNS = ("t", "vn", "ve")
+
+
+def read_plan(path) -> Plan:
+    """A plan from a CSV file with the header ``t,vn,ve[,yaw]`` (s, m/s, m/s, rad; ``yaw``, when
+    absent, along the velocity: :meth:`Plan.along`). A missing column, a cell that is not a
+    finite number or times that do not increase stop with one line naming the file and row."""
+    import csv
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        with p.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as e:
+        raise InputError(f"{p}: cannot read the plan ({e.strerror or e})") from None
+    if not rows:
+        raise InputError(f"{p}: empty plan file")
+    head = [h.strip() for h in rows[0]]
+    missing = [c for c in PLAN_COLUMNS if c not in head]
+    if missing:
+        raise InputError(f"{p}: plan column {missing[0]!r} missing (header: {','.join(head)})")
+    cols = [head.index(c) for c in PLAN_COLUMNS + (("yaw",) if "yaw" in head else ())]
+    vals = []
+    for k, r in enumerate(rows[1:], start=2):
+        if not r or all(not c.strip() for c in r):
+            continue
+        try:
+            x = [float(r[c]) for c in cols]
+        except (IndexError, ValueError):
+            raise InputError(f"{p}: line {k}: a cell of {','.join(head[c] for c in cols)} is missing or not a number") from None
+        if not all(math.isfinite(a) for a in x):
+            raise InputError(f"{p}: line {k}: a non-finite value")
+        if vals and x[0] <= vals[-1][0]:
+            raise InputError(f"{p}: line {k}: time {x[0]:g} does not increase (previous {vals[-1][0]:g})")
+        vals.append(x)
+    if not vals:
+        raise InputError(f"{p}: the plan has no rows")
+    a = np.array(vals)
+    if a.shape[1] == 4:
+        return Plan(a[:, 0], a[:, 1:3], a[:, 3])
+    return Plan.along(a[:, 0], a[:, 1:3])
+
+
+def write_plan(plan: Plan, path) -> None:
+    """Write ``plan`` as :func:`read_plan` reads it (``t,vn,ve,yaw``), atomically."""
+    from vanav.io.atomic import atomic_write
+
+    with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write("t,vn,ve,yaw\n")
+        for t, (vn, ve), yaw in zip(plan.t, plan.v_ne, plan.yaw):
+            fh.write(f"{t:.3f},{vn:.6f},{ve:.6f},{yaw:.6f}\n")
+
+
+def trust_time_along(plan: Plan, t0, C_h, R, heading, D, M, model: DriftModel, limit_m: float,
+                     horizon_s: float = 3600.0, every_s: float = 0.1) -> np.ndarray:
+    """``trust_s`` per row as :func:`trust_time`, but with the vehicle moving as ``plan`` says
+    from each row's time ``t0`` on instead of at its present velocity: the error model of the
+    module docstring integrated along the planned velocity and heading (steps of 2 % of the
+    time ahead, from 0.05 s), so that a planned speed-up, stop or turn shortens or lengthens the
+    trust time as it does the growth of the error. ``R``: ``(n, 3, 3)`` body-to-NED rotations
+    (the plan's heading changes turn it); ``D``, ``M``: ``(n, 2, 3)`` the position's
+    sensitivities to the DVL's scale and misalignment errors so far (their future growth
+    correlates with them, :func:`consider_terms`); the other arguments as :func:`trust_time`'s.
+    It is predicted for the first row of every ``every_s`` of ``t0`` (rows in time order) and
+    counts down from there, a second per second, over the rest of that interval (0 and NaN, as
+    the alert and an unknown covariance, row by row). With a plan of the present velocity held
+    it is :func:`trust_time`."""
+    t0 = np.asarray(t0, dtype=float).reshape(-1)
+    n = t0.size
+    C0 = np.asarray(C_h, dtype=float).reshape(n, 2, 2)
+    hd = np.array(heading, dtype=float).reshape(n, 7)
+    nob = ~np.isfinite(hd[:, 1])
+    hd[nob, 1], hd[nob, 2], hd[nob, 5:7] = model.bias_var, 0.0, 0.0
+    R = np.asarray(R, dtype=float).reshape(n, 3, 3)
+    D = np.asarray(D, dtype=float).reshape(n, 2, 3)
+    M = np.asarray(M, dtype=float).reshape(n, 2, 3)
+    if n == 0:
+        return np.empty(0)
+    with np.errstate(invalid="ignore"):
+        b = np.floor(t0 / every_s) if every_s > 0 else np.arange(n, dtype=float)
+    first = np.r_[True, b[1:] != b[:-1]] | ~np.isfinite(b)
+    idx = np.flatnonzero(first)
+    g = _table(0.95)
+    got = _march(t0[idx], C0[idx], hd[idx], R[idx], D[idx], M[idx], plan.t, plan.v_ne, plan.yaw, float(model.q_pos),
+                 float(model.scale_var), float(model.mis_var), float(model.q_heading), float(model.q_bias), float(limit_m),
+                 float(horizon_s), g)
+    owner = np.cumsum(first) - 1  # each row's predicted row
+    out = np.maximum(got[owner] - (t0 - t0[idx][owner]), 0.0)
+    h = hpl95(C0)
+    out[h > limit_m] = 0.0
+    out[~np.isfinite(h)] = np.nan
+    return out
+
+
+@njit(cache=True)
+def _radius95(a, b, d, g):
+    """hpl95 of one 2 x 2 covariance [[a, b], [b, d]] (:func:`horizontal_radius`, scalar)."""
+    half, mean = 0.5 * (a - d), 0.5 * (a + d)
+    root = math.sqrt(half * half + b * b)
+    l1 = max(mean + root, 0.0)
+    l2 = min(max(mean - root, 0.0), l1)
+    rho = l2 / l1 if l1 > 0.0 else 1.0
+    x = rho * (g.size - 1)
+    i = min(int(x), g.size - 2)
+    return math.sqrt(l1) * (g[i] + (x - i) * (g[i + 1] - g[i]))
+
+
+@njit(cache=True)
+def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, q_pos, sv, mv, q_h, q_b, limit, horizon, g):
+    n = t0.size
+    out = np.full(n, np.inf)
+    m = pt.size
+    P = np.empty((4, 4))
+    F = np.empty((4, 4))
+    T = np.empty((4, 4))
+    Dk = np.empty((2, 3))
+    Mk = np.empty((2, 3))
+    A = np.empty((2, 3))
+    B = np.empty((2, 3))
+    Rf = np.empty((3, 3))
+    for r in range(n):
+        bad = False
+        for i in range(2):
+            for j in range(2):
+                if not math.isfinite(C0[r, i, j]):
+                    bad = True
+        for i in range(7):
+            if not math.isfinite(hd[r, i]):
+                bad = True
+        for i in range(2):
+            for j in range(3):
+                if not (math.isfinite(D0[r, i, j]) and math.isfinite(M0[r, i, j])):
+                    bad = True
+        for i in range(3):
+            for j in range(3):
+                if not math.isfinite(R0[r, i, j]):
+                    bad = True
+        if bad:
+            out[r] = np.nan
+            continue
+        h0 = _radius95(C0[r, 0, 0], 0.5 * (C0[r, 0, 1] + C0[r, 1, 0]), C0[r, 1, 1], g)
+        if h0 > limit:
+            out[r] = 0.0
+            continue
+        # [p_n, p_e, dpsi, beta]: the position, the heading error and the heading-rate bias's
+        for i in range(4):
+            for j in range(4):
+                P[i, j] = 0.0
+        P[0, 0], P[0, 1], P[1, 0], P[1, 1] = C0[r, 0, 0], C0[r, 0, 1], C0[r, 1, 0], C0[r, 1, 1]
+        P[2, 2], P[3, 3], P[2, 3], P[3, 2] = hd[r, 0], hd[r, 1], hd[r, 2], hd[r, 2]
+        P[0, 2], P[1, 2], P[0, 3], P[1, 3] = hd[r, 3], hd[r, 4], hd[r, 5], hd[r, 6]
+        P[2, 0], P[2, 1], P[3, 0], P[3, 1] = hd[r, 3], hd[r, 4], hd[r, 5], hd[r, 6]
+        for i in range(2):
+            for j in range(3):
+                Dk[i, j] = D0[r, i, j]
+                Mk[i, j] = M0[r, i, j]
+        # the plan's heading at t0: its later changes turn the present attitude about the vertical
+        k = 0
+        while k + 1 < m and pt[k + 1] <= t0[r]:
+            k += 1
+        yaw_a = _plan_at(pt, pyaw, t0[r], k)
+        tau, prev = 0.0, h0
+        while tau < horizon:
+            dt = min(max(0.02 * tau, 0.05), horizon - tau)
+            tm = t0[r] + tau + 0.5 * dt
+            while k + 1 < m and pt[k + 1] <= tm:
+                k += 1
+            vn, ve = _plan_at(pt, pv[:, 0], tm, k), _plan_at(pt, pv[:, 1], tm, k)
+            dy = _plan_at(pt, pyaw, tm, k) - yaw_a
+            cz, sz = math.cos(dy), math.sin(dy)
+            # the heading error's lever: dp' = dpsi (z x v) = dpsi (-ve, vn); dpsi' = -beta
+            ax, ay = -ve, vn
+            for i in range(4):
+                for j in range(4):
+                    F[i, j] = 1.0 if i == j else 0.0
+            F[0, 2], F[1, 2] = ax * dt, ay * dt
+            F[0, 3], F[1, 3] = -0.5 * ax * dt * dt, -0.5 * ay * dt * dt
+            F[2, 3] = -dt
+            for i in range(4):
+                for j in range(4):
+                    acc = 0.0
+                    for l in range(4):
+                        acc += F[i, l] * P[l, j]
+                    T[i, j] = acc
+            for i in range(4):
+                for j in range(4):
+                    acc = 0.0
+                    for l in range(4):
+                        acc += T[i, l] * F[j, l]
+                    P[i, j] = acc
+            # the gyro's angle (q_h) and bias (q_b) random walks over the step, exactly
+            d2, d3 = dt * dt, dt * dt * dt
+            d4, d5 = d3 * dt, d3 * dt * dt
+            lev = (ax, ay)
+            for i in range(2):
+                for j in range(2):
+                    P[i, j] += lev[i] * lev[j] * (q_h * d3 / 3.0 + q_b * d5 / 20.0)
+                P[i, 2] += lev[i] * (q_h * d2 / 2.0 + q_b * d4 / 8.0)
+                P[2, i] = P[i, 2]
+                P[i, 3] += -lev[i] * q_b * d3 / 6.0
+                P[3, i] = P[i, 3]
+            P[2, 2] += q_h * dt + q_b * d3 / 3.0
+            P[2, 3] += -q_b * d2 / 2.0
+            P[3, 2] = P[2, 3]
+            P[3, 3] += q_b * dt
+            P[0, 0] += q_pos * dt
+            P[1, 1] += q_pos * dt
+            # the DVL's calibration: A = Rf diag(v_b), B = Rf S(v_b), Rf = Rz(dy) R0 (north, east rows)
+            for j in range(3):
+                Rf[0, j] = cz * R0[r, 0, j] - sz * R0[r, 1, j]
+                Rf[1, j] = sz * R0[r, 0, j] + cz * R0[r, 1, j]
+                Rf[2, j] = R0[r, 2, j]
+            b0 = Rf[0, 0] * vn + Rf[1, 0] * ve
+            b1 = Rf[0, 1] * vn + Rf[1, 1] * ve
+            b2 = Rf[0, 2] * vn + Rf[1, 2] * ve
+            for i in range(2):
+                A[i, 0], A[i, 1], A[i, 2] = Rf[i, 0] * b0, Rf[i, 1] * b1, Rf[i, 2] * b2
+                B[i, 0] = Rf[i, 1] * b2 - Rf[i, 2] * b1
+                B[i, 1] = Rf[i, 2] * b0 - Rf[i, 0] * b2
+                B[i, 2] = Rf[i, 0] * b1 - Rf[i, 1] * b0
+            for i in range(2):
+                for j in range(2):
+                    ad, aa, bm, bb = 0.0, 0.0, 0.0, 0.0
+                    for l in range(3):
+                        ad += A[i, l] * Dk[j, l] + Dk[i, l] * A[j, l]
+                        aa += A[i, l] * A[j, l]
+                        bm += B[i, l] * Mk[j, l] + Mk[i, l] * B[j, l]
+                        bb += B[i, l] * B[j, l]
+                    P[i, j] += sv * (dt * ad + dt * dt * aa) + mv * (dt * bm + dt * dt * bb)
+            for i in range(2):
+                for l in range(3):
+                    Dk[i, l] += dt * A[i, l]
+                    Mk[i, l] += dt * B[i, l]
+            tau += dt
+            h = _radius95(P[0, 0], 0.5 * (P[0, 1] + P[1, 0]), P[1, 1], g)
+            if h >= limit:
+                out[r] = tau - dt + dt * (limit - prev) / (h - prev) if h > prev else tau
+                break
+            prev = h
+    return out
+
+
+@njit(cache=True)
+def _plan_at(pt, pv, t, k):
+    """The plan's value at ``t`` (``k``: the last row at or before ``t``; the end rows hold)."""
+    if t <= pt[0]:
+        return pv[0]
+    if k + 1 >= pt.size:
+        return pv[pt.size - 1]
+    w = (t - pt[k]) / (pt[k + 1] - pt[k])
+    return pv[k] + w * (pv[k + 1] - pv[k])

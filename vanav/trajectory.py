@@ -161,15 +161,17 @@ class Trajectory:
             self.predict_integrity(*self.integrity_model)
         return None if self.integrity is None else self.integrity[:2]
 
-    def predict_integrity(self, model, config, nis_absolute=None) -> tuple[np.ndarray, np.ndarray]:
+    def predict_integrity(self, model, config, nis_absolute=None, plan=None) -> tuple[np.ndarray, np.ndarray]:
         """``trust_s`` and ``alert`` per row from a :class:`~vanav.integrity.DriftModel` and an
         :class:`~vanav.integrity.IntegrityConfig` (kept in :attr:`integrity`, written by
         :meth:`save`). Without the backend's heading-bias covariances, the model's
         steady-state bias variance stands in; the time since the last absolute aid then comes
         from the accepted innovations of ``nis_absolute`` (sensor names; default
-        :data:`vanav.measurements.ABSOLUTE_SENSORS`)."""
+        :data:`vanav.measurements.ABSOLUTE_SENSORS`). With a :class:`~vanav.integrity.Plan` the
+        trust time is predicted along the planned motion
+        (:func:`~vanav.integrity.trust_time_along`), else at each row's present velocity."""
         from vanav.geometry import quat_to_rot
-        from vanav.integrity import consider_terms, trust_time
+        from vanav.integrity import consider_terms, trust_time, trust_time_along
 
         n = len(self)
         C_h = self.horizontal_cov()
@@ -197,10 +199,20 @@ class Trajectory:
             last = ta[np.maximum(j, 0)] if ta.size else np.full(n, np.nan)
             since = np.where(j >= 0, self.t - last, self.t - (self.t[0] if n else 0.0))
         trust = np.empty(n)
-        for a in range(0, n, _CHUNK):  # a block at a time: a long mission's temporaries stay small
-            sl = slice(a, a + _CHUNK)
-            K1, K2 = consider_terms(R[sl], self.v[sl], model, since[sl], None if rate is None else rate[sl])
-            trust[sl] = trust_time(C_h[sl], self.v[sl, 0:2], hd[sl], K1, K2, model, config.limit_m, config.horizon_s)
+        if plan is not None:
+            if self.heading_bias is not None and self.heading_bias.shape[1] >= 20:
+                D, M = self.heading_bias[:, 8:14].reshape(n, 2, 3), self.heading_bias[:, 14:20].reshape(n, 2, 3)
+            else:  # a straight path at the present velocity since the last absolute aid
+                vb = np.einsum("nji,nj->ni", R, self.v)
+                tau = np.nan_to_num(np.asarray(since, dtype=float), nan=0.0)[:, None, None]
+                D = tau * R[:, 0:2, :] * vb[:, None, :]
+                M = tau * np.cross(R[:, 0:2, :], vb[:, None, :])  # the rows of R S(v_b) are r_i x v_b
+            trust[:] = trust_time_along(plan, self.t, C_h, R, hd, D, M, model, config.limit_m, config.horizon_s)
+        else:
+            for a in range(0, n, _CHUNK):  # a block at a time: a long mission's temporaries stay small
+                sl = slice(a, a + _CHUNK)
+                K1, K2 = consider_terms(R[sl], self.v[sl], model, since[sl], None if rate is None else rate[sl])
+                trust[sl] = trust_time(C_h[sl], self.v[sl, 0:2], hd[sl], K1, K2, model, config.limit_m, config.horizon_s)
         hpl = self.hpl95
         alert = ~(hpl <= config.limit_m)  # an unknown bound (no covariance) is no bound: the alert too
         self.integrity = (trust, alert, float(config.limit_m))

@@ -55,9 +55,11 @@ def compile_part(part: str) -> float:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a 2-s mission: its warnings are not the user's
         if part == "mekf":
+            from vanav.integrity import Plan
             from vanav.run import run
 
-            run(_mission(), "mekf")
+            tr = run(_mission(), "mekf")
+            tr.rows(slice(0, 1)).predict_integrity(*tr.integrity_model, plan=Plan.along(tr.t[:1], tr.v[:1, :2]))  # trust along a plan
         elif part == "streaming":
             from vanav.filters.realtime import warm_up
             from vanav.suite import default_suite

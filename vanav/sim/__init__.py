@@ -30,9 +30,16 @@ from vanav.sim.sensors import (
 from vanav.sim.trajectory import HarborTrajectory
 from vanav.suite import DatasetInfo, Suite, default_suite
 
-__all__ = ["simulate", "simulation_suite", "trajectory", "SCENARIOS", "Scenario", "SensorSettings", "list_scenarios"]
+__all__ = ["simulate", "simulation_suite", "trajectory", "plan", "SCENARIOS", "Scenario", "SensorSettings", "list_scenarios"]
 
 T0_NS = 1_632_135_600_000_000_000  # 2021-09-20 11:00 UTC, a plausible clock for the recording
+
+
+def plan(scenario: str, dt: float = 0.1):
+    """The scenario's manoeuvre as its autopilot commands it (surge and heading, without the
+    waves), a :class:`~vanav.integrity.Plan` on the mission's clock: what
+    ``Trajectory.predict_integrity(..., plan=...)`` predicts the trust time along."""
+    return trajectory(scenario).plan(dt)
 
 
 def list_scenarios() -> list[tuple[str, str]]:

@@ -153,6 +153,16 @@ class HarborTrajectory:
         inc = self._integral(self._grid[:-1], np.full(n - 1, self.grid_dt))
         self._pos_grid = np.vstack([np.zeros((1, 2)), np.cumsum(inc, axis=0)])
 
+    def plan(self, dt: float = 0.1):
+        """The manoeuvre as its autopilot commands it, a :class:`~vanav.integrity.Plan`: the
+        surge and heading schedules every ``dt`` seconds, without the waves' sway."""
+        from vanav.integrity import Plan
+
+        t = np.arange(0.0, self.duration + 0.5 * dt, dt)
+        u, _, _ = self.surge.eval(t)
+        psi, _, _ = self.heading.eval(t)
+        return Plan(t, np.column_stack([np.cos(psi) * u, np.sin(psi) * u]), psi)
+
     # horizontal velocity in NED
     def _vel_h(self, t: np.ndarray) -> np.ndarray:
         u, _, _ = self.surge.eval(t)
