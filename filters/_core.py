@@ -783,17 +783,70 @@ def _refresh_hold(vhold, st, cfg, t, v_new, Rb, x, P, R):
 
 
 @njit(cache=True, error_model="numpy")
-def _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_out, C):
+def _hold_predicted(st, vhold, P, cfg, S, v_pred):
+    """In dead reckoning, what the hold predicts of the body velocity now: the held one moved on
+    by the change the IMU measured since its ping (``DR_PROPAGATE``; the others hold it as it
+    is) into ``v_pred``, and its covariance into ``S``: the velocity slot (the held ping's noise
+    and its random walk) and gravity's leak through the tilt error over the time since."""
+    prop = cfg[C_DR_MODE] == DR_PROPAGATE
+    leak = cfg[C_G] * cfg[C_G] * st[S_TAU] * st[S_TAU] * (P[9, 9] + P[10, 10])
+    for i in range(3):
+        v_pred[i] = vhold[i] + (st[S_HOLD_DV + i] if prop else 0.0)
+        for j in range(3):
+            S[i, j] = P[3 + i, 3 + j] + (leak if i == j and i < 2 else 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _hold_gate(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, ev_gate, j0, j1, w_ins, st, vhold, P, cfg, ev_nis, ev_status):
+    """The chi-square gates of the DVL in dead reckoning, where its pings drive the position
+    unfused: a ping (or a beam) whose innovation against :func:`_hold_predicted` passes its
+    sensor's gate is marked ``EV_GATED`` (with that NIS) and holds nothing. Only with a gate set
+    (``[mekf] gates``) and a ping held already."""
+    if st[S_MODE] != 1.0 or st[S_HAVE_DVL] != 1.0:
+        return
+    S = np.zeros((3, 3))
+    v_pred = np.zeros(3)
+    _hold_predicted(st, vhold, P, cfg, S, v_pred)
+    for j in range(j0, j1):
+        if ev_gate[j] <= 0.0:
+            continue
+        if ev_typ[j] == AID_DVL:
+            v = dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j])
+            C = S + _rotate_cov(ev_Rd[j], ev_R[j])
+            r = v - v_pred
+            nis = r @ np.linalg.solve(C, r)
+        elif ev_typ[j] == AID_BEAM:
+            d = ev_Rd[j][:, 0]
+            l = ev_lever[j]
+            wl0 = w_ins[1] * l[2] - w_ins[2] * l[1]
+            wl1 = w_ins[2] * l[0] - w_ins[0] * l[2]
+            wl2 = w_ins[0] * l[1] - w_ins[1] * l[0]
+            pred = d[0] * (v_pred[0] + wl0) + d[1] * (v_pred[1] + wl1) + d[2] * (v_pred[2] + wl2)
+            var = ev_R[j][0, 0]
+            for a in range(3):
+                for b in range(3):
+                    var += d[a] * S[a, b] * d[b]
+            nis = (ev_z[j][0] - pred) ** 2 / var
+        else:
+            continue
+        if not math.isfinite(nis) or nis > ev_gate[j]:
+            ev_nis[j] = nis
+            ev_status[j] = EV_GATED
+
+
+@njit(cache=True, error_model="numpy")
+def _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_out, C, ev_status):
     """The beams of an instant (``AID_BEAM``; their body-frame directions the first column of
     ``ev_Rd``): with three or more, the weighted least-squares body-origin velocity goes into
     ``v_out`` (``v_b = A^-1 sum(d z / s^2) - w x l``, ``A = sum(d d' / s^2)``) and ``A^-1``
-    into ``C``. Returns the number of beams (a solution only from three and a regular ``A``)."""
+    into ``C``. Returns the number of beams (a solution only from three and a regular ``A``);
+    beams the dead-reckoning gate refused (``EV_GATED``) are left out."""
     n = 0
     A = np.zeros((3, 3))
     rhs = np.zeros(3)
     lever = np.zeros(3)
     for j in range(j0, j1):
-        if ev_typ[j] == AID_BEAM:
+        if ev_typ[j] == AID_BEAM and ev_status[j] != EV_GATED:
             n += 1
             wgt = 1.0 / ev_R[j][0, 0]
             for a in range(3):
@@ -840,12 +893,13 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
     w_ins = ws3[W3_FW, 1]
     # -- DVL samples refresh the held body velocity, eq. (4): v_b = R_d z - (w - b_g) x l; so do
     # three or more beams of a ping some beams lost (their least-squares solution)
+    _hold_gate(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, ev_gate, j0, j1, w_ins, st, vhold, P, cfg, ev_nis, ev_status)
     for j in range(j0, j1):
-        if ev_typ[j] == AID_DVL:
+        if ev_typ[j] == AID_DVL and ev_status[j] != EV_GATED:
             _refresh_hold(vhold, st, cfg, t, dvl_body_velocity(ev_z[j], ev_Rd[j], w_ins, ev_lever[j]),
                           _rotate_cov(ev_Rd[j], ev_R[j]), x, P, ws3[INS_R])
     v_beams, C_beams = np.zeros(3), np.zeros((3, 3))
-    n_beams = _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_beams, C_beams)
+    n_beams = _beam_solution(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, j0, j1, w_ins, v_beams, C_beams, ev_status)
     if n_beams >= 3:
         _refresh_hold(vhold, st, cfg, t, v_beams, C_beams, x, P, ws3[INS_R])
     if enter_dropout(st, t, cfg, any_abs, P, x, vhold):
@@ -932,6 +986,8 @@ def update_core(x, P, P0, vhold, st, t, f, w, cfg, ev_typ, ev_z, ev_R, ev_lever,
             _repair(P, st, ws15[1])
     elif st[S_MODE] == 1.0:
         for j in range(j0, j1):
+            if ev_status[j] == EV_GATED:  # refused by the dead-reckoning gate: holds nothing
+                continue
             if ev_typ[j] == AID_DVL:
                 ev_status[j] = EV_HOLD
                 if cfg[C_DR_MODE] == DR_PROPAGATE or cfg[C_DR_MODE] == DR_CONST_ACCEL:

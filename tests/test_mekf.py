@@ -173,6 +173,55 @@ def test_chi_square_gate_rejects_dvl_outliers_that_claim_bottom_lock():
     assert np.mean(nis[acc]) == pytest.approx(3.0, rel=0.5)  # NIS of accepted samples ~ dim
 
 
+def test_in_dead_reckoning_the_gate_keeps_a_corrupted_ping_out_of_the_hold():
+    """Without tags (exp2-dropout after 110 s) the DVL's pings drive the position unfused, so the
+    update's gate never sees them. With ``gates.dvl`` each ping is checked against what the hold
+    predicts (the held velocity moved on by the IMU): three valid-flagged pings 0.8 m/s off at
+    125 s push the error from 0.027 to 0.28 m ungated; gated, exactly those three are refused and
+    the error stays within 1 cm of the clean run's. Clean, the gate refuses none of 429 holds."""
+    import dataclasses
+
+    ds = vanav.simulate("exp2-dropout", seed=0).between(100.0, 150.0)
+    dvl = ds.dvl.data.copy()
+    k = np.flatnonzero((dvl[:, 0] > 125.0) & (dvl[:, 4] == 1))[:3]
+    dvl[k, 1] += 0.8
+    bad = dataclasses.replace(ds, dvl=vanav.streams.Table(ds.dvl.columns, dvl))
+    gate = MekfConfig(gates={"dvl": 0.999})
+    err = {}
+    for name, d, cfg in (("clean", ds, MekfConfig()), ("open", bad, MekfConfig()), ("gated", bad, gate), ("clean-gated", ds, gate)):
+        tr = run_mekf(d, cfg)
+        r = vanav.evaluate(tr, ds.truth)
+        err[name] = (float(r.e_p[r.t > 125.0].max()), tr.stats.gated.get("dvl", 0), tr.stats.dead_reckoning_holds)
+    assert err["open"][0] > 0.2 and err["clean"][0] < 0.03, err
+    assert err["gated"][1] == 3 and err["gated"][0] < err["clean"][0] + 0.01, err
+    assert err["clean-gated"][1] == 0 and err["clean-gated"][2] == err["clean"][2] > 400, err
+    series = run_mekf(bad, gate).nis["dvl"]
+    assert np.sum(~series.accepted) == 3 and np.all(series.value[~series.accepted] > 100.0)  # logged with their NIS
+
+
+def test_in_dead_reckoning_a_corrupted_beam_is_gated_and_the_others_hold_nothing_alone():
+    """The DVL-only exp1-partial-lock: 15 of its three-beam pings with one beam 0.6 m/s off
+    raise the position RMSE from 0.17 to 1.05 m; with ``gates.dvl_beam`` exactly those beams are
+    refused (two beams left hold nothing) and the mission is the clean one to the millimetre."""
+    import dataclasses
+
+    ds = vanav.simulate("exp1-partial-lock", seed=0).between(0.0, 90.0)
+    data, cols = ds.dvl.data.copy(), list(ds.dvl.columns)
+    lock = data[:, [cols.index(f"beam{i}_valid") for i in range(4)]]
+    k = np.flatnonzero((data[:, cols.index("valid")] < 0.5) & (lock[:, 0] > 0.5) & (lock.sum(axis=1) == 3)
+                       & (data[:, 0] > 30.0))[::5][:15]
+    data[k, cols.index("beam0")] += 0.6
+    bad = dataclasses.replace(ds, dvl=vanav.streams.Table(ds.dvl.columns, data))
+    rmse = {}
+    for name, d, cfg in (("clean", ds, MekfConfig()), ("open", bad, MekfConfig()),
+                         ("gated", bad, MekfConfig(gates={"dvl_beam": 0.999}))):
+        tr = run_mekf(d, cfg)
+        e = vanav.evaluate(tr, ds.truth).e_p
+        rmse[name] = (float(np.sqrt(np.mean(e ** 2))), tr.stats.gated.get("dvl_beam", 0))
+    assert rmse["open"][0] > 4.0 * rmse["clean"][0], rmse
+    assert rmse["gated"][1] == 15 and rmse["gated"][0] == pytest.approx(rmse["clean"][0], abs=0.002), rmse
+
+
 def test_dvl_samples_are_rejected_and_counted_by_reason(exp2_run):
     ds, tr = exp2_run
     c = tr.stats.streams["dvl"]
