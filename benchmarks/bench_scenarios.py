@@ -214,7 +214,7 @@ def integrity(seeds: int, out: Path) -> None:
             ax.plot(t, r["e_p"][:m], color="0.75", lw=0.6)
         ax.plot(t, np.median([r["hpl"][:m] for r in mine], axis=0), "C0", lw=1.2, label="hpl95_m (median)")
         ax.axvline(t_a, color="0.5", ls=":", lw=0.8)
-        title = [f"{name}: exceeded {100 * share:.1f} %; from t = {t_a:g} s"]
+        title = []
         for limit in limits:
             reach = np.flatnonzero((t >= t_a) & (e95 >= limit))
             t_true = float(t[reach[0]] - t_a) if reach.size else float("inf")
@@ -228,13 +228,14 @@ def integrity(seeds: int, out: Path) -> None:
             print(f"| {name} | {100 * share:.1f} % | {t_a:g} | {limit:g} | {t_true:.1f} s | {t_pred:.1f} s | {t_pred / t_true:.2f} "
                   f"| {t_plan:.1f} s | {t_plan / t_true:.2f} | {t_own:.1f} s | {t_own / t_true:.2f} |")
             ax.axhline(limit, color="C3", ls="--", lw=0.8)
-            title.append(f"{limit:g} m: trust_s {t_plan:.0f} s (plan), {t_pred:.0f} s (present velocity), truth {t_true:.0f} s")
-        ax.set_title("; ".join(title), fontsize=9)
+            title.append(f"{limit:g} m: {t_plan:.0f} s (plan), {t_pred:.0f} s (present velocity), {t_true:.0f} s (truth)")
+        ax.set_title(f"{name}, hpl95_m exceeded {100 * share:.1f} %; trust_s from t = {t_a:g} s for\n" + "; ".join(title),
+                     fontsize=8)
         ax.set_ylabel("horizontal [m]")
         tw = ax.twinx()
         tw.plot(t, np.median([r[limits[-1]][1][:m] for r in mine], axis=0), "C2", lw=0.8, ls=":")
         tw.plot(t, np.median([r[limits[-1]][3][:m] for r in mine], axis=0), "C2", lw=1.0)
-        tw.set_ylabel(f"trust_s [s], {limits[-1]:g} m", color="C2")
+        tw.set_ylabel(f"trust_s [s], {limits[-1]:g} m:\nplan, present velocity (dots)", color="C2", fontsize=8)
         tw.set_yscale("log")
     axes[0, 0].legend(fontsize=7, loc="upper left")
     axes[-1, 0].set_xlabel("t [s]")
