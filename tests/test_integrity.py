@@ -397,10 +397,13 @@ def test_a_plan_file_is_read_with_its_heading_and_bad_rows_are_named(tmp_path):
     np.testing.assert_allclose(read_plan(p).yaw, [3.1, 2 * np.pi - 3.1])  # unwrapped: no turn through zero
     for text, message in [("t,vn\n0,1\n", "plan column 've' missing"), ("t,vn,ve\n0,1,0\n0,1,0\n", "line 3: time 0 does not increase"),
                           ("t,vn,ve\n0,1,0\n1,x,0\n", "line 3: a cell of t,vn,ve is missing or not a number"),
-                          ("t,vn,ve\n0,nan,0\n", "line 2: a non-finite value"), ("", "empty plan file"), ("t,vn,ve\n", "the plan has no rows")]:
+                          ("t,vn,ve\n0,nan,0\n", "line 2: a non-finite value"), ("", "empty plan file"), ("t,vn,ve\n", "the plan has no rows"),
+                          ("t,vn,ve\n0,1,0\n1,0,200\n", "line 3: speed 200 m/s is beyond 100 m/s")]:
         p.write_text(text)
         with pytest.raises(vanav.InputError, match=re.escape(message)):
             read_plan(p)
+    p.write_bytes(b"\xef\xbb\xbft,vn,ve\r\n0,1,0\r\n1,1,0\r\n")  # a byte-order mark, CRLF line ends
+    np.testing.assert_allclose(read_plan(p).t, [0.0, 1.0])
     with pytest.raises(vanav.InputError, match="times must increase"):
         Plan([0.0, 0.0], [[1.0, 0.0], [1.0, 0.0]], [0.0, 0.0])
 

@@ -329,6 +329,9 @@ class Plan:
             raise InputError("plan: non-finite values")
         if np.any(np.diff(t) <= 0.0):
             raise InputError(f"plan: times must increase (row {int(np.flatnonzero(np.diff(t) <= 0.0)[0]) + 1})")
+        if np.any(np.hypot(v[:, 0], v[:, 1]) > MAX_PLAN_SPEED_M_S):
+            raise InputError(f"plan: a speed beyond {MAX_PLAN_SPEED_M_S:g} m/s (row "
+                             f"{int(np.flatnonzero(np.hypot(v[:, 0], v[:, 1]) > MAX_PLAN_SPEED_M_S)[0])})")
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "v_ne", v)
         object.__setattr__(self, "yaw", np.unwrap(yaw))
@@ -349,6 +352,7 @@ class Plan:
 
 
 PLAN_COLUMNS = ("t", "vn", "ve")
+MAX_PLAN_SPEED_M_S = 100.0  # a plan faster than this is a unit or column mistake
 
 
 def read_plan(path) -> Plan:
@@ -360,7 +364,7 @@ def read_plan(path) -> Plan:
 
     p = Path(path)
     try:
-        with p.open(newline="") as fh:
+        with p.open(newline="", encoding="utf-8-sig") as fh:  # a byte-order mark is no part of the header
             rows = list(csv.reader(fh))
     except OSError as e:
         raise InputError(f"{p}: cannot read the plan ({e.strerror or e})") from None
@@ -381,6 +385,8 @@ def read_plan(path) -> Plan:
             raise InputError(f"{p}: line {k}: a cell of {','.join(head[c] for c in cols)} is missing or not a number") from None
         if not all(math.isfinite(a) for a in x):
             raise InputError(f"{p}: line {k}: a non-finite value")
+        if math.hypot(x[1], x[2]) > MAX_PLAN_SPEED_M_S:
+            raise InputError(f"{p}: line {k}: speed {math.hypot(x[1], x[2]):g} m/s is beyond {MAX_PLAN_SPEED_M_S:g} m/s")
         if vals and x[0] <= vals[-1][0]:
             raise InputError(f"{p}: line {k}: time {x[0]:g} does not increase (previous {vals[-1][0]:g})")
         vals.append(x)
