@@ -139,6 +139,16 @@ def test_a_signal_while_the_command_loads_ends_in_one_line(tmp_path, sig, after_
     assert proc.returncode == 130 and err == "vanav: interrupted\n", err
 
 
+def test_an_interrupt_python_would_swallow_still_ends_the_run(tmp_path):
+    """A Ctrl-C that lands in a destructor or in the import machinery's weak-reference callback is
+    only printed as "Exception ignored" by Python, and the run went on (a demo interrupted 0.8 s
+    after its start, while it loaded, ran to its end): vanav ends it as any interrupt."""
+    code = ("import time, vanav._entry as e\ne.install()\nclass X:\n    def __del__(self):\n        raise KeyboardInterrupt\n"
+            "x = X()\ndel x\ntime.sleep(30)\nprint('went on')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=25)
+    assert proc.returncode == 130 and proc.stderr == "vanav: interrupted\n" and proc.stdout == "", proc
+
+
 def test_compile_builds_the_kernels_of_the_parts_asked_and_names_a_bad_part(capsys):
     from vanav.filters import _core as core
     from vanav.live import mav

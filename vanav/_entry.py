@@ -21,10 +21,25 @@ def _interrupted() -> None:
     os._exit(EXIT_INTERRUPTED)
 
 
-def entry() -> None:
-    """Handle SIGTERM as Ctrl-C, load the command line, run it (:func:`vanav.cli.entry`)."""
+def _unraisable(info) -> None:
+    """An interrupt raised where Python cannot pass it on -- a weak-reference callback of the
+    import machinery, a destructor -- is only printed as "Exception ignored" and the run went on
+    (a demo interrupted while it loaded ran to its end): here it ends the run as any interrupt."""
+    if isinstance(info.exc_value, KeyboardInterrupt) or info.exc_type is KeyboardInterrupt:
+        _interrupted()
+    sys.__unraisablehook__(info)
+
+
+def install() -> None:
+    """SIGTERM handled as Ctrl-C, and an interrupt that Python would swallow not swallowed."""
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    sys.unraisablehook = _unraisable
+
+
+def entry() -> None:
+    """Handle SIGTERM as Ctrl-C, load the command line, run it (:func:`vanav.cli.entry`)."""
+    install()
     try:
         from vanav import cli
     except KeyboardInterrupt:
