@@ -93,10 +93,18 @@ class MekfConfig:
             raise InputError(f"[mekf] gravity_aid: {self.gravity_aid!r} is not with-absolute, always or never")
         if self.heading_gradient not in ("exact", "paper"):
             raise InputError(f"[mekf] heading_gradient: {self.heading_gradient!r} is not exact or paper")
+        if not isinstance(self.gates, dict):
+            raise InputError(f"[mekf] gates: {self.gates!r} is not a table of probabilities per sensor (e.g. {{ dvl = 0.999 }})")
         for k, p in self.gates.items():
             if k not in SENSORS:
                 raise InputError(f"[mekf] gates.{k}: not a sensor (one of {', '.join(SENSORS)})")
-            if p is not None and not (0.0 < float(p) < 1.0):
+            if p is None:
+                continue
+            try:
+                ok = not isinstance(p, bool) and 0.0 < float(p) < 1.0
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
                 raise InputError(f"[mekf] gates.{k}: {p!r} is not a probability in (0, 1)")
         unknown = set(self.aids) - set(AID_STREAMS)
         if unknown:
@@ -164,7 +172,8 @@ class MekfConfig:
 
     def gate_threshold(self, sensor: str, dim: int) -> float:
         p = self.gates.get(sensor)
-        return 0.0 if p is None else chi2_ppf(float(p), dim)
+        # 0 means no gate: a probability so small that its threshold underflows gates everything
+        return 0.0 if p is None else max(chi2_ppf(float(p), dim), 1e-300)
 
 
 def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:

@@ -436,3 +436,29 @@ def test_vanav_run_predicts_the_trust_time_along_a_plan_file(tmp_path, capsys):
     assert main(["simulate", "exp1-s1", "-o", str(tmp_path / "s1"), "--plan", str(tmp_path / "s1-plan.csv")]) == 0
     p1 = read_plan(tmp_path / "s1-plan.csv")
     np.testing.assert_allclose(p1.v_ne[::100], vanav.sim.plan("exp1-s1").v_ne[::100], atol=1e-6)
+
+
+def test_along_a_plan_each_row_is_predicted_anew_where_its_state_changes():
+    """The plan-based prediction runs for the first row of each 0.1 s and counts down over the
+    rest; a row whose covariance becomes unknown, or that leaves the alert, starts afresh (it
+    does not take its neighbour's NaN or 0), and rows out of time order are each predicted."""
+    from vanav.integrity import DriftModel, Plan, trust_time_along
+
+    model = DriftModel(q_pos=1e-4, scale_var=1e-4, mis_var=1e-5, q_heading=1e-8, q_bias=1e-12, bias_var=1e-10)
+    plan = Plan.along([0.0], [[1.0, 0.0]])
+    t = np.array([0.00, 0.02, 0.04, 0.06])
+    C = np.repeat(np.eye(2)[None] * 1e-4, 4, axis=0)
+    args = (np.repeat(np.eye(3)[None], 4, axis=0), np.zeros((4, 7)), np.zeros((4, 2, 3)), np.zeros((4, 2, 3)), model, 0.5)
+    base = trust_time_along(plan, t, C, *args)
+    assert np.all(np.isfinite(base)) and np.allclose(base[0] - base, t, atol=1e-9)  # counts down a second per second
+    bad = C.copy()
+    bad[0] = np.nan
+    got = trust_time_along(plan, t, bad, *args)
+    assert np.isnan(got[0]) and np.allclose(got[1:], base[1:], rtol=1e-3)
+    alert = C.copy()
+    alert[0] = np.eye(2)
+    got = trust_time_along(plan, t, alert, *args)
+    assert got[0] == 0.0 and np.allclose(got[1:], base[1:], rtol=1e-3)
+    back = trust_time_along(plan, t[::-1], C, *args)
+    one = [trust_time_along(plan, t[i:i + 1], C[:1], *(a[:1] if isinstance(a, np.ndarray) else a for a in args))[0] for i in range(4)]
+    np.testing.assert_allclose(back, one[::-1], rtol=1e-9)

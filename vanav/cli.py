@@ -61,9 +61,9 @@ def _cmd_simulate(args) -> int:
     t0, t1 = args.images_between if args.images_between else (0.0, None)
     if args.images_between and not (0.0 <= t0 < t1 and np.isfinite(t1)):
         raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: give 0 <= T0 < T1 seconds")
-    if args.plan and os.path.lexists(args.plan) and not (args.force and written_by_vanav(Path(args.plan).parent, Path(args.plan).name)):
-        raise InputError(f"{args.plan}: exists; vanav does not overwrite it (choose another path"
-                         f"{'' if args.force else ', or --force to replace what vanav wrote'})")
+    if args.plan is not None:
+        _claim_plan_path(args, target=Path(args.output) if args.format == "dir" else target,
+                         suite_path=None if args.format == "dir" else suite_path)
     ds = simulate(args.scenario, seed=args.seed)
     if args.images_between and t0 >= ds.duration:
         raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: the mission ends at {ds.duration:g} s")
@@ -86,7 +86,10 @@ def _cmd_simulate(args) -> int:
         from vanav.integrity import write_plan
         from vanav.sim import plan as scenario_plan
 
-        write_plan(scenario_plan(args.scenario), args.plan)
+        try:
+            write_plan(scenario_plan(args.scenario), args.plan)
+        except OSError as e:
+            raise InputError(f"{args.plan}: cannot write the plan ({e.strerror or e})") from None
         record_outputs(Path(args.plan).parent, [Path(args.plan).name])
         print(f"wrote {args.plan} (the manoeuvre as commanded: vanav run {out} --plan {args.plan} -o OUT)")
     if args.images and args.format == "dir":
@@ -101,6 +104,27 @@ def _cmd_simulate(args) -> int:
         names = ", ".join(ds.suite.camera_topics(c)[0] for c in range(max(1, len(ds.suite.cameras))))
         print(f"the camera frames are on {names} (sensor_msgs/Image, mono8) in {out}")
     return EXIT_OK
+
+
+def _claim_plan_path(args, target: Path, suite_path: Path | None) -> None:
+    """``simulate --plan``: a path the plan may be written to, checked before anything is
+    simulated -- not the mission's own bag, suite or anything inside its dataset folder, not a
+    folder, in a place that can hold a file, and (unless ``--force`` and vanav wrote it) new."""
+    from vanav.io.outputs import check_parent
+
+    if not args.plan:
+        raise InputError("vanav simulate: --plan: an empty path")
+    plan = Path(args.plan)
+    mine = plan.resolve()
+    out = target.resolve()
+    if mine == out or out in mine.parents or (suite_path is not None and mine == suite_path.resolve()):
+        raise InputError(f"{plan}: is the simulated mission's own output ({target}); give the plan a path of its own")
+    if plan.is_dir():
+        raise InputError(f"{plan}: is a folder; give the plan file's path")
+    check_parent(plan)
+    if os.path.lexists(plan) and not (args.force and written_by_vanav(plan.parent, plan.name)):
+        raise InputError(f"{plan}: exists; vanav does not overwrite it (choose another path"
+                         f"{'' if args.force else ', or --force to replace what vanav wrote'})")
 
 
 def _cmd_detect(args) -> int:
@@ -237,9 +261,10 @@ def _run_summary(tr) -> str:
         ok = np.isfinite(hpl)
         if np.any(ok):
             share = float(np.mean(alert[ok]))
-            low = float(np.nanmin(trust)) if np.any(np.isfinite(trust)) else float("nan")
+            fin = np.isfinite(trust)
+            low = f"shortest trust_s {float(np.min(trust[fin])):.0f} s" if np.any(fin) else "trust_s beyond the horizon throughout"
             text += (f"\nintegrity (limit {tr.integrity[2]:g} m): hpl95_m median {np.median(hpl[ok]):.3f} m, max "
-                     f"{np.max(hpl[ok]):.3f} m; alert {100 * share:.1f} % of the time; shortest trust_s {low:.0f} s")
+                     f"{np.max(hpl[ok]):.3f} m; alert {100 * share:.1f} % of the time; {low}")
     return text
 
 
@@ -277,9 +302,10 @@ def _cmd_run(args) -> int:
     print(f"running {args.backend} on {ds.name} ({ds.duration:.1f} s)", file=sys.stderr)
     tr = run(ds, backend=args.backend, progress=_progress(args))
     if plan is not None:
-        if plan.t[-1] < 0.0 or plan.t[0] > ds.duration:
+        t_first, t_last = (float(tr.t[0]), float(tr.t[-1])) if len(tr) else (0.0, 0.0)
+        if plan.t[-1] < t_first or plan.t[0] > t_last:
             print(f"warning: {args.plan}: the plan ({plan.t[0]:g} to {plan.t[-1]:g} s) lies outside the mission "
-                  f"(0 to {ds.duration:g} s): its end rows hold", file=sys.stderr)
+                  f"({t_first:g} to {t_last:g} s): its end rows hold", file=sys.stderr)
         for t in (tr, *tr.variants.values()):
             t.predict_integrity(*t.integrity_model, plan=plan)
     out = Path(args.output)

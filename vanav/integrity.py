@@ -320,11 +320,18 @@ class Plan:
     yaw: np.ndarray
 
     def __post_init__(self):
-        t = np.asarray(self.t, dtype=float)
-        v = np.asarray(self.v_ne, dtype=float).reshape(-1, 2)
-        yaw = np.asarray(self.yaw, dtype=float).reshape(-1)
-        if t.ndim != 1 or t.size < 1 or v.shape[0] != t.size or yaw.size != t.size:
-            raise InputError(f"plan: t, v_ne and yaw must have one row per time (got {t.shape}, {v.shape}, {yaw.shape})")
+        try:
+            t = np.asarray(self.t, dtype=float)
+            v = np.asarray(self.v_ne, dtype=float)
+            yaw = np.asarray(self.yaw, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"plan: t, v_ne and yaw must be numbers ({e})") from None
+        if v.ndim == 1 and v.size == 2:
+            v = v.reshape(1, 2)
+        yaw = yaw.reshape(-1) if yaw.ndim <= 1 else yaw
+        if t.ndim != 1 or t.size < 1 or v.ndim != 2 or v.shape != (t.size, 2) or yaw.shape != t.shape:
+            raise InputError(f"plan: t (n), v_ne (n x 2) and yaw (n) must have one row per time (got {t.shape}, {v.shape}, "
+                             f"{yaw.shape})")
         if not (np.isfinite(t).all() and np.isfinite(v).all() and np.isfinite(yaw).all()):
             raise InputError("plan: non-finite values")
         if np.any(np.diff(t) <= 0.0):
@@ -363,11 +370,17 @@ def read_plan(path) -> Plan:
     from pathlib import Path
 
     p = Path(path)
+    if p.exists() and not p.is_file():  # a folder, a pipe or a device: not a plan (a pipe would block)
+        raise InputError(f"{p}: cannot read the plan (not a regular file)")
     try:
         with p.open(newline="", encoding="utf-8-sig") as fh:  # a byte-order mark is no part of the header
             rows = list(csv.reader(fh))
     except OSError as e:
         raise InputError(f"{p}: cannot read the plan ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise InputError(f"{p}: cannot read the plan (not UTF-8 text: byte {e.start})") from None
+    except csv.Error as e:
+        raise InputError(f"{p}: cannot read the plan ({e})") from None
     if not rows:
         raise InputError(f"{p}: empty plan file")
     head = [h.strip() for h in rows[0]]
@@ -405,7 +418,7 @@ def write_plan(plan: Plan, path) -> None:
     with atomic_write(path, "w", encoding="utf-8", newline="\n") as fh:
         fh.write("t,vn,ve,yaw\n")
         for t, (vn, ve), yaw in zip(plan.t, plan.v_ne, plan.yaw):
-            fh.write(f"{t:.3f},{vn:.6f},{ve:.6f},{yaw:.6f}\n")
+            fh.write(f"{t:.9f},{vn:.6f},{ve:.6f},{yaw:.6f}\n")  # the times to the nanosecond: rows stay apart
 
 
 def trust_time_along(plan: Plan, t0, C_h, R, heading, D, M, model: DriftModel, limit_m: float,
@@ -433,19 +446,23 @@ def trust_time_along(plan: Plan, t0, C_h, R, heading, D, M, model: DriftModel, l
     M = np.asarray(M, dtype=float).reshape(n, 2, 3)
     if n == 0:
         return np.empty(0)
+    h = hpl95(C0)
+    usable = (np.isfinite(h) & np.isfinite(hd).all(axis=1) & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(D).all(axis=(1, 2))
+              & np.isfinite(M).all(axis=(1, 2)))
+    state = np.where(~usable, 2, np.where(h > limit_m, 1, 0))  # predicted anew wherever it changes
     with np.errstate(invalid="ignore"):
-        b = np.floor(t0 / every_s) if every_s > 0 else np.arange(n, dtype=float)
-    first = np.r_[True, b[1:] != b[:-1]] | ~np.isfinite(b)
+        b = np.floor(t0 / every_s) if every_s > 0 and np.all(np.diff(t0) >= 0.0) else np.arange(n, dtype=float)
+    first = np.r_[True, (b[1:] != b[:-1]) | (state[1:] != state[:-1])] | ~np.isfinite(b)
     idx = np.flatnonzero(first)
     g = _table(0.95)
-    got = _march(t0[idx], C0[idx], hd[idx], R[idx], D[idx], M[idx], plan.t, plan.v_ne, plan.yaw, float(model.q_pos),
+    k0 = np.clip(np.searchsorted(plan.t, t0[idx], side="right") - 1, 0, None).astype(np.int64)
+    got = _march(t0[idx], C0[idx], hd[idx], R[idx], D[idx], M[idx], plan.t, plan.v_ne, plan.yaw, k0, float(model.q_pos),
                  float(model.scale_var), float(model.mis_var), float(model.q_heading), float(model.q_bias), float(limit_m),
                  float(horizon_s), g)
     owner = np.cumsum(first) - 1  # each row's predicted row
     out = np.maximum(got[owner] - (t0 - t0[idx][owner]), 0.0)
-    h = hpl95(C0)
-    out[h > limit_m] = 0.0
-    out[~np.isfinite(h)] = np.nan
+    out[state == 1] = 0.0
+    out[state == 2] = np.nan
     return out
 
 
@@ -463,7 +480,7 @@ def _radius95(a, b, d, g):
 
 
 @njit(cache=True)
-def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, q_pos, sv, mv, q_h, q_b, limit, horizon, g):
+def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, k0, q_pos, sv, mv, q_h, q_b, limit, horizon, g):
     n = t0.size
     out = np.full(n, np.inf)
     m = pt.size
@@ -512,9 +529,7 @@ def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, q_pos, sv, mv, q_h, q_b, limit,
                 Dk[i, j] = D0[r, i, j]
                 Mk[i, j] = M0[r, i, j]
         # the plan's heading at t0: its later changes turn the present attitude about the vertical
-        k = 0
-        while k + 1 < m and pt[k + 1] <= t0[r]:
-            k += 1
+        k = k0[r]  # the plan's last row at or before t0 (searched outside)
         yaw_a = _plan_at(pt, pyaw, t0[r], k)
         tau, prev = 0.0, h0
         while tau < horizon:

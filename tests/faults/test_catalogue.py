@@ -325,6 +325,19 @@ def _images_between_backwards(tmp, mission):
     return ["simulate", "exp2", "-o", str(tmp / "x"), "--images", "--images-between", "50", "40"]
 
 
+def _plan_file(data: bytes):
+    """A case: ``vanav run`` of the mission with a --plan file of these bytes."""
+    def build(tmp, mission):
+        (tmp / "plan.csv").write_bytes(data)
+        return ["run", str(mission), "--plan", str(tmp / "plan.csv"), "-q", "-o", str(tmp / "out")]
+    return build
+
+
+def _plan_fifo(tmp, mission):
+    os.mkfifo(tmp / "plan.csv")
+    return ["run", str(mission), "--plan", str(tmp / "plan.csv"), "-q", "-o", str(tmp / "out")]
+
+
 def _nothing_written(name: str):
     def check(tmp):
         assert not (tmp / name).exists()
@@ -721,6 +734,24 @@ CASES = [
          r"--scheduler not a url: not a scheduler address"),
     Case("a typo in [mekf] gates (dvll) silently ignored", _with_suite("mekf", "gates", {"dvll": 0.99}), 2,
          r"\[mekf\] gates.dvll: not a sensor"),
+    Case('[mekf] gates = { dvl = "abc" } (exit 1)', _with_suite("mekf", "gates", {"dvl": "abc"}), 2,
+         r"\[mekf\] gates.dvl: 'abc' is not a probability in \(0, 1\)"),
+    Case("[mekf] gates = 0.999, not a table (exit 1)", _with_suite("mekf", "gates", 0.999), 2,
+         r"\[mekf\] gates: 0.999 is not a table of probabilities per sensor"),
+    # the planned motion the trust time is predicted along
+    Case("a --plan file that is not UTF-8 (exit 1)", _plan_file(b"t,vn,ve\n0,\xff,0\n"), 2,
+         r"plan.csv: cannot read the plan \(not UTF-8 text: byte 10\)", _nothing_written("out")),
+    Case("a --plan file going back in time", _plan_file(b"t,vn,ve\n0,1,0\n-1,1,0\n"), 2,
+         r"plan.csv: line 3: time -1 does not increase \(previous 0\)", _nothing_written("out")),
+    Case("a pipe as --plan (hung)", _plan_fifo, 2, r"plan.csv: cannot read the plan \(not a regular file\)",
+         _nothing_written("out")),
+    Case("simulate --plan onto the mission's own dvl.csv (overwrote it, exit 0)",
+         lambda tmp, m: ["simulate", "exp2", "-q", "-o", str(tmp / "d"), "--plan", str(tmp / "d" / "dvl.csv")], 2,
+         r"is the simulated mission's own output", _nothing_written("d")),
+    Case("simulate --plan under a file (exit 1 after writing the mission)",
+         lambda tmp, m: (tmp / "f").write_text("x") and ["simulate", "exp2", "-q", "-o", str(tmp / "d"), "--plan",
+                                                         str(tmp / "f" / "p.csv")], 2,
+         r"cannot write there \(.*f is not a folder\)", _nothing_written("d")),
     Case("nanosecond stamps in a dataset's t columns (read as 6e10 s at 0 Hz)", _ns_stamps, 0,
          r"imu.csv: read column 't' \(samples 4e\+06 apart: nanosecond stamps\) as nanoseconds", _same_run_on_the_epoch_clock),
     Case("a t_ns column in every stream", _ns_column, 0, r"imu.csv: read column 't_ns' as nanoseconds",

@@ -44,7 +44,7 @@ def claim_dataset_dir(path: str | os.PathLike, overwrite: bool = False, hint: st
     vanav dataset directory, which holds only :data:`DATASET_ENTRIES`."""
     path = Path(path)
     if not os.path.lexists(path):
-        _check_parent(path)
+        check_parent(path)
         return path
     if not path.is_dir():
         raise _refuse(path, "exists and is not a dataset directory", "")
@@ -73,7 +73,7 @@ def claim_bag(path: str | os.PathLike, overwrite: bool = False, hint: str = "--f
     """Check that a bag may be written at ``path``: a new path, or (``overwrite``) a bag."""
     path = Path(path)
     if not os.path.lexists(path):
-        _check_parent(path)
+        check_parent(path)
         return path
     if not overwrite:
         raise _refuse(path, "exists", f", or {hint} to replace a bag vanav wrote")
@@ -92,7 +92,7 @@ def claim_output_dir(path: str | os.PathLike, replaces: tuple[str, ...] = ()) ->
     if os.path.lexists(path) and not path.is_dir():
         raise InputError(f"{path}: exists and is not a folder (the output goes into a folder)")
     if not path.exists():
-        _check_parent(path)
+        check_parent(path)
         return path
     try:
         fd, probe = tempfile.mkstemp(prefix=".vanav-write-check.", dir=path)
@@ -151,7 +151,8 @@ def regular_file(path: Path, name: str) -> None:
         raise InputError(f"{name}: not a regular file (a pipe, device or socket cannot be read as data)")
 
 
-def _check_parent(path: Path) -> None:
+def check_parent(path: Path) -> None:
+    """That a file or folder can be made at ``path``: its nearest existing ancestor is a writable folder."""
     parent = path.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
