@@ -486,7 +486,6 @@ def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, k0, q_pos, sv, mv, q_h, q_b, li
     m = pt.size
     P = np.empty((4, 4))
     F = np.empty((4, 4))
-    T = np.empty((4, 4))
     Dk = np.empty((2, 3))
     Mk = np.empty((2, 3))
     A = np.empty((2, 3))
@@ -548,18 +547,7 @@ def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, k0, q_pos, sv, mv, q_h, q_b, li
             F[0, 2], F[1, 2] = ax * dt, ay * dt
             F[0, 3], F[1, 3] = -0.5 * ax * dt * dt, -0.5 * ay * dt * dt
             F[2, 3] = -dt
-            for i in range(4):
-                for j in range(4):
-                    acc = 0.0
-                    for l in range(4):
-                        acc += F[i, l] * P[l, j]
-                    T[i, j] = acc
-            for i in range(4):
-                for j in range(4):
-                    acc = 0.0
-                    for l in range(4):
-                        acc += T[i, l] * F[j, l]
-                    P[i, j] = acc
+            P[:, :] = F @ P @ F.T
             # the gyro's angle (q_h) and bias (q_b) random walks over the step, exactly
             d2, d3 = dt * dt, dt * dt * dt
             d4, d5 = d3 * dt, d3 * dt * dt
