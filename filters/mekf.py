@@ -106,6 +106,9 @@ class MekfConfig:
                 ok = False
             if not ok:
                 raise InputError(f"[mekf] gates.{k}: {p!r} is not a probability in (0, 1)")
+            if float(p) < 0.5:  # read as a false-alarm rate it refuses nearly every sample
+                raise InputError(f"[mekf] gates.{k}: {p!r} would refuse {100 * (1 - float(p)):.0f} % of consistent samples; "
+                                 f"the gate is the probability that one passes (e.g. 0.999)")
         unknown = set(self.aids) - set(AID_STREAMS)
         if unknown:
             raise InputError(f"[mekf] aids: unknown stream(s) {', '.join(sorted(unknown))}")

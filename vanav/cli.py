@@ -304,8 +304,9 @@ def _cmd_run(args) -> int:
     if plan is not None:
         t_first, t_last = (float(tr.t[0]), float(tr.t[-1])) if len(tr) else (0.0, 0.0)
         if plan.t[-1] < t_first or plan.t[0] > t_last:
+            hint = " (nanoseconds? its t is seconds on the dataset's clock)" if abs(plan.t[0]) > 1e9 else ""
             print(f"warning: {args.plan}: the plan ({plan.t[0]:g} to {plan.t[-1]:g} s) lies outside the mission "
-                  f"({t_first:g} to {t_last:g} s): its end rows hold", file=sys.stderr)
+                  f"({t_first:g} to {t_last:g} s): its end rows hold{hint}", file=sys.stderr)
         for t in (tr, *tr.variants.values()):
             t.predict_integrity(*t.integrity_model, plan=plan)
     out = Path(args.output)

@@ -386,7 +386,8 @@ def read_plan(path) -> Plan:
     head = [h.strip() for h in rows[0]]
     missing = [c for c in PLAN_COLUMNS if c not in head]
     if missing:
-        raise InputError(f"{p}: plan column {missing[0]!r} missing (header: {','.join(head)})")
+        raise InputError(f"{p}: plan column {missing[0]!r} missing (header: {','.join(head)}; a plan is t,vn,ve[,yaw]: "
+                         f"seconds on the dataset's clock, m/s north and east, rad)")
     cols = [head.index(c) for c in PLAN_COLUMNS + (("yaw",) if "yaw" in head else ())]
     vals = []
     for k, r in enumerate(rows[1:], start=2):

@@ -738,6 +738,9 @@ CASES = [
          r"\[mekf\] gates.dvl: 'abc' is not a probability in \(0, 1\)"),
     Case("[mekf] gates = 0.999, not a table (exit 1)", _with_suite("mekf", "gates", 0.999), 2,
          r"\[mekf\] gates: 0.999 is not a table of probabilities per sensor"),
+    Case("[mekf] gates = { dvl = 0.01 } read as a false-alarm rate (1526 of 1540 pings refused, exit 0)",
+         _with_suite("mekf", "gates", {"dvl": 0.01}), 2,
+         r"\[mekf\] gates.dvl: 0.01 would refuse 99 % of consistent samples; the gate is the probability that one passes"),
     # the planned motion the trust time is predicted along
     Case("a --plan file that is not UTF-8 (exit 1)", _plan_file(b"t,vn,ve\n0,\xff,0\n"), 2,
          r"plan.csv: cannot read the plan \(not UTF-8 text: byte 10\)", _nothing_written("out")),
