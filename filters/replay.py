@@ -55,7 +55,8 @@ def run_mekf(ds: Dataset, config: MekfConfig | None = None, progress: bool = Fal
     f_b, w_b = np.ascontiguousarray(f_b), np.ascontiguousarray(w_b)
     tags = tag_model(ds)
     k0, x0, init_source = initial_state(ds, tags, f_b)
-    stats = MekfStats(backend="mekf", initialised_from=init_source, input_faults=[f.message() for f in ds.faults])
+    stats = MekfStats(backend="mekf", initialised_from=init_source, input_faults=[f.message() for f in ds.faults],
+                      gates_set=tuple(sorted(k for k, p in cfg.gates.items() if p is not None)))
     measurements = collect_measurements(ds, cfg.aids, cfg.use_front_end_cov, cfg.heading_gradient)
     t_imu, f_b, w_b, real = _instants_in_gaps(t_imu, f_b, w_b, [tm for tm, _ in measurements[0]], cfg.max_imu_dt_s)
     k0 = int(np.searchsorted(t_imu, ds.imu.t[k0]))

@@ -216,9 +216,12 @@ class MekfStats(RunStats):
     covariance_resets: int = 0
     covariance_repairs: int = 0
     beams_unused: int = 0  # beams of pings with fewer than three, in dead reckoning (no velocity to hold)
+    gates_set: tuple = ()  # the sensors a [mekf] gates entry gates
 
     def _gate_lines(self) -> list[str]:
         gated = {k: v for k, v in self.gated.items() if v}
+        if not gated and not self.gates_set:
+            return ["  chi-square gate: none set ([mekf] gates)"]
         return ["  chi-square gate: " + (", ".join(f"{k} {v}" for k, v in gated.items()) if gated else "nothing rejected")]
 
     def _backend_lines(self) -> list[str]:
