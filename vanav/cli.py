@@ -27,7 +27,7 @@ from vanav.io.atomic import atomic_write
 from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir, record_outputs, written_by_vanav
 from vanav.plots import mission_overview
 from vanav.run import BACKENDS, check_backend_settings, run
-from vanav.sim import list_scenarios, simulate
+from vanav.sim import get_scenario, list_scenarios, simulate
 from vanav.streams import STREAMS
 from vanav.measurements import check_imu_axes
 from vanav.integrity import describe as integrity_settings
@@ -41,13 +41,16 @@ EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 def _cmd_simulate(args) -> int:
     if args.list:
-        for name, desc in list_scenarios():
-            print(f"{name:14s} {desc}")
+        rows = list_scenarios()
+        width = max(len(name) for name, _ in rows)
+        for name, desc in rows:
+            print(f"{name:{width}s}  {desc}")
         return EXIT_OK
     if not args.scenario or not args.output:
         raise InputError("vanav simulate: give a SCENARIO and -o OUT (or --list)")
     if args.seed < 0:
         raise InputError(f"vanav simulate: --seed {args.seed}: a seed is a whole number >= 0")
+    get_scenario(args.scenario)  # an unknown name first, before where it would be written
     if args.format == "dir":
         claim_dataset_dir(args.output, args.force)
     else:
