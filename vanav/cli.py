@@ -24,7 +24,7 @@ from vanav.errors import DataWarning, InputError
 from vanav.evaluate import ALIGNMENTS, evaluate
 from vanav.io import is_bag, write_stream
 from vanav.io.atomic import atomic_write
-from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_output_dir, record_outputs, written_by_vanav
+from vanav.io.outputs import claim_bag, claim_dataset_dir, claim_file, claim_output_dir, record_outputs, written_by_vanav
 from vanav.plots import mission_overview
 from vanav.run import BACKENDS, check_backend_settings, run
 from vanav.sim import get_scenario, list_scenarios, simulate
@@ -57,10 +57,7 @@ def _cmd_simulate(args) -> int:
         from vanav.io.bag import bag_path, write_bag  # rosbags loads only for bags
 
         target = claim_bag(bag_path(args.output, args.format), args.force)
-        suite_path = Path(str(target) + ".suite.toml")
-        if os.path.lexists(suite_path) and not (args.force and written_by_vanav(suite_path.parent, suite_path.name)):
-            raise InputError(f"{suite_path}: exists; vanav does not overwrite it (choose another path"
-                             f"{'' if args.force else ', or --force to replace what vanav wrote'})")
+        suite_path = claim_file(Path(str(target) + ".suite.toml"), args.force)
     t0, t1 = args.images_between if args.images_between else (0.0, None)
     if args.images_between and not (0.0 <= t0 < t1 and np.isfinite(t1)):
         raise InputError(f"vanav simulate: --images-between {t0:g} {t1:g}: give 0 <= T0 < T1 seconds")
@@ -125,9 +122,7 @@ def _claim_plan_path(args, target: Path, suite_path: Path | None) -> None:
     if plan.is_dir():
         raise InputError(f"{plan}: is a folder; give the plan file's path")
     check_parent(plan)
-    if os.path.lexists(plan) and not (args.force and written_by_vanav(plan.parent, plan.name)):
-        raise InputError(f"{plan}: exists; vanav does not overwrite it (choose another path"
-                         f"{'' if args.force else ', or --force to replace what vanav wrote'})")
+    claim_file(plan, args.force)
 
 
 def _cmd_detect(args) -> int:
@@ -392,10 +387,7 @@ def _cmd_eval(args) -> int:
 def _cmd_suite_import(args) -> int:
     from vanav.kalibr import import_kalibr
 
-    target = Path(args.output)
-    if os.path.lexists(target) and not (args.force and written_by_vanav(target.parent, target.name)):
-        raise InputError(f"{target}: exists; vanav does not overwrite it (choose another path"
-                         f"{'' if args.force else ', or --force to replace a suite vanav wrote'})")
+    target = claim_file(args.output, args.force, replaces="a suite vanav wrote")
     base = load_suite(args.base) if args.base else default_suite()
     suite, notes = import_kalibr(base, args.kalibr_imu, args.kalibr_camchain, args.camera)
     for n in notes:

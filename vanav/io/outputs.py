@@ -39,6 +39,16 @@ def _refuse(path: Path, what: str, force_hint: str) -> InputError:
     return InputError(f"{path}: {what}; vanav does not overwrite it (choose another path{force_hint})")
 
 
+def claim_file(path: str | os.PathLike, overwrite: bool = False, replaces: str = "what vanav wrote",
+               hint: str = "--force") -> Path:
+    """Check that one output file may be written at ``path``: a new path, or (``overwrite``) a
+    file vanav wrote there (``replaces`` names it in the refusal)."""
+    path = Path(path)
+    if os.path.lexists(path) and not (overwrite and written_by_vanav(path.parent, path.name)):
+        raise _refuse(path, "exists", "" if overwrite else f", or {hint} to replace {replaces}")
+    return path
+
+
 def claim_dataset_dir(path: str | os.PathLike, overwrite: bool = False, hint: str = "--force") -> Path:
     """Check that a dataset directory may be written at ``path``: a new path, or (``overwrite``) a
     vanav dataset directory, which holds only :data:`DATASET_ENTRIES`."""
