@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from vanav.models.kernels import (AID_BEAM, AID_DVL, INS_NBLK, INS_R, INS_RSF, INS_RSFSW, INS_SW, INS_SW2, cholesky_into,
-                                  dvl_body_velocity, eval_aid_into, ins_blocks_into, ins_mechanise_into, mm3, quat_mul,
+                                  cross3, dvl_body_velocity, eval_aid_into, ins_blocks_into, ins_mechanise_into, mm3, quat_mul,
                                   quat_retract_into, quat_to_rot, quat_to_rot_into, skew)
 from vanav.models.kernels import drop_stale_caches
 
@@ -817,11 +817,8 @@ def _hold_gate(ev_typ, ev_z, ev_R, ev_Rd, ev_lever, ev_gate, j0, j1, w_ins, st, 
             nis = r @ np.linalg.solve(C, r)
         elif ev_typ[j] == AID_BEAM:
             d = ev_Rd[j][:, 0]
-            l = ev_lever[j]
-            wl0 = w_ins[1] * l[2] - w_ins[2] * l[1]
-            wl1 = w_ins[2] * l[0] - w_ins[0] * l[2]
-            wl2 = w_ins[0] * l[1] - w_ins[1] * l[0]
-            pred = d[0] * (v_pred[0] + wl0) + d[1] * (v_pred[1] + wl1) + d[2] * (v_pred[2] + wl2)
+            u = v_pred + cross3(w_ins, ev_lever[j])  # the DVL point's velocity
+            pred = d[0] * u[0] + d[1] * u[1] + d[2] * u[2]
             var = ev_R[j][0, 0]
             for a in range(3):
                 for b in range(3):

@@ -175,8 +175,7 @@ class MekfConfig:
 
     def gate_threshold(self, sensor: str, dim: int) -> float:
         p = self.gates.get(sensor)
-        # 0 means no gate: a probability so small that its threshold underflows gates everything
-        return 0.0 if p is None else max(chi2_ppf(float(p), dim), 1e-300)
+        return 0.0 if p is None else chi2_ppf(float(p), dim)  # 0: no gate (p >= 0.5 is checked: never 0 here)
 
 
 def initial_covariance(init: InitialStateConfig | None) -> np.ndarray:

@@ -266,6 +266,15 @@ def _predicted(T, C0, u, speed, heading, model, K1, K2):
     return C + cn + np.swapaxes(cn, 1, 2)
 
 
+def _heading_terms(heading, n: int, model: DriftModel) -> np.ndarray:
+    """``heading`` as ``(n, 7)`` (:func:`_predicted`'s), a copy, with the model's steady-state
+    bias variance and no correlation where the estimator carries no bias (NaN)."""
+    hd = np.array(heading, dtype=float).reshape(n, 7)
+    nob = ~np.isfinite(hd[:, 1])
+    hd[nob, 1], hd[nob, 2], hd[nob, 5:7] = model.bias_var, 0.0, 0.0
+    return hd
+
+
 def trust_time(C_h, v_h, heading, K1, K2, model: DriftModel, limit_m: float, horizon_s: float = 3600.0) -> np.ndarray:
     """``trust_s`` per row: the smallest ``T`` at which ``hpl95`` of the predicted ``C(T)``
     reaches ``limit_m``; 0 where it already does, ``inf`` where it does not within
@@ -277,9 +286,7 @@ def trust_time(C_h, v_h, heading, K1, K2, model: DriftModel, limit_m: float, hor
     C0 = np.asarray(C_h, dtype=float)
     v = np.asarray(v_h, dtype=float)
     nrow = C0.shape[0]
-    hd = np.array(heading, dtype=float).reshape(nrow, 7)
-    nob = ~np.isfinite(hd[:, 1])
-    hd[nob, 1], hd[nob, 2], hd[nob, 5:7] = model.bias_var, 0.0, 0.0
+    hd = _heading_terms(heading, nrow, model)
     speed = np.hypot(v[:, 0], v[:, 1])
     u = np.where(speed[:, None] > 1e-9, v / np.where(speed > 1e-9, speed, 1.0)[:, None], [1.0, 0.0])
     good = (np.isfinite(C0).all(axis=(1, 2)) & np.isfinite(hd).all(axis=1) & np.isfinite(speed)
@@ -439,9 +446,7 @@ def trust_time_along(plan: Plan, t0, C_h, R, heading, D, M, model: DriftModel, l
     t0 = np.asarray(t0, dtype=float).reshape(-1)
     n = t0.size
     C0 = np.asarray(C_h, dtype=float).reshape(n, 2, 2)
-    hd = np.array(heading, dtype=float).reshape(n, 7)
-    nob = ~np.isfinite(hd[:, 1])
-    hd[nob, 1], hd[nob, 2], hd[nob, 5:7] = model.bias_var, 0.0, 0.0
+    hd = _heading_terms(heading, n, model)
     R = np.asarray(R, dtype=float).reshape(n, 3, 3)
     D = np.asarray(D, dtype=float).reshape(n, 2, 3)
     M = np.asarray(M, dtype=float).reshape(n, 2, 3)
@@ -455,11 +460,12 @@ def trust_time_along(plan: Plan, t0, C_h, R, heading, D, M, model: DriftModel, l
         b = np.floor(t0 / every_s) if every_s > 0 and np.all(np.diff(t0) >= 0.0) else np.arange(n, dtype=float)
     first = np.r_[True, (b[1:] != b[:-1]) | (state[1:] != state[:-1])] | ~np.isfinite(b)
     idx = np.flatnonzero(first)
-    g = _table(0.95)
-    k0 = np.clip(np.searchsorted(plan.t, t0[idx], side="right") - 1, 0, None).astype(np.int64)
-    got = _march(t0[idx], C0[idx], hd[idx], R[idx], D[idx], M[idx], plan.t, plan.v_ne, plan.yaw, k0, float(model.q_pos),
-                 float(model.scale_var), float(model.mis_var), float(model.q_heading), float(model.q_bias), float(limit_m),
-                 float(horizon_s), g)
+    go = idx[state[idx] == 0]  # the others are 0 (alert) or NaN (unknown) as they stand
+    k0 = np.clip(np.searchsorted(plan.t, t0[go], side="right") - 1, 0, None).astype(np.int64)
+    got = np.zeros(idx.size)
+    got[state[idx] == 0] = _march(t0[go], C0[go], hd[go], R[go], D[go], M[go], plan.t, plan.v_ne, plan.yaw, k0,
+                                  float(model.q_pos), float(model.scale_var), float(model.mis_var), float(model.q_heading),
+                                  float(model.q_bias), float(limit_m), float(horizon_s), _table(0.95))
     owner = np.cumsum(first) - 1  # each row's predicted row
     out = np.maximum(got[owner] - (t0 - t0[idx][owner]), 0.0)
     out[state == 1] = 0.0
@@ -492,30 +498,8 @@ def _march(t0, C0, hd, R0, D0, M0, pt, pv, pyaw, k0, q_pos, sv, mv, q_h, q_b, li
     A = np.empty((2, 3))
     B = np.empty((2, 3))
     Rf = np.empty((3, 3))
-    for r in range(n):
-        bad = False
-        for i in range(2):
-            for j in range(2):
-                if not math.isfinite(C0[r, i, j]):
-                    bad = True
-        for i in range(7):
-            if not math.isfinite(hd[r, i]):
-                bad = True
-        for i in range(2):
-            for j in range(3):
-                if not (math.isfinite(D0[r, i, j]) and math.isfinite(M0[r, i, j])):
-                    bad = True
-        for i in range(3):
-            for j in range(3):
-                if not math.isfinite(R0[r, i, j]):
-                    bad = True
-        if bad:
-            out[r] = np.nan
-            continue
+    for r in range(n):  # rows of known inputs and below the limit (trust_time_along sorts out the others)
         h0 = _radius95(C0[r, 0, 0], 0.5 * (C0[r, 0, 1] + C0[r, 1, 0]), C0[r, 1, 1], g)
-        if h0 > limit:
-            out[r] = 0.0
-            continue
         # [p_n, p_e, dpsi, beta]: the position, the heading error and the heading-rate bias's
         for i in range(4):
             for j in range(4):
